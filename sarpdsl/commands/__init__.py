@@ -1,0 +1,1 @@
+"""Subcommands of ``sarp``; one module each (see sarpdsl.cli)."""

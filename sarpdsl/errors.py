@@ -1,0 +1,86 @@
+"""The error hierarchy. Every error sarpdsl raises on bad user input is a `SarpError`.
+
+Never use ``assert`` on user input: raise one of these instead.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "SarpError",
+    "SpecError",
+    "SpecSyntaxError",
+    "SpecSemanticError",
+    "ShapeError",
+    "ModelFormatError",
+    "DataError",
+    "RepairError",
+    "InfeasibleRepairError",
+    "CertificationError",
+    "BackendError",
+]
+
+
+class SarpError(Exception):
+    """Root of every error sarpdsl raises on purpose."""
+
+
+class SpecError(SarpError):
+    """A `.sarp` spec is wrong. The message carries `path:line:col`, the source line, a caret and a hint.
+
+    Attributes are optional so that programmatic callers can inspect the position.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        path: str | None = None,
+        line: int | None = None,
+        column: int | None = None,
+        hint: str | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.path = path
+        self.line = line
+        self.column = column
+        self.hint = hint
+
+
+class SpecSyntaxError(SpecError):
+    """The spec does not parse."""
+
+
+class SpecSemanticError(SpecError):
+    """The spec parses but means nothing sensible: unknown names, bad indices, unit or shape mismatch."""
+
+
+class ShapeError(SarpError):
+    """A tensor or model has the wrong shape. The message names both the expected and the actual shape."""
+
+
+class ModelFormatError(SarpError):
+    """A model file is unreadable, unsafe (needs pickled code) or describes an unsupported architecture."""
+
+
+class DataError(SarpError):
+    """A data file or array is missing, malformed, non-finite or has the wrong layout."""
+
+
+class RepairError(SarpError):
+    """Repair could not run as configured."""
+
+
+class InfeasibleRepairError(RepairError):
+    """A provable (QP) repair problem has no solution. `report` says which samples and constraints conflict."""
+
+    def __init__(self, message: str, report: object | None = None) -> None:
+        super().__init__(message)
+        self.report = report
+
+
+class CertificationError(SarpError):
+    """Certification could not run as configured (unsupported layer, bad domain, ...)."""
+
+
+class BackendError(CertificationError):
+    """A bound-propagation or solver backend failed or is not installed."""

@@ -1,0 +1,28 @@
+"""Source positions, shared by the AST, the IR and error messages."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["Span"]
+
+
+@dataclass(frozen=True, slots=True)
+class Span:
+    """A region of a spec file. Lines and columns are 1-based; ``end_*`` is exclusive of nothing (inclusive end).
+
+    ``path`` is the file name as the user gave it (``"<string>"`` for text parsed from memory).
+    """
+
+    path: str
+    line: int
+    column: int
+    end_line: int
+    end_column: int
+
+    def __str__(self) -> str:
+        return f"{self.path}:{self.line}:{self.column}"
+
+    @staticmethod
+    def unknown(path: str = "<generated>") -> Span:
+        return Span(path, 0, 0, 0, 0)
