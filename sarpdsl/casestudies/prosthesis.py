@@ -1,0 +1,621 @@
+"""The lower-leg prosthesis case study on real walking-gait data (the paper's real-world case).
+
+Data (``sarpdsl/data/prosthesis/``, see its README.md): three aligned arrays per split, one
+row per time step of one walk:
+
+* ``dankle_<split>.npy``        (T, 1): ankle angle, degrees;
+* ``dfemur_dtibia_<split>.npy`` (T, 4): femur angle, femur velocity, tibia angle, tibia
+  velocity (each z-scored within its split by the data's publisher);
+* ``force_<split>.npy``         (T, 4): four insole force sensors, raw units (the bound is 50).
+
+Windowing (history ``H = 10``, horizon ``Q = 30``). For a walk of T rows there are
+``N = T - H - Q + 1`` windows; window ``i`` (``i = 0 .. N-1``) uses
+
+* state   = rows ``i .. i+H-1`` (10 past steps, oldest first) of the observed channels,
+  flattened row-major: ``state[t*C + ch]`` is channel ``ch`` at row ``i + t``;
+  channels (full observation, C = 8) ``femur, dfemur, tibia, dtibia, force1..force4``;
+  partial observation (C = 4): the four limb channels only;
+* action  = ankle angle at rows ``i+H .. i+H+Q-1`` (the next 30 steps), shape (30,);
+* feature = rows ``i+H .. i+H+Q-1`` of all 8 channels (the true future the predictive model
+  must predict), flattened row-major: ``feature[t*8 + ch]``, shape (240,).
+
+So the first action step is the row right after the last state row: no overlap, no gap.
+This matches ``docs/ARCHITECTURE.md`` (``state obs[t=10, ch=8|4]``, ``action ankle[t=30]``,
+``feature pred[t=30, ch=8]``, predictor input ``concat(state, action)``).
+
+Models: a behaviour-cloning policy (state -> 30 ankle angles, 2 x 512 ReLU) and a predictive
+model (concat(state, action) -> 240 future channel values). Both are trained with Adam and
+validation-based early stopping on a held-out *tail of the train split* (the official
+validation split is never used for training or model selection; it is kept for evaluation).
+Input/output normalisation is folded into the first/last Linear layers, so the saved models
+are plain MLPs on raw units (degrees, raw force units), which is what the specs talk about.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import DataError, ShapeError
+from ..models import load_model, mlp, model_hash, save_model
+
+__all__ = [
+    "H",
+    "Q",
+    "CHANNELS",
+    "LIMB_CHANNELS",
+    "FORCE_CHANNELS",
+    "DATA_DIR",
+    "Observation",
+    "Walk",
+    "Windows",
+    "TrainConfig",
+    "load_walk",
+    "window_walk",
+    "load_windows",
+    "split_holdout",
+    "fit_mlp",
+    "train_policy",
+    "train_predictor",
+    "train_models",
+    "predictor_accuracy",
+    "policy_accuracy",
+]
+
+H = 10  # history length (state steps)
+Q = 30  # horizon (action steps and predicted steps)
+CHANNELS = ("femur", "dfemur", "tibia", "dtibia", "force1", "force2", "force3", "force4")
+LIMB_CHANNELS = CHANNELS[:4]
+FORCE_CHANNELS = CHANNELS[4:]
+DATA_DIR = Path(__file__).resolve().parent.parent / "data" / "prosthesis"
+
+Observation = Literal["full", "partial"]
+
+
+# --------------------------------------------------------------------------------------------
+# data
+
+
+@dataclass(frozen=True, eq=False)
+class Walk:
+    """One split of the walk: ``ankle`` (T,), ``limbs`` (T, 4), ``forces`` (T, 4), float32."""
+
+    split: str
+    ankle: np.ndarray
+    limbs: np.ndarray
+    forces: np.ndarray
+    source: str
+
+    @property
+    def rows(self) -> int:
+        return int(self.ankle.shape[0])
+
+    @property
+    def channels(self) -> np.ndarray:
+        """(T, 8): ``femur, dfemur, tibia, dtibia, force1..force4`` per row."""
+        return np.concatenate([self.limbs, self.forces], axis=1)
+
+
+def _load_array(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise DataError(f"{path}: no such data file")
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except ValueError as exc:  # object arrays need pickles: refuse them
+        raise DataError(f"{path}: not a plain numeric .npy array (refusing pickled data): {exc}") from exc
+    except Exception as exc:
+        raise DataError(f"{path}: unreadable .npy file: {exc}") from exc
+    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
+        raise DataError(f"{path}: expected a numeric array, got dtype {getattr(arr, 'dtype', type(arr))}")
+    return arr
+
+
+def load_walk(split: str = "train", data_dir: str | Path | None = None) -> Walk:
+    """Load and validate one split (``train``, ``validation``, or e.g. ``test`` for a user's walk).
+
+    Files: ``dankle_<split>.npy`` (T, 1) or (T,), ``dfemur_dtibia_<split>.npy`` (T, 4),
+    ``force_<split>.npy`` (T, 4). Raises `DataError` on a missing file, a wrong column count,
+    mismatched row counts, non-finite values or fewer than ``H + Q`` rows.
+    """
+    d = Path(data_dir) if data_dir is not None else DATA_DIR
+    if not d.is_dir():
+        raise DataError(f"{d}: no such data directory")
+    ankle = _load_array(d / f"dankle_{split}.npy")
+    limbs = _load_array(d / f"dfemur_dtibia_{split}.npy")
+    forces = _load_array(d / f"force_{split}.npy")
+    if ankle.ndim == 2 and ankle.shape[1] == 1:
+        ankle = ankle[:, 0]
+    if ankle.ndim != 1:
+        raise DataError(f"{d / f'dankle_{split}.npy'}: expected shape (T, 1) (ankle angle in degrees), got {ankle.shape}")
+    for name, arr in ((f"dfemur_dtibia_{split}.npy", limbs), (f"force_{split}.npy", forces)):
+        if arr.ndim != 2 or arr.shape[1] != 4:
+            raise DataError(f"{d / name}: expected shape (T, 4), got {arr.shape}")
+    t = ankle.shape[0]
+    if limbs.shape[0] != t or forces.shape[0] != t:
+        raise DataError(
+            f"{d}: split `{split}` has mismatched row counts: dankle {ankle.shape[0]}, "
+            f"dfemur_dtibia {limbs.shape[0]}, force {forces.shape[0]} (all must be the same walk, one row per step)"
+        )
+    for name, arr in ((f"dankle_{split}.npy", ankle), (f"dfemur_dtibia_{split}.npy", limbs), (f"force_{split}.npy", forces)):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            row = int(np.argwhere(bad)[0][0])
+            raise DataError(f"{d / name}: {int(bad.sum())} non-finite values (first at row {row})")
+    if t < H + Q:
+        raise DataError(f"{d}: split `{split}` has {t} rows, but one window needs H + Q = {H + Q} rows")
+    return Walk(
+        split=split,
+        ankle=np.ascontiguousarray(ankle, dtype=np.float32),
+        limbs=np.ascontiguousarray(limbs, dtype=np.float32),
+        forces=np.ascontiguousarray(forces, dtype=np.float32),
+        source=str(d),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Windows:
+    """Windowed samples of one walk (see the module docstring for which rows go where).
+
+    ``states`` (N, 10*C) with C = 8 (full) or 4 (partial); ``actions`` (N, 30) expert ankle
+    angles; ``features`` (N, 240) true future channels; ``start`` (N,) the row of each
+    window's oldest state step; ``last_ankle`` (N,) the ankle angle at the last state row
+    (``start + H - 1``), i.e. the angle the prosthesis is at when it acts. All float32.
+    """
+
+    split: str
+    observation: Observation
+    states: np.ndarray
+    actions: np.ndarray
+    features: np.ndarray
+    start: np.ndarray
+    last_ankle: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.states.shape[1])
+
+    def subset(self, idx: np.ndarray | slice) -> Windows:
+        return Windows(
+            self.split, self.observation, self.states[idx], self.actions[idx], self.features[idx],
+            self.start[idx], self.last_ankle[idx],
+        )
+
+    def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(states, actions, features) as float32 torch tensors."""
+        return torch.from_numpy(self.states), torch.from_numpy(self.actions), torch.from_numpy(self.features)
+
+
+def _check_observation(observation: str) -> Observation:
+    if observation not in ("full", "partial"):
+        raise DataError(f"observation must be 'full' or 'partial', got {observation!r}")
+    return observation  # type: ignore[return-value]
+
+
+def state_channels(observation: Observation) -> int:
+    return 8 if observation == "full" else 4
+
+
+def window_walk(walk: Walk, observation: Observation = "full") -> Windows:
+    """Cut a walk into H = 10 / Q = 30 windows (vectorised; see the module docstring)."""
+    observation = _check_observation(observation)
+    ch = walk.channels  # (T, 8)
+    n = walk.rows - H - Q + 1
+    start = np.arange(n)
+    hist = start[:, None] + np.arange(H)[None, :]  # (N, H) rows of the state
+    fut = start[:, None] + H + np.arange(Q)[None, :]  # (N, Q) rows of the action / future
+    c = state_channels(observation)
+    states = ch[hist][:, :, :c].reshape(n, H * c)
+    actions = walk.ankle[fut]
+    features = ch[fut].reshape(n, Q * 8)
+    last_ankle = walk.ankle[start + H - 1]
+    return Windows(
+        split=walk.split,
+        observation=observation,
+        states=np.ascontiguousarray(states, dtype=np.float32),
+        actions=np.ascontiguousarray(actions, dtype=np.float32),
+        features=np.ascontiguousarray(features, dtype=np.float32),
+        start=start.astype(np.int64),
+        last_ankle=np.ascontiguousarray(last_ankle, dtype=np.float32),
+    )
+
+
+def load_windows(split: str = "train", observation: Observation = "full", data_dir: str | Path | None = None) -> Windows:
+    """`load_walk` + `window_walk`. The shipped data give N = 961 (train) and 861 (validation)."""
+    return window_walk(load_walk(split, data_dir), observation)
+
+
+def split_holdout(windows: Windows, holdout_frac: float = 0.2) -> tuple[Windows, Windows]:
+    """Split train windows into (fit, holdout) by *time*: holdout = windows starting in the last
+    ``holdout_frac`` of the rows; fit = windows lying entirely before that cut. The windows that
+    straddle the cut are dropped, so no fit window shares a row with a holdout window."""
+    if not 0.0 < holdout_frac < 1.0:
+        raise DataError(f"holdout_frac must be in (0, 1), got {holdout_frac}")
+    rows = int(windows.start.max()) + H + Q
+    cut = round(rows * (1.0 - holdout_frac))
+    fit = np.flatnonzero(windows.start + H + Q - 1 < cut)
+    hold = np.flatnonzero(windows.start >= cut)
+    if fit.size < 2 or hold.size < 2:
+        raise DataError(f"too few windows ({len(windows)}) to split off a holdout of {holdout_frac:.0%}")
+    return windows.subset(fit), windows.subset(hold)
+
+
+# --------------------------------------------------------------------------------------------
+# training
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training hyper-parameters (defaults = the demo's full-scale setting)."""
+
+    policy_hidden: tuple[int, ...] = (512, 512)
+    predictor_hidden: tuple[int, ...] = (256, 256)
+    lr: float = 1e-3
+    batch: int = 64
+    max_epochs: int = 400
+    patience: int = 30  # epochs without holdout improvement before stopping
+    weight_decay: float = 1e-5
+    input_noise: float = 0.0  # std of Gaussian noise added to normalised inputs while training
+    policy_skip: bool = False  # linear skip path (see _SkipMLP)
+    predictor_skip: bool = False
+    holdout_frac: float = 0.2
+    time_budget: float = 0.0  # seconds per model; 0 = no limit
+
+    @classmethod
+    def quick(cls) -> TrainConfig:
+        """A small-scale setting for CI (same architectures, far fewer epochs)."""
+        return cls(max_epochs=25, patience=8)
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["policy_hidden"] = list(self.policy_hidden)
+        d["predictor_hidden"] = list(self.predictor_hidden)
+        return d
+
+
+def _channel_stats(x: np.ndarray, channels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean/std of a (N, T*C) row-major array, broadcast back to (T*C,)."""
+    n = x.shape[0]
+    xc = x.reshape(n, -1, channels)
+    mean = xc.mean(axis=(0, 1))
+    std = xc.std(axis=(0, 1))
+    std = np.where(std < 1e-6, 1.0, std)
+    t = xc.shape[1]
+    return np.tile(mean, t).astype(np.float64), np.tile(std, t).astype(np.float64)
+
+
+def _fold_normalisation(
+    model: nn.Sequential, x_mean: np.ndarray, x_std: np.ndarray, y_mean: np.ndarray, y_std: np.ndarray
+) -> nn.Sequential:
+    """Return a copy whose first/last Linear absorb ``x_n = (x - m)/s`` and ``y = y_n * s_y + m_y``,
+    so the model runs on raw units. Computed in float64, stored as float32."""
+    out = copy.deepcopy(model)
+    linears = [m for m in out if isinstance(m, nn.Linear)]
+    first, last = linears[0], linears[-1]
+    with torch.no_grad():
+        xm, xs = torch.from_numpy(x_mean), torch.from_numpy(x_std)
+        w = first.weight.double() / xs[None, :]
+        b = first.bias.double() - w @ xm
+        first.weight.copy_(w.float())
+        first.bias.copy_(b.float())
+        ym, ys = torch.from_numpy(y_mean), torch.from_numpy(y_std)
+        w = last.weight.double() * ys[:, None]
+        b = last.bias.double() * ys + ym
+        last.weight.copy_(w.float())
+        last.bias.copy_(b.float())
+    out.eval()
+    return out
+
+
+class _SkipMLP(nn.Module):
+    """``y = mlp(x) + skip(x)``: a ReLU MLP plus a linear skip path (used while training only).
+
+    `to_sequential` rewrites it *exactly* as a plain ``nn.Sequential`` of Linear/ReLU layers by
+    carrying ``relu(x)`` and ``relu(-x)`` through every hidden layer (``x = relu(x) - relu(-x)``,
+    and ``relu(relu(x)) = relu(x)``), so saved models stay in the plain-MLP format that repair,
+    certification and ONNX export understand. Hidden width grows by ``2 * in_dim``.
+    """
+
+    def __init__(self, in_dim: int, hidden: Sequence[int], out_dim: int) -> None:
+        super().__init__()
+        if not hidden:
+            raise ValueError("a skip MLP needs at least one hidden layer")
+        self.mlp = mlp(in_dim, list(hidden), out_dim)
+        self.skip = nn.Linear(in_dim, out_dim, bias=False)
+        nn.init.zeros_(self.skip.weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.mlp(x) + self.skip(x)
+
+    def to_sequential(self) -> nn.Sequential:
+        linears = [m for m in self.mlp if isinstance(m, nn.Linear)]
+        d = linears[0].in_features
+        eye = torch.eye(d)
+        layers: list[nn.Module] = []
+        with torch.no_grad():
+            for k, lin in enumerate(linears):
+                if k == 0:
+                    w = torch.cat([lin.weight, eye, -eye], dim=0)
+                    b = torch.cat([lin.bias, torch.zeros(2 * d)])
+                elif k < len(linears) - 1:
+                    w = torch.block_diag(lin.weight, torch.eye(2 * d))
+                    b = torch.cat([lin.bias, torch.zeros(2 * d)])
+                else:
+                    w = torch.cat([lin.weight, self.skip.weight, -self.skip.weight], dim=1)
+                    b = lin.bias.clone()
+                new = nn.Linear(w.shape[1], w.shape[0])
+                new.weight.copy_(w)
+                new.bias.copy_(b)
+                layers.append(new)
+                if k < len(linears) - 1:
+                    layers.append(nn.ReLU())
+        return nn.Sequential(*layers)
+
+
+def _progress(msg: str, enabled: bool) -> None:
+    if enabled:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def fit_mlp(
+    x_fit: np.ndarray,
+    y_fit: np.ndarray,
+    x_hold: np.ndarray,
+    y_hold: np.ndarray,
+    hidden: Sequence[int],
+    *,
+    x_stats: tuple[np.ndarray, np.ndarray],
+    y_stats: tuple[np.ndarray, np.ndarray],
+    config: TrainConfig,
+    seed: int,
+    name: str = "model",
+    skip: bool = False,
+    progress: bool = False,
+) -> tuple[nn.Sequential, dict[str, Any]]:
+    """Train a ReLU MLP (N, Dx) -> (N, Dy) on normalised data with Adam and early stopping.
+
+    The loss is the MSE in normalised units; the returned model is the epoch with the lowest
+    holdout loss, with the normalisation folded in (a plain ``nn.Sequential`` on raw units).
+    ``skip=True`` adds a linear skip path (see `_SkipMLP`), rewritten exactly as a plain MLP.
+    """
+    if x_fit.shape[0] != y_fit.shape[0] or x_hold.shape[0] != y_hold.shape[0]:
+        raise ShapeError(f"{name}: inputs {x_fit.shape}/{x_hold.shape} and targets {y_fit.shape}/{y_hold.shape} disagree on N")
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    xm, xs = x_stats
+    ym, ys = y_stats
+
+    def norm(a: np.ndarray, m: np.ndarray, s: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(((a.astype(np.float64) - m) / s).astype(np.float32))
+
+    xf, yf = norm(x_fit, xm, xs), norm(y_fit, ym, ys)
+    xh, yh = norm(x_hold, xm, xs), norm(y_hold, ym, ys)
+    model: nn.Module = _SkipMLP(xf.shape[1], hidden, yf.shape[1]) if skip else mlp(xf.shape[1], list(hidden), yf.shape[1])
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    best_loss, best_state, best_epoch = math.inf, copy.deepcopy(model.state_dict()), 0
+    history: list[float] = []
+    t0 = time.perf_counter()
+    epoch = 0
+    stopped = "max_epochs"
+    for epoch in range(1, config.max_epochs + 1):
+        model.train()
+        perm = torch.randperm(xf.shape[0], generator=gen)
+        for k in range(0, xf.shape[0], config.batch):
+            idx = perm[k : k + config.batch]
+            xb = xf[idx]
+            if config.input_noise > 0:
+                xb = xb + config.input_noise * torch.randn(xb.shape, generator=gen)
+            loss = torch.mean((model(xb) - yf[idx]) ** 2)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        model.eval()
+        with torch.no_grad():
+            hold_loss = float(torch.mean((model(xh) - yh) ** 2))
+        history.append(hold_loss)
+        if hold_loss < best_loss - 1e-7:
+            best_loss, best_state, best_epoch = hold_loss, copy.deepcopy(model.state_dict()), epoch
+        if epoch % 25 == 0:
+            _progress(f"  [{name}] epoch {epoch}: holdout mse {hold_loss:.4f} (best {best_loss:.4f} @ {best_epoch})", progress)
+        if epoch - best_epoch >= config.patience:
+            stopped = "early_stopping"
+            break
+        if config.time_budget > 0 and time.perf_counter() - t0 > config.time_budget:
+            stopped = "time_budget"
+            break
+    model.load_state_dict(best_state)
+    plain = model.to_sequential() if isinstance(model, _SkipMLP) else model
+    assert isinstance(plain, nn.Sequential)
+    folded = _fold_normalisation(plain, xm, xs, ym, ys)
+    info = {
+        "epochs_run": epoch,
+        "best_epoch": best_epoch,
+        "stopped_by": stopped,
+        "holdout_mse_normalised": best_loss,
+        "holdout_curve": history,
+        "seconds": time.perf_counter() - t0,
+        "n_fit": int(x_fit.shape[0]),
+        "n_holdout": int(x_hold.shape[0]),
+    }
+    return folded, info
+
+
+def train_policy(
+    fit: Windows, hold: Windows, *, seed: int, config: TrainConfig, progress: bool = False
+) -> tuple[nn.Sequential, dict[str, Any]]:
+    """BC policy: states (N, 10*C) -> 30 ankle angles (N, 30), ``config.policy_hidden`` ReLU."""
+    c = state_channels(fit.observation)
+    return fit_mlp(
+        fit.states, fit.actions, hold.states, hold.actions, config.policy_hidden,
+        x_stats=_channel_stats(fit.states, c), y_stats=_channel_stats(fit.actions, 1),
+        config=config, seed=seed, name=f"policy/{fit.observation}", skip=config.policy_skip, progress=progress,
+    )
+
+
+def predictor_inputs(windows: Windows, actions: np.ndarray | None = None) -> np.ndarray:
+    """concat(state, action): (N, 10*C + 30). ``actions`` defaults to the expert actions."""
+    a = windows.actions if actions is None else actions
+    return np.concatenate([windows.states, a], axis=1).astype(np.float32)
+
+
+def train_predictor(
+    fit: Windows, hold: Windows, *, seed: int, config: TrainConfig, progress: bool = False
+) -> tuple[nn.Sequential, dict[str, Any]]:
+    """Predictive model: concat(state, expert action) (N, 10*C + 30) -> true future (N, 240)."""
+    c = state_channels(fit.observation)
+    sm, ss = _channel_stats(fit.states, c)
+    am, as_ = _channel_stats(fit.actions, 1)
+    return fit_mlp(
+        predictor_inputs(fit), fit.features, predictor_inputs(hold), hold.features, config.predictor_hidden,
+        x_stats=(np.concatenate([sm, am]), np.concatenate([ss, as_])), y_stats=_channel_stats(fit.features, 8),
+        config=config, seed=seed + 1000, name=f"predictor/{fit.observation}", skip=config.predictor_skip,
+        progress=progress,
+    )
+
+
+def _mse_report(pred: np.ndarray, target: np.ndarray, channels: Sequence[str]) -> dict[str, Any]:
+    """MSE vs target variance per channel and per group; ``r2 = 1 - mse/var``."""
+    n = pred.shape[0]
+    c = len(channels)
+    p = pred.reshape(n, -1, c).astype(np.float64)
+    t = target.reshape(n, -1, c).astype(np.float64)
+    per: dict[str, Any] = {}
+    for k, name in enumerate(channels):
+        mse = float(np.mean((p[:, :, k] - t[:, :, k]) ** 2))
+        var = float(np.var(t[:, :, k]))
+        per[name] = {"mse": mse, "var": var, "r2": 1.0 - mse / var if var > 0 else float("nan")}
+    return per
+
+
+def _group(per: dict[str, Any], names: Sequence[str]) -> dict[str, float]:
+    mse = float(np.mean([per[n]["mse"] for n in names]))
+    var = float(np.mean([per[n]["var"] for n in names]))
+    return {"mse": mse, "var": var, "r2": 1.0 - mse / var if var > 0 else float("nan")}
+
+
+def predictor_accuracy(predictor: nn.Module, windows: Windows, actions: np.ndarray | None = None) -> dict[str, Any]:
+    """Predictor accuracy on ``windows`` with expert (or given) actions: validation MSE against the
+    variance of the target, per channel and per group (``limbs``: the 4 limb channels, ``forces``:
+    the 4 force channels; ``r2 = 1 - mse/var``, 1 is perfect, 0 is no better than the mean)."""
+    with torch.no_grad():
+        pred = predictor(torch.from_numpy(predictor_inputs(windows, actions))).numpy()
+    per = _mse_report(pred, windows.features, CHANNELS)
+    force_pred = pred.reshape(len(windows), Q, 8)[:, :, 4:]
+    force_true = windows.features.reshape(len(windows), Q, 8)[:, :, 4:]
+    return {
+        "split": windows.split,
+        "n": len(windows),
+        "per_channel": per,
+        "limbs": _group(per, LIMB_CHANNELS),
+        "forces": _group(per, FORCE_CHANNELS),
+        "forces_mae": float(np.mean(np.abs(force_pred - force_true))),
+        # agreement on the safety question itself: is any true / predicted force >= 50?
+        "force50_agreement": float(np.mean((force_pred.max(axis=(1, 2)) >= 50) == (force_true.max(axis=(1, 2)) >= 50))),
+    }
+
+
+def policy_accuracy(policy: nn.Module, windows: Windows) -> dict[str, Any]:
+    """BC policy accuracy: MSE (deg^2) of the 30 ankle angles vs the expert, and the target variance."""
+    with torch.no_grad():
+        pred = policy(torch.from_numpy(windows.states)).numpy().astype(np.float64)
+    mse = float(np.mean((pred - windows.actions) ** 2))
+    var = float(np.var(windows.actions))
+    return {"split": windows.split, "n": len(windows), "mse": mse, "var": var, "r2": 1.0 - mse / var}
+
+
+def _cache_key(observation: str, seed: int, config: TrainConfig, data: Walk) -> str:
+    h = hashlib.sha256()
+    h.update(json.dumps({"obs": observation, "seed": seed, "config": config.to_json(), "v": 1}, sort_keys=True).encode())
+    for arr in (data.ankle, data.limbs, data.forces):
+        h.update(arr.tobytes())
+    h.update(torch.__version__.encode())
+    return h.hexdigest()[:16]
+
+
+def train_models(
+    observation: Observation = "full",
+    seed: int = 0,
+    quick: bool = False,
+    *,
+    config: TrainConfig | None = None,
+    data_dir: str | Path | None = None,
+    cache_dir: str | Path | None = None,
+    progress: bool = False,
+) -> tuple[nn.Sequential, nn.Sequential, dict[str, Any]]:
+    """Train (or load from ``cache_dir``) the BC policy and the predictive model for one observation.
+
+    Returns ``(policy, predictor, info)``: policy (N, 10*C) -> (N, 30) ankle angles in degrees;
+    predictor (N, 10*C + 30) -> (N, 240) future ``[t=30, ch=8]`` in raw units. ``info`` holds
+    the training curves, the configuration, and predictor / policy accuracy on the holdout and
+    on the official validation split (evaluation only; it never influences training).
+    With ``cache_dir``, models are saved there in the safe format under a key of
+    (observation, seed, config, data bytes, torch version) and reused when present.
+    """
+    observation = _check_observation(observation)
+    cfg = config if config is not None else (TrainConfig.quick() if quick else TrainConfig())
+    walk = load_walk("train", data_dir)
+    windows = window_walk(walk, observation)
+    fit, hold = split_holdout(windows, cfg.holdout_frac)
+    key = _cache_key(observation, seed, cfg, walk)
+    cache = Path(cache_dir) if cache_dir is not None else None
+    info: dict[str, Any] | None = None
+    if cache is not None:
+        pol_path = cache / f"policy_{observation}_s{seed}_{key}.sarpmodel"
+        pred_path = cache / f"predictor_{observation}_s{seed}_{key}.sarpmodel"
+        info_path = cache / f"train_{observation}_s{seed}_{key}.json"
+        if pol_path.is_file() and pred_path.is_file() and info_path.is_file():
+            policy, predictor = load_model(pol_path), load_model(pred_path)
+            info = json.loads(info_path.read_text())
+            if info.get("policy_hash") == model_hash(policy) and info.get("predictor_hash") == model_hash(predictor):
+                info["from_cache"] = True
+                return policy, predictor, info
+    t0 = time.perf_counter()
+    _progress(f"training BC policy ({observation} observation, seed {seed}) ...", progress)
+    policy, pol_info = train_policy(fit, hold, seed=seed, config=cfg, progress=progress)
+    _progress(f"training predictive model ({observation} observation, seed {seed}) ...", progress)
+    predictor, pred_info = train_predictor(fit, hold, seed=seed, config=cfg, progress=progress)
+    val_dir = Path(data_dir) if data_dir is not None else DATA_DIR
+    val = window_walk(load_walk("validation", val_dir), observation) if (val_dir / "dankle_validation.npy").is_file() else None
+    info = {
+        "observation": observation,
+        "seed": seed,
+        "quick": quick,
+        "config": cfg.to_json(),
+        "holdout": f"last {cfg.holdout_frac:.0%} of the train split's rows (windows straddling the cut dropped); "
+        "the official validation split is not used for training or model selection",
+        "policy_training": pol_info,
+        "predictor_training": pred_info,
+        "policy_accuracy": {
+            "holdout": policy_accuracy(policy, hold),
+            **({"validation": policy_accuracy(policy, val)} if val else {}),
+        },
+        "predictor_accuracy": {
+            "holdout": predictor_accuracy(predictor, hold),
+            **({"validation": predictor_accuracy(predictor, val)} if val else {}),
+        },
+        "policy_hash": model_hash(policy),
+        "predictor_hash": model_hash(predictor),
+        "train_seconds": time.perf_counter() - t0,
+        "from_cache": False,
+    }
+    if cache is not None:
+        save_model(policy, pol_path)
+        save_model(predictor, pred_path)
+        from ..models import atomic_write_bytes
+
+        atomic_write_bytes(info_path, json.dumps(info, indent=1).encode())
+    return policy, predictor, info

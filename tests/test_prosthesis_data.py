@@ -1,0 +1,133 @@
+"""Prosthesis case study, phase 1: data loading, windowing (which rows go where), training."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sarpdsl.casestudies import prosthesis as P
+from sarpdsl.errors import DataError
+from sarpdsl.models import load_model, save_model
+
+
+def test_shipped_splits_shapes() -> None:
+    tr = P.load_walk("train")
+    va = P.load_walk("validation")
+    assert (tr.rows, va.rows) == (1000, 900)
+    full = P.window_walk(tr, "full")
+    part = P.window_walk(tr, "partial")
+    assert full.states.shape == (1000 - 39, 80)
+    assert part.states.shape == (961, 40)
+    assert full.actions.shape == (961, 30) and full.features.shape == (961, 240)
+    assert len(P.load_windows("validation")) == 861
+    for arr in (full.states, full.actions, full.features):
+        assert arr.dtype == np.float32 and np.isfinite(arr).all()
+
+
+def test_window_rows_exact() -> None:
+    """Window i: state = rows i..i+9 (t*C + ch), action = ankle rows i+10..i+39, feature = rows i+10..i+39."""
+    walk = P.load_walk("validation")
+    ch = walk.channels
+    w = P.window_walk(walk, "full")
+    wp = P.window_walk(walk, "partial")
+    for i in (0, 17, len(w) - 1):
+        for t in (0, 9):
+            for c in (0, 3, 4, 7):
+                assert w.states[i, t * 8 + c] == ch[i + t, c]
+            assert wp.states[i, t * 4 + 2] == ch[i + t, 2]
+        assert np.array_equal(w.actions[i], walk.ankle[i + 10 : i + 40])
+        assert w.features[i, 0 * 8 + 5] == ch[i + 10, 5]
+        assert w.features[i, 29 * 8 + 7] == ch[i + 39, 7]
+        assert w.last_ankle[i] == walk.ankle[i + 9]
+    # the last window uses the very last row
+    assert w.features[-1, -1] == ch[-1, -1]
+
+
+def _write_split(d: Path, split: str, ankle: np.ndarray, limbs: np.ndarray, forces: np.ndarray) -> None:
+    d.mkdir(parents=True, exist_ok=True)
+    np.save(d / f"dankle_{split}.npy", ankle)
+    np.save(d / f"dfemur_dtibia_{split}.npy", limbs)
+    np.save(d / f"force_{split}.npy", forces)
+
+
+def test_bad_data_gives_data_errors(tmp_path: Path) -> None:
+    va = P.load_walk("validation")
+    a, li, f = va.ankle[:100, None], va.limbs[:100], va.forces[:100]
+    with pytest.raises(DataError, match="no such data file"):
+        P.load_walk("test", tmp_path)
+    _write_split(tmp_path / "cols", "test", a, li[:, :3], f)
+    with pytest.raises(DataError, match=r"expected shape \(T, 4\), got \(100, 3\)"):
+        P.load_walk("test", tmp_path / "cols")
+    _write_split(tmp_path / "rows", "test", a, li, f[:90])
+    with pytest.raises(DataError, match="mismatched row counts"):
+        P.load_walk("test", tmp_path / "rows")
+    bad = f.copy()
+    bad[7, 2] = np.nan
+    _write_split(tmp_path / "nan", "test", a, li, bad)
+    with pytest.raises(DataError, match=r"non-finite values \(first at row 7"):
+        P.load_walk("test", tmp_path / "nan")
+    _write_split(tmp_path / "short", "test", a[:20], li[:20], f[:20])
+    with pytest.raises(DataError, match="H \\+ Q = 40"):
+        P.load_walk("test", tmp_path / "short")
+    d = tmp_path / "pickle"
+    _write_split(d, "test", a, li, f)
+    np.save(d / "force_test.npy", np.array([{"x": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(DataError, match="pickled"):
+        P.load_walk("test", d)
+    with pytest.raises(DataError, match="observation"):
+        P.window_walk(va, "half")  # type: ignore[arg-type]
+
+
+def test_holdout_is_disjoint_tail() -> None:
+    w = P.load_windows("train")
+    fit, hold = P.split_holdout(w, 0.2)
+    assert fit.start.max() + P.H + P.Q - 1 < hold.start.min()
+    assert hold.start.max() == w.start.max()
+
+
+def test_quick_training_folds_normalisation_and_roundtrips(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    cfg = dataclasses.replace(P.TrainConfig.quick(), max_epochs=4, patience=2)
+    policy, predictor, info = P.train_models("full", seed=3, config=cfg, cache_dir=tmp_path)
+    assert [type(m).__name__ for m in policy] == ["Linear", "ReLU", "Linear", "ReLU", "Linear"]
+    assert policy[0].in_features == 80 and policy[2].in_features == 512 and policy[-1].out_features == 30
+    assert predictor[0].in_features == 110 and predictor[-1].out_features == 240
+    val = P.load_windows("validation")
+    with torch.no_grad():
+        a = policy(torch.from_numpy(val.states)).numpy()
+    # raw units: the predicted ankle angles live in degrees around the data's mean, not around 0
+    assert abs(float(a.mean()) - float(val.actions.mean())) < 10.0
+    acc = info["predictor_accuracy"]["validation"]
+    assert set(acc) >= {"limbs", "forces", "per_channel"} and acc["forces"]["var"] > 100
+    save_model(policy, tmp_path / "p.sarpmodel")
+    again = load_model(tmp_path / "p.sarpmodel")
+    x = torch.from_numpy(val.states[:5])
+    assert torch.equal(again(x), policy(x))
+    # the cache returns the very same models
+    p2, _f2, info2 = P.train_models("full", seed=3, config=cfg, cache_dir=tmp_path)
+    assert info2["from_cache"] and torch.equal(p2(x), policy(x))
+
+
+def test_skip_mlp_rewrite_is_exact() -> None:
+    torch.manual_seed(0)
+    m = P._SkipMLP(7, [16, 16], 3)
+    with torch.no_grad():
+        m.skip.weight.normal_()
+    seq = m.to_sequential()
+    x = torch.randn(50, 7)
+    assert torch.allclose(seq(x), m(x), atol=1e-5)
+
+
+def test_training_is_deterministic_given_seed() -> None:
+    torch.set_num_threads(1)
+    w = P.load_windows("train", "partial")
+    fit, hold = P.split_holdout(w)
+    cfg = dataclasses.replace(P.TrainConfig.quick(), max_epochs=2, patience=2)
+    p1, _ = P.train_policy(fit.subset(slice(0, 200)), hold, seed=5, config=cfg)
+    p2, _ = P.train_policy(fit.subset(slice(0, 200)), hold, seed=5, config=cfg)
+    x = torch.from_numpy(hold.states)
+    assert torch.equal(p1(x), p2(x))
