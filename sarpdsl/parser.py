@@ -1,0 +1,467 @@
+"""Text -> typed AST. The only module that imports lark.
+
+``parse(text, path)`` runs Lark's LALR(1) parser (contextual lexer, positions on) over
+``grammar/sarp.lark`` and turns the tree into `sarpdsl.ast` nodes. Every failure is a
+`SpecSyntaxError` naming the position and what was expected, in words.
+"""
+
+from __future__ import annotations
+
+import functools
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import lark
+from lark import Lark, Token, Transformer, v_args
+from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken, VisitError
+
+from . import ast as A
+from .diagnostics import spec_error
+from .errors import SarpError, SpecError, SpecSyntaxError
+from .ir.span import Span
+
+__all__ = ["parse", "grammar_path", "grammar_text", "MAX_NESTING", "UNITS", "KEYWORDS"]
+
+MAX_NESTING = 64  # brackets/parentheses/bars deeper than this are rejected before parsing
+_MAX_NUMBER_CHARS = 100
+
+UNITS = ("m/s^2", "m/s", "rad/s", "deg/s", "kPa", "Pa", "Nm", "N", "deg", "rad", "ms", "s", "cm", "mm", "m", "%")
+KEYWORDS = (
+    "const", "state", "action", "feature", "signal", "predictor", "input", "strict_margin", "constraint",
+    "monitor", "weight", "forall", "in", "and", "margin", "tolerance", "certify", "over", "around", "samples",
+    "eps", "ensure", "repair", "abs", "min", "max", "sum", "delta",
+)  # fmt: skip
+
+
+def grammar_path() -> Path | Any:
+    """Where the grammar is read from: the copy packaged in the wheel if present, else the repo's."""
+    packaged = resources.files("sarpdsl") / "_grammar" / "sarp.lark"
+    if packaged.is_file():
+        return packaged
+    return Path(__file__).resolve().parent.parent / "grammar" / "sarp.lark"
+
+
+def grammar_text() -> str:
+    return grammar_path().read_text(encoding="utf-8")  # type: ignore[no-any-return]
+
+
+@functools.lru_cache(maxsize=1)
+def _lark() -> Lark:
+    return Lark(grammar_text(), parser="lalr", lexer="contextual", propagate_positions=True, maybe_placeholders=False)
+
+
+# ---- words for error messages ------------------------------------------------------------
+
+_WORDS = {
+    "NUMBER": "a number",
+    "NAME": "a name",
+    "UNIT": "a unit such as `m/s` or `kPa`",
+    "COMP": "a comparison (`<`, `<=`, `>`, `>=`, `==`)",
+    "_NL": "a line break",
+    "$END": "the end of the file",
+    "PLUS": "`+`",
+    "MINUS": "`-`",
+    "STAR": "`*`",
+    "SLASH": "`/`",
+    "LSQB": "`[`",
+    "RSQB": "`]`",
+    "LPAR": "`(`",
+    "RPAR": "`)`",
+    "LBRACE": "`{`",
+    "RBRACE": "`}`",
+    "COMMA": "`,`",
+    "COLON": "`:`",
+    "EQUAL": "`=`",
+    "VBAR": "`|`",
+    "AT": "`@`",
+    "__ANON_0": "`..`",
+}
+
+
+def _token_words(name: str, lk: Lark) -> str:
+    if name in _WORDS:
+        return _WORDS[name]
+    try:
+        term = lk.get_terminal(name)
+    except KeyError:
+        return name
+    pat = term.pattern
+    if isinstance(pat, lark.lexer.PatternStr):
+        return f"`{pat.value}`"
+    return name.lower()
+
+
+def _expected_words(expected: set[str] | frozenset[str] | list[str], lk: Lark) -> str:
+    words = sorted({_token_words(e, lk) for e in expected}, key=lambda w: (w.startswith("`"), w))
+    if not words:
+        return ""
+    if len(words) > 8:
+        words = [*words[:8], "..."]
+    if len(words) == 1:
+        return words[0]
+    return ", ".join(words[:-1]) + " or " + words[-1]
+
+
+def _describe_token(tok: Token) -> str:
+    if tok.type == "$END":
+        return "the end of the file"
+    if tok.type == "_NL":
+        return "the end of the line"
+    text = str(tok)
+    if len(text) > 30:
+        text = text[:27] + "..."
+    if tok.type == "NUMBER":
+        return f"the number `{text}`"
+    if tok.type == "UNIT":
+        return f"the unit `{text}`"
+    if tok.type == "NAME":
+        return f"the name `{text}`"
+    return f"`{text}`"
+
+
+def _hint_for(tok: Token | None, expected: set[str]) -> str | None:
+    if tok is not None and tok.type == "NAME" and "UNIT" in expected:
+        return f"`{tok}` is not a unit; units are {', '.join(UNITS)}"
+    if tok is not None and tok.type == "NAME" and expected <= {"_NL", "$END", "UNIT", "COMMA", "RSQB"} | set():
+        return "put each statement on its own line"
+    if "COMP" in expected and len(expected) <= 12:
+        return "a constraint compares two expressions, e.g. `pressure < 50 kPa`"
+    return None
+
+
+def _syntax_error(exc: UnexpectedInput, source: str, path: str, lk: Lark) -> SpecSyntaxError:
+    line = getattr(exc, "line", None) or 0
+    col = getattr(exc, "column", None) or 0
+    tok: Token | None = None
+    expected: set[str] = set()
+    if isinstance(exc, UnexpectedToken):
+        tok = exc.token
+        expected = set(exc.expected)
+        if tok.type == "$END":
+            line, col = _end_position(source)
+        what = _describe_token(tok)
+        message = f"unexpected {what}; expected {_expected_words(expected, lk)}"
+        end = (tok.end_column - 1) if tok.end_line == tok.line and tok.end_column else col
+        if tok.type == "_NL":
+            end = col
+    elif isinstance(exc, UnexpectedCharacters):
+        pos = exc.pos_in_stream if exc.pos_in_stream is not None else -1
+        ch = source[pos] if 0 <= pos < len(source) else "?"
+        shown = repr(ch)[1:-1] if not ch.isprintable() else ch
+        expected = set(exc.allowed or ())
+        exp = _expected_words(expected, lk)
+        message = f"unexpected character `{shown}`" + (f"; expected {exp}" if exp else "")
+        end = col
+    elif isinstance(exc, UnexpectedEOF):
+        line, col = _end_position(source)
+        expected = set(exc.expected)
+        message = f"unexpected end of the file; expected {_expected_words(expected, lk)}"
+        end = col
+    else:  # pragma: no cover - lark has no other UnexpectedInput subclasses
+        message = "syntax error"
+        end = col
+    span = Span(path, line, col, line, end) if line else None
+    hint = _hint_for(tok, expected)
+    err = spec_error(SpecSyntaxError, message, span, source, path=path, hint=hint)
+    assert isinstance(err, SpecSyntaxError)
+    return err
+
+
+def _end_position(source: str) -> tuple[int, int]:
+    body = source.rstrip("\n\r\t ")
+    line = body.count("\n") + 1
+    last = body[body.rfind("\n") + 1 :]
+    return line, len(last) + 1
+
+
+def _check_nesting(source: str, path: str) -> None:
+    """Reject deeply nested brackets before lark or any recursive pass sees them."""
+    depth = 0
+    line, col_start = 1, 0
+    for i, ch in enumerate(source):
+        if ch in "([{":
+            depth += 1
+            if depth > MAX_NESTING:
+                span = Span(path, line, i - col_start + 1, line, i - col_start + 1)
+                raise spec_error(
+                    SpecSyntaxError,
+                    f"brackets nested more than {MAX_NESTING} deep",
+                    span,
+                    source,
+                    hint="split the expression into named signals or constants",
+                )
+        elif ch in ")]}":
+            depth = max(0, depth - 1)
+        elif ch == "\n":
+            line += 1
+            col_start = i + 1
+
+
+# ---- tree -> AST -------------------------------------------------------------------------
+
+
+class _Fail(Exception):
+    """Raised inside the transformer; carries a ready SpecError out of lark's VisitError."""
+
+    def __init__(self, err: SpecError) -> None:
+        self.err = err
+
+
+@v_args(meta=True)
+class _ToAst(Transformer[Token, A.Spec]):
+    def __init__(self, path: str, source: str) -> None:
+        super().__init__()
+        self.path = path
+        self.source = source
+
+    # -- helpers
+    def _span(self, meta: Any) -> Span:
+        if getattr(meta, "empty", True):
+            return A.NO_SPAN
+        return Span(self.path, meta.line, meta.column, meta.end_line, max(meta.column, meta.end_column - 1))
+
+    def _tspan(self, tok: Token) -> Span:
+        end = (tok.end_column or (tok.column or 0) + 1) - 1
+        return Span(self.path, tok.line or 0, tok.column or 0, tok.end_line or tok.line or 0, max(tok.column or 0, end))
+
+    def _fail(self, message: str, span: Span, hint: str | None = None) -> _Fail:
+        return _Fail(spec_error(SpecSyntaxError, message, span, self.source, hint=hint))
+
+    def _number(self, tok: Token) -> float:
+        text = str(tok)
+        if len(text) > _MAX_NUMBER_CHARS:
+            raise self._fail(f"number with {len(text)} characters is too long", self._tspan(tok))
+        return float(text)  # may be inf for 1e999; the checker reports non-finite numbers with a position
+
+    def _int(self, tok: Token, what: str) -> int:
+        text = str(tok)
+        if not text.isdigit():
+            raise self._fail(f"{what} must be a whole number, got `{text}`", self._tspan(tok))
+        if len(text) > 18:
+            raise self._fail(
+                f"{what} `{text[:20]}...` is absurdly large", self._tspan(tok), hint="indices and sizes are at most 10^7"
+            )
+        return int(text)
+
+    # -- top level
+    def start(self, meta: Any, children: list[Any]) -> A.Spec:
+        return A.Spec(tuple(children), path=self.path, source=self.source)
+
+    # -- index expressions
+    def iint(self, meta: Any, c: list[Any]) -> A.IInt:
+        return A.IInt(self._int(c[0], "an index"), span=self._tspan(c[0]))
+
+    def iname(self, meta: Any, c: list[Any]) -> A.IName:
+        return A.IName(str(c[0]), span=self._tspan(c[0]))
+
+    def iexpr(self, meta: Any, c: list[Any]) -> A.IExpr:
+        out: A.IExpr = c[0]
+        for i in range(1, len(c), 2):
+            op: Literal["+", "-"] = "+" if c[i].type == "PLUS" else "-"
+            right: A.IExpr = c[i + 1]
+            out = A.IBin(op, out, right, span=_join(out_span(out), out_span(right)))
+        return out
+
+    def selector(self, meta: Any, c: list[Any]) -> A.Selector:
+        axis = None
+        if isinstance(c[0], Token):
+            axis = str(c[0])
+            c = c[1:]
+        return A.Selector(axis, c[0], c[1] if len(c) > 1 else None, span=self._span(meta))
+
+    def ref(self, meta: Any, c: list[Any]) -> A.Ref:
+        name = str(c[0])
+        sels = tuple(x for x in c[1:] if isinstance(x, A.Selector))
+        times = [x for x in c[1:] if isinstance(x, A.IExpr)]
+        return A.Ref(name, sels, times[0] if times else None, span=self._span(meta))
+
+    # -- expressions
+    def unit(self, meta: Any, c: list[Any]) -> str:
+        return str(c[0])
+
+    def quantity(self, meta: Any, c: list[Any]) -> A.Num:
+        return A.Num(self._number(c[0]), c[1] if len(c) > 1 else None, span=self._span(meta))
+
+    def signed(self, meta: Any, c: list[Any]) -> float:
+        v = self._number(c[-1])
+        return -v if len(c) > 1 else v
+
+    def sum(self, meta: Any, c: list[Any]) -> A.Expr:
+        return self._fold(c, {"PLUS": "+", "MINUS": "-"})
+
+    def product(self, meta: Any, c: list[Any]) -> A.Expr:
+        return self._fold(c, {"STAR": "*", "SLASH": "/"})
+
+    def _fold(self, c: list[Any], ops: dict[str, str]) -> A.Expr:
+        out: A.Expr = c[0]
+        for i in range(1, len(c), 2):
+            right: A.Expr = c[i + 1]
+            out = A.BinOp(ops[c[i].type], out, right, span=_join(out_span(out), out_span(right)))  # type: ignore[arg-type]
+        return out
+
+    def neg(self, meta: Any, c: list[Any]) -> A.Neg:
+        return A.Neg(c[1], span=self._span(meta))
+
+    def abs(self, meta: Any, c: list[Any]) -> A.AbsE:
+        return A.AbsE(c[0], span=self._span(meta))
+
+    def reduce_op(self, meta: Any, c: list[Any]) -> str:
+        return str(c[0])
+
+    def reduce(self, meta: Any, c: list[Any]) -> A.ReduceE:
+        return A.ReduceE(c[0], c[1], span=self._span(meta))
+
+    def delta(self, meta: Any, c: list[Any]) -> A.DeltaE:
+        return A.DeltaE(c[0], span=self._span(meta))
+
+    # -- formulas
+    def cmp_option(self, meta: Any, c: list[Any]) -> tuple[str, A.Num]:
+        return str(c[0]), c[1]
+
+    def comparison(self, meta: Any, c: list[Any]) -> A.Comparison:
+        operands: list[A.Expr] = []
+        ops: list[str] = []
+        margin: A.Num | None = None
+        tol: A.Num | None = None
+        for x in c:
+            if isinstance(x, Token):
+                ops.append({"≤": "<=", "≥": ">="}.get(str(x), str(x)))
+            elif isinstance(x, tuple):
+                kind, num = x
+                if kind == "margin":
+                    if margin is not None:
+                        raise self._fail("`margin` is given twice", num.span)
+                    margin = num
+                else:
+                    if tol is not None:
+                        raise self._fail("`tolerance` is given twice", num.span)
+                    tol = num
+            else:
+                operands.append(x)
+        return A.Comparison(tuple(operands), tuple(ops), margin, tol, span=self._span(meta))
+
+    def conj(self, meta: Any, c: list[Any]) -> A.Formula:
+        return A.Conj(tuple(c), span=self._span(meta))
+
+    def forall(self, meta: Any, c: list[Any]) -> A.Forall:
+        return A.Forall(str(c[0]), c[1], c[2], c[3], span=self._span(meta))
+
+    # -- statements
+    def const_decl(self, meta: Any, c: list[Any]) -> A.ConstDecl:
+        return A.ConstDecl(str(c[0]), c[1], span=self._span(meta))
+
+    def role(self, meta: Any, c: list[Any]) -> str:
+        return str(c[0])
+
+    def axis_decl(self, meta: Any, c: list[Any]) -> A.AxisDecl:
+        name = str(c[0]) if len(c) > 1 else None
+        return A.AxisDecl(name, self._int(c[-1], "an axis size"), span=self._span(meta))
+
+    def tensor_decl(self, meta: Any, c: list[Any]) -> A.TensorDeclS:
+        role, name = c[0], str(c[1])
+        axes = tuple(x for x in c[2:] if isinstance(x, A.AxisDecl))
+        units = [x for x in c[2:] if isinstance(x, str)]
+        return A.TensorDeclS(role, name, axes, units[0] if units else None, span=self._span(meta))
+
+    def head_axis(self, meta: Any, c: list[Any]) -> A.HeadAxis:
+        name = str(c[0]) if isinstance(c[0], Token) else None
+        rest = c[1:] if name is not None else c
+        return A.HeadAxis(name, rest[0], rest[1], span=self._span(meta))
+
+    def signal_decl(self, meta: Any, c: list[Any]) -> A.SignalDecl:
+        name = str(c[0])
+        head = tuple(x for x in c[1:] if isinstance(x, A.HeadAxis))
+        src = next(x for x in c[1:] if isinstance(x, A.Ref))
+        units = [x for x in c[1:] if isinstance(x, str)]
+        return A.SignalDecl(name, head, src, units[0] if units else None, span=self._span(meta))
+
+    def predictor_decl(self, meta: Any, c: list[Any]) -> A.PredictorDecl:
+        return A.PredictorDecl(tuple(c), span=self._span(meta))
+
+    def strict_margin_decl(self, meta: Any, c: list[Any]) -> A.StrictMarginDecl:
+        return A.StrictMarginDecl(self._number(c[0]), span=self._span(meta))
+
+    def weight(self, meta: Any, c: list[Any]) -> float:
+        return self._number(c[0])
+
+    def constraint_decl(self, meta: Any, c: list[Any]) -> A.ConstraintDecl:
+        return self._cdecl("constraint", meta, c)
+
+    def monitor_decl(self, meta: Any, c: list[Any]) -> A.ConstraintDecl:
+        return self._cdecl("monitor", meta, c)
+
+    def _cdecl(self, kind: str, meta: Any, c: list[Any]) -> A.ConstraintDecl:
+        name = str(c[0]) if isinstance(c[0], Token) else None
+        rest = c[1:] if name is not None else c
+        weight = rest[1] if len(rest) > 1 else None
+        return A.ConstraintDecl(kind, name, rest[0], weight, span=self._span(meta))  # type: ignore[arg-type]
+
+    def over_clause(self, meta: Any, c: list[Any]) -> A.OverClause:
+        return A.OverClause(c[0], c[1], c[2], c[3] if len(c) > 3 else None, span=self._span(meta))
+
+    def eps_item(self, meta: Any, c: list[Any]) -> A.EpsItem:
+        target = c[0] if isinstance(c[0], A.Ref) else None
+        rest = c[1:] if target is not None else c
+        return A.EpsItem(target, rest[0], rest[1] if len(rest) > 1 else None, span=self._span(meta))
+
+    def around_clause(self, meta: Any, c: list[Any]) -> A.AroundClause:
+        return A.AroundClause(tuple(c), span=self._span(meta))
+
+    def ensure_name(self, meta: Any, c: list[Any]) -> tuple[str, Span]:
+        return str(c[0]), self._tspan(c[0])
+
+    def ensure_formula(self, meta: Any, c: list[Any]) -> tuple[A.Formula, Span]:
+        return c[0], self._span(meta)
+
+    def certify_decl(self, meta: Any, c: list[Any]) -> A.CertifyDecl:
+        name = str(c[0])
+        clauses = tuple(x for x in c[1:] if isinstance(x, A.OverClause | A.AroundClause))
+        ens = [x for x in c[1:] if isinstance(x, tuple)]
+        return A.CertifyDecl(
+            name, clauses, tuple(e[0] for e in ens), ensure_spans=tuple(e[1] for e in ens), span=self._span(meta)
+        )
+
+    def repair_option(self, meta: Any, c: list[Any]) -> A.RepairOption:
+        v = self._number(c[-1])
+        return A.RepairOption(str(c[0]), -v if len(c) > 2 else v, span=self._span(meta))
+
+    def repair_block(self, meta: Any, c: list[Any]) -> A.RepairBlock:
+        return A.RepairBlock(tuple(c), span=self._span(meta))
+
+
+def out_span(node: Any) -> Span:
+    return getattr(node, "span", A.NO_SPAN)  # type: ignore[no-any-return]
+
+
+def _join(a: Span, b: Span) -> Span:
+    if a.line == 0:
+        return b
+    if b.line == 0:
+        return a
+    return Span(a.path, a.line, a.column, b.end_line, b.end_column)
+
+
+def parse(text: str, path: str = "<string>") -> A.Spec:
+    """Parse spec text into an AST. Raises `SpecSyntaxError` (never a lark exception)."""
+    _check_nesting(text, path)
+    lk = _lark()
+    try:
+        tree = lk.parse(text)
+    except UnexpectedInput as exc:
+        raise _syntax_error(exc, text, path, lk) from None
+    except RecursionError:
+        raise spec_error(SpecSyntaxError, "the spec is nested too deeply to parse", None, text, path=path) from None
+    try:
+        return _ToAst(path, text).transform(tree)
+    except VisitError as exc:
+        orig = exc.orig_exc
+        if isinstance(orig, _Fail):
+            raise orig.err from None
+        if isinstance(orig, SarpError):
+            raise orig from None
+        if isinstance(orig, RecursionError):
+            raise spec_error(SpecSyntaxError, "the spec is nested too deeply to parse", None, text, path=path) from None
+        raise
+    except RecursionError:
+        raise spec_error(SpecSyntaxError, "the spec is nested too deeply to parse", None, text, path=path) from None
