@@ -139,10 +139,12 @@ def summary_lines(cert: dict[str, Any]) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     from ..certify.queue import make_executor
+    from ..compose import check_models
     from ..spec import load_spec
 
     spec = load_spec(args.spec)
     policy, predictor = load_models(args.policy, args.predictor)
+    check_models(spec.layout, policy, predictor)  # shape errors before any work, naming both shapes
     samples = load_samples(args.samples, spec.layout.state.size, f"state `{spec.layout.state.name}`") if args.samples else None
     if not spec.domains:
         print(f"{args.spec}: the spec declares no `certify` domain; nothing to certify", file=sys.stderr)
