@@ -330,7 +330,11 @@ class _Checker:
                     hint=f"use it as an index, e.g. `x@{name}` or `x[{name}]`",
                 )
         kinds = "signal" if not any(s.kind == "const" for s in self.syms.values()) else "name"
-        raise self.err(f"unknown {kinds} `{name}`", span, hint=did_you_mean(name, list(self.syms)))
+        hint = did_you_mean(name, list(self.syms))
+        if hint is None and self.syms:
+            known = sorted(self.syms)
+            hint = "declared names: " + ", ".join(f"`{n}`" for n in known[:12]) + (", ..." if len(known) > 12 else "")
+        raise self.err(f"unknown {kinds} `{name}`", span, hint=hint)
 
     # -- pass over statements
     def run(self) -> CheckedSpec:
@@ -804,7 +808,7 @@ class _Checker:
             self._tensor_infos()
             assert sym.info is not None
             pos, free, _t = self.select(sym.info, e, allow_vars=True)
-            leaf = Leaf(pos, e.name, len(free))
+            leaf = Leaf(pos, self.text(e.span) or e.name, len(free))  # the label prints in residual forms
             return Val(Lin(((1.0, leaf),), 0.0, free), 0.0, _unit(sym.info.unit), e.span)
         if isinstance(e, A.Neg):
             return self.scale(self.expr(e.arg), -1.0, (), e.span)
@@ -874,11 +878,12 @@ class _Checker:
         else:  # Δx@τ = x@(τ+1) - x@τ
             nxt, new_free, _ = self.select(info, r, allow_vars=True, time_shift=1)
             cur = pos
-        label = f"{r.name}"
+        ref_text = self.text(r.span) or r.name
+        nxt_label, cur_label = f"{ref_text}(next)", ref_text
         lin = Lin(
             (
-                (1.0, Leaf(np.array(nxt, dtype=np.int64), label, len(new_free))),
-                (-1.0, Leaf(np.array(cur, dtype=np.int64), label, len(new_free))),
+                (1.0, Leaf(np.array(nxt, dtype=np.int64), nxt_label, len(new_free))),
+                (-1.0, Leaf(np.array(cur, dtype=np.int64), cur_label, len(new_free))),
             ),
             0.0,
             new_free,

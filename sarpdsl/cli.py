@@ -14,7 +14,7 @@ import sys
 from collections.abc import Sequence
 
 from . import __version__, commands
-from .errors import SarpError
+from .errors import SarpError, SpecError
 
 __all__ = ["main"]
 
@@ -49,7 +49,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args._run(args))
     except SarpError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        text = str(exc)
+        # spec errors already read "path:line:col: error: ..." (see sarpdsl.diagnostics)
+        print(text if isinstance(exc, SpecError) and ": error: " in text else f"error: {text}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
