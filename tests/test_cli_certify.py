@@ -45,7 +45,7 @@ certify local:
 
 def _has_certify() -> bool:
     try:
-        from sarpdsl.certify import certify  # type: ignore[attr-defined]  # noqa: F401
+        from sarpdsl.certify import certify  # noqa: F401
     except ImportError:
         return False
     return True
@@ -235,4 +235,6 @@ def test_certify_rejects_bad_inputs_with_status_2(tmp_path: Path, capsys: pytest
     assert main(["certify", str(spec), "--policy", str(wrong), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "(N, 5)" in err and "(N, 4)" in err
+    assert main(["certify", str(spec), "--policy", str(wrong), "--margin", "-0.1"]) == 2
+    assert "--margin" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()

@@ -34,8 +34,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="certificate", help="output directory (default: ./certificate)")
     p.add_argument("--backend", default="auto", help="bound backend: auto (default), ibp, crown, alpha-crown, crown-ibp or best")
     p.add_argument("--margin", type=float, default=1e-6, help="HOLDS requires upper bound <= threshold - margin (default 1e-6)")
-    p.add_argument("--time-budget", type=float, default=None, help="seconds for the whole run (default: certify's own)")
-    p.add_argument("--max-depth", type=int, default=None, help="maximum input-splitting depth (default: certify's own)")
+    p.add_argument("--time-budget", type=float, default=None, help="seconds of splitting for the whole run (default 60)")
+    p.add_argument("--max-depth", type=int, default=None, help="maximum input-splitting depth (default 40)")
+    p.add_argument("--max-nodes", type=int, default=None, help="maximum branch-and-bound nodes (default 20000)")
+    p.add_argument("--milp", choices=("auto", "never", "always"), default=None,
+                   help="exact MILP at small ReLU leaves (default auto)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed for falsification and sampling (default 0)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:8786) to farm boxes out to")
     p.add_argument("--no-html", action="store_true", help="write only certificate.json")
@@ -142,32 +145,45 @@ def run(args: argparse.Namespace) -> int:
     from ..compose import check_models
     from ..spec import load_spec
 
+    if not (math.isfinite(args.margin) and args.margin >= 0):
+        raise DataError(f"--margin must be a finite number >= 0, got {args.margin!r} (a negative margin would accept violations)")
+    if args.time_budget is not None and not (math.isfinite(args.time_budget) and args.time_budget > 0):
+        raise DataError(f"--time-budget must be a positive number of seconds, got {args.time_budget!r}")
     spec = load_spec(args.spec)
     policy, predictor = load_models(args.policy, args.predictor)
     check_models(spec.layout, policy, predictor)  # shape errors before any work, naming both shapes
     samples = load_samples(args.samples, spec.layout.state.size, f"state `{spec.layout.state.name}`") if args.samples else None
     if not spec.domains:
         print(f"{args.spec}: the spec declares no `certify` domain; nothing to certify", file=sys.stderr)
-    from ..certify import certify  # type: ignore[attr-defined]  # (C1 exports it from sarpdsl.certify)
+    from ..certify import certify
 
     options: dict[str, Any] = {"backend": args.backend, "margin": args.margin, "seed": args.seed}
     if args.time_budget is not None:
         options["time_budget"] = args.time_budget
     if args.max_depth is not None:
         options["max_depth"] = args.max_depth
+    if args.max_nodes is not None:
+        options["max_nodes"] = args.max_nodes
+    if args.milp is not None:
+        options["milp"] = args.milp
     executor = make_executor(args.scheduler)
     try:
-        cert = certify(spec, policy, predictor, samples=samples, executor=executor, progress=sys.stderr.isatty(), **options)
+        cert = certify(
+            spec,
+            policy,
+            predictor,
+            samples=samples,
+            executor=executor,
+            progress=sys.stderr.isatty(),
+            policy_path=str(args.policy),
+            predictor_path=str(args.predictor) if args.predictor else None,
+            **options,
+        )
     finally:
         close = getattr(executor, "close", None)
         if close is not None:
             close()
     data = cert.to_json()
-    models = data.get("models") or {}
-    for role, path in (("policy", args.policy), ("predictor", args.predictor)):
-        entry = models.get(role)
-        if isinstance(entry, dict) and not entry.get("path") and path:
-            entry["path"] = str(path)
     out = Path(args.out)
     written = write_certificate(data, out, html=not args.no_html)
     for line in summary_lines(data):
