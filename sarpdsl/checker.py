@@ -812,10 +812,19 @@ class _Checker:
             return Val(Lin(((1.0, leaf),), 0.0, free), 0.0, _unit(sym.info.unit), e.span)
         if isinstance(e, A.Neg):
             return self.scale(self.expr(e.arg), -1.0, (), e.span)
+        if isinstance(e, A.BinOp) and e.op in "+-":
+            # long sums are left-nested BinOps: walk the spine iteratively (no deep recursion)
+            spine: list[A.BinOp] = []
+            node: A.Expr = e
+            while isinstance(node, A.BinOp) and node.op in "+-":
+                spine.append(node)
+                node = node.left
+            acc = self.expr(node)
+            for op_node in reversed(spine):
+                acc = self.add(acc, self.expr(op_node.right), 1.0 if op_node.op == "+" else -1.0, _join(acc.span, op_node.span))
+            return acc
         if isinstance(e, A.BinOp):
             a, b = self.expr(e.left), self.expr(e.right)
-            if e.op in "+-":
-                return self.add(a, b, 1.0 if e.op == "+" else -1.0, e.span)
             if e.op == "*":
                 if a.is_const and b.is_const:
                     return Val(None, self.number(a.const * b.const, e.span), _unit_mul(a.unit, b.unit, 1), e.span)

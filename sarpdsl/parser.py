@@ -75,7 +75,6 @@ _WORDS = {
     "EQUAL": "`=`",
     "VBAR": "`|`",
     "AT": "`@`",
-    "__ANON_0": "`..`",
 }
 
 
@@ -96,8 +95,8 @@ def _expected_words(expected: set[str] | frozenset[str] | list[str], lk: Lark) -
     words = sorted({_token_words(e, lk) for e in expected}, key=lambda w: (w.startswith("`"), w))
     if not words:
         return ""
-    if len(words) > 8:
-        words = [*words[:8], "..."]
+    if len(words) > 12:
+        words = [*words[:12], "..."]
     if len(words) == 1:
         return words[0]
     return ", ".join(words[:-1]) + " or " + words[-1]
@@ -105,28 +104,90 @@ def _expected_words(expected: set[str] | frozenset[str] | list[str], lk: Lark) -
 
 def _describe_token(tok: Token) -> str:
     if tok.type == "$END":
-        return "the end of the file"
+        return "end of file"
     if tok.type == "_NL":
-        return "the end of the line"
+        return "end of line"
     text = str(tok)
     if len(text) > 30:
         text = text[:27] + "..."
     if tok.type == "NUMBER":
-        return f"the number `{text}`"
+        return f"number `{text}`"
     if tok.type == "UNIT":
-        return f"the unit `{text}`"
+        return f"unit `{text}`"
     if tok.type == "NAME":
-        return f"the name `{text}`"
+        return f"name `{text}`"
     return f"`{text}`"
 
 
+# Labelled malformed examples (lark's match_examples): the parser state at the error picks the hint.
+# Each example is tried alone and after another statement, because LALR states include stack depth.
+_EXAMPLES: dict[str, tuple[str, ...]] = {
+    "write `constraint NAME: formula` (the colon is required)": (
+        "constraint c v <= 1",
+        "monitor m v <= 1",
+    ),
+    "write `certify NAME:` followed by `over ...` or `around samples ...` and `ensure ...`": (
+        "certify d over x in [0, 1] ensure c",
+    ),
+    "signals are declared with `:=`, e.g. `signal v := act[1] m/s`": ("signal v = a[1]",),
+    "constants are declared with `=`, e.g. `const q = 5`": ("const q := 5",),
+    "a constraint compares two expressions, e.g. `v <= 0.9 m/s`": (
+        "constraint c: v\n",
+        "constraint c: v",
+        "constraint c: v and w <= 1",
+        "constraint c: v weight 2",
+        "monitor c: v\n",
+    ),
+    "ranges are written `lo..hi` (1-based, inclusive), e.g. `scan[1..10]`": (
+        "constraint c: v[1:2] <= 1",
+        "signal s := x[1:2]",
+        "signal s[1:2] := x",
+    ),
+    "write the box as `[lo, hi]`, e.g. `over scan in [0.12, 3.5] m`": (
+        "certify d: over x in 0..1 ensure c",
+        "certify d: over x in (0, 1) ensure c",
+        "certify d: over x in [0..1] ensure c",
+    ),
+    "a certify domain ends with `ensure NAME, ...` (constraint names or formulas)": (
+        "certify d: over x in [0, 1]\n",
+        "certify d: over x in [0, 1]",
+        "certify d: around samples eps 0.1\n",
+        "certify d: around samples eps 0.1",
+    ),
+    "declare axes in brackets, e.g. `state obs[t=10, ch=8]`": ("state x(4)", "action a 4"),
+    "list the predictor's inputs in brackets, e.g. `predictor input = [obs, act]`": ("predictor input = obs, act",),
+    "write `forall t in a..b:` (a range and a colon)": (
+        "constraint c: forall t in 1..3 x@t <= 1",
+        "constraint c: forall t in 3: x@t <= 1",
+        "constraint c: forall t 1..3: x@t <= 1",
+    ),
+    "compare with `==` (and a tolerance), `<=` or `>=`; `=` only assigns": ("constraint c: v = 1",),
+    "`and` joins comparisons; put a second constraint on its own line": ("constraint c: v <= 1 and\n",),
+    "write eps values as `around samples eps 0.05` or `eps force 2.0, limbs 0.05`": (
+        "certify d: around samples 0.1 ensure c",
+        "certify d: around samples eps ensure c",
+    ),
+}
+
+
+def _example_hint(exc: UnexpectedInput, lk: Lark) -> str | None:
+    if getattr(exc, "state", None) is None:
+        return None
+    examples = [(hint, [p + e for p in ("", "state x[2]\n") for e in exs]) for hint, exs in _EXAMPLES.items()]
+    try:
+        return exc.match_examples(lk.parse, examples, use_accepts=True)
+    except Exception:  # a hint is optional; never let its search hide the real error
+        return None
+
+
 def _hint_for(tok: Token | None, expected: set[str]) -> str | None:
+    if expected == {"RPAR"}:
+        return "a `(` is still open here; close it with `)`"
+    if expected == {"RSQB"}:
+        return "a `[` is still open here; close it with `]`"
     if tok is not None and tok.type == "NAME" and "UNIT" in expected:
-        return f"`{tok}` is not a unit; units are {', '.join(UNITS)}"
-    if tok is not None and tok.type == "NAME" and expected <= {"_NL", "$END", "UNIT", "COMMA", "RSQB"} | set():
-        return "put each statement on its own line"
-    if "COMP" in expected and len(expected) <= 12:
-        return "a constraint compares two expressions, e.g. `pressure < 50 kPa`"
+        extra = "; to add another comparison, join it with `and`" if "AND" in expected else ""
+        return f"`{tok}` is not a unit (units: {', '.join(UNITS)}){extra}"
     return None
 
 
@@ -135,37 +196,63 @@ def _syntax_error(exc: UnexpectedInput, source: str, path: str, lk: Lark) -> Spe
     col = getattr(exc, "column", None) or 0
     tok: Token | None = None
     expected: set[str] = set()
+    ip = getattr(exc, "interactive_parser", None)
+    precise: set[str] | None = None
+    if ip is not None and len(getattr(ip.parser_state, "state_stack", ())) < 2000:
+        try:  # the LALR table's `expected` over-approximates after default reductions; `accepts` is exact
+            precise = set(ip.accepts())
+        except Exception:
+            precise = None
     if isinstance(exc, UnexpectedToken):
         tok = exc.token
-        expected = set(exc.expected)
+        expected = precise if precise is not None else set(exc.expected)
         if tok.type == "$END":
             line, col = _end_position(source)
-        what = _describe_token(tok)
-        message = f"unexpected {what}; expected {_expected_words(expected, lk)}"
+        message = f"unexpected {_describe_token(tok)}; expected {_expected_words(expected, lk)}"
         end = (tok.end_column - 1) if tok.end_line == tok.line and tok.end_column else col
-        if tok.type == "_NL":
+        if tok.type in ("_NL", "$END"):
             end = col
     elif isinstance(exc, UnexpectedCharacters):
         pos = exc.pos_in_stream if exc.pos_in_stream is not None else -1
         ch = source[pos] if 0 <= pos < len(source) else "?"
         shown = repr(ch)[1:-1] if not ch.isprintable() else ch
-        expected = set(exc.allowed or ())
+        expected = precise if precise is not None else set(exc.allowed or ())
         exp = _expected_words(expected, lk)
         message = f"unexpected character `{shown}`" + (f"; expected {exp}" if exp else "")
         end = col
     elif isinstance(exc, UnexpectedEOF):
         line, col = _end_position(source)
-        expected = set(exc.expected)
-        message = f"unexpected end of the file; expected {_expected_words(expected, lk)}"
+        expected = precise if precise is not None else set(exc.expected)
+        message = f"unexpected end of file; expected {_expected_words(expected, lk)}"
         end = col
     else:  # pragma: no cover - lark has no other UnexpectedInput subclasses
         message = "syntax error"
         end = col
     span = Span(path, line, col, line, end) if line else None
-    hint = _hint_for(tok, expected)
+    hint = _hint_for(tok, expected) or _char_hint(exc, source) or _example_hint(exc, lk)
     err = spec_error(SpecSyntaxError, message, span, source, path=path, hint=hint)
     assert isinstance(err, SpecSyntaxError)
     return err
+
+
+def _char_hint(exc: UnexpectedInput, source: str) -> str | None:
+    if not isinstance(exc, UnexpectedCharacters):
+        return None
+    pos = exc.pos_in_stream if exc.pos_in_stream is not None else -1
+    rest = source[pos : pos + 2] if pos >= 0 else ""
+    if rest.startswith(("&&", "&")):
+        return "write `and` to join comparisons"
+    if rest.startswith(("||", "!")):
+        return "a spec states what must hold: only `and` is allowed (no `or`, no negation)"
+    if rest.startswith(('"', "'")):
+        return "strings are not part of the language; names are written without quotes"
+    if rest.startswith(";"):
+        return "statements end at the end of the line; no `;` needed"
+    if rest[:1] == ".":
+        return "write numbers with digits on both sides of the point (`1.0`), and ranges as `lo..hi`"
+    if rest[:1] and not rest[:1].isascii():
+        return "only ASCII, plus `Δ`, `≤` and `≥`, is allowed outside comments"
+    return None
 
 
 def _end_position(source: str) -> tuple[int, int]:
@@ -176,26 +263,49 @@ def _end_position(source: str) -> tuple[int, int]:
 
 
 def _check_nesting(source: str, path: str) -> None:
-    """Reject deeply nested brackets before lark or any recursive pass sees them."""
+    """Reject deep nesting before lark or any recursive pass sees it.
+
+    Counts bracket depth, runs of unary minus, and ``|`` bars per line (each pair of bars
+    nests one level), so that no later stage recurses more than about ``MAX_NESTING`` deep.
+    """
     depth = 0
+    minus_run = 0
+    bars = 0
     line, col_start = 1, 0
+
+    def fail(i: int, what: str) -> SpecSyntaxError:
+        col = i - col_start + 1
+        err = spec_error(
+            SpecSyntaxError,
+            f"{what} nested more than {MAX_NESTING} deep",
+            Span(path, line, col, line, col),
+            source,
+            hint="split the expression into named signals or constants",
+        )
+        assert isinstance(err, SpecSyntaxError)
+        return err
+
     for i, ch in enumerate(source):
         if ch in "([{":
             depth += 1
             if depth > MAX_NESTING:
-                span = Span(path, line, i - col_start + 1, line, i - col_start + 1)
-                raise spec_error(
-                    SpecSyntaxError,
-                    f"brackets nested more than {MAX_NESTING} deep",
-                    span,
-                    source,
-                    hint="split the expression into named signals or constants",
-                )
+                raise fail(i, "brackets")
         elif ch in ")]}":
             depth = max(0, depth - 1)
         elif ch == "\n":
             line += 1
             col_start = i + 1
+            bars = 0
+        elif ch == "|":
+            bars += 1
+            if bars > 2 * MAX_NESTING:
+                raise fail(i, "`|...|` bars")
+        if ch == "-":
+            minus_run += 1
+            if minus_run > MAX_NESTING:
+                raise fail(i, "unary minus signs")
+        elif ch not in " \t(":
+            minus_run = 0
 
 
 # ---- tree -> AST -------------------------------------------------------------------------

@@ -1,0 +1,491 @@
+# ruff: noqa: E501  (the expected messages are long single lines)
+"""Bad specs: each case pins the exact error text (position, source line, caret, hint).
+
+The message format is ``path:line:col: error: message``, the source line, a caret under the
+offending span, and ``hint: ...``. Changing a message is a deliberate act: update it here.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from sarpdsl.errors import SpecError, SpecSemanticError, SpecSyntaxError
+from sarpdsl.spec import decode_spec_bytes, parse_spec
+
+NAV = "state obs[14]\naction act[2]\nsignal scan[ray=1..10] := obs[1..10] m\nsignal v := act[1] m/s\n"
+PRO = (
+    "state obs[t=10, ch=8]\naction ankle[t=30] deg\nfeature pred[t=30, ch=8]\npredictor input = [obs, ankle]\n"
+    "signal pressure[sensor=1..4] := pred[ch=5..8]\n"
+)
+
+# (id, spec text, error class, line, column, exact message)
+CASES = [
+    (
+        "missing_colon",
+        NAV + "constraint c v <= 1\n",
+        SpecSyntaxError,
+        5,
+        14,
+        (
+            "bad.sarp:5:14: error: unexpected name `v`; expected `:`\n"
+            "    constraint c v <= 1\n"
+            "                 ^\n"
+            "hint: write `constraint NAME: formula` (the colon is required)"
+        ),
+    ),
+    (
+        "unit_not_in_list",
+        NAV + "constraint c: v <= 0.9 km/h\n",
+        SpecSyntaxError,
+        5,
+        24,
+        (
+            "bad.sarp:5:24: error: unexpected name `km`; expected a comparison (`<`, `<=`, `>`, `>=`, `==`), a line break, a unit such as `m/s` or `kPa`, the end of the file, `*`, `+`, `-`, `/`, `and`, `margin`, `tolerance` or `weight`\n"
+            "    constraint c: v <= 0.9 km/h\n"
+            "                           ^^\n"
+            "hint: `km` is not a unit (units: m/s^2, m/s, rad/s, deg/s, kPa, Pa, Nm, N, deg, rad, ms, s, cm, mm, m, %); to add another comparison, join it with `and`"
+        ),
+    ),
+    (
+        "missing_and",
+        NAV + "constraint c: v <= 0.9 v >= 0\n",
+        SpecSyntaxError,
+        5,
+        24,
+        (
+            "bad.sarp:5:24: error: unexpected name `v`; expected a comparison (`<`, `<=`, `>`, `>=`, `==`), a line break, a unit such as `m/s` or `kPa`, the end of the file, `*`, `+`, `-`, `/`, `and`, `margin`, `tolerance` or `weight`\n"
+            "    constraint c: v <= 0.9 v >= 0\n"
+            "                           ^\n"
+            "hint: `v` is not a unit (units: m/s^2, m/s, rad/s, deg/s, kPa, Pa, Nm, N, deg, rad, ms, s, cm, mm, m, %); to add another comparison, join it with `and`"
+        ),
+    ),
+    (
+        "no_comparison",
+        NAV + "constraint c: v\n",
+        SpecSyntaxError,
+        5,
+        16,
+        (
+            "bad.sarp:5:16: error: unexpected end of line; expected a comparison (`<`, `<=`, `>`, `>=`, `==`)\n"
+            "    constraint c: v\n"
+            "                   ^\n"
+            "hint: a constraint compares two expressions, e.g. `v <= 0.9 m/s`"
+        ),
+    ),
+    (
+        "python_slice",
+        NAV + "signal s := obs[1:3]\n",
+        SpecSyntaxError,
+        5,
+        18,
+        (
+            "bad.sarp:5:18: error: unexpected `:`; expected `,`, `..` or `]`\n"
+            "    signal s := obs[1:3]\n"
+            "                     ^\n"
+            "hint: ranges are written `lo..hi` (1-based, inclusive), e.g. `scan[1..10]`"
+        ),
+    ),
+    (
+        "box_syntax",
+        NAV + "certify d: over obs in 0..1 ensure c\n",
+        SpecSyntaxError,
+        5,
+        24,
+        (
+            "bad.sarp:5:24: error: unexpected number `0`; expected `[`\n"
+            "    certify d: over obs in 0..1 ensure c\n"
+            "                           ^\n"
+            "hint: write the box as `[lo, hi]`, e.g. `over scan in [0.12, 3.5] m`"
+        ),
+    ),
+    (
+        "double_ampersand",
+        NAV + "constraint c: v <= 1 && v >= 0\n",
+        SpecSyntaxError,
+        5,
+        22,
+        (
+            "bad.sarp:5:22: error: unexpected character `&`; expected a comparison (`<`, `<=`, `>`, `>=`, `==`), a line break, a unit such as `m/s` or `kPa`, the end of the file, `*`, `+`, `-`, `/`, `and`, `margin`, `tolerance` or `weight`\n"
+            "    constraint c: v <= 1 && v >= 0\n"
+            "                         ^\n"
+            "hint: write `and` to join comparisons"
+        ),
+    ),
+    (
+        "single_equals",
+        NAV + "constraint c: v = 1\n",
+        SpecSyntaxError,
+        5,
+        17,
+        (
+            "bad.sarp:5:17: error: unexpected `=`; expected a comparison (`<`, `<=`, `>`, `>=`, `==`), `*`, `+`, `-`, `/`, `@` or `[`\n"
+            "    constraint c: v = 1\n"
+            "                    ^\n"
+            "hint: compare with `==` (and a tolerance), `<=` or `>=`; `=` only assigns"
+        ),
+    ),
+    (
+        "unclosed_paren",
+        NAV + "constraint c: (v + 1 <= 2\n",
+        SpecSyntaxError,
+        5,
+        22,
+        (
+            "bad.sarp:5:22: error: unexpected `<=`; expected `)`\n"
+            "    constraint c: (v + 1 <= 2\n"
+            "                         ^^\n"
+            "hint: a `(` is still open here; close it with `)`"
+        ),
+    ),
+    (
+        "forall_colon",
+        PRO + "constraint c: forall t in 1..29 ankle@t <= 1\n",
+        SpecSyntaxError,
+        6,
+        33,
+        (
+            "bad.sarp:6:33: error: unexpected name `ankle`; expected `+`, `-` or `:`\n"
+            "    constraint c: forall t in 1..29 ankle@t <= 1\n"
+            "                                    ^^^^^\n"
+            "hint: write `forall t in a..b:` (a range and a colon)"
+        ),
+    ),
+    (
+        "unknown_signal",
+        NAV + "constraint clear: min(scn) >= 0.3 m\n",
+        SpecSemanticError,
+        5,
+        23,
+        (
+            "bad.sarp:5:23: error: unknown signal `scn`\n"
+            "    constraint clear: min(scn) >= 0.3 m\n"
+            "                          ^^^\n"
+            "hint: did you mean `scan`?"
+        ),
+    ),
+    (
+        "index_zero",
+        NAV + "constraint c: scan[0] <= 1 m\n",
+        SpecSemanticError,
+        5,
+        20,
+        (
+            "bad.sarp:5:20: error: index 0 is out of range: axis `ray` of `scan` has indices 1..10\n"
+            "    constraint c: scan[0] <= 1 m\n"
+            "                       ^\n"
+            "hint: indices are 1-based and ranges inclusive"
+        ),
+    ),
+    (
+        "range_out_of_bounds",
+        NAV + "constraint c: scan[1..11] <= 1 m\n",
+        SpecSemanticError,
+        5,
+        20,
+        (
+            "bad.sarp:5:20: error: range 1..11 is out of bounds: axis `ray` of `scan` has indices 1..10\n"
+            "    constraint c: scan[1..11] <= 1 m\n"
+            "                       ^^^^^"
+        ),
+    ),
+    (
+        "empty_range",
+        NAV + "constraint c: scan[5..4] <= 1 m\n",
+        SpecSemanticError,
+        5,
+        20,
+        (
+            "bad.sarp:5:20: error: empty range 5..4\n"
+            "    constraint c: scan[5..4] <= 1 m\n"
+            "                       ^^^^\n"
+            "hint: ranges are inclusive `lo..hi` with lo <= hi"
+        ),
+    ),
+    (
+        "unit_mismatch",
+        NAV + "constraint c: v <= 1 m\n",
+        SpecSemanticError,
+        5,
+        15,
+        (
+            "bad.sarp:5:15: error: unit mismatch in a comparison: `v` has `m/s` but `1 m` has `m`\n"
+            "    constraint c: v <= 1 m\n"
+            "                  ^^^^^^^^\n"
+            "hint: sarp does not convert units; write both sides in the same unit"
+        ),
+    ),
+    (
+        "non_finite",
+        NAV + "constraint c: v <= 1e999\n",
+        SpecSemanticError,
+        5,
+        20,
+        (
+            "bad.sarp:5:20: error: number is not finite\n"
+            "    constraint c: v <= 1e999\n"
+            "                       ^^^^^\n"
+            "hint: numbers must be finite; 1e999 overflows to infinity"
+        ),
+    ),
+    (
+        "absurd_range",
+        NAV + "constraint c: scan[1..10000000000] <= 1 m\n",
+        SpecSemanticError,
+        5,
+        20,
+        (
+            "bad.sarp:5:20: error: range 1..10000000000 is out of bounds: axis `ray` of `scan` has indices 1..10\n"
+            "    constraint c: scan[1..10000000000] <= 1 m\n"
+            "                       ^^^^^^^^^^^^^^"
+        ),
+    ),
+    (
+        "product_of_signals",
+        NAV + "constraint c: v * v <= 1\n",
+        SpecSemanticError,
+        5,
+        15,
+        (
+            "bad.sarp:5:15: error: cannot multiply two signals\n"
+            "    constraint c: v * v <= 1\n"
+            "                  ^^^^^\n"
+            "hint: only multiplication by constants is allowed (the constraint must stay piecewise linear)"
+        ),
+    ),
+    (
+        "equality_without_tolerance",
+        NAV + "constraint c: v == 0.5 m/s\n",
+        SpecSemanticError,
+        5,
+        15,
+        (
+            "bad.sarp:5:15: error: `==` needs a tolerance\n"
+            "    constraint c: v == 0.5 m/s\n"
+            "                  ^^^^^^^^^^^^\n"
+            "hint: write e.g. `v == 0.5 m/s tolerance 0.01`; repair cannot hit a value exactly"
+        ),
+    ),
+    (
+        "unused_forall",
+        NAV + "constraint c: forall t in 1..3: v <= 1\n",
+        SpecSemanticError,
+        5,
+        15,
+        (
+            "bad.sarp:5:15: error: forall variable `t` is never used\n"
+            "    constraint c: forall t in 1..3: v <= 1\n"
+            "                  ^^^^^^^^^^^^^^^^^^^^^^^^\n"
+            "hint: index a signal with it, e.g. `x@t`, or drop the forall"
+        ),
+    ),
+    (
+        "var_index_out_of_range",
+        PRO + "constraint c: forall t in 1..30: ankle@(t+1) - ankle@t <= 5 deg\n",
+        SpecSemanticError,
+        6,
+        41,
+        (
+            "bad.sarp:6:41: error: index 31 when t = 30 is out of range: axis `t` of `ankle` has indices 1..30\n"
+            "    constraint c: forall t in 1..30: ankle@(t+1) - ankle@t <= 5 deg\n"
+            "                                            ^^^\n"
+            "hint: indices are 1-based and ranges inclusive"
+        ),
+    ),
+    (
+        "axis_mismatch",
+        PRO + "constraint c: pressure <= pred[ch=1..3]\n",
+        SpecSemanticError,
+        6,
+        15,
+        (
+            "bad.sarp:6:15: error: axis mismatch: `pressure` has axes [t=1..30, sensor=1..4] but `pred[ch=1..3]` has axes [t=1..30, ch=1..3]\n"
+            "    constraint c: pressure <= pred[ch=1..3]\n"
+            "                  ^^^^^^^^^^^^^^^^^^^^^^^^^\n"
+            "hint: both sides must have the same free axes (or one side none); select matching ranges"
+        ),
+    ),
+    (
+        "delta_without_time",
+        NAV + "constraint c: Δv <= 1\n",
+        SpecSemanticError,
+        5,
+        15,
+        (
+            "bad.sarp:5:15: error: `v` has no time axis, so Δ is undefined\n"
+            "    constraint c: Δv <= 1\n"
+            "                  ^^\n"
+            "hint: Δx@t = x@(t+1) - x@t needs an axis named `t`"
+        ),
+    ),
+    (
+        "unknown_axis",
+        PRO + "signal f := pred[chan=5]\n",
+        SpecSemanticError,
+        6,
+        18,
+        (
+            "bad.sarp:6:18: error: `pred` has no axis `chan`; its axes are [t=1..30, ch=1..8]\n"
+            "    signal f := pred[chan=5]\n"
+            "                     ^^^^^^\n"
+            "hint: did you mean `ch`?"
+        ),
+    ),
+    (
+        "duplicate_name",
+        NAV + "signal v := act[2] rad/s\n",
+        SpecSemanticError,
+        5,
+        1,
+        (
+            "bad.sarp:5:1: error: `v` is already declared (as a signal at bad.sarp:4:1)\n"
+            "    signal v := act[2] rad/s\n"
+            "    ^^^^^^^^^^^^^^^^^^^^^^^^"
+        ),
+    ),
+    (
+        "unit_as_name",
+        NAV + "signal m := act[2]\n",
+        SpecSemanticError,
+        5,
+        1,
+        (
+            "bad.sarp:5:1: error: `m` is a unit and cannot name a signal\n"
+            "    signal m := act[2]\n"
+            "    ^^^^^^^^^^^^^^^^^^\n"
+            "hint: rename it, e.g. `m_`"
+        ),
+    ),
+    (
+        "feature_without_predictor_input",
+        "state x[3]\naction a[1]\nfeature z[2]\nconstraint c: z <= 1\n",
+        SpecSemanticError,
+        3,
+        1,
+        (
+            "bad.sarp:3:1: error: feature `z` is declared, but not how the predictive model's input is built\n"
+            "    feature z[2]\n"
+            "    ^^^^^^^^^^^^\n"
+            "hint: add e.g. `predictor input = [x, a]`"
+        ),
+    ),
+    (
+        "uncovered_state",
+        NAV + "constraint c: v <= 1\ncertify d:\n    over scan in [0.12, 3.5] m\n    ensure c\n",
+        SpecSemanticError,
+        6,
+        1,
+        (
+            "bad.sarp:6:1: error: certify `d` leaves 4 state entries unbounded: obs[i=11], obs[i=12], obs[i=13], obs[i=14]\n"
+            "    certify d:\n"
+            "    ^\n"
+            "hint: add `over ... in [lo, hi]` for them, or bound the whole state with `over obs in [lo, hi]`"
+        ),
+    ),
+    (
+        "unknown_ensure",
+        NAV + "constraint speed: v <= 1\ncertify d:\n    over obs in [0, 1]\n    ensure sped\n",
+        SpecSemanticError,
+        8,
+        12,
+        (
+            "bad.sarp:8:12: error: unknown constraint `sped`\n"
+            "        ensure sped\n"
+            "               ^^^^\n"
+            "hint: did you mean `speed`?"
+        ),
+    ),
+    (
+        "unknown_repair_option",
+        NAV + "constraint c: v <= 1\nrepair { mu = 3 }\n",
+        SpecSemanticError,
+        6,
+        10,
+        (
+            "bad.sarp:6:10: error: unknown repair option `mu`\n"
+            "    repair { mu = 3 }\n"
+            "             ^^^^^^\n"
+            "hint: did you mean `mu0`?"
+        ),
+    ),
+    (
+        "epochs_not_integer",
+        NAV + "constraint c: v <= 1\nrepair { epochs = 2.5 }\n",
+        SpecSemanticError,
+        6,
+        10,
+        (
+            "bad.sarp:6:10: error: `epochs` must be a whole number, got 2.5\n"
+            "    repair { epochs = 2.5 }\n"
+            "             ^^^^^^^^^^^^"
+        ),
+    ),
+    (
+        "strict_margin_zero",
+        NAV + "constraint c: v < 1 margin 0\n",
+        SpecSemanticError,
+        5,
+        28,
+        (
+            "bad.sarp:5:28: error: a strict `<` needs a margin > 0\n"
+            "    constraint c: v < 1 margin 0\n"
+            "                               ^"
+        ),
+    ),
+    (
+        "too_many_instances",
+        "state x[3]\naction a[t=10000000]\nconstraint c: a <= 1\nconstraint d: |Δa| <= 1\n",
+        SpecSemanticError,
+        3,
+        15,
+        (
+            "bad.sarp:3:15: error: the spec expands to more than 1000000 scalar constraints (this comparison: 10000000)\n"
+            "    constraint c: a <= 1\n"
+            "                  ^^^^^^\n"
+            "hint: constrain fewer steps or channels"
+        ),
+    ),
+]
+
+
+@pytest.mark.parametrize(("case", "text", "cls", "line", "column", "message"), CASES, ids=[c[0] for c in CASES])
+def test_bad_spec_message(case: str, text: str, cls: type[SpecError], line: int, column: int, message: str) -> None:
+    with pytest.raises(SpecError) as info:
+        parse_spec(text, "bad.sarp")
+    err = info.value
+    assert type(err) is cls
+    assert str(err) == message
+    assert (err.path, err.line, err.column) == ("bad.sarp", line, column)
+    hint_lines = [ln for ln in message.splitlines() if ln.startswith("hint: ")]
+    assert err.hint == (hint_lines[0][len("hint: ") :] if hint_lines else None)
+
+
+def test_enough_cases_of_both_kinds() -> None:
+    kinds = [c[2] for c in CASES]
+    assert kinds.count(SpecSyntaxError) >= 8 and kinds.count(SpecSemanticError) >= 15
+
+
+def test_invalid_utf8_names_offset_and_line() -> None:
+    data = b"state x[2]\naction a[1]\nconstraint c: a <= 1 # caf\xe9\n"
+    with pytest.raises(SpecSyntaxError) as info:
+        decode_spec_bytes(data, "enc.sarp")
+    assert str(info.value) == (
+        "enc.sarp:3:27: error: invalid UTF-8 byte 0xe9 at byte offset 49\nhint: save the spec as UTF-8 text"
+    )
+    assert (info.value.line, info.value.column) == (3, 27)
+
+
+def test_nul_byte() -> None:
+    with pytest.raises(SpecSyntaxError) as info:
+        parse_spec("state x[2]\naction a[1]\x00\n", "nul.sarp")
+    assert str(info.value).startswith("nul.sarp:2:12: error: NUL byte in spec\n")
+    assert info.value.hint == "a spec is plain text; is this a binary file?"
+
+
+@pytest.mark.parametrize("opener", ["(", "[", "|", "-", "abs("])
+def test_deep_nesting_is_a_clean_error(opener: str) -> None:
+    closer = {"(": ")", "[": "]", "|": "|", "-": "", "abs(": ")"}[opener]
+    text = "state x[2]\naction a[1]\nconstraint c: " + opener * 100_000 + "a" + closer * 100_000 + " <= 1\n"
+    with pytest.raises(SpecError) as info:
+        parse_spec(text, "deep.sarp")
+    assert "deep.sarp" in str(info.value)
+    assert "nested" in str(info.value)
