@@ -258,7 +258,7 @@ def _solver_kwargs(name: str, time_left: float | None) -> dict[str, Any]:
             kw["time_limit"] = max(time_left, 1.0)
         return kw
     if name == "OSQP":
-        kw = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, "polish": True}
+        kw = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, "polishing": True}
         if time_left is not None:
             kw["time_limit"] = max(time_left, 1.0)
         return kw
