@@ -93,3 +93,44 @@ def test_dask_propagates_worker_errors(local_cluster: object) -> None:
     with DaskExecutor(local_cluster.scheduler_address) as ex:  # type: ignore[attr-defined]
         with pytest.raises(ValueError, match="box 3 failed"):
             ex.map(_fail, list(range(6)))
+
+
+CERT_SPEC = """\
+state   x[3]
+action  a[1]
+feature z[2]
+predictor input = [x, a]
+
+constraint z_max: z[1] <= 0.45
+
+certify local:
+    around samples eps 0.1
+    ensure z_max
+"""
+
+
+def test_certify_on_dask_gives_the_in_process_verdicts(local_cluster: object) -> None:
+    import torch
+
+    from sarpdsl.certify import certify
+    from sarpdsl.models import mlp
+    from sarpdsl.spec import parse_spec
+
+    spec = parse_spec(CERT_SPEC, "<queue-test>")
+    torch.manual_seed(0)
+    policy, predictor = mlp(3, [8], 1).eval(), mlp(4, [8], 2).eval()
+    samples = np.random.default_rng(1).normal(size=(24, 3))
+    # the node cap, not the clock, bounds the search, so both runs explore the same tree
+    opts = {"samples": samples, "chunk_size": 4, "time_budget": 60.0, "max_nodes": 200, "seed": 0}
+    local = certify(spec, policy, predictor, **opts).to_json()  # type: ignore[arg-type]
+    with DaskExecutor(local_cluster.scheduler_address) as ex:  # type: ignore[attr-defined]
+        remote = certify(spec, policy, predictor, executor=ex, **opts).to_json()  # type: ignore[arg-type]
+    assert local["verdict"] == remote["verdict"]
+    for a, b in zip(local["constraints"], remote["constraints"], strict=True):
+        assert (a["name"], a["domain"], a["verdict"], a["boxes"]) == (b["name"], b["domain"], b["verdict"], b["boxes"])
+        assert abs(a["upper_bound"] - b["upper_bound"]) <= 1e-9 * (1 + abs(a["upper_bound"]))
+        assert (a["counterexample"] is None) == (b["counterexample"] is None)
+    assert [(r["box"], r["verdict"]) for r in local["regions"]] == [(r["box"], r["verdict"]) for r in remote["regions"]]
+    # the case is not trivial: several boxes and more than one verdict
+    boxes = local["constraints"][0]["boxes"]
+    assert boxes["total"] == 24 and boxes["holds"] > 0 and boxes["violated"] + boxes["unknown"] > 0
