@@ -287,3 +287,22 @@ def test_self_check_detects_a_wrong_network() -> None:
     box = [(np.full(DS, -1.0), np.full(DS, 1.0))]
     with pytest.raises(CertificationError, match="disagrees"):
         _self_check(spec, policy, predictor, cons, proto.SerializeToString(), box, 16, 0, torch.float64)
+
+
+@pytest.mark.parametrize("activation", ["relu", "tanh"])
+def test_export_agrees_with_the_certifiers_own_compiler(activation: str) -> None:
+    """Two independent lowerings of the same spec: our ONNX graph and certify.compiler's layered net."""
+    from sarpdsl.certify.compiler import compile_constraints
+
+    spec = make_spec()
+    policy, predictor = make_models(8, activation)
+    cons = certified_constraints(spec)
+    proto, outputs = composed_onnx(spec, policy, predictor, constraints=cons)
+    net = compile_constraints(spec.layout, policy, predictor, tuple(cons))
+    assert net.constraint_rows == [(o.start, o.start + o.count) for o in outputs]
+    assert net.thresholds == pytest.approx([o.threshold for o in outputs], abs=0)
+    s = np.random.default_rng(3).uniform(-2, 2, size=(400, DS))
+    y = _ort(proto, s)
+    residuals = net.residuals(torch.from_numpy(s)).numpy()
+    thr = np.concatenate([[o.threshold] * o.count for o in outputs])
+    np.testing.assert_allclose(y - thr, residuals, atol=1e-12, rtol=0)
