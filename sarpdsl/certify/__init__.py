@@ -198,6 +198,7 @@ def certify(
 
     entries: list[ConstraintResult] = []
     regions: list[dict[str, Any]] = []
+    all_cex: list[np.ndarray] = []
     timings = {"bound_s": 0.0, "falsify_s": 0.0, "split_s": 0.0}
     for (dom, cons, net, lo, _hi), items in zip(plans, per_plan):
         n_boxes = lo.shape[0]
@@ -214,6 +215,7 @@ def certify(
                 upper = min(upper, thr - margin)  # ub_res <= -margin already; this only absorbs one rounding
             cex = None
             violated = [r for r in mine if r.verdict == "VIOLATED" and r.cex_state is not None]
+            all_cex += [np.asarray(r.cex_state, dtype=np.float64) for r in violated]
             if violated:
                 v = max(violated, key=lambda r: r.cex_residual)
                 assert v.cex_state is not None
@@ -297,6 +299,7 @@ def certify(
         regions=regions,
         timings=timings,
         provenance=provenance(config),
+        box_counterexamples=np.stack(all_cex) if all_cex else np.zeros((0, ds)),
     )
 
 

@@ -147,6 +147,8 @@ class Certificate:
     timings: dict[str, float] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
     dtype: str = "float64"
+    # not in the JSON: every verified counterexample (one per violated root box and constraint), (M, Ds)
+    box_counterexamples: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     @property
     def verdict(self) -> str:

@@ -1,0 +1,248 @@
+"""Soundness suite: every certified upper bound is >= the maximum found by dense sampling.
+
+* >= 20 random MLPs (ReLU and tanh, up to 3 hidden layers of 256) plus composed policy +
+  predictor graphs with IR residuals (abs, Δ, max/min/sum, softmax, '>=' and '==');
+  for IBP, CROWN, alpha-CROWN and the best-of backend; 10^5 samples per box, a third of
+  them box vertices and a sixth near-vertex points (piecewise-linear maxima sit there);
+* on small ReLU nets, CROWN's bound >= the exact MILP maximum, and the MILP bound >= every sample;
+* HOLDS never contradicts the MILP: with the threshold just above/below the exact maximum,
+  certify() says HOLDS only when the MILP maximum is below the threshold.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from sarpdsl.certify import certify
+from sarpdsl.certify.backend import make_backend, preactivation_bounds
+from sarpdsl.certify.compiler import compile_constraints
+from sarpdsl.certify.examples import constraint, toy_layout, toy_spec
+from sarpdsl.certify.milp import milp_max_rows
+from sarpdsl.ir import Abs, Gather, Linear, Reduce
+from sarpdsl.models import mlp
+
+torch.set_num_threads(1)
+
+N_SAMPLES = 100_000
+TOL = 1e-9
+
+
+def _samples(lo: np.ndarray, hi: np.ndarray, n: int, rng: np.random.Generator) -> torch.Tensor:
+    """n points in the box: 1/3 vertices, 1/6 near vertices, the rest uniform. lo, hi: (Ds,)."""
+    d = lo.size
+    n_v, n_near = n // 3, n // 6
+    u = rng.random((n, d))
+    u[:n_v] = rng.random((n_v, d)) < 0.5
+    near = (rng.random((n_near, d)) < 0.5).astype(float)
+    u[n_v : n_v + n_near] = np.abs(near - 0.05 * rng.random((n_near, d)))
+    return torch.from_numpy(lo + (hi - lo) * u)
+
+
+def _random_box(d: int, rng: np.random.Generator, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    c = rng.normal(0, 1, d)
+    w = scale * rng.uniform(0.02, 1.0, d)
+    w[rng.random(d) < 0.1] = 0.0  # some unperturbed dims, as in `around samples` with eps 0
+    return c - w, c + w
+
+
+def _sampled_max(net, lo: np.ndarray, hi: np.ndarray, rng: np.random.Generator, n: int = N_SAMPLES) -> np.ndarray:
+    with torch.no_grad():
+        best = None
+        for part in torch.split(_samples(lo, hi, n, rng), 25_000):
+            m = net.raw(part).amax(0).numpy()
+            best = m if best is None else np.maximum(best, m)
+    assert best is not None
+    return best
+
+
+NETS = [
+    # (in, hidden, out, activation) — 22 plain MLPs
+    (2, [8], 1, "relu"),
+    (3, [16, 16], 2, "relu"),
+    (4, [32], 3, "tanh"),
+    (5, [16, 16, 16], 1, "tanh"),
+    (6, [64, 32], 2, "relu"),
+    (8, [24, 24, 24], 2, "relu"),
+    (3, [10, 10], 4, "tanh"),
+    (7, [48], 1, "relu"),
+    (10, [32, 32], 3, "tanh"),
+    (2, [64, 64, 64], 1, "relu"),
+    (4, [5, 5, 5], 2, "relu"),
+    (12, [40, 20], 2, "tanh"),
+    (6, [128], 2, "relu"),
+    (9, [16, 32, 16], 3, "relu"),
+    (5, [96, 96], 1, "tanh"),
+    (14, [32, 32], 2, "relu"),
+    (3, [256], 2, "relu"),
+    (4, [256, 256], 1, "tanh"),
+    (14, [256, 256], 2, "relu"),
+    (6, [256, 256, 256], 2, "relu"),
+    (5, [64, 64, 64], 2, "tanh"),
+    (8, [12], 6, "relu"),
+]
+
+
+@pytest.mark.parametrize("idx", range(len(NETS)))
+def test_random_mlp_bounds_dominate_samples(idx: int) -> None:
+    d_in, hidden, d_out, act = NETS[idx]
+    torch.manual_seed(100 + idx)
+    rng = np.random.default_rng(100 + idx)
+    policy = mlp(d_in, hidden, d_out, activation=act)
+    layout = toy_layout(d_in, d_out)
+    a = Gather(np.arange(layout.action_offset, layout.action_offset + d_out), "a")
+    net = compile_constraints(layout, policy, None, [constraint("a", a, "<=", 0.0)])
+    big = max(hidden) >= 256 and len(hidden) >= 2
+    methods = ["ibp", "crown", "best"] if big else ["ibp", "crown", "alpha-crown", "best"]
+    scale = 0.3 if big else 1.0
+    for _ in range(1 if big else 2):
+        lo, hi = _random_box(d_in, rng, scale)
+        smax = _sampled_max(net, lo, hi, rng)
+        for m in methods:
+            ub = make_backend(m).upper(net, lo[None], hi[None])[0]
+            assert np.all(ub >= smax - TOL * (1 + np.abs(smax))), (m, ub, smax)
+
+
+def _composed_case(seed: int, act: str, pred_out: str):
+    """Policy + predictor with residuals using every IR atom; returns (layout, policy, predictor, constraints)."""
+    torch.manual_seed(seed)
+    ds, da, dz = 6, 4, 2 if pred_out == "softmax" else 3
+    layout = toy_layout(ds, da, dz)
+    policy = mlp(ds, [24, 24], da, activation=act, out_activation="tanh" if seed % 2 else None)
+    predictor = mlp(ds + da, [16], dz, activation=act, out_activation=pred_out)
+    ao, zo = layout.action_offset, layout.feature_offset
+    a = Gather(np.arange(ao, ao + da), "a")
+    z = Gather(np.arange(zo, zo + dz), "z")
+    s2 = Gather(np.arange(ds).reshape(2, 3), "s")
+    delta_a = Linear(((1.0, Gather(np.arange(ao + 1, ao + da))), (-1.0, Gather(np.arange(ao, ao + da - 1)))))
+    cons = [
+        constraint("z_hi", z, "<=", 0.7),
+        constraint("z_lo", z, ">=", 0.2),
+        constraint("rate", Abs(delta_a), "<=", 0.3),
+        constraint("eq", Linear(((1.0, a), (0.5, Gather(np.arange(0, da))))), "==", 0.1, tolerance=0.2),
+        constraint(
+            "spread",
+            Linear(((1.0, Reduce("max", s2)), (-1.0, Reduce("min", s2)), (0.3, Reduce("sum", s2)))),
+            "<=",
+            1.0,
+        ),
+        constraint("mix", Linear(((1.0, Reduce("max", Abs(z))), (2.0, Gather(np.array([ao])))), 0.1), "<=", 1.0),
+        constraint(
+            "min_a",
+            Reduce("min", Linear(((1.0, Gather(np.arange(ao, ao + da).reshape(2, 2))), (-1.0, Reduce("sum", z))))),
+            ">=",
+            -2.0,
+        ),
+        constraint("neg_p", Linear(((-2.0, Gather(np.array([zo + 1]))),), 0.3), "<=", 0.0),
+    ]
+    return layout, policy, predictor, cons
+
+
+@pytest.mark.parametrize("case", [(1, "relu", "softmax"), (2, "tanh", "sigmoid"), (3, "relu", "sigmoid"), (4, "tanh", "softmax")])
+def test_composed_graph_bounds_dominate_samples(case: tuple[int, str, str]) -> None:
+    seed, act, pred_out = case
+    layout, policy, predictor, cons = _composed_case(seed, act, pred_out)
+    net = compile_constraints(layout, policy, predictor, cons)
+    rng = np.random.default_rng(seed)
+    lo, hi = _random_box(layout.state.size, rng, 0.5)
+    smax = _sampled_max(net, lo, hi, rng)
+    smax_res = net.post_numpy(smax[None])[0]  # the post-map is monotone: max commutes with it
+    for m in ["ibp", "crown", "alpha-crown", "best"]:
+        ub_raw = make_backend(m).upper(net, lo[None], hi[None])[0]
+        assert np.all(ub_raw >= smax - TOL * (1 + np.abs(smax))), m
+        ub_res = net.post_numpy(ub_raw[None])[0]
+        assert np.all(ub_res >= smax_res - TOL * (1 + np.abs(smax_res))), m
+
+
+def test_batched_boxes_match_single_boxes() -> None:
+    torch.manual_seed(7)
+    layout, policy, predictor, cons = _composed_case(7, "relu", "softmax")
+    net = compile_constraints(layout, policy, predictor, cons)
+    rng = np.random.default_rng(7)
+    boxes = [_random_box(layout.state.size, rng, 0.3) for _ in range(5)]
+    lo = np.stack([b[0] for b in boxes])
+    hi = np.stack([b[1] for b in boxes])
+    be = make_backend("crown")
+    batched = be.upper(net, lo, hi)
+    single = np.concatenate([be.upper(net, lo[i : i + 1], hi[i : i + 1]) for i in range(5)])
+    np.testing.assert_allclose(batched, single, rtol=1e-10, atol=1e-10)
+
+
+SMALL_RELU = [(2, [6, 6], 1), (3, [8], 2), (4, [8, 8], 1), (2, [10, 5], 2), (3, [6, 6, 6], 1)]
+
+
+@pytest.mark.parametrize("idx", range(len(SMALL_RELU)))
+def test_crown_dominates_exact_milp_and_milp_dominates_samples(idx: int) -> None:
+    d_in, hidden, d_out = SMALL_RELU[idx]
+    torch.manual_seed(200 + idx)
+    rng = np.random.default_rng(200 + idx)
+    policy = mlp(d_in, hidden, d_out)
+    layout = toy_layout(d_in, d_out)
+    a = Gather(np.arange(layout.action_offset, layout.action_offset + d_out), "a")
+    net = compile_constraints(layout, policy, None, [constraint("a", a, "<=", 0.0)])
+    lo, hi = _random_box(d_in, rng)
+    lo[hi == lo] -= 0.1  # keep every dim open here
+    pre = preactivation_bounds(net, lo[None], hi[None])
+    res = milp_max_rows(net, np.arange(d_out), lo, hi, [(p[0][0], p[1][0]) for p in pre], time_limit=30)
+    assert res.exact
+    crown = make_backend("crown").upper(net, lo[None], hi[None])[0]
+    smax = _sampled_max(net, lo, hi, rng)
+    for r in range(d_out):
+        assert res.upper[r] >= smax[r] - 1e-7, "MILP bound below a sampled value"
+        assert crown[r] >= res.upper[r] - 1e-6, "CROWN below the exact maximum"
+    # the MILP's incumbent is a real input attaining (almost) its bound
+    assert res.state is not None
+    with torch.no_grad():
+        val = net.raw(torch.from_numpy(res.state[None]))[0, res.row].item()
+    assert abs(val - res.value) < 1e-6
+
+
+@pytest.mark.parametrize("idx", range(3))
+def test_holds_never_contradicts_milp(idx: int) -> None:
+    d_in, hidden = [(3, [8, 8]), (4, [10]), (2, [6, 6, 6])][idx]
+    torch.manual_seed(300 + idx)
+    policy = mlp(d_in, hidden, 1)
+    layout = toy_layout(d_in, 1)
+    a = Gather(np.array([layout.action_offset]), "a")
+    lo, hi = -np.ones(d_in), np.ones(d_in)
+    net = compile_constraints(layout, policy, None, [constraint("a", a, "<=", 0.0)])
+    pre = preactivation_bounds(net, lo[None], hi[None])
+    exact = milp_max_rows(net, np.arange(1), lo, hi, [(p[0][0], p[1][0]) for p in pre], time_limit=30)
+    assert exact.exact
+    true_max = exact.value
+    for delta in (0.05, 1e-3, -1e-3, -0.05):
+        thr = true_max + delta
+        spec = toy_spec(layout, [constraint("a", a, "<=", thr)], lower=lo, upper=hi)
+        cert = certify(spec, policy, None, time_budget=10, seed=idx)
+        verdict = cert.constraints[0].verdict
+        if delta < 0:
+            assert verdict != "HOLDS", (delta, cert.summary())
+        if verdict == "HOLDS":
+            assert cert.constraints[0].upper_bound >= true_max - 1e-6
+        if verdict == "VIOLATED":
+            cex = cert.constraints[0].counterexample
+            assert cex is not None
+            with torch.no_grad():  # the plain model in float64, as certify re-verifies it
+                v = copy.deepcopy(policy).double()(torch.tensor([cex["state"]], dtype=torch.float64)).item()
+            assert v > thr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("idx", range(len(NETS)))
+def test_random_mlp_bounds_many_boxes_slow(idx: int) -> None:
+    d_in, hidden, d_out, act = NETS[idx]
+    torch.manual_seed(1000 + idx)
+    rng = np.random.default_rng(1000 + idx)
+    policy = mlp(d_in, hidden, d_out, activation=act)
+    layout = toy_layout(d_in, d_out)
+    a = Gather(np.arange(layout.action_offset, layout.action_offset + d_out), "a")
+    net = compile_constraints(layout, policy, None, [constraint("a", a, "<=", 0.0)])
+    for _ in range(5):
+        lo, hi = _random_box(d_in, rng)
+        smax = _sampled_max(net, lo, hi, rng, n=400_000)
+        for m in ["ibp", "crown", "alpha-crown", "best"]:
+            ub = make_backend(m).upper(net, lo[None], hi[None])[0]
+            assert np.all(ub >= smax - TOL * (1 + np.abs(smax))), (m, ub, smax)
