@@ -232,6 +232,18 @@ def test_export_writes_parsable_queries_with_exact_boxes_and_unsafe_orientation(
         assert [a[1][1] for a in atoms] == [f"Y_{j}" for j in range(start, stop)]
 
 
+def test_reexport_into_same_dir_drops_stale_queries(tmp_path: Path) -> None:
+    spec = make_spec()
+    policy, predictor = make_models(9)
+    samples = np.zeros((5, DS))
+    export_queries(spec, policy, predictor, tmp_path, samples=samples, check_points=4)
+    (tmp_path / "notes.txt").write_text("user file")
+    res = export_queries(spec, policy, predictor, tmp_path, samples=samples, max_boxes=1, check_points=4)
+    on_disk = sorted(p.name for p in (tmp_path / "vnnlib").iterdir())
+    assert on_disk == sorted(Path(q["file"]).name for q in res.queries)
+    assert (tmp_path / "notes.txt").read_text() == "user file"
+
+
 def test_planted_violation_point_satisfies_the_unsafe_assertion(tmp_path: Path) -> None:
     spec = make_spec()
     policy, predictor = make_models(4)

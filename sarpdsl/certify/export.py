@@ -444,7 +444,9 @@ def export_queries(
     boxes per domain are written (the first ones; the rest are counted in ``skipped_boxes``).
     With ``check`` the ONNX file is run with onnxruntime on ``check_points`` random points of
     each written box (plus its centre) and compared with the plain torch pipeline; a mismatch
-    raises CertificationError. Every file is written atomically.
+    raises CertificationError. Every file is written atomically, manifest.json last;
+    query files of an earlier export into the same directory that this one does not
+    rewrite are removed, so vnnlib/, instances.csv and manifest.json always agree.
     """
     out = Path(out_dir)
     if max_boxes < 1:
@@ -514,6 +516,12 @@ def export_queries(
                 {"index": qi, "file": f"vnnlib/{fname}", "constraint": c.name, "domain": dom.name, "box": b,
                  "outputs": [o.start, o.start + o.count], "threshold": o.threshold}
             )  # fmt: skip
+
+    # a previous export into the same directory may have left more queries: drop our own stale files
+    written = {Path(q["file"]).name for q in queries}
+    for stale in (out / "vnnlib").glob("q[0-9][0-9][0-9][0-9][0-9]_*.vnnlib"):
+        if stale.name not in written:
+            stale.unlink()
 
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
