@@ -10,13 +10,11 @@ import torch
 from torch import nn
 
 from sarpdsl.certify.compiler import ACT_RELU, compile_constraints, compile_spec
-from sarpdsl.certify.examples import constraint, navigation_spec, toy_layout
+from sarpdsl.certify.examples import composed_example, constraint, navigation_spec, toy_layout
 from sarpdsl.compose import joint_forward
 from sarpdsl.errors import CertificationError, ShapeError
 from sarpdsl.ir import Abs, Gather, Linear, Reduce
 from sarpdsl.models import mlp
-
-from test_cert_soundness import _composed_case
 
 torch.set_num_threads(1)
 
@@ -45,7 +43,7 @@ def test_compiled_residuals_match_plain_models(case) -> None:
             constraint("m", Reduce("max", Abs(Gather(np.arange(ao, ao + 3).reshape(1, 3)))), ">=", -1.0),
         ]
     else:
-        layout, policy, predictor, cons = _composed_case(seed, act, out)
+        layout, policy, predictor, cons = composed_example(seed, act, out)
     net = compile_constraints(layout, policy, predictor, cons)
     s = torch.randn(2000, layout.state.size, dtype=torch.float64) * 2
     ref = _reference(layout, policy, predictor, cons, s)
@@ -79,7 +77,7 @@ def test_softmax_probability_bound_is_rewritten_to_the_logit() -> None:
 
 
 def test_pickle_round_trip_keeps_the_function() -> None:
-    layout, policy, predictor, cons = _composed_case(3, "relu", "sigmoid")
+    layout, policy, predictor, cons = composed_example(3, "relu", "sigmoid")
     net = compile_constraints(layout, policy, predictor, cons)
     s = torch.randn(50, layout.state.size, dtype=torch.float64)
     with torch.no_grad():

@@ -24,15 +24,19 @@ from sarpdsl.ir import Gather
 torch.set_num_threads(1)
 
 
+def _set(layer: nn.Module, weight: list[list[float]], bias: list[float]) -> None:
+    assert isinstance(layer, nn.Linear)
+    with torch.no_grad():
+        layer.weight.copy_(torch.tensor(weight))
+        layer.bias.copy_(torch.tensor(bias))
+
+
 def _planted_policy() -> nn.Sequential:
     """a = 10 relu(s0 - 0.8) + 0.01 (relu noise) - 0.5: unsafe (a > 0) exactly where s0 > ~0.85."""
     torch.manual_seed(0)
     net = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 1))
-    with torch.no_grad():
-        net[0].weight.copy_(torch.tensor([[1.0, 0, 0], [0.3, -0.5, 0.2], [-0.2, 0.4, 0.7], [0.1, 0.1, -0.6]]))
-        net[0].bias.copy_(torch.tensor([-0.8, 0.1, 0.0, 0.05]))
-        net[2].weight.copy_(torch.tensor([[10.0, 0.01, 0.01, 0.01]]))
-        net[2].bias.copy_(torch.tensor([-0.5]))
+    _set(net[0], [[1.0, 0, 0], [0.3, -0.5, 0.2], [-0.2, 0.4, 0.7], [0.1, 0.1, -0.6]], [-0.8, 0.1, 0.0, 0.05])
+    _set(net[2], [[10.0, 0.01, 0.01, 0.01]], [-0.5])
     return net
 
 
@@ -101,13 +105,9 @@ def test_planted_collision_with_softmax_predictor() -> None:
     layout = toy_layout(2, 1, 2)
     policy = nn.Sequential(nn.Linear(2, 2), nn.ReLU(), nn.Linear(2, 1))
     predictor = nn.Sequential(nn.Linear(3, 2), nn.Softmax(dim=-1))
-    with torch.no_grad():
-        policy[0].weight.copy_(torch.tensor([[1.0, 0.0], [-1.0, 0.0]]))
-        policy[0].bias.zero_()
-        policy[2].weight.copy_(torch.tensor([[1.0, -1.0]]))  # a0 = relu(s0) - relu(-s0) = s0
-        policy[2].bias.zero_()
-        predictor[0].weight.copy_(torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 8.0]]))
-        predictor[0].bias.copy_(torch.tensor([0.0, -7.2]))
+    _set(policy[0], [[1.0, 0.0], [-1.0, 0.0]], [0.0, 0.0])
+    _set(policy[2], [[1.0, -1.0]], [0.0])  # a0 = relu(s0) - relu(-s0) = s0
+    _set(predictor[0], [[0.0, 0.0, 0.0], [0.0, 0.0, 8.0]], [0.0, -7.2])
     p = Gather(np.array([layout.feature_offset + 1]), "p_collision")
     con = constraint("collision", p, "<=", 0.5)
     unsafe = toy_spec(layout, [con], lower=np.array([-1.0, -1.0]), upper=np.array([1.0, 1.0]))

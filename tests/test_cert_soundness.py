@@ -20,9 +20,9 @@ import torch
 from sarpdsl.certify import certify
 from sarpdsl.certify.backend import make_backend, preactivation_bounds
 from sarpdsl.certify.compiler import compile_constraints
-from sarpdsl.certify.examples import constraint, toy_layout, toy_spec
+from sarpdsl.certify.examples import composed_example, constraint, toy_layout, toy_spec
 from sarpdsl.certify.milp import milp_max_rows
-from sarpdsl.ir import Abs, Gather, Linear, Reduce
+from sarpdsl.ir import Gather
 from sarpdsl.models import mlp
 
 torch.set_num_threads(1)
@@ -106,45 +106,10 @@ def test_random_mlp_bounds_dominate_samples(idx: int) -> None:
             assert np.all(ub >= smax - TOL * (1 + np.abs(smax))), (m, ub, smax)
 
 
-def _composed_case(seed: int, act: str, pred_out: str):
-    """Policy + predictor with residuals using every IR atom; returns (layout, policy, predictor, constraints)."""
-    torch.manual_seed(seed)
-    ds, da, dz = 6, 4, 2 if pred_out == "softmax" else 3
-    layout = toy_layout(ds, da, dz)
-    policy = mlp(ds, [24, 24], da, activation=act, out_activation="tanh" if seed % 2 else None)
-    predictor = mlp(ds + da, [16], dz, activation=act, out_activation=pred_out)
-    ao, zo = layout.action_offset, layout.feature_offset
-    a = Gather(np.arange(ao, ao + da), "a")
-    z = Gather(np.arange(zo, zo + dz), "z")
-    s2 = Gather(np.arange(ds).reshape(2, 3), "s")
-    delta_a = Linear(((1.0, Gather(np.arange(ao + 1, ao + da))), (-1.0, Gather(np.arange(ao, ao + da - 1)))))
-    cons = [
-        constraint("z_hi", z, "<=", 0.7),
-        constraint("z_lo", z, ">=", 0.2),
-        constraint("rate", Abs(delta_a), "<=", 0.3),
-        constraint("eq", Linear(((1.0, a), (0.5, Gather(np.arange(0, da))))), "==", 0.1, tolerance=0.2),
-        constraint(
-            "spread",
-            Linear(((1.0, Reduce("max", s2)), (-1.0, Reduce("min", s2)), (0.3, Reduce("sum", s2)))),
-            "<=",
-            1.0,
-        ),
-        constraint("mix", Linear(((1.0, Reduce("max", Abs(z))), (2.0, Gather(np.array([ao])))), 0.1), "<=", 1.0),
-        constraint(
-            "min_a",
-            Reduce("min", Linear(((1.0, Gather(np.arange(ao, ao + da).reshape(2, 2))), (-1.0, Reduce("sum", z))))),
-            ">=",
-            -2.0,
-        ),
-        constraint("neg_p", Linear(((-2.0, Gather(np.array([zo + 1]))),), 0.3), "<=", 0.0),
-    ]
-    return layout, policy, predictor, cons
-
-
 @pytest.mark.parametrize("case", [(1, "relu", "softmax"), (2, "tanh", "sigmoid"), (3, "relu", "sigmoid"), (4, "tanh", "softmax")])
 def test_composed_graph_bounds_dominate_samples(case: tuple[int, str, str]) -> None:
     seed, act, pred_out = case
-    layout, policy, predictor, cons = _composed_case(seed, act, pred_out)
+    layout, policy, predictor, cons = composed_example(seed, act, pred_out)
     net = compile_constraints(layout, policy, predictor, cons)
     rng = np.random.default_rng(seed)
     lo, hi = _random_box(layout.state.size, rng, 0.5)
@@ -159,7 +124,7 @@ def test_composed_graph_bounds_dominate_samples(case: tuple[int, str, str]) -> N
 
 def test_batched_boxes_match_single_boxes() -> None:
     torch.manual_seed(7)
-    layout, policy, predictor, cons = _composed_case(7, "relu", "softmax")
+    layout, policy, predictor, cons = composed_example(7, "relu", "softmax")
     net = compile_constraints(layout, policy, predictor, cons)
     rng = np.random.default_rng(7)
     boxes = [_random_box(layout.state.size, rng, 0.3) for _ in range(5)]

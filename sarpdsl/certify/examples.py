@@ -9,11 +9,14 @@ concat(state, action).
 from __future__ import annotations
 
 import numpy as np
+import torch
+from torch import nn
 
-from ..ir import CertifyDomain, Constraint, Gather, Layout, Span, SpecIR, TensorDecl
+from ..ir import Abs, CertifyDomain, Constraint, Gather, Layout, Linear, Reduce, Span, SpecIR, TensorDecl
 from ..ir.constraint import Sense
+from ..models import mlp
 
-__all__ = ["toy_layout", "toy_spec", "navigation_spec", "constraint"]
+__all__ = ["toy_layout", "toy_spec", "navigation_spec", "constraint", "composed_example"]
 
 _SPAN = Span.unknown("<example>")
 
@@ -63,3 +66,42 @@ def navigation_spec(p_max: float = 0.1, *, lower: np.ndarray | None = None, uppe
     collision = Gather(np.array([layout.feature_offset + 1]), "p_collision")
     c = constraint("collision", collision, "<=", p_max, labels=("p[collision]",))
     return toy_spec(layout, [c], lower=lower, upper=upper)
+
+
+def composed_example(seed: int, act: str, pred_out: str) -> tuple[Layout, nn.Sequential, nn.Sequential, list[Constraint]]:
+    """Policy 6->24->24->4 + predictor 10->16->dz with residuals using every IR atom.
+
+    act: hidden activation ("relu" | "tanh"); pred_out: "softmax" (dz = 2) or "sigmoid" (dz = 3).
+    -> (layout, policy, predictor, constraints); weights from ``torch.manual_seed(seed)``.
+    """
+    torch.manual_seed(seed)
+    ds, da, dz = 6, 4, 2 if pred_out == "softmax" else 3
+    layout = toy_layout(ds, da, dz)
+    policy = mlp(ds, [24, 24], da, activation=act, out_activation="tanh" if seed % 2 else None)
+    predictor = mlp(ds + da, [16], dz, activation=act, out_activation=pred_out)
+    ao, zo = layout.action_offset, layout.feature_offset
+    a = Gather(np.arange(ao, ao + da), "a")
+    z = Gather(np.arange(zo, zo + dz), "z")
+    s2 = Gather(np.arange(ds).reshape(2, 3), "s")
+    delta_a = Linear(((1.0, Gather(np.arange(ao + 1, ao + da))), (-1.0, Gather(np.arange(ao, ao + da - 1)))))
+    cons = [
+        constraint("z_hi", z, "<=", 0.7),
+        constraint("z_lo", z, ">=", 0.2),
+        constraint("rate", Abs(delta_a), "<=", 0.3),
+        constraint("eq", Linear(((1.0, a), (0.5, Gather(np.arange(0, da))))), "==", 0.1, tolerance=0.2),
+        constraint(
+            "spread",
+            Linear(((1.0, Reduce("max", s2)), (-1.0, Reduce("min", s2)), (0.3, Reduce("sum", s2)))),
+            "<=",
+            1.0,
+        ),
+        constraint("mix", Linear(((1.0, Reduce("max", Abs(z))), (2.0, Gather(np.array([ao])))), 0.1), "<=", 1.0),
+        constraint(
+            "min_a",
+            Reduce("min", Linear(((1.0, Gather(np.arange(ao, ao + da).reshape(2, 2))), (-1.0, Reduce("sum", z))))),
+            ">=",
+            -2.0,
+        ),
+        constraint("neg_p", Linear(((-2.0, Gather(np.array([zo + 1]))),), 0.3), "<=", 0.0),
+    ]
+    return layout, policy, predictor, cons
