@@ -32,6 +32,7 @@ the slack each needs (from an elastic LP with nonnegative slacks).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import time
 import warnings
@@ -447,6 +448,7 @@ def qp_repair(
     solver: str | Sequence[str] | None = None,
     time_limit: float | None = None,
     seed: int = 0,
+    blas_threads: int | None = 1,
 ) -> QPRepairResult:
     """Repair the policy's last layer by a convex QP so that every repair sample satisfies the spec.
 
@@ -457,7 +459,9 @@ def qp_repair(
     grows on rows the real models reject). ``max_relinearizations``: outer rounds of
     (re-linearise, solve, check on the real models). ``solver``: a cvxpy solver name (or list)
     tried first, then the defaults ``CLARABEL, OSQP, SCS``. ``time_limit``: seconds (wall).
-    ``seed`` is recorded only: the method is deterministic.
+    ``seed`` is recorded only: the method is deterministic. ``blas_threads``: BLAS threads
+    during the repair (default 1: on a shared machine multi-threaded BLAS spins and runs up to
+    8x slower on these matrix sizes; None leaves the setting alone; needs threadpoolctl).
 
     Returns `QPRepairResult`; ``info`` keys: ``status`` ("optimal", "already_safe" or
     "unverified"), ``solver``, ``solver_attempts``, ``objective``, ``dW_norm``, ``db_norm``,
@@ -471,6 +475,40 @@ def qp_repair(
     the time limit, and `InfeasibleRepairError` (with a `ConflictReport`) if no last-layer
     change satisfies the constraints.
     """
+    if blas_threads is not None and (not isinstance(blas_threads, int) or blas_threads < 1):
+        raise RepairError(f"blas_threads must be a positive integer or None, got {blas_threads!r}")
+    limiter: Any = contextlib.nullcontext()
+    if blas_threads is not None:
+        try:
+            from threadpoolctl import threadpool_limits
+
+            limiter = threadpool_limits(limits=blas_threads, user_api="blas")
+        except ImportError:  # optional dependency (the `certify` extra); run with the default threads
+            pass
+    with limiter:
+        out = _qp_repair(
+            spec, policy, predictor, states, fidelity=fidelity, margin=margin, tolerance=tolerance,
+            max_relinearizations=max_relinearizations, solver=solver, time_limit=time_limit, seed=seed,
+        )
+    out.info["config"]["blas_threads"] = blas_threads
+    out.info["blas_threads_limited"] = not isinstance(limiter, contextlib.nullcontext)
+    return out
+
+
+def _qp_repair(
+    spec: SpecIR,
+    policy: nn.Module,
+    predictor: nn.Module | None,
+    states: Any,
+    *,
+    fidelity: float,
+    margin: float,
+    tolerance: float,
+    max_relinearizations: int,
+    solver: str | Sequence[str] | None,
+    time_limit: float | None,
+    seed: int,
+) -> QPRepairResult:
     t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
     timings = {k: 0.0 for k in ("features", "encode", "linearise", "build", "solve", "check")}
     if not np.isfinite(fidelity) or fidelity < 0:

@@ -54,11 +54,19 @@ def bound_constraint(name: str, expr: Expr, sense: str, bound: float, **kw: obje
     return Constraint(name, expr, sense, bound, SPAN, labels=_labels(k), **kw)  # type: ignore[arg-type]
 
 
+def lin(model: nn.Module, k: int) -> nn.Linear:
+    """The k-th layer of an nn.Sequential, which must be nn.Linear (typed for mypy)."""
+    assert isinstance(model, nn.Sequential)
+    layer = model[k]
+    assert isinstance(layer, nn.Linear)
+    return layer
+
+
 def scaled_policy(ds: int, da: int, hidden: int, gain: float, seed: int) -> nn.Sequential:
     torch.manual_seed(seed)
     pol = mlp(ds, [hidden, hidden], da)
     with torch.no_grad():
-        pol[-1].weight.mul_(gain)
+        lin(pol, -1).weight.mul_(gain)
     return pol
 
 
@@ -74,6 +82,6 @@ def residuals(spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, s: t
 
 
 __all__ = [
-    "SPAN", "Reduce", "action", "bound_constraint", "feature", "layout", "rate", "rate_constraint", "residuals",
+    "SPAN", "Reduce", "action", "lin", "bound_constraint", "feature", "layout", "rate", "rate_constraint", "residuals",
     "scaled_policy", "spec_of", "states",
 ]

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import copy
 from pathlib import Path
+from typing import Any
 
+import _qp_toys as T
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -16,7 +18,6 @@ from sarpdsl.errors import InfeasibleRepairError, ModelFormatError, RepairError,
 from sarpdsl.ir import Abs, Const, Gather, Linear, Reduce
 from sarpdsl.models import mlp, model_hash
 from sarpdsl.qp import ConflictReport, qp_repair
-from tests import _qp_toys as T
 
 torch.set_num_threads(1)
 SPECS = Path(__file__).resolve().parent.parent / "specs"
@@ -43,7 +44,7 @@ def test_action_rate_repair_holds_on_real_models() -> None:
     for k, (p0, p1) in enumerate(zip(pol.parameters(), out.policy.parameters())):
         if k < 4:
             assert torch.equal(p0, p1)
-    assert not torch.equal(pol[-1].weight, out.policy[-1].weight)
+    assert not torch.equal(T.lin(pol, -1).weight, T.lin(out.policy, -1).weight)
     assert torch.equal(T.residuals(spec, pol, None, s), before)
     assert out.info["dtheta_norm"] > 0 and out.info["solver"] == "CLARABEL"
 
@@ -56,7 +57,8 @@ def test_active_set_gives_the_full_qp_optimum() -> None:
     with torch.no_grad():
         h = pol[:-1](s).double().numpy()
     ht = np.concatenate([h, np.ones((h.shape[0], 1))], axis=1)
-    a0 = ht @ np.concatenate([pol[-1].weight.detach().double().numpy(), pol[-1].bias.detach().double().numpy()[:, None]], 1).T
+    last = T.lin(pol, -1)
+    a0 = ht @ np.concatenate([last.weight.detach().double().numpy(), last.bias.detach().double().numpy()[:, None]], 1).T
     theta = cp.Variable((6, ht.shape[1]))
     act = a0 + ht @ theta.T
     diff = act[:, 1:] - act[:, :-1]
@@ -101,9 +103,9 @@ def _predictor_problem(seed: int = 0, bound: float = 0.3):
     torch.manual_seed(seed)
     pol, pred = mlp(ds, [32, 32], da), mlp(ds + da, [32, 32], dz)
     with torch.no_grad():
-        pol[-1].weight.mul_(4.0)
-        pred[-1].bias.add_(0.1)
-        pred[0].weight[:, ds:].mul_(3.0)  # z depends strongly on the action
+        T.lin(pol, -1).weight.mul_(4.0)
+        T.lin(pred, -1).bias.add_(0.1)
+        T.lin(pred, 0).weight[:, ds:].mul_(3.0)  # z depends strongly on the action
     return spec, pol, pred, T.states(400, ds, seed)
 
 
@@ -145,9 +147,9 @@ def test_toy_predictor_spec_file() -> None:
     torch.manual_seed(3)
     pol, pred = mlp(3, [16, 16], 1), mlp(4, [16], 2)
     with torch.no_grad():
-        pred[0].weight[:, 3:].mul_(4.0)
-        pred[-1].bias.add_(0.6)
-        pol[-1].weight.mul_(3.0)
+        T.lin(pred, 0).weight[:, 3:].mul_(4.0)
+        T.lin(pred, -1).bias.add_(0.6)
+        T.lin(pol, -1).weight.mul_(3.0)
     s = T.states(300, 3, 3)
     assert (T.residuals(spec, pol, pred, s) > 0).any()
     out = qp_repair(spec, pol, pred, s)
@@ -160,7 +162,7 @@ def test_nav_speed_spec_file_two_sided() -> None:
     spec = load_spec(SPECS / "nav_speed.sarp")
     pol = T.scaled_policy(14, 2, 32, 8.0, 4)
     with torch.no_grad():
-        pol[-1].bias[0] = 0.45
+        T.lin(pol, -1).bias[0] = 0.45
     s = T.states(400, 14, 4).abs()
     r0 = T.residuals(spec, pol, None, s)
     assert (r0[:, 0] > 0).any() and (r0[:, 1] > 0).any()  # both v < 0 and v > 0.9 occur
@@ -199,6 +201,7 @@ def test_constraint_the_last_layer_cannot_change() -> None:
     with pytest.raises(InfeasibleRepairError) as err:
         qp_repair(spec, pol, None, s)
     rep = err.value.report
+    assert isinstance(rep, ConflictReport)
     assert rep.unchangeable == int((s[:, 0] > 0).sum())
     assert rep.total_slack == pytest.approx(float(s[:, 0].clamp(min=0).sum()), rel=1e-5)
 
@@ -248,7 +251,9 @@ def test_shape_errors_name_both_shapes() -> None:
 
 def test_bad_options_and_unknown_solver() -> None:
     spec, pol, s = _rate_problem(n=10)
-    for kw in ({"margin": -1.0}, {"fidelity": float("nan")}, {"tolerance": -1.0}, {"time_limit": 0.0}):
+    bad: list[dict[str, Any]] = [{"margin": -1.0}, {"fidelity": float("nan")}, {"tolerance": -1.0}, {"time_limit": 0.0},
+                                 {"blas_threads": 0}]
+    for kw in bad:
         with pytest.raises(RepairError):
             qp_repair(spec, pol, None, s, **kw)
     with pytest.raises(RepairError, match="not installed"):
