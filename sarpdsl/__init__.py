@@ -43,6 +43,7 @@ _LAZY = {
     "certify": "sarpdsl.certify",
     "Certificate": "sarpdsl.certify",
     "repair_until_certified": "sarpdsl.certify",
+    "qp_repair": "sarpdsl.qp",
 }
 
 __all__ = [
