@@ -110,7 +110,7 @@ def test_composed_onnx_matches_torch_float64(activation: str) -> None:
         np.testing.assert_allclose(got[:, o.start : o.start + o.count] - o.threshold, r, atol=1e-9)
     # only verifier-friendly operators
     ops = {n.op_type for n in proto.graph.node}
-    assert ops <= {"Gemm", "MatMul", "Add", "Concat", "Relu", "Tanh", "Sigmoid", "Identity"}, ops
+    assert ops <= {"Gemm", "MatMul", "Add", "Relu", "Tanh", "Sigmoid", "Identity"}, ops
 
 
 def test_float32_export_and_policy_only_spec() -> None:

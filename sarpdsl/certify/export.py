@@ -10,10 +10,11 @@ same orientation as the certificate's ``upper_bound``). Instance k of c is viola
 The graph is built here directly from the IR and the MLP weights with ``onnx.helper`` (an
 encoding independent of the certifier's compiler, so a re-check by another tool is also a
 check of our lowering), using only operators common verifiers read: ``Gemm``/``MatMul``,
-``Add``, ``Concat``, ``Relu``, ``Tanh``, ``Sigmoid`` (and ``Softmax`` for a softmax over more
-than two classes). The piecewise-linear IR lowers to affine maps and ReLUs exactly as the
-IR docstrings state: ``|e| = relu(e) + relu(-e)``, ``max(a, b) = b + relu(a - b)``,
-``min(a, b) = a - relu(a - b)`` folded pairwise; gathers and broadcasts are 0/1 matrices.
+``Add``, ``Relu``, ``Tanh``, ``Sigmoid`` and ``Identity`` (and ``Softmax`` for a softmax over
+more than two classes). Concatenations are written as sums of MatMuls with 0/1 blocks (exact),
+because some verifiers (e.g. Marabou) do not read ``Concat``. The piecewise-linear IR lowers
+to affine maps and ReLUs exactly as the IR docstrings state: ``|e| = relu(e) + relu(-e)``,
+``max(a, b) = b + relu(a - b)``, ``min(a, b) = a - relu(a - b)`` folded pairwise; gathers and broadcasts are 0/1 matrices.
 A two-class softmax output is written as ``p_k = sigmoid(l_k - l_other)`` (exact).
 
 Each query (constraint x domain x box) is one VNN-LIB 1.0 file asserting the **unsafe**
@@ -154,6 +155,32 @@ class _Graph:
 
     def add_const(self, x: str, b: np.ndarray) -> str:
         return self.op("Add", [x, self.const(b, "b")])
+
+    def place(self, parts: Sequence[tuple[str, int]], m: np.ndarray) -> str:
+        """``concat(parts) @ m`` without a Concat node (some verifiers lack it): sum of per-part MatMuls.
+
+        Exact: each output entry adds one product by 1 to products by 0.
+        """
+        terms = []
+        row = 0
+        for name, width in parts:
+            block = m[row : row + width]
+            row += width
+            if np.any(block != 0):
+                terms.append(self.matmul(name, block))
+        if row != m.shape[0]:  # pragma: no cover - internal invariant
+            raise CertificationError(f"internal: parts cover {row} rows of a ({m.shape[0]}, {m.shape[1]}) matrix")
+        if not terms:
+            terms.append(self.matmul(parts[0][0], np.zeros((parts[0][1], m.shape[1]))))
+        out = terms[0]
+        for t in terms[1:]:
+            out = self.op("Add", [out, t])
+        return out
+
+    def stack(self, parts: Sequence[tuple[str, int]]) -> str:
+        """``concat(parts, axis=1)``, written as `place` with an identity matrix."""
+        total = sum(w for _, w in parts)
+        return self.place(parts, np.eye(total))
 
 
 def _mlp_graph(g: _Graph, model: nn.Module, x: str, what: str) -> tuple[str, int]:
@@ -318,29 +345,27 @@ def composed_onnx(
     a, da = _mlp_graph(g, policy, "s", "policy")
     if da != layout.action.size:  # check_models covers MLPs; keep the invariant explicit
         raise CertificationError(f"policy returns shape (N, {da}), but the spec's action has shape (N, {layout.action.size})")
-    parts = ["s", a]
+    parts: list[tuple[str, int]] = [("s", ds), (a, da)]
     if layout.feature is not None and predictor is not None and layout.predictor_input is not None:
-        sa = g.op("Concat", ["s", a], axis=1)
         pin = layout.predictor_input
         sel = np.zeros((ds + da, pin.size))
         sel[pin, np.arange(pin.size)] = 1.0
-        z, _ = _mlp_graph(g, predictor, g.matmul(sa, sel), "predictor")
-        parts.append(z)
-    x = g.op("Concat", parts, axis=1, prefix="x")
+        z_in = g.place([("s", ds), (a, da)], sel)
+        z, dz = _mlp_graph(g, predictor, z_in, "predictor")
+        parts.append((z, dz))
+    x = g.stack(parts)
     low = _Lowering(g, x, layout.joint_dim)
     outputs: list[OutputSlice] = []
-    ys: list[str] = []
+    ys: list[tuple[str, int]] = []
     start = 0
     for c in cons:
         q, thr = oriented(c)
-        ys.append(low(q))
+        ys.append((low(q), c.count))
         labels = tuple(c.labels) if len(c.labels) == c.count else tuple(str(k) for k in range(c.count))
         outputs.append(OutputSlice(c.name, start, c.count, thr, c.sense, labels, c.unit))
         start += c.count
-    if len(ys) > 1:
-        g.nodes.append(helper.make_node("Concat", ys, ["Y"], name="Y", axis=1))
-    else:
-        g.nodes.append(helper.make_node("Identity", ys, ["Y"], name="Y"))
+    y = g.stack(ys) if len(ys) > 1 else ys[0][0]
+    g.nodes.append(helper.make_node("Identity", [y], ["Y"], name="Y"))
     graph = helper.make_graph(
         g.nodes,
         "sarpdsl_composed",
