@@ -50,6 +50,7 @@ from torch import nn
 
 from ..errors import DataError, ShapeError
 from ..models import load_model, mlp, model_hash, save_model
+from .prosthesis_settings import DEFAULT_SETTINGS, QUICK_REPAIR, CaseSettings
 
 __all__ = [
     "H",
@@ -65,6 +66,9 @@ __all__ = [
     "load_walk",
     "window_walk",
     "load_windows",
+    "sensor_noise",
+    "warp_walk",
+    "state_eps",
     "split_holdout",
     "fit_mlp",
     "train_policy",
@@ -72,6 +76,18 @@ __all__ = [
     "train_models",
     "predictor_accuracy",
     "policy_accuracy",
+    "PDGains",
+    "closed_loop_replay",
+    "CASES",
+    "CASE_OBSERVATION",
+    "PAPER_E",
+    "CaseSettings",
+    "DEFAULT_SETTINGS",
+    "spec_path",
+    "case_signals",
+    "table_row",
+    "run_case",
+    "run_demo",
 ]
 
 H = 10  # history length (state steps)
@@ -252,6 +268,51 @@ def split_holdout(windows: Windows, holdout_frac: float = 0.2) -> tuple[Windows,
     if fit.size < 2 or hold.size < 2:
         raise DataError(f"too few windows ({len(windows)}) to split off a holdout of {holdout_frac:.0%}")
     return windows.subset(fit), windows.subset(hold)
+
+
+def warp_walk(walk: Walk, speed: float = 1.0, force_scale: float = 1.0) -> Walk:
+    """A plausible variation of a recorded walk, for enlarging a *repair* set (never for scoring).
+
+    ``speed`` > 1 walks faster: row k of the result is the recording at time ``k * speed``
+    (linear interpolation, so the stride is 1/speed as long); ``force_scale`` multiplies the
+    insole forces (a heavier or lighter step). Limb channels keep their z-scored units.
+    """
+    if not (0.25 <= speed <= 4.0) or not (0.0 < force_scale <= 4.0):
+        raise DataError(f"warp_walk: speed must be in [0.25, 4] and force_scale in (0, 4], got {speed}, {force_scale}")
+    t_src = np.arange(walk.rows, dtype=np.float64)
+    t_new = np.arange(0.0, walk.rows - 1, speed)
+
+    def interp(a: np.ndarray) -> np.ndarray:
+        if a.ndim == 1:
+            return np.interp(t_new, t_src, a).astype(np.float32)
+        return np.stack([np.interp(t_new, t_src, a[:, k]) for k in range(a.shape[1])], axis=1).astype(np.float32)
+
+    return Walk(
+        split=f"{walk.split}~speed{speed:g}~force{force_scale:g}",
+        ankle=interp(walk.ankle),
+        limbs=interp(walk.limbs),
+        forces=interp(walk.forces) * np.float32(force_scale),
+        source=walk.source,
+    )
+
+
+def sensor_noise(walk: Walk) -> np.ndarray:
+    """Per-channel sensor-noise estimate (8,), in each channel's units (limbs: z-units, forces: raw).
+
+    The high-frequency residual ``r_t = x_t - (x_{t-1} + x_{t+1}) / 2`` of white noise with std
+    sigma has std ``sigma * sqrt(1.5)``; a locally linear signal contributes nothing, so
+    ``std(r) / sqrt(1.5)`` estimates sigma. Real curvature (heel strike) also contributes, so
+    the estimate errs on the large side, which is the conservative side for certification.
+    """
+    x = walk.channels.astype(np.float64)
+    r = x[1:-1] - 0.5 * (x[:-2] + x[2:])
+    return np.asarray(r.std(axis=0) / math.sqrt(1.5))
+
+
+def state_eps(noise: np.ndarray, observation: Observation, scale: float = 1.0) -> np.ndarray:
+    """Broadcast a per-channel noise level (8,) to a per-state-dim box half-width (10*C,)."""
+    c = state_channels(observation)
+    return np.tile(scale * np.asarray(noise, dtype=np.float64)[:c], H)
 
 
 # --------------------------------------------------------------------------------------------
@@ -619,3 +680,472 @@ def train_models(
 
         atomic_write_bytes(info_path, json.dumps(info, indent=1).encode())
     return policy, predictor, info
+
+
+# --------------------------------------------------------------------------------------------
+# closed-loop replay
+
+
+@dataclass(frozen=True)
+class PDGains:
+    """Discrete PD ankle tracking, one update per data row (time step):
+
+    ``omega <- omega + kp * (target - theta) - kd * omega``; ``theta <- theta + omega``.
+
+    The defaults (kp = 0.4, kd = 0.9) put both closed-loop poles on the real axis at 0.5 and
+    0.2: a step in the target is tracked without overshoot, halving the error every step.
+    """
+
+    kp: float = 0.4
+    kd: float = 0.9
+
+
+def _pd_track(theta: float, omega: float, targets: np.ndarray, gains: PDGains) -> np.ndarray:
+    """Track ``targets`` (Q,) from (theta, omega); -> the angles reached after each step (Q,)."""
+    out = np.empty(targets.shape[0], dtype=np.float64)
+    for k, a in enumerate(targets):
+        omega = omega + gains.kp * (float(a) - theta) - gains.kd * omega
+        theta = theta + omega
+        out[k] = theta
+    return out
+
+
+@torch.no_grad()
+def closed_loop_replay(
+    policy: nn.Module,
+    predictor: nn.Module,
+    walk: Walk,
+    observation: Observation = "full",
+    *,
+    gains: PDGains | None = None,
+    steps: int | None = None,
+) -> dict[str, Any]:
+    """Replay a recorded walk in closed loop with the policy commanding the ankle.
+
+    At each step t (starting once 10 rows of history exist):
+      1. the policy sees the current state (10 x C history) and plans 30 ankle angles;
+      2. the ankle is a PD-tracked joint (`PDGains`) driven by the plan's *first* angle;
+      3. the predictor gets (state, executed ankle over the next 30 steps if the PD loop kept
+         tracking the plan) and predicts the next 30 steps of limbs and forces;
+      4. the next state row takes the *recorded* limb channels (the human's thigh and shank move
+         as recorded) and the *predicted* forces of the first predicted step (in full
+         observation the forces are fed back into the policy's state).
+    Returns arrays over the replayed steps (ankle command, executed ankle, one-step predicted
+    forces, horizon-maximum predicted force, plan rate) and a summary with
+    ``max_predicted_force`` (over every 30-step prediction), ``max_rolled_force`` (one-step
+    predictions fed back), ``max_action_rate`` (|Δ executed ankle| per step),
+    ``max_plan_rate`` (largest |Δ| inside any 30-step plan), and the share of steps whose
+    prediction reaches 50 or whose plan exceeds 5 deg/step.
+    """
+    g = gains if gains is not None else PDGains()
+    observation = _check_observation(observation)
+    c = state_channels(observation)
+    rows = walk.channels.astype(np.float64).copy()  # forces get overwritten by predictions
+    n_steps = walk.rows - H if steps is None else min(steps, walk.rows - H)
+    theta = float(walk.ankle[H - 1])
+    omega = float(walk.ankle[H - 1] - walk.ankle[H - 2])
+    cmd = np.empty(n_steps)
+    executed = np.empty(n_steps)
+    rolled_force = np.empty((n_steps, 4))
+    horizon_max_force = np.empty(n_steps)
+    plan_rate = np.empty(n_steps)
+    for k in range(n_steps):
+        t = H + k  # the row about to happen
+        state = rows[t - H : t, :c].reshape(1, H * c).astype(np.float32)
+        plan = policy(torch.from_numpy(state)).numpy()[0].astype(np.float64)
+        plan_rate[k] = float(np.abs(np.diff(plan)).max())
+        ankle_future = _pd_track(theta, omega, plan, g)
+        x = np.concatenate([state[0], ankle_future.astype(np.float32)])[None, :]
+        z = predictor(torch.from_numpy(x)).numpy()[0].reshape(Q, 8)
+        horizon_max_force[k] = float(z[:, 4:].max())
+        rolled_force[k] = z[0, 4:]
+        # advance one step: only the first PD update is executed
+        omega = omega + g.kp * (plan[0] - theta) - g.kd * omega
+        theta = theta + omega  # == ankle_future[0]
+        cmd[k] = plan[0]
+        executed[k] = theta
+        if t < walk.rows:
+            rows[t, 4:] = rolled_force[k]
+    prev = np.concatenate([[float(walk.ankle[H - 1])], executed[:-1]])
+    rate = np.abs(executed - prev)
+    summary = {
+        "steps": int(n_steps),
+        "gains": asdict(g),
+        "max_predicted_force": float(horizon_max_force.max()),
+        "max_rolled_force": float(rolled_force.max()),
+        "max_action_rate": float(rate.max()),
+        "max_plan_rate": float(plan_rate.max()),
+        "pct_steps_force_ge_50": 100.0 * float(np.mean(horizon_max_force >= 50.0)),
+        "pct_steps_plan_rate_gt_5": 100.0 * float(np.mean(plan_rate > 5.0)),
+        "pct_steps_rate_gt_5": 100.0 * float(np.mean(rate > 5.0)),
+        "ankle_tracking_rmse_vs_recorded": float(np.sqrt(np.mean((executed - walk.ankle[H : H + n_steps]) ** 2))),
+    }
+    return {
+        "summary": summary,
+        "ankle_command": cmd,
+        "ankle_executed": executed,
+        "rolled_force": rolled_force,
+        "horizon_max_force": horizon_max_force,
+        "plan_rate": plan_rate,
+        "action_rate": rate,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# the three cases and the end-to-end pipeline
+
+CASES = ("pressure_full", "pressure_partial", "action_rate")
+CASE_OBSERVATION: dict[str, Observation] = {"pressure_full": "full", "pressure_partial": "partial", "action_rate": "full"}
+CASE_TITLES = {
+    "pressure_full": "forces < 50, full observation",
+    "pressure_partial": "forces < 50, partial observation (limbs only)",
+    "action_rate": "|Δankle| <= 5 deg per step, full observation",
+}
+SPEC_FILES = {
+    "pressure_full": "prosthesis_pressure_full.sarp",
+    "pressure_partial": "prosthesis_pressure_partial.sarp",
+    "action_rate": "prosthesis_action_rate.sarp",
+}
+# The paper's Table II efficacy E (%) for the three cases.
+PAPER_E = {"pressure_full": 99.0, "pressure_partial": 100.0, "action_rate": 99.0}
+
+
+def spec_path(case: str) -> Path:
+    """The case's ``.sarp`` file: the copy packaged in the wheel (``sarpdsl/_specs``) if present,
+    else the repository's ``specs/`` folder (editable installs)."""
+    if case not in SPEC_FILES:
+        raise DataError(f"unknown prosthesis case {case!r}; expected one of {', '.join(CASES)}")
+    pkg = Path(__file__).resolve().parent.parent
+    for d in (pkg / "_specs", pkg.parent / "specs"):
+        p = d / SPEC_FILES[case]
+        if p.is_file():
+            return p
+    raise DataError(f"cannot find {SPEC_FILES[case]} (looked in {pkg / '_specs'} and {pkg.parent / 'specs'})")
+
+
+
+
+def _sig_max(x: np.ndarray) -> np.ndarray:
+    return x.max(axis=tuple(range(1, x.ndim)))
+
+
+@torch.no_grad()
+def case_signals(policy: nn.Module, predictor: nn.Module, windows: Windows) -> dict[str, np.ndarray]:
+    """Per-window signals for plots: planned ankle (N, 30), predicted forces (N, 30, 4), their
+    maxima, and the largest |Δankle| inside each plan (N,)."""
+    s = torch.from_numpy(windows.states)
+    a = policy(s)
+    z = predictor(torch.cat([s, a], dim=1)).numpy().reshape(len(windows), Q, 8)
+    an = a.numpy()
+    return {
+        "ankle": an,
+        "forces": z[:, :, 4:],
+        "max_force": _sig_max(z[:, :, 4:]),
+        "max_rate": np.abs(np.diff(an, axis=1)).max(axis=1),
+    }
+
+
+def table_row(metrics: dict[str, Any], pressure_metrics: dict[str, Any]) -> dict[str, Any]:
+    """The Table II analogue of one case on one split (keys are stable; percentages).
+
+    ``E``, ``safe_pct_before``, ``safe_pct_after``, ``newly_unsafe``, ``RC_action``, ``SE_action``,
+    ``SE_state`` come from `sarpdsl.metrics.evaluate` with the case's own spec; ``RC_pressure``
+    is ``RC_signals["pressure"]`` from evaluating the same models with the pressure spec of the
+    same observation (so it exists for the action-rate case too).
+    """
+    return {
+        "E": metrics["E"],
+        "RC_pressure": pressure_metrics["RC_signals"].get("pressure"),
+        "RC_action": metrics["RC_action"],
+        "SE_state": metrics["SE_state"],
+        "SE_action": metrics["SE_action"],
+        "safe_pct_before": metrics["safe_pct_before"],
+        "safe_pct_after": metrics["safe_pct_after"],
+        "newly_unsafe": metrics["newly_unsafe"],
+        "n": metrics["n"],
+        "n_unsafe_before": metrics["n_unsafe_before"],
+    }
+
+
+def _subsample(n: int, k: int) -> np.ndarray:
+    """``k`` evenly spaced indices of ``range(n)`` (all when k <= 0 or k >= n)."""
+    if k <= 0 or k >= n:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
+
+
+def certify_summary(cert: Any, samples_idx: np.ndarray) -> dict[str, Any]:
+    """A JSON-able digest of a `sarpdsl.certify.Certificate` over ``samples_idx`` boxes."""
+    entries = []
+    for e in cert.constraints:
+        entries.append({
+            "constraint": e.name,
+            "domain": e.domain,
+            "verdict": e.verdict,
+            "boxes": dict(e.boxes),
+            "upper_bound": e.upper_bound,
+            "threshold": e.threshold,
+            "worst_instance": e.worst_instance,
+            "counterexample": None if e.counterexample is None else {
+                k: v for k, v in e.counterexample.items() if k != "state"
+            },
+            "time_s": e.time_s,
+        })
+    return {
+        "verdict": cert.verdict,
+        "n_boxes": int(samples_idx.size),
+        "sample_rows": samples_idx.tolist(),
+        "entries": entries,
+        "backend": cert.backend,
+        "seconds": cert.timings.get("total_s"),
+    }
+
+
+def run_case(
+    case: str,
+    policy: nn.Module,
+    predictor: nn.Module,
+    *,
+    seed: int = 0,
+    quick: bool = False,
+    settings: CaseSettings | None = None,
+    train_walk: Walk | None = None,
+    validation_walk: Walk | None = None,
+    eval_walk: Walk | None = None,
+    certify_samples: int = 200,
+    certify_time_budget: float = 60.0,
+    do_certify: bool = True,
+    do_replay: bool = True,
+    checkpoint: str | Path | None = None,
+    progress: bool = False,
+) -> tuple[nn.Sequential, dict[str, Any], dict[str, Any]]:
+    """Repair one case on the train split and score it on validation (and on ``eval_walk``).
+
+    Returns ``(repaired_policy, result, arrays)``: ``result`` is JSON-able (repair summary,
+    metrics on train / validation / eval, the Table II rows, certification digests, closed-loop
+    replay summaries); ``arrays`` holds numpy signals for the report's plots.
+    """
+    from ..metrics import evaluate
+    from ..repair import repair
+    from ..spec import load_spec
+
+    if case not in CASES:
+        raise DataError(f"unknown prosthesis case {case!r}; expected one of {', '.join(CASES)}")
+    obs = CASE_OBSERVATION[case]
+    st = settings if settings is not None else DEFAULT_SETTINGS[case]
+    spec = load_spec(str(spec_path(case)))
+    pspec = spec if case.startswith("pressure") else load_spec(str(spec_path("pressure_full")))
+    tw = train_walk if train_walk is not None else load_walk("train")
+    vw = validation_walk if validation_walk is not None else load_walk("validation")
+    tr, va = window_walk(tw, obs), window_walk(vw, obs)
+    repair_sets = [tr] + [window_walk(warp_walk(tw, sp, fs), obs) for sp, fs in st.warps]
+    s_rep = np.concatenate([w.states for w in repair_sets])
+    a_rep = np.concatenate([w.actions for w in repair_sets])
+    kwargs = dict(st.repair)
+    if quick:
+        kwargs.update(QUICK_REPAIR)
+    noise = sensor_noise(tw)
+    if kwargs.get("augment", "none") != "none":
+        kwargs["eps"] = state_eps(noise, obs, st.augment_eps_scale)
+    _progress(f"[{case}] repairing on {s_rep.shape[0]} states ({len(repair_sets)} walk variants) ...", progress)
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = repair(
+        spec, policy, predictor, {"states": s_rep, "actions": a_rep}, seed=seed, progress=progress,
+        checkpoint=checkpoint, resume=checkpoint is not None and Path(checkpoint).is_file(), **kwargs,
+    )
+    repair_wall, repair_cpu = time.perf_counter() - t0, time.process_time() - c0
+    repaired = res.policy
+
+    def score(w: Windows) -> tuple[dict[str, Any], dict[str, Any]]:
+        m = evaluate(spec, policy, repaired, predictor, w.states, w.actions, w.features)
+        pm = m if pspec is spec else evaluate(pspec, policy, repaired, predictor, w.states, w.actions, w.features)
+        return m, pm
+
+    m_tr, pm_tr = score(tr)
+    m_va, pm_va = score(va)
+    result: dict[str, Any] = {
+        "case": case,
+        "title": CASE_TITLES[case],
+        "spec": SPEC_FILES[case],
+        "observation": obs,
+        "paper_E": PAPER_E[case],
+        "settings": {**st.to_json(), "quick_overrides": QUICK_REPAIR if quick else {}},
+        "repair": {
+            "safe_on_repair_set": res.safe,
+            "stop_reason": res.stop_reason,
+            "interrupted": res.interrupted,
+            "outer_iterations": len(res.history),
+            "best_iteration": res.best_iteration,
+            "n_repair_states": int(s_rep.shape[0]),
+            "violations_before": res.violations_before,
+            "violations_after": res.violations_after,
+            "max_residual_after": res.max_residual_after,
+            "tolerance": res.tolerance,
+            "margin": res.margin,
+            "wall_s": repair_wall,
+            "cpu_s": repair_cpu,
+            "history": res.history,
+        },
+        "train": {"table": table_row(m_tr, pm_tr), "metrics": m_tr},
+        "validation": {"table": table_row(m_va, pm_va), "metrics": m_va},
+    }
+    arrays: dict[str, Any] = {
+        "validation_before": case_signals(policy, predictor, va),
+        "validation_after": case_signals(repaired, predictor, va),
+        "validation_expert_ankle": va.actions,
+        "validation_true_forces": va.features.reshape(len(va), Q, 8)[:, :, 4:],
+    }
+    if do_certify:
+        result["certification"] = _certify_both(spec, policy, repaired, predictor, va.states, certify_samples,
+                                                certify_time_budget, seed, progress, case)
+    if do_replay:
+        result["replay"] = {
+            "original": closed_loop_replay(policy, predictor, vw, obs)["summary"],
+            "repaired": closed_loop_replay(repaired, predictor, vw, obs)["summary"],
+        }
+    if eval_walk is not None:
+        ev = window_walk(eval_walk, obs)
+        m_ev, pm_ev = score(ev)
+        ev_out: dict[str, Any] = {"table": table_row(m_ev, pm_ev), "metrics": m_ev, "n": len(ev)}
+        if do_certify:
+            ev_out["certification"] = _certify_both(spec, policy, repaired, predictor, ev.states, certify_samples,
+                                                    certify_time_budget, seed, progress, f"{case}/eval")
+        result["eval"] = ev_out
+    return repaired, result, arrays
+
+
+def _certify_both(spec: Any, original: nn.Module, repaired: nn.Module, predictor: nn.Module, states: np.ndarray,
+                  k: int, time_budget: float, seed: int, progress: bool, what: str) -> dict[str, Any]:
+    from ..certify import certify
+
+    idx = _subsample(states.shape[0], k)
+    out: dict[str, Any] = {"eps": [d.eps.tolist() if d.eps is not None else None for d in spec.domains]}
+    for name, pol in (("repaired", repaired), ("original", original)):
+        _progress(f"[{what}] certifying the {name} policy on {idx.size} ± eps boxes ...", progress)
+        cert = certify(spec, pol, predictor, samples=states[idx], time_budget=time_budget, seed=seed)
+        out[name] = certify_summary(cert, idx)
+    return out
+
+
+def _noise_block(noise: np.ndarray) -> dict[str, Any]:
+    from ..spec import load_spec
+
+    eps = load_spec(str(spec_path("pressure_full"))).domains[0].eps
+    per_ch = {} if eps is None else {ch: float(eps[k]) for k, ch in enumerate(CHANNELS)}
+    return {
+        "per_channel": {ch: float(noise[k]) for k, ch in enumerate(CHANNELS)},
+        "certify_eps": per_ch,
+        "covers_noise": bool(eps is not None and np.all(eps[:8] >= noise)),
+        "method": "Per-channel noise std estimated on the train split as std(x_t - (x_{t-1} + x_{t+1})/2) / sqrt(1.5) "
+        "(exact for white noise on a locally linear signal; real curvature makes it an overestimate). Certification "
+        "boxes are ± eps around each validation state with the eps of the spec's `certify local` domain, which is "
+        "chosen to be at least the largest estimate in each channel group (limbs, forces).",
+    }
+
+
+def run_demo(
+    out_dir: str | Path,
+    *,
+    seed: int = 0,
+    quick: bool = False,
+    eval_data: str | Path | None = None,
+    cases: Sequence[str] = CASES,
+    certify_samples: int | None = None,
+    certify_time_budget: float | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train, repair, certify and replay every case; write models and the report into ``out_dir``.
+
+    Writes ``report.json``, ``report.html`` (only once everything is done; both atomic), the
+    trained models ``policy_<obs>.sarpmodel`` / ``predictor_<obs>.sarpmodel`` and the repaired
+    policies ``repaired_<case>.sarpmodel``. Intermediate state lives in ``out_dir/.work`` (model
+    cache and repair checkpoints), so an interrupted run resumes where it stopped.
+    Returns the report dict.
+    """
+    from ..provenance import provenance
+    from .prosthesis_report import write_report
+
+    for c in cases:
+        if c not in CASES:
+            raise DataError(f"unknown prosthesis case {c!r}; expected one of {', '.join(CASES)}")
+    out = Path(out_dir)
+    work = out / ".work"
+    work.mkdir(parents=True, exist_ok=True)
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    eval_walk = load_walk("test", eval_data) if eval_data is not None else None
+    train_walk, val_walk = load_walk("train"), load_walk("validation")
+    n_cert = certify_samples if certify_samples is not None else (16 if quick else 100)
+    t_cert = certify_time_budget if certify_time_budget is not None else (5.0 if quick else 30.0)
+    timing: dict[str, Any] = {}
+    models_info: dict[str, Any] = {}
+    trained: dict[str, tuple[nn.Sequential, nn.Sequential]] = {}
+    for obs in sorted({CASE_OBSERVATION[c] for c in cases}):
+        t0, c0 = time.perf_counter(), time.process_time()
+        policy, predictor, info = train_models(obs, seed, quick, cache_dir=work, progress=progress)  # type: ignore[arg-type]
+        trained[obs] = (policy, predictor)
+        info = {k: v for k, v in info.items() if k not in ("policy_training", "predictor_training")} | {
+            "policy_training": {k: v for k, v in info["policy_training"].items() if k != "holdout_curve"},
+            "predictor_training": {k: v for k, v in info["predictor_training"].items() if k != "holdout_curve"},
+        }
+        models_info[obs] = info
+        timing[f"train_{obs}"] = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+                                  "from_cache": info.get("from_cache", False)}
+        save_model(policy, out / f"policy_{obs}.sarpmodel")
+        save_model(predictor, out / f"predictor_{obs}.sarpmodel")
+    results: dict[str, Any] = {}
+    arrays: dict[str, dict[str, Any]] = {}
+    for case in cases:
+        obs = CASE_OBSERVATION[case]
+        policy, predictor = trained[obs]
+        t0, c0 = time.perf_counter(), time.process_time()
+        repaired, res, arr = run_case(
+            case, policy, predictor, seed=seed, quick=quick, train_walk=train_walk, validation_walk=val_walk,
+            eval_walk=eval_walk, certify_samples=n_cert, certify_time_budget=t_cert,
+            checkpoint=work / f"repair_{case}_s{seed}{'_quick' if quick else ''}.ckpt", progress=progress,
+        )
+        timing[f"case_{case}"] = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
+        save_model(repaired, out / f"repaired_{case}.sarpmodel")
+        results[case] = res
+        arrays[case] = arr
+        t = res["validation"]["table"]
+        _progress(f"[{case}] validation: E = {_pct(t['E'])}, safe {t['safe_pct_before']:.1f}% -> {t['safe_pct_after']:.1f}%, "
+                  f"newly unsafe {t['newly_unsafe']}", progress)
+    timing["total_wall_s"] = time.perf_counter() - t_wall
+    timing["total_cpu_s"] = time.process_time() - t_cpu
+    config = {
+        "seed": seed,
+        "quick": quick,
+        "cases": list(cases),
+        "H": H,
+        "Q": Q,
+        "certify_samples": n_cert,
+        "certify_time_budget_s": t_cert,
+        "eval_data": None if eval_data is None else str(eval_data),
+        "settings": {c: DEFAULT_SETTINGS[c].to_json() for c in cases},
+        "train_config": (TrainConfig.quick() if quick else TrainConfig()).to_json(),
+        "replay_gains": asdict(PDGains()),
+    }
+    report: dict[str, Any] = {
+        "format": "sarpdsl-prosthesis-report",
+        "version": 1,
+        "config": config,
+        "cases": results,
+        "models": models_info,
+        "noise": _noise_block(sensor_noise(train_walk)),
+        "timing": timing,
+        "provenance": provenance(config),
+    }
+    if eval_walk is not None:
+        report["eval"] = {
+            c: {k: results[c]["eval"]["table"][k] for k in
+                ("E", "RC_pressure", "RC_action", "SE_state", "SE_action", "safe_pct_before", "safe_pct_after")}
+            | {"n": results[c]["eval"]["n"],
+               "certification_verdict": results[c]["eval"].get("certification", {}).get("repaired", {}).get("verdict")}
+            for c in cases
+        }
+    write_report(out, report, arrays)
+    return report
+
+
+def _pct(v: float | None) -> str:
+    return "n/a (no unsafe samples)" if v is None else f"{v:.2f}%"

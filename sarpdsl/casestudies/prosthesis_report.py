@@ -1,0 +1,255 @@
+"""The prosthesis demo report: ``report.json`` (stable keys) and a self-contained ``report.html``.
+
+JSON layout (``format = "sarpdsl-prosthesis-report"``, ``version = 1``)::
+
+    cases.<case>.validation.table   Table II analogue on the validation split:
+                                    E, RC_pressure, RC_action, SE_state, SE_action,
+                                    safe_pct_before, safe_pct_after, newly_unsafe, n, n_unsafe_before
+    cases.<case>.train.table        the same on the repair (train) split
+    cases.<case>.certification      {repaired, original}: verdict, box counts, bounds
+    cases.<case>.replay             {original, repaired}: closed-loop replay summaries
+    cases.<case>.repair             stop reason, iterations, wall/CPU seconds, ...
+    eval.<case>                     only with --eval-data: E, RC_pressure, RC_action, SE_state,
+                                    SE_action, safe_pct_before, safe_pct_after (+ certification)
+    models.<observation>            training info and predictor accuracy
+    noise                           per-channel sensor-noise estimate and the certify eps
+    timing                          wall and CPU seconds per stage
+    provenance                      versions, torch threads, configuration (seeds included)
+
+``<case>`` is ``pressure_full``, ``pressure_partial`` or ``action_rate``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._html import esc, figure_img, new_figure, page, table
+from ..models import atomic_write_bytes
+from .prosthesis import CASE_TITLES, CHANNELS
+
+__all__ = ["REPORT_FORMAT", "EVAL_KEYS", "TABLE_KEYS", "write_report", "render_html", "weak_predictor_warnings"]
+
+REPORT_FORMAT = "sarpdsl-prosthesis-report"
+TABLE_KEYS = ("E", "RC_pressure", "RC_action", "SE_state", "SE_action", "safe_pct_before", "safe_pct_after")
+EVAL_KEYS = TABLE_KEYS
+WEAK_R2 = 0.5  # predictor groups with validation R² below this are flagged as weak
+
+
+def _clean(v: Any) -> Any:
+    """JSON-able copy: numpy -> python, non-finite floats -> None."""
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _clean(v.tolist())
+    if isinstance(v, np.generic):
+        return _clean(v.item())
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def _fmt(v: Any, digits: int = 2) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def weak_predictor_warnings(models: dict[str, Any]) -> list[str]:
+    """Plain-language warnings for predictor groups whose validation R² is below `WEAK_R2`."""
+    out = []
+    for obs, info in models.items():
+        acc = info.get("predictor_accuracy", {}).get("validation")
+        if not acc:
+            continue
+        for group in ("limbs", "forces"):
+            r2 = acc[group]["r2"]
+            if r2 < WEAK_R2:
+                out.append(
+                    f"The {obs}-observation predictor is weak on {group}: validation MSE {acc[group]['mse']:.3g} "
+                    f"against a target variance of {acc[group]['var']:.3g} (R² = {r2:.2f}). 'Safe' in this report means "
+                    f"safe according to this predictor; where it is wrong, the repaired policy can be unsafe in reality, "
+                    f"and repair may exploit the predictor's errors."
+                )
+    return out
+
+
+def _hist(before: np.ndarray, after: np.ndarray, line: float, xlabel: str, title: str) -> str:
+    fig, ax = new_figure(5.6, 3.0)
+    lo = float(min(before.min(), after.min()))
+    hi = float(max(before.max(), after.max(), line))
+    bins = np.linspace(lo, hi, 50)
+    ax.hist(before, bins=bins, alpha=0.55, label="original")
+    ax.hist(after, bins=bins, alpha=0.55, label="repaired")
+    ax.axvline(line, color="k", ls="--", lw=1, label=f"bound {line:g}")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("validation windows")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    return figure_img(fig, title)
+
+
+def _signals(arrays: dict[str, Any], n: int = 240) -> str:
+    """Paper-style signals over a few strides: the first planned ankle angle and the horizon-max
+    predicted force of each validation window, original vs repaired."""
+    b, a = arrays["validation_before"], arrays["validation_after"]
+    n = min(n, b["ankle"].shape[0])
+    t = np.arange(n)
+    fig, axes = new_figure(9.0, 4.6)
+    fig.clf()
+    ax1 = fig.add_subplot(2, 1, 1)
+    ax1.plot(t, arrays["validation_expert_ankle"][:n, 0], color="0.5", lw=1, label="recorded ankle")
+    ax1.plot(t, b["ankle"][:n, 0], lw=1, label="original policy")
+    ax1.plot(t, a["ankle"][:n, 0], lw=1, label="repaired policy")
+    ax1.set_ylabel("ankle (deg), 1st step")
+    ax1.legend(fontsize=7, ncol=3)
+    ax2 = fig.add_subplot(2, 1, 2, sharex=ax1)
+    ax2.plot(t, arrays["validation_true_forces"][:n].max(axis=(1, 2)), color="0.5", lw=1, label="recorded max force")
+    ax2.plot(t, b["max_force"][:n], lw=1, label="predicted, original")
+    ax2.plot(t, a["max_force"][:n], lw=1, label="predicted, repaired")
+    ax2.axhline(50, color="k", ls="--", lw=1)
+    ax2.set_ylabel("max force over 30 steps")
+    ax2.set_xlabel("validation window (time step)")
+    ax2.legend(fontsize=7, ncol=3)
+    del axes
+    return figure_img(fig, "signals before and after repair")
+
+
+def _table_rows(res: dict[str, Any]) -> list[list[Any]]:
+    rows = []
+    for split in ("train", "validation"):
+        t = res[split]["table"]
+        rows.append([split, *[_fmt(t[k]) for k in TABLE_KEYS], t["newly_unsafe"], t["n"]])
+    if "eval" in res:
+        t = res["eval"]["table"]
+        rows.append(["your walk (--eval-data)", *[_fmt(t[k]) for k in TABLE_KEYS], t["newly_unsafe"], t["n"]])
+    rows.append(["paper (Table II)", _fmt(res["paper_E"], 0), "", "", "", "", "", "", "", ""])
+    return rows
+
+
+_VERDICT_HELP = (
+    "<p><b>HOLDS</b>: proved by sound bound propagation: for every state inside the box the constraint is "
+    "satisfied (according to the predictor). <b>VIOLATED</b>: a concrete state inside the box was found "
+    "whose predicted outcome breaks the constraint; it is a real counterexample of the models, so do not "
+    "rely on the policy near that state. <b>UNKNOWN</b>: the time budget ran out before either a proof or a "
+    "counterexample was found; treat it as not certified (neither safe nor unsafe is known).</p>"
+)
+
+
+def _cert_section(cert: dict[str, Any]) -> str:
+    rows = []
+    for who in ("original", "repaired"):
+        c = cert.get(who)
+        if not c:
+            continue
+        for e in c["entries"]:
+            b = e["boxes"]
+            rows.append([who, e["constraint"], e["verdict"], b.get("holds", 0), b.get("violated", 0), b.get("unknown", 0),
+                         b.get("total", 0), _fmt(e["upper_bound"]), _fmt(e["threshold"]), _fmt(c.get("seconds"), 1)])
+    return table(["policy", "constraint", "verdict", "HOLDS", "VIOLATED", "UNKNOWN", "boxes", "max upper bound",
+                  "threshold", "seconds"], rows, left_cols=3)
+
+
+def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> str:
+    """The self-contained HTML page (inline PNG plots, every value escaped)."""
+    parts: list[str] = ["<h1>Prosthesis case study: SARP repair and certification on real gait data</h1>"]
+    cfg = report["config"]
+    parts.append(
+        f"<p>Seed {esc(cfg['seed'])}; {'quick (CI-scale) run: numbers are NOT representative' if cfg['quick'] else 'full run'}; "
+        f"total wall time {esc(_fmt(report['timing']['total_wall_s'], 1))} s, "
+        f"CPU {esc(_fmt(report['timing']['total_cpu_s'], 1))} s. "
+        f"Repair on the train split, scores on the validation split (never used for training, model selection or repair).</p>"
+    )
+    warnings = weak_predictor_warnings(report["models"])
+    if warnings:
+        parts.append("<div class=\"note\"><b>Predictor warning.</b><ul>" + "".join(f"<li>{esc(w)}</li>" for w in warnings)
+                     + "</ul></div>")
+    # Table II
+    parts.append("<h2>Table II analogue</h2><p>E: % of originally unsafe samples that are safe after repair; RC: relative "
+                 "change (%) of the predicted pressure and of the actions; SE: relative change (%) of the prediction error "
+                 "against the recorded future, over originally safe samples, for predicted states and for actions.</p>")
+    head = ["split", "E %", "RC pressure %", "RC action %", "SE state %", "SE action %", "safe % before", "safe % after",
+            "newly unsafe", "n"]
+    for case, res in report["cases"].items():
+        parts.append(f"<h3>{esc(case)}: {esc(CASE_TITLES[case])}</h3>")
+        parts.append(table(head, _table_rows(res)))
+        r = res["repair"]
+        parts.append(
+            f"<p>Repair: {esc(r['n_repair_states'])} repair states, stop reason <code>{esc(r['stop_reason'])}</code>, "
+            f"{esc(r['outer_iterations'])} outer iterations, {esc(_fmt(r['wall_s'], 1))} s wall / "
+            f"{esc(_fmt(r['cpu_s'], 1))} s CPU; "
+            f"SafetyCheck on the repair set: {'passed' if r['safe_on_repair_set'] else 'NOT passed'}. "
+            f"Settings: <code>{esc(json.dumps(res['settings']))}</code></p>"
+        )
+        arr = arrays.get(case)
+        if arr:
+            b, a = arr["validation_before"], arr["validation_after"]
+            parts.append(_hist(b["max_force"], a["max_force"], 50.0, "max predicted force over the 30-step horizon",
+                               f"{case}: predicted force, validation"))
+            parts.append(_hist(b["max_rate"], a["max_rate"], 5.0, "max |Δankle| per step in the 30-step plan (deg)",
+                               f"{case}: action rate, validation"))
+            parts.append(_signals(arr))
+        if "certification" in res:
+            parts.append("<h4>Certification (± eps boxes around validation states)</h4>")
+            parts.append(_cert_section(res["certification"]))
+        if "eval" in res and "certification" in res["eval"]:
+            parts.append("<h4>Certification around your walk's states</h4>")
+            parts.append(_cert_section(res["eval"]["certification"]))
+        if "replay" in res:
+            rp = res["replay"]
+            keys = ["max_predicted_force", "max_rolled_force", "pct_steps_force_ge_50", "max_action_rate", "max_plan_rate",
+                    "pct_steps_plan_rate_gt_5", "ankle_tracking_rmse_vs_recorded"]
+            parts.append("<h4>Closed-loop replay of the validation walk</h4>")
+            parts.append(table(["policy", *keys], [[who, *[_fmt(rp[who][k]) for k in keys]] for who in ("original", "repaired")]))
+    parts.append("<h2>What the certification verdicts mean</h2>" + _VERDICT_HELP)
+    parts.append(
+        "<h2>Closed-loop replay</h2><p>The validation walk is replayed step by step: the policy plans 30 ankle angles; "
+        "a PD-tracked ankle (gains in the JSON) follows the plan's first angle; the predictor predicts the next 30 steps "
+        "from the state and the ankle trajectory the PD loop would execute; the next state takes the recorded limb "
+        "channels and the predicted forces (fed back into the state in full observation). max_predicted_force is over "
+        "every 30-step prediction; max_action_rate is the largest executed ankle change per step; max_plan_rate the "
+        "largest change inside any plan.</p>"
+    )
+    # noise and eps
+    nz = report["noise"]
+    parts.append("<h2>Sensor noise and certification eps</h2><p>" + esc(nz["method"]) + "</p>")
+    parts.append(table(["channel", "estimated noise std", "certify eps (spec)"],
+                       [[ch, _fmt(nz["per_channel"][ch], 4), _fmt(nz["certify_eps"].get(ch), 4)] for ch in CHANNELS]))
+    # predictor accuracy
+    parts.append("<h2>Model accuracy (validation split)</h2>")
+    rows = []
+    for obs, info in report["models"].items():
+        pa = info["predictor_accuracy"].get("validation", {})
+        po = info["policy_accuracy"].get("validation", {})
+        if pa:
+            rows.append([obs, _fmt(po.get("mse")), _fmt(po.get("r2")), _fmt(pa["limbs"]["mse"], 4), _fmt(pa["limbs"]["r2"]),
+                         _fmt(pa["forces"]["mse"], 1), _fmt(pa["forces"]["var"], 1), _fmt(pa["forces"]["r2"]),
+                         _fmt(pa["force50_agreement"])])
+    parts.append(table(["observation", "policy MSE (deg²)", "policy R²", "predictor limbs MSE", "limbs R²",
+                        "predictor forces MSE", "forces variance", "forces R²", "agreement on 'force ≥ 50'"], rows))
+    if "eval" in report:
+        parts.append("<h2>Your walk (--eval-data)</h2>")
+        rows = [[c, *[_fmt(v.get(k)) for k in TABLE_KEYS]] for c, v in report["eval"].items()]
+        parts.append(table(["case", *TABLE_KEYS], rows))
+    parts.append("<h2>Provenance</h2><pre>" + esc(json.dumps(report["provenance"], indent=1)) + "</pre>")
+    return page("sarpdsl prosthesis report", "\n".join(parts))
+
+
+def write_report(out_dir: str | Path, report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> tuple[Path, Path]:
+    """Write ``report.json`` and ``report.html`` atomically; -> their paths."""
+    out = Path(out_dir)
+    report = _clean(report)
+    js = out / "report.json"
+    html_path = out / "report.html"
+    html = render_html(report, arrays)
+    atomic_write_bytes(js, json.dumps(report, indent=1, allow_nan=False).encode())
+    atomic_write_bytes(html_path, html.encode("utf-8"))
+    return js, html_path
