@@ -20,8 +20,10 @@ The paper prints the λ update with the opposite sign (and its reference code fo
 *lowers* λ while a constraint is violated); this module implements the standard method.
 ``method="penalty"`` keeps λ ≡ 0 (SARP_penalty).
 
-Generalisation aids (all optional): ``margin`` (train on residual + margin, stop only when the
-repair set satisfies residual <= -margin + tolerance), and ``augment="random"|"pgd"``: also
+Generalisation aids (all optional): ``margin`` (train on residual + margin; stop early only when
+every repair sample satisfies residual <= tolerance - stop_fraction · margin: a quadratic
+penalty converges to its target from outside, so the full margin is approached but rarely met
+exactly; the achieved margin is reported), and ``augment="random"|"pgd"``: also
 penalise violations at perturbed states s + δ, |δ| <= eps (uniform samples or a few signed-
 gradient (PGD) steps towards the worst residual), eps per state dim, by default the spec's
 ``around samples`` certify domain.
@@ -67,11 +69,13 @@ class RepairResult:
     """The outcome of `repair`.
 
     ``policy`` is the repaired copy (the best iterate: fewest violating samples, then fewest
-    samples short of the margin, then lowest loss); ``original_policy`` the untouched input.
+    samples short of the stopping margin, then lowest loss); ``original_policy`` the untouched input.
     ``safe`` is the SafetyCheck of ``policy`` on the whole repair set: every residual <=
-    ``tolerance``. ``margin_reached``: every residual <= tolerance - margin. ``history`` has
-    one dict per outer iteration (keys: iteration, epochs, loss, penalty, violations,
-    violating_scalars, max_residual, lambda_max, lambda_mean, mu, time, safe, margin_reached).
+    ``tolerance``. ``margin_reached``: every residual <= tolerance - margin; ``achieved_margin`` =
+    tolerance - max residual (>= 0 iff safe). ``history`` has one dict per outer iteration (keys:
+    iteration, epochs, loss, penalty, violations, violating_scalars, margin_violations,
+    stop_violations, achieved_margin, max_residual, lambda_max, lambda_mean, mu, time, safe,
+    margin_reached); ``mu`` and ``lambda_*`` are the values used during that iteration.
     """
 
     policy: nn.Sequential
@@ -90,6 +94,7 @@ class RepairResult:
     violations_before: int
     violations_after: int
     max_residual_after: float | None
+    achieved_margin: float | None = None
     lambdas: dict[str, list[float]] = field(default_factory=dict)
     mu: float = 0.0
     elapsed: float = 0.0
@@ -214,8 +219,8 @@ def _options(base: RepairOptions, overrides: Mapping[str, Any]) -> RepairOptions
     return opts
 
 
-_EXTRA_KEYS = ("method", "seed", "layers", "bc_weight", "augment", "eps", "augment_copies", "pgd_steps", "progress",
-               "checkpoint", "resume", "callback")
+_EXTRA_KEYS = ("method", "seed", "layers", "bc_weight", "augment", "eps", "augment_copies", "pgd_steps", "stop_fraction",
+               "reset_optimizer", "progress", "checkpoint", "resume", "callback")
 
 
 def _linear_layers(policy: nn.Module) -> list[nn.Linear]:
@@ -318,6 +323,8 @@ def repair(
     eps: Any = None,
     augment_copies: int = 1,
     pgd_steps: int = 3,
+    stop_fraction: float = 0.5,
+    reset_optimizer: bool = True,
     progress: bool = True,
     checkpoint: str | os.PathLike[str] | None = None,
     resume: bool = False,
@@ -353,6 +360,8 @@ def repair(
         raise RepairError(f"bc_weight must be finite and >= 0, got {bc_weight!r}")
     if bc_weight > 0 and a_star is None:
         raise RepairError("bc_weight > 0 needs expert actions: pass data={'states': ..., 'actions': ...}")
+    if not 0.0 <= stop_fraction <= 1.0:
+        raise RepairError(f"stop_fraction must be in [0, 1], got {stop_fraction!r}")
     if int(augment_copies) < 1 or int(pgd_steps) < 1:
         raise RepairError("augment_copies and pgd_steps must be >= 1")
     if resume and checkpoint is None:
@@ -369,6 +378,8 @@ def repair(
         "augment": augment,
         "augment_copies": int(augment_copies),
         "pgd_steps": int(pgd_steps),
+        "stop_fraction": float(stop_fraction),
+        "reset_optimizer": bool(reset_optimizer),
         "eps": None if eps is None else np.asarray(eps, dtype=np.float64).tolist(),
         "n_samples": int(s.shape[0]),
         "spec": spec.path,
@@ -445,6 +456,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
     lay = spec.layout
     weights = pen.weights.to(s.dtype)
     tol, margin = float(opts.tolerance), float(opts.margin)
+    stop_margin = float(config["stop_fraction"]) * margin
     key = _config_key(config, original, predictor, s, a_star)
     with torch.no_grad():
         r0, a0 = _full(spec, pen, original, predictor, s)
@@ -458,7 +470,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
     start_iter = 0
     elapsed_before = 0.0
     best_state = {k: v.clone() for k, v in work.state_dict().items()}
-    best_key: tuple[float, float, float] = (float(viol0), float((~safe_mask(r0 + margin, tol)).sum()), 0.0)
+    best_key: tuple[float, float, float] = (float(viol0), float((~safe_mask(r0 + stop_margin, tol)).sum()), 0.0)
     best_iter = 0
     stop_reason = ""
     finished = False
@@ -484,7 +496,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
         stop_reason = str(body["stop_reason"])
         finished = bool(body["finished"])
 
-    if not history and not finished and bool(safe_mask(r0 + margin, tol).all()):
+    if not history and not finished and bool(safe_mask(r0 + stop_margin, tol).all()):
         stop_reason, finished = "already_safe", True  # nothing to repair: return the original weights
 
     def elapsed() -> float:
@@ -516,6 +528,10 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
         while not finished and k < opts.outer_iterations:
             out_of_time = False
             work.train()
+            if config["reset_optimizer"]:
+                # Fresh Adam moments for the new μ: stale second moments from a 5x smaller μ would
+                # make the first steps up to 5x too long (the cause of late oscillations).
+                opt.state.clear()
             for _epoch in range(opts.epochs):
                 perm = torch.randperm(n, generator=g)
                 for b0 in range(0, n, opts.batch):
@@ -547,6 +563,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
             r, a_full = _full(spec, pen, work, predictor, s)
             ok = safe_mask(r, tol)
             ok_margin = safe_mask(r + margin, tol)
+            ok_stop = safe_mask(r + stop_margin, tol)
             vbar = torch.relu(r + margin) * weights
             fid = float(((a_full - a0) ** 2).sum(dim=1).mean())
             if bc_weight > 0 and a_star is not None:
@@ -556,20 +573,21 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
             entry = {
                 "iteration": k, "epochs": k * opts.epochs, "loss": fid, "penalty": pen_val,
                 "violations": int((~ok).sum()), "violating_scalars": int((r > tol).sum()),
-                "margin_violations": int((~ok_margin).sum()),
+                "margin_violations": int((~ok_margin).sum()), "stop_violations": int((~ok_stop).sum()),
+                "achieved_margin": float(tol - r.max()),
                 "max_residual": float(r.max()), "lambda_max": float(lam.max()) if lam.numel() else 0.0,
                 "lambda_mean": float(lam.mean()) if lam.numel() else 0.0, "mu": mu, "time": elapsed(),
                 "safe": bool(ok.all()), "margin_reached": bool(ok_margin.all()),
             }
             history.append(entry)
-            cand = (float(entry["violations"]), float(entry["margin_violations"]), fid)
+            cand = (float(entry["violations"]), float(entry["stop_violations"]), fid)
             if cand < best_key:
                 best_key, best_iter = cand, k
                 best_state = {kk: vv.detach().clone() for kk, vv in work.state_dict().items()}
             if use_lambda:
                 lam = torch.clamp(lam + opts.eta * vbar.mean(dim=0), min=0.0)
             mu = min(opts.beta * mu, opts.mu_max)
-            if entry["margin_reached"]:
+            if bool(ok_stop.all()):
                 stop_reason, finished = "safety_check_passed", True
             elif out_of_time or (opts.time_budget > 0 and elapsed() > opts.time_budget):
                 stop_reason, finished = "time_budget", True
@@ -602,7 +620,8 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
         safe=bool(ok_best.all()), interrupted=interrupted, method=method, tolerance=tol, margin=margin,
         margin_reached=bool(safe_mask(r_best + margin, tol).all()), stop_reason=stop_reason or "outer_iterations",
         best_iteration=best_iter, violations_before=viol0, violations_after=int((~ok_best).sum()),
-        max_residual_after=float(r_best.max()) if r_best.numel() else None, lambdas=lam_by, mu=mu,
+        max_residual_after=float(r_best.max()) if r_best.numel() else None,
+        achieved_margin=float(tol - r_best.max()) if r_best.numel() else None, lambdas=lam_by, mu=mu,
         elapsed=elapsed(), cpu_time=time.process_time() - t_cpu0,
         info={"constraint_columns": pen.total, "checkpoint": None if ckpt is None else str(ckpt),
               "resumed_from_iteration": start_iter if resume else None},
@@ -641,6 +660,7 @@ def _repair_qp(spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, s: 
         safe=bool(ok1.all()), interrupted=False, method="qp", tolerance=tol, margin=float(opts.margin),
         margin_reached=margin_ok, stop_reason="qp_solved", best_iteration=1,
         violations_before=int((~safe_mask(r0, tol)).sum()), violations_after=n_viol1,
-        max_residual_after=float(r1.max()), elapsed=wall, cpu_time=time.process_time() - t_cpu0,
+        max_residual_after=float(r1.max()), achieved_margin=float(tol - r1.max()), elapsed=wall,
+        cpu_time=time.process_time() - t_cpu0,
         info={"qp": _jsonable(dict(getattr(out, "info", {}) or {}))},
     )
