@@ -1,0 +1,128 @@
+"""The repair-certify loop: a toy that plain repair leaves uncertified becomes certified by feedback.
+
+Toy: a = relu(s0) + relu(s1) over the box [-1, 1]^2 with the constraint a <= 1 (true max 2
+at (1, 1)). The repair set only covers [-1, 0.7]^2, so plain SARP repair fixes every repair
+sample (max 1.4 there) but leaves the corner unsafe; certification finds a counterexample
+near (1, 1), the loop adds it to the repair set, and the next repair is certified.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from sarpdsl.certify import certify, repair_until_certified
+from sarpdsl.certify.examples import constraint, toy_layout, toy_spec
+from sarpdsl.errors import DataError
+from sarpdsl.ir import Gather, SpecIR
+from sarpdsl.repair import repair
+
+torch.set_num_threads(1)
+
+THRESHOLD = 1.0
+REPAIR_OPTIONS: dict[str, Any] = {"margin": 0.05, "epochs": 20, "outer_iterations": 20, "lr": 1e-2, "progress": False}
+CERTIFY_OPTIONS: dict[str, Any] = {"time_budget": 10.0}
+
+
+def _toy() -> tuple[SpecIR, nn.Sequential, np.ndarray]:
+    layout = toy_layout(2, 1)
+    a = Gather(np.array([layout.action_offset]), "a")
+    spec = toy_spec(layout, [constraint("a_max", a, "<=", THRESHOLD)], lower=-np.ones(2), upper=np.ones(2))
+    policy = nn.Sequential(nn.Linear(2, 2), nn.ReLU(), nn.Linear(2, 1))
+    with torch.no_grad():
+        policy[0].weight.copy_(torch.eye(2))
+        policy[0].bias.zero_()
+        policy[2].weight.fill_(1.0)
+        policy[2].bias.zero_()
+    states = np.random.default_rng(0).uniform(-1.0, 0.7, (256, 2))
+    return spec, policy, states
+
+
+def _action(policy: nn.Module, states: np.ndarray) -> np.ndarray:
+    """Plain float64 forward pass: states (N, 2) -> actions (N,)."""
+    with torch.no_grad():
+        return copy.deepcopy(policy).double()(torch.from_numpy(np.asarray(states, dtype=np.float64)))[:, 0].numpy()
+
+
+def _grid(n: int = 201) -> np.ndarray:
+    g = np.linspace(-1.0, 1.0, n)
+    return np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+
+
+def test_plain_repair_is_not_certified_but_feedback_certifies() -> None:
+    spec, policy, states = _toy()
+    calls: list[dict[str, Any]] = []
+
+    def recording_repair(*args: Any, **kwargs: Any) -> Any:
+        res = repair(*args, **kwargs)
+        calls.append({"states": np.asarray(args[3], dtype=np.float64).copy(), "policy": copy.deepcopy(res.policy)})
+        return res
+
+    out = repair_until_certified(spec, policy, None, states, rounds=4, certify_options=CERTIFY_OPTIONS,
+                                 repair_fn=recording_repair, **REPAIR_OPTIONS)
+
+    # round 1 is plain repair: safe on every repair sample, yet certification finds a real violation
+    h = out.history
+    assert len(h) == out.rounds == len(calls) >= 2
+    assert h[0]["round"] == 1 and h[0]["repair_safe"] and h[0]["verdict"] == "VIOLATED"
+    assert np.all(_action(calls[0]["policy"], states) <= THRESHOLD)
+    assert h[0]["added_counterexamples"] >= 1
+
+    # every round is recorded; the repair set grows by exactly the added counterexamples
+    for k, entry in enumerate(h):
+        assert entry["round"] == k + 1
+        assert entry["repair_set"] == calls[k]["states"].shape[0]
+        assert {"holds", "violated", "unknown", "repair_s", "certify_s", "added_unknown_samples"} <= set(entry)
+        assert entry["added_unknown_samples"] == 0
+    for k in range(len(h) - 1):
+        before, after = calls[k]["states"], calls[k + 1]["states"]
+        n_new = h[k]["added_counterexamples"]
+        assert after.shape[0] == before.shape[0] + n_new
+        np.testing.assert_array_equal(after[: before.shape[0]], before)
+        # the added points are real violations of that round's repaired policy, outside the original data's box
+        new = after[before.shape[0] :]
+        assert np.all(_action(calls[k]["policy"], new) > THRESHOLD)
+        assert np.all(new.max(axis=1) > 0.7)
+    assert out.repair_states is not None
+    np.testing.assert_array_equal(out.repair_states, calls[-1]["states"])
+
+    # certified in the end, and the certificate is true for the returned policy
+    assert out.certified and out.stop_reason == "certified" and h[-1]["verdict"] == "HOLDS"
+    entry = out.certificate.constraints[0]
+    assert entry.verdict == "HOLDS" and entry.upper_bound <= THRESHOLD - entry.margin
+    grid = _grid()
+    assert float(_action(out.policy, grid).max()) <= entry.upper_bound + 1e-9
+    # an independent certify() run on the returned policy agrees
+    again = certify(spec, out.policy, None, **CERTIFY_OPTIONS)
+    assert again.all_hold
+
+
+def test_loop_reports_budget_spent_honestly() -> None:
+    """With a repair step that changes nothing, the loop adds counterexamples but never certifies."""
+    spec, policy, states = _toy()
+
+    class _Same:
+        def __init__(self, p: nn.Module) -> None:
+            self.policy, self.safe = p, False
+
+    out = repair_until_certified(spec, policy, None, states, rounds=3, certify_options=CERTIFY_OPTIONS,
+                                 repair_fn=lambda spec, p, f, data, seed=0: _Same(p))
+    assert not out.certified and out.rounds == 3 and out.stop_reason == "round budget spent"
+    assert [e["verdict"] for e in out.history] == ["VIOLATED"] * 3
+    assert [e["repair_set"] for e in out.history] == [256, 257, 258]
+    assert out.certificate.verdict == "VIOLATED"
+    cex = out.certificate.constraints[0].counterexample
+    assert cex is not None and _action(policy, np.array([cex["state"]]))[0] > THRESHOLD
+
+
+def test_loop_rejects_bad_inputs() -> None:
+    spec, policy, states = _toy()
+    with pytest.raises(DataError, match="rounds"):
+        repair_until_certified(spec, policy, None, states, rounds=0)
+    with pytest.raises(DataError, match=r"expected \(N, 2\)"):
+        repair_until_certified(spec, policy, None, states[:, :1], rounds=1)
