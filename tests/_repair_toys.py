@@ -43,7 +43,7 @@ def toy_models(seed: int = 0, *, predictor: bool = False, hidden: int = 16) -> t
     torch.manual_seed(seed)
     policy = mlp(4, [hidden, hidden], 2)
     with torch.no_grad():
-        policy[-1].bias.add_(0.8)  # push outputs up so that some samples violate a <= 1
+        policy[-1].bias.add_(0.3)  # push outputs up so that about a third of the samples violate a <= 1
         policy[-1].weight.mul_(3.0)
     pred = None
     if predictor:

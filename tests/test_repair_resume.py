@@ -1,0 +1,171 @@
+"""Checkpoints, interruption and resume: no partial files, the resumed run ends safe."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from _repair_toys import toy_models, toy_spec, toy_states
+
+from sarpdsl.checkpoint import load_checkpoint
+from sarpdsl.errors import RepairError
+from sarpdsl.models import load_model, mlp, model_hash, save_model
+from sarpdsl.repair import repair, safety_check
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class _StopAfter:
+    """A progress callback that simulates Ctrl-C after outer iteration k."""
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+
+    def __call__(self, entry: dict[str, Any]) -> None:
+        if entry["iteration"] == self.k:
+            raise KeyboardInterrupt
+
+
+def _no_temp_files(d: Path) -> None:
+    assert not list(d.glob("*.tmp")) and not list(d.glob(".*.tmp"))
+
+
+def test_interrupt_keeps_best_and_resume_matches_uninterrupted_run(tmp_path: Path) -> None:
+    spec = toy_spec(rate=True)
+    policy, _ = toy_models()
+    s = toy_states(300)
+    straight = repair(spec, policy, None, s, seed=5, progress=False)
+    assert straight.safe and len(straight.history) >= 3
+
+    ckpt = tmp_path / "run.ckpt"
+    part = repair(spec, policy, None, s, seed=5, progress=False, checkpoint=ckpt, callback=_StopAfter(2))
+    assert part.interrupted and part.stop_reason == "interrupted" and len(part.history) == 2
+    # best-so-far: no more violating samples than any completed iteration
+    assert part.violations_after == min(h["violations"] for h in part.history)
+    assert safety_check(spec, part.policy, None, s)["violations"] == part.violations_after
+    body = load_checkpoint(ckpt)  # loads with weights_only=True
+    assert body["iteration"] == 2 and not body["finished"]
+    _no_temp_files(tmp_path)
+
+    resumed = repair(spec, policy, None, s, seed=5, progress=False, checkpoint=ckpt, resume=True)
+    assert resumed.safe and not resumed.interrupted
+    assert resumed.info["resumed_from_iteration"] == 2
+    assert [h["violations"] for h in resumed.history] == [h["violations"] for h in straight.history]
+    # optimiser, multipliers, penalty weight and RNG state all came back: bit-identical result
+    assert model_hash(resumed.policy) == model_hash(straight.policy)
+    _no_temp_files(tmp_path)
+
+    again = repair(spec, policy, None, s, seed=5, progress=False, checkpoint=ckpt, resume=True)
+    assert again.safe and model_hash(again.policy) == model_hash(straight.policy)  # finished run: nothing to redo
+
+
+def test_resume_refuses_a_different_run_and_corrupt_files(tmp_path: Path) -> None:
+    spec = toy_spec()
+    policy, _ = toy_models()
+    s = toy_states(100)
+    ckpt = tmp_path / "c.ckpt"
+    repair(spec, policy, None, s, progress=False, checkpoint=ckpt, outer_iterations=1)
+    with pytest.raises(RepairError, match="different repair"):
+        repair(spec, policy, None, s, progress=False, checkpoint=ckpt, resume=True, outer_iterations=1, lr=0.01)
+    ckpt.write_bytes(b"garbage, not a checkpoint")
+    with pytest.raises(RepairError, match="not a readable"):
+        repair(spec, policy, None, s, progress=False, checkpoint=ckpt, resume=True, outer_iterations=1)
+    torch.save({"format": "something-else"}, ckpt)
+    with pytest.raises(RepairError, match="format tag"):
+        load_checkpoint(ckpt)
+
+
+def _cli_inputs(tmp_path: Path, n: int) -> list[str]:
+    torch.manual_seed(0)
+    policy = mlp(4, [64, 64], 2)
+    with torch.no_grad():
+        policy[-1].bias.add_(1.0)  # every sample of the box starts out violating a <= 1
+    save_model(policy, tmp_path / "policy_in.sarpmodel")
+    states = np.random.default_rng(0).uniform(-1, 1, size=(n, 4)).astype(np.float32)
+    np.save(tmp_path / "states.npy", states)
+    return [str(ROOT / "specs" / "toy_box.sarp"), "--policy", str(tmp_path / "policy_in.sarpmodel"),
+            "--data", str(tmp_path / "states.npy"), "--no-progress"]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}
+
+
+def _wait_for_checkpoint(proc: subprocess.Popen[str], ckpt: Path, newer_than: int, timeout: float = 180) -> None:
+    """Block until ``ckpt`` has been (re)written after ``newer_than`` (st_mtime_ns) or the run ends."""
+    deadline = time.monotonic() + timeout
+    while proc.poll() is None and time.monotonic() < deadline:
+        if ckpt.exists() and ckpt.stat().st_mtime_ns > newer_than:
+            return
+        time.sleep(0.02)
+    if proc.poll() is not None:
+        pytest.fail(f"repair finished before it could be interrupted: {proc.communicate()}")
+    proc.kill()
+    pytest.fail(f"no checkpoint after {timeout} s")
+
+
+@pytest.mark.skipif(not (ROOT / "specs" / "toy_box.sarp").is_file(), reason="specs/toy_box.sarp missing")
+def test_cli_killed_then_interrupted_then_resumed(tmp_path: Path) -> None:
+    """SIGKILL mid-run, resume and Ctrl-C (SIGINT) that, resume again: ends safe, no partial files.
+
+    One test for both signals: each `sarp repair` subprocess pays ~3 s of torch import.
+    """
+    out = tmp_path / "out"
+    # 4000 samples, 4 epochs per outer iteration: ~9 outer iterations of ~0.2 s each
+    args = [*_cli_inputs(tmp_path, 4000), "--out", str(out), "--seed", "1", "--epochs", "4"]
+    cmd = [sys.executable, "-m", "sarpdsl", "repair", *args]
+    ckpt = out / "checkpoint.sarpckpt"
+
+    # 1. SIGKILL right after the first checkpoint: nothing can be cleaned up by the process itself
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for_checkpoint(proc, ckpt, newer_than=-1)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    killed_at = int(load_checkpoint(ckpt)["iteration"])  # whatever moment the kill hit, the checkpoint is complete
+    assert killed_at >= 1
+    assert not (out / "repair.json").exists()
+    # what a kill in the middle of an atomic write leaves behind: the next run removes it
+    stale = out / ".checkpoint.sarpckpt.abc123.tmp"
+    stale.write_bytes(b"partial")
+
+    # 2. resume, then Ctrl-C after at least one more outer iteration: the best result so far is written
+    mtime = ckpt.stat().st_mtime_ns
+    proc = subprocess.Popen([*cmd, "--resume"], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for_checkpoint(proc, ckpt, newer_than=mtime)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "--resume" in stderr
+    report = json.loads((out / "repair.json").read_text())  # complete JSON, not a partial write
+    assert report["result"]["interrupted"] is True
+    assert report["result"]["info"]["resumed_from_iteration"] == killed_at
+    interrupted_at = int(load_checkpoint(ckpt)["iteration"])
+    assert interrupted_at > killed_at
+    load_model(out / "policy.sarpmodel")
+    assert (out / "repair.html").read_text().rstrip().endswith("</html>")
+    _no_temp_files(out)
+
+    # 3. resume to the end
+    done = subprocess.run([*cmd, "--resume"], env=_env(), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    _no_temp_files(out)
+    report = json.loads((out / "repair.json").read_text())
+    assert report["result"]["safe"] is True and report["result"]["interrupted"] is False
+    assert report["result"]["stop_reason"] == "safety_check_passed"
+    assert report["result"]["info"]["resumed_from_iteration"] == interrupted_at
+    assert len(report["result"]["history"]) > interrupted_at  # the history carried over the interruptions
+    repaired = load_model(out / "policy.sarpmodel")
+    states = np.load(tmp_path / "states.npy")
+    from sarpdsl.spec import load_spec
+
+    assert safety_check(load_spec(str(ROOT / "specs" / "toy_box.sarp")), repaired, None, states)["passed"]
