@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 import torch
@@ -129,3 +131,57 @@ def test_penalty_is_vectorised_over_samples() -> None:
         full = pen.residuals(x)
         rows = torch.cat([pen.residuals(x[i : i + 1]) for i in range(8)])
     torch.testing.assert_close(full, rows)
+
+
+# ---- the same property through the real front end: spec text -> parser -> checker -> IR -> penalty
+
+# (spec expression over `action a[t=5]`, numpy reference on the (N, 5) actions -> (N, K))
+_TEMPLATES: list[tuple[str, Callable[[np.ndarray], np.ndarray]]] = [
+    ("a", lambda a: a),
+    ("2 * a + 1", lambda a: 2 * a + 1),
+    ("|a|", np.abs),
+    ("Δa", lambda a: a[:, 1:] - a[:, :-1]),
+    ("|Δa|", lambda a: np.abs(a[:, 1:] - a[:, :-1])),
+    ("forall t in 1..4: a@(t+1) - a@t", lambda a: a[:, 1:] - a[:, :-1]),
+    ("max(a)", lambda a: a.max(axis=1, keepdims=True)),
+    ("min(a)", lambda a: a.min(axis=1, keepdims=True)),
+    ("sum(a)", lambda a: a.sum(axis=1, keepdims=True)),
+    ("max(|Δa|)", lambda a: np.abs(a[:, 1:] - a[:, :-1]).max(axis=1, keepdims=True)),
+]
+
+
+@settings(max_examples=120, deadline=None)
+@given(
+    template=st.sampled_from(range(len(_TEMPLATES))),
+    op=st.sampled_from(["<=", ">=", "==", "<"]),
+    bound=st.integers(-6, 6).map(lambda k: k / 2),
+    extra=st.sampled_from([0.0, 0.5, 1.0]),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_spec_text_penalty_zero_iff_constraint_holds(template: int, op: str, bound: float, extra: float, seed: int) -> None:
+    from sarpdsl.spec import parse_spec
+
+    expr, ref = _TEMPLATES[template]
+    opt = {"==": f" tolerance {extra}", "<": f" margin {extra}"}.get(op, f" margin {extra}" if extra else "")
+    if op == "<" and extra == 0.0:
+        opt = ""  # strict with the default strict_margin
+    text = f"state x[4]\naction a[t=5]\nconstraint c: {expr} {op} {bound}{opt}\n"
+    spec = parse_spec(text, "<prop>")
+    rng = np.random.default_rng(seed)
+    # values on a 0.5 grid, so many samples sit exactly on the boundary (ties are where sign slips hide)
+    acts = np.round(rng.uniform(-3, 3, size=(32, 5)) * 2) / 2
+    x = torch.from_numpy(np.concatenate([rng.normal(size=(32, 4)), acts], axis=1))
+    v = compile_penalty(spec).violations(x)
+    q = ref(acts)
+    c = spec.constraints[0]
+    if op == "<=":
+        holds = q <= bound - extra
+    elif op == ">=":
+        holds = q >= bound + extra
+    elif op == "==":
+        holds = np.abs(q - bound) <= extra
+    else:
+        assert c.margin > 0  # a strict comparison never accepts equality
+        holds = q <= bound - c.margin
+    assert v.shape == q.shape
+    assert np.array_equal((v == 0).numpy(), holds), (text, q, v)
