@@ -69,6 +69,9 @@ __all__ = [
     "sensor_noise",
     "warp_walk",
     "state_eps",
+    "CERTIFY_EPS_SCALE",
+    "certify_eps",
+    "certify_domains",
     "split_holdout",
     "fit_mlp",
     "train_policy",
@@ -313,6 +316,35 @@ def state_eps(noise: np.ndarray, observation: Observation, scale: float = 1.0) -
     """Broadcast a per-channel noise level (8,) to a per-state-dim box half-width (10*C,)."""
     c = state_channels(observation)
     return np.tile(scale * np.asarray(noise, dtype=np.float64)[:c], H)
+
+
+# Certification boxes are ± CERTIFY_EPS_SCALE x (estimated sensor-noise std) per channel, at every
+# history step: a state the sensors could plausibly have reported instead of the recorded one.
+CERTIFY_EPS_SCALE = 1.0
+
+
+def certify_eps(noise: np.ndarray, scale: float = CERTIFY_EPS_SCALE) -> np.ndarray:
+    """Per-channel certification half-width (8,): ``scale * noise`` rounded *up* to 3 significant
+    digits (so the printed eps is the eps used, and it never falls below the noise estimate)."""
+    v = scale * np.asarray(noise, dtype=np.float64)
+    if v.shape != (8,) or not np.all(np.isfinite(v)) or np.any(v < 0):
+        raise DataError(f"certify_eps: expected 8 finite non-negative noise levels, got {v!r}")
+    mag = np.where(v > 0, 10.0 ** (np.floor(np.log10(np.where(v > 0, v, 1.0))) - 2), 1.0)
+    return np.ceil(v / mag - 1e-9) * mag
+
+
+def certify_domains(spec: Any, eps8: np.ndarray, observation: Observation) -> list[Any]:
+    """The spec's ``around samples`` domains with their eps replaced by ``eps8`` (8,) tiled over
+    the 10 history steps (the spec's own eps is a placeholder; the demo's eps comes from the data)."""
+    import dataclasses
+
+    eps = state_eps(eps8, observation)
+    doms = [dataclasses.replace(d, eps=eps) for d in spec.domains if d.kind == "around_samples"]
+    if not doms:
+        raise DataError(f"{spec.path}: no `certify ... around samples` domain to certify around states")
+    if doms[0].eps is not None and doms[0].eps.shape != (spec.layout.state.size,):
+        raise ShapeError(f"certify eps has shape {doms[0].eps.shape}, the state has {spec.layout.state.size} dims")
+    return doms
 
 
 # --------------------------------------------------------------------------------------------
@@ -806,6 +838,10 @@ SPEC_FILES = {
     "pressure_partial": "prosthesis_pressure_partial.sarp",
     "action_rate": "prosthesis_action_rate.sarp",
 }
+# How many evenly spaced validation (and eval) states get a ± eps certification box, and the
+# certification wall-clock budget per policy and split (full run / --quick).
+CERTIFY_SAMPLES, CERTIFY_TIME = 100, 30.0
+QUICK_CERTIFY_SAMPLES, QUICK_CERTIFY_TIME = 6, 3.0
 # The paper's Table II efficacy E (%) for the three cases.
 PAPER_E = {"pressure_full": 99.0, "pressure_partial": 100.0, "action_rate": 99.0}
 
@@ -914,6 +950,7 @@ def run_case(
     eval_walk: Walk | None = None,
     certify_samples: int = 200,
     certify_time_budget: float = 60.0,
+    certify_eps8: np.ndarray | None = None,
     do_certify: bool = True,
     do_replay: bool = True,
     checkpoint: str | Path | None = None,
@@ -924,6 +961,9 @@ def run_case(
     Returns ``(repaired_policy, result, arrays)``: ``result`` is JSON-able (repair summary,
     metrics on train / validation / eval, the Table II rows, certification digests, closed-loop
     replay summaries); ``arrays`` holds numpy signals for the report's plots.
+    ``certify_eps8`` (8,): per-channel box half-width (default `certify_eps` of the train
+    split's `sensor_noise`). A Ctrl-C during repair saves the checkpoint and re-raises
+    KeyboardInterrupt (rerunning with the same ``checkpoint`` resumes).
     """
     from ..metrics import evaluate
     from ..repair import repair
@@ -954,7 +994,11 @@ def run_case(
         checkpoint=checkpoint, resume=checkpoint is not None and Path(checkpoint).is_file(), **kwargs,
     )
     repair_wall, repair_cpu = time.perf_counter() - t0, time.process_time() - c0
+    if res.interrupted:  # the checkpoint holds the last finished outer iteration
+        raise KeyboardInterrupt
     repaired = res.policy
+    eps8 = certify_eps(noise) if certify_eps8 is None else np.asarray(certify_eps8, dtype=np.float64)
+    cert_doms = certify_domains(spec, eps8, obs)
 
     def score(w: Windows) -> tuple[dict[str, Any], dict[str, Any]]:
         m = evaluate(spec, policy, repaired, predictor, w.states, w.actions, w.features)
@@ -996,50 +1040,52 @@ def run_case(
         "validation_true_forces": va.features.reshape(len(va), Q, 8)[:, :, 4:],
     }
     if do_certify:
-        result["certification"] = _certify_both(spec, policy, repaired, predictor, va.states, certify_samples,
-                                                certify_time_budget, seed, progress, case)
+        result["certification"] = _certify_both(spec, cert_doms, policy, repaired, predictor, va.states,
+                                                certify_samples, certify_time_budget, seed, progress, case)
     if do_replay:
-        result["replay"] = {
-            "original": closed_loop_replay(policy, predictor, vw, obs)["summary"],
-            "repaired": closed_loop_replay(repaired, predictor, vw, obs)["summary"],
-        }
+        _progress(f"[{case}] closed-loop replay of the validation walk ...", progress)
+        rp_orig = closed_loop_replay(policy, predictor, vw, obs)
+        rp_rep = closed_loop_replay(repaired, predictor, vw, obs)
+        result["replay"] = {"original": rp_orig["summary"], "repaired": rp_rep["summary"]}
+        arrays["replay"] = {"original": rp_orig, "repaired": rp_rep, "recorded_ankle": vw.ankle[H:]}
     if eval_walk is not None:
         ev = window_walk(eval_walk, obs)
         m_ev, pm_ev = score(ev)
         ev_out: dict[str, Any] = {"table": table_row(m_ev, pm_ev), "metrics": m_ev, "n": len(ev)}
         if do_certify:
-            ev_out["certification"] = _certify_both(spec, policy, repaired, predictor, ev.states, certify_samples,
-                                                    certify_time_budget, seed, progress, f"{case}/eval")
+            ev_out["certification"] = _certify_both(spec, cert_doms, policy, repaired, predictor, ev.states,
+                                                    certify_samples, certify_time_budget, seed, progress, f"{case}/eval")
         result["eval"] = ev_out
     return repaired, result, arrays
 
 
-def _certify_both(spec: Any, original: nn.Module, repaired: nn.Module, predictor: nn.Module, states: np.ndarray,
-                  k: int, time_budget: float, seed: int, progress: bool, what: str) -> dict[str, Any]:
+def _certify_both(spec: Any, domains: list[Any], original: nn.Module, repaired: nn.Module, predictor: nn.Module,
+                  states: np.ndarray, k: int, time_budget: float, seed: int, progress: bool,
+                  what: str) -> dict[str, Any]:
+    """Certify the repaired and the original policy on ± eps boxes around ``k`` evenly spaced
+    rows of ``states`` (N, Ds); ``time_budget`` seconds each."""
     from ..certify import certify
 
     idx = _subsample(states.shape[0], k)
-    out: dict[str, Any] = {"eps": [d.eps.tolist() if d.eps is not None else None for d in spec.domains]}
+    out: dict[str, Any] = {"eps_per_channel": domains[0].eps[: domains[0].eps.shape[0] // H].tolist()}
     for name, pol in (("repaired", repaired), ("original", original)):
         _progress(f"[{what}] certifying the {name} policy on {idx.size} ± eps boxes ...", progress)
-        cert = certify(spec, pol, predictor, samples=states[idx], time_budget=time_budget, seed=seed)
+        cert = certify(spec, pol, predictor, samples=states[idx], domains=domains, time_budget=time_budget, seed=seed)
         out[name] = certify_summary(cert, idx)
     return out
 
 
-def _noise_block(noise: np.ndarray) -> dict[str, Any]:
-    from ..spec import load_spec
-
-    eps = load_spec(str(spec_path("pressure_full"))).domains[0].eps
-    per_ch = {} if eps is None else {ch: float(eps[k]) for k, ch in enumerate(CHANNELS)}
+def _noise_block(noise: np.ndarray, eps8: np.ndarray) -> dict[str, Any]:
     return {
         "per_channel": {ch: float(noise[k]) for k, ch in enumerate(CHANNELS)},
-        "certify_eps": per_ch,
-        "covers_noise": bool(eps is not None and np.all(eps[:8] >= noise)),
-        "method": "Per-channel noise std estimated on the train split as std(x_t - (x_{t-1} + x_{t+1})/2) / sqrt(1.5) "
-        "(exact for white noise on a locally linear signal; real curvature makes it an overestimate). Certification "
-        "boxes are ± eps around each validation state with the eps of the spec's `certify local` domain, which is "
-        "chosen to be at least the largest estimate in each channel group (limbs, forces).",
+        "certify_eps": {ch: float(eps8[k]) for k, ch in enumerate(CHANNELS)},
+        "eps_scale": CERTIFY_EPS_SCALE,
+        "covers_noise": bool(np.all(eps8 >= noise)),
+        "method": "Per-channel sensor-noise std estimated on the train split as std(x_t - (x_{t-1} + x_{t+1})/2) / "
+        "sqrt(1.5) (exact for white noise on a locally linear signal; real curvature such as heel strike makes it an "
+        f"overestimate). Certification boxes are ± eps around each certified state, eps = {CERTIFY_EPS_SCALE:g} x this "
+        "estimate per channel (rounded up), applied to every one of the 10 history steps (the spec's own eps is "
+        "replaced). The partial-observation case uses the four limb channels only.",
     }
 
 
@@ -1074,8 +1120,12 @@ def run_demo(
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     eval_walk = load_walk("test", eval_data) if eval_data is not None else None
     train_walk, val_walk = load_walk("train"), load_walk("validation")
-    n_cert = certify_samples if certify_samples is not None else (16 if quick else 100)
-    t_cert = certify_time_budget if certify_time_budget is not None else (5.0 if quick else 30.0)
+    n_cert = certify_samples if certify_samples is not None else (QUICK_CERTIFY_SAMPLES if quick else CERTIFY_SAMPLES)
+    t_cert = certify_time_budget if certify_time_budget is not None else (QUICK_CERTIFY_TIME if quick else CERTIFY_TIME)
+    if n_cert < 0 or not (t_cert >= 0 and math.isfinite(t_cert)):
+        raise DataError(f"certify samples must be >= 0 and the certify time budget finite and >= 0, got {n_cert}, {t_cert}")
+    noise = sensor_noise(train_walk)
+    eps8 = certify_eps(noise)
     timing: dict[str, Any] = {}
     models_info: dict[str, Any] = {}
     trained: dict[str, tuple[nn.Sequential, nn.Sequential]] = {}
@@ -1098,11 +1148,17 @@ def run_demo(
         obs = CASE_OBSERVATION[case]
         policy, predictor = trained[obs]
         t0, c0 = time.perf_counter(), time.process_time()
-        repaired, res, arr = run_case(
-            case, policy, predictor, seed=seed, quick=quick, train_walk=train_walk, validation_walk=val_walk,
-            eval_walk=eval_walk, certify_samples=n_cert, certify_time_budget=t_cert,
-            checkpoint=work / f"repair_{case}_s{seed}{'_quick' if quick else ''}.ckpt", progress=progress,
-        )
+        try:
+            repaired, res, arr = run_case(
+                case, policy, predictor, seed=seed, quick=quick, train_walk=train_walk, validation_walk=val_walk,
+                eval_walk=eval_walk, certify_samples=n_cert, certify_time_budget=t_cert, certify_eps8=eps8,
+                do_certify=n_cert > 0, checkpoint=work / _checkpoint_name(case, seed, quick, policy, predictor),
+                progress=progress,
+            )
+        except KeyboardInterrupt:
+            _progress(f"interrupted during {case}: finished stages are cached in {work}; rerun the same command "
+                      "to resume (no report was written)", True)
+            raise
         timing[f"case_{case}"] = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
         save_model(repaired, out / f"repaired_{case}.sarpmodel")
         results[case] = res
@@ -1120,6 +1176,7 @@ def run_demo(
         "Q": Q,
         "certify_samples": n_cert,
         "certify_time_budget_s": t_cert,
+        "certify_eps_scale": CERTIFY_EPS_SCALE,
         "eval_data": None if eval_data is None else str(eval_data),
         "settings": {c: DEFAULT_SETTINGS[c].to_json() for c in cases},
         "train_config": (TrainConfig.quick() if quick else TrainConfig()).to_json(),
@@ -1131,7 +1188,7 @@ def run_demo(
         "config": config,
         "cases": results,
         "models": models_info,
-        "noise": _noise_block(sensor_noise(train_walk)),
+        "noise": _noise_block(noise, eps8),
         "timing": timing,
         "provenance": provenance(config),
     }
@@ -1145,6 +1202,15 @@ def run_demo(
         }
     write_report(out, report, arrays)
     return report
+
+
+def _checkpoint_name(case: str, seed: int, quick: bool, policy: nn.Module, predictor: nn.Module) -> str:
+    """Repair checkpoint file name, keyed by everything that shapes the repair: a changed recipe
+    or model starts a fresh repair instead of tripping over a stale checkpoint."""
+    st = DEFAULT_SETTINGS[case]
+    key = json.dumps({"case": case, "seed": seed, "settings": st.to_json(), "quick": QUICK_REPAIR if quick else None,
+                      "policy": model_hash(policy), "predictor": model_hash(predictor)}, sort_keys=True, default=str)
+    return f"repair_{case}_s{seed}{'_quick' if quick else ''}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.ckpt"
 
 
 def _pct(v: float | None) -> str:

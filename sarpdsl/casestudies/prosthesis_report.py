@@ -123,6 +123,51 @@ def _signals(arrays: dict[str, Any], n: int = 240) -> str:
     return figure_img(fig, "signals before and after repair")
 
 
+def _replay_plot(rp: dict[str, Any], n: int = 300) -> str:
+    """Closed-loop replay over the first ``n`` steps: executed ankle, horizon-max predicted force
+    (bound 50) and executed ankle rate (bound 5), original vs repaired."""
+    o, r = rp["original"], rp["repaired"]
+    n = min(n, o["ankle_executed"].shape[0])
+    t = np.arange(n)
+    fig, _ = new_figure(9.0, 6.0)
+    fig.clf()
+    ax1 = fig.add_subplot(3, 1, 1)
+    ax1.plot(t, rp["recorded_ankle"][:n], color="0.5", lw=1, label="recorded ankle")
+    ax1.plot(t, o["ankle_executed"][:n], lw=1, label="original policy (PD-tracked)")
+    ax1.plot(t, r["ankle_executed"][:n], lw=1, label="repaired policy (PD-tracked)")
+    ax1.set_ylabel("ankle (deg)")
+    ax1.legend(fontsize=7, ncol=3)
+    ax2 = fig.add_subplot(3, 1, 2, sharex=ax1)
+    ax2.plot(t, o["horizon_max_force"][:n], lw=1, label="original")
+    ax2.plot(t, r["horizon_max_force"][:n], lw=1, label="repaired")
+    ax2.axhline(50, color="k", ls="--", lw=1)
+    ax2.set_ylabel("max predicted force")
+    ax2.legend(fontsize=7, ncol=2)
+    ax3 = fig.add_subplot(3, 1, 3, sharex=ax1)
+    ax3.plot(t, o["action_rate"][:n], lw=1, label="original")
+    ax3.plot(t, r["action_rate"][:n], lw=1, label="repaired")
+    ax3.axhline(5, color="k", ls="--", lw=1)
+    ax3.set_ylabel("|Δankle| (deg/step)")
+    ax3.set_xlabel("replay step")
+    return figure_img(fig, "closed-loop replay of the validation walk")
+
+
+def _summary_row(case: str, res: dict[str, Any]) -> list[Any]:
+    t = res["validation"]["table"]
+    cert = res.get("certification", {}).get("repaired")
+    counts = "not run"
+    if cert:
+        b = [e["boxes"] for e in cert["entries"]]
+        counts = " / ".join(str(sum(x.get(k, 0) for x in b)) for k in ("holds", "violated", "unknown"))
+    rp = res.get("replay")
+    force = rate = "not run"
+    if rp:
+        force = f"{_fmt(rp['original']['max_predicted_force'], 1)} → {_fmt(rp['repaired']['max_predicted_force'], 1)}"
+        rate = f"{_fmt(rp['original']['max_action_rate'])} → {_fmt(rp['repaired']['max_action_rate'])}"
+    return [case, _fmt(res["paper_E"], 0), _fmt(t["E"]), _fmt(t["safe_pct_before"]), _fmt(t["safe_pct_after"]),
+            t["newly_unsafe"], cert["verdict"] if cert else "not run", counts, force, rate]
+
+
 def _table_rows(res: dict[str, Any]) -> list[list[Any]]:
     rows = []
     for split in ("train", "validation"):
@@ -168,10 +213,20 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
         f"CPU {esc(_fmt(report['timing']['total_cpu_s'], 1))} s. "
         f"Repair on the train split, scores on the validation split (never used for training, model selection or repair).</p>"
     )
+    parts.append(
+        "<p><b>\"Safe\" in this report means safe according to the predictive model.</b> The force constraint is "
+        "about predicted forces; where the predictor is wrong, a policy that is safe by this definition can be unsafe "
+        "in reality, and repair can exploit the predictor's errors. See the model-accuracy table below.</p>"
+    )
     warnings = weak_predictor_warnings(report["models"])
     if warnings:
         parts.append("<div class=\"note\"><b>Predictor warning.</b><ul>" + "".join(f"<li>{esc(w)}</li>" for w in warnings)
                      + "</ul></div>")
+    parts.append("<h2>Summary (validation split)</h2>")
+    parts.append(table(
+        ["case", "paper E %", "E %", "safe % before", "safe % after", "newly unsafe", "certificate (repaired)",
+         "boxes HOLDS / VIOLATED / UNKNOWN", "replay max force orig → rep", "replay max rate orig → rep"],
+        [_summary_row(c, r) for c, r in report["cases"].items()], left_cols=1))
     # Table II
     parts.append("<h2>Table II analogue</h2><p>E: % of originally unsafe samples that are safe after repair; RC: relative "
                  "change (%) of the predicted pressure and of the actions; SE: relative change (%) of the prediction error "
@@ -209,6 +264,8 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
                     "pct_steps_plan_rate_gt_5", "ankle_tracking_rmse_vs_recorded"]
             parts.append("<h4>Closed-loop replay of the validation walk</h4>")
             parts.append(table(["policy", *keys], [[who, *[_fmt(rp[who][k]) for k in keys]] for who in ("original", "repaired")]))
+            if arr and "replay" in arr:
+                parts.append(_replay_plot(arr["replay"]))
     parts.append("<h2>What the certification verdicts mean</h2>" + _VERDICT_HELP)
     parts.append(
         "<h2>Closed-loop replay</h2><p>The validation walk is replayed step by step: the policy plans 30 ankle angles; "

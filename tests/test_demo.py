@@ -1,0 +1,210 @@
+"""`sarp demo prosthesis --quick` end to end, as a user runs it (a subprocess), plus checks that
+the numbers in the report are the numbers of the models it saved."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from sarpdsl.casestudies import prosthesis as P
+from sarpdsl.casestudies.prosthesis_report import EVAL_KEYS, REPORT_FORMAT, TABLE_KEYS
+from sarpdsl.models import load_model
+
+ROOT = Path(__file__).resolve().parent.parent
+EVAL_ROWS = slice(300, 520)  # 220 rows of the validation walk -> 181 windows
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
+    return env
+
+
+def _sarp(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "sarpdsl", *args], cwd=ROOT, env=_env(), capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _write_eval(d: Path, rows: slice = EVAL_ROWS) -> Path:
+    va = P.load_walk("validation")
+    d.mkdir(parents=True, exist_ok=True)
+    np.save(d / "dankle_test.npy", va.ankle[rows, None])
+    np.save(d / "dfemur_dtibia_test.npy", va.limbs[rows])
+    np.save(d / "force_test.npy", va.forces[rows])
+    return d
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    base = tmp_path_factory.mktemp("demo")
+    ev = _write_eval(base / "mywalk")
+    out = base / "run"
+    proc = _sarp("demo", "prosthesis", "--quick", "--out", str(out), "--eval-data", str(ev))
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return {"out": out, "proc": proc, "report": json.loads((out / "report.json").read_text()), "eval_dir": ev}
+
+
+def _num_or_none(v: Any) -> bool:
+    return v is None or (isinstance(v, int | float) and np.isfinite(v))
+
+
+def test_report_files_and_documented_keys(demo: dict[str, Any]) -> None:
+    out, rep = demo["out"], demo["report"]
+    assert (out / "report.html").is_file()
+    assert rep["format"] == REPORT_FORMAT and rep["version"] == 1
+    assert set(rep["cases"]) == set(P.CASES)
+    assert rep["config"]["quick"] is True and rep["config"]["seed"] == 0
+    for case, res in rep["cases"].items():
+        for split in ("train", "validation"):
+            t = res[split]["table"]
+            assert set(TABLE_KEYS) <= set(t), (case, split)
+            assert all(_num_or_none(t[k]) for k in TABLE_KEYS)
+            assert 0.0 <= t["safe_pct_before"] <= 100.0 and 0.0 <= t["safe_pct_after"] <= 100.0
+            assert t["E"] is None or 0.0 <= t["E"] <= 100.0
+        assert res["validation"]["table"]["n"] == 861
+        assert res["paper_E"] == P.PAPER_E[case]
+        # the models named in the report exist
+        assert (out / f"repaired_{case}.sarpmodel").is_file()
+    # eval.<case>.{...}: the stable keys of the user's own walk
+    assert set(rep["eval"]) == set(P.CASES)
+    for ev in rep["eval"].values():
+        assert set(EVAL_KEYS) <= set(ev)
+        assert all(_num_or_none(ev[k]) for k in EVAL_KEYS)
+        assert ev["n"] == 220 - P.H - P.Q + 1
+        assert ev["certification_verdict"] in ("HOLDS", "VIOLATED", "UNKNOWN")
+    # provenance and timing
+    assert {"versions", "torch_threads", "config"} <= set(rep["provenance"])
+    assert rep["timing"]["total_wall_s"] > 0 and rep["timing"]["total_cpu_s"] > 0
+    assert "report:" in demo["proc"].stdout
+
+
+def test_docs_list_every_eval_key() -> None:
+    doc = (ROOT / "docs" / "prosthesis.md").read_text()
+    for k in EVAL_KEYS:
+        assert f"`{k}`" in doc, k
+    assert "eval.<case>" in doc and "LICENSE" in doc
+
+
+def test_certification_summary(demo: dict[str, Any]) -> None:
+    rep = demo["report"]
+    noise, eps = rep["noise"]["per_channel"], rep["noise"]["certify_eps"]
+    assert rep["noise"]["covers_noise"] and all(eps[c] >= noise[c] > 0 for c in P.CHANNELS)
+    for case, res in rep["cases"].items():
+        cert = res["certification"]
+        c = P.state_channels(P.CASE_OBSERVATION[case])
+        assert cert["eps_per_channel"] == pytest.approx([eps[ch] for ch in P.CHANNELS[:c]])
+        for who in ("original", "repaired"):
+            d = cert[who]
+            assert d["verdict"] in ("HOLDS", "VIOLATED", "UNKNOWN")
+            for e in d["entries"]:
+                b = e["boxes"]
+                assert b["total"] == d["n_boxes"] == b["holds"] + b["violated"] + b["unknown"]
+                # a VIOLATED entry carries a concrete counterexample above the threshold
+                if e["verdict"] == "VIOLATED":
+                    assert b["violated"] > 0 and e["counterexample"]["value"] > e["threshold"]
+                if e["verdict"] == "HOLDS":
+                    assert b["holds"] == b["total"] and e["upper_bound"] <= e["threshold"]
+        assert res["eval"]["certification"]["repaired"]["n_boxes"] > 0
+
+
+def _windows_safe(case: str, policy: torch.nn.Module, predictor: torch.nn.Module, w: P.Windows) -> np.ndarray:
+    """Plain re-computation of each case's constraint (not via sarpdsl.metrics): (N,) bool."""
+    with torch.no_grad():
+        s = torch.from_numpy(w.states)
+        a = policy(s)
+        z = predictor(torch.cat([s, a], dim=1)).numpy().reshape(len(w), P.Q, 8)
+    if case == "action_rate":
+        return np.abs(np.diff(a.numpy(), axis=1)).max(axis=1) <= 5.0
+    return z[:, :, 4:].max(axis=(1, 2)) <= 50.0 - 0.1  # the specs' `pressure < 50 margin 0.1`
+
+
+def test_report_numbers_match_saved_models(demo: dict[str, Any]) -> None:
+    """Reload the saved models and recompute safe %, E and RC_action on validation and on the eval walk."""
+    out, rep = demo["out"], demo["report"]
+    walks = {"validation": P.load_walk("validation"), "eval": P.load_walk("test", demo["eval_dir"])}
+    for case in P.CASES:
+        obs = P.CASE_OBSERVATION[case]
+        pol = load_model(out / f"policy_{obs}.sarpmodel")
+        pred = load_model(out / f"predictor_{obs}.sarpmodel")
+        rep_pol = load_model(out / f"repaired_{case}.sarpmodel")
+        for split, walk in walks.items():
+            w = P.window_walk(walk, obs)
+            t = rep["cases"][case]["validation"]["table"] if split == "validation" else rep["eval"][case]
+            before, after = _windows_safe(case, pol, pred, w), _windows_safe(case, rep_pol, pred, w)
+            n = len(w)
+            # float32 ties at the bound could flip one window; allow one
+            assert abs(100.0 * before.mean() - t["safe_pct_before"]) <= 100.0 / n + 1e-9, (case, split)
+            assert abs(100.0 * after.mean() - t["safe_pct_after"]) <= 100.0 / n + 1e-9, (case, split)
+            if (~before).sum() > 0 and t["E"] is not None:
+                e = 100.0 * float((~before & after).sum()) / float((~before).sum())
+                assert abs(e - t["E"]) <= 100.0 / float((~before).sum()) + 1e-9, (case, split)
+            with torch.no_grad():
+                s = torch.from_numpy(w.states)
+                a0, a1 = pol(s).double(), rep_pol(s).double()
+            rc = 100.0 * float(torch.linalg.norm(a1 - a0) / torch.linalg.norm(a0))
+            assert rc == pytest.approx(t["RC_action"], rel=1e-3, abs=1e-3), (case, split)
+
+
+def test_replay_summary_matches_saved_models(demo: dict[str, Any]) -> None:
+    out, rep = demo["out"], demo["report"]
+    walk = P.load_walk("validation")
+    case = "pressure_full"
+    pred = load_model(out / "predictor_full.sarpmodel")
+    for who, path in (("original", "policy_full"), ("repaired", f"repaired_{case}")):
+        got = P.closed_loop_replay(load_model(out / f"{path}.sarpmodel"), pred, walk, "full")["summary"]
+        want = rep["cases"][case]["replay"][who]
+        assert want["steps"] == walk.rows - P.H
+        for k in ("max_predicted_force", "max_action_rate", "max_plan_rate"):
+            assert got[k] == pytest.approx(want[k], rel=1e-6), (who, k)
+
+
+def test_html_is_self_contained_and_complete(demo: dict[str, Any]) -> None:
+    html = (demo["out"] / "report.html").read_text()
+    assert "Table II analogue" in html and "paper (Table II)" in html
+    for case in P.CASES:
+        assert case in html
+    # plots: per case 2 histograms + signals + replay, all inline
+    assert len(re.findall(r'<img[^>]+src="data:image/png;base64,', html)) >= 4 * len(P.CASES)
+    assert not re.search(r'(src|href)="https?://', html)
+    for word in ("HOLDS", "VIOLATED", "UNKNOWN", "Sensor noise and certification eps", "Closed-loop replay",
+                 "Model accuracy", "Your walk (--eval-data)", "safe according to"):
+        assert word in html, word
+    assert "NOT representative" in html  # a quick run says so
+
+
+def test_rerun_uses_caches_and_reproduces(demo: dict[str, Any], tmp_path: Path) -> None:
+    """A second run into a directory holding the first run's cache skips training and repair and
+    reports the same validation numbers (no --eval-data this time: no `eval` block)."""
+    out2 = tmp_path / "again"
+    shutil.copytree(demo["out"] / ".work", out2 / ".work")
+    proc = _sarp("demo", "prosthesis", "--quick", "--out", str(out2), "--cases", "pressure_partial",
+                 "--no-progress", "--certify-samples", "0")
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    rep2 = json.loads((out2 / "report.json").read_text())
+    assert "eval" not in rep2 and set(rep2["cases"]) == {"pressure_partial"}
+    assert rep2["models"]["partial"]["from_cache"] is True
+    assert rep2["timing"]["train_partial"]["from_cache"] is True
+    assert "certification" not in rep2["cases"]["pressure_partial"]
+    a = demo["report"]["cases"]["pressure_partial"]["validation"]["table"]
+    b = rep2["cases"]["pressure_partial"]["validation"]["table"]
+    assert a == b
+
+
+def test_bad_eval_data_is_a_clear_error(tmp_path: Path) -> None:
+    ev = _write_eval(tmp_path / "bad")
+    np.save(ev / "force_test.npy", np.zeros((220, 3), dtype=np.float32))
+    proc = _sarp("demo", "prosthesis", "--quick", "--out", str(tmp_path / "o"), "--eval-data", str(ev), timeout=120)
+    assert proc.returncode == 2
+    assert "force_test.npy" in proc.stderr and "expected shape (T, 4), got (220, 3)" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "o" / "report.json").exists()
