@@ -1,8 +1,9 @@
 """Readable repair report: a self-contained HTML page (via `sarpdsl._html`) and the JSON body.
 
 `report_json` is what ``sarp repair`` writes to ``repair.json``: the result (`RepairResult.to_dict`),
-the spec's constraints and provenance (versions, torch threads, configuration, seeds).
-`report_html` renders the same content with a loss and a violation plot.
+the spec's constraints, optionally the metrics on a held-out evaluation split, and provenance
+(versions, torch threads, configuration, seeds). `report_html` renders the same content with a
+loss and a violation plot.
 """
 
 from __future__ import annotations
@@ -12,14 +13,29 @@ from typing import Any
 from . import _html
 from .ir import SpecIR
 from .provenance import provenance
-from .repair import RepairResult
+from .repair import RepairResult, _jsonable
 
 __all__ = ["report_json", "report_html"]
 
 
-def report_json(result: RepairResult, spec: SpecIR, *, inputs: dict[str, Any] | None = None) -> dict[str, Any]:
+# what each metric of `sarpdsl.metrics.evaluate` means, for the report's tables
+METRIC_HELP = {
+    "n": "samples in the split",
+    "safe_pct_before": "% of samples satisfying every constraint, original policy",
+    "safe_pct_after": "% of samples satisfying every constraint, repaired policy",
+    "E": "efficacy: % of the originally unsafe samples that are safe after repair",
+    "newly_unsafe": "samples safe before and unsafe after repair (must be 0 on the repair set)",
+    "RC_action": "relative change of the actions, 100·‖A_after − A_before‖/‖A_before‖ (%)",
+    "RC_feature": "relative change of the predicted features (%)",
+    "SE_action": "side effect: relative change of the action MSE vs the expert labels, originally safe samples (%)",
+    "SE_state": "side effect: relative change of the predicted-state MSE vs the true features, originally safe samples (%)",
+}
+
+
+def report_json(result: RepairResult, spec: SpecIR, *, inputs: dict[str, Any] | None = None,
+                evaluation: dict[str, Any] | None = None) -> dict[str, Any]:
     """The JSON body of ``repair.json`` (stable top-level keys: format, spec, constraints, inputs,
-    result, provenance)."""
+    result, evaluation, provenance). ``evaluation``: `sarpdsl.metrics.evaluate` on a held-out split, or None."""
     return {
         "format": "sarpdsl-repair-report",
         "version": 1,
@@ -31,8 +47,14 @@ def report_json(result: RepairResult, spec: SpecIR, *, inputs: dict[str, Any] | 
         ],
         "inputs": dict(inputs or {}),
         "result": result.to_dict(),
+        "evaluation": None if evaluation is None else _jsonable(evaluation),
         "provenance": provenance(result.config),
     }
+
+
+def _metrics_table(m: dict[str, Any]) -> str:
+    rows = [[k, "n/a" if m.get(k) is None else m[k], text] for k, text in METRIC_HELP.items()]
+    return _html.table(["metric", "value", "meaning"], rows, left_cols=1)
 
 
 def _plots(history: list[dict[str, Any]]) -> str:
@@ -58,8 +80,9 @@ def _plots(history: list[dict[str, Any]]) -> str:
     return loss_img + viol_img
 
 
-def report_html(result: RepairResult, spec: SpecIR, *, inputs: dict[str, Any] | None = None) -> str:
-    """A self-contained HTML report of one repair."""
+def report_html(result: RepairResult, spec: SpecIR, *, inputs: dict[str, Any] | None = None,
+                evaluation: dict[str, Any] | None = None) -> str:
+    """A self-contained HTML report of one repair (``evaluation``: metrics on a held-out split)."""
     e = _html.esc
     m = result.metrics
     verdict = "HOLDS" if result.safe else "VIOLATED"
@@ -89,8 +112,11 @@ def report_html(result: RepairResult, spec: SpecIR, *, inputs: dict[str, Any] | 
     parts.append(_html.table(["constraint", "scalars", "threshold", "% safe before", "% safe after",
                               "max residual before", "max residual after"], rows))
     parts.append("<h2>Metrics on the repair set</h2>")
-    keys = ["safe_pct_before", "safe_pct_after", "E", "newly_unsafe", "RC_action", "RC_feature", "SE_action"]
-    parts.append(_html.table(["metric", "value"], [[k, "n/a" if m.get(k) is None else m.get(k)] for k in keys]))
+    parts.append(_metrics_table(m))
+    if evaluation is not None:
+        parts.append("<h2>Metrics on the evaluation split</h2>")
+        parts.append("<p>Samples the repair never saw: how far the repair generalises.</p>")
+        parts.append(_metrics_table(evaluation))
     parts.append("<h2>Progress</h2>")
     parts.append(_plots(result.history))
     hist_rows = [[h["iteration"], h["loss"], h["violations"], h["max_residual"], h["lambda_max"], h["mu"], h["time"]]

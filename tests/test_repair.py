@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import io
 import itertools
+import json
+import os
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -202,3 +207,92 @@ def test_qp_method_dispatch() -> None:
     assert res.method == "qp"
     # the wrapper's SafetyCheck is our own, on the real model
     assert res.safe == safety_check(spec, res.policy, None, s)["passed"]
+
+
+def _run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "sarpdsl", "repair", *args], env=env, capture_output=True, text=True,
+                          timeout=300)
+
+
+@pytest.mark.skipif(not (ROOT / "specs" / "toy_predictor.sarp").is_file(), reason="specs/toy_predictor.sarp missing")
+def test_cli_repair_with_predictor_writes_model_json_and_html(tmp_path: Path) -> None:
+    from sarpdsl.models import load_model, save_model
+    from sarpdsl.onnx_io import export_onnx
+    from sarpdsl.spec import load_spec
+
+    spec_path = ROOT / "specs" / "toy_predictor.sarp"  # x[3] -> a[1]; z[2] = f(x, a); z[1] <= 0.5
+    spec = load_spec(str(spec_path))
+    torch.manual_seed(0)
+    policy, predictor = mlp(3, [32, 32], 1), mlp(4, [16], 2)
+    with torch.no_grad():
+        predictor[0].weight[:, 3].mul_(4.0)  # z depends strongly on the action
+        predictor[-1].bias[0].add_(0.55)  # z[1] > 0.5 on about a quarter of the states
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(600, 3)).astype(np.float32)
+    held = rng.normal(size=(300, 3)).astype(np.float32)
+    with torch.no_grad():
+        acts = policy(torch.from_numpy(states)).numpy()
+        feats = predictor(torch.from_numpy(np.concatenate([states, acts], 1))).numpy()
+    before = safety_check(spec, policy, predictor, states)
+    assert not before["passed"] and 0 < before["violations"] < 600  # the original violates on some samples
+    save_model(policy, tmp_path / "policy.sarpmodel")
+    export_onnx(predictor, tmp_path / "predictor.onnx")  # ONNX input works as well as the safe format
+    np.savez(tmp_path / "data.npz", states=states, actions=acts, features=feats + 0.1)
+    np.save(tmp_path / "held.npy", held)
+    out = tmp_path / "out"
+    done = _run_cli(str(spec_path), "--policy", str(tmp_path / "policy.sarpmodel"), "--predictor",
+                    str(tmp_path / "predictor.onnx"), "--data", str(tmp_path / "data.npz"), "--eval",
+                    str(tmp_path / "held.npy"), "--out", str(out), "--no-progress", "--seed", "2")
+    assert done.returncode == 0, done.stderr
+    assert f"SafetyCheck PASSED on 600 repair samples (tolerance 0): {before['violations']} -> 0" in done.stdout
+    assert "evaluation split (300 samples)" in done.stdout
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.sarpckpt", "policy.sarpmodel", "repair.html",
+                                                      "repair.json"]  # no temp files left
+    repaired = load_model(out / "policy.sarpmodel")
+    assert safety_check(spec, repaired, predictor, states)["passed"]  # independent re-check of the written model
+    body = json.loads((out / "repair.json").read_text())
+    assert body["format"] == "sarpdsl-repair-report" and body["result"]["safe"] is True
+    assert body["result"]["policy_hash"] == model_hash(repaired)
+    assert body["result"]["violations_before"] == before["violations"]
+    assert body["result"]["metrics"]["SE_state"] is not None and body["result"]["metrics"]["SE_action"] is not None
+    assert body["constraints"][0]["name"] == "z_max"
+    ev = body["evaluation"]
+    assert ev["n"] == 300
+    assert ev["safe_pct_before"] == pytest.approx(100 * (1 - safety_check(spec, policy, predictor, held)["violations"] / 300))
+    assert ev["safe_pct_after"] == pytest.approx(100 * (1 - safety_check(spec, repaired, predictor, held)["violations"] / 300))
+    assert body["provenance"]["versions"]["torch"] == torch.__version__
+    page = (out / "repair.html").read_text()
+    assert "PASSED" in page and "Metrics on the evaluation split" in page
+    assert page.count('<img alt="loss per outer iteration" src="data:image/png;base64,') == 1
+    assert page.count('<img alt="violations per outer iteration" src="data:image/png;base64,') == 1
+    assert "http://" not in page and "https://" not in page  # self-contained
+
+
+def test_cli_errors_are_clean_messages(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec_path = ROOT / "specs" / "toy_predictor.sarp"
+    if not spec_path.is_file():
+        pytest.skip("specs/toy_predictor.sarp missing")
+    from sarpdsl.cli import main
+    from sarpdsl.models import save_model
+
+    save_model(mlp(3, [8], 1), tmp_path / "policy.sarpmodel")
+    save_model(mlp(5, [8], 2), tmp_path / "bad_predictor.sarpmodel")
+    np.save(tmp_path / "s.npy", np.zeros((10, 3), np.float32))
+    np.save(tmp_path / "s4.npy", np.zeros((10, 4), np.float32))
+    (tmp_path / "evil.sarpmodel").write_bytes(b"not a model")
+    base = ["repair", str(spec_path), "--policy", str(tmp_path / "policy.sarpmodel"), "--data", str(tmp_path / "s.npy"),
+            "--out", str(tmp_path / "out"), "--no-progress"]
+    cases = [
+        (["--predictor", str(tmp_path / "bad_predictor.sarpmodel")], r"error: predictor takes input of shape \(N, 5\).*\(N, 4\)"),
+        (["--predictor", str(tmp_path / "evil.sarpmodel")], "error: .*not a safe sarpdsl model file"),
+        (["--predictor", str(tmp_path / "bad_predictor.sarpmodel"), "--epochs", "0"], "error: repair option `epochs`"),
+        ([], r"error: the spec declares a predictive model at .*toy_predictor\.sarp:\d+:\d+, but none was given"),
+        (["--predictor", str(tmp_path / "bad_predictor.sarpmodel"), "--eval", str(tmp_path / "s4.npy")], r"error: .*s4.npy"),
+    ]
+    for extra, msg in cases:
+        assert main([*base, *extra]) == 2
+        err = capsys.readouterr().err
+        assert re.search(msg, err), err
+        assert "Traceback" not in err
+    assert not (tmp_path / "out" / "repair.json").exists()  # nothing was written for a failed run

@@ -1,7 +1,8 @@
 """``sarp repair SPEC --policy P --predictor F --data D --out DIR``: repair a policy against a spec.
 
 Writes ``DIR/policy.sarpmodel`` (the repaired policy, safe format), ``DIR/repair.html`` and,
-last, ``DIR/repair.json``; each atomically. ``DIR/checkpoint.sarpckpt`` is updated after every
+last, ``DIR/repair.json``; each atomically. ``--eval FILE`` also scores the repair on a held-out
+split (same file format as ``--data``). ``DIR/checkpoint.sarpckpt`` is updated after every
 outer iteration; ``--resume`` continues from it. Exit status: 0 when the SafetyCheck passed,
 1 when it did not, 130 when interrupted (the best result so far is still written), 2 on errors.
 """
@@ -33,6 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True,
                    help="repair data: .npy states (N, Ds), or .npz with `states` and optionally `actions` (expert labels)")
     p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--eval", dest="eval_data", metavar="FILE",
+                   help="held-out split to score the repair on (same format as --data; `features` = true future features)")
     p.add_argument("--method", choices=("sarp", "penalty", "qp"), default="sarp",
                    help="sarp = augmented Lagrangian (default), penalty = penalty only, qp = provable last-layer QP")
     p.add_argument("--seed", type=int, default=0)
@@ -59,6 +62,7 @@ def _load(path: str) -> nn.Sequential:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..metrics import evaluate
     from ..models import atomic_write_bytes, save_model
     from ..repair import load_data, repair
     from ..repair_report import report_html, report_json
@@ -68,6 +72,12 @@ def run(args: argparse.Namespace) -> int:
     policy = _load(args.policy)
     predictor = _load(args.predictor) if args.predictor else None
     data = load_data(args.data)
+    held_out = load_data(args.eval_data) if args.eval_data else None
+    if held_out is not None:  # fail before the repair, not after it
+        from ..metrics import as_tensor
+
+        spec.layout.check_batch(f"{args.eval_data}: states", as_tensor("evaluation states", held_out["states"]),
+                                spec.layout.state)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     options: dict[str, Any] = {
@@ -87,17 +97,28 @@ def run(args: argparse.Namespace) -> int:
         bc_weight=args.bc_weight, augment=args.augment, eps=args.eps, progress=not args.no_progress,
         checkpoint=None if args.method == "qp" else ckpt, resume=args.resume, **options,
     )
+    if "features" in data:  # true future features: also the predicted-state side effect SE_state
+        result.metrics = evaluate(spec, policy, result.policy, predictor, data["states"], data.get("actions"),
+                                  data["features"], tolerance=result.tolerance)
+    evaluation = None
+    if held_out is not None:
+        evaluation = evaluate(spec, policy, result.policy, predictor, held_out["states"], held_out.get("actions"),
+                              held_out.get("features"), tolerance=result.tolerance)
     inputs = {"spec": args.spec, "policy": args.policy, "predictor": args.predictor, "data": args.data,
-              "n_samples": int(data["states"].shape[0])}
+              "n_samples": int(data["states"].shape[0]), "eval": args.eval_data}
     save_model(result.policy, out / "policy.sarpmodel")
-    atomic_write_bytes(out / "repair.html", report_html(result, spec, inputs=inputs).encode())
-    body = report_json(result, spec, inputs=inputs)
+    atomic_write_bytes(out / "repair.html", report_html(result, spec, inputs=inputs, evaluation=evaluation).encode())
+    body = report_json(result, spec, inputs=inputs, evaluation=evaluation)
     atomic_write_bytes(out / "repair.json", (json.dumps(body, indent=1, allow_nan=False) + "\n").encode())
     status = "PASSED" if result.safe else "FAILED"
     print(f"SafetyCheck {status} on {result.metrics['n']} repair samples (tolerance {result.tolerance:g}): "
           f"{result.violations_before} -> {result.violations_after} violating samples; "
           f"{len(result.history)} outer iterations, {result.elapsed:.1f} s; stop reason {result.stop_reason}",
           file=sys.stderr if result.interrupted else sys.stdout)
+    if evaluation is not None:
+        e_text = "n/a" if evaluation["E"] is None else f"{evaluation['E']:.2f}%"
+        print(f"evaluation split ({evaluation['n']} samples): {evaluation['safe_pct_before']:.2f}% -> "
+              f"{evaluation['safe_pct_after']:.2f}% safe, efficacy E = {e_text}, {evaluation['newly_unsafe']} newly unsafe")
     print(f"wrote {out / 'policy.sarpmodel'}, {out / 'repair.json'}, {out / 'repair.html'}")
     if result.interrupted:
         print(f"interrupted: best result so far written; continue with --resume (checkpoint {ckpt})", file=sys.stderr)
