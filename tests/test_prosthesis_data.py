@@ -131,3 +131,89 @@ def test_training_is_deterministic_given_seed() -> None:
     p2, _ = P.train_policy(fit.subset(slice(0, 200)), hold, seed=5, config=cfg)
     x = torch.from_numpy(hold.states)
     assert torch.equal(p1(x), p2(x))
+
+
+def test_sensor_noise_recovers_white_noise_and_eps_covers_it() -> None:
+    """On a smooth walk plus white noise of known std, the estimator finds that std; the certify
+    eps is never below the estimate and is rounded up to 3 significant digits."""
+    rng = np.random.default_rng(0)
+    t = np.arange(5000, dtype=np.float64)
+    sig = np.array([0.02, 0.05, 0.03, 0.04, 0.6, 0.5, 0.3, 0.4])
+    smooth = np.stack([np.sin(t / 200.0 + k) * (1 + 40 * (k >= 4)) for k in range(8)], axis=1)
+    x = smooth + rng.normal(size=smooth.shape) * sig
+    walk = P.Walk("syn", x[:, 0].astype(np.float32), x[:, :4].astype(np.float32), x[:, 4:].astype(np.float32), "syn")
+    est = P.sensor_noise(walk)
+    assert est == pytest.approx(sig, rel=0.06)
+    eps = P.certify_eps(est)
+    assert np.all(eps >= est) and np.all(eps - est <= est * 0.011)
+    assert P.certify_eps(np.array([0.012341, 1.0, 0.5, 2e-4, 0.0, 3.0, 0.1, 0.7]))[[0, 1, 3, 4]] == pytest.approx(
+        [0.0124, 1.0, 2e-4, 0.0])
+    with pytest.raises(DataError):
+        P.certify_eps(np.array([np.nan] * 8))
+
+
+def test_certify_domains_replace_eps_per_channel() -> None:
+    from sarpdsl.spec import load_spec
+
+    eps8 = np.arange(1, 9, dtype=np.float64) / 100
+    for case in P.CASES:
+        obs = P.CASE_OBSERVATION[case]
+        spec = load_spec(str(P.spec_path(case)))
+        (dom,) = P.certify_domains(spec, eps8, obs)
+        c = P.state_channels(obs)
+        assert dom.eps.shape == (10 * c,)
+        # state[t*C + ch] gets the eps of channel ch at every history step t
+        assert np.array_equal(dom.eps.reshape(10, c), np.tile(eps8[:c], (10, 1)))
+        assert dom.constraints == spec.domains[0].constraints
+
+
+def _const_linear(in_dim: int, out_dim: int, bias: float, pick: int | None = None) -> torch.nn.Sequential:
+    lin = torch.nn.Linear(in_dim, out_dim)
+    with torch.no_grad():
+        lin.weight.zero_()
+        lin.bias.fill_(bias)
+        if pick is not None:
+            lin.weight[:, pick] = 1.0
+    return torch.nn.Sequential(lin)
+
+
+def test_pd_tracking_has_no_overshoot() -> None:
+    g = P.PDGains()
+    out = P._pd_track(0.0, 0.0, np.full(40, 10.0), g)
+    assert np.all(np.diff(out) >= -1e-12) and out.max() <= 10.0 + 1e-9 and abs(out[-1] - 10.0) < 1e-6
+
+
+def test_closed_loop_replay_feeds_predicted_forces_back() -> None:
+    """Policy = last state row's force1 (on every planned step); predictor = constant forces 7.
+    From the second step on, the state's last row holds the fed-back prediction, so the command is 7."""
+    walk = P.load_walk("validation")
+    policy = _const_linear(80, 30, 0.0, pick=9 * 8 + 4)
+    predictor = _const_linear(110, 240, 7.0)
+    rp = P.closed_loop_replay(policy, predictor, walk, "full", steps=50)
+    assert rp["ankle_command"][0] == pytest.approx(float(walk.forces[9, 0]))
+    assert np.allclose(rp["ankle_command"][1:], 7.0)
+    s = rp["summary"]
+    assert s["steps"] == 50 and s["max_predicted_force"] == pytest.approx(7.0) and s["max_plan_rate"] == 0.0
+    assert s["pct_steps_force_ge_50"] == 0.0
+    # partial observation: limb channels only, nothing fed back; a constant policy is tracked smoothly
+    rp2 = P.closed_loop_replay(_const_linear(40, 30, 20.0), _const_linear(70, 240, 60.0), walk, "partial")
+    assert rp2["summary"]["steps"] == walk.rows - P.H and rp2["summary"]["pct_steps_force_ge_50"] == 100.0
+    assert abs(rp2["ankle_executed"][-1] - 20.0) < 1e-6
+
+
+def test_interrupted_repair_stops_the_demo_without_a_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import types
+
+    import sarpdsl.repair as R
+
+    def fake_train(obs: str, *a: object, **k: object) -> tuple[torch.nn.Sequential, torch.nn.Sequential, dict]:
+        c = P.state_channels(obs)  # type: ignore[arg-type]
+        acc = {"holdout": {}, "validation": {}}
+        return (_const_linear(10 * c, 30, 0.0), _const_linear(10 * c + 30, 240, 0.0),
+                {"policy_training": {}, "predictor_training": {}, "policy_accuracy": acc, "predictor_accuracy": acc})
+
+    monkeypatch.setattr(P, "train_models", fake_train)
+    monkeypatch.setattr(R, "repair", lambda *a, **k: types.SimpleNamespace(interrupted=True))
+    with pytest.raises(KeyboardInterrupt):
+        P.run_demo(tmp_path / "out", quick=True, cases=("pressure_partial",), progress=False)
+    assert not (tmp_path / "out" / "report.json").exists() and not (tmp_path / "out" / "report.html").exists()

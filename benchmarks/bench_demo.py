@@ -1,0 +1,178 @@
+"""Benchmark: the full (non-quick) prosthesis demo, all three cases, cold cache and warm cache.
+
+    .venv/bin/python benchmarks/bench_demo.py                 # seed 0, cold + warm
+    .venv/bin/python benchmarks/bench_demo.py --seeds 0 1 2   # one cold + warm run per seed
+
+Runs exactly what ``sarp demo prosthesis --out DIR`` runs (`sarpdsl.casestudies.prosthesis.run_demo`):
+training, repair, certification, closed-loop replay, report. "Cold" deletes DIR first (no trained
+models, no repair checkpoints); "warm" reruns into the same DIR (training and repair come from the
+cache, certification, replay and report are redone). Writes ``benchmarks/results/bench_demo.json``
+with wall and CPU seconds per stage, the Table II analogue per case and seed, certification
+verdict counts, replay maxima, machine info (nproc, torch threads, load average) and versions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from sarpdsl.casestudies import prosthesis as P  # noqa: E402
+from sarpdsl.models import atomic_write_bytes  # noqa: E402
+from sarpdsl.provenance import provenance  # noqa: E402
+
+BUDGET_S = 600.0  # the issue's budget: all three cases in <= 10 minutes on 2 cores
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:
+        return None
+
+
+def _digest(report: dict[str, Any]) -> dict[str, Any]:
+    """Per case: validation/train tables, certification counts and seconds, replay maxima, repair info."""
+    out: dict[str, Any] = {}
+    for case, res in report["cases"].items():
+        d: dict[str, Any] = {
+            "validation": res["validation"]["table"],
+            "train": res["train"]["table"],
+            "paper_E": res["paper_E"],
+            "repair": {k: res["repair"][k] for k in ("stop_reason", "safe_on_repair_set", "outer_iterations",
+                                                      "n_repair_states", "wall_s", "cpu_s")},
+        }
+        if "certification" in res:
+            d["certification"] = {}
+            for who in ("original", "repaired"):
+                c = res["certification"][who]
+                boxes = [e["boxes"] for e in c["entries"]]
+                d["certification"][who] = {
+                    "verdict": c["verdict"],
+                    "n_boxes": c["n_boxes"],
+                    **{k: sum(b.get(k, 0) for b in boxes) for k in ("holds", "violated", "unknown")},
+                    "seconds": c["seconds"],
+                }
+        if "replay" in res:
+            d["replay"] = {who: {k: res["replay"][who][k] for k in ("max_predicted_force", "max_action_rate",
+                                                                   "max_plan_rate", "pct_steps_force_ge_50")}
+                           for who in ("original", "repaired")}
+        out[case] = d
+    return out
+
+
+def _one(out: Path, seed: int, certify_samples: int | None, certify_time: float | None) -> dict[str, Any]:
+    t0, c0 = time.perf_counter(), time.process_time()
+    load0 = _loadavg()
+    report = P.run_demo(out, seed=seed, quick=False, certify_samples=certify_samples,
+                        certify_time_budget=certify_time, progress=True)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    stages = dict(report["timing"])
+    for case, res in report["cases"].items():
+        if "certification" in res:
+            stages[f"certify_{case}_s"] = sum(res["certification"][w]["seconds"] or 0.0 for w in ("original", "repaired"))
+        stages[f"repair_{case}"] = {"wall_s": res["repair"]["wall_s"], "cpu_s": res["repair"]["cpu_s"]}
+    return {"wall_s": wall, "cpu_s": cpu, "loadavg_before": load0, "loadavg_after": _loadavg(), "stages": stages,
+            "cases": _digest(report), "noise": report["noise"], "models": {
+                obs: {"predictor_validation": {g: m["predictor_accuracy"]["validation"][g] for g in ("limbs", "forces")},
+                      "policy_validation": m["policy_accuracy"]["validation"],
+                      "policy_epochs": m["policy_training"]["epochs_run"],
+                      "predictor_epochs": m["predictor_training"]["epochs_run"]}
+                for obs, m in report["models"].items()}}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2 = the machine's cores)")
+    ap.add_argument("--out", default=str(ROOT / "runs" / "bench_demo"), help="work directory (deleted for cold runs)")
+    ap.add_argument("--no-warm", action="store_true", help="skip the warm-cache rerun")
+    ap.add_argument("--certify-samples", type=int, default=None)
+    ap.add_argument("--certify-time", type=float, default=None)
+    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "bench_demo.json"))
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    runs: list[dict[str, Any]] = []
+    for seed in args.seeds:
+        out = Path(args.out) / f"seed{seed}"
+        if out.exists():
+            shutil.rmtree(out)  # cold: no cached models, no repair checkpoints
+        print(f"== seed {seed}: cold run", file=sys.stderr, flush=True)
+        cold = _one(out, seed, args.certify_samples, args.certify_time)
+        entry: dict[str, Any] = {"seed": seed, "cold": cold}
+        if not args.no_warm:
+            print(f"== seed {seed}: warm run (cached training and repair)", file=sys.stderr, flush=True)
+            warm = _one(out, seed, args.certify_samples, args.certify_time)
+            entry["warm"] = {k: warm[k] for k in ("wall_s", "cpu_s", "loadavg_before", "loadavg_after", "stages")}
+            # the cache must reproduce the cold run's numbers exactly
+            entry["warm_reproduces_cold"] = all(
+                warm["cases"][c]["validation"] == cold["cases"][c]["validation"] for c in cold["cases"])
+        runs.append(entry)
+        print(f"   cold {cold['wall_s']:.1f} s wall / {cold['cpu_s']:.1f} s CPU", file=sys.stderr, flush=True)
+    summary: dict[str, Any] = {}
+    for case in P.CASES:
+        es = [r["cold"]["cases"][case]["validation"]["E"] for r in runs]
+        es_f = [e for e in es if e is not None]
+        summary[case] = {
+            "paper_E": P.PAPER_E[case],
+            "validation_E_per_seed": es,
+            "validation_E_mean": float(np.mean(es_f)) if es_f else None,
+            "validation_E_min": min(es_f) if es_f else None,
+            "validation_E_max": max(es_f) if es_f else None,
+            "certificate_repaired_per_seed": [r["cold"]["cases"][case].get("certification", {}).get("repaired", {})
+                                              .get("verdict") for r in runs],
+        }
+    cold_walls = [r["cold"]["wall_s"] for r in runs]
+    config = {"seeds": args.seeds, "threads": args.threads, "cases": list(P.CASES),
+              "certify_samples": args.certify_samples or P.CERTIFY_SAMPLES,
+              "certify_time_budget_s": args.certify_time or P.CERTIFY_TIME,
+              "settings": {c: P.DEFAULT_SETTINGS[c].to_json() for c in P.CASES}}
+    result = {
+        "benchmark": "bench_demo",
+        "what": "sarp demo prosthesis (full scale, all three cases): train + repair + certify + replay + report",
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "machine": {"nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(), "cpu": _cpu_model(),
+                    "platform": platform.platform(), "python": platform.python_version(),
+                    "note": "shared machine: other jobs ran at the same time (see loadavg_before/after)"},
+        "config": config,
+        "budget_s": BUDGET_S,
+        "cold_wall_s_max": max(cold_walls),
+        "within_budget": max(cold_walls) <= BUDGET_S,
+        "summary": summary,
+        "runs": runs,
+        "provenance": provenance(config),
+    }
+    path = Path(args.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, json.dumps(result, indent=1, default=float).encode())
+    print(f"wrote {path}; cold wall {', '.join(f'{w:.0f}' for w in cold_walls)} s (budget {BUDGET_S:.0f} s)")
+    for case, s in summary.items():
+        print(f"  {case:17s} validation E per seed {s['validation_E_per_seed']}  "
+              f"certificate {s['certificate_repaired_per_seed']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
