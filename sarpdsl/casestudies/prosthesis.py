@@ -840,7 +840,7 @@ SPEC_FILES = {
 }
 # How many evenly spaced validation (and eval) states get a ± eps certification box, and the
 # certification wall-clock budget per policy and split (full run / --quick).
-CERTIFY_SAMPLES, CERTIFY_TIME = 100, 30.0
+CERTIFY_SAMPLES, CERTIFY_TIME = 50, 15.0
 QUICK_CERTIFY_SAMPLES, QUICK_CERTIFY_TIME = 6, 3.0
 # The paper's Table II efficacy E (%) for the three cases.
 PAPER_E = {"pressure_full": 99.0, "pressure_partial": 100.0, "action_rate": 99.0}

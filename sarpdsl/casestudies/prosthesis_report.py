@@ -199,8 +199,8 @@ def _cert_section(cert: dict[str, Any]) -> str:
             b = e["boxes"]
             rows.append([who, e["constraint"], e["verdict"], b.get("holds", 0), b.get("violated", 0), b.get("unknown", 0),
                          b.get("total", 0), _fmt(e["upper_bound"]), _fmt(e["threshold"]), _fmt(c.get("seconds"), 1)])
-    return table(["policy", "constraint", "verdict", "HOLDS", "VIOLATED", "UNKNOWN", "boxes", "max upper bound",
-                  "threshold", "seconds"], rows, left_cols=3)
+    return table(["policy", "constraint", "verdict", "HOLDS", "VIOLATED", "UNKNOWN", "boxes",
+                  "max upper bound (sound; loose on UNKNOWN boxes)", "threshold", "seconds"], rows, left_cols=3)
 
 
 def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> str:
@@ -278,20 +278,29 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
     # noise and eps
     nz = report["noise"]
     parts.append("<h2>Sensor noise and certification eps</h2><p>" + esc(nz["method"]) + "</p>")
-    parts.append(table(["channel", "estimated noise std", "certify eps (spec)"],
+    parts.append(table(["channel", "estimated noise std", "certify eps (± per state entry)"],
                        [[ch, _fmt(nz["per_channel"][ch], 4), _fmt(nz["certify_eps"].get(ch), 4)] for ch in CHANNELS]))
     # predictor accuracy
     parts.append("<h2>Model accuracy (validation split)</h2>")
     rows = []
     for obs, info in report["models"].items():
         pa = info["predictor_accuracy"].get("validation", {})
+        ph = info["predictor_accuracy"].get("holdout", {})
         po = info["policy_accuracy"].get("validation", {})
         if pa:
             rows.append([obs, _fmt(po.get("mse")), _fmt(po.get("r2")), _fmt(pa["limbs"]["mse"], 4), _fmt(pa["limbs"]["r2"]),
                          _fmt(pa["forces"]["mse"], 1), _fmt(pa["forces"]["var"], 1), _fmt(pa["forces"]["r2"]),
-                         _fmt(pa["force50_agreement"])])
+                         _fmt(ph.get("forces", {}).get("r2")), _fmt(pa["force50_agreement"])])
     parts.append(table(["observation", "policy MSE (deg²)", "policy R²", "predictor limbs MSE", "limbs R²",
-                        "predictor forces MSE", "forces variance", "forces R²", "agreement on 'force ≥ 50'"], rows))
+                        "predictor forces MSE", "forces variance", "forces R²", "forces R² on the train holdout",
+                        "agreement on 'force ≥ 50'"], rows))
+    parts.append(
+        "<p>MSE is against the recorded future of the validation walk with the recorded ankle as input; R² = 1 − MSE / "
+        "variance of the target (1 is perfect, 0 is no better than predicting the mean). The holdout column is the tail "
+        "of the train walk used for early stopping: a much lower validation R² means the validation walk differs from "
+        "the stretch the predictor learned from, and its force predictions there, hence every force-safety number in "
+        "this report, are correspondingly unreliable.</p>"
+    )
     if "eval" in report:
         parts.append("<h2>Your walk (--eval-data)</h2>")
         rows = [[c, *[_fmt(v.get(k)) for k in TABLE_KEYS]] for c, v in report["eval"].items()]

@@ -26,9 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cases", default=None,
                         help="comma-separated subset of pressure_full,pressure_partial,action_rate (default: all three)")
     parser.add_argument("--certify-samples", type=int, default=None, metavar="N",
-                        help="number of evenly spaced validation states to certify around (default 100; 16 with --quick)")
+                        help="number of evenly spaced validation (and eval) states to certify around; 0 skips certification (default 50; 6 with --quick)")
     parser.add_argument("--certify-time", type=float, default=None, metavar="SECONDS",
-                        help="certification time budget per policy and split (default 30; 5 with --quick)")
+                        help="time budget (s) of the certification splitting phase, per policy and split (default 15; 3 with --quick)")
     parser.add_argument("--no-progress", action="store_true", help="do not print progress to stderr")
 
 
