@@ -1156,8 +1156,7 @@ def run_demo(
                 progress=progress,
             )
         except KeyboardInterrupt:
-            _progress(f"interrupted during {case}: finished stages are cached in {work}; rerun the same command "
-                      "to resume (no report was written)", True)
+            _progress(f"interrupted during {case} (finished training and repair iterations are kept in {work})", True)
             raise
         timing[f"case_{case}"] = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
         save_model(repaired, out / f"repaired_{case}.sarpmodel")

@@ -26,9 +26,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cases", default=None,
                         help="comma-separated subset of pressure_full,pressure_partial,action_rate (default: all three)")
     parser.add_argument("--certify-samples", type=int, default=None, metavar="N",
-                        help="number of evenly spaced validation (and eval) states to certify around; 0 skips certification (default 50; 6 with --quick)")
+                        help="number of evenly spaced validation (and eval) states to certify around; "
+                             "0 skips certification (default 50; 6 with --quick)")
     parser.add_argument("--certify-time", type=float, default=None, metavar="SECONDS",
-                        help="time budget (s) of the certification splitting phase, per policy and split (default 15; 3 with --quick)")
+                        help="time budget (s) of the certification splitting phase, per policy and split "
+                             "(default 15; 3 with --quick)")
     parser.add_argument("--no-progress", action="store_true", help="do not print progress to stderr")
 
 
@@ -40,10 +42,15 @@ def run(args: argparse.Namespace) -> int:
     cases = CASES if args.cases is None else tuple(c.strip() for c in args.cases.split(",") if c.strip())
     if not cases:
         raise DataError("--cases is empty")
-    report = run_demo(
-        out, seed=args.seed, quick=args.quick, eval_data=args.eval_data, cases=cases,
-        certify_samples=args.certify_samples, certify_time_budget=args.certify_time, progress=not args.no_progress,
-    )
+    try:
+        report = run_demo(
+            out, seed=args.seed, quick=args.quick, eval_data=args.eval_data, cases=cases,
+            certify_samples=args.certify_samples, certify_time_budget=args.certify_time, progress=not args.no_progress,
+        )
+    except KeyboardInterrupt:
+        # trained models and repair checkpoints already on disk are reused by the same command
+        print(f"interrupted: no report written; rerun the same command (--out {out}) to resume", file=sys.stderr)
+        raise
     print(f"report: {out / 'report.html'}  (JSON: {out / 'report.json'})")
     for case, res in report["cases"].items():
         t = res["validation"]["table"]
