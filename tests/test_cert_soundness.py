@@ -4,6 +4,9 @@
   predictor graphs with IR residuals (abs, Δ, max/min/sum, softmax, '>=' and '==');
   for IBP, CROWN, alpha-CROWN and the best-of backend; 10^5 samples per box, a third of
   them box vertices and a sixth near-vertex points (piecewise-linear maxima sit there);
+* a navigation-sized composed graph (policy 14->256->256->2 + predictor 16->128->2 softmax);
+* the native CROWN (piecewise-linear nets) equals bound_propagation's CROWN up to round-off and
+  is never looser; its per-layer pre-activation bounds (the MILP's big-M) contain sampled values;
 * on small ReLU nets, CROWN's bound >= the exact MILP maximum, and the MILP bound >= every sample;
 * HOLDS never contradicts the MILP: with the threshold just above/below the exact maximum,
   certify() says HOLDS only when the MILP maximum is below the threshold.
@@ -20,7 +23,7 @@ import torch
 from sarpdsl.certify import certify
 from sarpdsl.certify.backend import make_backend, preactivation_bounds
 from sarpdsl.certify.compiler import compile_constraints
-from sarpdsl.certify.examples import composed_example, constraint, toy_layout, toy_spec
+from sarpdsl.certify.examples import composed_example, constraint, navigation_spec, toy_layout, toy_spec
 from sarpdsl.certify.milp import milp_max_rows
 from sarpdsl.ir import Gather
 from sarpdsl.models import mlp
@@ -115,11 +118,46 @@ def test_composed_graph_bounds_dominate_samples(case: tuple[int, str, str]) -> N
     lo, hi = _random_box(layout.state.size, rng, 0.5)
     smax = _sampled_max(net, lo, hi, rng)
     smax_res = net.post_numpy(smax[None])[0]  # the post-map is monotone: max commutes with it
-    for m in ["ibp", "crown", "alpha-crown", "best"]:
+    if net.relu_only:
+        native = make_backend("crown").upper(net, lo[None], hi[None])
+        np.testing.assert_allclose(native, make_backend("crown-bp").upper(net, lo[None], hi[None]), rtol=1e-8, atol=1e-8)
+    for m in ["ibp", "crown", "crown-bp", "alpha-crown", "best"]:
         ub_raw = make_backend(m).upper(net, lo[None], hi[None])[0]
         assert np.all(ub_raw >= smax - TOL * (1 + np.abs(smax))), m
         ub_res = net.post_numpy(ub_raw[None])[0]
         assert np.all(ub_res >= smax_res - TOL * (1 + np.abs(smax_res))), m
+
+
+def _nav_net():
+    """The navigation layout (specs/nav_collision.sarp): policy 14->256->256->2, predictor 16->128->2 softmax."""
+    spec = navigation_spec()
+    torch.manual_seed(11)
+    policy = mlp(14, [256, 256], 2)
+    predictor = mlp(16, [128], 2, out_activation="softmax")
+    return spec, compile_constraints(spec.layout, policy, predictor, spec.constraints)
+
+
+def test_navigation_sized_composed_bounds() -> None:
+    """Nav-sized policy + softmax predictor: all backends dominate 1e5 samples; native CROWN == library CROWN."""
+    spec, net = _nav_net()
+    assert net.relu_only  # the 2-class softmax is a post-map on the logit difference
+    dom = spec.domains[0]
+    rng = np.random.default_rng(11)
+    span = dom.upper - dom.lower
+    boxes = [(dom.lower, dom.upper)]
+    for f in (0.1, 0.01):
+        c = dom.lower + span * rng.random(14)
+        boxes.append((np.maximum(c - f * span, dom.lower), np.minimum(c + f * span, dom.upper)))
+    lo, hi = np.stack([b[0] for b in boxes]), np.stack([b[1] for b in boxes])
+    ubs = {m: make_backend(m).upper(net, lo, hi) for m in ["ibp", "crown", "crown-bp", "alpha-crown", "best"]}
+    assert np.all(ubs["crown"] <= ubs["crown-bp"] + 1e-9 * (1 + np.abs(ubs["crown-bp"])))
+    np.testing.assert_allclose(ubs["crown"], ubs["crown-bp"], rtol=1e-8, atol=1e-8)
+    for b in range(lo.shape[0]):
+        smax = _sampled_max(net, lo[b], hi[b], rng)
+        smax_res = net.post_numpy(smax[None])[0]
+        for m, ub in ubs.items():
+            assert np.all(ub[b] >= smax - TOL * (1 + np.abs(smax))), (m, b)
+            assert np.all(net.post_numpy(ub[b][None])[0] >= smax_res - TOL), (m, b)
 
 
 def test_batched_boxes_match_single_boxes() -> None:
@@ -134,6 +172,54 @@ def test_batched_boxes_match_single_boxes() -> None:
     batched = be.upper(net, lo, hi)
     single = np.concatenate([be.upper(net, lo[i : i + 1], hi[i : i + 1]) for i in range(5)])
     np.testing.assert_allclose(batched, single, rtol=1e-10, atol=1e-10)
+
+
+RELU_NETS = [i for i, n in enumerate(NETS) if n[3] == "relu"]
+
+
+@pytest.mark.parametrize("idx", RELU_NETS)
+def test_native_crown_agrees_with_library_crown(idx: int) -> None:
+    """The native CROWN (piecewise-linear nets) is never looser than bound_propagation's, and equal up to round-off."""
+    d_in, hidden, d_out, act = NETS[idx]
+    torch.manual_seed(100 + idx)
+    rng = np.random.default_rng(500 + idx)
+    policy = mlp(d_in, hidden, d_out, activation=act)
+    layout = toy_layout(d_in, d_out)
+    a = Gather(np.arange(layout.action_offset, layout.action_offset + d_out), "a")
+    net = compile_constraints(layout, policy, None, [constraint("a", a, "<=", 0.0)])
+    scale = 0.3 if max(hidden) >= 256 else 1.0
+    boxes = [_random_box(d_in, rng, scale * f) for f in (1.0, 0.3, 0.05, 0.01)]
+    lo, hi = np.stack([b[0] for b in boxes]), np.stack([b[1] for b in boxes])
+    native, native_slopes = make_backend("crown").upper_with_slopes(net, lo, hi)
+    lib, lib_slopes = make_backend("crown-bp").upper_with_slopes(net, lo, hi)
+    tol = 1e-9 * (1 + np.abs(lib))
+    assert np.all(native <= lib + tol), np.max(native - lib)
+    np.testing.assert_allclose(native, lib, rtol=1e-8, atol=1e-8)
+    assert native_slopes is not None and lib_slopes is not None
+    np.testing.assert_allclose(native_slopes, lib_slopes, rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("idx", [1, 5, 9, 15, 19])
+def test_native_preactivation_bounds_contain_samples(idx: int) -> None:
+    """Every layer's pre-activation bounds (the MILP's big-M constants) contain the sampled pre-activations."""
+    d_in, hidden, d_out, act = NETS[idx]
+    torch.manual_seed(100 + idx)
+    rng = np.random.default_rng(700 + idx)
+    policy = mlp(d_in, hidden, d_out, activation=act)
+    layout = toy_layout(d_in, d_out)
+    a = Gather(np.arange(layout.action_offset, layout.action_offset + d_out), "a")
+    net = compile_constraints(layout, policy, None, [constraint("a", a, "<=", 0.0)])
+    boxes = [_random_box(d_in, rng, f) for f in (0.5, 0.05)]
+    lo, hi = np.stack([b[0] for b in boxes]), np.stack([b[1] for b in boxes])
+    pre = preactivation_bounds(net, lo, hi)
+    for b in range(lo.shape[0]):
+        h = _samples(lo[b], hi[b], 20_000, rng)
+        for k, lay in enumerate(net.layers):
+            z = h @ torch.from_numpy(lay.weight).T + torch.from_numpy(lay.bias)
+            zl, zu = z.amin(0).numpy(), z.amax(0).numpy()
+            assert np.all(pre[k][0][b] <= zl + 1e-9 * (1 + np.abs(zl))), k
+            assert np.all(pre[k][1][b] >= zu - 1e-9 * (1 + np.abs(zu))), k
+            h = torch.where(torch.from_numpy(lay.act == 1), z.clamp(min=0), z)
 
 
 SMALL_RELU = [(2, [6, 6], 1), (3, [8], 2), (4, [8, 8], 1), (2, [10, 5], 2), (3, [6, 6, 6], 1)]
