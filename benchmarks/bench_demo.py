@@ -1,7 +1,7 @@
 """Benchmark: the full (non-quick) prosthesis demo, all three cases, cold cache and warm cache.
 
     .venv/bin/python benchmarks/bench_demo.py                 # seed 0, cold + warm
-    .venv/bin/python benchmarks/bench_demo.py --seeds 0 1 2   # one cold + warm run per seed
+    .venv/bin/python benchmarks/bench_demo.py --seeds 0 1 2   # a cold run per seed, warm rerun of the first
 
 Runs exactly what ``sarp demo prosthesis --out DIR`` runs (`sarpdsl.casestudies.prosthesis.run_demo`):
 training, repair, certification, closed-loop replay, report. "Cold" deletes DIR first (no trained
@@ -108,7 +108,7 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2 = the machine's cores)")
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench_demo"), help="work directory (deleted for cold runs)")
-    ap.add_argument("--no-warm", action="store_true", help="skip the warm-cache rerun")
+    ap.add_argument("--no-warm", action="store_true", help="skip the warm-cache rerun (of the first seed)")
     ap.add_argument("--certify-samples", type=int, default=None)
     ap.add_argument("--certify-time", type=float, default=None)
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "bench_demo.json"))
@@ -122,7 +122,7 @@ def main() -> int:
         print(f"== seed {seed}: cold run", file=sys.stderr, flush=True)
         cold = _one(out, seed, args.certify_samples, args.certify_time)
         entry: dict[str, Any] = {"seed": seed, "cold": cold}
-        if not args.no_warm:
+        if not args.no_warm and seed == args.seeds[0]:
             print(f"== seed {seed}: warm run (cached training and repair)", file=sys.stderr, flush=True)
             warm = _one(out, seed, args.certify_samples, args.certify_time)
             entry["warm"] = {k: warm[k] for k in ("wall_s", "cpu_s", "loadavg_before", "loadavg_after", "stages")}

@@ -217,3 +217,14 @@ def test_interrupted_repair_stops_the_demo_without_a_report(tmp_path: Path, monk
     with pytest.raises(KeyboardInterrupt):
         P.run_demo(tmp_path / "out", quick=True, cases=("pressure_partial",), progress=False)
     assert not (tmp_path / "out" / "report.json").exists() and not (tmp_path / "out" / "report.html").exists()
+
+
+def test_run_demo_rejects_bad_arguments_before_training(tmp_path: Path) -> None:
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(DataError, match="not a directory"):
+        P.run_demo(f, quick=True, progress=False)
+    with pytest.raises(DataError, match="unknown prosthesis case 'pressure'"):
+        P.run_demo(tmp_path / "o", quick=True, cases=("pressure",), progress=False)
+    with pytest.raises(DataError, match="no such data file"):
+        P.run_demo(tmp_path / "o", quick=True, eval_data=tmp_path, progress=False)

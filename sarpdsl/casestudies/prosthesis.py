@@ -1115,8 +1115,13 @@ def run_demo(
         if c not in CASES:
             raise DataError(f"unknown prosthesis case {c!r}; expected one of {', '.join(CASES)}")
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out}: the output path exists and is not a directory")
     work = out / ".work"
-    work.mkdir(parents=True, exist_ok=True)
+    try:
+        work.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DataError(f"{out}: cannot create the output directory: {exc}") from exc
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     eval_walk = load_walk("test", eval_data) if eval_data is not None else None
     train_walk, val_walk = load_walk("train"), load_walk("validation")
