@@ -51,7 +51,8 @@ def test_repair_reaches_full_safety_check(method: str) -> None:
         assert lam[1] > 0 and all(b >= a for a, b in itertools.pairwise(lam))
 
 
-def test_predictor_bytes_and_original_policy_unchanged() -> None:
+@pytest.mark.parametrize("augment", ["none", "pgd"])  # PGD also differentiates through the predictor w.r.t. states
+def test_predictor_bytes_and_original_policy_unchanged(augment: str) -> None:
     spec = toy_spec(predictor=True)
     policy, predictor = toy_models(predictor=True)
     assert predictor is not None
@@ -60,7 +61,7 @@ def test_predictor_bytes_and_original_policy_unchanged() -> None:
     flags = [p.requires_grad for p in predictor.parameters()]
     s = toy_states(300)
     assert not safety_check(spec, policy, predictor, s)["passed"]
-    res = repair(spec, policy, predictor, s, seed=1, progress=False)
+    res = repair(spec, policy, predictor, s, seed=1, progress=False, augment=augment, eps=0.05)
     assert res.safe
     assert model_hash(predictor) == pred_hash and _bytes(predictor) == pred_bytes
     assert [p.requires_grad for p in predictor.parameters()] == flags  # flags restored
