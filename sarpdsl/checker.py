@@ -277,6 +277,7 @@ class _Checker:
         self.tensor_units: dict[str, str | None] = {}
         self.scope: list[_Var] = []
         self.total_instances = 0
+        self._source_lines: list[str] | None = None
 
     # -- errors
     def err(self, message: str, span: Span | None, hint: str | None = None) -> SpecSemanticError:
@@ -288,7 +289,7 @@ class _Checker:
         """The source text of a span (first line only for multi-line spans)."""
         if span.line <= 0:
             return ""
-        lines = self.source.split("\n")
+        lines = self._lines()
         if span.line > len(lines):
             return ""
         if span.end_line == span.line:
@@ -300,6 +301,11 @@ class _Checker:
                 lines[span.end_line - 1][: span.end_column] if span.end_line <= len(lines) else "",
             ]
         )
+
+    def _lines(self) -> list[str]:
+        if self._source_lines is None:  # split once: `text` runs for every signal reference
+            self._source_lines = self.source.split("\n")
+        return self._source_lines
 
     def number(self, value: float, span: Span, what: str = "number") -> float:
         if not math.isfinite(value):
@@ -819,10 +825,7 @@ class _Checker:
             while isinstance(node, A.BinOp) and node.op in "+-":
                 spine.append(node)
                 node = node.left
-            acc = self.expr(node)
-            for op_node in reversed(spine):
-                acc = self.add(acc, self.expr(op_node.right), 1.0 if op_node.op == "+" else -1.0, _join(acc.span, op_node.span))
-            return acc
+            return self._sum_spine(self.expr(node), spine)
         if isinstance(e, A.BinOp):
             a, b = self.expr(e.left), self.expr(e.right)
             if e.op == "*":
@@ -941,6 +944,40 @@ class _Checker:
             span,
             hint="both sides must have the same free axes (or one side none); select matching ranges",
         )
+
+    def _sum_spine(self, first: Val, spine: list[A.BinOp]) -> Val:
+        """Fold ``first (+|-) right_1 (+|-) right_2 ...`` (``spine`` innermost last) in linear time.
+
+        Same checks and result as repeated `add`, but terms accumulate in one list: copying
+        them at every step made a sum of n terms O(n^2).
+        """
+        terms: list[tuple[float, Atom]] = list(first.lin.terms) if first.lin is not None else []
+        offset = first.lin.offset if first.lin is not None else 0.0
+        const, unit, span, free = first.const, first.unit, first.span, first.free
+        is_const = first.lin is None
+        empty: tuple[tuple[float, Atom], ...] = ()
+        for op_node in reversed(spine):
+            b = self.expr(op_node.right)
+            sign = 1.0 if op_node.op == "+" else -1.0
+            new_span = _join(span, op_node.span)
+            view = Val(None if is_const else Lin(empty, offset, free), const, unit, span)  # for checks and messages
+            unit = self.unify_units(view, b, new_span, "`+`" if sign > 0 else "`-`")
+            if is_const and b.lin is None:
+                const = self.number(const + sign * b.const, new_span)
+            else:
+                free = self.unify_axes(view, b, new_span)
+                if is_const:
+                    offset, const, is_const = const, 0.0, False
+                if b.lin is None:
+                    offset += sign * b.const
+                else:
+                    terms += [(sign * k, t) for k, t in b.lin.terms]
+                    offset += sign * b.lin.offset
+                offset = self.number(offset, new_span)
+            span = new_span
+        if is_const:
+            return Val(None, const, unit, span)
+        return Val(Lin(tuple(terms), offset, free), 0.0, unit, span)
 
     def add(self, a: Val, b: Val, sign: float, span: Span) -> Val:
         unit = self.unify_units(a, b, span, "`+`" if sign > 0 else "`-`")

@@ -36,7 +36,7 @@ def _iexpr(e: A.IExpr, prec: int = 0) -> str:
     if isinstance(e, A.IName):
         return e.name
     assert isinstance(e, A.IBin)
-    text = f"{_iexpr(e.left, 1)} {e.op} {_iexpr(e.right, 2)}"
+    text = f"{_iexpr(e.left, 1)}{e.op}{_iexpr(e.right, 2)}"  # compact, as in `ankle@(t+1)`
     return f"({text})" if prec >= 2 else text
 
 

@@ -44,7 +44,7 @@ def _num(v: float) -> str:
 def _tensor_line(decl: TensorDecl, offset: int) -> str:
     return (
         f"  {decl.role:<8}{decl.name}{decl.shape_str()}  "
-        f"({decl.size} entries, joint positions {offset}..{offset + decl.size - 1}"
+        f"({decl.size} {'entry' if decl.size == 1 else 'entries'}, joint positions {offset}..{offset + decl.size - 1}"
         + (f", time axis `{decl.time_axis}`" if decl.time_axis else "")
         + ")"
     )
@@ -126,7 +126,7 @@ def describe(spec: SpecIR, *, full: bool = False) -> str:
                 f"  {d.name}: +- eps around each data sample; eps > 0 on {nz} of {d.eps.size} state entries (values {shown})"
             )
         out.append(f"      ensure {names}")
-    out.append("repair options (* = set by the spec):")
+    out.append("repair options (* = differs from the default):")
     out.append(_options_line(spec.options))
     return "\n".join(out)
 
