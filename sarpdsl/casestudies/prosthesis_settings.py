@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["CaseSettings", "DEFAULT_SETTINGS", "QUICK_REPAIR"]
+__all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "QUICK_REPAIR"]
 
 
 @dataclass(frozen=True)
@@ -30,9 +30,19 @@ class CaseSettings:
         return {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
 
 
+# The robust recipe (benchmarks/bench_repair_generalization.py; tuned on seed 0, confirmed on 1, 2):
+# * lr 1e-4 instead of 1e-3: normalisation is folded into the first/last Linear layers, so many
+#   weights are ~1e-3 and Adam's ~lr-sized steps at 1e-3 rewrite them (oscillating SafetyCheck,
+#   RC_action ~100%);
+# * a safety margin in the constraint's units (pressure: 5 of 50; action rate: 2 of 5 deg) and
+#   PGD worst cases inside ± eps_scale x sensor noise around every repair state;
+# * action rate also repairs time-stretched copies of the train walk (speed 0.9, 1.1).
 DEFAULT_SETTINGS: dict[str, CaseSettings] = {
-    "pressure_full": CaseSettings(repair={"margin": 3.0, "augment": "pgd"}, augment_eps_scale=2.0),
-    "pressure_partial": CaseSettings(repair={"margin": 3.0, "augment": "pgd"}, augment_eps_scale=2.0),
-    "action_rate": CaseSettings(repair={"margin": 1.0, "augment": "pgd"}, augment_eps_scale=2.0),
+    "pressure_full": CaseSettings(repair={"lr": 1e-4, "margin": 5.0, "augment": "pgd"}, augment_eps_scale=12.0),
+    "pressure_partial": CaseSettings(repair={"lr": 1e-4, "margin": 5.0, "augment": "pgd"}, augment_eps_scale=12.0),
+    "action_rate": CaseSettings(repair={"lr": 1e-4, "margin": 2.0, "augment": "pgd"}, augment_eps_scale=2.0,
+                                warps=((0.9, 1.0), (1.1, 1.0))),
 }
+PAPER_SETTINGS = CaseSettings(repair={})
+"""The plain paper loop (the spec's repair defaults: no margin, no augmentation, lr 1e-3): the baseline."""
 QUICK_REPAIR = {"outer_iterations": 3, "epochs": 2}
