@@ -13,12 +13,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 import lark
-from lark import Lark, Token, Transformer, v_args
-from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken, VisitError
+from lark import Lark, Token, Tree
+from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
 
 from . import ast as A
 from .diagnostics import spec_error
-from .errors import SarpError, SpecError, SpecSyntaxError
+from .errors import SpecError, SpecSyntaxError
 from .ir.span import Span
 
 __all__ = ["parse", "grammar_path", "grammar_text", "MAX_NESTING", "UNITS", "KEYWORDS"]
@@ -312,18 +312,34 @@ def _check_nesting(source: str, path: str) -> None:
 
 
 class _Fail(Exception):
-    """Raised inside the transformer; carries a ready SpecError out of lark's VisitError."""
+    """Raised while building the AST; carries a ready SpecError."""
 
     def __init__(self, err: SpecError) -> None:
         self.err = err
 
 
-@v_args(meta=True)
-class _ToAst(Transformer[Token, A.Spec]):
+class _ToAst:
+    """Lark tree -> AST, bottom up: the method named after each rule gets ``(meta, children)``.
+
+    A plain recursive walk rather than `lark.Transformer` with ``v_args(meta=True)``, which
+    builds a fresh wrapper object for every node (about a quarter of the parse time).
+    """
+
     def __init__(self, path: str, source: str) -> None:
-        super().__init__()
         self.path = path
         self.source = source
+
+    def transform(self, tree: Tree[Token]) -> A.Spec:
+        spec = self._build(tree)
+        assert isinstance(spec, A.Spec)
+        return spec
+
+    def _build(self, tree: Tree[Token]) -> Any:
+        children = [self._build(c) if isinstance(c, Tree) else c for c in tree.children]
+        name = str(tree.data)
+        if name not in _RULES:  # pragma: no cover - a grammar rule without a builder is a bug
+            raise TypeError(f"no AST builder for grammar rule {name!r}")
+        return getattr(self, name)(tree.meta, children)
 
     # -- helpers
     def _span(self, meta: Any) -> Span:
@@ -540,6 +556,11 @@ class _ToAst(Transformer[Token, A.Spec]):
         return A.RepairBlock(tuple(c), span=self._span(meta))
 
 
+_RULES = frozenset(
+    n for n, v in vars(_ToAst).items() if callable(v) and not n.startswith("_") and n not in ("transform", "out_span")
+)
+
+
 def out_span(node: Any) -> Span:
     return getattr(node, "span", A.NO_SPAN)  # type: ignore[no-any-return]
 
@@ -564,14 +585,7 @@ def parse(text: str, path: str = "<string>") -> A.Spec:
         raise spec_error(SpecSyntaxError, "the spec is nested too deeply to parse", None, text, path=path) from None
     try:
         return _ToAst(path, text).transform(tree)
-    except VisitError as exc:
-        orig = exc.orig_exc
-        if isinstance(orig, _Fail):
-            raise orig.err from None
-        if isinstance(orig, SarpError):
-            raise orig from None
-        if isinstance(orig, RecursionError):
-            raise spec_error(SpecSyntaxError, "the spec is nested too deeply to parse", None, text, path=path) from None
-        raise
+    except _Fail as exc:
+        raise exc.err from None
     except RecursionError:
         raise spec_error(SpecSyntaxError, "the spec is nested too deeply to parse", None, text, path=path) from None
