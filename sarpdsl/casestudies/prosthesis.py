@@ -987,11 +987,13 @@ def run_case(
     noise = sensor_noise(tw)
     if kwargs.get("augment", "none") != "none":
         kwargs["eps"] = state_eps(noise, obs, st.augment_eps_scale)
-    _progress(f"[{case}] repairing on {s_rep.shape[0]} states ({len(repair_sets)} walk variants) ...", progress)
+    resume = checkpoint is not None and Path(checkpoint).is_file()
+    _progress(f"[{case}] repairing on {s_rep.shape[0]} states ({len(repair_sets)} walk variants)"
+              f"{' (resuming from its checkpoint)' if resume else ''} ...", progress)
     t0, c0 = time.perf_counter(), time.process_time()
     res = repair(
         spec, policy, predictor, {"states": s_rep, "actions": a_rep}, seed=seed, progress=progress,
-        checkpoint=checkpoint, resume=checkpoint is not None and Path(checkpoint).is_file(), **kwargs,
+        checkpoint=checkpoint, resume=resume, **kwargs,
     )
     repair_wall, repair_cpu = time.perf_counter() - t0, time.process_time() - c0
     if res.interrupted:  # the checkpoint holds the last finished outer iteration
