@@ -208,3 +208,32 @@ def test_bad_eval_data_is_a_clear_error(tmp_path: Path) -> None:
     assert "force_test.npy" in proc.stderr and "expected shape (T, 4), got (220, 3)" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not (tmp_path / "o" / "report.json").exists()
+
+
+def test_violated_counterexamples_are_real(demo: dict[str, Any]) -> None:
+    """Every reported counterexample lies in its ± eps box and the saved models really break the limit there."""
+    out, rep = demo["out"], demo["report"]
+    val = {obs: P.load_windows("validation", obs) for obs in ("full", "partial")}
+    checked = 0
+    for case, res in rep["cases"].items():
+        obs = P.CASE_OBSERVATION[case]
+        pred = load_model(out / f"predictor_{obs}.sarpmodel")
+        eps = np.tile(res["certification"]["eps_per_channel"], P.H)
+        for who, name in (("original", f"policy_{obs}"), ("repaired", f"repaired_{case}")):
+            d = res["certification"][who]
+            for e in d["entries"]:
+                cx = e["counterexample"]
+                if cx is None:
+                    continue
+                s = np.asarray(cx["state"], dtype=np.float64)
+                centre = val[obs].states[d["sample_rows"][cx["box"]]].astype(np.float64)
+                assert np.all(np.abs(s - centre) <= eps * (1 + 1e-6) + 1e-9), (case, who)
+                pol = load_model(out / f"{name}.sarpmodel").double()
+                with torch.no_grad():
+                    st = torch.from_numpy(s)[None, :]
+                    a = pol(st)
+                    z = pred.double()(torch.cat([st, a], dim=1)).numpy().reshape(P.Q, 8)
+                value = (np.abs(np.diff(a.numpy()[0])).max() if case == "action_rate" else z[:, 4:].max())
+                assert value > e["threshold"] and value == pytest.approx(cx["value"], rel=1e-4, abs=1e-4), (case, who)
+                checked += 1
+    assert checked > 0  # the quick models are far from certified: some counterexample must exist

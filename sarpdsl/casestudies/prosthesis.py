@@ -922,9 +922,8 @@ def certify_summary(cert: Any, samples_idx: np.ndarray) -> dict[str, Any]:
             "upper_bound": e.upper_bound,
             "threshold": e.threshold,
             "worst_instance": e.worst_instance,
-            "counterexample": None if e.counterexample is None else {
-                k: v for k, v in e.counterexample.items() if k != "state"
-            },
+            # the worst counterexample: its state (Ds,), value, instance and box (index into sample_rows)
+            "counterexample": None if e.counterexample is None else dict(e.counterexample),
             "time_s": e.time_s,
         })
     return {

@@ -32,7 +32,8 @@ from .._html import esc, figure_img, new_figure, page, table
 from ..models import atomic_write_bytes
 from .prosthesis import CASE_TITLES, CHANNELS
 
-__all__ = ["REPORT_FORMAT", "EVAL_KEYS", "TABLE_KEYS", "write_report", "render_html", "weak_predictor_warnings"]
+__all__ = ["REPORT_FORMAT", "EVAL_KEYS", "TABLE_KEYS", "write_report", "render_html", "weak_predictor_warnings",
+           "cert_sentences"]
 
 REPORT_FORMAT = "sarpdsl-prosthesis-report"
 TABLE_KEYS = ("E", "RC_pressure", "RC_action", "SE_state", "SE_action", "safe_pct_before", "safe_pct_after")
@@ -189,7 +190,47 @@ _VERDICT_HELP = (
 )
 
 
-def _cert_section(cert: dict[str, Any]) -> str:
+def cert_sentences(cert: dict[str, Any], where: str = "validation") -> list[str]:
+    """Plain-language reading of one case's certification digest (``{original, repaired}``)."""
+    out = []
+    for who in ("repaired", "original"):
+        c = cert.get(who)
+        if not c:
+            continue
+        for e in c["entries"]:
+            b = e["boxes"]
+            n = b.get("total", 0)
+            text = f"The {who} policy, constraint {e['constraint']}: "
+            if e["verdict"] == "HOLDS":
+                text += (f"proved in all {n} boxes: for every state within ± eps (the sensor-noise level) of these "
+                         f"{n} {where} states, the constraint holds according to the predictor.")
+            else:
+                bits = []
+                if b.get("violated", 0):
+                    cx = e.get("counterexample") or {}
+                    row = None
+                    if isinstance(cx.get("box"), int) and cx["box"] < len(c.get("sample_rows", [])):
+                        row = c["sample_rows"][cx["box"]]
+                    worst = ""
+                    if cx.get("value") is not None:
+                        worst = (f" (worst found: {cx['value']:.2f} against the limit {e['threshold']:.2f} at "
+                                 f"{cx.get('instance', '?')}" + (f", near {where} window {row}" if row is not None else "") + ")")
+                    bits.append(
+                        f"VIOLATED in {b['violated']} of {n} boxes: a sensor-noise-sized change of those states makes the "
+                        f"models break the constraint{worst}. Do not rely on this policy near such states; repair with "
+                        "these counterexamples (or a larger margin) before deploying it.")
+                if b.get("unknown", 0):
+                    bits.append(
+                        f"UNKNOWN in {b['unknown']} of {n} boxes: neither a proof nor a counterexample within the time "
+                        "budget; these states are not certified (more time, or a smaller eps, may settle them).")
+                if b.get("holds", 0):
+                    bits.append(f"HOLDS (proved) in {b['holds']} of {n} boxes.")
+                text += " ".join(bits)
+            out.append(text)
+    return out
+
+
+def _cert_section(cert: dict[str, Any], where: str = "validation") -> str:
     rows = []
     for who in ("original", "repaired"):
         c = cert.get(who)
@@ -200,7 +241,8 @@ def _cert_section(cert: dict[str, Any]) -> str:
             rows.append([who, e["constraint"], e["verdict"], b.get("holds", 0), b.get("violated", 0), b.get("unknown", 0),
                          b.get("total", 0), _fmt(e["upper_bound"]), _fmt(e["threshold"]), _fmt(c.get("seconds"), 1)])
     return table(["policy", "constraint", "verdict", "HOLDS", "VIOLATED", "UNKNOWN", "boxes",
-                  "max upper bound (sound; loose on UNKNOWN boxes)", "threshold", "seconds"], rows, left_cols=3)
+                  "max upper bound (sound; loose on UNKNOWN boxes)", "threshold", "seconds"], rows, left_cols=3) + (
+        "<ul>" + "".join(f"<li>{esc(t)}</li>" for t in cert_sentences(cert, where)) + "</ul>")
 
 
 def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> str:
@@ -257,7 +299,7 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
             parts.append(_cert_section(res["certification"]))
         if "eval" in res and "certification" in res["eval"]:
             parts.append("<h4>Certification around your walk's states</h4>")
-            parts.append(_cert_section(res["eval"]["certification"]))
+            parts.append(_cert_section(res["eval"]["certification"], "your walk's"))
         if "replay" in res:
             rp = res["replay"]
             keys = ["max_predicted_force", "max_rolled_force", "pct_steps_force_ge_50", "max_action_rate", "max_plan_rate",
