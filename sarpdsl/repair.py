@@ -36,9 +36,12 @@ import hashlib
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
 from difflib import get_close_matches
 from pathlib import Path
@@ -446,6 +449,23 @@ def _perturb(spec: SpecIR, pen: CompiledPenalty, policy: nn.Module, predictor: n
     return base + delta
 
 
+@contextmanager
+def _deferred_sigint() -> Iterator[list[int]]:
+    """Hold Ctrl-C while the best iterate is restored and scored; yields a list that records it.
+
+    Only the main thread can install signal handlers; elsewhere this does nothing.
+    """
+    got: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+    old = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
+    try:
+        yield got
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Sequential,
          predictor: nn.Module | None, trainable: list[nn.Parameter], s: torch.Tensor,
          a_star: torch.Tensor | None, opts: RepairOptions, config: dict[str, Any], method: str, seed: int,
@@ -607,13 +627,16 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
         if bar is not None:
             bar.close()
 
-    work.load_state_dict(best_state)
-    work.eval()
-    for p in work.parameters():
-        p.requires_grad_(False)
-    r_best, _ = _full(spec, pen, work, predictor, s)
-    ok_best = safe_mask(r_best, tol)
-    metrics = evaluate(spec, original, work, predictor, s, expert_actions=a_star, tolerance=tol)
+    # A Ctrl-C from here on would lose the finished result: defer it and report interrupted.
+    with _deferred_sigint() as late_sigint:
+        work.load_state_dict(best_state)
+        work.eval()
+        for p in work.parameters():
+            p.requires_grad_(False)
+        r_best, _ = _full(spec, pen, work, predictor, s)
+        ok_best = safe_mask(r_best, tol)
+        metrics = evaluate(spec, original, work, predictor, s, expert_actions=a_star, tolerance=tol)
+    interrupted = interrupted or bool(late_sigint)  # stop_reason still says how the loop ended
     lam_by = {name: lam[sl].tolist() for name, sl in pen.slices.items()}
     return RepairResult(
         policy=work, original_policy=original, history=history, metrics=metrics, config=config,
