@@ -534,6 +534,7 @@ class _Checker:
                         f"`{self.text(h.span)}` has {max(n, 0)} entries, but axis `{axes[i]}` of "
                         f"`{self.text(s.source.span)}` has {axes[i].size}",
                         h.span,
+                        hint=f"write `{(h.name + '=') if h.name else ''}{lo}..{lo + axes[i].size - 1}`",
                     )
                 new_axes[i] = Axis(h.name or axes[i].name, n, lo)
             names = [a.name for a in new_axes]

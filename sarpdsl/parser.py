@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import functools
+import re
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -262,29 +263,38 @@ def _end_position(source: str) -> tuple[int, int]:
     return line, len(last) + 1
 
 
+_FORALL = re.compile(r"(?<![A-Za-z0-9_])forall(?![A-Za-z0-9_])")
+_FORALL_LINE = re.compile(r"^.*forall.*$", re.M)
+
+
 def _check_nesting(source: str, path: str) -> None:
     """Reject deep nesting before lark or any recursive pass sees it.
 
-    Counts bracket depth, runs of unary minus, and ``|`` bars per line (each pair of bars
-    nests one level), so that no later stage recurses more than about ``MAX_NESTING`` deep.
+    Counts bracket depth, runs of unary minus, ``|`` bars per line (each pair of bars nests
+    one level) and ``forall`` quantifiers per line, so that no later stage recurses more than
+    about ``MAX_NESTING`` deep.
     """
     depth = 0
     minus_run = 0
     bars = 0
     line, col_start = 1, 0
 
-    def fail(i: int, what: str) -> SpecSyntaxError:
+    def fail(i: int, what: str, hint: str = "split the expression into named signals or constants") -> SpecSyntaxError:
         col = i - col_start + 1
         err = spec_error(
-            SpecSyntaxError,
-            f"{what} nested more than {MAX_NESTING} deep",
-            Span(path, line, col, line, col),
-            source,
-            hint="split the expression into named signals or constants",
+            SpecSyntaxError, f"{what} nested more than {MAX_NESTING} deep", Span(path, line, col, line, col), source, hint=hint
         )
         assert isinstance(err, SpecSyntaxError)
         return err
 
+    if source.count("forall") > MAX_NESTING:  # a formula sits on one line: count quantifiers per line
+        for m in _FORALL_LINE.finditer(source):
+            if len(_FORALL.findall(m.group(0))) > MAX_NESTING:
+                start = m.start()
+                line = source.count("\n", 0, start) + 1
+                col_start = start
+                nth = [f.start() for f in _FORALL.finditer(m.group(0))][MAX_NESTING]
+                raise fail(start + nth, "`forall` quantifiers", "quantify over fewer variables; a signal's free axes need none")
     for i, ch in enumerate(source):
         if ch in "([{":
             depth += 1

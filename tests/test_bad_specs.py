@@ -444,6 +444,83 @@ CASES = [
             "hint: constrain fewer steps or channels"
         ),
     ),
+    (
+        "signal_shape_mismatch",
+        PRO + "signal limbs[1..3] := obs[ch=1..4]\n",
+        SpecSemanticError,
+        6,
+        14,
+        (
+            "bad.sarp:6:14: error: `1..3` has 3 entries, but axis `ch=1..4` of `obs[ch=1..4]` has 4\n"
+            "    signal limbs[1..3] := obs[ch=1..4]\n"
+            "                 ^^^^\n"
+            "hint: write `1..4`"
+        ),
+    ),
+    (
+        "signal_head_count",
+        PRO + "signal both[a=1..10, b=1..4] := obs[ch=1..4]\n",
+        SpecSemanticError,
+        6,
+        13,
+        (
+            "bad.sarp:6:13: error: signal `both` names 2 axes, but `obs[ch=1..4]` has 1 non-time axes (ch=1..4)\n"
+            "    signal both[a=1..10, b=1..4] := obs[ch=1..4]\n"
+            "                ^^^^^^^"
+        ),
+    ),
+    (
+        "divide_by_signal",
+        NAV + "constraint c: 1 / v <= 2\n",
+        SpecSemanticError,
+        5,
+        15,
+        (
+            "bad.sarp:5:15: error: cannot divide by a signal\n"
+            "    constraint c: 1 / v <= 2\n"
+            "                  ^^^^^\n"
+            "hint: only division by constants is allowed"
+        ),
+    ),
+    (
+        "predictor_reads_feature",
+        "state obs[4]\naction act[2]\nfeature z[2]\npredictor input = [obs, z]\nconstraint c: z <= 1\n",
+        SpecSemanticError,
+        4,
+        25,
+        (
+            "bad.sarp:4:25: error: the predictive model's input cannot contain its own output `z`\n"
+            "    predictor input = [obs, z]\n"
+            "                            ^\n"
+            "hint: the predictor input is built from the state and the action"
+        ),
+    ),
+    (
+        "certify_gap",
+        NAV + "constraint c: v <= 1 m/s\ncertify d:\n    over scan in [0, 1] m\n    ensure c\n",
+        SpecSemanticError,
+        6,
+        1,
+        (
+            "bad.sarp:6:1: error: certify `d` leaves 4 state entries unbounded: obs[i=11], obs[i=12], obs[i=13], obs[i=14]\n"
+            "    certify d:\n"
+            "    ^\n"
+            "hint: add `over ... in [lo, hi]` for them, or bound the whole state with `over obs in [lo, hi]`"
+        ),
+    ),
+    (
+        "forall_too_deep",
+        NAV + "constraint c: " + "".join(f"forall k{i} in 1..1: " for i in range(70)) + "v <= 1 m/s\n",
+        SpecSyntaxError,
+        5,
+        1285,
+        (
+            "bad.sarp:5:1285: error: `forall` quantifiers nested more than 64 deep\n"
+            "    ... in 1..1: forall k62 in 1..1: forall k63 in 1..1: forall k64 in 1..1: forall k65 in 1..1: forall k66...\n"
+            "                                                         ^\n"
+            "hint: quantify over fewer variables; a signal's free axes need none"
+        ),
+    ),
 ]
 
 

@@ -111,8 +111,20 @@ def test_generated_statements_on_a_valid_header() -> None:
         "state x[4]\naction a[2]\nconstraint c: " + " + ".join(["a[1]"] * 3_000) + " <= 1\n",  # a long flat sum
         "state x[4]\naction a[2]\n" + "constraint: a <= 1\n" * 1_000,  # many statements
         "\ufeffstate x[4]\naction a[2]\nconstraint c: a <= 1\n",  # a byte-order mark is fine
+        "state x[4]\naction a[2]\nconst big = 1e15 * 1e15 * 1e300 * 1e300\nconstraint c: a <= big\n",  # overflow to inf
+        "state x[4]\naction a[2]\nconst z = 0\nconstraint c: a <= 1 / z\n",
+        "state x[4]\naction a[2]\nconstraint c: " + "".join(f"forall k{i} in 1..1: " for i in range(5000)) + "a[1] <= 1\n",
+        "state x[4]\naction a[2]\nconstraint c: " + " and ".join(["a[1] <= 1"] * 2000) + "\n",
+        "state x[4]\naction a[2]\nconstraint c: " + " <= ".join(["a[1]"] * 1000) + "\n",
+        "state x[4]\naction a[2]\nconstraint c: " + "q" * 100_000 + " <= 1\n",  # a 100k-character name
+        "state x[4]\naction a[2]\nconstraint c: a \x01<= 1\x7f\n",  # control characters
+        "state x[4]\r\naction a[2]\r\nconstraint c: a <= 1\r\n",  # CRLF line ends are fine
+        "",
     ],
-    ids=["1MB-line", "5000-digits", "1e400", "huge-axis", "huge-tensor", "huge-forall", "long-sum", "many-stmts", "bom"],
+    ids=[
+        *("1MB-line", "5000-digits", "1e400", "huge-axis", "huge-tensor", "huge-forall", "long-sum", "many-stmts", "bom"),
+        *("overflow", "div-zero", "5000-foralls", "2000-ands", "1000-chain", "long-name", "control-chars", "crlf", "empty"),
+    ],
 )
 def test_pathological_inputs_fail_fast_and_clean(text: str) -> None:
     t0 = time.perf_counter()
