@@ -97,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     from sarpdsl.lower import lower
 
     torch.set_num_threads(1)
+    load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     text = generate_spec(args.constraints)
 
     w0, c0 = time.perf_counter(), time.process_time()
@@ -143,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         "stages": {k: {"wall": _stats(v["wall"]), "cpu": _stats(v["cpu"])} for k, v in stages.items()},
         "target_ms": TARGET_MS,
         "meets_target": {
+            "parse_check_median_cpu": 1000 * statistics.median(stages["parse_check"]["cpu"]) < TARGET_MS,
+            "total_median_cpu": 1000 * statistics.median(stages["total"]["cpu"]) < TARGET_MS,
             "parse_check_median_wall": 1000 * statistics.median(stages["parse_check"]["wall"]) < TARGET_MS,
             "total_median_wall": 1000 * statistics.median(stages["total"]["wall"]) < TARGET_MS,
         },
@@ -151,7 +154,9 @@ def main(argv: list[str] | None = None) -> int:
             "torch_threads": torch.get_num_threads(),
             "platform": platform.platform(),
             "python": sys.version.split()[0],
+            "loadavg_1m_at_start": load0,
             "loadavg_1m_at_end": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+            "note": "wall exceeds CPU when other processes share the 2 cores; CPU time is the process's own work",
         },
         "versions": {
             "sarpdsl": sarpdsl.__version__,
