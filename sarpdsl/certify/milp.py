@@ -67,12 +67,18 @@ def milp_max_rows(
     *,
     time_limit: float = 30.0,
     stop_above: float | None = None,
+    cutoff: np.ndarray | None = None,
+    solver_options: dict[str, object] | None = None,
 ) -> MilpResult:
     """Maximise raw output ``rows`` (int (k,)) over the box [lower, upper] (each (Ds,)).
 
     ``pre``: per-layer (lb, ub), each (n_l,), sound bounds for this box. Rows are solved one
     by one; with ``stop_above`` the loop stops once a row's incumbent exceeds it (a candidate
     violation). Requires a ReLU-only network (`CompiledNet.relu_only`).
+    ``cutoff`` (k,): only decide whether row i can reach cutoff[i]. The constraint
+    ``out_i >= cutoff[i]`` lets the solver prune every branch whose LP bound is below it (much
+    faster than the exact maximum); if it is infeasible, the row's upper bound is
+    ``cutoff[i] + 1e-9 (1 + |cutoff[i]|)`` (the slack covers the solver's feasibility tolerance).
     """
     try:
         import cvxpy as cp
@@ -120,6 +126,12 @@ def milp_max_rows(
     coef = cp.Parameter(last.out_dim)
     t = cp.Variable()
     cons.append(t == coef @ out)
+    cut = cp.Parameter()
+    if cutoff is not None:
+        cutoff = np.asarray(cutoff, dtype=np.float64).reshape(-1)
+        if cutoff.shape != rows.shape or not np.all(np.isfinite(cutoff)):
+            raise CertificationError(f"cutoff needs one finite value per row ({rows.size}), got shape {cutoff.shape}")
+        cons.append(t >= cut)
     prob = cp.Problem(cp.Maximize(t), cons)
     uppers = np.full(rows.size, np.inf)
     best_state: np.ndarray | None = None
@@ -132,6 +144,7 @@ def milp_max_rows(
         "mip_feasibility_tolerance": _TOL,
         "primal_feasibility_tolerance": _TOL,
         "dual_feasibility_tolerance": _TOL,
+        **(solver_options or {}),
     }
     for i, r in enumerate(rows.tolist()):
         remaining = time_limit - (time.perf_counter() - t0)
@@ -141,6 +154,8 @@ def milp_max_rows(
         c = np.zeros(last.out_dim)
         c[r] = 1.0
         coef.value = c
+        if cutoff is not None:
+            cut.value = float(cutoff[i])
         try:
             prob.solve(solver=cp.HIGHS, time_limit=float(remaining), **opts)
         except cp.error.SolverError as exc:
@@ -167,6 +182,8 @@ def milp_max_rows(
                 best_value = value
                 best_state = np.clip(np.asarray(x.value, dtype=np.float64).reshape(-1), lower, upper)
                 best_row = int(r)
+        elif cutoff is not None and status == cp.INFEASIBLE:
+            ubr = float(cutoff[i]) + _TOL * (1.0 + abs(float(cutoff[i])))  # no input in the box reaches the cutoff
         else:
             exact = False
         uppers[i] = ubr

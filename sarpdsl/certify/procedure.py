@@ -31,7 +31,7 @@ import numpy as np
 
 from ..ir import Constraint
 from .backend import Backend, make_backend, preactivation_bounds
-from .compiler import CompiledNet
+from .compiler import ACT_SIGMOID, ACT_TANH, CompiledNet
 from .falsify import PlainModels, pgd_maximize, verify_states
 from .milp import count_unstable, milp_max_rows
 
@@ -47,6 +47,12 @@ class Options:
     time_budget: wall-clock seconds for this chunk's splitting (0 = no splitting).
     milp: ``auto`` (ReLU networks with <= milp_max_unstable unstable ReLUs in a node),
     ``never`` or ``always`` (every ReLU node that reaches the depth limit or is small enough).
+    milp_root_unstable / milp_root_share / milp_root_max_boxes: when at most
+    ``milp_root_max_boxes`` root boxes of a chunk are undecided, each with at most
+    ``milp_root_unstable`` unstable ReLUs (ReLU networks), each first gets one *cutoff* MILP
+    ("can any input reach residual -margin?") with up to ``milp_root_share`` of the remaining
+    time; on small hard networks this decides far faster than input splitting, which continues
+    only if the MILP times out. (Many open boxes go straight to input splitting.)
     """
 
     backend: str = "auto"
@@ -58,8 +64,12 @@ class Options:
     milp: str = "auto"
     milp_max_unstable: int = 24
     milp_time_limit: float = 10.0
+    milp_root_unstable: int = 128
+    milp_root_share: float = 0.8
+    milp_root_max_boxes: int = 4
     pgd_restarts: int = 8
     pgd_steps: int = 30
+    pgd_point_budget: int = 4096  # root falsification: restarts per box = clip(budget / open boxes, pgd_restarts, 512)
     batch: int = 512
     region_cap: int = 64
 
@@ -220,9 +230,11 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
     # 2. falsify the undecided root boxes
     t0 = time.perf_counter()
     if open_idx:
+        # few open boxes get many restarts (a hard single box needs hundreds to reach its global max)
+        restarts = int(min(512, max(opts.pgd_restarts, opts.pgd_point_budget // len(open_idx))))
         _falsify(task, items, open_idx, [it.root_lower for it in (items[i] for i in open_idx)],
                  [it.root_upper for it in (items[i] for i in open_idx)], [1.0] * len(open_idx),
-                 restarts=opts.pgd_restarts, steps=opts.pgd_steps, salt=0)
+                 restarts=restarts, steps=opts.pgd_steps, salt=0, samples=max(64, 4 * restarts))
     falsify_time = time.perf_counter() - t0
     for i in open_idx:
         items[i].falsify_s += falsify_time / len(open_idx)
@@ -286,13 +298,15 @@ def _falsify(
     restarts: int,
     steps: int,
     salt: int,
+    samples: int = 64,
 ) -> list[bool]:
     """Search each box for a violation of its item's constraint; mark verified ones VIOLATED."""
     if not idx:
         return []
     seeds = [_seed(task.options.seed, items[i].box, items[i].constraint, salt) for i in idx]
     xs, vals = pgd_maximize(
-        task.net, [items[i].rows for i in idx], np.stack(lowers), np.stack(uppers), seeds, restarts=restarts, steps=steps
+        task.net, [items[i].rows for i in idx], np.stack(lowers), np.stack(uppers), seeds, restarts=restarts, steps=steps,
+        samples=samples,
     )
     found = [False] * len(idx)
     cand = [j for j in range(len(idx)) if vals[j] > 0 and items[idx[j]].verdict is None]
@@ -342,9 +356,12 @@ def _branch_and_bound(
         heapq.heappush(heap, _Node(-it.root_ub, seq, i, it.root_lower, it.root_upper, 0, it.root_ub, root_scores[i],
                                    root_rows.get(i)))
         seq += 1
-    # MILP directly on small root problems
+    # MILP directly on small root problems, then a cutoff MILP on moderately small hard ones
     if use_milp and heap:
-        heap = _milp_nodes(task, items, heap, force=False)
+        heap = _milp_nodes(task, items, heap, force=False, deadline=deadline)
+    if use_milp and heap and opts.milp_root_share > 0 and len(heap) <= opts.milp_root_max_boxes:
+        heap = _milp_nodes(task, items, heap, force=False, deadline=deadline, cutoff=True,
+                           max_unstable=opts.milp_root_unstable, share=opts.milp_root_share)
 
     def finalize(node: _Node, verdict: str, ub: float) -> None:
         it = items[node.item]
@@ -413,7 +430,7 @@ def _branch_and_bound(
                              restarts=2, steps=10, salt=seq)
             rest = [n for n, f in zip(undecided, found) if not f and items[n.item].verdict is None]
             if use_milp and rest:
-                rest_heap = _milp_nodes(task, items, rest, force=opts.milp == "always")
+                rest_heap = _milp_nodes(task, items, rest, force=opts.milp == "always", deadline=deadline)
                 rest = rest_heap
             for n in rest:
                 heapq.heappush(heap, n)
@@ -428,36 +445,58 @@ def _branch_and_bound(
             it.verdict = "HOLDS"
 
 
-def _milp_nodes(task: ChunkTask, items: list[_Item], nodes: list[_Node], *, force: bool) -> list[_Node]:
-    """Run the exact MILP on nodes with few unstable ReLUs; return the nodes still open."""
+def _milp_nodes(
+    task: ChunkTask,
+    items: list[_Item],
+    nodes: list[_Node],
+    *,
+    force: bool,
+    deadline: float,
+    cutoff: bool = False,
+    max_unstable: int | None = None,
+    share: float | None = None,
+) -> list[_Node]:
+    """Run the exact MILP on nodes with few unstable ReLUs; return the nodes still open.
+
+    Each solve is limited to ``milp_time_limit`` and the time left before ``deadline`` (with
+    ``share``: that share of the time left, split evenly over the remaining candidate nodes).
+    ``cutoff``: decide "residual >= -margin somewhere?" instead of computing the maximum.
+    """
     opts = task.options
     net = task.net
     margin = float(opts.margin)
+    limit_unstable = opts.milp_max_unstable if max_unstable is None else max_unstable
     live = [n for n in nodes if items[n.item].verdict is None]
     if not live:
         return []
     pre = preactivation_bounds(net, np.stack([n.lower for n in live]), np.stack([n.upper for n in live]))
     unstable = count_unstable(pre, net)
+    candidates = sum(1 for k in range(len(live)) if force or unstable[k] <= limit_unstable)
     keep: list[_Node] = []
     for k, node in enumerate(live):
         it = items[node.item]
         if it.verdict is not None:
             continue
-        if not (force or unstable[k] <= opts.milp_max_unstable):
+        left = deadline - time.perf_counter()
+        if not (force or unstable[k] <= limit_unstable) or left <= 0:
             keep.append(node)
             continue
+        time_limit = min(opts.milp_time_limit, left) if share is None else share * left / max(1, candidates)
+        candidates -= 1
         # rows already proved on this node need no MILP; solve the open ones, worst first
         row_ub = node.row_ub if node.row_ub is not None else np.full(it.rows.size, np.inf)
         order = np.argsort(-row_ub)
         open_rows = it.rows[order][row_ub[order] > -margin]
+        cut = _raw_cutoffs(net, open_rows, margin) if cutoff else None
         res = milp_max_rows(
             net,
             open_rows,
             node.lower,
             node.upper,
             [(lb[k], ub[k]) for lb, ub in pre],
-            time_limit=opts.milp_time_limit,
+            time_limit=time_limit,
             stop_above=_raw_zero_crossing(net, open_rows),
+            cutoff=cut,
         )
         it.milp_calls += 1
         # candidate violation from the incumbent: verify through the plain models
@@ -498,6 +537,30 @@ def _scatter_rows(net: CompiledNet, rows: np.ndarray, values: np.ndarray) -> np.
     full = np.full(net.out_dim, np.inf)
     full[rows] = values
     return full
+
+
+def _raw_cutoffs(net: CompiledNet, rows: np.ndarray, margin: float) -> np.ndarray | None:
+    """Per-row raw values whose MILP infeasibility proves residual <= -margin (None if a row has none).
+
+    The target residual is -margin - 1e-8 (1 + margin), pulled back through the monotone post-map;
+    the MILP's reported bound (cutoff + 1e-9 slack) then maps below -margin.
+    """
+    target = -margin - 1e-8 * (1.0 + margin)
+    out = np.empty(rows.size)
+    for i, r in enumerate(rows.tolist()):
+        kind = int(net.post_kind[r])
+        if kind == 0:
+            raw = target
+        else:
+            q = (target - float(net.post_offset[r])) / float(net.post_scale[r])
+            if kind == ACT_SIGMOID and 0.0 < q < 1.0:
+                raw = math.log(q) - math.log1p(-q)
+            elif kind == ACT_TANH and -1.0 < q < 1.0:
+                raw = math.atanh(q)
+            else:
+                return None  # the residual cannot reach the target, or always does: no useful cutoff
+        out[i] = raw - 4e-9 * (1.0 + abs(raw))
+    return out
 
 
 def _raw_zero_crossing(net: CompiledNet, rows: np.ndarray) -> float | None:
