@@ -24,7 +24,7 @@ from sarpdsl.certify import certify
 from sarpdsl.certify.backend import make_backend, preactivation_bounds
 from sarpdsl.certify.compiler import compile_constraints
 from sarpdsl.certify.examples import composed_example, constraint, navigation_spec, toy_layout, toy_spec
-from sarpdsl.certify.milp import milp_max_rows
+from sarpdsl.certify.milp import count_unstable, milp_max_rows
 from sarpdsl.ir import Gather
 from sarpdsl.models import mlp
 
@@ -297,3 +297,52 @@ def test_random_mlp_bounds_many_boxes_slow(idx: int) -> None:
         for m in ["ibp", "crown", "alpha-crown", "best"]:
             ub = make_backend(m).upper(net, lo[None], hi[None])[0]
             assert np.all(ub >= smax - TOL * (1 + np.abs(smax))), (m, ub, smax)
+
+
+@pytest.mark.parametrize("idx", range(3))
+def test_cutoff_milp_agrees_with_exact_maximum(idx: int) -> None:
+    """The cutoff MILP proves 'nothing reaches c' exactly when the exact maximum is below c."""
+    d_in, hidden = [(3, [8, 8]), (4, [10]), (2, [6, 6, 6])][idx]
+    torch.manual_seed(400 + idx)
+    policy = mlp(d_in, hidden, 1)
+    layout = toy_layout(d_in, 1)
+    a = Gather(np.array([layout.action_offset]), "a")
+    net = compile_constraints(layout, policy, None, [constraint("a", a, "<=", 0.0)])
+    lo, hi = -np.ones(d_in), np.ones(d_in)
+    pre = [(p[0][0], p[1][0]) for p in preactivation_bounds(net, lo[None], hi[None])]
+    exact = milp_max_rows(net, np.arange(1), lo, hi, pre, time_limit=30)
+    assert exact.exact
+    above = milp_max_rows(net, np.arange(1), lo, hi, pre, time_limit=30, cutoff=np.array([exact.value + 1e-3]))
+    assert above.exact and above.state is None
+    assert exact.value <= above.upper[0] <= exact.value + 1e-3 + 1e-8
+    below = milp_max_rows(net, np.arange(1), lo, hi, pre, time_limit=30, cutoff=np.array([exact.value - 1e-3]))
+    assert below.state is not None and below.value >= exact.value - 1e-3 - 1e-7
+    with torch.no_grad():
+        real = net.raw(torch.from_numpy(below.state[None]))[0, 0].item()
+    assert real >= exact.value - 1e-3 - 1e-7
+
+
+def test_definite_verdicts_near_the_maximum_of_a_mid_sized_relu_net() -> None:
+    """A net with more unstable ReLUs than the node MILP takes (the root cutoff-MILP path): thresholds 1e-3 from the max."""
+    torch.manual_seed(31)
+    policy = mlp(5, [16, 16], 1)
+    layout = toy_layout(5, 1)
+    a = Gather(np.array([layout.action_offset]), "a")
+    lo, hi = -np.ones(5), np.ones(5)
+    net = compile_constraints(layout, policy, None, [constraint("a", a, "<=", 0.0)])
+    pre = preactivation_bounds(net, lo[None], hi[None])
+    assert int(count_unstable(pre, net)[0]) > 24
+    exact = milp_max_rows(net, np.arange(1), lo, hi, [(p[0][0], p[1][0]) for p in pre], time_limit=60)
+    assert exact.exact
+    for delta, expect in ((1e-3, "HOLDS"), (-1e-3, "VIOLATED")):
+        thr = exact.value + delta
+        spec = toy_spec(layout, [constraint("a", a, "<=", thr)], lower=lo, upper=hi)
+        entry = certify(spec, policy, None, time_budget=30, seed=1).constraints[0]
+        assert entry.verdict == expect, (delta, entry)
+        if expect == "HOLDS":
+            assert exact.value <= entry.upper_bound <= thr - entry.margin
+        else:
+            assert entry.counterexample is not None
+            with torch.no_grad():
+                v = copy.deepcopy(policy).double()(torch.tensor([entry.counterexample["state"]], dtype=torch.float64))
+            assert v.item() > thr

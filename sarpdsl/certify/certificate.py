@@ -182,11 +182,19 @@ class Certificate:
         for c in self.constraints:
             unit = f" {c.unit}" if c.unit else ""
             frac = c.volume_fraction
-            lines.append(
+            line = (
                 f"{c.verdict:<9} {c.name} @ {c.domain}: upper bound {c.upper_bound:.6g}{unit} vs threshold "
                 f"{c.threshold:.6g}{unit} (margin {c.margin:g}); boxes {c.boxes.get('holds', 0)}/{c.boxes.get('total', 0)} "
                 f"proved; volume proved {frac.get('holds', 0.0):.3%}"
             )
+            if c.verdict == "UNKNOWN":
+                line += f", undecided {frac.get('unknown', 0.0):.3%} (budget spent)"
+            cex = c.counterexample
+            if c.verdict == "VIOLATED" and cex is not None:
+                state = [float(v) for v in cex.get("state", [])]
+                shown = ", ".join(f"{v:.6g}" for v in state[:6]) + (", ..." if len(state) > 6 else "")
+                line += f"; counterexample value {float(cex['value']):.6g}{unit} at s = [{shown}] (plain models, float64)"
+            lines.append(line)
         return "\n".join(lines)
 
     def to_json(self) -> dict[str, Any]:
