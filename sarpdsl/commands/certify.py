@@ -32,7 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--predictor", help="predictive model (.onnx or .sarpmodel), if the spec declares one")
     p.add_argument("--samples", help="states for `around samples` domains: .npy (M, Ds) or .npz with one array or `states`")
     p.add_argument("--out", default="certificate", help="output directory (default: ./certificate)")
-    p.add_argument("--backend", default="auto", help="bound backend: auto (default), ibp, crown, alpha-crown, crown-ibp or best")
+    p.add_argument("--backend", default="auto",
+                   help="bound backend: auto (default), ibp, crown, alpha-crown, crown-ibp, best or crown-bp (library CROWN)")
     p.add_argument("--margin", type=float, default=1e-6, help="HOLDS requires upper bound <= threshold - margin (default 1e-6)")
     p.add_argument("--time-budget", type=float, default=None, help="seconds of splitting for the whole run (default 60)")
     p.add_argument("--max-depth", type=int, default=None, help="maximum input-splitting depth (default 40)")
