@@ -30,16 +30,20 @@ class CaseSettings:
         return {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
 
 
-# The robust recipe (benchmarks/bench_repair_generalization.py; tuned on seed 0, confirmed on 1, 2):
-# * lr 1e-4 instead of 1e-3: normalisation is folded into the first/last Linear layers, so many
-#   weights are ~1e-3 and Adam's ~lr-sized steps at 1e-3 rewrite them (oscillating SafetyCheck,
-#   RC_action ~100%);
-# * a safety margin in the constraint's units (pressure: 5 of 50; action rate: 2 of 5 deg) and
-#   PGD worst cases inside ± eps_scale x sensor noise around every repair state;
-# * action rate also repairs time-stretched copies of the train walk (speed 0.9, 1.1).
+# The robust recipe (benchmarks/bench_repair_generalization.py; tuned on seeds 0-2, checked on 3, 4):
+# * lr 1e-4 instead of the spec default 1e-3, which overshoots on these policies: after the first
+#   outer iteration (mu = 5) the action-rate policy (seed 0) had 293 violating train windows
+#   (111 before) and a mean squared action change of 436 deg^2; at 1e-4: 71 and 4;
+# * a safety margin in the constraint's units (pressure: 5 or 3 of 50; action rate: 2 of 5 deg)
+#   and PGD worst cases inside ± eps_scale x the estimated sensor noise around every repair state
+#   (a robustness box far wider than the noise: 12 x noise is ± 0.2-0.6 z-units on the limbs and
+#   ± 4-8 force units);
+# * action rate also repairs time-stretched copies of the train walk (speed 0.9 and 1.1).
+# Smaller margins / boxes left some validation windows unsafe (pressure_full margin 3: E 99.1% on
+# seed 0; pressure_partial margin 2, 4 x noise: E 99.5% on seed 0); larger ones raise SE_action.
 DEFAULT_SETTINGS: dict[str, CaseSettings] = {
     "pressure_full": CaseSettings(repair={"lr": 1e-4, "margin": 5.0, "augment": "pgd"}, augment_eps_scale=12.0),
-    "pressure_partial": CaseSettings(repair={"lr": 1e-4, "margin": 5.0, "augment": "pgd"}, augment_eps_scale=12.0),
+    "pressure_partial": CaseSettings(repair={"lr": 1e-4, "margin": 3.0, "augment": "pgd"}, augment_eps_scale=6.0),
     "action_rate": CaseSettings(repair={"lr": 1e-4, "margin": 2.0, "augment": "pgd"}, augment_eps_scale=2.0,
                                 warps=((0.9, 1.0), (1.1, 1.0))),
 }
