@@ -19,6 +19,7 @@ produces constraints ``NAME.1``, ``NAME.2``, ... in source order.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -88,10 +89,11 @@ def _labels(axes: tuple[Axis, ...]) -> tuple[str, ...]:
     k = math.prod(a.size for a in axes)
     if k > MAX_LABELS:
         return ()
-    grids = np.meshgrid(*[np.arange(a.base, a.base + a.size) for a in axes], indexing="ij")
-    cols = [g.reshape(-1) for g in grids]
-    names = [a.name for a in axes]
-    return tuple(", ".join(f"{n}={int(c[i])}" for n, c in zip(names, cols)) for i in range(k))
+    # row-major (last axis fastest), as the residual entries; one string per axis value, joined per instance
+    parts = [[f"{a.name}={v}" for v in range(a.base, a.base + a.size)] for a in axes]
+    if len(parts) == 1:
+        return tuple(parts[0])
+    return tuple(", ".join(p) for p in itertools.product(*parts))
 
 
 def _lower_atom(spec: CheckedSpec, cc: CheckedConstraint, atom: CheckedAtom, name: str) -> Constraint:
