@@ -37,6 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _n(k: int, word: str) -> str:
+    return f"{k} {word}" + ("" if k == 1 else "s")
+
+
 def _num(v: float) -> str:
     return fmt_number(v) if np.isfinite(v) else repr(v)
 
@@ -89,8 +93,8 @@ def describe(spec: SpecIR, *, full: bool = False) -> str:
     lay = spec.layout
     n_scalar = sum(c.count for c in spec.constraints)
     out = [
-        f"{spec.path}: ok ({len(spec.constraints)} constraints, {n_scalar} scalar; {len(spec.monitors)} monitors; "
-        f"{len(spec.domains)} domains)"
+        f"{spec.path}: ok ({_n(len(spec.constraints), 'constraint')}, {n_scalar} scalar; "
+        f"{_n(len(spec.monitors), 'monitor')}; {_n(len(spec.domains), 'domain')})"
     ]
     out.append("tensors:")
     out.append(_tensor_line(lay.state, lay.state_offset))
