@@ -841,7 +841,7 @@ SPEC_FILES = {
 # How many evenly spaced validation (and eval) states get a ± eps certification box, and the
 # certification wall-clock budget per policy and split (full run / --quick).
 CERTIFY_SAMPLES, CERTIFY_TIME = 50, 15.0
-QUICK_CERTIFY_SAMPLES, QUICK_CERTIFY_TIME = 6, 3.0
+QUICK_CERTIFY_SAMPLES, QUICK_CERTIFY_TIME = 4, 3.0
 # The paper's Table II efficacy E (%) for the three cases.
 PAPER_E = {"pressure_full": 99.0, "pressure_partial": 100.0, "action_rate": 99.0}
 
@@ -950,6 +950,7 @@ def run_case(
     certify_samples: int = 200,
     certify_time_budget: float = 60.0,
     certify_eps8: np.ndarray | None = None,
+    certify_eval_original: bool = True,
     do_certify: bool = True,
     do_replay: bool = True,
     checkpoint: str | Path | None = None,
@@ -963,6 +964,7 @@ def run_case(
     ``certify_eps8`` (8,): per-channel box half-width (default `certify_eps` of the train
     split's `sensor_noise`). A Ctrl-C during repair saves the checkpoint and re-raises
     KeyboardInterrupt (rerunning with the same ``checkpoint`` resumes).
+    ``certify_eval_original=False`` certifies only the repaired policy around ``eval_walk`` states.
     """
     from ..metrics import evaluate
     from ..repair import repair
@@ -1055,21 +1057,22 @@ def run_case(
         ev_out: dict[str, Any] = {"table": table_row(m_ev, pm_ev), "metrics": m_ev, "n": len(ev)}
         if do_certify:
             ev_out["certification"] = _certify_both(spec, cert_doms, policy, repaired, predictor, ev.states,
-                                                    certify_samples, certify_time_budget, seed, progress, f"{case}/eval")
+                                                    certify_samples, certify_time_budget, seed, progress, f"{case}/eval",
+                                                    original=certify_eval_original)
         result["eval"] = ev_out
     return repaired, result, arrays
 
 
-def _certify_both(spec: Any, domains: list[Any], original: nn.Module, repaired: nn.Module, predictor: nn.Module,
+def _certify_both(spec: Any, domains: list[Any], original_policy: nn.Module, repaired: nn.Module, predictor: nn.Module,
                   states: np.ndarray, k: int, time_budget: float, seed: int, progress: bool,
-                  what: str) -> dict[str, Any]:
-    """Certify the repaired and the original policy on ± eps boxes around ``k`` evenly spaced
-    rows of ``states`` (N, Ds); ``time_budget`` seconds each."""
+                  what: str, original: bool = True) -> dict[str, Any]:
+    """Certify the repaired (and, with ``original``, the original) policy on ± eps boxes around
+    ``k`` evenly spaced rows of ``states`` (N, Ds); ``time_budget`` seconds each."""
     from ..certify import certify
 
     idx = _subsample(states.shape[0], k)
     out: dict[str, Any] = {"eps_per_channel": domains[0].eps[: domains[0].eps.shape[0] // H].tolist()}
-    for name, pol in (("repaired", repaired), ("original", original)):
+    for name, pol in (("repaired", repaired), ("original", original_policy))[: 2 if original else 1]:
         _progress(f"[{what}] certifying the {name} policy on {idx.size} ± eps boxes ...", progress)
         cert = certify(spec, pol, predictor, samples=states[idx], domains=domains, time_budget=time_budget, seed=seed)
         out[name] = certify_summary(cert, idx)
@@ -1158,7 +1161,8 @@ def run_demo(
             repaired, res, arr = run_case(
                 case, policy, predictor, seed=seed, quick=quick, train_walk=train_walk, validation_walk=val_walk,
                 eval_walk=eval_walk, certify_samples=n_cert, certify_time_budget=t_cert, certify_eps8=eps8,
-                do_certify=n_cert > 0, checkpoint=work / _checkpoint_name(case, seed, quick, policy, predictor),
+                do_certify=n_cert > 0, certify_eval_original=not quick,
+                checkpoint=work / _checkpoint_name(case, seed, quick, policy, predictor),
                 progress=progress,
             )
         except KeyboardInterrupt:
@@ -1182,6 +1186,7 @@ def run_demo(
         "certify_samples": n_cert,
         "certify_time_budget_s": t_cert,
         "certify_eps_scale": CERTIFY_EPS_SCALE,
+        "certify_eval_original": not quick,
         "eval_data": None if eval_data is None else str(eval_data),
         "settings": {c: DEFAULT_SETTINGS[c].to_json() for c in cases},
         "train_config": (TrainConfig.quick() if quick else TrainConfig()).to_json(),

@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated subset of pressure_full,pressure_partial,action_rate (default: all three)")
     parser.add_argument("--certify-samples", type=int, default=None, metavar="N",
                         help="number of evenly spaced validation (and eval) states to certify around; "
-                             "0 skips certification (default 50; 6 with --quick)")
+                             "0 skips certification (default 50; 4 with --quick)")
     parser.add_argument("--certify-time", type=float, default=None, metavar="SECONDS",
                         help="time budget (s) of the certification splitting phase, per policy and split "
                              "(default 15; 3 with --quick)")
