@@ -289,7 +289,7 @@ class NativeCrown(Backend):
 
     name = "crown"
 
-    def __init__(self, fallback: Backend | None = None, *, max_elements: int = 2_000_000) -> None:
+    def __init__(self, fallback: Backend | None = None, *, max_elements: int = 4_000_000) -> None:
         self.fallback = fallback
         self.max_elements = max_elements  # per chunk, of the (B, rows, width) coefficient tensor
 
