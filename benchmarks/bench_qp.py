@@ -12,7 +12,10 @@ Cases:
 For each case and method: the paper's metrics from sarpdsl.metrics.evaluate (E, SE_action,
 SE_state, safe % before/after, newly unsafe) on the repair set and on validation, the weight
 change ||Δθ|| (all parameters, and the last layer alone), wall and CPU seconds. QP repair is
-run with margin 0 and with a small margin (a generalisation aid, in the constraint's units).
+run over a sweep of margins (a generalisation aid, in the constraint's units: the repair set must
+satisfy residual <= -margin), optionally also on noise-augmented repair states (--augment-copies).
+The gradient SARP baselines are the paper's plain loop (spec defaults) and, for the prosthesis case,
+the case study's tuned recipe (sarpdsl.casestudies.prosthesis_settings.DEFAULT_SETTINGS).
 
     .venv/bin/python benchmarks/bench_qp.py [--seed 0] [--cases prosthesis_rate nav_speed]
 
@@ -60,17 +63,28 @@ def _metrics(spec: Any, orig: nn.Module, rep: nn.Module, pred: nn.Module | None,
     return {k: m.get(k) for k in keep}
 
 
+def _augmented(states: np.ndarray, eps: np.ndarray | None, copies: int, seed: int) -> np.ndarray:
+    """(N, Ds) states plus ``copies`` uniform perturbations of each inside ± eps: ((1+copies)·N, Ds)."""
+    if eps is None or copies <= 0:
+        return states
+    rng = np.random.default_rng(seed)
+    noise = rng.uniform(-1.0, 1.0, size=(copies, *states.shape)) * eps
+    return np.concatenate([states, (states[None] + noise).reshape(-1, states.shape[1]).astype(states.dtype)])
+
+
 def _run_qp(spec: Any, policy: nn.Module, pred: nn.Module | None, train: dict[str, Any], val: dict[str, Any],
-            margin: float, seed: int) -> dict[str, Any]:
+            margin: float, seed: int, eps: np.ndarray | None = None, copies: int = 0) -> dict[str, Any]:
     from sarpdsl.qp import qp_repair
 
+    states = _augmented(train["states"], eps, copies, seed)
     w0, c0 = time.perf_counter(), time.process_time()
-    out = qp_repair(spec, policy, pred, train["states"], margin=margin, seed=seed)
+    out = qp_repair(spec, policy, pred, states, margin=margin, seed=seed)
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     d_all, d_last = _param_delta(policy, out.policy)
     info = out.info
     return {
-        "method": "qp", "margin": margin, "safe_on_repair_set": out.safe, "status": info["status"],
+        "method": "qp", "margin": margin, "augment_copies": copies if eps is not None else 0,
+        "n_qp_states": int(states.shape[0]), "safe_on_repair_set": out.safe, "status": info["status"],
         "wall_s": wall, "cpu_s": cpu, "dtheta_all": d_all, "dtheta_last_layer": d_last,
         "repair_set": _metrics(spec, policy, out.policy, pred, train),
         "validation": _metrics(spec, policy, out.policy, pred, val),
@@ -94,6 +108,28 @@ def _run_sarp(spec: Any, policy: nn.Module, pred: nn.Module | None, train: dict[
         "dtheta_last_layer": d_last, "options": res.config.get("options"),
         "repair_set": _metrics(spec, policy, res.policy, pred, train),
         "validation": _metrics(spec, policy, res.policy, pred, val),
+    }
+
+
+def _run_sarp_recipe(spec: Any, policy: nn.Module, pred: nn.Module | None, train: dict[str, Any], val: dict[str, Any],
+                     seed: int) -> dict[str, Any]:
+    """Gradient SARP with the prosthesis case study's action-rate recipe (DEFAULT_SETTINGS['action_rate']:
+    margin, lr, PGD augmentation, time-stretched walks), through the case study's own `run_case`."""
+    from sarpdsl.casestudies import prosthesis as P
+    from sarpdsl.casestudies.prosthesis_settings import DEFAULT_SETTINGS
+
+    w0, c0 = time.perf_counter(), time.process_time()
+    rep, result, _ = P.run_case("action_rate", policy, pred, seed=seed, do_certify=False, do_replay=False)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    d_all, d_last = _param_delta(policy, rep)
+    return {
+        "method": "sarp_recipe", "settings": DEFAULT_SETTINGS["action_rate"].to_json(),
+        "safe_on_repair_set": bool(result["repair"]["safe_on_repair_set"]), "stop_reason": result["repair"]["stop_reason"],
+        "outer_iterations": result["repair"]["outer_iterations"], "n_repair_states": result["repair"]["n_repair_states"],
+        "wall_s": wall, "cpu_s": cpu, "repair_wall_s": result["repair"]["wall_s"], "repair_cpu_s": result["repair"]["cpu_s"],
+        "dtheta_all": d_all, "dtheta_last_layer": d_last,
+        "repair_set": _metrics(spec, policy, rep, pred, train),
+        "validation": _metrics(spec, policy, rep, pred, val),
     }
 
 
@@ -162,14 +198,26 @@ def nav_case(seed: int) -> tuple[Any, nn.Module, nn.Module | None, dict[str, Any
     return spec, policy, None, train, val, meta
 
 
-CASES = {"prosthesis_rate": (prosthesis_case, 0.5), "nav_speed": (nav_case, 0.02)}
+# (build, QP margins to sweep, augmentation copies). Augmentation adds uniform perturbations of every
+# repair state inside the spec's `around samples` eps box (the certification box: sensor noise).
+CASES = {"prosthesis_rate": (prosthesis_case, (0.0, 0.5, 1.0, 1.5)), "nav_speed": (nav_case, (0.0, 0.02, 0.05))}
+
+
+def _domain_eps(spec: Any) -> np.ndarray | None:
+    for d in spec.domains:
+        if getattr(d, "eps", None) is not None:
+            return np.asarray(d.eps, dtype=np.float32)
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
-    ap.add_argument("--no-sarp", action="store_true", help="skip the gradient SARP baseline")
+    ap.add_argument("--no-sarp", action="store_true", help="skip the gradient SARP baselines")
+    ap.add_argument("--augment-copies", type=int, default=0, metavar="K",
+                    help="also run QP on the repair states plus K uniform perturbations of each inside the spec's "
+                         "`around samples` eps box (default 0: off; slow, the QP grows K+1 times)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -184,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
         load = None
     results: dict[str, Any] = {
         "benchmark": "bench_qp",
-        "provenance": provenance({"seed": args.seed, "cases": args.cases, "sarp_baseline": not args.no_sarp}),
+        "provenance": provenance({"seed": args.seed, "cases": args.cases, "sarp_baseline": not args.no_sarp,
+                                   "augment_copies": args.augment_copies}),
         "machine": {"cpu_count": os.cpu_count(), "loadavg_at_start": load,
                     "note": "2 cores shared with other jobs; wall time includes contention, CPU time does not"},
         "metrics_definitions": "sarpdsl.metrics.evaluate (docs/repair.md); dtheta_* = Frobenius norm of the "
@@ -192,13 +241,17 @@ def main(argv: list[str] | None = None) -> int:
         "cases": {},
     }
     for name in args.cases:
-        build, margin = CASES[name]
+        build, margins = CASES[name]
+        copies = args.augment_copies
         _log(f"{name}: building data and models (seed {args.seed})")
         spec, policy, pred, train, val, meta = build(args.seed)
+        eps = _domain_eps(spec)
+        meta["augment_eps"] = None if eps is None else eps.tolist()
         case: dict[str, Any] = {"meta": meta, "runs": []}
-        for m in (0.0, margin):
-            _log(f"{name}: QP repair, margin {m}")
-            case["runs"].append(_run_qp(spec, policy, pred, train, val, m, args.seed))
+        variants = [(m, 0) for m in margins] + ([(m, copies) for m in margins if m > 0] if eps is not None and copies else [])
+        for m, k in variants:
+            _log(f"{name}: QP repair, margin {m}, {k} perturbed copies per state")
+            case["runs"].append(_run_qp(spec, policy, pred, train, val, m, args.seed, eps if k else None, k))
             r = case["runs"][-1]
             _log(f"  safe={r['safe_on_repair_set']} wall={r['wall_s']:.1f}s cpu={r['cpu_s']:.1f}s "
                  f"E_val={r['validation']['E']} SE_action_val={r['validation']['SE_action']}")
@@ -208,6 +261,12 @@ def main(argv: list[str] | None = None) -> int:
             r = case["runs"][-1]
             _log(f"  safe={r['safe_on_repair_set']} wall={r['wall_s']:.1f}s cpu={r['cpu_s']:.1f}s "
                  f"E_val={r['validation']['E']} SE_action_val={r['validation']['SE_action']}")
+            if name == "prosthesis_rate":
+                _log(f"{name}: SARP repair with the case study's recipe")
+                case["runs"].append(_run_sarp_recipe(spec, policy, pred, train, val, args.seed))
+                r = case["runs"][-1]
+                _log(f"  safe={r['safe_on_repair_set']} wall={r['wall_s']:.1f}s cpu={r['cpu_s']:.1f}s "
+                     f"E_val={r['validation']['E']} SE_action_val={r['validation']['SE_action']}")
         results["cases"][name] = case
         atomic_write_bytes(args.out, json.dumps(results, indent=1, default=float).encode())
     try:
