@@ -153,6 +153,12 @@ def test_report_numbers_match_saved_models(demo: dict[str, Any]) -> None:
                 a0, a1 = pol(s).double(), rep_pol(s).double()
             rc = 100.0 * float(torch.linalg.norm(a1 - a0) / torch.linalg.norm(a0))
             assert rc == pytest.approx(t["RC_action"], rel=1e-3, abs=1e-3), (case, split)
+            if split == "validation":
+                sig = rep["cases"][case]["validation"]["signals"]
+                for who, a in (("original", a0), ("repaired", a1)):
+                    rate = np.abs(np.diff(a.numpy(), axis=1)).max(axis=1)
+                    assert sig[who]["max_plan_rate"] == pytest.approx(float(rate.max()), rel=1e-5)
+                    assert abs(sig[who]["pct_windows_plan_rate_gt_5"] - 100.0 * float(np.mean(rate > 5.0))) <= 100.0 / n
 
 
 def test_replay_summary_matches_saved_models(demo: dict[str, Any]) -> None:
@@ -177,7 +183,8 @@ def test_html_is_self_contained_and_complete(demo: dict[str, Any]) -> None:
     assert len(re.findall(r'<img[^>]+src="data:image/png;base64,', html)) >= 4 * len(P.CASES)
     assert not re.search(r'(src|href)="https?://', html)
     for word in ("HOLDS", "VIOLATED", "UNKNOWN", "Sensor noise and certification eps", "Closed-loop replay",
-                 "Model accuracy", "Your walk (--eval-data)", "safe according to"):
+                 "Model accuracy", "Your walk (--eval-data)", "safe according to", "In closed loop",
+                 "Both constraints on the validation windows"):
         assert word in html, word
     assert "NOT representative" in html  # a quick run says so
 

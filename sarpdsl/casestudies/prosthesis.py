@@ -88,6 +88,7 @@ __all__ = [
     "DEFAULT_SETTINGS",
     "spec_path",
     "case_signals",
+    "signal_summary",
     "table_row",
     "run_case",
     "run_demo",
@@ -881,6 +882,18 @@ def case_signals(policy: nn.Module, predictor: nn.Module, windows: Windows) -> d
     }
 
 
+def signal_summary(sig: dict[str, np.ndarray]) -> dict[str, float]:
+    """Open-loop side-effect digest of `case_signals` over the windows: the largest predicted
+    force and plan rate, and the share (%) of windows whose prediction reaches 50 or whose plan
+    changes by more than 5 deg in one step (both constraints are shown for every case)."""
+    return {
+        "max_predicted_force": float(sig["max_force"].max()),
+        "pct_windows_force_ge_50": 100.0 * float(np.mean(sig["max_force"] >= 50.0)),
+        "max_plan_rate": float(sig["max_rate"].max()),
+        "pct_windows_plan_rate_gt_5": 100.0 * float(np.mean(sig["max_rate"] > 5.0)),
+    }
+
+
 def table_row(metrics: dict[str, Any], pressure_metrics: dict[str, Any]) -> dict[str, Any]:
     """The Table II analogue of one case on one split (keys are stable; percentages).
 
@@ -1041,6 +1054,10 @@ def run_case(
         "validation_after": case_signals(repaired, predictor, va),
         "validation_expert_ankle": va.actions,
         "validation_true_forces": va.features.reshape(len(va), Q, 8)[:, :, 4:],
+    }
+    result["validation"]["signals"] = {
+        "original": signal_summary(arrays["validation_before"]),
+        "repaired": signal_summary(arrays["validation_after"]),
     }
     if do_certify:
         result["certification"] = _certify_both(spec, cert_doms, policy, repaired, predictor, va.states,

@@ -33,7 +33,7 @@ from ..models import atomic_write_bytes
 from .prosthesis import CASE_TITLES, CHANNELS
 
 __all__ = ["REPORT_FORMAT", "EVAL_KEYS", "TABLE_KEYS", "write_report", "render_html", "weak_predictor_warnings",
-           "cert_sentences"]
+           "cert_sentences", "replay_sentence"]
 
 REPORT_FORMAT = "sarpdsl-prosthesis-report"
 TABLE_KEYS = ("E", "RC_pressure", "RC_action", "SE_state", "SE_action", "safe_pct_before", "safe_pct_after")
@@ -169,6 +169,25 @@ def _summary_row(case: str, res: dict[str, Any]) -> list[Any]:
             t["newly_unsafe"], cert["verdict"] if cert else "not run", counts, force, rate]
 
 
+def replay_sentence(case: str, rp: dict[str, Any]) -> str:
+    """Plain reading of one case's closed-loop replay (original vs repaired)."""
+    o, r = rp["original"], rp["repaired"]
+    if case.startswith("pressure"):
+        what, key = "a predicted force of 50 or more", "pct_steps_force_ge_50"
+    else:
+        what, key = "a plan changing by more than 5 deg in one step", "pct_steps_plan_rate_gt_5"
+    text = (f"In closed loop, {what} occurs in {o[key]:.1f}% of the steps with the original policy and {r[key]:.1f}% "
+            "with the repaired one.")
+    if r[key] > 0:
+        why = ("the predictor is fed the ankle trajectory the PD loop actually executes, not the plan itself"
+               if case.endswith("partial") else
+               "the policy sees the predicted forces fed back into its state instead of the recorded ones, and the "
+               "predictor is fed the ankle trajectory the PD loop actually executes, not the plan itself")
+        text += (f" Efficacy (E) is measured open loop on recorded states; here {why}, situations repair never saw, so "
+                 "the repaired policy can still break the constraint.")
+    return text
+
+
 def _table_rows(res: dict[str, Any]) -> list[list[Any]]:
     rows = []
     for split in ("train", "validation"):
@@ -294,6 +313,11 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
             parts.append(_hist(b["max_rate"], a["max_rate"], 5.0, "max |Δankle| per step in the 30-step plan (deg)",
                                f"{case}: action rate, validation"))
             parts.append(_signals(arr))
+        sg = res["validation"].get("signals")
+        if sg:
+            keys = ["max_predicted_force", "pct_windows_force_ge_50", "max_plan_rate", "pct_windows_plan_rate_gt_5"]
+            parts.append("<h4>Both constraints on the validation windows (open loop)</h4>")
+            parts.append(table(["policy", *keys], [[who, *[_fmt(sg[who][k]) for k in keys]] for who in ("original", "repaired")]))
         if "certification" in res:
             parts.append("<h4>Certification (± eps boxes around validation states)</h4>")
             parts.append(_cert_section(res["certification"]))
@@ -306,6 +330,7 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
                     "pct_steps_plan_rate_gt_5", "ankle_tracking_rmse_vs_recorded"]
             parts.append("<h4>Closed-loop replay of the validation walk</h4>")
             parts.append(table(["policy", *keys], [[who, *[_fmt(rp[who][k]) for k in keys]] for who in ("original", "repaired")]))
+            parts.append(f"<p>{esc(replay_sentence(case, rp))}</p>")
             if arr and "replay" in arr:
                 parts.append(_replay_plot(arr["replay"]))
     parts.append("<h2>What the certification verdicts mean</h2>" + _VERDICT_HELP)
