@@ -28,10 +28,11 @@ def _sarp(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "sarpdsl", *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=120)
 
 
-def test_version_matches_the_package() -> None:
-    proc = _sarp("--version")
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == f"sarp {sarpdsl.__version__}"
+def test_version_matches_the_package(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"sarp {sarpdsl.__version__}"
     assert sarpdsl.__version__ == importlib.metadata.version("sarpdsl")
 
 
@@ -72,19 +73,19 @@ def test_check_accepts_every_shipped_spec() -> None:
         assert f"specs/{p.name}: ok (" in proc.stdout
 
 
-def test_check_rejects_a_bad_spec_with_position_and_caret(tmp_path: Path) -> None:
+def test_check_rejects_a_bad_spec_with_position_and_caret(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "bad.sarp"
     bad.write_text("state obs[14]\naction act[2]\nsignal v := act[1] m/s\nconstraint s: v <= 0.9 m/s\nconstraint c: vv <= 1\n")
     good = SPECS[0]
-    proc = _sarp("check", str(good), str(bad))
-    assert proc.returncode == 1
-    assert f"{good}: ok" in proc.stdout  # the valid file is still reported
-    err = proc.stderr.splitlines()
+    assert main(["check", str(good), str(bad)]) == 1
+    out, stderr = capsys.readouterr()
+    assert f"{good}: ok" in out  # the valid file is still reported
+    err = stderr.splitlines()
     assert err[0] == f"{bad}:5:15: error: unknown signal `vv`"
     assert err[1] == "    constraint c: vv <= 1"
     assert err[2] == " " * (4 + 14) + "^^"
     assert err[3] == "hint: did you mean `v`?"
-    assert "Traceback" not in proc.stderr
+    assert "Traceback" not in stderr
 
 
 def test_check_missing_file_and_quiet_mode(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
