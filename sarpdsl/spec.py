@@ -33,14 +33,12 @@ def read_spec_text(path: str | os.PathLike[str]) -> str:
     p = Path(path)
     shown = str(path)
     try:
-        size = p.stat().st_size
-        if size > MAX_SPEC_BYTES:
-            raise spec_error(
-                SpecSyntaxError, f"spec file is {size} bytes, more than the limit {MAX_SPEC_BYTES}", None, None, path=shown
-            )
-        data = p.read_bytes()
+        with p.open("rb") as fh:
+            data = fh.read(MAX_SPEC_BYTES + 1)  # bounded: /dev/zero or a pipe has no size to check first
     except OSError as exc:
         raise spec_error(SpecSyntaxError, f"cannot read spec file: {exc.strerror or exc}", None, None, path=shown) from None
+    if len(data) > MAX_SPEC_BYTES:
+        raise spec_error(SpecSyntaxError, f"spec file is larger than the limit of {MAX_SPEC_BYTES} bytes", None, None, path=shown)
     return decode_spec_bytes(data, shown)
 
 

@@ -180,3 +180,18 @@ def test_binary_file_and_missing_file(tmp_path: Path) -> None:
         load_spec(f)
     with pytest.raises(SpecError, match="cannot read spec file"):
         load_spec(tmp_path / "missing.sarp")
+    with pytest.raises(SpecError, match="cannot read spec file"):
+        load_spec(tmp_path)  # a directory
+
+
+def test_oversized_and_endless_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import sarpdsl.spec as spec_mod
+
+    monkeypatch.setattr(spec_mod, "MAX_SPEC_BYTES", 1000)
+    f = tmp_path / "big.sarp"
+    f.write_text("# padding\n" * 200)
+    with pytest.raises(SpecError, match="larger than the limit of 1000 bytes"):
+        load_spec(f)
+    if Path("/dev/zero").exists():  # no size to check first: the read itself must be bounded
+        with pytest.raises(SpecError, match="larger than the limit"):
+            load_spec("/dev/zero")
