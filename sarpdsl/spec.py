@@ -12,6 +12,7 @@ source line with a caret, and a hint.
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path
 
 from . import ast as A
@@ -33,6 +34,11 @@ def read_spec_text(path: str | os.PathLike[str]) -> str:
     p = Path(path)
     shown = str(path)
     try:
+        mode = p.stat().st_mode
+        if stat.S_ISDIR(mode):
+            raise spec_error(SpecSyntaxError, "cannot read spec file: it is a directory", None, None, path=shown)
+        if not stat.S_ISREG(mode):  # opening a named pipe would block; a device may never end
+            raise spec_error(SpecSyntaxError, "cannot read spec file: not a regular file", None, None, path=shown)
         with p.open("rb") as fh:
             data = fh.read(MAX_SPEC_BYTES + 1)  # bounded: /dev/zero or a pipe has no size to check first
     except OSError as exc:

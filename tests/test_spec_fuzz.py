@@ -4,6 +4,7 @@ anything but `SarpError` (in practice `SpecError`), and never hang.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -192,6 +193,11 @@ def test_oversized_and_endless_files(tmp_path: Path, monkeypatch: pytest.MonkeyP
     f.write_text("# padding\n" * 200)
     with pytest.raises(SpecError, match="larger than the limit of 1000 bytes"):
         load_spec(f)
-    if Path("/dev/zero").exists():  # no size to check first: the read itself must be bounded
-        with pytest.raises(SpecError, match="larger than the limit"):
+    if Path("/dev/zero").exists():  # endless
+        with pytest.raises(SpecError, match="not a regular file"):
             load_spec("/dev/zero")
+    if hasattr(os, "mkfifo"):  # opening a pipe without a writer would block forever
+        fifo = tmp_path / "pipe.sarp"
+        os.mkfifo(fifo)
+        with pytest.raises(SpecError, match="not a regular file"):
+            load_spec(fifo)
