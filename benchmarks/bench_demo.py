@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_demo.py                 # seed 0, cold + warm
     .venv/bin/python benchmarks/bench_demo.py --seeds 0 1 2   # a cold run per seed, warm rerun of the first
+    .venv/bin/python benchmarks/bench_demo.py --predictor-study   # predictor variants -> bench_predictor_study.json
 
 Runs exactly what ``sarp demo prosthesis --out DIR`` runs (`sarpdsl.casestudies.prosthesis.run_demo`):
 training, repair, certification, closed-loop replay, report. "Cold" deletes DIR first (no trained
@@ -103,6 +104,50 @@ def _one(out: Path, seed: int, certify_samples: int | None, certify_time: float 
                 for obs, m in report["models"].items()}}
 
 
+def predictor_study(json_path: Path, seed: int) -> int:
+    """Train predictor variants per observation, *selected by the train-tail holdout* (the
+    validation split is reported, never used to choose), to see whether the weak force
+    prediction can be improved cheaply. Writes ``json_path``."""
+    import dataclasses
+
+    base = P.TrainConfig()
+    variants = {
+        "default (2x256)": base,
+        "input noise 0.1": dataclasses.replace(base, input_noise=0.1),
+        "input noise 0.3": dataclasses.replace(base, input_noise=0.3),
+        "weight decay 1e-3": dataclasses.replace(base, weight_decay=1e-3),
+        "linear skip path": dataclasses.replace(base, predictor_skip=True),
+        "2x128": dataclasses.replace(base, predictor_hidden=(128, 128)),
+        "2x512": dataclasses.replace(base, predictor_hidden=(512, 512)),
+    }
+    out: dict[str, Any] = {}
+    t_all, c_all = time.perf_counter(), time.process_time()
+    for obs in ("full", "partial"):
+        tr, va = P.load_windows("train", obs), P.load_windows("validation", obs)  # type: ignore[arg-type]
+        fit, hold = P.split_holdout(tr)
+        rows = {}
+        for name, cfg in variants.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            pred, info = P.train_predictor(fit, hold, seed=seed, config=cfg)
+            h, v = P.predictor_accuracy(pred, hold), P.predictor_accuracy(pred, va)
+            rows[name] = {"config": cfg.to_json(), "epochs": info["epochs_run"], "best_epoch": info["best_epoch"],
+                          "holdout_forces_r2": h["forces"]["r2"], "holdout_limbs_r2": h["limbs"]["r2"],
+                          "validation_forces_r2": v["forces"]["r2"], "validation_limbs_r2": v["limbs"]["r2"],
+                          "validation_force50_agreement": v["force50_agreement"],
+                          "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
+            print(f"  {obs:7s} {name:18s} holdout forces R2 {h['forces']['r2']:.3f}  validation {v['forces']['r2']:.3f}",
+                  file=sys.stderr, flush=True)
+        best = max(rows, key=lambda k: rows[k]["holdout_forces_r2"])
+        out[obs] = {"variants": rows, "chosen_by_holdout": best}
+    result = {"benchmark": "bench_demo --predictor-study", "seed": seed, "selection": "train-tail holdout forces R2",
+              "wall_s": time.perf_counter() - t_all, "cpu_s": time.process_time() - c_all,
+              "machine": {"nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(), "cpu": _cpu_model()},
+              "results": out, "provenance": provenance({"seed": seed})}
+    atomic_write_bytes(json_path, json.dumps(result, indent=1).encode())
+    print(f"wrote {json_path}: chosen by holdout: " + ", ".join(f"{o}: {r['chosen_by_holdout']}" for o, r in out.items()))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
@@ -112,7 +157,11 @@ def main() -> int:
     ap.add_argument("--certify-samples", type=int, default=None)
     ap.add_argument("--certify-time", type=float, default=None)
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "bench_demo.json"))
+    ap.add_argument("--predictor-study", action="store_true", help="only the predictor-variant study (1 thread)")
     args = ap.parse_args()
+    if args.predictor_study:
+        torch.set_num_threads(1)
+        return predictor_study(ROOT / "benchmarks" / "results" / "bench_predictor_study.json", args.seeds[0])
     torch.set_num_threads(args.threads)
     runs: list[dict[str, Any]] = []
     for seed in args.seeds:
