@@ -23,7 +23,7 @@ settings, models from ``train_models(observation="full", seed)`` cached under ru
 repaired on the train split to a full SafetyCheck; target <= 60 s of repair wall time on 2 cores.
 
     .venv/bin/python benchmarks/bench_repair.py [--sizes 1000 10000 100000] [--widths 128 512]
-        [--target-seeds 0 1 2] [--threads 2] [--skip-scaling] [--skip-target]
+        [--target-seeds 0 1 2] [--threads 2] [--budget 300] [--skip-scaling] [--skip-target] [--out FILE]
 
 Writes benchmarks/results/bench_repair.json (atomically): wall and CPU seconds per run, the
 machine (nproc, torch threads, load average before/after each run: the box is shared),
@@ -117,7 +117,7 @@ NOISE = np.array([0.05] * 4 + [1.0] * 4)  # the per-channel noise of `gait_state
 
 
 def run_scaling(sizes: list[int], widths: list[int], seed: int, big_epochs: int, budget: float, margin: float,
-                augment_n: int) -> list[dict[str, Any]]:
+                augment_n: int, no_margin_row: bool = True) -> list[dict[str, Any]]:
     from sarpdsl.repair import repair, safety_check
     from sarpdsl.spec import load_spec
 
@@ -141,7 +141,7 @@ def run_scaling(sizes: list[int], widths: list[int], seed: int, big_epochs: int,
             plan.append((augment_n, {"margin": margin, "augment": "pgd", "eps": eps, "time_budget": budget},
                          f"margin {margin:g} plus PGD augmentation (3 steps, eps = 2x sensor noise), as the case study; "
                          f"time budget {budget:g} s"))
-        if width == widths[0] and sizes:
+        if no_margin_row and width == widths[0] and sizes:
             plan.append((sizes[0], {"time_budget": budget}, "no_margin: built-in defaults only (margin 0), for comparison"))
         for n, opts, note in plan:
             s = pool[:n]
@@ -215,6 +215,7 @@ def run_target(seeds: list[int]) -> list[dict[str, Any]]:
 # ----------------------------------------------------------------------------- output
 
 _BODY: dict[str, Any] = {}
+_OUT = [OUT]  # where `_write` writes (--out)
 
 
 def _write_partial(key: str, rows: list[dict[str, Any]]) -> None:
@@ -226,8 +227,8 @@ def _write(body: dict[str, Any]) -> None:
     from sarpdsl.models import atomic_write_bytes
     from sarpdsl.repair import _jsonable
 
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(OUT, (json.dumps(_jsonable(body), indent=1, allow_nan=False) + "\n").encode())
+    _OUT[0].parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(_OUT[0], (json.dumps(_jsonable(body), indent=1, allow_nan=False) + "\n").encode())
 
 
 def main() -> int:
@@ -241,9 +242,12 @@ def main() -> int:
     ap.add_argument("--budget", type=float, default=300.0, help="time budget (s) of every scaling run")
     ap.add_argument("--margin", type=float, default=3.0, help="safety margin of the scaling runs (force units)")
     ap.add_argument("--augment-n", type=int, default=10000, help="N of the extra PGD-augmented row per width")
+    ap.add_argument("--out", type=Path, default=OUT, help=f"result JSON (default {OUT.relative_to(ROOT)})")
+    ap.add_argument("--skip-no-margin", action="store_true", help="no margin-0 comparison row")
     ap.add_argument("--skip-scaling", action="store_true")
     ap.add_argument("--skip-target", action="store_true")
     args = ap.parse_args()
+    _OUT[0] = args.out
     torch.set_num_threads(args.threads)
 
     from sarpdsl.provenance import provenance
@@ -264,10 +268,11 @@ def main() -> int:
     if not args.skip_target:
         run_target(args.target_seeds)
     if not args.skip_scaling:
-        run_scaling(args.sizes, args.widths, args.seed, args.big_epochs, args.budget, args.margin, args.augment_n)
+        run_scaling(args.sizes, args.widths, args.seed, args.big_epochs, args.budget, args.margin, args.augment_n,
+                    not args.skip_no_margin)
     _BODY["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     _write(_BODY)
-    _log(f"wrote {OUT}")
+    _log(f"wrote {_OUT[0]}")
     return 0
 
 
