@@ -243,3 +243,18 @@ def test_ast_equality_ignores_spans() -> None:
 def test_errors_are_spec_errors() -> None:
     with pytest.raises(SpecError):
         parse_spec("state x[4]\naction a[2]\nconstraint c: a <= \n")
+
+
+def test_only_the_parser_imports_lark() -> None:
+    import ast as pyast
+
+    pkg = Path(__file__).resolve().parent.parent / "sarpdsl"
+    importers = set()
+    for f in pkg.rglob("*.py"):
+        for node in pyast.walk(pyast.parse(f.read_text(encoding="utf-8"))):
+            mods = [a.name for a in node.names] if isinstance(node, pyast.Import) else []
+            if isinstance(node, pyast.ImportFrom) and node.module and node.level == 0:
+                mods = [node.module]
+            if any(m == "lark" or m.startswith("lark.") for m in mods):
+                importers.add(f.relative_to(pkg).as_posix())
+    assert importers == {"parser.py"}
