@@ -244,3 +244,32 @@ def test_violated_counterexamples_are_real(demo: dict[str, Any]) -> None:
                 assert value > e["threshold"] and value == pytest.approx(cx["value"], rel=1e-4, abs=1e-4), (case, who)
                 checked += 1
     assert checked > 0  # the quick models are far from certified: some counterexample must exist
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path: Path) -> None:
+    """A real SIGINT during repair: exit 130, no report, the message says how to resume; the same
+    command then finishes, reusing the trained models (and the repair checkpoint if one was saved)."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    args = ["demo", "prosthesis", "--quick", "--out", str(out), "--cases", "pressure_partial", "--certify-samples", "0"]
+    err = tmp_path / "err.txt"
+    with err.open("w") as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "sarpdsl", *args], cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                                stderr=fh, text=True)
+        t0 = time.monotonic()
+        while "outer/s" not in err.read_text() and time.monotonic() - t0 < 300 and proc.poll() is None:
+            time.sleep(0.2)
+        assert proc.poll() is None, "the demo finished before it could be interrupted"
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=120)
+    text = err.read_text()
+    assert proc.returncode == 130, text[-2000:]
+    assert "rerun the same command" in text and "Traceback" not in text
+    assert not (out / "report.json").exists() and not (out / "report.html").exists()
+    again = _sarp(*args)
+    assert again.returncode == 0, again.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["models"]["partial"]["from_cache"] is True
