@@ -78,6 +78,24 @@ def _constraint_lines(c: Constraint, full: bool) -> list[str]:
     ]
 
 
+def _predictor_text(idx: np.ndarray, n_sa: int) -> str:
+    """E.g. ``110 entries = concat(state, action)`` or ``70 entries: joint positions 0..3, 8..11, ...``."""
+    head = f"{idx.size} {'entry' if idx.size == 1 else 'entries'}"
+    if idx.size == n_sa and np.array_equal(idx, np.arange(n_sa)):
+        return f"{head} = concat(state, action)"
+    runs: list[str] = []
+    start = prev = int(idx[0])
+    for v in [*(int(x) for x in idx[1:]), None]:
+        if v is not None and v == prev + 1:
+            prev = v
+            continue
+        runs.append(str(start) if start == prev else f"{start}..{prev}")
+        if v is not None:
+            start = prev = v
+    shown = ", ".join(runs[:8]) + (f", ... ({len(runs)} runs)" if len(runs) > 8 else "")
+    return f"{head} taken from concat(state, action) at joint positions {shown}"
+
+
 def _options_line(o: RepairOptions) -> str:
     d = RepairOptions()
     parts = []
@@ -102,7 +120,7 @@ def describe(spec: SpecIR, *, full: bool = False) -> str:
     if lay.feature is not None:
         out.append(_tensor_line(lay.feature, lay.feature_offset))
         assert lay.predictor_input is not None
-        out.append(f"  predictor input: {lay.predictor_in_dim} entries of concat(state, action)")
+        out.append(f"  predictor input: {_predictor_text(lay.predictor_input, lay.state.size + lay.action.size)}")
     else:
         out.append("  no predictive model (constraints on state and action only)")
     out.append("constraints:")
