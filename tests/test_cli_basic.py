@@ -98,3 +98,12 @@ def test_check_missing_file_and_quiet_mode(tmp_path: Path, capsys: pytest.Captur
 def test_no_command_prints_help_and_fails(capsys: pytest.CaptureFixture[str]) -> None:
     assert main([]) == 2
     assert "usage: sarp" in capsys.readouterr().out
+
+
+def test_check_shows_a_partial_predictor_input() -> None:
+    from sarpdsl.commands.check import describe
+    from sarpdsl.spec import parse_spec
+
+    text = "state obs[t=3, ch=4]\naction a[2]\nfeature z[1]\npredictor input = [a, obs[ch=1..2]]\nconstraint c: z <= 1\n"
+    out = describe(parse_spec(text, "p.sarp"))
+    assert "predictor input: 8 entries taken from concat(state, action) at joint positions 12..13, 0..1, 4..5, 8..9" in out
