@@ -342,6 +342,11 @@ def repair(
     data: states (N, Ds) or a mapping with ``states`` and optionally ``actions`` (N, Da).
     ``options``: any `RepairOptions` field (mu0, beta, eta, mu_max, epochs, outer_iterations,
     lr, batch, tolerance, margin, time_budget), overriding the spec's ``repair { }`` block.
+    ``margin`` (an option): train on residual + margin; ``stop_fraction``: stop early once every
+    repair sample has residual <= tolerance - stop_fraction · margin. ``augment`` ("none",
+    "random", "pgd") with ``eps`` (scalar or (Ds,)), ``augment_copies`` and ``pgd_steps``: also
+    penalise perturbed states within s ± eps. ``reset_optimizer``: fresh Adam moments at every
+    outer iteration (μ changes by β between them).
     ``checkpoint``: a file written atomically after every outer iteration; ``resume=True``
     continues from it. ``callback(history_entry)`` runs after each outer iteration.
     Ctrl-C returns the best iterate so far with ``interrupted=True``.
