@@ -132,7 +132,7 @@ def run_scaling(sizes: list[int], widths: list[int], seed: int, big_epochs: int,
         for n in sizes:
             opts: dict[str, Any] = {"margin": margin, "time_budget": budget}
             note = f"built-in default repair options, margin {margin:g}, time budget {budget:g} s"
-            if n >= 100_000:
+            if n >= 100_000 and big_epochs != 10:
                 opts.update(epochs=big_epochs)
                 note += f"; epochs per outer iteration capped at {big_epochs} (default 10) to keep the run affordable"
             plan.append((n, opts, note))

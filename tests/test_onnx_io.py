@@ -170,7 +170,7 @@ def test_load_any_model_dispatches_and_never_unpickles(tmp_path: Path) -> None:
     marker = Path("/tmp/sarpdsl_c2_pickle_executed")
     marker.unlink(missing_ok=True)
     evil = tmp_path / "evil.sarpmodel"
-    evil.write_bytes(pickle.dumps({"format": "sarpdsl-model", "x": _Boom()}))
+    evil.write_bytes(pickle.dumps({"format": "sarpdsl-model", "x": _Boom()}, protocol=2))
     with pytest.raises(ModelFormatError, match="pickled code"):
         load_any_model(evil)
     assert not marker.exists()
