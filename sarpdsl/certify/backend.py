@@ -509,7 +509,8 @@ def _relaxed_step(
     su, cu = rx.full_upper()
     part = lam.clamp(min=0.0) if upper else lam.clamp(max=0.0)
     const = const + torch.bmm(part, cu.unsqueeze(-1)).squeeze(-1)
-    eff = lam * rx.slope_lo.unsqueeze(1) + part * (su - rx.slope_lo).unsqueeze(1)
+    # eff = lam * slope_lo + part * (slope_up - slope_lo), in place in `part` (one buffer, three passes)
+    eff = part.mul_((su - rx.slope_lo).unsqueeze(1)).addcmul_(lam, rx.slope_lo.unsqueeze(1))
     const = const + eff @ b
     return (eff.reshape(-1, n) @ w).reshape(nb, big_m, w.shape[1]), const
 
