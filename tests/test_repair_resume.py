@@ -100,7 +100,13 @@ def _env() -> dict[str, str]:
     return {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}
 
 
-def _wait_for_checkpoint(proc: subprocess.Popen[str], ckpt: Path, newer_than: int, timeout: float = 180) -> None:
+def _start(cmd: list[str], log: Path) -> subprocess.Popen[bytes]:
+    """Start ``cmd`` with its output in ``log`` (a file, not a pipe: a full pipe would block the child)."""
+    with log.open("wb") as fh:
+        return subprocess.Popen(cmd, env=_env(), stdout=fh, stderr=subprocess.STDOUT)
+
+
+def _wait_for_checkpoint(proc: subprocess.Popen[bytes], ckpt: Path, newer_than: int, timeout: float = 180) -> None:
     """Block until ``ckpt`` has been (re)written after ``newer_than`` (st_mtime_ns) or the run ends."""
     deadline = time.monotonic() + timeout
     while proc.poll() is None and time.monotonic() < deadline:
@@ -108,7 +114,7 @@ def _wait_for_checkpoint(proc: subprocess.Popen[str], ckpt: Path, newer_than: in
             return
         time.sleep(0.02)
     if proc.poll() is not None:
-        pytest.fail(f"repair finished before it could be interrupted: {proc.communicate()}")
+        pytest.fail(f"repair finished (status {proc.returncode}) before it could be interrupted")
     proc.kill()
     pytest.fail(f"no checkpoint after {timeout} s")
 
@@ -126,10 +132,10 @@ def test_cli_killed_then_interrupted_then_resumed(tmp_path: Path) -> None:
     ckpt = out / "checkpoint.sarpckpt"
 
     # 1. SIGKILL right after the first checkpoint: nothing can be cleaned up by the process itself
-    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = _start(cmd, tmp_path / "run1.log")
     _wait_for_checkpoint(proc, ckpt, newer_than=-1)
     proc.send_signal(signal.SIGKILL)
-    proc.communicate(timeout=60)
+    proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
     killed_at = int(load_checkpoint(ckpt)["iteration"])  # whatever moment the kill hit, the checkpoint is complete
     assert killed_at >= 1
@@ -140,12 +146,13 @@ def test_cli_killed_then_interrupted_then_resumed(tmp_path: Path) -> None:
 
     # 2. resume, then Ctrl-C after at least one more outer iteration: the best result so far is written
     mtime = ckpt.stat().st_mtime_ns
-    proc = subprocess.Popen([*cmd, "--resume"], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = _start([*cmd, "--resume"], tmp_path / "run2.log")
     _wait_for_checkpoint(proc, ckpt, newer_than=mtime)
     proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130, stderr
-    assert "--resume" in stderr
+    proc.wait(timeout=120)
+    output = (tmp_path / "run2.log").read_text()
+    assert proc.returncode == 130, output
+    assert "continue with --resume" in output
     report = json.loads((out / "repair.json").read_text())  # complete JSON, not a partial write
     assert report["result"]["interrupted"] is True
     assert report["result"]["info"]["resumed_from_iteration"] == killed_at
