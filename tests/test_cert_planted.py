@@ -82,6 +82,36 @@ def test_safe_part_of_the_domain_holds() -> None:
     assert cert.all_hold and cert.counterexamples().shape[0] == 0
 
 
+def test_spent_budget_is_unknown_with_its_volume() -> None:
+    """A true property that needs splitting, given no splitting budget: UNKNOWN, never HOLDS, with a sound bound."""
+    from sarpdsl.certify.backend import make_backend, preactivation_bounds
+    from sarpdsl.certify.compiler import compile_constraints
+    from sarpdsl.certify.milp import milp_max_rows
+    from sarpdsl.models import mlp
+
+    torch.manual_seed(400)
+    policy = mlp(3, [8, 8], 1)
+    layout = toy_layout(3, 1)
+    a = Gather(np.array([layout.action_offset]), "a")
+    lo, hi = -np.ones(3), np.ones(3)
+    net = compile_constraints(layout, policy, None, [constraint("a", a, "<=", 0.0)])
+    pre = [(p[0][0], p[1][0]) for p in preactivation_bounds(net, lo[None], hi[None])]
+    exact = milp_max_rows(net, np.arange(1), lo, hi, pre, time_limit=30)
+    assert exact.exact
+    thr = exact.value + 1e-3  # the property holds
+    assert make_backend("best").upper(net, lo[None], hi[None])[0, 0] > thr  # but the root bound cannot show it
+    spec = toy_spec(layout, [constraint("a", a, "<=", thr)], lower=lo, upper=hi)
+    cert = certify(spec, policy, None, time_budget=0.0)
+    entry = cert.constraints[0]
+    assert entry.verdict == "UNKNOWN" and cert.verdict == "UNKNOWN" and not cert.all_hold
+    assert entry.counterexample is None
+    assert entry.volume_fraction["unknown"] == 1.0 and entry.boxes["unknown"] == 1
+    assert entry.upper_bound >= exact.value
+    assert "undecided 100.000% (budget spent)" in cert.summary()
+    # the same query with a budget is decided
+    assert certify(spec, policy, None, time_budget=20.0).constraints[0].verdict == "HOLDS"
+
+
 def test_around_samples_counts_boxes() -> None:
     policy = _planted_policy()
     spec = _action_spec(None, None, eps=0.02)
