@@ -1,6 +1,6 @@
 """Soundness suite: every certified upper bound is >= the maximum found by dense sampling.
 
-* >= 20 random MLPs (ReLU and tanh, up to 3 hidden layers of 256) plus composed policy +
+* >= 20 random MLPs (ReLU, tanh and sigmoid, up to 3 hidden layers of 256) plus composed policy +
   predictor graphs with IR residuals (abs, Δ, max/min/sum, softmax, '>=' and '==');
   for IBP, CROWN, alpha-CROWN and the best-of backend; 10^5 samples per box, a third of
   them box vertices and a sixth near-vertex points (piecewise-linear maxima sit there);
@@ -63,7 +63,7 @@ def _sampled_max(net, lo: np.ndarray, hi: np.ndarray, rng: np.random.Generator, 
 
 
 NETS = [
-    # (in, hidden, out, activation) — 22 plain MLPs
+    # (in, hidden, out, activation) — 24 plain MLPs
     (2, [8], 1, "relu"),
     (3, [16, 16], 2, "relu"),
     (4, [32], 3, "tanh"),
@@ -86,6 +86,8 @@ NETS = [
     (6, [256, 256, 256], 2, "relu"),
     (5, [64, 64, 64], 2, "tanh"),
     (8, [12], 6, "relu"),
+    (4, [32, 32], 2, "sigmoid"),
+    (6, [64, 64, 64], 1, "sigmoid"),
 ]
 
 
