@@ -7,6 +7,9 @@ with two configurations:
 
 * ``paper``: the plain paper loop (`PAPER_SETTINGS`: the spec's repair defaults, no margin,
   no augmentation, stop at the first passing SafetyCheck);
+* ``paper_lrdecay``: the same loop with ``cap_lr_decay=0.5`` (halve the learning rate after
+  every outer iteration once μ is capped), so that it also passes the train SafetyCheck on
+  action rate (without it the loop oscillates at μ = mu_max): does passing on train transfer?
 * ``robust``: the case study's `DEFAULT_SETTINGS` (lr 1e-4, a safety margin, PGD worst cases
   within ± eps around the repair states, time-stretched walk copies for action rate).
 
@@ -41,7 +44,8 @@ from sarpdsl.provenance import provenance
 
 ROOT = Path(__file__).resolve().parent.parent
 CASES = ("pressure_full", "pressure_partial", "action_rate")
-CONFIGS = ("paper", "robust")
+CONFIGS = ("paper", "paper_lrdecay", "robust")
+PAPER_LRDECAY = CaseSettings(repair={"cap_lr_decay": 0.5})
 KEYS = ("E", "safe_pct_before", "safe_pct_after", "n_unsafe_before", "n_unsafe_after", "newly_unsafe",
         "max_residual_before", "max_residual_after", "RC_action", "RC_feature", "SE_action", "SE_state")
 SUMMARY_KEYS = ("E", "safe_pct_before", "safe_pct_after", "newly_unsafe", "SE_action", "SE_state", "RC_action")
@@ -50,6 +54,8 @@ SUMMARY_KEYS = ("E", "safe_pct_before", "safe_pct_after", "newly_unsafe", "SE_ac
 def settings_for(case: str, config: str) -> CaseSettings:
     if config == "paper":
         return PAPER_SETTINGS
+    if config == "paper_lrdecay":
+        return PAPER_LRDECAY
     if config == "robust":
         return DEFAULT_SETTINGS[case]
     raise ValueError(f"unknown config {config!r}")
@@ -131,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "benchmark": "bench_repair_generalization",
         "what": "repair on the train walk (prosthesis.run_case), metrics on the validation walk (sarpdsl/data/prosthesis)",
-        "settings": {"paper": PAPER_SETTINGS.to_json(), "robust": {c: DEFAULT_SETTINGS[c].to_json() for c in args.cases}},
+        "settings": {"paper": PAPER_SETTINGS.to_json(), "paper_lrdecay": PAPER_LRDECAY.to_json(),
+                     "robust": {c: DEFAULT_SETTINGS[c].to_json() for c in args.cases}},
         "summary": summarise(runs),
         "runs": runs,
         "wall_s": time.perf_counter() - w0,

@@ -223,7 +223,7 @@ def _options(base: RepairOptions, overrides: Mapping[str, Any]) -> RepairOptions
 
 
 _EXTRA_KEYS = ("method", "seed", "layers", "bc_weight", "augment", "eps", "augment_copies", "pgd_steps", "stop_fraction",
-               "reset_optimizer", "progress", "checkpoint", "resume", "callback")
+               "reset_optimizer", "cap_lr_decay", "progress", "checkpoint", "resume", "callback")
 
 
 def _linear_layers(policy: nn.Module) -> list[nn.Linear]:
@@ -328,6 +328,7 @@ def repair(
     pgd_steps: int = 3,
     stop_fraction: float = 0.5,
     reset_optimizer: bool = True,
+    cap_lr_decay: float = 1.0,
     progress: bool = True,
     checkpoint: str | os.PathLike[str] | None = None,
     resume: bool = False,
@@ -346,7 +347,8 @@ def repair(
     repair sample has residual <= tolerance - stop_fraction · margin. ``augment`` ("none",
     "random", "pgd") with ``eps`` (scalar or (Ds,)), ``augment_copies`` and ``pgd_steps``: also
     penalise perturbed states within s ± eps. ``reset_optimizer``: fresh Adam moments at every
-    outer iteration (μ changes by β between them).
+    outer iteration (μ changes by β between them). ``cap_lr_decay``: once μ has reached
+    ``mu_max``, multiply the learning rate by this factor after every outer iteration (1 = off).
     ``checkpoint``: a file written atomically after every outer iteration; ``resume=True``
     continues from it. ``callback(history_entry)`` runs after each outer iteration.
     Ctrl-C returns the best iterate so far with ``interrupted=True``.
@@ -368,6 +370,8 @@ def repair(
         raise RepairError(f"bc_weight must be finite and >= 0, got {bc_weight!r}")
     if bc_weight > 0 and a_star is None:
         raise RepairError("bc_weight > 0 needs expert actions: pass data={'states': ..., 'actions': ...}")
+    if not 0.0 < cap_lr_decay <= 1.0:
+        raise RepairError(f"cap_lr_decay must be in (0, 1], got {cap_lr_decay!r}")
     if not 0.0 <= stop_fraction <= 1.0:
         raise RepairError(f"stop_fraction must be in [0, 1], got {stop_fraction!r}")
     if int(augment_copies) < 1 or int(pgd_steps) < 1:
@@ -388,6 +392,7 @@ def repair(
         "pgd_steps": int(pgd_steps),
         "stop_fraction": float(stop_fraction),
         "reset_optimizer": bool(reset_optimizer),
+        "cap_lr_decay": float(cap_lr_decay),
         "eps": None if eps is None else np.asarray(eps, dtype=np.float64).tolist(),
         "n_samples": int(s.shape[0]),
         "spec": spec.path,
@@ -611,6 +616,10 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                 best_state = {kk: vv.detach().clone() for kk, vv in work.state_dict().items()}
             if use_lambda:
                 lam = torch.clamp(lam + opts.eta * vbar.mean(dim=0), min=0.0)
+            if entry["mu"] >= opts.mu_max and config["cap_lr_decay"] < 1.0:
+                # μ is capped: only a smaller step stops boundary samples flipping back and forth.
+                for group in opt.param_groups:
+                    group["lr"] *= config["cap_lr_decay"]
             mu = min(opts.beta * mu, opts.mu_max)
             if bool(ok_stop.all()):
                 stop_reason, finished = "safety_check_passed", True
