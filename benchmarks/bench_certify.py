@@ -244,6 +244,17 @@ def part2(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def jsonable(v: Any) -> Any:
+    """Non-finite floats as the strings "inf", "-inf", "nan" (strict JSON, like certificate.json)."""
+    if isinstance(v, dict):
+        return {k: jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
+    return v
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
@@ -273,7 +284,7 @@ def main() -> int:
     report["machine"]["load_end"] = _load()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(report, indent=2, allow_nan=True))
+    tmp.write_text(json.dumps(jsonable(report), indent=2, allow_nan=False))
     tmp.replace(args.out)
     print(f"wrote {args.out}")
     return 0
