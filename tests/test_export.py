@@ -318,3 +318,19 @@ def test_export_agrees_with_the_certifiers_own_compiler(activation: str) -> None
     residuals = net.residuals(torch.from_numpy(s)).numpy()
     thr = np.concatenate([[o.threshold] * o.count for o in outputs])
     np.testing.assert_allclose(y - thr, residuals, atol=1e-12, rtol=0)
+
+
+def test_lowering_memo_survives_recycled_ids() -> None:
+    """A temporary expression's id can be reused by the next one (CPython frees it at once); the
+    memo must not hand the second expression the first one's graph value (a flaky wrong export)."""
+    from sarpdsl.certify.export import _Graph, _Lowering
+
+    lower = _Lowering(_Graph(torch.float64), "x", DS + DA)
+    seen: dict[int, str] = {}
+    for k in range(200):
+        e = Linear(((1.0, Gather(np.array([k % DS]), "s")),), float(k))
+        name = lower(e)
+        if id(e) in seen:
+            assert name != seen[id(e)], "a recycled id returned another expression's value"
+        seen[id(e)] = name
+        del e

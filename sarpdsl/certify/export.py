@@ -228,13 +228,16 @@ class _Lowering:
         self.g = g
         self.x = x
         self.joint_dim = joint_dim
-        self.memo: dict[int, str] = {}
+        # Keyed by identity; the node is kept alive beside its value so that an id freed by a
+        # temporary expression (e.g. each constraint's oriented Linear) is never reused for another.
+        self.memo: dict[int, tuple[Expr, str]] = {}
 
     def __call__(self, e: Expr) -> str:
-        key = id(e)
-        if key not in self.memo:
-            self.memo[key] = self._lower(e)
-        return self.memo[key]
+        hit = self.memo.get(id(e))
+        if hit is None or hit[0] is not e:
+            hit = (e, self._lower(e))
+            self.memo[id(e)] = hit
+        return hit[1]
 
     def _lower(self, e: Expr) -> str:
         g = self.g
