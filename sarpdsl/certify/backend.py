@@ -436,10 +436,13 @@ class NativeCrown(Backend):
             corr_u = corr_l = None
             if 2 * rx.idx.shape[1] > wj.shape[0]:
                 # most neurons unstable: relax every column directly (two products instead of three)
-                lam0 = w[rows] if first else lam_u
-                lam_u, const_u = _relaxed_step(lam0, rx, wj, bj, const_u, upper=True)
+                if first:  # the same rows in every box (typical for wide boxes): keep them (m, n), unbatched
+                    lam0_u = lam0_l = w[rows[0]] if bool((rows == rows[:1]).all()) else w[rows]
+                else:
+                    lam0_u, lam0_l = lam_u, lam_l
+                lam_u, const_u = _relaxed_step(lam0_u, rx, wj, bj, const_u, upper=True)
                 if const_l is not None:
-                    lam_l, const_l = _relaxed_step(w[rows] if first else lam_l, rx, wj, bj, const_l, upper=False)
+                    lam_l, const_l = _relaxed_step(lam0_l, rx, wj, bj, const_l, upper=False)
                 shared = False
                 continue
             if rx.idx.shape[1]:
@@ -502,15 +505,23 @@ def _relaxed_step(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One backward step through a relaxed layer and its affine map, relaxing every column.
 
-    lam (B, M, n_j) -> (lam' (B, M, n_{j-1}), const' (B, M)); ``upper`` picks the upper
-    relaxation where lam > 0 (for an upper bound) or where lam < 0 (for a lower bound).
+    lam (B, M, n_j), or (M, n_j) when equal for every box -> (lam' (B, M, n_{j-1}), const' (B, M));
+    ``upper`` picks the upper relaxation where lam > 0 (for an upper bound) or where lam < 0
+    (for a lower bound).
     """
-    nb, big_m, n = lam.shape
     su, cu = rx.full_upper()
+    nb = su.shape[0]
     part = lam.clamp(min=0.0) if upper else lam.clamp(max=0.0)
-    const = const + torch.bmm(part, cu.unsqueeze(-1)).squeeze(-1)
-    # eff = lam * slope_lo + part * (slope_up - slope_lo), in place in `part` (one buffer, three passes)
-    eff = part.mul_((su - rx.slope_lo).unsqueeze(1)).addcmul_(lam, rx.slope_lo.unsqueeze(1))
+    d = (su - rx.slope_lo).unsqueeze(1)
+    if lam.dim() == 2:  # shared coefficients: clamp once, one batched buffer
+        big_m, n = lam.shape
+        const = const + cu @ part.T
+        eff = (part.unsqueeze(0) * d).addcmul_(lam.unsqueeze(0).expand(nb, -1, -1), rx.slope_lo.unsqueeze(1))
+    else:
+        _, big_m, n = lam.shape
+        const = const + torch.bmm(part, cu.unsqueeze(-1)).squeeze(-1)
+        # eff = lam * slope_lo + part * (slope_up - slope_lo), in place in `part` (one buffer, three passes)
+        eff = part.mul_(d).addcmul_(lam, rx.slope_lo.unsqueeze(1))
     const = const + eff @ b
     return (eff.reshape(-1, n) @ w).reshape(nb, big_m, w.shape[1]), const
 
