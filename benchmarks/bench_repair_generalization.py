@@ -8,8 +8,10 @@ with two configurations:
 * ``paper``: the plain paper loop (`PAPER_SETTINGS`: the spec's repair defaults, no margin,
   no augmentation, stop at the first passing SafetyCheck);
 * ``paper_lrdecay``: the same loop with ``cap_lr_decay=0.5`` (halve the learning rate after
-  every outer iteration once μ is capped), so that it also passes the train SafetyCheck on
-  action rate (without it the loop oscillates at μ = mu_max): does passing on train transfer?
+  every outer iteration once μ is capped), an attempt to stop the loop oscillating at
+  μ = mu_max. Measured (seeds 0-2): it passes the train SafetyCheck only on pressure_full and
+  action_rate seed 0 (elsewhere the lr decays to nothing first), and even where it passes on
+  train, validation E is low (action rate seed 0: 26.7%): fitting the repair set is not enough;
 * ``robust``: the case study's `DEFAULT_SETTINGS` (lr 1e-4, a safety margin, PGD worst cases
   within ± eps around the repair states, time-stretched walk copies for action rate).
 
