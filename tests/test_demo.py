@@ -273,3 +273,21 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path: Path) -> None:
     assert again.returncode == 0, again.stderr[-2000:]
     rep = json.loads((out / "report.json").read_text())
     assert rep["models"]["partial"]["from_cache"] is True
+
+
+def test_side_effect_warning_flags_jagged_pressure_repairs() -> None:
+    from sarpdsl.casestudies.prosthesis_report import side_effect_warnings
+
+    def sig(rate_pct: float, force_pct: float) -> dict[str, float]:
+        return {"pct_windows_plan_rate_gt_5": rate_pct, "max_plan_rate": 90.0, "pct_windows_force_ge_50": force_pct,
+                "max_predicted_force": 60.0}
+
+    cases = {
+        "pressure_full": {"validation": {"signals": {"original": sig(20, 40), "repaired": sig(92, 0)}}},
+        "pressure_partial": {"validation": {"signals": {"original": sig(20, 40), "repaired": sig(25, 0)}}},
+        "action_rate": {"validation": {"signals": {"original": sig(20, 40), "repaired": sig(0, 41)}}},
+    }
+    w = side_effect_warnings(cases)
+    assert len(w) == 1 and w[0].startswith("pressure_full") and "92%" in w[0] and "exploiting the predictor" in w[0]
+    cases["action_rate"]["validation"]["signals"]["repaired"] = sig(0, 70)
+    assert len(side_effect_warnings(cases)) == 2

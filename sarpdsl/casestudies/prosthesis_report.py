@@ -33,7 +33,7 @@ from ..models import atomic_write_bytes
 from .prosthesis import CASE_TITLES, CHANNELS
 
 __all__ = ["REPORT_FORMAT", "EVAL_KEYS", "TABLE_KEYS", "write_report", "render_html", "weak_predictor_warnings",
-           "cert_sentences", "replay_sentence"]
+           "cert_sentences", "replay_sentence", "side_effect_warnings"]
 
 REPORT_FORMAT = "sarpdsl-prosthesis-report"
 TABLE_KEYS = ("E", "RC_pressure", "RC_action", "SE_state", "SE_action", "safe_pct_before", "safe_pct_after")
@@ -80,6 +80,30 @@ def weak_predictor_warnings(models: dict[str, Any]) -> list[str]:
                     f"safe according to this predictor; where it is wrong, the repaired policy can be unsafe in reality, "
                     f"and repair may exploit the predictor's errors."
                 )
+    return out
+
+
+def side_effect_warnings(cases: dict[str, Any]) -> list[str]:
+    """Warnings when a repair breaks the *other* constraint far more often than the original policy
+    on validation (e.g. a pressure repair that makes the ankle plan jagged to fool the predictor)."""
+    out = []
+    for case, res in cases.items():
+        sg = res.get("validation", {}).get("signals")
+        if not sg:
+            continue
+        o, r = sg["original"], sg["repaired"]
+        if case.startswith("pressure") and r["pct_windows_plan_rate_gt_5"] > o["pct_windows_plan_rate_gt_5"] + 10.0:
+            out.append(
+                f"{case}: the repaired policy plans ankle changes of more than 5 deg per step in "
+                f"{r['pct_windows_plan_rate_gt_5']:.0f}% of the validation windows (original: "
+                f"{o['pct_windows_plan_rate_gt_5']:.0f}%; largest {r['max_plan_rate']:.0f} deg per step). Lower predicted "
+                "forces are bought with jagged plans no ankle can follow, far from the smooth recorded ankle trajectories the "
+                "predictor was trained on: the repair is "
+                "exploiting the predictor. The pressure spec does not limit the action rate; repair against both constraints.")
+        if case == "action_rate" and r["pct_windows_force_ge_50"] > o["pct_windows_force_ge_50"] + 10.0:
+            out.append(
+                f"{case}: the repaired policy's predicted force reaches 50 in {r['pct_windows_force_ge_50']:.0f}% of the "
+                f"validation windows (original: {o['pct_windows_force_ge_50']:.0f}%).")
     return out
 
 
@@ -279,6 +303,10 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
         "about predicted forces; where the predictor is wrong, a policy that is safe by this definition can be unsafe "
         "in reality, and repair can exploit the predictor's errors. See the model-accuracy table below.</p>"
     )
+    side = side_effect_warnings(report["cases"])
+    if side:
+        parts.append("<div class=\"note\"><b>Side-effect warning.</b><ul>" + "".join(f"<li>{esc(w)}</li>" for w in side)
+                     + "</ul></div>")
     warnings = weak_predictor_warnings(report["models"])
     if warnings:
         parts.append("<div class=\"note\"><b>Predictor warning.</b><ul>" + "".join(f"<li>{esc(w)}</li>" for w in warnings)
