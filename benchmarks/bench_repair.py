@@ -244,6 +244,8 @@ def main() -> int:
     ap.add_argument("--augment-n", type=int, default=10000, help="N of the extra PGD-augmented row per width")
     ap.add_argument("--out", type=Path, default=OUT, help=f"result JSON (default {OUT.relative_to(ROOT)})")
     ap.add_argument("--skip-no-margin", action="store_true", help="no margin-0 comparison row")
+    ap.add_argument("--update", action="store_true",
+                    help="keep the sections of an existing --out file that this run does not redo (runs are logged in `runs`)")
     ap.add_argument("--skip-scaling", action="store_true")
     ap.add_argument("--skip-target", action="store_true")
     args = ap.parse_args()
@@ -252,6 +254,12 @@ def main() -> int:
 
     from sarpdsl.provenance import provenance
 
+    if args.update and _OUT[0].is_file():
+        _BODY.update(json.loads(_OUT[0].read_text()))
+        _BODY.setdefault("runs", [{"command": _BODY.get("command"), "started": _BODY.get("started"),
+                                   "machine": _BODY.get("machine"), "provenance": _BODY.get("provenance"),
+                                   "sections": [k for k in ("target", "scaling") if k in _BODY]}])
+    sections = [name for name, skip in (("target", args.skip_target), ("scaling", args.skip_scaling)) if not skip]
     _BODY.update({
         "benchmark": "bench_repair",
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
@@ -263,8 +271,11 @@ def main() -> int:
                                   "target_seeds": args.target_seeds, "big_epochs": args.big_epochs,
                                   "budget": args.budget, "margin": args.margin,
                                   "augment_n": args.augment_n, "spec": str(SPEC.relative_to(ROOT))}),
-        "target": "prosthesis full-observation pressure case repaired to a full SafetyCheck in <= 60 s on 2 cores",
+        "target_goal": "prosthesis full-observation pressure case repaired to a full SafetyCheck in <= 60 s on 2 cores",
     })
+    if "runs" in _BODY:
+        _BODY["runs"].append({"command": _BODY["command"], "started": _BODY["started"], "machine": _BODY["machine"],
+                              "provenance": _BODY["provenance"], "sections": sections})
     if not args.skip_target:
         run_target(args.target_seeds)
     if not args.skip_scaling:
