@@ -52,7 +52,8 @@ class Options:
     ``milp_root_unstable`` unstable ReLUs (ReLU networks), each first gets one *cutoff* MILP
     ("can any input reach residual -margin?") with up to ``milp_root_share`` of the remaining
     time; on small hard networks this decides far faster than input splitting, which continues
-    only if the MILP times out. (Many open boxes go straight to input splitting.)
+    only if the MILP times out (on a box the MILP could not decide it rarely can, hence the
+    large share). Many open boxes go straight to input splitting.
     """
 
     backend: str = "auto"
@@ -65,7 +66,7 @@ class Options:
     milp_max_unstable: int = 24
     milp_time_limit: float = 10.0
     milp_root_unstable: int = 128
-    milp_root_share: float = 0.8
+    milp_root_share: float = 0.95
     milp_root_max_boxes: int = 4
     pgd_restarts: int = 8
     pgd_steps: int = 30
