@@ -1231,11 +1231,7 @@ def _ispan(e: A.IExpr) -> Span:
 
 
 def _join(a: Span, b: Span) -> Span:
-    if a.line == 0:
-        return b
-    if b.line == 0:
-        return a
-    return Span(a.path, a.line, a.column, b.end_line, b.end_column)
+    return a.to(b)
 
 
 def check(spec: A.Spec) -> CheckedSpec:

@@ -576,11 +576,7 @@ def out_span(node: Any) -> Span:
 
 
 def _join(a: Span, b: Span) -> Span:
-    if a.line == 0:
-        return b
-    if b.line == 0:
-        return a
-    return Span(a.path, a.line, a.column, b.end_line, b.end_column)
+    return a.to(b)
 
 
 def parse(text: str, path: str = "<string>") -> A.Spec:

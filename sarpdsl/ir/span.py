@@ -26,3 +26,11 @@ class Span:
     @staticmethod
     def unknown(path: str = "<generated>") -> Span:
         return Span(path, 0, 0, 0, 0)
+
+    def to(self, other: Span) -> Span:
+        """The span from the start of ``self`` to the end of ``other``; an unknown side yields the other."""
+        if self.line == 0:
+            return other
+        if other.line == 0:
+            return self
+        return Span(self.path, self.line, self.column, other.end_line, other.end_column)
