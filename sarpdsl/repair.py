@@ -11,7 +11,9 @@ B with the loss
 * ``v_ij = w_j · relu(r_j(x_i) + margin)`` with ``x_i = [s_i, π_θ(s_i), f(s_i, π_θ(s_i))]``, r the
   IR residual (holds iff <= 0), w_j the constraint's weight; ``v̄_j = mean_{i∈B} v_ij``;
 * ``L_B = mean_{i∈B} ||π_θ(s_i) - π_orig(s_i)||²`` (+ ``bc_weight`` · mean ||π_θ(s_i) - a*_i||²
-  when expert actions a* are given).
+  when expert actions a* are given; + ``smooth_weight`` · mean ||Δ_t π_θ(s_i) - Δ_t π_orig(s_i)||²,
+  Δ_t the step-to-step difference along the action's declared time axis, which keeps a repaired
+  plan as smooth as the original instead of letting it turn jagged to satisfy the constraints).
 
 After each outer iteration (``epochs`` passes over the shuffled repair set) the SafetyCheck
 evaluates every residual on the whole repair set, then the standard dual ascent
@@ -54,7 +56,7 @@ from torch import nn
 from .checkpoint import load_checkpoint, save_checkpoint
 from .compose import check_models, joint_forward
 from .errors import DataError, RepairError
-from .ir import RepairOptions, SpecIR
+from .ir import RepairOptions, SpecIR, TensorDecl
 from .metrics import as_tensor, evaluate, safe_mask
 from .models import model_hash
 from .penalty import CompiledPenalty, compile_penalty
@@ -222,8 +224,25 @@ def _options(base: RepairOptions, overrides: Mapping[str, Any]) -> RepairOptions
     return opts
 
 
-_EXTRA_KEYS = ("method", "seed", "layers", "bc_weight", "augment", "eps", "augment_copies", "pgd_steps", "stop_fraction",
-               "reset_optimizer", "cap_lr_decay", "progress", "checkpoint", "resume", "callback")
+_EXTRA_KEYS = ("method", "seed", "layers", "bc_weight", "smooth_weight", "augment", "eps", "augment_copies", "pgd_steps",
+               "stop_fraction", "reset_optimizer", "cap_lr_decay", "progress", "checkpoint", "resume", "callback")
+
+
+def _time_diff_axis(decl: TensorDecl) -> int:
+    """The position (0-based, without the batch dim) of ``decl``'s time axis, for Δ_t."""
+    if decl.time_axis is None:
+        raise RepairError(f"smooth_weight > 0 needs a time axis on {decl.role} `{decl.name}`{decl.shape_str()}, "
+                          "which declares none")
+    ax = decl.axes.index(decl.time_axis)
+    if decl.sizes[ax] < 2:
+        raise RepairError(f"smooth_weight > 0 needs at least 2 steps on {decl.role} `{decl.name}`{decl.shape_str()}")
+    return ax
+
+
+def _time_diff(a: torch.Tensor, decl: TensorDecl) -> torch.Tensor:
+    """(N, Da) flat actions -> (N, Da - Da / T) step-to-step differences along the time axis (T steps)."""
+    ax = _time_diff_axis(decl) + 1
+    return torch.diff(a.reshape(a.shape[0], *decl.sizes), dim=ax).reshape(a.shape[0], -1)
 
 
 def _linear_layers(policy: nn.Module) -> list[nn.Linear]:
@@ -322,6 +341,7 @@ def repair(
     seed: int = 0,
     layers: Any = None,
     bc_weight: float = 0.0,
+    smooth_weight: float = 0.0,
     augment: str = "none",
     eps: Any = None,
     augment_copies: int = 1,
@@ -346,7 +366,8 @@ def repair(
     ``margin`` (an option): train on residual + margin; ``stop_fraction``: stop early once every
     repair sample has residual <= tolerance - stop_fraction · margin. ``augment`` ("none",
     "random", "pgd") with ``eps`` (scalar or (Ds,)), ``augment_copies`` and ``pgd_steps``: also
-    penalise perturbed states within s ± eps. ``reset_optimizer``: fresh Adam moments at every
+    penalise perturbed states within s ± eps. ``smooth_weight`` (>= 0; needs an action with a
+    time axis): weight of mean ||Δ_t π_θ(s) - Δ_t π_orig(s)||² in the loss. ``reset_optimizer``: fresh Adam moments at every
     outer iteration (μ changes by β between them). ``cap_lr_decay``: once μ has reached
     ``mu_max``, multiply the learning rate by this factor after every outer iteration (1 = off).
     ``checkpoint``: a file written atomically after every outer iteration; ``resume=True``
@@ -370,6 +391,10 @@ def repair(
         raise RepairError(f"bc_weight must be finite and >= 0, got {bc_weight!r}")
     if bc_weight > 0 and a_star is None:
         raise RepairError("bc_weight > 0 needs expert actions: pass data={'states': ..., 'actions': ...}")
+    if smooth_weight < 0 or not math.isfinite(smooth_weight):
+        raise RepairError(f"smooth_weight must be finite and >= 0, got {smooth_weight!r}")
+    if smooth_weight > 0:
+        _time_diff_axis(spec.layout.action)  # fails early when the action has no time axis
     if not 0.0 < cap_lr_decay <= 1.0:
         raise RepairError(f"cap_lr_decay must be in (0, 1], got {cap_lr_decay!r}")
     if not 0.0 <= stop_fraction <= 1.0:
@@ -398,6 +423,8 @@ def repair(
         "spec": spec.path,
         "constraints": [c.name for c in spec.constraints],
     }
+    if smooth_weight > 0:  # only when used, so that existing checkpoints keep their config key
+        config["smooth_weight"] = float(smooth_weight)
 
     if method == "qp":
         return _repair_qp(spec, policy, predictor, s, a_star, opts, config, seed, qp_options, t_wall0, t_cpu0)
@@ -491,6 +518,8 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
     with torch.no_grad():
         r0, a0 = _full(spec, pen, original, predictor, s)
     viol0 = int((~safe_mask(r0, tol)).sum())
+    smooth_weight = float(config.get("smooth_weight", 0.0))
+    d0 = _time_diff(a0, lay.action) if smooth_weight > 0 else None
 
     g = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(trainable, lr=opts.lr)
@@ -572,10 +601,19 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                     loss = ((a - a0[idx]) ** 2).sum(dim=1).mean()
                     if bc_weight > 0 and a_star is not None:
                         loss = loss + bc_weight * ((a - a_star[idx]) ** 2).sum(dim=1).mean()
+                    if d0 is not None:
+                        loss = loss + smooth_weight * ((_time_diff(a, lay.action) - d0[idx]) ** 2).sum(dim=1).mean()
                     v = torch.relu(pen.residuals(x) + margin) * weights
                     if eps is not None:
                         sp = _perturb(spec, pen, work, predictor, sb, eps, copies, augment, pgd_steps, margin, g)
-                        vp = torch.relu(pen.residuals(joint_forward(lay, work, predictor, sp)) + margin) * weights
+                        xp = joint_forward(lay, work, predictor, sp)
+                        vp = torch.relu(pen.residuals(xp) + margin) * weights
+                        if d0 is not None:
+                            # keep the plan smooth at the perturbed states too (they shape the policy there)
+                            with torch.no_grad():
+                                dp0 = _time_diff(original(sp), lay.action)
+                            ap = xp[:, lay.action_offset : lay.action_offset + lay.action.size]
+                            loss = loss + smooth_weight * ((_time_diff(ap, lay.action) - dp0) ** 2).sum(dim=1).mean()
                         v = torch.cat([v, vp], dim=0)
                     total = loss + 0.5 * mu * (v**2).sum(dim=1).mean()
                     if use_lambda:
@@ -598,6 +636,8 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
             fid = float(((a_full - a0) ** 2).sum(dim=1).mean())
             if bc_weight > 0 and a_star is not None:
                 fid += bc_weight * float(((a_full - a_star) ** 2).sum(dim=1).mean())
+            if d0 is not None:
+                fid += smooth_weight * float(((_time_diff(a_full, lay.action) - d0) ** 2).sum(dim=1).mean())
             pen_val = float(0.5 * mu * (vbar**2).sum(dim=1).mean() + ((lam * vbar.mean(dim=0)).sum() if use_lambda else 0.0))
             k += 1
             entry = {

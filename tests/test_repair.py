@@ -17,6 +17,7 @@ import torch
 from _repair_toys import toy_models, toy_spec, toy_states
 
 from sarpdsl.errors import DataError, RepairError, ShapeError
+from sarpdsl.ir import SpecIR
 from sarpdsl.models import mlp, model_hash
 from sarpdsl.penalty import compile_penalty
 from sarpdsl.repair import _perturb, load_data, repair, safety_check
@@ -297,3 +298,62 @@ def test_cli_errors_are_clean_messages(tmp_path: Path, capsys: pytest.CaptureFix
         assert re.search(msg, err), err
         assert "Traceback" not in err
     assert not (tmp_path / "out" / "repair.json").exists()  # nothing was written for a failed run
+
+
+def _timed_spec(bound: float = 1.0) -> SpecIR:
+    """state x[i=4], action a[t=4] with time axis t, constraint a <= bound on all 4 steps."""
+    from _repair_toys import SPAN
+
+    from sarpdsl.ir import Constraint, Gather, Layout, SignalInfo, TensorDecl
+
+    layout = Layout(TensorDecl("state", "x", ("i",), (4,), None, SPAN), TensorDecl("action", "a", ("t",), (4,), "t", SPAN))
+    a_idx = np.arange(4, 8)
+    signals = {"a": SignalInfo("a", "action", ("t",), (4,), (1,), a_idx, None, "t", SPAN)}
+    cons = (Constraint("a_max", Gather(a_idx, "a"), "<=", bound, SPAN, axes=("t",), axis_sizes=(4,)),)
+    return SpecIR(path="<timed>", source="", layout=layout, signals=signals, constants={}, constraints=cons)
+
+
+def test_time_diff_follows_the_declared_time_axis() -> None:
+    from _repair_toys import SPAN
+
+    from sarpdsl.ir import TensorDecl
+    from sarpdsl.repair import _time_diff
+
+    a = torch.arange(12.0).reshape(2, 6) ** 2  # (N=2, ch=2 x t=3), row-major
+    decl = TensorDecl("action", "a", ("ch", "t"), (2, 3), "t", SPAN)
+    want = torch.diff(a.reshape(2, 2, 3), dim=2).reshape(2, 4)
+    assert torch.equal(_time_diff(a, decl), want)
+    decl_t_first = TensorDecl("action", "a", ("t", "ch"), (3, 2), "t", SPAN)
+    assert torch.equal(_time_diff(a, decl_t_first), torch.diff(a.reshape(2, 3, 2), dim=1).reshape(2, 4))
+
+
+def test_smooth_weight_keeps_the_change_smooth() -> None:
+    spec = _timed_spec()
+    torch.manual_seed(0)
+    policy = mlp(4, [16, 16], 4)
+    with torch.no_grad():
+        policy[-1].bias.add_(0.3)
+        policy[-1].weight.mul_(3.0)
+    s = toy_states(300)
+    with torch.no_grad():
+        a0 = policy(s)
+
+    def roughness(res: object) -> float:  # mean squared step-to-step difference of the change
+        with torch.no_grad():
+            d = res.policy(s) - a0  # type: ignore[attr-defined]
+        return float((torch.diff(d, dim=1) ** 2).sum(dim=1).mean())
+
+    plain = repair(spec, policy, None, s, progress=False, seed=0)
+    smooth = repair(spec, policy, None, s, smooth_weight=5.0, progress=False, seed=0)
+    assert plain.violations_before > 0 and plain.safe and smooth.safe
+    assert smooth.config["smooth_weight"] == 5.0 and "smooth_weight" not in plain.config
+    assert roughness(smooth) < 0.5 * roughness(plain)
+
+
+def test_smooth_weight_errors() -> None:
+    policy, _ = toy_models()
+    s = toy_states(50)
+    with pytest.raises(RepairError, match="time axis"):
+        repair(toy_spec(), policy, None, s, smooth_weight=1.0, progress=False)  # a[i=2] has no time axis
+    with pytest.raises(RepairError, match="smooth_weight must be"):
+        repair(toy_spec(), policy, None, s, smooth_weight=-1.0, progress=False)
