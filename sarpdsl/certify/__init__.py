@@ -144,7 +144,15 @@ def certify(
     domains: names (or CertifyDomain objects) to certify; default: all of the spec's domains.
     backend: ``auto`` | ``ibp`` | ``crown`` | ``alpha-crown`` | ``crown-ibp`` | ``best`` (see backend.py).
     margin: HOLDS requires upper_bound <= threshold - margin (absorbs float64 and solver round-off).
-    time_budget: total wall-clock seconds for splitting, shared by all chunks in proportion to their boxes.
+    time_budget: wall-clock seconds for bounding, falsification and splitting together, shared by the
+    chunks in proportion to their boxes (each chunk counts from its own start, so with an executor
+    running chunks in parallel the wall time is lower). Not covered: compiling the networks, the
+    one-off import cost of the first call (torch._dynamo via alpha-CROWN, several seconds cold) and
+    assembling the certificate. The root bound pass and one falsification round of 8 PGD restarts
+    per box always run, even past the budget (without them no box gets a verdict); every later step
+    (more restarts, a branch-and-bound batch, a MILP) starts only if its measured cost estimate fits
+    in the time left, so runs end close to the budget. Running out of time gives UNKNOWN, never a
+    different HOLDS/VIOLATED verdict.
     executor: ``.map(fn, items)``; None runs chunks in-process. Chunks are ``chunk_size`` root boxes.
     -> `Certificate`. Overall verdict: VIOLATED if any entry is, else UNKNOWN if any, else HOLDS.
     """

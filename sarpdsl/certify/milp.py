@@ -47,6 +47,7 @@ class MilpResult:
     row: int
     time_s: float
     binaries: int
+    build_s: float = 0.0  # wall seconds to build the cvxpy model (part of time_s, not interruptible)
 
 
 def count_unstable(pre: list[tuple[np.ndarray, np.ndarray]], net: CompiledNet) -> np.ndarray:
@@ -133,6 +134,7 @@ def milp_max_rows(
             raise CertificationError(f"cutoff needs one finite value per row ({rows.size}), got shape {cutoff.shape}")
         cons.append(t >= cut)
     prob = cp.Problem(cp.Maximize(t), cons)
+    build_s = time.perf_counter() - t0
     uppers = np.full(rows.size, np.inf)
     best_state: np.ndarray | None = None
     best_value = -math.inf
@@ -191,4 +193,4 @@ def milp_max_rows(
             if i < rows.size - 1:
                 exact = False
             break
-    return MilpResult(uppers, exact, best_state, best_value, best_row, time.perf_counter() - t0, n_bin)
+    return MilpResult(uppers, exact, best_state, best_value, best_row, time.perf_counter() - t0, n_bin, build_s)

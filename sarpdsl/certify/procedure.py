@@ -44,7 +44,13 @@ class Options:
 
     backend: ``auto`` (CROWN ∩ IBP everywhere, alpha-CROWN on undecided root boxes, MILP at
     small ReLU nodes) or one of ``ibp | crown | alpha-crown | crown-ibp | best``.
-    time_budget: wall-clock seconds for this chunk's splitting (0 = no splitting).
+    time_budget: wall-clock seconds for the whole chunk, counted from the start of `solve_chunk`:
+    root bounds, falsification and splitting (0 = bound + one falsification round, no splitting).
+    The root bound pass and the first falsification round (``pgd_restarts`` per box) always run,
+    so a chunk whose root bounds alone take longer overruns by that; every later step starts only
+    if its measured-cost estimate fits in the time left, so the overrun is at most one estimate
+    error (plus HiGHS's time-limit granularity).
+    falsify_share: share of the time left after the root bounds that root falsification may use.
     milp: ``auto`` (ReLU networks with <= milp_max_unstable unstable ReLUs in a node),
     ``never`` or ``always`` (every ReLU node that reaches the depth limit or is small enough).
     milp_root_unstable / milp_root_share / milp_root_max_boxes: when at most
@@ -71,6 +77,7 @@ class Options:
     pgd_restarts: int = 8
     pgd_steps: int = 30
     pgd_point_budget: int = 4096  # root falsification: restarts per box = clip(budget / open boxes, pgd_restarts, 512)
+    falsify_share: float = 0.25  # root falsification beyond the first round may use this share of the time left
     batch: int = 512
     region_cap: int = 64
 
@@ -192,6 +199,7 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
     n_con = len(net.constraint_rows)
     bounder = _Bounder(net, opts)
     t_start = time.perf_counter()
+    deadline = t_start + max(0.0, float(opts.time_budget))
     items: list[_Item] = []
     for b in range(nb):
         for c in range(n_con):
@@ -201,6 +209,7 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
     # 1. bound every root box in one call
     t0 = time.perf_counter()
     res_ub, slopes = bounder.rows_ub(lower_chunk, upper_chunk)
+    per_box_bound = (time.perf_counter() - t0) / max(1, nb)  # wall s per box of one batched bound call
     root_scores: dict[int, np.ndarray] = {}
     root_rows: dict[int, np.ndarray] = {}
     for i, it in enumerate(items):
@@ -228,14 +237,10 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
             it.leaves.append((it.root_lower, it.root_upper, "HOLDS"))
     open_idx = [i for i, it in enumerate(items) if it.verdict is None]
 
-    # 2. falsify the undecided root boxes
+    # 2. falsify the undecided root boxes, within a share of the time left
     t0 = time.perf_counter()
     if open_idx:
-        # few open boxes get many restarts (a hard single box needs hundreds to reach its global max)
-        restarts = int(min(512, max(opts.pgd_restarts, opts.pgd_point_budget // len(open_idx))))
-        _falsify(task, items, open_idx, [it.root_lower for it in (items[i] for i in open_idx)],
-                 [it.root_upper for it in (items[i] for i in open_idx)], [1.0] * len(open_idx),
-                 restarts=restarts, steps=opts.pgd_steps, salt=0, samples=max(64, 4 * restarts))
+        _root_falsify(task, items, open_idx, deadline)
     falsify_time = time.perf_counter() - t0
     for i in open_idx:
         items[i].falsify_s += falsify_time / len(open_idx)
@@ -243,8 +248,7 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
     # 3. branch and bound
     t0 = time.perf_counter()
     open_idx = [i for i in open_idx if items[i].verdict is None]
-    deadline = t_start + max(0.0, float(opts.time_budget))
-    _branch_and_bound(task, bounder, items, open_idx, root_scores, deadline, root_rows)
+    _branch_and_bound(task, bounder, items, open_idx, root_scores, deadline, root_rows, per_box_bound)
     split_time = time.perf_counter() - t0
     for i in open_idx:
         items[i].split_s += split_time / max(1, len(open_idx))
@@ -332,6 +336,46 @@ def _falsify(
     return found
 
 
+def _root_falsify(task: ChunkTask, items: list[_Item], open_idx: list[int], deadline: float) -> None:
+    """PGD + sampling on the undecided root boxes, bounded by ``falsify_share`` of the time left.
+
+    Target restarts per box: clip(pgd_point_budget / open boxes, pgd_restarts, 512) (a hard single box
+    needs hundreds to reach its global maximum). A first round of ``pgd_restarts`` per box always runs,
+    whatever the budget, so easy violations are found at once. Its measured cost predicts the rest:
+    groups of boxes then get the target (same seeds as one full call) if it fits before the falsification
+    deadline, else as many restarts as fit, else nothing. The clock is checked between groups.
+    """
+    opts = task.options
+    target = int(min(512, max(opts.pgd_restarts, opts.pgd_point_budget // len(open_idx))))
+    r0 = max(1, min(opts.pgd_restarts, target))
+    now = time.perf_counter()
+    stop = now + max(0.0, float(opts.falsify_share)) * max(0.0, deadline - now)
+
+    def run(idx: list[int], restarts: int, salt: int) -> float:
+        t0 = time.perf_counter()
+        _falsify(task, items, idx, [items[i].root_lower for i in idx], [items[i].root_upper for i in idx],
+                 [1.0] * len(idx), restarts=restarts, steps=opts.pgd_steps, salt=salt, samples=max(64, 4 * restarts))
+        # wall s per (box x restart); the fixed overhead makes it an overestimate for larger calls
+        return (time.perf_counter() - t0) / (len(idx) * restarts)
+
+    # salt 0 is the full-target call (identical to an unbudgeted run), so the first round uses salt 1
+    cost = run(open_idx, r0, 0 if r0 == target else 1)
+    if r0 == target:
+        return
+    rest = [i for i in open_idx if items[i].verdict is None]
+    pos = 0
+    while pos < len(rest):
+        n_left = len(rest) - pos
+        restarts = min(target, int((stop - time.perf_counter()) / max(cost * n_left, 1e-12)))
+        if restarts <= r0:
+            break  # no time for more than the first round gave
+        g = n_left if n_left <= 4 else math.ceil(n_left / 4)
+        grp = [i for i in rest[pos : pos + g] if items[i].verdict is None]
+        pos += g
+        if grp:
+            cost = run(grp, restarts, 0 if restarts == target else 2)
+
+
 def _seed(seed: int, box: int, constraint: int, salt: int) -> int:
     return (int(seed) * 1_000_003 + box * 7919 + constraint * 104_729 + salt * 15_485_863) % (2**62)
 
@@ -344,12 +388,20 @@ def _branch_and_bound(
     root_scores: dict[int, np.ndarray],
     deadline: float,
     root_rows: dict[int, np.ndarray],
+    per_box_bound: float,
 ) -> None:
+    """Best-first input splitting until ``deadline``; no step starts that its cost estimate says cannot finish.
+
+    ``per_box_bound``: measured wall seconds per box of the root bound call, the first estimate of a
+    child's cost (bound + cheap falsification + pre-activation bounds for the MILP); later iterations
+    use the measured cost per child of the previous one (MILP solves excluded, they have own limits).
+    """
     opts = task.options
     net = task.net
     margin = float(opts.margin)
     # pre-activation bounds for the MILP cost a few CROWN passes per batch: only for moderate nets
     use_milp = opts.milp != "never" and net.relu_only and net.n_relu() <= 2048
+    clock = _Clock(deadline, per_box_bound)
     heap: list[_Node] = []
     seq = 0
     for i in open_idx:
@@ -359,10 +411,11 @@ def _branch_and_bound(
         seq += 1
     # MILP directly on small root problems, then a cutoff MILP on moderately small hard ones
     if use_milp and heap:
-        heap = _milp_nodes(task, items, heap, force=False, deadline=deadline)
+        heap = _milp_nodes(task, items, heap, force=False, clock=clock)
     if use_milp and heap and opts.milp_root_share > 0 and len(heap) <= opts.milp_root_max_boxes:
-        heap = _milp_nodes(task, items, heap, force=False, deadline=deadline, cutoff=True,
+        heap = _milp_nodes(task, items, heap, force=False, clock=clock, cutoff=True,
                            max_unstable=opts.milp_root_unstable, share=opts.milp_root_share)
+    child_cost = 3.0 * per_box_bound  # bound + falsify + pre-activation bounds, until measured
 
     def finalize(node: _Node, verdict: str, ub: float) -> None:
         it = items[node.item]
@@ -376,8 +429,14 @@ def _branch_and_bound(
             it.leaves.append((node.lower, node.upper, verdict))
 
     while heap and time.perf_counter() < deadline:
+        # size the batch so that bounding its children is predicted to end before the deadline
+        max_pairs = min(max(1, opts.batch // 2), int(clock.left() / max(2.0 * child_cost, 1e-12)))
+        if max_pairs < 1:
+            break
+        t_iter = time.perf_counter()
+        milp_before = clock.milp_s
         batch: list[_Node] = []
-        while heap and len(batch) < max(1, opts.batch // 2):
+        while heap and len(batch) < max_pairs:
             node = heapq.heappop(heap)
             it = items[node.item]
             if it.verdict is not None:
@@ -431,10 +490,12 @@ def _branch_and_bound(
                              restarts=2, steps=10, salt=seq)
             rest = [n for n, f in zip(undecided, found) if not f and items[n.item].verdict is None]
             if use_milp and rest:
-                rest_heap = _milp_nodes(task, items, rest, force=opts.milp == "always", deadline=deadline)
+                rest_heap = _milp_nodes(task, items, rest, force=opts.milp == "always", clock=clock)
                 rest = rest_heap
             for n in rest:
                 heapq.heappush(heap, n)
+        spent = time.perf_counter() - t_iter - (clock.milp_s - milp_before)
+        child_cost = max(spent, 0.0) / len(parents)
     # out of budget: every remaining open node is UNKNOWN (its parent bound stays a sound bound)
     for node in heap:
         if items[node.item].verdict is None:
@@ -446,21 +507,36 @@ def _branch_and_bound(
             it.verdict = "HOLDS"
 
 
+class _Clock:
+    """The chunk's deadline and the measured costs that decide whether a step may still start."""
+
+    def __init__(self, deadline: float, per_box_bound: float) -> None:
+        self.deadline = deadline
+        self.per_box_bound = per_box_bound
+        self.milp_s = 0.0  # wall seconds spent in MILP calls (build + solve)
+        self.build_s = 0.0  # largest measured MILP build time (cvxpy model, not interruptible)
+
+    def left(self) -> float:
+        return self.deadline - time.perf_counter()
+
+
 def _milp_nodes(
     task: ChunkTask,
     items: list[_Item],
     nodes: list[_Node],
     *,
     force: bool,
-    deadline: float,
+    clock: _Clock,
     cutoff: bool = False,
     max_unstable: int | None = None,
     share: float | None = None,
 ) -> list[_Node]:
     """Run the exact MILP on nodes with few unstable ReLUs; return the nodes still open.
 
-    Each solve is limited to ``milp_time_limit`` and the time left before ``deadline`` (with
-    ``share``: that share of the time left, split evenly over the remaining candidate nodes).
+    Each solve is limited to ``milp_time_limit`` and the time left before ``clock.deadline`` (with
+    ``share``: that share of the time left, split evenly over the remaining candidate nodes). The
+    model build is not interruptible, so a MILP starts only if twice the largest build time seen so
+    far fits (and the pre-activation bounds only if their estimated cost does).
     ``cutoff``: decide "residual >= -margin somewhere?" instead of computing the maximum.
     """
     opts = task.options
@@ -470,6 +546,10 @@ def _milp_nodes(
     live = [n for n in nodes if items[n.item].verdict is None]
     if not live:
         return []
+    # pre-activation bounds cost a few bound passes per node (estimate: 3x the root cost per box)
+    if clock.left() < 3.0 * clock.per_box_bound * len(live) + clock.build_s:
+        heapq.heapify(live)
+        return live
     pre = preactivation_bounds(net, np.stack([n.lower for n in live]), np.stack([n.upper for n in live]))
     unstable = count_unstable(pre, net)
     candidates = sum(1 for k in range(len(live)) if force or unstable[k] <= limit_unstable)
@@ -478,8 +558,8 @@ def _milp_nodes(
         it = items[node.item]
         if it.verdict is not None:
             continue
-        left = deadline - time.perf_counter()
-        if not (force or unstable[k] <= limit_unstable) or left <= 0:
+        left = clock.left()
+        if not (force or unstable[k] <= limit_unstable) or left <= 2.0 * clock.build_s:
             keep.append(node)
             continue
         time_limit = min(opts.milp_time_limit, left) if share is None else share * left / max(1, candidates)
@@ -489,6 +569,7 @@ def _milp_nodes(
         order = np.argsort(-row_ub)
         open_rows = it.rows[order][row_ub[order] > -margin]
         cut = _raw_cutoffs(net, open_rows, margin) if cutoff else None
+        t_m = time.perf_counter()
         res = milp_max_rows(
             net,
             open_rows,
@@ -499,6 +580,8 @@ def _milp_nodes(
             stop_above=_raw_zero_crossing(net, open_rows),
             cutoff=cut,
         )
+        clock.milp_s += time.perf_counter() - t_m
+        clock.build_s = max(clock.build_s, res.build_s)
         it.milp_calls += 1
         # candidate violation from the incumbent: verify through the plain models
         if res.state is not None:
