@@ -13,10 +13,15 @@ with two configurations:
   action_rate seed 0 (elsewhere the lr decays to nothing first), and even where it passes on
   train, validation E is low (action rate seed 0: 26.7%): fitting the repair set is not enough;
 * ``robust``: the case study's `DEFAULT_SETTINGS` (lr 1e-4, a safety margin, PGD worst cases
-  within ± eps around the repair states, time-stretched walk copies for action rate).
+  within ± eps around the repair states, time-stretched walk copies for action rate);
+* ``robust_smooth`` (not run by default): ``robust`` plus ``smooth_weight=10`` (penalise
+  ||Δ_t π_θ(s) − Δ_t π_orig(s)||² along the ankle plan), an attempt to stop the pressure repairs
+  lowering the predicted forces with jagged ankle plans.
 
 Every run is scored on the validation windows (never seen by training or repair) and on the
-train windows with `sarpdsl.metrics.evaluate` (E, % safe, newly unsafe, RC, SE). Per-run
+train windows with `sarpdsl.metrics.evaluate` (E, % safe, newly unsafe, RC, SE), plus the plan
+jaggedness on validation (`prosthesis.signal_summary`: % of windows whose plan changes by more
+than 5 deg in one step, the largest step change), original and repaired. Per-run
 numbers and mean/min/max per case and configuration go to
 ``benchmarks/results/bench_repair_generalization.json``.
 
@@ -47,6 +52,8 @@ from sarpdsl.provenance import provenance
 ROOT = Path(__file__).resolve().parent.parent
 CASES = ("pressure_full", "pressure_partial", "action_rate")
 CONFIGS = ("paper", "paper_lrdecay", "robust")
+ALL_CONFIGS = (*CONFIGS, "robust_smooth")
+SMOOTH_WEIGHT = 10.0
 PAPER_LRDECAY = CaseSettings(repair={"cap_lr_decay": 0.5})
 KEYS = ("E", "safe_pct_before", "safe_pct_after", "n_unsafe_before", "n_unsafe_after", "newly_unsafe",
         "max_residual_before", "max_residual_after", "RC_action", "RC_feature", "SE_action", "SE_state")
@@ -60,6 +67,10 @@ def settings_for(case: str, config: str) -> CaseSettings:
         return PAPER_LRDECAY
     if config == "robust":
         return DEFAULT_SETTINGS[case]
+    if config == "robust_smooth":
+        d = DEFAULT_SETTINGS[case]
+        return CaseSettings(repair={**d.repair, "smooth_weight": SMOOTH_WEIGHT}, augment_eps_scale=d.augment_eps_scale,
+                            warps=d.warps)
     raise ValueError(f"unknown config {config!r}")
 
 
@@ -80,6 +91,8 @@ def run_one(case: str, seed: int, config: str, *, cache_dir: str) -> dict[str, A
         "train": {k: res["train"]["metrics"][k] for k in KEYS},
         "validation": {k: res["validation"]["metrics"][k] for k in KEYS},
         "validation_table": res["validation"]["table"],
+        # plan jaggedness on validation: pct_windows_plan_rate_gt_5, max_plan_rate (deg/step), ...
+        "validation_signals": res["validation"]["signals"],
         "models_from_cache": bool(tinfo.get("from_cache")),
         "predictor_validation": {"forces_r2": pacc.get("forces", {}).get("r2"), "limbs_r2": pacc.get("limbs", {}).get("r2"),
                                  "force50_agreement": pacc.get("force50_agreement")},
@@ -106,6 +119,9 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
                 vals = [r["validation"][key] for r in rs if r["validation"][key] is not None]
                 if vals:
                     s[f"validation_{key}"] = _stats(vals)
+            for side in ("original", "repaired"):
+                for key in ("pct_windows_plan_rate_gt_5", "max_plan_rate"):
+                    s[f"validation_{side}_{key}"] = _stats([r["validation_signals"][side][key] for r in rs])
             for key in ("repair_wall_s", "repair_cpu_s"):
                 s[key] = _stats([r[key] for r in rs])
             summary[case][cfg] = s
@@ -116,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(ALL_CONFIGS))
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: the box is shared)")
     ap.add_argument("--cache-dir", default=str(ROOT / "runs" / "model-cache"))
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_repair_generalization.json"))
@@ -130,17 +146,22 @@ def main(argv: list[str] | None = None) -> int:
                 r = run_one(case, seed, cfg, cache_dir=args.cache_dir)
                 runs.append(r)
                 v = r["validation"]
+                sg = r["validation_signals"]
                 e = "n/a" if v["E"] is None else f"{v['E']:.2f}"
                 print(f"{case:16s} seed {seed} {cfg:6s}: train safe {r['train_safety_check']} "
                       f"({r['outer_iterations']} it, {r['repair_wall_s']:.1f} s wall, {r['repair_cpu_s']:.1f} s cpu) | "
                       f"val E {e}, safe {v['safe_pct_before']:.1f}->{v['safe_pct_after']:.1f}%, newly {v['newly_unsafe']}, "
                       f"SE_action {v['SE_action']:.1f}, SE_state {v['SE_state']:.1f}, RC_action {v['RC_action']:.1f} | "
-                      f"train newly {r['train']['newly_unsafe']}", flush=True)
+                      f"train newly {r['train']['newly_unsafe']} | plan |Δankle|>5: "
+                      f"{sg['original']['pct_windows_plan_rate_gt_5']:.1f}->{sg['repaired']['pct_windows_plan_rate_gt_5']:.1f}% "
+                      f"of windows, max {sg['original']['max_plan_rate']:.1f}->{sg['repaired']['max_plan_rate']:.1f} deg/step",
+                      flush=True)
     result = {
         "benchmark": "bench_repair_generalization",
         "what": "repair on the train walk (prosthesis.run_case), metrics on the validation walk (sarpdsl/data/prosthesis)",
         "settings": {"paper": PAPER_SETTINGS.to_json(), "paper_lrdecay": PAPER_LRDECAY.to_json(),
-                     "robust": {c: DEFAULT_SETTINGS[c].to_json() for c in args.cases}},
+                     "robust": {c: DEFAULT_SETTINGS[c].to_json() for c in args.cases},
+                     "robust_smooth": {c: settings_for(c, "robust_smooth").to_json() for c in args.cases}},
         "summary": summarise(runs),
         "runs": runs,
         "wall_s": time.perf_counter() - w0,
