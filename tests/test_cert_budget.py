@@ -108,3 +108,19 @@ def test_zero_budget_bounds_and_one_falsification_round_only() -> None:
     assert cert.constraints[0].verdict == "UNKNOWN"  # open after the root bounds, no splitting allowed
     assert cert.timings["split_s"] <= 0.05
     assert cert.timings["total_s"] <= cert.timings["bound_s"] + 0.5
+
+
+def test_milp_reports_its_build_time() -> None:
+    # the budget guard skips a MILP whose (uninterruptible) model build would not fit: it needs build_s
+    from sarpdsl.certify.backend import preactivation_bounds
+    from sarpdsl.certify.compiler import compile_constraints
+    from sarpdsl.certify.milp import milp_max_rows
+
+    policy, layout, a0 = _net(8)
+    net = compile_constraints(layout, policy, None, [constraint("a0", a0, "<=", 0.0)])
+    lo, hi = -0.3 * np.ones(14), 0.3 * np.ones(14)
+    pre = preactivation_bounds(net, lo[None], hi[None])
+    res = milp_max_rows(net, np.arange(1), lo, hi, [(p[0][0], p[1][0]) for p in pre], time_limit=10.0)
+    assert res.exact
+    assert 0.0 < res.build_s <= res.time_s
+    assert res.upper[0] >= float(_value(policy, np.zeros(14))) - 1e-9
