@@ -35,7 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default="auto",
                    help="bound backend: auto (default), ibp, crown, alpha-crown, crown-ibp, best or crown-bp (library CROWN)")
     p.add_argument("--margin", type=float, default=1e-6, help="HOLDS requires upper bound <= threshold - margin (default 1e-6)")
-    p.add_argument("--time-budget", type=float, default=None, help="seconds of splitting for the whole run (default 60)")
+    p.add_argument("--time-budget", type=float, default=None,
+                   help="seconds for bounding, falsification and splitting per box chunk (default 60; "
+                        "the root bound pass and a first falsification round always run)")
     p.add_argument("--max-depth", type=int, default=None, help="maximum input-splitting depth (default 40)")
     p.add_argument("--max-nodes", type=int, default=None, help="maximum branch-and-bound nodes (default 20000)")
     p.add_argument("--milp", choices=("auto", "never", "always"), default=None,
