@@ -14,7 +14,8 @@ estimated sensor noise, lr 1e-4) with two margin configurations, because the rep
 * ``tight_m1``: repair against an in-memory copy of the guarded spec whose pressure limit is
   tightened to ``pressure <= 45`` with margin option 1 (targets: force <= 44, range -19..69 deg,
   rate <= 4 deg); scoring always uses the guarded spec as written;
-* ``tight_m1_noaug``: ``tight_m1`` without the PGD worst cases (does the repair set alone fit?).
+* ``tight_m1_noaug``: ``tight_m1`` without the PGD worst cases (does the repair set alone fit?);
+* ``tight_m1_noaug_long``: ``tight_m1_noaug`` with 60 outer iterations of 20 epochs (4 x the budget).
 
 Scored on the validation walk (never seen by repair) and train with `sarpdsl.metrics.evaluate`:
 E for the whole guarded spec and for the pressure constraint alone (`prosthesis_pressure_full.sarp`),
@@ -57,6 +58,9 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "tight_m1": {"repair": {**BASE.repair, "margin": 1.0}, "pressure_line": "constraint pressure_limit: pressure <= 45"},
     "tight_m1_noaug": {"repair": {**BASE.repair, "margin": 1.0, "augment": "none"},
                        "pressure_line": "constraint pressure_limit: pressure <= 45"},
+    "tight_m1_noaug_long": {"repair": {**BASE.repair, "margin": 1.0, "augment": "none", "outer_iterations": 60,
+                                       "epochs": 20},
+                            "pressure_line": "constraint pressure_limit: pressure <= 45"},
 }
 KEYS = ("E", "safe_pct_before", "safe_pct_after", "n_unsafe_before", "n_unsafe_after", "newly_unsafe",
         "RC_action", "SE_action", "SE_state")
