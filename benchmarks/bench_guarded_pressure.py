@@ -22,6 +22,11 @@ E for the whole guarded spec and for the pressure constraint alone (`prosthesis_
 % windows whose plan changes by > 5 deg in one step, ankle min/max, SE_action, SE_state, the
 train SafetyCheck and repair wall/CPU seconds. Writes ``benchmarks/results/bench_guarded_pressure.json``.
 
+Measured (seeds 0-2, all four configs): the train SafetyCheck fails every run (30/60 outer
+iterations used up, 113-336 repair states still violating), validation E of the pressure constraint
+alone falls to 40-71% (100% unguarded), and repaired plans still leave -20..70 deg on validation
+(ankle -48.9..98.5): with the guards the pressure limit is not reachable through this predictor.
+
     .venv/bin/python benchmarks/bench_guarded_pressure.py
     .venv/bin/python benchmarks/bench_guarded_pressure.py --seeds 0 --configs tight_m1
 """
