@@ -89,7 +89,10 @@ def test_splitting_stops_at_the_deadline_and_hard_violation_is_still_found() -> 
     assert cert.constraints[0].upper_bound >= HARD_MAX - 1e-9
     assert t["total_s"] <= max(budget, t["bound_s"]) + SLACK, t
     # just below it: only a point near the global maximum violates; a single open box keeps its
-    # full 512 restarts when the budget allows, which finds it (8 restarts do not)
+    # full 512 restarts when the budget allows, which finds it (8 restarts do not). The budget here is
+    # generous so that the 512-restart call fits in falsify_share of it even on a loaded CI machine
+    # (at 3 s it did not always: UNKNOWN, which is honest but not what this part tests); it takes ~0.1 s.
+    budget = 20.0
     spec = toy_spec(layout, [constraint("a0", a0, "<=", HARD_MAX - 1e-4)], lower=lo, upper=hi)
     cert = certify(spec, policy, None, time_budget=budget, seed=0)
     c = cert.constraints[0]
