@@ -166,3 +166,16 @@ def test_repair_reports_shape_mismatch_before_doing_work() -> None:
     spec = parse_spec(_SPEC, "shapes.sarp")
     with pytest.raises(ShapeError, match=r"\(N, 7\).*shapes\.sarp:1:\d+.*\(N, 6\)"):
         repair(spec, mlp(7, [8], 2), mlp(8, [8], 4), torch.zeros(4, 7), progress=False)
+
+
+def test_atomic_write_gives_a_normal_file_mode(tmp_path: Path) -> None:
+    """Reports and models written atomically are readable like files written with open() (not 0600)."""
+    import os
+    import stat
+
+    from sarpdsl.models import _UMASK, atomic_write_bytes
+
+    p = tmp_path / "report.json"
+    atomic_write_bytes(p, b"{}")
+    assert p.read_bytes() == b"{}"
+    assert stat.S_IMODE(os.stat(p).st_mode) == 0o666 & ~_UMASK
