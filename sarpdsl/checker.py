@@ -960,7 +960,7 @@ class _Checker:
         for op_node in reversed(spine):
             b = self.expr(op_node.right)
             sign = 1.0 if op_node.op == "+" else -1.0
-            new_span = _join(span, op_node.span)
+            new_span = span.to(op_node.span)
             view = Val(None if is_const else Lin(empty, offset, free), const, unit, span)  # for checks and messages
             unit = self.unify_units(view, b, new_span, "`+`" if sign > 0 else "`-`")
             if is_const and b.lin is None:
@@ -1054,7 +1054,7 @@ class _Checker:
         margin = tol = None
         for i, op in enumerate(c.ops):
             left, right = vals[i], vals[i + 1]
-            link_span = _join(left.span, right.span)
+            link_span = left.span.to(right.span)
             if left.is_const and right.is_const:
                 raise self.err(
                     "this comparison has only constants",
@@ -1228,10 +1228,6 @@ class _Checker:
 
 def _ispan(e: A.IExpr) -> Span:
     return getattr(e, "span", A.NO_SPAN)  # type: ignore[no-any-return]
-
-
-def _join(a: Span, b: Span) -> Span:
-    return a.to(b)
 
 
 def check(spec: A.Spec) -> CheckedSpec:

@@ -396,7 +396,7 @@ class _ToAst:
         for i in range(1, len(c), 2):
             op: Literal["+", "-"] = "+" if c[i].type == "PLUS" else "-"
             right: A.IExpr = c[i + 1]
-            out = A.IBin(op, out, right, span=_join(out_span(out), out_span(right)))
+            out = A.IBin(op, out, right, span=out_span(out).to(out_span(right)))
         return out
 
     def selector(self, meta: Any, c: list[Any]) -> A.Selector:
@@ -433,7 +433,7 @@ class _ToAst:
         out: A.Expr = c[0]
         for i in range(1, len(c), 2):
             right: A.Expr = c[i + 1]
-            out = A.BinOp(ops[c[i].type], out, right, span=_join(out_span(out), out_span(right)))  # type: ignore[arg-type]
+            out = A.BinOp(ops[c[i].type], out, right, span=out_span(out).to(out_span(right)))  # type: ignore[arg-type]
         return out
 
     def neg(self, meta: Any, c: list[Any]) -> A.Neg:
@@ -573,10 +573,6 @@ _RULES = frozenset(
 
 def out_span(node: Any) -> Span:
     return getattr(node, "span", A.NO_SPAN)  # type: ignore[no-any-return]
-
-
-def _join(a: Span, b: Span) -> Span:
-    return a.to(b)
 
 
 def parse(text: str, path: str = "<string>") -> A.Spec:
