@@ -43,7 +43,6 @@ from typing import Any
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import numpy as np
 import torch
 
 from sarpdsl.casestudies import prosthesis as P
@@ -83,15 +82,14 @@ def repair_spec(config: str) -> Any:
     return parse_spec(text.replace(ORIG_LINE, line), path=f"{GUARDED.name}[{config}]")
 
 
-def plan_stats(policy: torch.nn.Module, states: np.ndarray) -> dict[str, float]:
-    """Ankle plans (N, 30) of ``policy`` on states (N, 80): range and jaggedness."""
-    with torch.no_grad():
-        a = policy(torch.from_numpy(states)).numpy()
-    rate = np.abs(np.diff(a, axis=1)).max(axis=1)
+def plan_stats(policy: torch.nn.Module, predictor: torch.nn.Module, windows: Any) -> dict[str, float]:
+    """Ankle plans of ``policy`` on ``windows``: the case study's side-effect digest
+    (`prosthesis.signal_summary`: plan rate and predicted force) plus the plans' range."""
+    sig = P.case_signals(policy, predictor, windows)
+    a = sig["ankle"]  # (N, 30)
     out_of_range = (a.min(axis=1) < -20.0) | (a.max(axis=1) > 70.0)
-    return {"ankle_min": float(a.min()), "ankle_max": float(a.max()),
-            "pct_windows_out_of_range": 100.0 * float(out_of_range.mean()),
-            "pct_windows_plan_rate_gt_5": 100.0 * float((rate > 5.0).mean()), "max_plan_rate": float(rate.max())}
+    return {**P.signal_summary(sig), "ankle_min": float(a.min()), "ankle_max": float(a.max()),
+            "pct_windows_out_of_range": 100.0 * float(out_of_range.mean())}
 
 
 def run_one(seed: int, config: str, *, cache_dir: str) -> dict[str, Any]:
@@ -120,7 +118,7 @@ def run_one(seed: int, config: str, *, cache_dir: str) -> dict[str, Any]:
         mg = evaluate(guarded, policy, rep, predictor, w.states, w.actions, w.features)
         mp = evaluate(pspec, policy, rep, predictor, w.states, w.actions, w.features)
         out[name] = {"guarded": {k: mg[k] for k in KEYS}, "pressure_only": {k: mp[k] for k in KEYS},
-                     "plans_original": plan_stats(policy, w.states), "plans_repaired": plan_stats(rep, w.states)}
+                     "plans_original": plan_stats(policy, predictor, w), "plans_repaired": plan_stats(rep, predictor, w)}
     return out
 
 
