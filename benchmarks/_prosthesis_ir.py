@@ -54,8 +54,7 @@ def prosthesis_spec(case: str, *, prefer_files: bool = True) -> tuple[SpecIR, st
     path = ROOT / SPEC_FILES[case]
     if prefer_files and path.is_file():
         try:
-            from sarpdsl.spec import load_spec
-
+            from sarpdsl.language.spec import load_spec
             return load_spec(str(path)), SPEC_FILES[case]
         except ImportError:
             pass

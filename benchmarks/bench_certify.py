@@ -3,7 +3,7 @@
 Part 1 (bound engines): the navigation layout of specs/nav_collision.sarp, policy
 14 -> 256 -> 256 -> 2 (ReLU) and collision predictor 16 -> 128 -> 2 (softmax), seeded random
 weights (the collision logit's bias lowered by 2.5 so that p[collision] <= 0.1 holds on part
-of the workspace), compiled by sarpdsl.certify.compiler into one float64 network (the real code path of
+of the workspace), compiled by sarpdsl.certification.compiler into one float64 network (the real code path of
 `certify`). Two families of 1, 64 and 1024 boxes:
 
 * ``local``: +-2 % of each state range around uniformly drawn workspace states (what an
@@ -47,16 +47,16 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from sarpdsl.certify import certify  # noqa: E402
-from sarpdsl.certify.backend import make_backend, preactivation_bounds  # noqa: E402
-from sarpdsl.certify.compiler import CompiledNet, compile_constraints  # noqa: E402
-from sarpdsl.certify.examples import constraint, toy_layout, toy_spec  # noqa: E402
-from sarpdsl.certify.falsify import pgd_maximize  # noqa: E402
-from sarpdsl.certify.milp import count_unstable, milp_max_rows  # noqa: E402
+from sarpdsl.certification import certify  # noqa: E402
+from sarpdsl.certification.backend import make_backend, preactivation_bounds  # noqa: E402
+from sarpdsl.certification.compiler import CompiledNet, compile_constraints  # noqa: E402
+from sarpdsl.certification.examples import constraint, toy_layout, toy_spec  # noqa: E402
+from sarpdsl.certification.falsify import pgd_maximize  # noqa: E402
+from sarpdsl.certification.milp import count_unstable, milp_max_rows  # noqa: E402
 from sarpdsl.ir import Gather  # noqa: E402
-from sarpdsl.models import mlp  # noqa: E402
-from sarpdsl.provenance import provenance  # noqa: E402
-from sarpdsl.spec import load_spec  # noqa: E402
+from sarpdsl.language.spec import load_spec  # noqa: E402
+from sarpdsl.networks.models import mlp  # noqa: E402
+from sarpdsl.reports.provenance import provenance  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "bench_certify.json"
 METHODS = ["ibp", "crown", "crown-bp", "alpha-crown", "best"]

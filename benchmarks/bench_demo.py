@@ -31,8 +31,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from sarpdsl.casestudies import prosthesis as P  # noqa: E402
-from sarpdsl.models import atomic_write_bytes  # noqa: E402
-from sarpdsl.provenance import provenance  # noqa: E402
+from sarpdsl.networks.models import atomic_write_bytes  # noqa: E402
+from sarpdsl.reports.provenance import provenance  # noqa: E402
 
 BUDGET_S = 600.0  # the budget: all three cases in <= 10 minutes on 2 cores
 

@@ -17,7 +17,7 @@ estimated sensor noise, lr 1e-4) with two margin configurations, because the rep
 * ``tight_m1_noaug``: ``tight_m1`` without the PGD worst cases (does the repair set alone fit?);
 * ``tight_m1_noaug_long``: ``tight_m1_noaug`` with 60 outer iterations of 20 epochs (4 x the budget).
 
-Scored on the validation walk (never seen by repair) and train with `sarpdsl.metrics.evaluate`:
+Scored on the validation walk (never seen by repair) and train with `sarpdsl.repairing.metrics.evaluate`:
 E for the whole guarded spec and for the pressure constraint alone (`prosthesis_pressure_full.sarp`),
 % windows whose plan changes by > 5 deg in one step, ankle min/max, SE_action, SE_state, the
 train SafetyCheck and repair wall/CPU seconds. Writes ``benchmarks/results/bench_guarded_pressure.json``.
@@ -47,11 +47,11 @@ import torch
 
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis_settings import DEFAULT_SETTINGS
-from sarpdsl.metrics import evaluate
-from sarpdsl.models import atomic_write_bytes
-from sarpdsl.provenance import provenance
-from sarpdsl.repair import repair
-from sarpdsl.spec import load_spec, parse_spec
+from sarpdsl.language.spec import load_spec, parse_spec
+from sarpdsl.networks.models import atomic_write_bytes
+from sarpdsl.repairing.metrics import evaluate
+from sarpdsl.repairing.sarp import repair
+from sarpdsl.reports.provenance import provenance
 
 ROOT = Path(__file__).resolve().parent.parent
 GUARDED = ROOT / "specs" / "prosthesis_pressure_full_guarded.sarp"

@@ -5,7 +5,7 @@ pred[t=30, ch=8]) and cycles through every constraint form of the language: boun
 indexed signals (implicit forall), chains, ``|Δx|``, explicit ``forall`` with index
 arithmetic, ``min``/``max``/``sum``, ``abs``, scaled sums, ``and``, weights, margins and
 ``==`` with a tolerance, plus a certify domain. Each repetition runs the real path
-(`sarpdsl.parser.parse` -> `sarpdsl.checker.check` -> `sarpdsl.lower.lower`) on the same text;
+(`sarpdsl.language.parser.parse` -> `sarpdsl.language.checker.check` -> `sarpdsl.language.lower.lower`) on the same text;
 the Lark parser is built once per process (``functools.lru_cache``) and that one-off cost is
 reported separately as ``cold_build``.
 
@@ -92,10 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     import sarpdsl
-    from sarpdsl import parser as P
-    from sarpdsl.checker import check
-    from sarpdsl.lower import lower
-
+    from sarpdsl.language import parser as P
+    from sarpdsl.language.checker import check
+    from sarpdsl.language.lower import lower
     torch.set_num_threads(1)
     load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     text = generate_spec(args.constraints)

@@ -1,4 +1,4 @@
-"""QP repair (sarpdsl.qp) against gradient SARP repair (sarpdsl.repair, method="sarp").
+"""QP repair (sarpdsl.repairing.qp) against gradient SARP repair (sarpdsl.repair, method="sarp").
 
 Cases:
 * ``prosthesis_rate``: the real gait data (sarpdsl/data/prosthesis), full observation,
@@ -9,7 +9,7 @@ Cases:
   behaviour cloning on a synthetic expert that often drives faster than 0.9 m/s;
   ``0 <= v <= 0.9 m/s`` (specs/nav_speed.sarp). 1,000 repair states, 2,000 validation states.
 
-For each case and method: the paper's metrics from sarpdsl.metrics.evaluate (E, SE_action,
+For each case and method: the paper's metrics from sarpdsl.repairing.metrics.evaluate (E, SE_action,
 SE_state, safe % before/after, newly unsafe) on the repair set and on validation, the weight
 change ||Δθ|| (all parameters, and the last layer alone), wall and CPU seconds. QP repair is
 run over a sweep of margins (a generalisation aid, in the constraint's units: the repair set must
@@ -54,8 +54,7 @@ def _param_delta(a: nn.Module, b: nn.Module) -> tuple[float, float]:
 
 
 def _metrics(spec: Any, orig: nn.Module, rep: nn.Module, pred: nn.Module | None, split: dict[str, Any]) -> dict[str, Any]:
-    from sarpdsl.metrics import evaluate
-
+    from sarpdsl.repairing.metrics import evaluate
     m = evaluate(spec, orig, rep, pred, split["states"], expert_actions=split.get("actions"),
                  true_features=split.get("features"))
     keep = ("n", "n_unsafe_before", "n_unsafe_after", "safe_pct_before", "safe_pct_after", "E", "newly_unsafe",
@@ -74,8 +73,7 @@ def _augmented(states: np.ndarray, eps: np.ndarray | None, copies: int, seed: in
 
 def _run_qp(spec: Any, policy: nn.Module, pred: nn.Module | None, train: dict[str, Any], val: dict[str, Any],
             margin: float, seed: int, eps: np.ndarray | None = None, copies: int = 0) -> dict[str, Any]:
-    from sarpdsl.qp import qp_repair
-
+    from sarpdsl.repairing.qp import qp_repair
     states = _augmented(train["states"], eps, copies, seed)
     w0, c0 = time.perf_counter(), time.process_time()
     out = qp_repair(spec, policy, pred, states, margin=margin, seed=seed)
@@ -96,8 +94,7 @@ def _run_qp(spec: Any, policy: nn.Module, pred: nn.Module | None, train: dict[st
 
 def _run_sarp(spec: Any, policy: nn.Module, pred: nn.Module | None, train: dict[str, Any], val: dict[str, Any],
               seed: int) -> dict[str, Any]:
-    from sarpdsl.repair import repair
-
+    from sarpdsl.repairing.sarp import repair
     w0, c0 = time.perf_counter(), time.process_time()
     res = repair(spec, policy, pred, train["states"], method="sarp", seed=seed, progress=False)
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
@@ -138,8 +135,7 @@ def _run_sarp_recipe(spec: Any, policy: nn.Module, pred: nn.Module | None, train
 
 def prosthesis_case(seed: int) -> tuple[Any, nn.Module, nn.Module | None, dict[str, Any], dict[str, Any], dict[str, Any]]:
     from sarpdsl.casestudies.prosthesis import load_windows, train_models
-    from sarpdsl.spec import load_spec
-
+    from sarpdsl.language.spec import load_spec
     spec = load_spec(ROOT / "specs" / "prosthesis_action_rate.sarp")
     t0 = time.perf_counter()
     policy, pred, info = train_models("full", seed, cache_dir=ROOT / "runs" / "bench_qp_cache")
@@ -169,9 +165,8 @@ def _nav_expert(s: np.ndarray) -> np.ndarray:
 
 
 def nav_case(seed: int) -> tuple[Any, nn.Module, nn.Module | None, dict[str, Any], dict[str, Any], dict[str, Any]]:
-    from sarpdsl.models import mlp
-    from sarpdsl.spec import load_spec
-
+    from sarpdsl.language.spec import load_spec
+    from sarpdsl.networks.models import mlp
     spec = load_spec(ROOT / "specs" / "nav_speed.sarp")
     rng = np.random.default_rng(seed)
     s_fit, s_rep, s_val = _nav_states(4000, rng), _nav_states(1000, rng), _nav_states(2000, rng)
@@ -223,9 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-    from sarpdsl.models import atomic_write_bytes
-    from sarpdsl.provenance import provenance
-
+    from sarpdsl.networks.models import atomic_write_bytes
+    from sarpdsl.reports.provenance import provenance
     try:
         load = os.getloadavg()
     except OSError:
@@ -236,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
                                    "augment_copies": args.augment_copies}),
         "machine": {"cpu_count": os.cpu_count(), "loadavg_at_start": load,
                     "note": "2 cores shared with other jobs; wall time includes contention, CPU time does not"},
-        "metrics_definitions": "sarpdsl.metrics.evaluate (docs/repair.md); dtheta_* = Frobenius norm of the "
+        "metrics_definitions": "sarpdsl.repairing.metrics.evaluate (docs/repair.md); dtheta_* = Frobenius norm of the "
                                "parameter change; E and SE in percent",
         "cases": {},
     }

@@ -82,8 +82,7 @@ def synthetic_models(width: int, seed: int, calib: np.ndarray) -> tuple[nn.Seque
     outputs have mean 35 and std 8 over the calibration set and about 30% of the calibration
     states exceed 50 somewhere.
     """
-    from sarpdsl.models import mlp
-
+    from sarpdsl.networks.models import mlp
     torch.manual_seed(seed)
     policy = mlp(80, [width, width], 30)
     with torch.no_grad():
@@ -118,9 +117,8 @@ NOISE = np.array([0.05] * 4 + [1.0] * 4)  # the per-channel noise of `gait_state
 
 def run_scaling(sizes: list[int], widths: list[int], seed: int, big_epochs: int, budget: float, margin: float,
                 augment_n: int, no_margin_row: bool = True) -> list[dict[str, Any]]:
-    from sarpdsl.repair import repair, safety_check
-    from sarpdsl.spec import load_spec
-
+    from sarpdsl.language.spec import load_spec
+    from sarpdsl.repairing.sarp import repair, safety_check
     spec = load_spec(str(SPEC))
     rng = np.random.default_rng(seed)
     calib = gait_states(4000, rng)
@@ -224,9 +222,8 @@ def _write_partial(key: str, rows: list[dict[str, Any]]) -> None:
 
 
 def _write(body: dict[str, Any]) -> None:
-    from sarpdsl.models import atomic_write_bytes
-    from sarpdsl.repair import _jsonable
-
+    from sarpdsl.networks.models import atomic_write_bytes
+    from sarpdsl.repairing.sarp import _jsonable
     _OUT[0].parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(_OUT[0], (json.dumps(_jsonable(body), indent=1, allow_nan=False) + "\n").encode())
 
@@ -252,8 +249,7 @@ def main() -> int:
     _OUT[0] = args.out
     torch.set_num_threads(args.threads)
 
-    from sarpdsl.provenance import provenance
-
+    from sarpdsl.reports.provenance import provenance
     if args.update and _OUT[0].is_file():
         _BODY.update(json.loads(_OUT[0].read_text()))
         _BODY.setdefault("runs", [{"command": _BODY.get("command"), "started": _BODY.get("started"),

@@ -19,7 +19,7 @@ with two configurations:
   lowering the predicted forces with jagged ankle plans.
 
 Every run is scored on the validation windows (never seen by training or repair) and on the
-train windows with `sarpdsl.metrics.evaluate` (E, % safe, newly unsafe, RC, SE), plus the plan
+train windows with `sarpdsl.repairing.metrics.evaluate` (E, % safe, newly unsafe, RC, SE), plus the plan
 jaggedness on validation (`prosthesis.signal_summary`: % of windows whose plan changes by more
 than 5 deg in one step, the largest step change), original and repaired. Per-run
 numbers and mean/min/max per case and configuration go to
@@ -46,8 +46,8 @@ import torch
 
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis_settings import DEFAULT_SETTINGS, PAPER_SETTINGS, CaseSettings
-from sarpdsl.models import atomic_write_bytes
-from sarpdsl.provenance import provenance
+from sarpdsl.networks.models import atomic_write_bytes
+from sarpdsl.reports.provenance import provenance
 
 ROOT = Path(__file__).resolve().parent.parent
 CASES = ("pressure_full", "pressure_partial", "action_rate")

@@ -12,7 +12,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from .errors import (
+from sarpdsl.errors import (
     CertificationError,
     DataError,
     InfeasibleRepairError,
@@ -29,21 +29,21 @@ __version__ = "0.1.0"
 
 # public name -> defining module (imported on first use)
 _LAZY = {
-    "load_spec": "sarpdsl.spec",
-    "parse_spec": "sarpdsl.spec",
+    "load_spec": "sarpdsl.language.spec",
+    "parse_spec": "sarpdsl.language.spec",
     "SpecIR": "sarpdsl.ir",
-    "load_model": "sarpdsl.models",
-    "save_model": "sarpdsl.models",
-    "mlp": "sarpdsl.models",
-    "load_any_model": "sarpdsl.onnx_io",
-    "export_onnx": "sarpdsl.onnx_io",
-    "import_onnx": "sarpdsl.onnx_io",
-    "repair": "sarpdsl.repair",
-    "RepairResult": "sarpdsl.repair",
-    "certify": "sarpdsl.certify",
-    "Certificate": "sarpdsl.certify",
-    "repair_until_certified": "sarpdsl.certify",
-    "qp_repair": "sarpdsl.qp",
+    "load_model": "sarpdsl.networks.models",
+    "save_model": "sarpdsl.networks.models",
+    "mlp": "sarpdsl.networks.models",
+    "load_any_model": "sarpdsl.networks.onnx_io",
+    "export_onnx": "sarpdsl.networks.onnx_io",
+    "import_onnx": "sarpdsl.networks.onnx_io",
+    "repair": "sarpdsl.repairing.sarp",
+    "RepairResult": "sarpdsl.repairing.sarp",
+    "certify": "sarpdsl.certification",
+    "Certificate": "sarpdsl.certification",
+    "repair_until_certified": "sarpdsl.certification",
+    "qp_repair": "sarpdsl.repairing.qp",
 }
 
 __all__ = [

@@ -6,9 +6,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from sarpdsl.compose import joint_forward
 from sarpdsl.ir import Abs, Constraint, Expr, Gather, Layout, Linear, Reduce, Span, SpecIR, TensorDecl
-from sarpdsl.models import mlp
+from sarpdsl.networks.compose import joint_forward
+from sarpdsl.networks.models import mlp
 
 SPAN = Span("<qp-toy>", 3, 5, 3, 30)
 
@@ -75,7 +75,7 @@ def states(n: int, ds: int, seed: int = 0) -> torch.Tensor:
 
 
 def residuals(spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, s: torch.Tensor) -> torch.Tensor:
-    """(N, sum K_c) IR residuals of the real models, computed independently of sarpdsl.qp."""
+    """(N, sum K_c) IR residuals of the real models, computed independently of sarpdsl.repairing.qp."""
     with torch.no_grad():
         x = joint_forward(spec.layout, policy, predictor, s)
         return torch.cat([c.residual.evaluate(x) for c in spec.constraints], dim=1)

@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from sarpdsl.ir import Constraint, Gather, Layout, Linear, SignalInfo, Span, SpecIR, TensorDecl
-from sarpdsl.models import mlp
+from sarpdsl.networks.models import mlp
 
 SPAN = Span.unknown("<toy>")
 

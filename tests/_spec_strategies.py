@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from hypothesis import strategies as st
 
-from sarpdsl import ast as A
-from sarpdsl.parser import KEYWORDS, UNITS
+from sarpdsl.language import ast as A
+from sarpdsl.language.parser import KEYWORDS, UNITS
 
 _RESERVED = set(KEYWORDS) | set(UNITS)
 

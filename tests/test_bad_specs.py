@@ -10,7 +10,7 @@ from __future__ import annotations
 import pytest
 
 from sarpdsl.errors import SpecError, SpecSemanticError, SpecSyntaxError
-from sarpdsl.spec import decode_spec_bytes, parse_spec
+from sarpdsl.language.spec import decode_spec_bytes, parse_spec
 
 NAV = "state obs[14]\naction act[2]\nsignal scan[ray=1..10] := obs[1..10] m\nsignal v := act[1] m/s\n"
 PRO = (

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from sarpdsl.certify import certify
-from sarpdsl.certify.examples import constraint, toy_layout, toy_spec
+from sarpdsl.certification import certify
+from sarpdsl.certification.examples import constraint, toy_layout, toy_spec
 from sarpdsl.ir import Gather
-from sarpdsl.models import mlp
+from sarpdsl.networks.models import mlp
 
 torch.set_num_threads(1)
 
@@ -115,10 +115,9 @@ def test_zero_budget_bounds_and_one_falsification_round_only() -> None:
 
 def test_milp_reports_its_build_time() -> None:
     # the budget guard skips a MILP whose (uninterruptible) model build would not fit: it needs build_s
-    from sarpdsl.certify.backend import preactivation_bounds
-    from sarpdsl.certify.compiler import compile_constraints
-    from sarpdsl.certify.milp import milp_max_rows
-
+    from sarpdsl.certification.backend import preactivation_bounds
+    from sarpdsl.certification.compiler import compile_constraints
+    from sarpdsl.certification.milp import milp_max_rows
     policy, layout, a0 = _net(8)
     net = compile_constraints(layout, policy, None, [constraint("a0", a0, "<=", 0.0)])
     lo, hi = -0.3 * np.ones(14), 0.3 * np.ones(14)

@@ -9,12 +9,12 @@ import pytest
 import torch
 from torch import nn
 
-from sarpdsl.certify.compiler import ACT_RELU, compile_constraints, compile_spec
-from sarpdsl.certify.examples import composed_example, constraint, navigation_spec, toy_layout
-from sarpdsl.compose import joint_forward
+from sarpdsl.certification.compiler import ACT_RELU, compile_constraints, compile_spec
+from sarpdsl.certification.examples import composed_example, constraint, navigation_spec, toy_layout
 from sarpdsl.errors import CertificationError, ShapeError
 from sarpdsl.ir import Abs, Gather, Linear, Reduce
-from sarpdsl.models import mlp
+from sarpdsl.networks.compose import joint_forward
+from sarpdsl.networks.models import mlp
 
 torch.set_num_threads(1)
 

@@ -16,11 +16,11 @@ import pytest
 import torch
 from torch import nn
 
-from sarpdsl.certify import certify, repair_until_certified
-from sarpdsl.certify.examples import constraint, toy_layout, toy_spec
+from sarpdsl.certification import certify, repair_until_certified
+from sarpdsl.certification.examples import constraint, toy_layout, toy_spec
 from sarpdsl.errors import DataError
 from sarpdsl.ir import Gather, SpecIR
-from sarpdsl.repair import repair
+from sarpdsl.repairing.sarp import repair
 
 torch.set_num_threads(1)
 

@@ -15,11 +15,11 @@ import pytest
 import torch
 from torch import nn
 
-from sarpdsl.certify import Certificate, certify
-from sarpdsl.certify.examples import constraint, toy_layout, toy_spec
-from sarpdsl.compose import joint_forward
+from sarpdsl.certification import Certificate, certify
+from sarpdsl.certification.examples import constraint, toy_layout, toy_spec
 from sarpdsl.errors import CertificationError, DataError
 from sarpdsl.ir import Gather
+from sarpdsl.networks.compose import joint_forward
 
 torch.set_num_threads(1)
 
@@ -84,11 +84,10 @@ def test_safe_part_of_the_domain_holds() -> None:
 
 def test_spent_budget_is_unknown_with_its_volume() -> None:
     """A true property that needs splitting, given no splitting budget: UNKNOWN, never HOLDS, with a sound bound."""
-    from sarpdsl.certify.backend import make_backend, preactivation_bounds
-    from sarpdsl.certify.compiler import compile_constraints
-    from sarpdsl.certify.milp import milp_max_rows
-    from sarpdsl.models import mlp
-
+    from sarpdsl.certification.backend import make_backend, preactivation_bounds
+    from sarpdsl.certification.compiler import compile_constraints
+    from sarpdsl.certification.milp import milp_max_rows
+    from sarpdsl.networks.models import mlp
     torch.manual_seed(400)
     policy = mlp(3, [8, 8], 1)
     layout = toy_layout(3, 1)

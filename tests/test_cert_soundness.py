@@ -20,13 +20,13 @@ import numpy as np
 import pytest
 import torch
 
-from sarpdsl.certify import certify
-from sarpdsl.certify.backend import make_backend, preactivation_bounds
-from sarpdsl.certify.compiler import compile_constraints
-from sarpdsl.certify.examples import composed_example, constraint, navigation_spec, toy_layout, toy_spec
-from sarpdsl.certify.milp import count_unstable, milp_max_rows
+from sarpdsl.certification import certify
+from sarpdsl.certification.backend import make_backend, preactivation_bounds
+from sarpdsl.certification.compiler import compile_constraints
+from sarpdsl.certification.examples import composed_example, constraint, navigation_spec, toy_layout, toy_spec
+from sarpdsl.certification.milp import count_unstable, milp_max_rows
 from sarpdsl.ir import Gather
-from sarpdsl.models import mlp
+from sarpdsl.networks.models import mlp
 
 torch.set_num_threads(1)
 

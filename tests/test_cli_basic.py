@@ -14,13 +14,13 @@ from pathlib import Path
 import pytest
 
 import sarpdsl
-import sarpdsl.commands
+import sarpdsl.cli.commands
 from sarpdsl.cli import build_parser, main
 
 ROOT = Path(__file__).resolve().parent.parent
 SPECS = sorted((ROOT / "specs").glob("*.sarp"))
 # discovered independently of sarpdsl.cli, so a command module the CLI fails to register is caught
-COMMANDS = sorted(m.name for m in pkgutil.iter_modules(sarpdsl.commands.__path__) if not m.name.startswith("_"))
+COMMANDS = sorted(m.name for m in pkgutil.iter_modules(sarpdsl.cli.commands.__path__) if not m.name.startswith("_"))
 
 
 def _sarp(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
@@ -41,7 +41,7 @@ def test_every_command_module_is_registered() -> None:
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert sorted(sub.choices) == COMMANDS  # type: ignore[arg-type]
     for name in COMMANDS:
-        mod = importlib.import_module(f"sarpdsl.commands.{name}")
+        mod = importlib.import_module(f"sarpdsl.cli.commands.{name}")
         assert mod.NAME == name and mod.HELP and callable(mod.run) and callable(mod.add_arguments)
 
 
@@ -61,7 +61,7 @@ def test_help_on_every_command(name: str, capsys: pytest.CaptureFixture[str]) ->
     assert exc.value.code == 0
     out = capsys.readouterr().out
     assert out.startswith(f"usage: sarp {name}")
-    mod = importlib.import_module(f"sarpdsl.commands.{name}")
+    mod = importlib.import_module(f"sarpdsl.cli.commands.{name}")
     assert " ".join(mod.HELP.split()) in " ".join(out.split())
 
 
@@ -101,9 +101,8 @@ def test_no_command_prints_help_and_fails(capsys: pytest.CaptureFixture[str]) ->
 
 
 def test_check_shows_a_partial_predictor_input() -> None:
-    from sarpdsl.commands.check import describe
-    from sarpdsl.spec import parse_spec
-
+    from sarpdsl.cli.commands.check import describe
+    from sarpdsl.language.spec import parse_spec
     text = "state obs[t=3, ch=4]\naction a[2]\nfeature z[1]\npredictor input = [a, obs[ch=1..2]]\nconstraint c: z <= 1\n"
     out = describe(parse_spec(text, "p.sarp"))
     assert "predictor input: 8 entries taken from concat(state, action) at joint positions 12..13, 0..1, 4..5, 8..9" in out

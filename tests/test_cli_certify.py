@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from sarpdsl.cli import main
-from sarpdsl.models import mlp, save_model
+from sarpdsl.networks.models import mlp, save_model
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_report_html import EVIL, example_certificate
@@ -45,13 +45,13 @@ certify local:
 
 def _has_certify() -> bool:
     try:
-        from sarpdsl.certify import certify  # noqa: F401
+        from sarpdsl.certification import certify  # noqa: F401
     except ImportError:
         return False
     return True
 
 
-needs_certify = pytest.mark.skipif(not _has_certify(), reason="sarpdsl.certify.certify (helper C1) not available yet")
+needs_certify = pytest.mark.skipif(not _has_certify(), reason="sarpdsl.certification.certify (helper C1) not available yet")
 
 
 def _toy_policy(tmp_path: Path, *, onnx: bool = False) -> tuple[Path, float]:
@@ -60,8 +60,7 @@ def _toy_policy(tmp_path: Path, *, onnx: bool = False) -> tuple[Path, float]:
     policy = mlp(4, [8], 2).eval()
     path = tmp_path / ("policy.onnx" if onnx else "policy.sarpmodel")
     if onnx:
-        from sarpdsl.onnx_io import export_onnx
-
+        from sarpdsl.networks.onnx_io import export_onnx
         export_onnx(policy, path)
     else:
         save_model(policy, path)
@@ -188,8 +187,7 @@ def test_certify_violated_exit_1_with_real_counterexample(tmp_path: Path, capsys
     assert c["verdict"] == "VIOLATED" and cert["verdict"] == "VIOLATED"
     state = torch.tensor([c["counterexample"]["state"]], dtype=torch.float64)
     assert bool(((state >= -1) & (state <= 1)).all())
-    from sarpdsl.models import load_model
-
+    from sarpdsl.networks.models import load_model
     policy = load_model(policy_path).double()
     with torch.no_grad():
         assert float(policy(state).max()) > c["threshold"]  # really violates in the plain model

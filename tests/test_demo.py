@@ -18,7 +18,7 @@ import torch
 
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis_report import EVAL_KEYS, REPORT_FORMAT, TABLE_KEYS
-from sarpdsl.models import load_model
+from sarpdsl.networks.models import load_model
 
 ROOT = Path(__file__).resolve().parent.parent
 EVAL_ROWS = slice(300, 520)  # 220 rows of the validation walk -> 181 windows
@@ -118,7 +118,7 @@ def test_certification_summary(demo: dict[str, Any]) -> None:
 
 
 def _windows_safe(case: str, policy: torch.nn.Module, predictor: torch.nn.Module, w: P.Windows) -> np.ndarray:
-    """Plain re-computation of each case's constraint (not via sarpdsl.metrics): (N,) bool."""
+    """Plain re-computation of each case's constraint (not via sarpdsl.repairing.metrics): (N,) bool."""
     with torch.no_grad():
         s = torch.from_numpy(w.states)
         a = policy(s)

@@ -13,7 +13,7 @@ import torch
 
 ort = pytest.importorskip("onnxruntime")
 
-from sarpdsl.certify.export import (  # noqa: E402
+from sarpdsl.certification.export import (  # noqa: E402
     _self_check,
     certified_constraints,
     composed_onnx,
@@ -36,7 +36,7 @@ from sarpdsl.ir import (  # noqa: E402
     SpecIR,
     TensorDecl,
 )
-from sarpdsl.models import mlp  # noqa: E402
+from sarpdsl.networks.models import mlp  # noqa: E402
 
 SPAN = Span.unknown("<export-test>")
 DS, DA, DZ = 6, 3, 2  # state s[6], action a[3], feature z[2] (softmax probabilities)
@@ -102,8 +102,7 @@ def test_composed_onnx_matches_torch_float64(activation: str) -> None:
     # the reference itself is the IR's residual shifted by the threshold (independent of the export code)
     x = torch.from_numpy(s)
     with torch.no_grad():
-        from sarpdsl.compose import joint_forward
-
+        from sarpdsl.networks.compose import joint_forward
         xj = joint_forward(spec.layout, policy.double(), predictor.double(), x)
     for c, o in zip(cons, outputs):
         r = c.residual.evaluate(xj).numpy().reshape(len(s), -1)
@@ -264,8 +263,7 @@ def test_planted_violation_point_satisfies_the_unsafe_assertion(tmp_path: Path) 
 
 
 def test_vnnlib_numbers_are_plain_decimals() -> None:
-    from sarpdsl.certify.export import OutputSlice
-
+    from sarpdsl.certification.export import OutputSlice
     text = vnnlib_query(np.array([1e-7, -2.5]), np.array([3e5, 0.0]), OutputSlice("c", 0, 1, 1e-6, "<=", ("k",), None), 1)
     body = "\n".join(line for line in text.splitlines() if not line.startswith(";"))
     assert "e" not in body.replace("declare-const", "").replace("Real", "").replace("assert", "")
@@ -304,8 +302,7 @@ def test_self_check_detects_a_wrong_network() -> None:
 @pytest.mark.parametrize("activation", ["relu", "tanh"])
 def test_export_agrees_with_the_certifiers_own_compiler(activation: str) -> None:
     """Two independent lowerings of the same spec: our ONNX graph and certify.compiler's layered net."""
-    from sarpdsl.certify.compiler import compile_constraints
-
+    from sarpdsl.certification.compiler import compile_constraints
     spec = make_spec()
     policy, predictor = make_models(8, activation)
     cons = certified_constraints(spec)
@@ -323,7 +320,7 @@ def test_export_agrees_with_the_certifiers_own_compiler(activation: str) -> None
 def test_lowering_memo_survives_recycled_ids() -> None:
     """A temporary expression's id can be reused by the next one (CPython frees it at once); the
     memo must not hand the second expression the first one's graph value (a flaky wrong export)."""
-    from sarpdsl.certify.export import _Graph, _Lowering
+    from sarpdsl.certification.export import _Graph, _Lowering
 
     lower = _Lowering(_Graph(torch.float64), "x", DS + DA)
     seen: dict[int, str] = {}

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from sarpdsl.commands.check import describe
-from sarpdsl.parser import parse
-from sarpdsl.printer import print_spec
-from sarpdsl.spec import parse_spec
+from sarpdsl.cli.commands.check import describe
+from sarpdsl.language.parser import parse
+from sarpdsl.language.printer import print_spec
+from sarpdsl.language.spec import parse_spec
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = Path(__file__).resolve().parent / "golden"

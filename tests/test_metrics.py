@@ -10,8 +10,8 @@ import torch
 from torch import nn
 
 from sarpdsl.errors import DataError
-from sarpdsl.metrics import evaluate, safe_mask
-from sarpdsl.spec import parse_spec
+from sarpdsl.language.spec import parse_spec
+from sarpdsl.repairing.metrics import evaluate, safe_mask
 
 # x[1] -> a[2] = policy(x) -> z[1] = a1 + a2 (a fixed linear predictor on [x, a])
 _SPEC = """state   x[1]

@@ -11,10 +11,10 @@ import pytest
 import torch
 from torch import nn
 
-from sarpdsl.compose import check_models, joint_forward
 from sarpdsl.errors import ModelFormatError, ShapeError
-from sarpdsl.models import architecture, load_model, mlp, model_hash, save_model
-from sarpdsl.spec import parse_spec
+from sarpdsl.language.spec import parse_spec
+from sarpdsl.networks.compose import check_models, joint_forward
+from sarpdsl.networks.models import architecture, load_model, mlp, model_hash, save_model
 
 
 class _MakesMarker:
@@ -161,8 +161,7 @@ def test_shape_mismatch_names_both_shapes_and_the_declaration() -> None:
 
 
 def test_repair_reports_shape_mismatch_before_doing_work() -> None:
-    from sarpdsl.repair import repair
-
+    from sarpdsl.repairing.sarp import repair
     spec = parse_spec(_SPEC, "shapes.sarp")
     with pytest.raises(ShapeError, match=r"\(N, 7\).*shapes\.sarp:1:\d+.*\(N, 6\)"):
         repair(spec, mlp(7, [8], 2), mlp(8, [8], 4), torch.zeros(4, 7), progress=False)
@@ -173,7 +172,7 @@ def test_atomic_write_gives_a_normal_file_mode(tmp_path: Path) -> None:
     import os
     import stat
 
-    from sarpdsl.models import _UMASK, atomic_write_bytes
+    from sarpdsl.networks.models import _UMASK, atomic_write_bytes
 
     p = tmp_path / "report.json"
     atomic_write_bytes(p, b"{}")

@@ -16,8 +16,8 @@ ort = pytest.importorskip("onnxruntime")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
 from sarpdsl.errors import ModelFormatError  # noqa: E402
-from sarpdsl.models import mlp, model_hash, save_model  # noqa: E402
-from sarpdsl.onnx_io import export_onnx, import_onnx, load_any_model  # noqa: E402
+from sarpdsl.networks.models import mlp, model_hash, save_model  # noqa: E402
+from sarpdsl.networks.onnx_io import export_onnx, import_onnx, load_any_model  # noqa: E402
 
 
 def _run_ort(path: Path, x: np.ndarray) -> np.ndarray:

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from sarpdsl import ast as A
 from sarpdsl.errors import SpecError
 from sarpdsl.ir import SpecIR
-from sarpdsl.parser import parse
-from sarpdsl.spec import load_spec, parse_spec
+from sarpdsl.language import ast as A
+from sarpdsl.language.parser import parse
+from sarpdsl.language.spec import load_spec, parse_spec
 
 SPECS = sorted((Path(__file__).resolve().parent.parent / "specs").glob("*.sarp"))
 
@@ -257,4 +257,4 @@ def test_only_the_parser_imports_lark() -> None:
                 mods = [node.module]
             if any(m == "lark" or m.startswith("lark.") for m in mods):
                 importers.add(f.relative_to(pkg).as_posix())
-    assert importers == {"parser.py"}
+    assert importers == {"language/parser.py"}

@@ -11,10 +11,10 @@ from _repair_toys import SPAN, toy_models, toy_spec, toy_states
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sarpdsl.compose import joint_forward
 from sarpdsl.errors import RepairError
 from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Layout, Linear, Reduce, SpecIR, TensorDecl
-from sarpdsl.penalty import compile_penalty
+from sarpdsl.networks.compose import joint_forward
+from sarpdsl.repairing.penalty import compile_penalty
 
 D = 6  # joint vector width of the random problems
 
@@ -159,8 +159,7 @@ _TEMPLATES: list[tuple[str, Callable[[np.ndarray], np.ndarray]]] = [
     seed=st.integers(0, 2**31 - 1),
 )
 def test_spec_text_penalty_zero_iff_constraint_holds(template: int, op: str, bound: float, extra: float, seed: int) -> None:
-    from sarpdsl.spec import parse_spec
-
+    from sarpdsl.language.spec import parse_spec
     expr, ref = _TEMPLATES[template]
     opt = {"==": f" tolerance {extra}", "<": f" margin {extra}"}.get(op, f" margin {extra}" if extra else "")
     if op == "<" and extra == 0.0:

@@ -9,10 +9,10 @@ import torch
 from _spec_strategies import specs
 from hypothesis import HealthCheck, given, settings
 
-from sarpdsl import ast as A
-from sarpdsl.parser import parse
-from sarpdsl.printer import fmt_number, print_spec
-from sarpdsl.spec import load_spec, parse_spec
+from sarpdsl.language import ast as A
+from sarpdsl.language.parser import parse
+from sarpdsl.language.printer import fmt_number, print_spec
+from sarpdsl.language.spec import load_spec, parse_spec
 
 SPECS = sorted((Path(__file__).resolve().parent.parent / "specs").glob("*.sarp"))
 

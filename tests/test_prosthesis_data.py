@@ -11,7 +11,7 @@ import torch
 
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.errors import DataError
-from sarpdsl.models import load_model, save_model
+from sarpdsl.networks.models import load_model, save_model
 
 
 def test_shipped_splits_shapes() -> None:
@@ -153,8 +153,7 @@ def test_sensor_noise_recovers_white_noise_and_eps_covers_it() -> None:
 
 
 def test_certify_domains_replace_eps_per_channel() -> None:
-    from sarpdsl.spec import load_spec
-
+    from sarpdsl.language.spec import load_spec
     eps8 = np.arange(1, 9, dtype=np.float64) / 100
     for case in P.CASES:
         obs = P.CASE_OBSERVATION[case]
@@ -204,7 +203,7 @@ def test_closed_loop_replay_feeds_predicted_forces_back() -> None:
 def test_interrupted_repair_stops_the_demo_without_a_report(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import types
 
-    import sarpdsl.repair as R
+    import sarpdsl.repairing.sarp as R
 
     def fake_train(obs: str, *a: object, **k: object) -> tuple[torch.nn.Sequential, torch.nn.Sequential, dict]:
         c = P.state_channels(obs)  # type: ignore[arg-type]

@@ -1,4 +1,4 @@
-"""Provable QP repair (sarpdsl.qp): the repaired policy satisfies every constraint on every
+"""Provable QP repair (sarpdsl.repairing.qp): the repaired policy satisfies every constraint on every
 repair sample when run through the real models; infeasible specs give a conflict report."""
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from torch import nn
 
 from sarpdsl.errors import InfeasibleRepairError, ModelFormatError, RepairError, ShapeError
 from sarpdsl.ir import Abs, Const, Gather, Linear, Reduce
-from sarpdsl.models import mlp, model_hash
-from sarpdsl.qp import ConflictReport, qp_repair
+from sarpdsl.networks.models import mlp, model_hash
+from sarpdsl.repairing.qp import ConflictReport, qp_repair
 
 torch.set_num_threads(1)
 SPECS = Path(__file__).resolve().parent.parent / "specs"
@@ -141,8 +141,7 @@ def test_unverified_result_is_flagged_not_claimed() -> None:
 
 
 def test_toy_predictor_spec_file() -> None:
-    from sarpdsl.spec import load_spec
-
+    from sarpdsl.language.spec import load_spec
     spec = load_spec(SPECS / "toy_predictor.sarp")
     torch.manual_seed(3)
     pol, pred = mlp(3, [16, 16], 1), mlp(4, [16], 2)
@@ -157,8 +156,7 @@ def test_toy_predictor_spec_file() -> None:
 
 
 def test_nav_speed_spec_file_two_sided() -> None:
-    from sarpdsl.spec import load_spec
-
+    from sarpdsl.language.spec import load_spec
     spec = load_spec(SPECS / "nav_speed.sarp")
     pol = T.scaled_policy(14, 2, 32, 8.0, 4)
     with torch.no_grad():
@@ -292,8 +290,7 @@ def test_every_solver_failing_is_a_repair_error(monkeypatch: pytest.MonkeyPatch)
 
 
 def test_repair_dispatches_method_qp() -> None:
-    from sarpdsl.repair import repair
-
+    from sarpdsl.repairing.sarp import repair
     spec, pol, s = _rate_problem(n=150, seed=8)
     res = repair(spec, pol, None, s, method="qp", progress=False)
     assert res.safe and res.method == "qp"

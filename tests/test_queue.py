@@ -9,7 +9,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from sarpdsl.certify.queue import DaskExecutor, InProcessExecutor, make_executor
+from sarpdsl.certification.queue import DaskExecutor, InProcessExecutor, make_executor
 from sarpdsl.errors import BackendError
 
 
@@ -112,10 +112,9 @@ certify local:
 def test_certify_on_dask_gives_the_in_process_verdicts(local_cluster: object) -> None:
     import torch
 
-    from sarpdsl.certify import certify
-    from sarpdsl.models import mlp
-    from sarpdsl.spec import parse_spec
-
+    from sarpdsl.certification import certify
+    from sarpdsl.language.spec import parse_spec
+    from sarpdsl.networks.models import mlp
     spec = parse_spec(CERT_SPEC, "<queue-test>")
     torch.manual_seed(0)
     policy, predictor = mlp(3, [8], 1).eval(), mlp(4, [8], 2).eval()

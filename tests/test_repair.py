@@ -18,9 +18,9 @@ from _repair_toys import toy_models, toy_spec, toy_states
 
 from sarpdsl.errors import DataError, RepairError, ShapeError
 from sarpdsl.ir import SpecIR
-from sarpdsl.models import mlp, model_hash
-from sarpdsl.penalty import compile_penalty
-from sarpdsl.repair import _perturb, load_data, repair, safety_check
+from sarpdsl.networks.models import mlp, model_hash
+from sarpdsl.repairing.penalty import compile_penalty
+from sarpdsl.repairing.sarp import _perturb, load_data, repair, safety_check
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -201,7 +201,7 @@ def test_repair_through_real_spec_file() -> None:
 
 
 def test_qp_method_dispatch() -> None:
-    pytest.importorskip("sarpdsl.qp")
+    pytest.importorskip("sarpdsl.repairing.qp")
     spec = toy_spec()
     policy, _ = toy_models()
     s = toy_states(100)
@@ -219,10 +219,9 @@ def _run_cli(*args: str) -> subprocess.CompletedProcess[str]:
 
 @pytest.mark.skipif(not (ROOT / "specs" / "toy_predictor.sarp").is_file(), reason="specs/toy_predictor.sarp missing")
 def test_cli_repair_with_predictor_writes_model_json_and_html(tmp_path: Path) -> None:
-    from sarpdsl.models import load_model, save_model
-    from sarpdsl.onnx_io import export_onnx
-    from sarpdsl.spec import load_spec
-
+    from sarpdsl.language.spec import load_spec
+    from sarpdsl.networks.models import load_model, save_model
+    from sarpdsl.networks.onnx_io import export_onnx
     spec_path = ROOT / "specs" / "toy_predictor.sarp"  # x[3] -> a[1]; z[2] = f(x, a); z[1] <= 0.5
     spec = load_spec(str(spec_path))
     torch.manual_seed(0)
@@ -276,8 +275,7 @@ def test_cli_errors_are_clean_messages(tmp_path: Path, capsys: pytest.CaptureFix
     if not spec_path.is_file():
         pytest.skip("specs/toy_predictor.sarp missing")
     from sarpdsl.cli import main
-    from sarpdsl.models import save_model
-
+    from sarpdsl.networks.models import save_model
     save_model(mlp(3, [8], 1), tmp_path / "policy.sarpmodel")
     save_model(mlp(5, [8], 2), tmp_path / "bad_predictor.sarpmodel")
     np.save(tmp_path / "s.npy", np.zeros((10, 3), np.float32))
@@ -317,8 +315,7 @@ def test_time_diff_follows_the_declared_time_axis() -> None:
     from _repair_toys import SPAN
 
     from sarpdsl.ir import TensorDecl
-    from sarpdsl.repair import _time_diff
-
+    from sarpdsl.repairing.sarp import _time_diff
     a = torch.arange(12.0).reshape(2, 6) ** 2  # (N=2, ch=2 x t=3), row-major
     decl = TensorDecl("action", "a", ("ch", "t"), (2, 3), "t", SPAN)
     want = torch.diff(a.reshape(2, 2, 3), dim=2).reshape(2, 4)

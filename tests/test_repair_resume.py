@@ -16,10 +16,10 @@ import pytest
 import torch
 from _repair_toys import toy_models, toy_spec, toy_states
 
-from sarpdsl.checkpoint import load_checkpoint
 from sarpdsl.errors import RepairError
-from sarpdsl.models import load_model, mlp, model_hash, save_model
-from sarpdsl.repair import repair, safety_check
+from sarpdsl.networks.models import load_model, mlp, model_hash, save_model
+from sarpdsl.repairing.checkpoint import load_checkpoint
+from sarpdsl.repairing.sarp import repair, safety_check
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -173,6 +173,5 @@ def test_cli_killed_then_interrupted_then_resumed(tmp_path: Path) -> None:
     assert len(report["result"]["history"]) > interrupted_at  # the history carried over the interruptions
     repaired = load_model(out / "policy.sarpmodel")
     states = np.load(tmp_path / "states.npy")
-    from sarpdsl.spec import load_spec
-
+    from sarpdsl.language.spec import load_spec
     assert safety_check(load_spec(str(ROOT / "specs" / "toy_box.sarp")), repaired, None, states)["passed"]

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from sarpdsl.certify.report import load_certificate, pick_projection_dims, render_certificate_html, validate_certificate
+from sarpdsl.certification.report import load_certificate, pick_projection_dims, render_certificate_html, validate_certificate
 from sarpdsl.errors import CertificationError
 
 EVIL = '<script>alert(1)</script>"onload=alert(2) \'><img src=x onerror=alert(3)> <a href="https://evil.example/x">$\\x$'

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from sarpdsl.commands.check import describe
+from sarpdsl.cli.commands.check import describe
 from sarpdsl.errors import SpecError
-from sarpdsl.spec import load_spec, parse_spec
+from sarpdsl.language.spec import load_spec, parse_spec
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "spec-language.md"

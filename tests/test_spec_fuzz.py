@@ -13,11 +13,11 @@ from _spec_strategies import specs
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sarpdsl import ast as A
-from sarpdsl.checker import check
 from sarpdsl.errors import SarpError, SpecError
-from sarpdsl.printer import print_spec
-from sarpdsl.spec import decode_spec_bytes, load_spec, parse_ast, parse_spec
+from sarpdsl.language import ast as A
+from sarpdsl.language.checker import check
+from sarpdsl.language.printer import print_spec
+from sarpdsl.language.spec import decode_spec_bytes, load_spec, parse_ast, parse_spec
 
 SPECS = sorted((Path(__file__).resolve().parent.parent / "specs").glob("*.sarp"))
 TEXTS = [p.read_text(encoding="utf-8") for p in SPECS]
@@ -186,7 +186,7 @@ def test_binary_file_and_missing_file(tmp_path: Path) -> None:
 
 
 def test_oversized_and_endless_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import sarpdsl.spec as spec_mod
+    import sarpdsl.language.spec as spec_mod
 
     monkeypatch.setattr(spec_mod, "MAX_SPEC_BYTES", 1000)
     f = tmp_path / "big.sarp"

@@ -30,8 +30,8 @@ pytestmark = pytest.mark.skipif(
 PROBE = r"""
 import json, sys
 import sarpdsl
-from sarpdsl import parser
-from sarpdsl.spec import load_spec
+from sarpdsl.language import parser
+from sarpdsl.language.spec import load_spec
 spec = load_spec(sys.argv[1])
 print(json.dumps({
     "file": sarpdsl.__file__,

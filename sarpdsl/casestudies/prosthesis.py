@@ -48,9 +48,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..errors import DataError, ShapeError
-from ..models import load_model, mlp, model_hash, save_model
-from .prosthesis_settings import DEFAULT_SETTINGS, QUICK_REPAIR, CaseSettings
+from sarpdsl.casestudies.prosthesis_settings import DEFAULT_SETTINGS, QUICK_REPAIR, CaseSettings
+from sarpdsl.errors import DataError, ShapeError
+from sarpdsl.networks.models import load_model, mlp, model_hash, save_model
 
 __all__ = [
     "H",
@@ -709,8 +709,7 @@ def train_models(
     if cache is not None:
         save_model(policy, pol_path)
         save_model(predictor, pred_path)
-        from ..models import atomic_write_bytes
-
+        from sarpdsl.networks.models import atomic_write_bytes
         atomic_write_bytes(info_path, json.dumps(info, indent=1).encode())
     return policy, predictor, info
 
@@ -898,7 +897,7 @@ def table_row(metrics: dict[str, Any], pressure_metrics: dict[str, Any]) -> dict
     """The Table II analogue of one case on one split (keys are stable; percentages).
 
     ``E``, ``safe_pct_before``, ``safe_pct_after``, ``newly_unsafe``, ``RC_action``, ``SE_action``,
-    ``SE_state`` come from `sarpdsl.metrics.evaluate` with the case's own spec; ``RC_pressure``
+    ``SE_state`` come from `sarpdsl.repairing.metrics.evaluate` with the case's own spec; ``RC_pressure``
     is ``RC_signals["pressure"]`` from evaluating the same models with the pressure spec of the
     same observation (so it exists for the action-rate case too).
     """
@@ -924,7 +923,7 @@ def _subsample(n: int, k: int) -> np.ndarray:
 
 
 def certify_summary(cert: Any, samples_idx: np.ndarray) -> dict[str, Any]:
-    """A JSON-able digest of a `sarpdsl.certify.Certificate` over ``samples_idx`` boxes."""
+    """A JSON-able digest of a `sarpdsl.certification.Certificate` over ``samples_idx`` boxes."""
     entries = []
     for e in cert.constraints:
         entries.append({
@@ -979,10 +978,9 @@ def run_case(
     KeyboardInterrupt (rerunning with the same ``checkpoint`` resumes).
     ``certify_eval_original=False`` certifies only the repaired policy around ``eval_walk`` states.
     """
-    from ..metrics import evaluate
-    from ..repair import repair
-    from ..spec import load_spec
-
+    from sarpdsl.language.spec import load_spec
+    from sarpdsl.repairing.metrics import evaluate
+    from sarpdsl.repairing.sarp import repair
     if case not in CASES:
         raise DataError(f"unknown prosthesis case {case!r}; expected one of {', '.join(CASES)}")
     obs = CASE_OBSERVATION[case]
@@ -1085,8 +1083,7 @@ def _certify_both(spec: Any, domains: list[Any], original_policy: nn.Module, rep
                   what: str, original: bool = True) -> dict[str, Any]:
     """Certify the repaired (and, with ``original``, the original) policy on ± eps boxes around
     ``k`` evenly spaced rows of ``states`` (N, Ds); ``time_budget`` seconds each."""
-    from ..certify import certify
-
+    from sarpdsl.certification import certify
     idx = _subsample(states.shape[0], k)
     out: dict[str, Any] = {"eps_per_channel": domains[0].eps[: domains[0].eps.shape[0] // H].tolist()}
     for name, pol in (("repaired", repaired), ("original", original_policy))[: 2 if original else 1]:
@@ -1129,8 +1126,8 @@ def run_demo(
     cache and repair checkpoints), so an interrupted run resumes where it stopped.
     Returns the report dict.
     """
-    from ..provenance import provenance
-    from .prosthesis_report import write_report
+    from sarpdsl.casestudies.prosthesis_report import write_report
+    from sarpdsl.reports.provenance import provenance
 
     for c in cases:
         if c not in CASES:

@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from .._html import esc, figure_img, new_figure, page, table
-from ..models import atomic_write_bytes
-from .prosthesis import CASE_TITLES, CHANNELS
+from sarpdsl.casestudies.prosthesis import CASE_TITLES, CHANNELS
+from sarpdsl.networks.models import atomic_write_bytes
+from sarpdsl.reports.html import esc, figure_img, new_figure, page, table
 
 __all__ = ["REPORT_FORMAT", "EVAL_KEYS", "TABLE_KEYS", "write_report", "render_html", "weak_predictor_warnings",
            "cert_sentences", "replay_sentence", "side_effect_warnings"]

@@ -14,9 +14,9 @@ __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "QUICK_REPAIR"]
 
 @dataclass(frozen=True)
 class CaseSettings:
-    """How the demo repairs one case (keyword arguments of `sarpdsl.repair.repair` and the repair set).
+    """How the demo repairs one case (keyword arguments of `sarpdsl.repairing.sarp.repair` and the repair set).
 
-    ``repair``: options passed to `sarpdsl.repair.repair` (margin, augment, epochs, ...);
+    ``repair``: options passed to `sarpdsl.repairing.sarp.repair` (margin, augment, epochs, ...);
     ``augment_eps_scale``: the ± eps box for ``augment`` is this multiple of the estimated
     per-channel sensor noise; ``warps``: (speed, force_scale) variations of the train walk
     (`warp_walk`) added to the repair set, so that repair sees more than one stretch of gait.

@@ -3,17 +3,17 @@
 Both the penalty compiler (repair) and the certification compiler consume this IR.
 """
 
-from .abs import Abs
-from .base import Expr
-from .const import Const
-from .constraint import Constraint, Sense
-from .domain import CertifyDomain
-from .gather import Gather
-from .layout import Layout, Role, SignalInfo, TensorDecl
-from .linear import Linear
-from .reduce import Reduce
-from .span import Span
-from .spec import RepairOptions, SpecIR
+from sarpdsl.ir.abs import Abs
+from sarpdsl.ir.base import Expr
+from sarpdsl.ir.const import Const
+from sarpdsl.ir.constraint import Constraint, Sense
+from sarpdsl.ir.domain import CertifyDomain
+from sarpdsl.ir.gather import Gather
+from sarpdsl.ir.layout import Layout, Role, SignalInfo, TensorDecl
+from sarpdsl.ir.linear import Linear
+from sarpdsl.ir.reduce import Reduce
+from sarpdsl.ir.span import Span
+from sarpdsl.ir.spec import RepairOptions, SpecIR
 
 __all__ = [
     "Abs",

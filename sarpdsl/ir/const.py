@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .base import Expr
+from sarpdsl.ir.base import Expr
 
 __all__ = ["Const"]
 

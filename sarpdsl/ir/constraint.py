@@ -20,10 +20,10 @@ from typing import Literal
 
 import torch
 
-from .abs import Abs
-from .base import Expr
-from .linear import Linear
-from .span import Span
+from sarpdsl.ir.abs import Abs
+from sarpdsl.ir.base import Expr
+from sarpdsl.ir.linear import Linear
+from sarpdsl.ir.span import Span
 
 __all__ = ["Constraint", "Sense"]
 

@@ -7,8 +7,8 @@ from typing import Literal
 
 import numpy as np
 
-from .constraint import Constraint
-from .span import Span
+from sarpdsl.ir.constraint import Constraint
+from sarpdsl.ir.span import Span
 
 __all__ = ["CertifyDomain"]
 

@@ -21,8 +21,8 @@ from typing import Literal
 import numpy as np
 import torch
 
-from ..errors import ShapeError
-from .span import Span
+from sarpdsl.errors import ShapeError
+from sarpdsl.ir.span import Span
 
 __all__ = ["TensorDecl", "SignalInfo", "Layout", "Role"]
 

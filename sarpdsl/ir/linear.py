@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .base import Expr
+from sarpdsl.ir.base import Expr
 
 __all__ = ["Linear"]
 

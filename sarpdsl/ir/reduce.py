@@ -13,7 +13,7 @@ from typing import Literal
 
 import torch
 
-from .base import Expr
+from sarpdsl.ir.base import Expr
 
 __all__ = ["Reduce"]
 

@@ -7,9 +7,9 @@ from dataclasses import dataclass, field, fields
 
 import torch
 
-from .constraint import Constraint
-from .domain import CertifyDomain
-from .layout import Layout, SignalInfo
+from sarpdsl.ir.constraint import Constraint
+from sarpdsl.ir.domain import CertifyDomain
+from sarpdsl.ir.layout import Layout, SignalInfo
 
 __all__ = ["RepairOptions", "SpecIR"]
 

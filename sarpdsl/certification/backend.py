@@ -1,0 +1,593 @@
+"""Bound backends: sound upper bounds on a `CompiledNet`'s raw outputs over batches of boxes.
+
+This is the ONLY module that imports ``bound_propagation`` (GPL-3.0, PyPI 0.4.x). Another
+engine plugs in by subclassing `Backend` (one method, `upper`).
+
+Methods:
+  * ``ibp``          interval bound propagation;
+  * ``crown``        CROWN with ``adaptive_relu=True`` (the lower ReLU slope is 0 or 1,
+                     whichever is tighter; this matches auto_LiRPA's CROWN); intermediate
+                     bounds are CROWN bounds intersected with IBP (done by the library);
+  * ``alpha-crown``  alpha-CROWN (optimised lower ReLU slopes and sigmoid tangents);
+  * ``best``         elementwise minimum of IBP, CROWN and alpha-CROWN (each is sound,
+                     so the minimum is; alpha-CROWN can come out looser than CROWN).
+  * ``crown-ibp``    the cheap default of the procedure: min(CROWN, IBP);
+  * ``crown-bp``     the library's CROWN even where the native one applies (for cross-checks).
+
+On piecewise-linear networks (identity and ReLU neurons only) ``crown`` runs `NativeCrown`,
+a batched implementation of the same CROWN (adaptive lower ReLU slope, intermediate bounds
+CROWN ∩ IBP) that bounds only the ReLUs that can be unstable and the requested outputs, in
+large float64 GEMMs: about 10x faster than the library on wide nets. Its bounds are checked
+against the library's and against dense sampling in the soundness tests. Tanh/sigmoid nets
+and alpha-CROWN always use the library.
+
+All computation is float64. NaN or infinite bounds are replaced by +inf (never trusted).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, ACT_SIGMOID, ACT_TANH, CompiledNet, Layer
+from sarpdsl.errors import BackendError, CertificationError
+
+__all__ = [
+    "Backend",
+    "BoundPropagationBackend",
+    "NativeCrown",
+    "BestOfBackend",
+    "make_backend",
+    "preactivation_bounds",
+    "BACKENDS",
+]
+
+BACKENDS = ("ibp", "crown", "alpha-crown", "crown-ibp", "best", "crown-bp")
+
+
+def _import_bp():  # type: ignore[no-untyped-def]
+    try:
+        import bound_propagation as bp
+    except ImportError as exc:  # pragma: no cover - depends on the installation
+        raise BackendError("the bound-propagation package is not installed: pip install 'sarpdsl[certify]'") from exc
+    logging.getLogger("bound_propagation").setLevel(logging.ERROR)
+    return bp
+
+
+class Backend(ABC):
+    """Sound upper bounds on raw outputs. ``lower``, ``upper``: (B, Ds) float64 -> (B, R) float64."""
+
+    name: str = "backend"
+
+    @abstractmethod
+    def upper(self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray) -> np.ndarray: ...
+
+    def upper_with_slopes(
+        self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Like `upper`, plus (B, R, Ds) input slopes of a linear upper bound if the method has them."""
+        return self.upper(net, lower, upper), None
+
+
+def _act_module(code: int) -> nn.Module:
+    return {ACT_IDENTITY: nn.Identity, ACT_RELU: nn.ReLU, ACT_TANH: nn.Tanh, ACT_SIGMOID: nn.Sigmoid}[code]()
+
+
+def _torch_model(layers: list[Layer], *, last_linear_only: bool = False) -> nn.Sequential:
+    """The layered net as a float64 nn.Sequential of modules bound_propagation knows.
+
+    Mixed activation layers become ``Parallel(act_1, act_2, ..., split_size=[n_1, n_2, ...])``.
+    ``last_linear_only``: stop after the last layer's affine map (pre-activations).
+    """
+    bp = _import_bp()
+    mods: list[nn.Module] = []
+    for i, lay in enumerate(layers):
+        lin = nn.Linear(lay.in_dim, lay.out_dim).double()
+        with torch.no_grad():
+            lin.weight.copy_(torch.from_numpy(lay.weight))
+            lin.bias.copy_(torch.from_numpy(lay.bias))
+        lin.requires_grad_(False)
+        mods.append(lin)
+        if last_linear_only and i == len(layers) - 1:
+            break
+        groups = lay.groups()
+        if len(groups) == 1:
+            if groups[0][0] != ACT_IDENTITY:
+                mods.append(_act_module(groups[0][0]))
+        else:
+            mods.append(bp.Parallel(*[_act_module(c) for c, _ in groups], split_size=[n for _, n in groups]))
+    return nn.Sequential(*mods)
+
+
+def _sanitize(ub: torch.Tensor) -> np.ndarray:
+    out = ub.detach().to(torch.float64).cpu().numpy().copy()
+    out[~np.isfinite(out)] = np.inf
+    return out
+
+
+def _chunk_size(layers: list[Layer], n_out: int, method: str) -> int:
+    # CROWN keeps (B, width, width) relaxation matrices; keep them near 200 MB.
+    width = max([lay.out_dim for lay in layers] + [n_out, 1])
+    per_box = 8.0 * width * width * (6 if method == "alpha-crown" else 3)
+    return int(max(1, min(4096, 2e8 // per_box)))
+
+
+class BoundPropagationBackend(Backend):
+    """IBP / CROWN / alpha-CROWN from ``bound_propagation``."""
+
+    def __init__(self, method: str = "crown", *, alpha_iterations: int = 20, alpha_lr: float = 0.05) -> None:
+        if method not in ("ibp", "crown", "alpha-crown"):
+            raise CertificationError(f"unknown bound method {method!r}; expected ibp, crown or alpha-crown")
+        self.method = method
+        self.name = method
+        self.alpha_iterations = alpha_iterations
+        self.alpha_lr = alpha_lr
+
+    def _bound_model(self, net: CompiledNet, depth: int | None) -> object:
+        # cached on the net itself (never keyed by id(): a recycled id would reuse another net's model)
+        key = ("bp", self.method, depth)
+        model = net._torch_cache.get(key)  # type: ignore[call-overload]
+        if model is None:
+            layers = net.layers if depth is None else net.layers[: depth + 1]
+            bp = _import_bp()
+            factory = bp.BoundModelFactory(
+                adaptive_relu=True,
+                alpha_iterations=self.alpha_iterations,
+                alpha_optimizer_params={"lr": self.alpha_lr, "betas": (0.5, 0.99)},
+            )
+            model = factory.build(_torch_model(layers, last_linear_only=depth is not None))
+            net._torch_cache[key] = model  # type: ignore[index]
+        return model
+
+    def _run(
+        self, model: object, lower: np.ndarray, upper: np.ndarray, *, want_lower: bool, slopes: bool
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        bp = _import_bp()
+        lo = torch.from_numpy(np.ascontiguousarray(lower, dtype=np.float64))
+        hi = torch.from_numpy(np.ascontiguousarray(upper, dtype=np.float64))
+        region = bp.HyperRectangle(lo, hi)
+        slope = None
+        try:
+            if self.method == "ibp":
+                with torch.no_grad():
+                    ib = model.ibp(region)  # type: ignore[attr-defined]
+                lb_t, ub_t = ib.lower, ib.upper
+            else:
+                alpha = self.method == "alpha-crown"
+                if alpha:
+                    lin = model.crown(region, bound_lower=want_lower, bound_upper=True, alpha=True)  # type: ignore[attr-defined]
+                else:
+                    with torch.no_grad():
+                        lin = model.crown(region, bound_lower=want_lower, bound_upper=True)  # type: ignore[attr-defined]
+                with torch.no_grad():
+                    ib = lin.concretize()
+                lb_t, ub_t = ib.lower, ib.upper
+                if slopes:
+                    slope = lin.upper[0].detach().cpu().numpy().copy()
+        except (RuntimeError, AssertionError, ValueError, IndexError) as exc:
+            raise BackendError(f"bound_propagation {self.method} failed: {type(exc).__name__}: {exc}") from exc
+        ub = _sanitize(ub_t)
+        lb = None
+        if want_lower:
+            lb = -_sanitize(-lb_t)
+        return ub, lb, slope
+
+    def upper(self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        return self.upper_with_slopes(net, lower, upper)[0]
+
+    def upper_with_slopes(
+        self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        model = self._bound_model(net, None)
+        step = _chunk_size(net.layers, net.out_dim, self.method)
+        ubs, sls = [], []
+        for i in range(0, lower.shape[0], step):
+            ub, _, sl = self._run(model, lower[i : i + step], upper[i : i + step], want_lower=False, slopes=True)
+            ubs.append(ub)
+            sls.append(sl)
+        ub_all = np.concatenate(ubs, 0) if ubs else np.zeros((0, net.out_dim))
+        if any(s is None for s in sls) or not sls:
+            return ub_all, None
+        return ub_all, np.concatenate(sls, 0)  # type: ignore[arg-type]
+
+    def interval(self, net: CompiledNet, depth: int, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Sound (lb, ub), each (B, n_depth), on the pre-activations of layer ``depth``."""
+        layers = net.layers[: depth + 1]
+        model = self._bound_model(net, depth)
+        step = _chunk_size(layers, layers[-1].out_dim, self.method)
+        lbs, ubs = [], []
+        for i in range(0, lower.shape[0], step):
+            ub, lb, _ = self._run(model, lower[i : i + step], upper[i : i + step], want_lower=True, slopes=False)
+            assert lb is not None
+            lbs.append(lb)
+            ubs.append(ub)
+        return np.concatenate(lbs, 0), np.concatenate(ubs, 0)
+
+
+class BestOfBackend(Backend):
+    """Elementwise minimum of several sound backends."""
+
+    def __init__(self, members: list[Backend], name: str) -> None:
+        self.members = members
+        self.name = name
+
+    def upper(self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        return self.upper_with_slopes(net, lower, upper)[0]
+
+    def upper_with_slopes(
+        self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        best: np.ndarray | None = None
+        slopes: np.ndarray | None = None
+        for m in self.members:
+            ub, sl = m.upper_with_slopes(net, lower, upper)
+            best = ub if best is None else np.minimum(best, ub)
+            if slopes is None and sl is not None:
+                slopes = sl
+        assert best is not None
+        return best, slopes
+
+
+def make_backend(name: str) -> Backend:
+    """``ibp | crown | alpha-crown | crown-ibp | best | crown-bp`` -> a Backend."""
+    if name in ("ibp", "alpha-crown"):
+        return BoundPropagationBackend(name)
+    if name == "crown":
+        return NativeCrown()
+    if name == "crown-bp":
+        return BoundPropagationBackend("crown")
+    if name == "crown-ibp":
+        return BestOfBackend([NativeCrown(), BoundPropagationBackend("ibp")], "crown-ibp")
+    if name == "best":
+        return BestOfBackend(
+            [NativeCrown(), BoundPropagationBackend("alpha-crown"), BoundPropagationBackend("ibp")],
+            "best",
+        )
+    raise CertificationError(f"unknown backend {name!r}; expected one of {', '.join(BACKENDS)}")
+
+
+def preactivation_bounds(
+    net: CompiledNet, lower: np.ndarray, upper: np.ndarray, *, method: str = "crown"
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Sound pre-activation bounds of every layer, CROWN ∩ IBP (or IBP only with method="ibp").
+
+    lower, upper: (B, Ds) -> [(lb, ub) each (B, n_l)] for l = 0 .. L-1 (the last entry bounds the raw outputs).
+    Intermediate layers' bounds are propagated layer by layer (each prefix network bounded separately;
+    on piecewise-linear nets `NativeCrown` computes all layers in one pass).
+    """
+    if method != "ibp" and NativeCrown.applies(net):
+        return NativeCrown().all_bounds(net, lower, upper)
+    ibp = BoundPropagationBackend("ibp")
+    out: list[tuple[np.ndarray, np.ndarray]] = []
+    crown = BoundPropagationBackend("crown") if method != "ibp" else None
+    for depth in range(len(net.layers)):
+        lb, ub = ibp.interval(net, depth, lower, upper)
+        if crown is not None:
+            clb, cub = crown.interval(net, depth, lower, upper)
+            lb, ub = np.maximum(lb, clb), np.minimum(ub, cub)
+        out.append((lb, ub))
+    return out
+
+
+class NativeCrown(Backend):
+    """CROWN for piecewise-linear layered nets (identity/ReLU neurons), batched over boxes.
+
+    The same relaxation as the library's CROWN with ``adaptive_relu=True``: an unstable ReLU
+    with pre-activation bounds l < 0 < u is bounded above by u (z - l) / (u - l) and below by
+    z if u >= -l, else 0. Intermediate bounds are CROWN ∩ IBP, computed front to back (IBP is
+    re-propagated from the tightened bounds, so they are never looser than the library's).
+    Only ReLUs that IBP cannot prove stable in some box of the batch get a CROWN pass (a
+    stable ReLU's relaxation does not depend on its exact bounds). Other nets fall back to
+    the library (``fallback``).
+    """
+
+    name = "crown"
+
+    def __init__(self, fallback: Backend | None = None, *, max_elements: int = 4_000_000) -> None:
+        self.fallback = fallback
+        self.max_elements = max_elements  # per chunk, of the (B, rows, width) coefficient tensor
+
+    @staticmethod
+    def applies(net: CompiledNet) -> bool:
+        return net.relu_only
+
+    def _fallback(self) -> Backend:
+        if self.fallback is None:
+            self.fallback = BoundPropagationBackend("crown")
+        return self.fallback
+
+    def upper(self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        return self.upper_with_slopes(net, lower, upper)[0]
+
+    def upper_with_slopes(
+        self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        if not self.applies(net):
+            return self._fallback().upper_with_slopes(net, lower, upper)
+        ubs, sls = [], []
+        for lo, hi in self._chunks(net, lower, upper):
+            _, ub, sl = self._run(net, lo, hi, all_layers=False)
+            ubs.append(ub)
+            sls.append(sl)
+        if not ubs:
+            return np.zeros((0, net.out_dim)), np.zeros((0, net.out_dim, net.in_dim))
+        return np.concatenate(ubs, 0), np.concatenate(sls, 0)
+
+    def all_bounds(self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Sound (lb, ub), each (B, n_l), on every layer's pre-activations (the last: raw outputs' pre-activations)."""
+        if not self.applies(net):
+            raise CertificationError("NativeCrown needs a network of identity and ReLU neurons only")
+        parts: list[list[tuple[np.ndarray, np.ndarray]]] = []
+        for lo, hi in self._chunks(net, lower, upper):
+            pre, _, _ = self._run(net, lo, hi, all_layers=True)
+            parts.append(pre)
+        if not parts:
+            return [(np.zeros((0, lay.out_dim)), np.zeros((0, lay.out_dim))) for lay in net.layers]
+        return [
+            (np.concatenate([p[k][0] for p in parts], 0), np.concatenate([p[k][1] for p in parts], 0))
+            for k in range(len(net.layers))
+        ]
+
+    def _chunks(self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray):  # type: ignore[no-untyped-def]
+        lower = np.ascontiguousarray(lower, dtype=np.float64)
+        upper = np.ascontiguousarray(upper, dtype=np.float64)
+        width = max([lay.out_dim for lay in net.layers] + [net.in_dim, 1])
+        step = max(1, int(self.max_elements // (2 * width * width)))
+        for i in range(0, lower.shape[0], step):
+            yield lower[i : i + step], upper[i : i + step]
+
+    def _weights(self, net: CompiledNet) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        key = ("native", "weights")
+        cached = net._torch_cache.get(key)  # type: ignore[call-overload]
+        if cached is None:
+            cached = [
+                (torch.from_numpy(lay.weight), torch.from_numpy(lay.bias), torch.from_numpy(lay.act == ACT_RELU))
+                for lay in net.layers
+            ]
+            net._torch_cache[key] = cached  # type: ignore[index]
+        return cached  # type: ignore[return-value]
+
+    def _run(
+        self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray, *, all_layers: bool
+    ) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
+        """-> (per-layer pre-activation bounds if all_layers, raw-output upper bounds (B, R), slopes (B, R, Ds))."""
+        ws = self._weights(net)
+        with torch.no_grad():
+            lo = torch.from_numpy(lower)
+            hi = torch.from_numpy(upper)
+            c, r = (lo + hi) / 2, (hi - lo) / 2
+            n_layers = len(ws)
+            pre: list[tuple[torch.Tensor, torch.Tensor]] = []
+            relax: list[_Relax] = []
+            out_ub = out_sl = None
+            for k, (w, b, relu) in enumerate(ws):
+                # IBP from the (tightened) bounds of the previous layer: exact for the first layer
+                if k == 0:
+                    hl, hu = lo, hi
+                else:
+                    pl, pu = pre[-1]
+                    prelu = ws[k - 1][2]
+                    hl = torch.where(prelu, pl.clamp(min=0.0), pl)
+                    hu = torch.where(prelu, pu.clamp(min=0.0), pu)
+                hc, hr = (hl + hu) / 2, (hu - hl) / 2
+                lb = hc @ w.T + b
+                zr = hr @ w.abs().T
+                lb, ub = lb - zr, lb + zr
+                last = k == n_layers - 1
+                if k > 0:
+                    if last:
+                        rows = torch.arange(w.shape[0]).unsqueeze(0).expand(lb.shape[0], -1)
+                    else:
+                        rows = _per_box_indices(relu & (lb < 0) & (ub > 0))[0]
+                    if rows.shape[1]:
+                        both = all_layers or not last
+                        cub, clb, sl = self._backward(ws, relax, c, r, k, rows, both)
+                        # every computed entry is a sound bound of the row it is indexed by (padding repeats real rows)
+                        ub.scatter_(1, rows, torch.minimum(ub.gather(1, rows), cub))
+                        if clb is not None:
+                            lb.scatter_(1, rows, torch.maximum(lb.gather(1, rows), clb))
+                        if last:
+                            out_sl = sl
+                elif last:
+                    out_sl = w.expand(lo.shape[0], -1, -1).clone()
+                pre.append((lb, ub))
+                if not last:
+                    relax.append(_Relax.of(lb, ub, relu))
+                else:
+                    out_ub = torch.where(relu, ub.clamp(min=0.0), ub)
+            assert out_ub is not None and out_sl is not None
+            pre_np = [(_sanitize(-lb_) * -1.0, _sanitize(ub_)) for lb_, ub_ in pre] if all_layers else []
+            return pre_np, _sanitize(out_ub), out_sl.numpy().copy()
+
+    @staticmethod
+    def _backward(
+        ws: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+        relax: list[_Relax],
+        c: torch.Tensor,
+        r: torch.Tensor,
+        k: int,
+        rows: torch.Tensor,
+        both: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """CROWN bounds on the pre-activations of layer k at per-box rows ``rows`` (B, m).
+
+        -> (upper (B, m), lower (B, m) or None, input slopes of the upper bound (B, m, Ds)).
+        Coefficients lam (B, m, n_j) are pushed back layer by layer: a stable or identity
+        neuron scales its column by its fixed slope; only the per-box unstable ReLUs need the
+        sign-dependent choice between the upper and the lower relaxation. The upper-bound and
+        lower-bound coefficients share one tensor until an unstable ReLU separates them.
+        """
+        w, b, _ = ws[k]
+        nb, m = rows.shape
+        const_u = b[rows]
+        const_l = const_u.clone() if both else None
+        lam_u = lam_l = torch.empty(0)
+        shared = True
+        for j in range(k - 1, -1, -1):
+            rx = relax[j]
+            wj, bj, _ = ws[j]
+            first = j == k - 1
+            corr_u = corr_l = None
+            if 2 * rx.idx.shape[1] > wj.shape[0]:
+                # most neurons unstable: relax every column directly (two products instead of three)
+                if first:  # the same rows in every box (typical for wide boxes): keep them (m, n), unbatched
+                    lam0_u = lam0_l = w[rows[0]] if bool((rows == rows[:1]).all()) else w[rows]
+                else:
+                    lam0_u, lam0_l = lam_u, lam_l
+                lam_u, const_u = _relaxed_step(lam0_u, rx, wj, bj, const_u, upper=True)
+                if const_l is not None:
+                    lam_l, const_l = _relaxed_step(lam0_l, rx, wj, bj, const_l, upper=False)
+                shared = False
+                continue
+            if rx.idx.shape[1]:
+                if first:
+                    lq_u = lq_l = w[rows.unsqueeze(2), rx.idx.unsqueeze(1)]  # (B, m, Q)
+                else:
+                    lq_u = torch.gather(lam_u, 2, rx.idx.unsqueeze(1).expand(nb, m, -1))
+                    lq_l = lq_u if (shared or not both) else torch.gather(lam_l, 2, rx.idx.unsqueeze(1).expand(nb, m, -1))
+                pos = lq_u.clamp(min=0.0)
+                const_u = const_u + torch.bmm(pos, rx.icpt_u.unsqueeze(-1)).squeeze(-1)
+                corr_u = pos * rx.dslope_u.unsqueeze(1)
+                if const_l is not None:
+                    neg = lq_l.clamp(max=0.0)
+                    const_l = const_l + torch.bmm(neg, rx.icpt_u.unsqueeze(-1)).squeeze(-1)
+                    corr_l = neg * rx.dslope_u.unsqueeze(1)
+            sl = rx.slope_lo
+            slb = sl * bj  # (B, n_j)
+            if first:
+                if 2 * m > w.shape[0]:  # most rows: multiply the full fixed matrix, then pick rows
+                    full = torch.matmul(w, sl.unsqueeze(-1) * wj)  # (B, n_k, n_{j-1})
+                    main_u = torch.gather(full, 1, rows.unsqueeze(-1).expand(-1, -1, wj.shape[1]))
+                    c_u = torch.gather(slb @ w.T, 1, rows)
+                else:
+                    lam0 = w[rows]
+                    main_u = _scaled_matmul(lam0, sl, wj)
+                    c_u = torch.bmm(lam0, slb.unsqueeze(-1)).squeeze(-1)
+                main_l, c_l = main_u, c_u
+            else:
+                main_u = _scaled_matmul(lam_u, sl, wj)
+                c_u = torch.bmm(lam_u, slb.unsqueeze(-1)).squeeze(-1)
+                if shared or const_l is None:
+                    main_l, c_l = main_u, c_u
+                else:
+                    main_l = _scaled_matmul(lam_l, sl, wj)
+                    c_l = torch.bmm(lam_l, slb.unsqueeze(-1)).squeeze(-1)
+            const_u = const_u + c_u
+            if const_l is not None:
+                const_l = const_l + c_l
+            if corr_u is not None:
+                w_q, b_q = wj[rx.idx], bj[rx.idx]  # (B, Q, n_{j-1}), (B, Q)
+                lam_u = main_u + torch.bmm(corr_u, w_q)
+                const_u = const_u + torch.bmm(corr_u, b_q.unsqueeze(-1)).squeeze(-1)
+                if corr_l is not None and const_l is not None:
+                    lam_l = main_l + torch.bmm(corr_l, w_q)
+                    const_l = const_l + torch.bmm(corr_l, b_q.unsqueeze(-1)).squeeze(-1)
+                shared = False
+            else:
+                lam_u, lam_l = main_u, main_l
+        upper = const_u + torch.bmm(lam_u, c.unsqueeze(-1)).squeeze(-1) + torch.bmm(lam_u.abs(), r.unsqueeze(-1)).squeeze(-1)
+        upper = torch.where(torch.isfinite(upper), upper, torch.full_like(upper, math.inf))
+        lower = None
+        if const_l is not None:
+            lower = const_l + torch.bmm(lam_l, c.unsqueeze(-1)).squeeze(-1) - torch.bmm(lam_l.abs(), r.unsqueeze(-1)).squeeze(-1)
+            lower = torch.where(torch.isfinite(lower), lower, torch.full_like(lower, -math.inf))
+        return upper, lower, lam_u
+
+
+def _relaxed_step(
+    lam: torch.Tensor, rx: _Relax, w: torch.Tensor, b: torch.Tensor, const: torch.Tensor, *, upper: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One backward step through a relaxed layer and its affine map, relaxing every column.
+
+    lam (B, M, n_j), or (M, n_j) when equal for every box -> (lam' (B, M, n_{j-1}), const' (B, M));
+    ``upper`` picks the upper relaxation where lam > 0 (for an upper bound) or where lam < 0
+    (for a lower bound).
+    """
+    su, cu = rx.full_upper()
+    nb = su.shape[0]
+    part = lam.clamp(min=0.0) if upper else lam.clamp(max=0.0)
+    d = (su - rx.slope_lo).unsqueeze(1)
+    if lam.dim() == 2:  # shared coefficients: clamp once, one batched buffer
+        big_m, n = lam.shape
+        const = const + cu @ part.T
+        eff = (part.unsqueeze(0) * d).addcmul_(lam.unsqueeze(0).expand(nb, -1, -1), rx.slope_lo.unsqueeze(1))
+    else:
+        _, big_m, n = lam.shape
+        const = const + torch.bmm(part, cu.unsqueeze(-1)).squeeze(-1)
+        # eff = lam * slope_lo + part * (slope_up - slope_lo), in place in `part` (one buffer, three passes)
+        eff = part.mul_(d).addcmul_(lam, rx.slope_lo.unsqueeze(1))
+    const = const + eff @ b
+    return (eff.reshape(-1, n) @ w).reshape(nb, big_m, w.shape[1]), const
+
+
+def _scaled_matmul(lam: torch.Tensor, scale: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """(lam * scale[:, None, :]) @ w for lam (B, M, n), scale (B, n), w (n, p), scaling the smaller operand."""
+    nb, big_m, n = lam.shape
+    if w.shape[1] < big_m:
+        return torch.bmm(lam, scale.unsqueeze(-1) * w)
+    return ((lam * scale.unsqueeze(1)).reshape(-1, n) @ w).reshape(nb, big_m, w.shape[1])
+
+
+def _per_box_indices(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """mask (B, n) bool -> (idx (B, Q), valid (B, Q)): each box's True columns, padded to Q = max count.
+
+    Padding repeats the box's first True column (column 0 if it has none) and is marked invalid.
+    """
+    counts = mask.sum(1)
+    q = int(counts.max().item()) if mask.numel() else 0
+    if q == 0:
+        return torch.zeros((mask.shape[0], 0), dtype=torch.long), torch.zeros((mask.shape[0], 0), dtype=torch.bool)
+    # stable sort puts the True columns first, in order
+    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :q]
+    valid = torch.arange(q).unsqueeze(0) < counts.unsqueeze(1)
+    idx = torch.where(valid, order, order[:, :1])
+    return idx, valid
+
+
+@dataclass
+class _Relax:
+    """One layer's linear relaxation: slope_lo * z <= act(z) <= slope_up * z + icpt_up on [lb, ub].
+
+    ``slope_lo`` (B, n) for every neuron; at the per-box unstable ReLUs ``idx`` (B, Q) also
+    ``dslope_u`` = slope_up - slope_lo and ``icpt_up`` (both (B, Q), 0 at padding).
+    Elsewhere slope_up = slope_lo and icpt_up = 0.
+    """
+
+    slope_lo: torch.Tensor
+    idx: torch.Tensor
+    dslope_u: torch.Tensor
+    icpt_u: torch.Tensor
+    slope_up: torch.Tensor
+    icpt_up: torch.Tensor
+
+    @staticmethod
+    def of(lb: torch.Tensor, ub: torch.Tensor, relu: torch.Tensor) -> _Relax:
+        su, cu, sl = _relu_relaxation(lb, ub, relu)
+        idx, valid = _per_box_indices(relu & (lb < 0) & (ub > 0))
+        zero = torch.zeros((), dtype=lb.dtype)
+        d = torch.where(valid, torch.gather(su - sl, 1, idx), zero)
+        icpt = torch.where(valid, torch.gather(cu, 1, idx), zero)
+        return _Relax(sl, idx, d, icpt, su, cu)
+
+    def full_upper(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(slope_up, icpt_up), each (B, n), for every neuron."""
+        return self.slope_up, self.icpt_up
+
+
+def _relu_relaxation(lb: torch.Tensor, ub: torch.Tensor, relu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Linear relaxation per neuron (B, n): slope_lo * z <= act(z) <= slope_up * z + icpt_up on [lb, ub]."""
+    one = torch.ones_like(lb)
+    zero = torch.zeros_like(lb)
+    unstable = relu & (lb < 0) & (ub > 0)
+    inactive = relu & (ub <= 0)
+    denom = torch.where(unstable, ub - lb, one)
+    su = torch.where(unstable, ub / denom, torch.where(inactive, zero, one))
+    cu = torch.where(unstable, -su * lb, zero)
+    sl = torch.where(unstable, (ub >= -lb).to(lb.dtype), torch.where(inactive, zero, one))
+    return su, cu, sl

@@ -1,0 +1,118 @@
+"""Falsification: search boxes for inputs that violate a constraint, and re-verify them.
+
+The search (PGD with random restarts, plus box centres and random/vertex samples) runs on
+the compiled float64 network, which is the same function as the plain models. A candidate
+only counts after `verify_states` re-evaluates it through the *plain torch models*
+(`sarpdsl.networks.compose.joint_forward` + `Constraint.residual.evaluate`, in float64) and finds a
+residual > 0.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from sarpdsl.certification.compiler import CompiledNet
+from sarpdsl.ir import Constraint, Layout
+from sarpdsl.networks.compose import joint_forward
+
+__all__ = ["PlainModels", "pgd_maximize", "verify_states"]
+
+
+@dataclass
+class PlainModels:
+    """Float64 copies of the user's models plus the spec layout, for re-verification."""
+
+    layout: Layout
+    policy: nn.Module
+    predictor: nn.Module | None
+
+    @classmethod
+    def of(cls, layout: Layout, policy: nn.Module, predictor: nn.Module | None) -> PlainModels:
+        p = copy.deepcopy(policy).to(torch.float64).eval()
+        f = copy.deepcopy(predictor).to(torch.float64).eval() if predictor is not None else None
+        return cls(layout, p, f)
+
+
+def verify_states(models: PlainModels, constraint: Constraint, states: np.ndarray) -> np.ndarray:
+    """states (M, Ds) -> residuals (M, K) of ``constraint`` through the plain models, float64."""
+    s = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float64))
+    with torch.no_grad():
+        x = joint_forward(models.layout, models.policy, models.predictor, s)
+        return constraint.residual.evaluate(x).numpy().astype(np.float64)
+
+
+def pgd_maximize(
+    net: CompiledNet,
+    rows: list[np.ndarray],
+    lower: np.ndarray,
+    upper: np.ndarray,
+    seeds: list[int],
+    *,
+    restarts: int = 8,
+    steps: int = 30,
+    samples: int = 64,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Maximise ``max_{r in rows[i]} residual_r(s)`` over box i, for every i at once.
+
+    lower, upper: (N, Ds); rows[i]: int array of residual rows of item i; seeds[i]: int.
+    -> (best states (N, Ds), best compiled residual values (N,)).
+    Starts: the centre, ``samples`` random points biased to vertices, ``restarts`` PGD runs.
+    """
+    n, ds = lower.shape
+    lo = torch.from_numpy(np.ascontiguousarray(lower, dtype=np.float64))
+    hi = torch.from_numpy(np.ascontiguousarray(upper, dtype=np.float64))
+    width = hi - lo
+    starts = [((lo + hi) / 2)[:, None, :]]
+    rand = []
+    for i in range(n):
+        g = torch.Generator().manual_seed(int(seeds[i]) & 0x7FFFFFFFFFFFFFFF)
+        u = torch.rand((samples + restarts, ds), generator=g, dtype=torch.float64)
+        # half of the samples are box vertices (piecewise-linear maxima often sit there)
+        vert = (torch.rand((samples // 2, ds), generator=g, dtype=torch.float64) < 0.5).to(torch.float64)
+        u[: samples // 2] = vert
+        rand.append(u)
+    starts.append(lo[:, None, :] + width[:, None, :] * torch.stack(rand, 0))
+    pts = torch.cat(starts, 1)  # (N, P, Ds)
+    p = pts.shape[1]
+    max_k = max(int(r.size) for r in rows)
+    # padded row index matrix (N, max_k); padding repeats the first row (same max)
+    row_idx = torch.from_numpy(np.stack([np.pad(r, (0, max_k - r.size), mode="edge") for r in rows]).astype(np.int64))
+
+    def objective(x: torch.Tensor) -> torch.Tensor:  # x (N, P, Ds) -> (N, P)
+        res = net.residuals(x.reshape(-1, ds)).reshape(n, x.shape[1], -1)
+        picked = torch.gather(res, 2, row_idx[:, None, :].expand(n, x.shape[1], max_k))
+        return picked.amax(dim=2)
+
+    with torch.no_grad():
+        vals = objective(pts)
+    # PGD from the best `restarts` points of the initial set
+    k = min(restarts, p)
+    top = vals.topk(k, dim=1).indices
+    x = torch.gather(pts, 1, top[:, :, None].expand(n, k, ds)).clone()
+    step = width[:, None, :] / 4
+    best_x = x.detach().clone()
+    with torch.no_grad():
+        best_v = objective(x)
+    for _ in range(steps):
+        x.requires_grad_(True)
+        v = objective(x)
+        grad = torch.autograd.grad(v.sum(), x)[0]
+        with torch.no_grad():
+            x = x + step * torch.sign(grad)
+            x = torch.maximum(torch.minimum(x, hi[:, None, :]), lo[:, None, :])
+            v2 = objective(x)
+            better = v2 > best_v
+            best_v = torch.where(better, v2, best_v)
+            best_x = torch.where(better[:, :, None], x, best_x)
+        step = step * 0.85
+    all_x = torch.cat([pts, best_x], 1)
+    all_v = torch.cat([vals, best_v], 1)
+    j = all_v.argmax(dim=1)
+    bx = all_x[torch.arange(n), j].detach().numpy().copy()
+    bv = all_v[torch.arange(n), j].detach().numpy().copy()
+    return bx, bv

@@ -1,0 +1,654 @@
+"""The certification procedure for one chunk of root boxes: bound -> falsify -> branch and bound.
+
+For every (root box, constraint) *item*:
+
+1. **bound** all root boxes in one batched backend call; an item whose sound upper bound on
+   every residual instance is <= -margin HOLDS;
+2. **falsify** the rest: PGD + random/vertex search on the compiled network, each candidate
+   re-verified through the plain torch models; a residual > 0 there is a real violation:
+   VIOLATED with that concrete input;
+3. **split**: best-first branch and bound over the input dimensions (bisect the dimension
+   with the largest |CROWN slope| x width), bounding all open nodes of the chunk in one batch,
+   falsifying the children cheaply, and running the exact MILP (ReLU networks) on nodes whose
+   number of unstable ReLUs is small or that reach the depth limit;
+4. what is left when the node/depth/time budget is spent is UNKNOWN, with the fraction of
+   the root box's volume it covers (bisection halves volume, so a node at depth d covers 2^-d).
+
+`solve_chunk` is a module-level, picklable function so executors (e.g. Dask) can run chunks
+remotely. Seeds are per (root box, constraint) so results do not depend on chunking, except
+through the wall-clock ``time_budget`` (set node/depth budgets for exact reproducibility).
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sarpdsl.certification.backend import Backend, make_backend, preactivation_bounds
+from sarpdsl.certification.compiler import ACT_SIGMOID, ACT_TANH, CompiledNet
+from sarpdsl.certification.falsify import PlainModels, pgd_maximize, verify_states
+from sarpdsl.certification.milp import count_unstable, milp_max_rows
+from sarpdsl.ir import Constraint
+
+__all__ = ["Options", "ChunkTask", "ItemResult", "solve_chunk", "run_chunk"]
+
+
+@dataclass(frozen=True)
+class Options:
+    """Procedure settings (all recorded in the certificate's provenance).
+
+    backend: ``auto`` (CROWN ∩ IBP everywhere, alpha-CROWN on undecided root boxes, MILP at
+    small ReLU nodes) or one of ``ibp | crown | alpha-crown | crown-ibp | best``.
+    time_budget: wall-clock seconds for the whole chunk, counted from the start of `solve_chunk`:
+    root bounds, falsification and splitting (0 = bound + one falsification round, no splitting).
+    The root bound pass and the first falsification round (``pgd_restarts`` per box) always run,
+    so a chunk whose root bounds alone take longer overruns by that; every later step starts only
+    if its measured-cost estimate fits in the time left, so the overrun is at most one estimate
+    error (plus HiGHS's time-limit granularity).
+    falsify_share: share of the time left after the root bounds that root falsification may use.
+    milp: ``auto`` (ReLU networks with <= milp_max_unstable unstable ReLUs in a node),
+    ``never`` or ``always`` (every ReLU node that reaches the depth limit or is small enough).
+    milp_root_unstable / milp_root_share / milp_root_max_boxes: when at most
+    ``milp_root_max_boxes`` root boxes of a chunk are undecided, each with at most
+    ``milp_root_unstable`` unstable ReLUs (ReLU networks), each first gets one *cutoff* MILP
+    ("can any input reach residual -margin?") with up to ``milp_root_share`` of the remaining
+    time; on small hard networks this decides far faster than input splitting, which continues
+    only if the MILP times out (on a box the MILP could not decide it rarely can, hence the
+    large share). Many open boxes go straight to input splitting.
+    """
+
+    backend: str = "auto"
+    margin: float = 1e-6
+    time_budget: float = 30.0
+    max_depth: int = 40
+    max_nodes: int = 20000
+    seed: int = 0
+    milp: str = "auto"
+    milp_max_unstable: int = 24
+    milp_time_limit: float = 10.0
+    milp_root_unstable: int = 128
+    milp_root_share: float = 0.95
+    milp_root_max_boxes: int = 4
+    pgd_restarts: int = 8
+    pgd_steps: int = 30
+    pgd_point_budget: int = 4096  # root falsification: restarts per box = clip(budget / open boxes, pgd_restarts, 512)
+    falsify_share: float = 0.25  # root falsification beyond the first round may use this share of the time left
+    batch: int = 512
+    region_cap: int = 64
+
+
+@dataclass
+class ChunkTask:
+    """Everything a worker needs for one domain: picklable plain data and float64 models."""
+
+    net: CompiledNet
+    models: PlainModels
+    constraints: tuple[Constraint, ...]
+    options: Options
+    n_boxes_total: int = 1
+
+
+@dataclass
+class ItemResult:
+    """Outcome for one (root box, constraint). Bounds are on the *residual* (holds iff <= 0)."""
+
+    box: int
+    constraint: int
+    verdict: str
+    upper: float
+    worst_row: int
+    cex_state: np.ndarray | None
+    cex_residual: float
+    cex_instance: int
+    holds: float
+    violated: float
+    unknown: float
+    leaves: list[tuple[np.ndarray, np.ndarray, str]] = field(default_factory=list)
+    nodes: int = 0
+    milp_calls: int = 0
+    bound_s: float = 0.0
+    falsify_s: float = 0.0
+    split_s: float = 0.0
+
+
+@dataclass
+class _Item:
+    box: int
+    constraint: int
+    rows: np.ndarray
+    root_lower: np.ndarray
+    root_upper: np.ndarray
+    root_ub: float = math.inf
+    verdict: str | None = None
+    holds: float = 0.0
+    violated: float = 0.0
+    leaf_ubs: list[float] = field(default_factory=list)
+    leaves: list[tuple[np.ndarray, np.ndarray, str]] = field(default_factory=list)
+    cex_state: np.ndarray | None = None
+    cex_residual: float = -math.inf
+    cex_instance: int = -1
+    worst_row: int = -1
+    nodes: int = 0
+    milp_calls: int = 0
+    unknown_leaves: int = 0
+    bound_s: float = 0.0
+    falsify_s: float = 0.0
+    split_s: float = 0.0
+
+
+@dataclass(order=True)
+class _Node:
+    priority: float
+    seq: int
+    item: int = field(compare=False)
+    lower: np.ndarray = field(compare=False)
+    upper: np.ndarray = field(compare=False)
+    depth: int = field(compare=False)
+    ub: float = field(compare=False)
+    score: np.ndarray | None = field(compare=False)  # (Ds,) split scores
+    row_ub: np.ndarray | None = field(default=None, compare=False)  # (K,) residual bounds of the item's rows
+
+
+class _Bounder:
+    def __init__(self, net: CompiledNet, opts: Options) -> None:
+        self.net = net
+        self.opts = opts
+        name = opts.backend
+        self.main: Backend = make_backend("crown-ibp" if name == "auto" else name)
+        self.root_extra: Backend | None = make_backend("alpha-crown") if name == "auto" else None
+
+    def rows_ub(self, lower: np.ndarray, upper: np.ndarray, extra: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        """-> (residual upper bounds (B, R), slopes (B, R, Ds) or None)."""
+        raw, slopes = self.main.upper_with_slopes(self.net, lower, upper)
+        if extra and self.root_extra is not None:
+            raw = np.minimum(raw, self.root_extra.upper(self.net, lower, upper))
+        return self.net.post_numpy(raw), slopes
+
+
+def _item_bound(res_ub: np.ndarray, rows: np.ndarray) -> tuple[float, int]:
+    vals = res_ub[rows]
+    k = int(np.argmax(vals))
+    v = float(vals[k])
+    return (math.inf if math.isnan(v) else v), int(rows[k])
+
+
+def _split_scores(slopes: np.ndarray | None, row: int, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    width = upper - lower
+    if slopes is None:
+        return width.copy()
+    return np.abs(slopes[row]) * width + 1e-12 * width
+
+
+def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarray, box_offset: int = 0) -> list[ItemResult]:
+    """Certify every constraint of ``task`` on the root boxes ``[lower_chunk[i], upper_chunk[i]]`` (each (B, Ds)).
+
+    ``box_offset``: global index of the chunk's first box (for seeds and reports).
+    -> one `ItemResult` per (box, constraint), box-major.
+    """
+    opts = task.options
+    net = task.net
+    margin = float(opts.margin)
+    lower_chunk = np.asarray(lower_chunk, dtype=np.float64)
+    upper_chunk = np.asarray(upper_chunk, dtype=np.float64)
+    nb = lower_chunk.shape[0]
+    n_con = len(net.constraint_rows)
+    bounder = _Bounder(net, opts)
+    t_start = time.perf_counter()
+    deadline = t_start + max(0.0, float(opts.time_budget))
+    items: list[_Item] = []
+    for b in range(nb):
+        for c in range(n_con):
+            start, stop = net.constraint_rows[c]
+            items.append(_Item(box_offset + b, c, np.arange(start, stop), lower_chunk[b], upper_chunk[b]))
+
+    # 1. bound every root box in one call
+    t0 = time.perf_counter()
+    res_ub, slopes = bounder.rows_ub(lower_chunk, upper_chunk)
+    per_box_bound = (time.perf_counter() - t0) / max(1, nb)  # wall s per box of one batched bound call
+    root_scores: dict[int, np.ndarray] = {}
+    root_rows: dict[int, np.ndarray] = {}
+    for i, it in enumerate(items):
+        b = i // n_con
+        it.root_ub, it.worst_row = _item_bound(res_ub[b], it.rows)
+        root_rows[i] = res_ub[b][it.rows].copy()
+        root_scores[i] = _split_scores(slopes[b] if slopes is not None else None, it.worst_row, it.root_lower, it.root_upper)
+    open_idx = [i for i, it in enumerate(items) if it.root_ub > -margin]
+    if open_idx and bounder.root_extra is not None:
+        boxes = sorted({i // n_con for i in open_idx})
+        extra_ub, _ = bounder.rows_ub(lower_chunk[boxes], upper_chunk[boxes], extra=True)
+        pos = {b: k for k, b in enumerate(boxes)}
+        for i in open_idx:
+            ub, row = _item_bound(extra_ub[pos[i // n_con]], items[i].rows)
+            root_rows[i] = np.minimum(root_rows[i], extra_ub[pos[i // n_con]][items[i].rows])
+            if ub < items[i].root_ub:
+                items[i].root_ub, items[i].worst_row = ub, row
+    bound_time = time.perf_counter() - t0
+    for it in items:
+        it.bound_s = bound_time / max(1, len(items))
+        if it.root_ub <= -margin:
+            it.verdict = "HOLDS"
+            it.holds = 1.0
+            it.leaf_ubs.append(it.root_ub)
+            it.leaves.append((it.root_lower, it.root_upper, "HOLDS"))
+    open_idx = [i for i, it in enumerate(items) if it.verdict is None]
+
+    # 2. falsify the undecided root boxes, within a share of the time left
+    t0 = time.perf_counter()
+    if open_idx:
+        _root_falsify(task, items, open_idx, deadline)
+    falsify_time = time.perf_counter() - t0
+    for i in open_idx:
+        items[i].falsify_s += falsify_time / len(open_idx)
+
+    # 3. branch and bound
+    t0 = time.perf_counter()
+    open_idx = [i for i in open_idx if items[i].verdict is None]
+    _branch_and_bound(task, bounder, items, open_idx, root_scores, deadline, root_rows, per_box_bound)
+    split_time = time.perf_counter() - t0
+    for i in open_idx:
+        items[i].split_s += split_time / max(1, len(open_idx))
+
+    out: list[ItemResult] = []
+    for it in items:
+        verdict = it.verdict or "UNKNOWN"
+        if verdict == "VIOLATED":
+            # the search stopped early, so the leaves do not partition the box: use the root bound
+            upper = max(it.root_ub, it.cex_residual)
+        else:
+            # leaves (proved, unknown and still-open nodes) partition the root box
+            upper = min(it.root_ub, max(it.leaf_ubs)) if it.leaf_ubs else it.root_ub
+        unknown = max(0.0, 1.0 - it.holds - it.violated)
+        out.append(
+            ItemResult(
+                box=it.box,
+                constraint=it.constraint,
+                verdict=verdict,
+                upper=float(upper),
+                worst_row=it.worst_row,
+                cex_state=it.cex_state,
+                cex_residual=float(it.cex_residual),
+                cex_instance=it.cex_instance,
+                holds=it.holds,
+                violated=it.violated,
+                unknown=unknown,
+                leaves=it.leaves[: opts.region_cap],
+                nodes=it.nodes,
+                milp_calls=it.milp_calls,
+                bound_s=it.bound_s,
+                falsify_s=it.falsify_s,
+                split_s=it.split_s,
+            )
+        )
+    return out
+
+
+def run_chunk(args: tuple[Any, ...]) -> list[ItemResult]:
+    """``run_chunk((task, lower_chunk, upper_chunk, box_offset))``: the one-argument form executors map over."""
+    return solve_chunk(*args)
+
+
+def _falsify(
+    task: ChunkTask,
+    items: list[_Item],
+    idx: list[int],
+    lowers: list[np.ndarray],
+    uppers: list[np.ndarray],
+    fractions: list[float],
+    *,
+    restarts: int,
+    steps: int,
+    salt: int,
+    samples: int = 64,
+) -> list[bool]:
+    """Search each box for a violation of its item's constraint; mark verified ones VIOLATED."""
+    if not idx:
+        return []
+    seeds = [_seed(task.options.seed, items[i].box, items[i].constraint, salt) for i in idx]
+    xs, vals = pgd_maximize(
+        task.net, [items[i].rows for i in idx], np.stack(lowers), np.stack(uppers), seeds, restarts=restarts, steps=steps,
+        samples=samples,
+    )
+    found = [False] * len(idx)
+    cand = [j for j in range(len(idx)) if vals[j] > 0 and items[idx[j]].verdict is None]
+    by_con: dict[int, list[int]] = {}
+    for j in cand:
+        by_con.setdefault(items[idx[j]].constraint, []).append(j)
+    for c, js in by_con.items():
+        real = verify_states(task.models, task.constraints[c], xs[js])  # (M, K) through the plain models
+        for j, r in zip(js, real):
+            it = items[idx[j]]
+            if it.verdict is not None:
+                continue
+            k = int(np.argmax(r))
+            if float(r[k]) > 0.0:
+                it.verdict = "VIOLATED"
+                it.cex_state = xs[j].copy()
+                it.cex_residual = float(r[k])
+                it.cex_instance = k
+                it.violated = fractions[j]
+                it.leaves.append((lowers[j], uppers[j], "VIOLATED"))
+                found[j] = True
+    return found
+
+
+def _root_falsify(task: ChunkTask, items: list[_Item], open_idx: list[int], deadline: float) -> None:
+    """PGD + sampling on the undecided root boxes, bounded by ``falsify_share`` of the time left.
+
+    Target restarts per box: clip(pgd_point_budget / open boxes, pgd_restarts, 512) (a hard single box
+    needs hundreds to reach its global maximum). A first round of ``pgd_restarts`` per box always runs,
+    whatever the budget, so easy violations are found at once. Its measured cost predicts the rest:
+    groups of boxes then get the target (same seeds as one full call) if it fits before the falsification
+    deadline, else as many restarts as fit, else nothing. The clock is checked between groups.
+    """
+    opts = task.options
+    target = int(min(512, max(opts.pgd_restarts, opts.pgd_point_budget // len(open_idx))))
+    r0 = max(1, min(opts.pgd_restarts, target))
+    now = time.perf_counter()
+    stop = now + max(0.0, float(opts.falsify_share)) * max(0.0, deadline - now)
+
+    def run(idx: list[int], restarts: int, salt: int) -> float:
+        t0 = time.perf_counter()
+        _falsify(task, items, idx, [items[i].root_lower for i in idx], [items[i].root_upper for i in idx],
+                 [1.0] * len(idx), restarts=restarts, steps=opts.pgd_steps, salt=salt, samples=max(64, 4 * restarts))
+        # wall s per (box x restart); the fixed overhead makes it an overestimate for larger calls
+        return (time.perf_counter() - t0) / (len(idx) * restarts)
+
+    # salt 0 is the full-target call (identical to an unbudgeted run), so the first round uses salt 1
+    cost = run(open_idx, r0, 0 if r0 == target else 1)
+    if r0 == target:
+        return
+    rest = [i for i in open_idx if items[i].verdict is None]
+    pos = 0
+    while pos < len(rest):
+        n_left = len(rest) - pos
+        restarts = min(target, int((stop - time.perf_counter()) / max(cost * n_left, 1e-12)))
+        if restarts <= r0:
+            break  # no time for more than the first round gave
+        g = n_left if n_left <= 4 else math.ceil(n_left / 4)
+        grp = [i for i in rest[pos : pos + g] if items[i].verdict is None]
+        pos += g
+        if grp:
+            cost = run(grp, restarts, 0 if restarts == target else 2)
+
+
+def _seed(seed: int, box: int, constraint: int, salt: int) -> int:
+    return (int(seed) * 1_000_003 + box * 7919 + constraint * 104_729 + salt * 15_485_863) % (2**62)
+
+
+def _branch_and_bound(
+    task: ChunkTask,
+    bounder: _Bounder,
+    items: list[_Item],
+    open_idx: list[int],
+    root_scores: dict[int, np.ndarray],
+    deadline: float,
+    root_rows: dict[int, np.ndarray],
+    per_box_bound: float,
+) -> None:
+    """Best-first input splitting until ``deadline``; no step starts that its cost estimate says cannot finish.
+
+    ``per_box_bound``: measured wall seconds per box of the root bound call, the first estimate of a
+    child's cost (bound + cheap falsification + pre-activation bounds for the MILP); later iterations
+    use the measured cost per child of the previous one (MILP solves excluded, they have own limits).
+    """
+    opts = task.options
+    net = task.net
+    margin = float(opts.margin)
+    # pre-activation bounds for the MILP cost a few CROWN passes per batch: only for moderate nets
+    use_milp = opts.milp != "never" and net.relu_only and net.n_relu() <= 2048
+    clock = _Clock(deadline, per_box_bound)
+    heap: list[_Node] = []
+    seq = 0
+    for i in open_idx:
+        it = items[i]
+        heapq.heappush(heap, _Node(-it.root_ub, seq, i, it.root_lower, it.root_upper, 0, it.root_ub, root_scores[i],
+                                   root_rows.get(i)))
+        seq += 1
+    # MILP directly on small root problems, then a cutoff MILP on moderately small hard ones
+    if use_milp and heap:
+        heap = _milp_nodes(task, items, heap, force=False, clock=clock)
+    if use_milp and heap and opts.milp_root_share > 0 and len(heap) <= opts.milp_root_max_boxes:
+        heap = _milp_nodes(task, items, heap, force=False, clock=clock, cutoff=True,
+                           max_unstable=opts.milp_root_unstable, share=opts.milp_root_share)
+    child_cost = 3.0 * per_box_bound  # bound + falsify + pre-activation bounds, until measured
+
+    def finalize(node: _Node, verdict: str, ub: float) -> None:
+        it = items[node.item]
+        frac = 0.5**node.depth
+        it.leaf_ubs.append(ub)
+        if verdict == "HOLDS":
+            it.holds += frac
+        else:
+            it.unknown_leaves += 1
+        if len(it.leaves) < opts.region_cap:
+            it.leaves.append((node.lower, node.upper, verdict))
+
+    while heap and time.perf_counter() < deadline:
+        # size the batch so that bounding its children is predicted to end before the deadline
+        max_pairs = min(max(1, opts.batch // 2), int(clock.left() / max(2.0 * child_cost, 1e-12)))
+        if max_pairs < 1:
+            break
+        t_iter = time.perf_counter()
+        milp_before = clock.milp_s
+        batch: list[_Node] = []
+        while heap and len(batch) < max_pairs:
+            node = heapq.heappop(heap)
+            it = items[node.item]
+            if it.verdict is not None:
+                continue
+            if node.depth >= opts.max_depth or it.nodes >= opts.max_nodes:
+                finalize(node, "UNKNOWN", node.ub)
+                continue
+            batch.append(node)
+        if not batch:
+            break
+        # bisect each node along its best-scored dimension
+        kids_lo, kids_hi, parents = [], [], []
+        for node in batch:
+            score = node.score if node.score is not None else node.upper - node.lower
+            d = int(np.argmax(score))
+            if not node.upper[d] > node.lower[d]:
+                finalize(node, "UNKNOWN", node.ub)  # a point: nothing left to split
+                continue
+            mid = 0.5 * (node.lower[d] + node.upper[d])
+            lo2, hi1 = node.lower.copy(), node.upper.copy()
+            hi1[d] = mid
+            lo2[d] = mid
+            kids_lo += [node.lower, lo2]
+            kids_hi += [hi1, node.upper]
+            parents += [node, node]
+            items[node.item].nodes += 2
+        if not parents:
+            continue
+        lo_arr, hi_arr = np.stack(kids_lo), np.stack(kids_hi)
+        res_ub, slopes = bounder.rows_ub(lo_arr, hi_arr)
+        undecided: list[_Node] = []
+        for k, parent in enumerate(parents):
+            it = items[parent.item]
+            ub, row = _item_bound(res_ub[k], it.rows)
+            ub = min(ub, parent.ub)  # the parent's bound is sound for the child as well
+            rows_ub = res_ub[k][it.rows]
+            if parent.row_ub is not None:
+                rows_ub = np.minimum(rows_ub, parent.row_ub)
+            child = _Node(-ub, seq, parent.item, lo_arr[k], hi_arr[k], parent.depth + 1, ub,
+                          _split_scores(slopes[k] if slopes is not None else None, row, lo_arr[k], hi_arr[k]), rows_ub)
+            seq += 1
+            if it.verdict is not None:
+                continue
+            if ub <= -margin:
+                finalize(child, "HOLDS", ub)
+            else:
+                undecided.append(child)
+        if undecided:
+            found = _falsify(task, items, [n.item for n in undecided], [n.lower for n in undecided],
+                             [n.upper for n in undecided], [0.5**n.depth for n in undecided],
+                             restarts=2, steps=10, salt=seq)
+            rest = [n for n, f in zip(undecided, found) if not f and items[n.item].verdict is None]
+            if use_milp and rest:
+                rest_heap = _milp_nodes(task, items, rest, force=opts.milp == "always", clock=clock)
+                rest = rest_heap
+            for n in rest:
+                heapq.heappush(heap, n)
+        spent = time.perf_counter() - t_iter - (clock.milp_s - milp_before)
+        child_cost = max(spent, 0.0) / len(parents)
+    # out of budget: every remaining open node is UNKNOWN (its parent bound stays a sound bound)
+    for node in heap:
+        if items[node.item].verdict is None:
+            finalize(node, "UNKNOWN", node.ub)
+    # an item whose every leaf was proved (no unknown leaf, none left open) HOLDS
+    for i in open_idx:
+        it = items[i]
+        if it.verdict is None and it.unknown_leaves == 0 and it.leaf_ubs:
+            it.verdict = "HOLDS"
+
+
+class _Clock:
+    """The chunk's deadline and the measured costs that decide whether a step may still start."""
+
+    def __init__(self, deadline: float, per_box_bound: float) -> None:
+        self.deadline = deadline
+        self.per_box_bound = per_box_bound
+        self.milp_s = 0.0  # wall seconds spent in MILP calls (build + solve)
+        self.build_s = 0.0  # largest measured MILP build time (cvxpy model, not interruptible)
+
+    def left(self) -> float:
+        return self.deadline - time.perf_counter()
+
+
+def _milp_nodes(
+    task: ChunkTask,
+    items: list[_Item],
+    nodes: list[_Node],
+    *,
+    force: bool,
+    clock: _Clock,
+    cutoff: bool = False,
+    max_unstable: int | None = None,
+    share: float | None = None,
+) -> list[_Node]:
+    """Run the exact MILP on nodes with few unstable ReLUs; return the nodes still open.
+
+    Each solve is limited to ``milp_time_limit`` and the time left before ``clock.deadline`` (with
+    ``share``: that share of the time left, split evenly over the remaining candidate nodes). The
+    model build is not interruptible, so a MILP starts only if twice the largest build time seen so
+    far fits (and the pre-activation bounds only if their estimated cost does).
+    ``cutoff``: decide "residual >= -margin somewhere?" instead of computing the maximum.
+    """
+    opts = task.options
+    net = task.net
+    margin = float(opts.margin)
+    limit_unstable = opts.milp_max_unstable if max_unstable is None else max_unstable
+    live = [n for n in nodes if items[n.item].verdict is None]
+    if not live:
+        return []
+    # pre-activation bounds cost a few bound passes per node (estimate: 3x the root cost per box)
+    if clock.left() < 3.0 * clock.per_box_bound * len(live) + clock.build_s:
+        heapq.heapify(live)
+        return live
+    pre = preactivation_bounds(net, np.stack([n.lower for n in live]), np.stack([n.upper for n in live]))
+    unstable = count_unstable(pre, net)
+    candidates = sum(1 for k in range(len(live)) if force or unstable[k] <= limit_unstable)
+    keep: list[_Node] = []
+    for k, node in enumerate(live):
+        it = items[node.item]
+        if it.verdict is not None:
+            continue
+        left = clock.left()
+        if not (force or unstable[k] <= limit_unstable) or left <= 2.0 * clock.build_s:
+            keep.append(node)
+            continue
+        time_limit = min(opts.milp_time_limit, left) if share is None else share * left / max(1, candidates)
+        candidates -= 1
+        # rows already proved on this node need no MILP; solve the open ones, worst first
+        row_ub = node.row_ub if node.row_ub is not None else np.full(it.rows.size, np.inf)
+        order = np.argsort(-row_ub)
+        open_rows = it.rows[order][row_ub[order] > -margin]
+        cut = _raw_cutoffs(net, open_rows, margin) if cutoff else None
+        t_m = time.perf_counter()
+        res = milp_max_rows(
+            net,
+            open_rows,
+            node.lower,
+            node.upper,
+            [(lb[k], ub[k]) for lb, ub in pre],
+            time_limit=time_limit,
+            stop_above=_raw_zero_crossing(net, open_rows),
+            cutoff=cut,
+        )
+        clock.milp_s += time.perf_counter() - t_m
+        clock.build_s = max(clock.build_s, res.build_s)
+        it.milp_calls += 1
+        # candidate violation from the incumbent: verify through the plain models
+        if res.state is not None:
+            real = verify_states(task.models, task.constraints[it.constraint], res.state[None, :])[0]
+            kk = int(np.argmax(real))
+            if float(real[kk]) > 0.0:
+                it.verdict = "VIOLATED"
+                it.cex_state = res.state.copy()
+                it.cex_residual = float(real[kk])
+                it.cex_instance = kk
+                it.violated = 0.5**node.depth
+                it.leaves.append((node.lower, node.upper, "VIOLATED"))
+                continue
+        milp_res = net.post_numpy(_scatter_rows(net, open_rows, res.upper))
+        new_rows = row_ub.copy()
+        open_set = set(open_rows.tolist())
+        for j, r in enumerate(it.rows.tolist()):
+            if r in open_set:
+                new_rows[j] = min(new_rows[j], float(milp_res[r]))
+        ub = min(float(np.max(new_rows)), node.ub)
+        node.row_ub = new_rows
+        if res.exact and ub <= -margin:
+            frac = 0.5**node.depth
+            it.holds += frac
+            it.leaf_ubs.append(ub)
+            if len(it.leaves) < opts.region_cap:
+                it.leaves.append((node.lower, node.upper, "HOLDS"))
+            continue
+        node.ub = ub
+        node.priority = -ub
+        keep.append(node)
+    heapq.heapify(keep)
+    return keep
+
+
+def _scatter_rows(net: CompiledNet, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
+    full = np.full(net.out_dim, np.inf)
+    full[rows] = values
+    return full
+
+
+def _raw_cutoffs(net: CompiledNet, rows: np.ndarray, margin: float) -> np.ndarray | None:
+    """Per-row raw values whose MILP infeasibility proves residual <= -margin (None if a row has none).
+
+    The target residual is -margin - 1e-8 (1 + margin), pulled back through the monotone post-map;
+    the MILP's reported bound (cutoff + 1e-9 slack) then maps below -margin.
+    """
+    target = -margin - 1e-8 * (1.0 + margin)
+    out = np.empty(rows.size)
+    for i, r in enumerate(rows.tolist()):
+        kind = int(net.post_kind[r])
+        if kind == 0:
+            raw = target
+        else:
+            q = (target - float(net.post_offset[r])) / float(net.post_scale[r])
+            if kind == ACT_SIGMOID and 0.0 < q < 1.0:
+                raw = math.log(q) - math.log1p(-q)
+            elif kind == ACT_TANH and -1.0 < q < 1.0:
+                raw = math.atanh(q)
+            else:
+                return None  # the residual cannot reach the target, or always does: no useful cutoff
+        out[i] = raw - 4e-9 * (1.0 + abs(raw))
+    return out
+
+
+def _raw_zero_crossing(net: CompiledNet, rows: np.ndarray) -> float | None:
+    """Stop the MILP's row loop early once an incumbent has a positive residual (only for plain rows)."""
+    if np.all(net.post_kind[rows] == 0):
+        return 0.0
+    return None

@@ -1,0 +1,63 @@
+"""The ``sarp`` command line. Each subcommand lives in its own module in ``sarpdsl.cli.commands``.
+
+A command module defines ``NAME``, ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
+Any `SarpError` is printed as a clean message (no traceback) and exits with status 2,
+unless the command maps it to another status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from collections.abc import Sequence
+
+from sarpdsl import __version__
+from sarpdsl.cli import commands
+from sarpdsl.errors import SarpError, SpecError
+
+__all__ = ["main"]
+
+
+def _command_modules() -> list[object]:
+    mods: list[object] = []
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda i: i.name):
+        if not info.name.startswith("_"):
+            mods.append(importlib.import_module(f"{commands.__name__}.{info.name}"))
+    return mods
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sarp", description="Safety-aware repair and certification of learned robot policies."
+    )
+    parser.add_argument("--version", action="version", version=f"sarp {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for mod in _command_modules():
+        p = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)  # type: ignore[attr-defined]
+        mod.add_arguments(p)  # type: ignore[attr-defined]
+        p.set_defaults(_run=mod.run)  # type: ignore[attr-defined]
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not hasattr(args, "_run"):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args))
+    except SarpError as exc:
+        text = str(exc)
+        # spec errors already read "path:line:col: error: ..." (see sarpdsl.language.diagnostics)
+        print(text if isinstance(exc, SpecError) and ": error: " in text else f"error: {text}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

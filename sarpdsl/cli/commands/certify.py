@@ -1,0 +1,191 @@
+"""``sarp certify SPEC --policy P [--predictor F] [--samples S.npy] [--out DIR] ...``
+
+Certifies the policy (and predictor) against every ``certify`` domain of the spec, writes
+``DIR/certificate.json`` and ``DIR/certificate.html`` (both atomically) and prints one line
+per constraint and domain. Exit status: 0 only if every entry HOLDS, 1 if any entry is
+VIOLATED or UNKNOWN (or there is nothing to certify), 2 on errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sarpdsl.errors import CertificationError, DataError
+
+NAME = "certify"
+HELP = "prove the spec's constraints over its certify domains; write certificate.json and certificate.html"
+
+__all__ = ["NAME", "HELP", "add_arguments", "run", "load_samples", "load_models", "write_certificate", "summary_lines"]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("spec", help="the .sarp spec file")
+    p.add_argument("--policy", required=True, help="policy model: .onnx or the safe .sarpmodel format")
+    p.add_argument("--predictor", help="predictive model (.onnx or .sarpmodel), if the spec declares one")
+    p.add_argument("--samples", help="states for `around samples` domains: .npy (M, Ds) or .npz with one array or `states`")
+    p.add_argument("--out", default="certificate", help="output directory (default: ./certificate)")
+    p.add_argument("--backend", default="auto",
+                   help="bound backend: auto (default), ibp, crown, alpha-crown, crown-ibp, best or crown-bp (library CROWN)")
+    p.add_argument("--margin", type=float, default=1e-6, help="HOLDS requires upper bound <= threshold - margin (default 1e-6)")
+    p.add_argument("--time-budget", type=float, default=None,
+                   help="seconds for bounding, falsification and splitting per box chunk (default 60; "
+                        "the root bound pass and a first falsification round always run)")
+    p.add_argument("--max-depth", type=int, default=None, help="maximum input-splitting depth (default 40)")
+    p.add_argument("--max-nodes", type=int, default=None, help="maximum branch-and-bound nodes (default 20000)")
+    p.add_argument("--milp", choices=("auto", "never", "always"), default=None,
+                   help="exact MILP at small ReLU leaves (default auto)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="seed for falsification and sampling (default 0)")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:8786) to farm boxes out to")
+    p.add_argument("--no-html", action="store_true", help="write only certificate.json")
+
+
+def load_samples(path: str | os.PathLike[str], state_size: int, state_name: str = "state") -> np.ndarray:
+    """Read states (M, Ds) float64 from .npy (never unpickling) or .npz; validate shape and finiteness."""
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(f"{p}: no such samples file")
+    try:
+        loaded = np.load(p, allow_pickle=False)
+    except ValueError as exc:  # object arrays need pickle: refuse
+        raise DataError(f"{p}: not a plain numeric .npy/.npz file (pickled objects are refused): {exc}") from exc
+    except OSError as exc:
+        raise DataError(f"{p}: cannot read samples: {exc}") from exc
+    if isinstance(loaded, np.lib.npyio.NpzFile):
+        with loaded:
+            keys = list(loaded.keys())
+            if "states" in keys:
+                arr = loaded["states"]
+            elif len(keys) == 1:
+                arr = loaded[keys[0]]
+            else:
+                raise DataError(f"{p}: .npz holds {keys}; expected one array or one named `states`")
+    else:
+        arr = loaded
+    if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
+        raise DataError(f"{p}: samples have dtype {arr.dtype}, expected real numbers")
+    if arr.ndim < 1 or arr.ndim == 1 or int(np.prod(arr.shape[1:])) != state_size:
+        raise DataError(f"{p}: samples have shape {arr.shape}, but the spec's {state_name} needs shape (M, {state_size})")
+    arr = arr.reshape(arr.shape[0], state_size).astype(np.float64)
+    if arr.shape[0] == 0:
+        raise DataError(f"{p}: the samples file holds no states")
+    if not np.all(np.isfinite(arr)):
+        raise DataError(f"{p}: samples contain NaN or infinite values")
+    return arr
+
+
+def load_models(policy_path: str, predictor_path: str | None) -> tuple[Any, Any]:
+    from sarpdsl.networks.onnx_io import load_any_model
+    policy = load_any_model(policy_path)
+    predictor = load_any_model(predictor_path) if predictor_path else None
+    return policy, predictor
+
+
+def write_certificate(cert_json: dict[str, Any], out_dir: Path, *, html: bool = True) -> list[Path]:
+    """Write certificate.json (and certificate.html) into ``out_dir`` atomically; JSON first."""
+    from sarpdsl.networks.models import atomic_write_bytes
+    written = []
+    jpath = out_dir / "certificate.json"
+    try:
+        text = json.dumps(cert_json, indent=2, allow_nan=False)
+    except ValueError as exc:  # NaN/inf must be written as strings by the certificate; never emit invalid JSON
+        raise CertificationError(f"certificate holds a non-finite number that JSON cannot represent: {exc}") from exc
+    atomic_write_bytes(jpath, (text + "\n").encode("utf-8"))
+    written.append(jpath)
+    if html:
+        from sarpdsl.certification.report import render_certificate_html
+        hpath = out_dir / "certificate.html"
+        atomic_write_bytes(hpath, render_certificate_html(cert_json).encode("utf-8"))
+        written.append(hpath)
+    return written
+
+
+def _g(v: Any) -> str:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return str(v)
+    return f"{f:.6g}" if math.isfinite(f) else str(f)
+
+
+def summary_lines(cert: dict[str, Any]) -> list[str]:
+    """One line per (constraint, domain) from the certificate JSON, plus the overall verdict."""
+    lines = []
+    for c in cert["constraints"]:
+        unit = f" {c['unit']}" if c.get("unit") else ""
+        line = (
+            f"{c['verdict']:<8}  {c['name']} @ {c['domain']}: upper bound {_g(c['upper_bound'])}{unit}, "
+            f"threshold {_g(c['threshold'])}{unit}, margin {_g(c.get('margin', cert.get('margin')))}"
+        )
+        vf = c.get("volume_fraction") or {}
+        if c["verdict"] == "UNKNOWN":
+            line += f"; undecided volume {100 * float(vf.get('unknown', float('nan'))):.3g}%"
+        cex = c.get("counterexample")
+        if c["verdict"] == "VIOLATED" and isinstance(cex, dict):
+            state = cex.get("state") or []
+            shown = ", ".join(_g(v) for v in state[:6]) + (", ..." if len(state) > 6 else "")
+            line += f"; counterexample value {_g(cex.get('value'))} at s = [{shown}]"
+        lines.append(line)
+    counts = {k: sum(c["verdict"] == k for c in cert["constraints"]) for k in ("HOLDS", "VIOLATED", "UNKNOWN")}
+    lines.append(
+        f"overall: {cert['verdict']} ({counts['HOLDS']} HOLDS, {counts['VIOLATED']} VIOLATED, {counts['UNKNOWN']} UNKNOWN)"
+    )
+    return lines
+
+
+def run(args: argparse.Namespace) -> int:
+    from sarpdsl.certification.queue import make_executor
+    from sarpdsl.language.spec import load_spec
+    from sarpdsl.networks.compose import check_models
+    if not (math.isfinite(args.margin) and args.margin >= 0):
+        raise DataError(f"--margin must be a finite number >= 0, got {args.margin!r} (a negative margin would accept violations)")
+    if args.time_budget is not None and not (math.isfinite(args.time_budget) and args.time_budget > 0):
+        raise DataError(f"--time-budget must be a positive number of seconds, got {args.time_budget!r}")
+    spec = load_spec(args.spec)
+    policy, predictor = load_models(args.policy, args.predictor)
+    check_models(spec.layout, policy, predictor)  # shape errors before any work, naming both shapes
+    samples = load_samples(args.samples, spec.layout.state.size, f"state `{spec.layout.state.name}`") if args.samples else None
+    if not spec.domains:
+        print(f"{args.spec}: the spec declares no `certify` domain; nothing to certify", file=sys.stderr)
+    from sarpdsl.certification import certify
+    options: dict[str, Any] = {"backend": args.backend, "margin": args.margin, "seed": args.seed}
+    if args.time_budget is not None:
+        options["time_budget"] = args.time_budget
+    if args.max_depth is not None:
+        options["max_depth"] = args.max_depth
+    if args.max_nodes is not None:
+        options["max_nodes"] = args.max_nodes
+    if args.milp is not None:
+        options["milp"] = args.milp
+    executor = make_executor(args.scheduler)
+    try:
+        cert = certify(
+            spec,
+            policy,
+            predictor,
+            samples=samples,
+            executor=executor,
+            progress=sys.stderr.isatty(),
+            policy_path=str(args.policy),
+            predictor_path=str(args.predictor) if args.predictor else None,
+            **options,
+        )
+    finally:
+        close = getattr(executor, "close", None)
+        if close is not None:
+            close()
+    data = cert.to_json()
+    out = Path(args.out)
+    written = write_certificate(data, out, html=not args.no_html)
+    for line in summary_lines(data):
+        print(line)
+    print("wrote " + ", ".join(str(p) for p in written))
+    all_hold = bool(data["constraints"]) and all(c["verdict"] == "HOLDS" for c in data["constraints"])
+    return 0 if all_hold else 1

@@ -1,0 +1,63 @@
+"""``sarp demo prosthesis``: the real-data case study end to end (train, repair, certify, report)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+NAME = "demo"
+HELP = "run a case study end to end: train, repair, certify, replay and write a report"
+
+_STUDIES = ("prosthesis",)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("study", choices=_STUDIES, help="the case study to run (prosthesis: real walking-gait data)")
+    parser.add_argument("--quick", action="store_true",
+                        help="small scale for CI: few training epochs and repair iterations (numbers are not representative)")
+    parser.add_argument("--out", metavar="DIR", default=None,
+                        help="output directory (default: runs/prosthesis-<UTC timestamp>)")
+    parser.add_argument("--seed", type=int, default=0, help="seed for training and repair (default 0)")
+    parser.add_argument("--eval-data", metavar="DIR", default=None,
+                        help="a folder with your own walk: dankle_test.npy (T,1), dfemur_dtibia_test.npy (T,4), "
+                             "force_test.npy (T,4); scored with the same metrics and certified")
+    parser.add_argument("--cases", default=None,
+                        help="comma-separated subset of pressure_full,pressure_partial,action_rate (default: all three)")
+    parser.add_argument("--certify-samples", type=int, default=None, metavar="N",
+                        help="number of evenly spaced validation (and eval) states to certify around; "
+                             "0 skips certification (default 50; 4 with --quick)")
+    parser.add_argument("--certify-time", type=float, default=None, metavar="SECONDS",
+                        help="time budget (s) of the certification splitting phase, per policy and split "
+                             "(default 15; 3 with --quick)")
+    parser.add_argument("--no-progress", action="store_true", help="do not print progress to stderr")
+
+
+def run(args: argparse.Namespace) -> int:
+    from sarpdsl.casestudies.prosthesis import CASES, run_demo
+    from sarpdsl.errors import DataError
+
+    out = Path(args.out) if args.out else Path("runs") / f"prosthesis-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    cases = CASES if args.cases is None else tuple(c.strip() for c in args.cases.split(",") if c.strip())
+    if not cases:
+        raise DataError("--cases is empty")
+    try:
+        report = run_demo(
+            out, seed=args.seed, quick=args.quick, eval_data=args.eval_data, cases=cases,
+            certify_samples=args.certify_samples, certify_time_budget=args.certify_time, progress=not args.no_progress,
+        )
+    except KeyboardInterrupt:
+        # trained models and repair checkpoints already on disk are reused by the same command
+        print(f"interrupted: no report written; rerun the same command (--out {out}) to resume", file=sys.stderr)
+        raise
+    print(f"report: {out / 'report.html'}  (JSON: {out / 'report.json'})")
+    for case, res in report["cases"].items():
+        t = res["validation"]["table"]
+        e = "n/a" if t["E"] is None else f"{t['E']:.2f}%"
+        cert = res.get("certification", {}).get("repaired", {}).get("verdict", "not run")
+        print(f"  {case:17s} validation E = {e:8s} safe {t['safe_pct_before']:5.1f}% -> {t['safe_pct_after']:5.1f}%  "
+              f"newly unsafe {t['newly_unsafe']}  certificate (repaired, ± eps boxes): {cert}")
+    if args.quick:
+        print("note: --quick runs at CI scale; its numbers are not representative", file=sys.stderr)
+    return 0

@@ -1,0 +1,124 @@
+"""``sarp repair SPEC --policy P --predictor F --data D --out DIR``: repair a policy against a spec.
+
+Writes ``DIR/policy.sarpmodel`` (the repaired policy, safe format), ``DIR/repair.html`` and,
+last, ``DIR/repair.json``; each atomically. ``--eval FILE`` also scores the repair on a held-out
+split (same file format as ``--data``). ``DIR/checkpoint.sarpckpt`` is updated after every
+outer iteration; ``--resume`` continues from it. Exit status: 0 when the SafetyCheck passed,
+1 when it did not, 130 when interrupted (the best result so far is still written), 2 on errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from torch import nn
+
+from sarpdsl.ir import RepairOptions
+
+NAME = "repair"
+HELP = "repair a policy so that the spec's constraints hold on the repair data (SARP)"
+
+CHECKPOINT_NAME = "checkpoint.sarpckpt"
+OUTPUT_NAMES = ("policy.sarpmodel", "repair.html", "repair.json")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("spec", help="the .sarp spec file")
+    p.add_argument("--policy", required=True, help="policy model (.sarpmodel, or .onnx)")
+    p.add_argument("--predictor", help="predictive model (.sarpmodel or .onnx); required when the spec declares one")
+    p.add_argument("--data", required=True,
+                   help="repair data: .npy states (N, Ds), or .npz with `states` and optionally `actions` (expert labels)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--eval", dest="eval_data", metavar="FILE",
+                   help="held-out split to score the repair on (same format as --data; `features` = true future features)")
+    p.add_argument("--method", choices=("sarp", "penalty", "qp"), default="sarp",
+                   help="sarp = augmented Lagrangian (default), penalty = penalty only, qp = provable last-layer QP")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help=f"continue from DIR/{CHECKPOINT_NAME}")
+    p.add_argument("--layers", type=int, nargs="+", help="indices of the Linear layers to repair (default: all)")
+    p.add_argument("--bc-weight", type=float, default=0.0, help="weight of behaviour cloning on the expert actions")
+    p.add_argument("--augment", choices=("none", "random", "pgd"), default="none",
+                   help="also repair perturbed states within ± eps (random samples or worst-case PGD)")
+    p.add_argument("--eps", type=float, help="perturbation radius for --augment (default: the spec's around-samples eps)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("repair options (override the spec's repair { } block)")
+    for name in RepairOptions.field_names():
+        default = getattr(RepairOptions(), name)
+        g.add_argument(f"--{name.replace('_', '-')}", dest=f"opt_{name}", type=type(default), default=None,
+                       metavar=type(default).__name__.upper(), help=f"(spec default if unset; built-in {default})")
+
+
+def _load(path: str) -> nn.Sequential:
+    try:
+        from sarpdsl.networks.onnx_io import load_any_model
+    except ImportError:  # ONNX support not installed: the safe format only
+        from sarpdsl.networks.models import load_model as load_any_model
+    return load_any_model(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sarpdsl.language.spec import load_spec
+    from sarpdsl.networks.models import atomic_write_bytes, save_model
+    from sarpdsl.repairing.metrics import evaluate
+    from sarpdsl.repairing.report import report_html, report_json
+    from sarpdsl.repairing.sarp import load_data, repair
+    spec = load_spec(args.spec)
+    policy = _load(args.policy)
+    predictor = _load(args.predictor) if args.predictor else None
+    data = load_data(args.data)
+    held_out = load_data(args.eval_data) if args.eval_data else None
+    if held_out is not None:  # fail before the repair, not after it
+        from sarpdsl.repairing.metrics import as_tensor
+        spec.layout.check_batch(f"{args.eval_data}: states", as_tensor("evaluation states", held_out["states"]),
+                                spec.layout.state)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    options: dict[str, Any] = {
+        name: getattr(args, f"opt_{name}") for name in RepairOptions.field_names() if getattr(args, f"opt_{name}") is not None
+    }
+    ckpt = out / CHECKPOINT_NAME
+    for name in (*OUTPUT_NAMES, CHECKPOINT_NAME):  # temp files a hard-killed run (SIGKILL) may have left
+        for stale in out.glob(f".{name}.*.tmp"):
+            stale.unlink(missing_ok=True)
+    if not args.resume and ckpt.exists():
+        ckpt.unlink()  # a fresh run must not mix with an old checkpoint
+    repair_data: dict[str, np.ndarray] = {"states": data["states"]}
+    if "actions" in data:
+        repair_data["actions"] = data["actions"]
+    result = repair(
+        spec, policy, predictor, repair_data, method=args.method, seed=args.seed, layers=args.layers,
+        bc_weight=args.bc_weight, augment=args.augment, eps=args.eps, progress=not args.no_progress,
+        checkpoint=None if args.method == "qp" else ckpt, resume=args.resume, **options,
+    )
+    if "features" in data:  # true future features: also the predicted-state side effect SE_state
+        result.metrics = evaluate(spec, policy, result.policy, predictor, data["states"], data.get("actions"),
+                                  data["features"], tolerance=result.tolerance)
+    evaluation = None
+    if held_out is not None:
+        evaluation = evaluate(spec, policy, result.policy, predictor, held_out["states"], held_out.get("actions"),
+                              held_out.get("features"), tolerance=result.tolerance)
+    inputs = {"spec": args.spec, "policy": args.policy, "predictor": args.predictor, "data": args.data,
+              "n_samples": int(data["states"].shape[0]), "eval": args.eval_data}
+    save_model(result.policy, out / "policy.sarpmodel")
+    atomic_write_bytes(out / "repair.html", report_html(result, spec, inputs=inputs, evaluation=evaluation).encode())
+    body = report_json(result, spec, inputs=inputs, evaluation=evaluation)
+    atomic_write_bytes(out / "repair.json", (json.dumps(body, indent=1, allow_nan=False) + "\n").encode())
+    status = "PASSED" if result.safe else "FAILED"
+    print(f"SafetyCheck {status} on {result.metrics['n']} repair samples (tolerance {result.tolerance:g}): "
+          f"{result.violations_before} -> {result.violations_after} violating samples; "
+          f"{len(result.history)} outer iterations, {result.elapsed:.1f} s; stop reason {result.stop_reason}",
+          file=sys.stderr if result.interrupted else sys.stdout)
+    if evaluation is not None:
+        e_text = "n/a" if evaluation["E"] is None else f"{evaluation['E']:.2f}%"
+        print(f"evaluation split ({evaluation['n']} samples): {evaluation['safe_pct_before']:.2f}% -> "
+              f"{evaluation['safe_pct_after']:.2f}% safe, efficacy E = {e_text}, {evaluation['newly_unsafe']} newly unsafe")
+    print(f"wrote {out / 'policy.sarpmodel'}, {out / 'repair.json'}, {out / 'repair.html'}")
+    if result.interrupted:
+        print(f"interrupted: best result so far written; continue with --resume (checkpoint {ckpt})", file=sys.stderr)
+        return 130
+    return 0 if result.safe else 1

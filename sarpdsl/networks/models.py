@@ -1,0 +1,186 @@
+"""Policies and predictive models: MLPs as ``nn.Sequential`` and a safe file format.
+
+Every model sarpdsl handles is an ``nn.Sequential`` of ``nn.Linear`` and activation
+layers (ReLU, Tanh, Sigmoid, Softmax(dim=-1)). Models take flat inputs (N, in_dim) and
+return flat outputs (N, out_dim).
+
+Safe format (``.sarpmodel``): a ``torch.save``d dict holding only tensors, strings and
+numbers: ``{"format": "sarpdsl-model", "version": 1, "arch": <json string>,
+"state_dict": {...}}``. It is loaded with ``torch.load(weights_only=True)``, which never
+executes pickled code; a file that needs pickled code is rejected with ModelFormatError.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from sarpdsl.errors import ModelFormatError
+
+__all__ = ["mlp", "architecture", "from_architecture", "save_model", "load_model", "model_hash", "atomic_write_bytes"]
+
+_ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU,
+    "tanh": nn.Tanh,
+    "sigmoid": nn.Sigmoid,
+}
+FORMAT_TAG = "sarpdsl-model"
+
+
+def mlp(
+    in_dim: int,
+    hidden: Sequence[int],
+    out_dim: int,
+    *,
+    activation: str = "relu",
+    out_activation: str | None = None,
+) -> nn.Sequential:
+    """A multilayer perceptron (N, in_dim) -> (N, out_dim).
+
+    ``out_activation`` is None, ``"softmax"`` (over the last dim), ``"sigmoid"`` or ``"tanh"``.
+    """
+    if activation not in _ACTIVATIONS:
+        raise ModelFormatError(f"unknown activation {activation!r}; expected one of {sorted(_ACTIVATIONS)}")
+    layers: list[nn.Module] = []
+    prev = in_dim
+    for h in hidden:
+        layers += [nn.Linear(prev, h), _ACTIVATIONS[activation]()]
+        prev = h
+    layers.append(nn.Linear(prev, out_dim))
+    if out_activation == "softmax":
+        layers.append(nn.Softmax(dim=-1))
+    elif out_activation is not None:
+        if out_activation not in _ACTIVATIONS:
+            raise ModelFormatError(f"unknown output activation {out_activation!r}")
+        layers.append(_ACTIVATIONS[out_activation]())
+    return nn.Sequential(*layers)
+
+
+def architecture(model: nn.Module) -> list[dict[str, Any]]:
+    """Describe an ``nn.Sequential`` MLP as a JSON-able layer list. Raises ModelFormatError otherwise."""
+    if not isinstance(model, nn.Sequential):
+        raise ModelFormatError(f"expected an nn.Sequential MLP, got {type(model).__name__}")
+    arch: list[dict[str, Any]] = []
+    for i, layer in enumerate(model):
+        if isinstance(layer, nn.Linear):
+            arch.append({"type": "linear", "in": layer.in_features, "out": layer.out_features, "bias": layer.bias is not None})
+        elif isinstance(layer, nn.ReLU):
+            arch.append({"type": "relu"})
+        elif isinstance(layer, nn.Tanh):
+            arch.append({"type": "tanh"})
+        elif isinstance(layer, nn.Sigmoid):
+            arch.append({"type": "sigmoid"})
+        elif isinstance(layer, nn.Softmax):
+            if layer.dim not in (-1, 1):
+                raise ModelFormatError(f"layer {i}: Softmax must act on the last dim, got dim={layer.dim}")
+            arch.append({"type": "softmax"})
+        else:
+            raise ModelFormatError(f"layer {i}: unsupported layer type {type(layer).__name__}")
+    return arch
+
+
+def from_architecture(arch: Sequence[dict[str, Any]]) -> nn.Sequential:
+    """Inverse of `architecture` (weights uninitialised-random)."""
+    layers: list[nn.Module] = []
+    try:
+        for i, spec in enumerate(arch):
+            kind = spec["type"]
+            if kind == "linear":
+                layers.append(nn.Linear(int(spec["in"]), int(spec["out"]), bias=bool(spec.get("bias", True))))
+            elif kind == "softmax":
+                layers.append(nn.Softmax(dim=-1))
+            elif kind in _ACTIVATIONS:
+                layers.append(_ACTIVATIONS[kind]())
+            else:
+                raise ModelFormatError(f"layer {i}: unsupported layer type {kind!r}")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelFormatError(f"malformed architecture description: {exc}") from exc
+    return nn.Sequential(*layers)
+
+
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()  # read once at import: os.umask can only be read by setting it
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temp file in the same dir, fsync, rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        # mkstemp creates the file 0600; give the result the mode a plain open() would (0666 & ~umask)
+        os.fchmod(fd, 0o666 & ~_UMASK)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def save_model(model: nn.Module, path: str | os.PathLike[str]) -> None:
+    """Save an MLP in the safe format, atomically."""
+    import io
+
+    payload = {
+        "format": FORMAT_TAG,
+        "version": 1,
+        "arch": json.dumps(architecture(model)),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+    }
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_model(path: str | os.PathLike[str]) -> nn.Sequential:
+    """Load a model saved by `save_model` without executing any pickled code."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFormatError(f"{path}: no such model file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError, ...
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ModelFormatError(
+            f"{path}: not a safe sarpdsl model file (refusing to execute pickled code): {msg}"
+        ) from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT_TAG:
+        raise ModelFormatError(f"{path}: not a sarpdsl model file (missing format tag {FORMAT_TAG!r})")
+    try:
+        arch = json.loads(payload["arch"])
+        model = from_architecture(arch)
+        model.load_state_dict(payload["state_dict"])
+    except ModelFormatError:
+        raise
+    except Exception as exc:
+        raise ModelFormatError(f"{path}: corrupt model file: {exc}") from exc
+    model.eval()
+    return model
+
+
+def model_hash(model: nn.Module) -> str:
+    """sha256 over the architecture and the exact parameter bytes (for reports and certificates)."""
+    h = hashlib.sha256(json.dumps(architecture(model)).encode())
+    for k, v in sorted(model.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()

@@ -1,0 +1,743 @@
+"""SARP repair (the paper's Algorithm 1) with an augmented Lagrangian, and a penalty-only mode.
+
+For a repair set of states ``s_i`` (N, Ds), the repaired policy π_θ is trained on minibatches
+B with the loss
+
+    L_B(θ) + Σ_j λ_j · v̄_j + (μ/2) · mean_{i∈B} Σ_j w_j² v_ij²
+
+* ``j`` runs over the C_total *scalar constraint instances* (constraint c expanded to K_c
+  scalars, e.g. 4 sensors × 30 steps); one multiplier λ_j per instance (not per sample:
+  per-sample multipliers cannot generalise to unseen states);
+* ``v_ij = w_j · relu(r_j(x_i) + margin)`` with ``x_i = [s_i, π_θ(s_i), f(s_i, π_θ(s_i))]``, r the
+  IR residual (holds iff <= 0), w_j the constraint's weight; ``v̄_j = mean_{i∈B} v_ij``;
+* ``L_B = mean_{i∈B} ||π_θ(s_i) - π_orig(s_i)||²`` (+ ``bc_weight`` · mean ||π_θ(s_i) - a*_i||²
+  when expert actions a* are given; + ``smooth_weight`` · mean ||Δ_t π_θ(s_i) - Δ_t π_orig(s_i)||²,
+  Δ_t the step-to-step difference along the action's declared time axis, which keeps a repaired
+  plan as smooth as the original instead of letting it turn jagged to satisfy the constraints).
+
+After each outer iteration (``epochs`` passes over the shuffled repair set) the SafetyCheck
+evaluates every residual on the whole repair set, then the standard dual ascent
+``λ_j ← max(0, λ_j + η · v̄_j)`` (v̄_j now the mean over the whole set) and ``μ ← min(β μ, μ_max)``.
+The paper prints the λ update with the opposite sign (and its reference code follows it, which
+*lowers* λ while a constraint is violated); this module implements the standard method.
+``method="penalty"`` keeps λ ≡ 0 (SARP_penalty).
+
+Generalisation aids (all optional): ``margin`` (train on residual + margin; stop early only when
+every repair sample satisfies residual <= tolerance - stop_fraction · margin: a quadratic
+penalty converges to its target from outside, so the full margin is approached but rarely met
+exactly; the achieved margin is reported), and ``augment="random"|"pgd"``: also
+penalise violations at perturbed states s + δ, |δ| <= eps (uniform samples or a few signed-
+gradient (PGD) steps towards the worst residual), eps per state dim, by default the spec's
+``around samples`` certify domain.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field, fields, replace
+from difflib import get_close_matches
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from sarpdsl.errors import DataError, RepairError
+from sarpdsl.ir import RepairOptions, SpecIR, TensorDecl
+from sarpdsl.networks.compose import check_models, joint_forward
+from sarpdsl.networks.models import model_hash
+from sarpdsl.repairing.checkpoint import load_checkpoint, save_checkpoint
+from sarpdsl.repairing.metrics import as_tensor, evaluate, safe_mask
+from sarpdsl.repairing.penalty import CompiledPenalty, compile_penalty
+
+__all__ = ["RepairResult", "repair", "safety_check", "load_data"]
+
+Method = Literal["sarp", "penalty", "qp"]
+_METHODS = ("sarp", "penalty", "qp")
+_AUGMENT = ("none", "random", "pgd")
+_CHUNK = 8192
+
+
+@dataclass
+class RepairResult:
+    """The outcome of `repair`.
+
+    ``policy`` is the repaired copy (the best iterate: fewest violating samples, then fewest
+    samples short of the stopping margin, then lowest loss); ``original_policy`` the untouched input.
+    ``safe`` is the SafetyCheck of ``policy`` on the whole repair set: every residual <=
+    ``tolerance``. ``margin_reached``: every residual <= tolerance - margin; ``achieved_margin`` =
+    tolerance - max residual (>= 0 iff safe). ``history`` has one dict per outer iteration (keys:
+    iteration, epochs, loss, penalty, violations, violating_scalars, margin_violations,
+    stop_violations, achieved_margin, max_residual, lambda_max, lambda_mean, mu, time, safe,
+    margin_reached); ``mu`` and ``lambda_*`` are the values used during that iteration.
+    """
+
+    policy: nn.Sequential
+    original_policy: nn.Module
+    history: list[dict[str, Any]]
+    metrics: dict[str, Any]
+    config: dict[str, Any]
+    safe: bool
+    interrupted: bool
+    method: str
+    tolerance: float
+    margin: float
+    margin_reached: bool
+    stop_reason: str
+    best_iteration: int
+    violations_before: int
+    violations_after: int
+    max_residual_after: float | None
+    achieved_margin: float | None = None
+    lambdas: dict[str, list[float]] = field(default_factory=dict)
+    mu: float = 0.0
+    elapsed: float = 0.0
+    cpu_time: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Everything but the models, JSON-able (with the models' sha256 hashes)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("policy", "original_policy")}
+        out["policy_hash"] = model_hash(self.policy)
+        try:
+            out["original_policy_hash"] = model_hash(self.original_policy)
+        except Exception:  # a non-Sequential original cannot be hashed by architecture
+            out["original_policy_hash"] = None
+        return _jsonable(out)
+
+    def to_json(self, indent: int | None = 2) -> str:
+        return json.dumps(self.to_dict(), indent=indent, allow_nan=False)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, Mapping):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.ndarray | torch.Tensor):
+        return _jsonable(v.tolist())
+    if isinstance(v, np.generic):
+        return _jsonable(v.item())
+    if isinstance(v, float) and not math.isfinite(v):
+        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
+    return v
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+def _as_spec(spec: SpecIR | str | os.PathLike[str]) -> SpecIR:
+    if isinstance(spec, SpecIR):
+        return spec
+    from sarpdsl.language.spec import load_spec  # the front end; imported lazily (it pulls in lark)
+
+    return load_spec(str(spec))
+
+
+def load_data(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """A repair data file -> {"states": (N, Ds), optionally "actions": (N, Da), "features": (N, Dz)}.
+
+    ``.npy``: the states array. ``.npz``: arrays named ``states`` (required), ``actions`` (expert
+    labels) and ``features`` (true future features). Loaded with ``allow_pickle=False``.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(f"{p}: no such data file")
+    try:
+        if p.suffix == ".npz":
+            with np.load(p, allow_pickle=False) as z:
+                if "states" not in z.files:
+                    raise DataError(f"{p}: an .npz data file needs an array named `states`; it has {sorted(z.files)}")
+                out = {k: np.asarray(z[k]) for k in ("states", "actions", "features") if k in z.files}
+        else:
+            out = {"states": np.asarray(np.load(p, allow_pickle=False))}
+    except DataError:
+        raise
+    except Exception as exc:  # ValueError (pickled object arrays), OSError, zipfile errors
+        raise DataError(f"{p}: cannot read data ({exc})") from exc
+    return out
+
+
+def _data(spec: SpecIR, data: Any, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
+    if isinstance(data, Mapping):
+        if "states" not in data:
+            raise DataError(f"repair data needs a `states` entry; got keys {sorted(map(str, data))}")
+        states, actions = data["states"], data.get("actions")
+    else:
+        states, actions = data, None
+    s = as_tensor("repair states", states, dtype)
+    spec.layout.check_batch("repair states", s, spec.layout.state)
+    a = None
+    if actions is not None:
+        a = as_tensor("expert actions", actions, dtype)
+        if a.shape[0] != s.shape[0]:
+            raise DataError(f"expert actions have {a.shape[0]} rows, but the repair states have {s.shape[0]}")
+        spec.layout.check_batch("expert actions", a, spec.layout.action)
+    return s, a
+
+
+def _options(base: RepairOptions, overrides: Mapping[str, Any]) -> RepairOptions:
+    names = RepairOptions.field_names()
+    unknown = [k for k in overrides if k not in names]
+    if unknown:
+        k = unknown[0]
+        close = get_close_matches(k, [*names, *_EXTRA_KEYS], n=1)
+        hint = f"; did you mean `{close[0]}`?" if close else ""
+        raise RepairError(f"unknown repair option `{k}`{hint} (spec options: {', '.join(names)})")
+    kw: dict[str, Any] = {}
+    for f in fields(RepairOptions):
+        if f.name in overrides and overrides[f.name] is not None:
+            default = getattr(base, f.name)
+            try:
+                kw[f.name] = int(overrides[f.name]) if isinstance(default, int) else float(overrides[f.name])
+            except (TypeError, ValueError) as exc:
+                raise RepairError(f"repair option `{f.name}` must be a number, got {overrides[f.name]!r}") from exc
+    opts = replace(base, **kw)
+    checks = [
+        ("epochs", opts.epochs >= 1, ">= 1"),
+        ("outer_iterations", opts.outer_iterations >= 1, ">= 1"),
+        ("batch", opts.batch >= 1, ">= 1"),
+        ("lr", opts.lr > 0, "> 0"),
+        ("mu0", opts.mu0 >= 0, ">= 0"),
+        ("beta", opts.beta >= 1, ">= 1"),
+        ("eta", opts.eta >= 0, ">= 0"),
+        ("mu_max", opts.mu_max >= opts.mu0, ">= mu0"),
+        ("tolerance", opts.tolerance >= 0, ">= 0"),
+        ("margin", opts.margin >= 0, ">= 0"),
+        ("time_budget", opts.time_budget >= 0, ">= 0"),
+    ]
+    for name, ok, need in checks:
+        value = getattr(opts, name)
+        if not ok or not math.isfinite(float(value)):
+            raise RepairError(f"repair option `{name}` = {value!r} is invalid: it must be finite and {need}")
+    return opts
+
+
+_EXTRA_KEYS = ("method", "seed", "layers", "bc_weight", "smooth_weight", "augment", "eps", "augment_copies", "pgd_steps",
+               "stop_fraction", "reset_optimizer", "cap_lr_decay", "progress", "checkpoint", "resume", "callback")
+
+
+def _time_diff_axis(decl: TensorDecl) -> int:
+    """The position (0-based, without the batch dim) of ``decl``'s time axis, for Δ_t."""
+    if decl.time_axis is None:
+        raise RepairError(f"smooth_weight > 0 needs a time axis on {decl.role} `{decl.name}`{decl.shape_str()}, "
+                          "which declares none")
+    ax = decl.axes.index(decl.time_axis)
+    if decl.sizes[ax] < 2:
+        raise RepairError(f"smooth_weight > 0 needs at least 2 steps on {decl.role} `{decl.name}`{decl.shape_str()}")
+    return ax
+
+
+def _time_diff(a: torch.Tensor, decl: TensorDecl) -> torch.Tensor:
+    """(N, Da) flat actions -> (N, Da - Da / T) step-to-step differences along the time axis (T steps)."""
+    ax = _time_diff_axis(decl) + 1
+    return torch.diff(a.reshape(a.shape[0], *decl.sizes), dim=ax).reshape(a.shape[0], -1)
+
+
+def _linear_layers(policy: nn.Module) -> list[nn.Linear]:
+    return [m for m in policy.modules() if isinstance(m, nn.Linear)]
+
+
+def _select_layers(policy: nn.Module, layers: Any) -> list[int]:
+    lin = _linear_layers(policy)
+    if not lin:
+        raise RepairError("the policy has no Linear layers to repair")
+    if layers is None:
+        return list(range(len(lin)))
+    out: list[int] = []
+    for i in layers:
+        if not isinstance(i, int | np.integer) or not -len(lin) <= int(i) < len(lin):
+            raise RepairError(f"layer index {i!r} out of range: the policy has {len(lin)} Linear layers (0..{len(lin) - 1})")
+        out.append(int(i) % len(lin))
+    if not out:
+        raise RepairError("`layers` is empty: choose at least one Linear layer to repair")
+    return sorted(set(out))
+
+
+def _eps_vector(spec: SpecIR, eps: Any, ds: int) -> torch.Tensor:
+    if eps is None:
+        dom = next((d for d in spec.domains if d.kind == "around_samples" and d.eps is not None), None)
+        if dom is None or dom.eps is None:
+            raise RepairError("augmentation needs `eps`: give eps=... or declare an `around samples` certify domain")
+        eps = dom.eps
+    e = np.asarray(eps, dtype=np.float64)
+    if e.ndim == 0:
+        e = np.full(ds, float(e))
+    if e.shape != (ds,):
+        raise RepairError(f"eps has shape {e.shape}, but the state has shape ({ds},)")
+    if not np.all(np.isfinite(e)) or np.any(e < 0):
+        raise RepairError("eps must be finite and >= 0")
+    return torch.as_tensor(e, dtype=torch.float32)
+
+
+# ----------------------------------------------------------------------------- core pieces
+
+
+@torch.no_grad()
+def _full(spec: SpecIR, pen: CompiledPenalty, policy: nn.Module, predictor: nn.Module | None,
+          s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """-> (residuals (N, C_total), actions (N, Da)) on the whole set, in chunks."""
+    rs, acts = [], []
+    lay = spec.layout
+    for i in range(0, s.shape[0], _CHUNK):
+        x = joint_forward(lay, policy, predictor, s[i : i + _CHUNK])
+        rs.append(pen.residuals(x))
+        acts.append(x[:, lay.action_offset : lay.action_offset + lay.action.size])
+    return torch.cat(rs), torch.cat(acts)
+
+
+def safety_check(
+    spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, states: Any, *, tolerance: float = 0.0
+) -> dict[str, Any]:
+    """SafetyCheck on a set of states (N, Ds): does every sample satisfy every constraint within tolerance?
+
+    -> {"passed", "violations" (samples), "violating_scalars", "max_residual", "n", "tolerance"}.
+    """
+    spec = _as_spec(spec)
+    check_models(spec.layout, policy, predictor)
+    s = as_tensor("states", states)
+    spec.layout.check_batch("states", s, spec.layout.state)
+    pen = compile_penalty(spec)
+    r, _ = _full(spec, pen, policy, predictor, s)
+    ok = safe_mask(r, tolerance)
+    return {
+        "passed": bool(ok.all()),
+        "violations": int((~ok).sum()),
+        "violating_scalars": int((r > tolerance).sum()),
+        "max_residual": float(r.max()) if r.numel() else None,
+        "n": int(s.shape[0]),
+        "tolerance": float(tolerance),
+    }
+
+
+def _hash_tensor(t: torch.Tensor | None) -> str:
+    if t is None:
+        return "none"
+    return hashlib.sha256(t.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
+
+
+def _rng_state(g: torch.Generator) -> torch.Tensor:
+    return g.get_state()
+
+
+def repair(
+    spec: SpecIR | str | os.PathLike[str],
+    policy: nn.Module,
+    predictor: nn.Module | None,
+    data: Any,
+    *,
+    method: Method = "sarp",
+    seed: int = 0,
+    layers: Any = None,
+    bc_weight: float = 0.0,
+    smooth_weight: float = 0.0,
+    augment: str = "none",
+    eps: Any = None,
+    augment_copies: int = 1,
+    pgd_steps: int = 3,
+    stop_fraction: float = 0.5,
+    reset_optimizer: bool = True,
+    cap_lr_decay: float = 1.0,
+    progress: bool = True,
+    checkpoint: str | os.PathLike[str] | None = None,
+    resume: bool = False,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+    qp_options: Mapping[str, Any] | None = None,
+    **options: Any,
+) -> RepairResult:
+    """Repair ``policy`` so that every repair-set state satisfies the spec's repair constraints.
+
+    spec: a `SpecIR` or a path to a ``.sarp`` file. policy: nn.Sequential MLP (N, Ds) -> (N, Da);
+    predictor: (N, P) -> (N, Dz) or None when the spec declares none; it is never modified.
+    data: states (N, Ds) or a mapping with ``states`` and optionally ``actions`` (N, Da).
+    ``options``: any `RepairOptions` field (mu0, beta, eta, mu_max, epochs, outer_iterations,
+    lr, batch, tolerance, margin, time_budget), overriding the spec's ``repair { }`` block.
+    ``margin`` (an option): train on residual + margin; ``stop_fraction``: stop early once every
+    repair sample has residual <= tolerance - stop_fraction · margin. ``augment`` ("none",
+    "random", "pgd") with ``eps`` (scalar or (Ds,)), ``augment_copies`` and ``pgd_steps``: also
+    penalise perturbed states within s ± eps. ``smooth_weight`` (>= 0; needs an action with a
+    time axis): weight of mean ||Δ_t π_θ(s) - Δ_t π_orig(s)||² in the loss. ``reset_optimizer``: fresh Adam moments at every
+    outer iteration (μ changes by β between them). ``cap_lr_decay``: once μ has reached
+    ``mu_max``, multiply the learning rate by this factor after every outer iteration (1 = off).
+    ``checkpoint``: a file written atomically after every outer iteration; ``resume=True``
+    continues from it. ``callback(history_entry)`` runs after each outer iteration.
+    Ctrl-C returns the best iterate so far with ``interrupted=True``.
+    """
+    t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
+    spec = _as_spec(spec)
+    if method not in _METHODS:
+        raise RepairError(f"unknown repair method {method!r}; expected one of {', '.join(_METHODS)}")
+    if augment not in _AUGMENT:
+        raise RepairError(f"unknown augmentation {augment!r}; expected one of {', '.join(_AUGMENT)}")
+    if not spec.constraints:
+        raise RepairError(f"{spec.path}: the spec has no repair constraints (only monitors?), nothing to repair")
+    opts = _options(spec.options, options)
+    check_models(spec.layout, policy, predictor)
+    params0 = list(policy.parameters())
+    dtype = params0[0].dtype if params0 else torch.float32
+    s, a_star = _data(spec, data, dtype)
+    if bc_weight < 0 or not math.isfinite(bc_weight):
+        raise RepairError(f"bc_weight must be finite and >= 0, got {bc_weight!r}")
+    if bc_weight > 0 and a_star is None:
+        raise RepairError("bc_weight > 0 needs expert actions: pass data={'states': ..., 'actions': ...}")
+    if smooth_weight < 0 or not math.isfinite(smooth_weight):
+        raise RepairError(f"smooth_weight must be finite and >= 0, got {smooth_weight!r}")
+    if smooth_weight > 0:
+        _time_diff_axis(spec.layout.action)  # fails early when the action has no time axis
+    if not 0.0 < cap_lr_decay <= 1.0:
+        raise RepairError(f"cap_lr_decay must be in (0, 1], got {cap_lr_decay!r}")
+    if not 0.0 <= stop_fraction <= 1.0:
+        raise RepairError(f"stop_fraction must be in [0, 1], got {stop_fraction!r}")
+    if int(augment_copies) < 1 or int(pgd_steps) < 1:
+        raise RepairError("augment_copies and pgd_steps must be >= 1")
+    if resume and checkpoint is None:
+        raise RepairError("resume=True needs a checkpoint path")
+    if not isinstance(policy, nn.Sequential):
+        raise RepairError(f"the policy must be an nn.Sequential MLP, got {type(policy).__name__}")
+
+    config: dict[str, Any] = {
+        "method": method,
+        "seed": int(seed),
+        "options": {f.name: getattr(opts, f.name) for f in fields(opts)},
+        "layers": layers if layers is None else [int(i) for i in layers],
+        "bc_weight": float(bc_weight),
+        "augment": augment,
+        "augment_copies": int(augment_copies),
+        "pgd_steps": int(pgd_steps),
+        "stop_fraction": float(stop_fraction),
+        "reset_optimizer": bool(reset_optimizer),
+        "cap_lr_decay": float(cap_lr_decay),
+        "eps": None if eps is None else np.asarray(eps, dtype=np.float64).tolist(),
+        "n_samples": int(s.shape[0]),
+        "spec": spec.path,
+        "constraints": [c.name for c in spec.constraints],
+    }
+    if smooth_weight > 0:  # only when used, so that existing checkpoints keep their config key
+        config["smooth_weight"] = float(smooth_weight)
+
+    if method == "qp":
+        return _repair_qp(spec, policy, predictor, s, a_star, opts, config, seed, qp_options, t_wall0, t_cpu0)
+
+    pen = compile_penalty(spec)
+    work = copy.deepcopy(policy)
+    lin = _linear_layers(work)
+    chosen = _select_layers(work, layers)
+    config["layers"] = chosen
+    for p in work.parameters():
+        p.requires_grad_(False)
+    trainable: list[nn.Parameter] = []
+    for i in chosen:
+        for p in lin[i].parameters():
+            p.requires_grad_(True)
+            trainable.append(p)
+    eps_vec = _eps_vector(spec, eps, spec.layout.state.size).to(dtype) if augment != "none" else None
+    if eps_vec is not None:
+        config["eps"] = eps_vec.tolist()
+
+    pred_flags = [p.requires_grad for p in predictor.parameters()] if predictor is not None else []
+    if predictor is not None:
+        for p in predictor.parameters():
+            p.requires_grad_(False)
+    try:
+        return _run(spec, pen, policy, work, predictor, trainable, s, a_star, opts, config, method, int(seed),
+                    bc_weight, augment, eps_vec, int(augment_copies), int(pgd_steps), progress,
+                    None if checkpoint is None else Path(checkpoint), resume, callback, t_wall0, t_cpu0)
+    finally:
+        if predictor is not None:
+            for p, flag in zip(predictor.parameters(), pred_flags):
+                p.requires_grad_(flag)
+
+
+def _config_key(config: Mapping[str, Any], policy: nn.Module, predictor: nn.Module | None,
+                s: torch.Tensor, a_star: torch.Tensor | None) -> str:
+    h = hashlib.sha256(json.dumps(_jsonable(config), sort_keys=True).encode())
+    h.update(model_hash(policy).encode())
+    h.update((model_hash(predictor) if predictor is not None else "none").encode())
+    h.update(_hash_tensor(s).encode())
+    h.update(_hash_tensor(a_star).encode())
+    return h.hexdigest()
+
+
+def _perturb(spec: SpecIR, pen: CompiledPenalty, policy: nn.Module, predictor: nn.Module | None,
+             sb: torch.Tensor, eps: torch.Tensor, copies: int, mode: str, steps: int, margin: float,
+             g: torch.Generator) -> torch.Tensor:
+    """Perturbed copies of a minibatch, (copies·B, Ds), every entry within ``sb ± eps``."""
+    base = sb.repeat(copies, 1)
+    delta = (torch.rand(base.shape, generator=g, dtype=base.dtype) * 2.0 - 1.0) * eps
+    if mode == "random":
+        return base + delta
+    step = 2.5 * eps / steps
+    for _ in range(steps):
+        sp = (base + delta).requires_grad_(True)
+        r = pen.residuals(joint_forward(spec.layout, policy, predictor, sp)) + margin
+        (grad,) = torch.autograd.grad(r.amax(dim=1).sum(), sp)
+        delta = torch.maximum(torch.minimum(delta + step * grad.sign(), eps), -eps).detach()
+    return base + delta
+
+
+@contextmanager
+def _deferred_sigint() -> Iterator[list[int]]:
+    """Hold Ctrl-C while the best iterate is restored and scored; yields a list that records it.
+
+    Only the main thread can install signal handlers; elsewhere this does nothing.
+    """
+    got: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+    old = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
+    try:
+        yield got
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Sequential,
+         predictor: nn.Module | None, trainable: list[nn.Parameter], s: torch.Tensor,
+         a_star: torch.Tensor | None, opts: RepairOptions, config: dict[str, Any], method: str, seed: int,
+         bc_weight: float, augment: str, eps: torch.Tensor | None, copies: int, pgd_steps: int,
+         progress: bool, ckpt: Path | None, resume: bool, callback: Callable[[dict[str, Any]], None] | None,
+         t_wall0: float, t_cpu0: float) -> RepairResult:
+    n = s.shape[0]
+    lay = spec.layout
+    weights = pen.weights.to(s.dtype)
+    tol, margin = float(opts.tolerance), float(opts.margin)
+    stop_margin = float(config["stop_fraction"]) * margin
+    key = _config_key(config, original, predictor, s, a_star)
+    with torch.no_grad():
+        r0, a0 = _full(spec, pen, original, predictor, s)
+    viol0 = int((~safe_mask(r0, tol)).sum())
+    smooth_weight = float(config.get("smooth_weight", 0.0))
+    d0 = _time_diff(a0, lay.action) if smooth_weight > 0 else None
+
+    g = torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam(trainable, lr=opts.lr)
+    lam = torch.zeros(pen.total, dtype=s.dtype)
+    mu = float(opts.mu0)
+    history: list[dict[str, Any]] = []
+    start_iter = 0
+    elapsed_before = 0.0
+    best_state = {k: v.clone() for k, v in work.state_dict().items()}
+    best_key: tuple[float, float, float] = (float(viol0), float((~safe_mask(r0 + stop_margin, tol)).sum()), 0.0)
+    best_iter = 0
+    stop_reason = ""
+    finished = False
+
+    if resume and ckpt is not None and ckpt.is_file():
+        body = load_checkpoint(ckpt)
+        if body.get("config_key") != key:
+            raise RepairError(
+                f"{ckpt}: the checkpoint belongs to a different repair (spec, models, data or options changed); "
+                "delete it or run without resume"
+            )
+        work.load_state_dict(body["policy"])
+        opt.load_state_dict(body["optimizer"])
+        lam = body["lam"].to(s.dtype)
+        mu = float(body["mu"])
+        history = json.loads(body["history"])
+        start_iter = int(body["iteration"])
+        elapsed_before = float(body["elapsed"])
+        g.set_state(body["rng"])
+        best_state = body["best_state"]
+        best_key = tuple(json.loads(body["best_key"]))  # type: ignore[assignment]
+        best_iter = int(body["best_iteration"])
+        stop_reason = str(body["stop_reason"])
+        finished = bool(body["finished"])
+
+    if not history and not finished and bool(safe_mask(r0 + stop_margin, tol).all()):
+        stop_reason, finished = "already_safe", True  # nothing to repair: return the original weights
+
+    def elapsed() -> float:
+        return elapsed_before + time.perf_counter() - t_wall0
+
+    def save(iteration: int) -> None:
+        if ckpt is None:
+            return
+        save_checkpoint(ckpt, {
+            "config_key": key, "iteration": iteration,
+            "policy": {k: v.detach().clone() for k, v in work.state_dict().items()},
+            "optimizer": opt.state_dict(), "lam": lam.clone(), "mu": mu,
+            "history": json.dumps(_jsonable(history)), "rng": _rng_state(g), "best_state": best_state,
+            "best_key": json.dumps(list(best_key)), "best_iteration": best_iter, "elapsed": elapsed(),
+            "stop_reason": stop_reason, "finished": finished,
+        })
+
+    bar = None
+    if progress and not finished:
+        from tqdm import tqdm
+
+        bar = tqdm(total=opts.outer_iterations, initial=start_iter, desc="repair", unit="outer", file=sys.stderr,
+                   dynamic_ncols=True, leave=True)
+        bar.set_postfix(viol=viol0 if not history else history[-1]["violations"], mu=f"{mu:.3g}")
+    use_lambda = method == "sarp"
+    interrupted = False
+    try:
+        k = start_iter
+        while not finished and k < opts.outer_iterations:
+            out_of_time = False
+            work.train()
+            if config["reset_optimizer"]:
+                # Fresh Adam moments for the new μ: stale second moments from a 5x smaller μ would
+                # make the first steps up to 5x too long (the cause of late oscillations).
+                opt.state.clear()
+            for _epoch in range(opts.epochs):
+                perm = torch.randperm(n, generator=g)
+                for b0 in range(0, n, opts.batch):
+                    idx = perm[b0 : b0 + opts.batch]
+                    sb = s[idx]
+                    x = joint_forward(lay, work, predictor, sb)
+                    a = x[:, lay.action_offset : lay.action_offset + lay.action.size]
+                    loss = ((a - a0[idx]) ** 2).sum(dim=1).mean()
+                    if bc_weight > 0 and a_star is not None:
+                        loss = loss + bc_weight * ((a - a_star[idx]) ** 2).sum(dim=1).mean()
+                    if d0 is not None:
+                        loss = loss + smooth_weight * ((_time_diff(a, lay.action) - d0[idx]) ** 2).sum(dim=1).mean()
+                    v = torch.relu(pen.residuals(x) + margin) * weights
+                    if eps is not None:
+                        sp = _perturb(spec, pen, work, predictor, sb, eps, copies, augment, pgd_steps, margin, g)
+                        xp = joint_forward(lay, work, predictor, sp)
+                        vp = torch.relu(pen.residuals(xp) + margin) * weights
+                        if d0 is not None:
+                            # keep the plan smooth at the perturbed states too (they shape the policy there)
+                            with torch.no_grad():
+                                dp0 = _time_diff(original(sp), lay.action)
+                            ap = xp[:, lay.action_offset : lay.action_offset + lay.action.size]
+                            loss = loss + smooth_weight * ((_time_diff(ap, lay.action) - dp0) ** 2).sum(dim=1).mean()
+                        v = torch.cat([v, vp], dim=0)
+                    total = loss + 0.5 * mu * (v**2).sum(dim=1).mean()
+                    if use_lambda:
+                        total = total + (lam * v.mean(dim=0)).sum()
+                    opt.zero_grad(set_to_none=True)
+                    total.backward()
+                    opt.step()
+                    if opts.time_budget > 0 and elapsed() > opts.time_budget:
+                        out_of_time = True
+                        break
+                if out_of_time:
+                    break
+            work.eval()
+            # SafetyCheck on the whole repair set, then the multiplier and penalty updates.
+            r, a_full = _full(spec, pen, work, predictor, s)
+            ok = safe_mask(r, tol)
+            ok_margin = safe_mask(r + margin, tol)
+            ok_stop = safe_mask(r + stop_margin, tol)
+            vbar = torch.relu(r + margin) * weights
+            fid = float(((a_full - a0) ** 2).sum(dim=1).mean())
+            if bc_weight > 0 and a_star is not None:
+                fid += bc_weight * float(((a_full - a_star) ** 2).sum(dim=1).mean())
+            if d0 is not None:
+                fid += smooth_weight * float(((_time_diff(a_full, lay.action) - d0) ** 2).sum(dim=1).mean())
+            pen_val = float(0.5 * mu * (vbar**2).sum(dim=1).mean() + ((lam * vbar.mean(dim=0)).sum() if use_lambda else 0.0))
+            k += 1
+            entry = {
+                "iteration": k, "epochs": k * opts.epochs, "loss": fid, "penalty": pen_val,
+                "violations": int((~ok).sum()), "violating_scalars": int((r > tol).sum()),
+                "margin_violations": int((~ok_margin).sum()), "stop_violations": int((~ok_stop).sum()),
+                "achieved_margin": float(tol - r.max()),
+                "max_residual": float(r.max()), "lambda_max": float(lam.max()) if lam.numel() else 0.0,
+                "lambda_mean": float(lam.mean()) if lam.numel() else 0.0, "mu": mu, "time": elapsed(),
+                "safe": bool(ok.all()), "margin_reached": bool(ok_margin.all()),
+            }
+            history.append(entry)
+            cand = (float(entry["violations"]), float(entry["stop_violations"]), fid)
+            if cand < best_key:
+                best_key, best_iter = cand, k
+                best_state = {kk: vv.detach().clone() for kk, vv in work.state_dict().items()}
+            if use_lambda:
+                lam = torch.clamp(lam + opts.eta * vbar.mean(dim=0), min=0.0)
+            if entry["mu"] >= opts.mu_max and config["cap_lr_decay"] < 1.0:
+                # μ is capped: only a smaller step stops boundary samples flipping back and forth.
+                for group in opt.param_groups:
+                    group["lr"] *= config["cap_lr_decay"]
+            mu = min(opts.beta * mu, opts.mu_max)
+            if bool(ok_stop.all()):
+                stop_reason, finished = "safety_check_passed", True
+            elif out_of_time or (opts.time_budget > 0 and elapsed() > opts.time_budget):
+                stop_reason, finished = "time_budget", True
+            elif k >= opts.outer_iterations:
+                stop_reason, finished = "outer_iterations", True
+            save(k)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(viol=entry["violations"], lam_max=f"{entry['lambda_max']:.3g}",
+                                lam_mean=f"{entry['lambda_mean']:.3g}", mu=f"{mu:.3g}")
+            if callback is not None:
+                callback(dict(entry))
+    except KeyboardInterrupt:
+        interrupted = True
+        stop_reason = "interrupted"
+    finally:
+        if bar is not None:
+            bar.close()
+
+    # A Ctrl-C from here on would lose the finished result: defer it and report interrupted.
+    with _deferred_sigint() as late_sigint:
+        work.load_state_dict(best_state)
+        work.eval()
+        for p in work.parameters():
+            p.requires_grad_(False)
+        r_best, _ = _full(spec, pen, work, predictor, s)
+        ok_best = safe_mask(r_best, tol)
+        metrics = evaluate(spec, original, work, predictor, s, expert_actions=a_star, tolerance=tol)
+    interrupted = interrupted or bool(late_sigint)  # stop_reason still says how the loop ended
+    lam_by = {name: lam[sl].tolist() for name, sl in pen.slices.items()}
+    return RepairResult(
+        policy=work, original_policy=original, history=history, metrics=metrics, config=config,
+        safe=bool(ok_best.all()), interrupted=interrupted, method=method, tolerance=tol, margin=margin,
+        margin_reached=bool(safe_mask(r_best + margin, tol).all()), stop_reason=stop_reason or "outer_iterations",
+        best_iteration=best_iter, violations_before=viol0, violations_after=int((~ok_best).sum()),
+        max_residual_after=float(r_best.max()) if r_best.numel() else None,
+        achieved_margin=float(tol - r_best.max()) if r_best.numel() else None, lambdas=lam_by, mu=mu,
+        elapsed=elapsed(), cpu_time=time.process_time() - t_cpu0,
+        info={"constraint_columns": pen.total, "checkpoint": None if ckpt is None else str(ckpt),
+              "resumed_from_iteration": start_iter if resume else None},
+    )
+
+
+def _repair_qp(spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, s: torch.Tensor,
+               a_star: torch.Tensor | None, opts: RepairOptions, config: dict[str, Any], seed: int,
+               qp_options: Mapping[str, Any] | None, t_wall0: float, t_cpu0: float) -> RepairResult:
+    try:
+        from sarpdsl.repairing.qp import qp_repair  # helper module; optional until it lands
+    except ImportError as exc:
+        raise RepairError(f"method='qp' needs sarpdsl.repairing.qp, which is not available: {exc}") from exc
+    kw: dict[str, Any] = {"margin": opts.margin, "seed": seed}
+    if opts.time_budget > 0:
+        kw["time_limit"] = opts.time_budget
+    kw.update(dict(qp_options or {}))
+    config["qp_options"] = _jsonable(kw)
+    out = qp_repair(spec, policy, predictor, s, **kw)
+    repaired = out.policy
+    pen = compile_penalty(spec)
+    tol = float(opts.tolerance)
+    r0, _ = _full(spec, pen, policy, predictor, s)
+    r1, _ = _full(spec, pen, repaired, predictor, s)
+    ok1 = safe_mask(r1, tol)
+    metrics = evaluate(spec, policy, repaired, predictor, s, expert_actions=a_star, tolerance=tol)
+    wall = time.perf_counter() - t_wall0
+    n_viol1 = int((~ok1).sum())
+    margin_ok = bool(safe_mask(r1 + opts.margin, tol).all())
+    entry: dict[str, Any] = {"iteration": 1, "epochs": 0, "loss": None, "penalty": None, "violations": int((~ok1).sum()),
+             "violating_scalars": int((r1 > tol).sum()), "margin_violations": int((~safe_mask(r1 + opts.margin, tol)).sum()),
+             "max_residual": float(r1.max()), "lambda_max": 0.0, "lambda_mean": 0.0, "mu": 0.0, "time": wall,
+             "safe": bool(ok1.all()), "margin_reached": bool(safe_mask(r1 + opts.margin, tol).all())}
+    return RepairResult(
+        policy=repaired, original_policy=policy, history=[entry], metrics=metrics, config=config,
+        safe=bool(ok1.all()), interrupted=False, method="qp", tolerance=tol, margin=float(opts.margin),
+        margin_reached=margin_ok, stop_reason="qp_solved", best_iteration=1,
+        violations_before=int((~safe_mask(r0, tol)).sum()), violations_after=n_viol1,
+        max_residual_after=float(r1.max()), achieved_margin=float(tol - r1.max()), elapsed=wall,
+        cpu_time=time.process_time() - t_cpu0,
+        info={"qp": _jsonable(dict(getattr(out, "info", {}) or {}))},
+    )
