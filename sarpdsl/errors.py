@@ -13,6 +13,7 @@ __all__ = [
     "ShapeError",
     "ModelFormatError",
     "DataError",
+    "OutputError",
     "RepairError",
     "InfeasibleRepairError",
     "CertificationError",
@@ -64,6 +65,13 @@ class ModelFormatError(SarpError):
 
 class DataError(SarpError):
     """A data file or array is missing, malformed, non-finite or has the wrong layout."""
+
+
+class OutputError(SarpError):
+    """An output path cannot be written as asked (a file where a directory is needed, or the reverse).
+
+    Checked before any work starts.
+    """
 
 
 class RepairError(SarpError):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -118,7 +119,7 @@ def _label(net: CompiledNet, row: int) -> str:
 
 
 def certify(
-    spec: SpecIR,
+    spec: SpecIR | str | os.PathLike[str],
     policy: nn.Module,
     predictor: nn.Module | None = None,
     *,
@@ -140,6 +141,10 @@ def certify(
 ) -> Certificate:
     """Certify every (constraint, domain) pair of ``spec`` for the given models.
 
+    spec: a `SpecIR`, a path to a ``.sarp`` file or the spec text. policy, predictor: MLPs, as
+    ``nn.Sequential`` or as an ``nn.Module`` whose forward chains Linear layers and activations
+    (float32 or float64; certification always computes in float64).
+
     samples: (N, Ds) states (or (N, *state sizes)) for ``around samples`` domains.
     domains: names (or CertifyDomain objects) to certify; default: all of the spec's domains.
     backend: ``auto`` | ``ibp`` | ``crown`` | ``alpha-crown`` | ``crown-ibp`` | ``best`` (see backend.py).
@@ -156,6 +161,12 @@ def certify(
     executor: ``.map(fn, items)``; None runs chunks in-process. Chunks are ``chunk_size`` root boxes.
     -> `Certificate`. Overall verdict: VIOLATED if any entry is, else UNKNOWN if any, else HOLDS.
     """
+    from sarpdsl.language.spec import as_spec
+    from sarpdsl.networks.tracing import as_mlp
+
+    spec = as_spec(spec)
+    policy = as_mlp(policy, "policy")
+    predictor = None if predictor is None else as_mlp(predictor, "predictor")
     if not (margin >= 0 and math.isfinite(margin)):
         raise CertificationError(f"margin must be a finite number >= 0, got {margin!r}")
     if time_budget < 0 or max_depth < 0 or max_nodes < 0 or chunk_size < 1:

@@ -452,7 +452,7 @@ def _safe_name(s: str, limit: int = 40) -> str:
 
 
 def export_queries(
-    spec: SpecIR,
+    spec: SpecIR | str | os.PathLike[str],
     policy: nn.Module,
     predictor: nn.Module | None,
     out_dir: str | os.PathLike[str],
@@ -476,6 +476,12 @@ def export_queries(
     query files of an earlier export into the same directory that this one does not
     rewrite are removed, so vnnlib/, instances.csv and manifest.json always agree.
     """
+    from sarpdsl.language.spec import as_spec
+    from sarpdsl.networks.tracing import as_mlp
+
+    spec = as_spec(spec)
+    policy = as_mlp(policy, "policy")
+    predictor = None if predictor is None else as_mlp(predictor, "predictor")
     out = Path(out_dir)
     if max_boxes < 1:
         raise DataError(f"max_boxes must be >= 1, got {max_boxes}")

@@ -9,6 +9,7 @@ HOLDS, when the round budget is spent, or when a round finds nothing new to add.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -80,7 +81,7 @@ def _sample_regions(cert: Certificate, per_region: int, rng: np.random.Generator
 
 
 def repair_until_certified(
-    spec: SpecIR,
+    spec: SpecIR | str | os.PathLike[str],
     policy: nn.Module,
     predictor: nn.Module | None,
     data: Any,
@@ -106,6 +107,12 @@ def repair_until_certified(
     object with ``.policy`` and ``.safe``.
     """
     from sarpdsl.certification import certify
+    from sarpdsl.language.spec import as_spec
+    from sarpdsl.networks.tracing import as_mlp
+
+    spec = as_spec(spec)
+    policy = as_mlp(policy, "policy")
+    predictor = None if predictor is None else as_mlp(predictor, "predictor")
     if rounds < 1:
         raise DataError(f"rounds must be >= 1, got {rounds}")
     if repair_fn is None:

@@ -2,6 +2,7 @@
 
     spec = load_spec("specs/prosthesis_pressure_full.sarp")
     spec = parse_spec(text, path="<string>")
+    spec = as_spec(spec_or_path_or_text)   # what every public function taking a spec calls
 
 Pipeline: `sarpdsl.language.parser` (text -> AST) -> `sarpdsl.language.checker` (names, indices, units,
 axes) -> `sarpdsl.language.lower` (normalized residual constraints). Every failure on user input
@@ -24,7 +25,7 @@ from sarpdsl.language.diagnostics import spec_error
 from sarpdsl.language.lower import lower
 from sarpdsl.language.parser import parse
 
-__all__ = ["load_spec", "parse_spec", "parse_ast", "check_text", "read_spec_text", "MAX_SPEC_BYTES"]
+__all__ = ["as_spec", "load_spec", "parse_spec", "parse_ast", "check_text", "read_spec_text", "MAX_SPEC_BYTES"]
 
 MAX_SPEC_BYTES = 16 * 2**20  # a spec larger than 16 MiB is surely not hand-written
 
@@ -101,6 +102,25 @@ def load_spec(path: str | os.PathLike[str]) -> SpecIR:
     """Read, parse, check and lower a `.sarp` file."""
     text = read_spec_text(path)
     return parse_spec(text, str(path))
+
+
+def as_spec(spec: SpecIR | str | os.PathLike[str]) -> SpecIR:
+    """The spec any public function accepts: a `SpecIR` (returned as is), a path, or spec text.
+
+    A ``PathLike`` is always a path. A ``str`` holding a line break is spec text (a spec needs at
+    least a state and an action declaration, one per line); any other ``str`` is a path.
+    """
+    if isinstance(spec, SpecIR):
+        return spec
+    if isinstance(spec, os.PathLike):
+        return load_spec(spec)
+    if isinstance(spec, str):
+        if "\n" in spec or "\r" in spec:
+            return parse_spec(spec, "<string>")
+        if not spec.strip():
+            raise SpecSyntaxError("the spec is empty: pass a SpecIR, a path to a .sarp file, or the spec text")
+        return load_spec(spec)
+    raise SpecError(f"a spec must be a SpecIR, a path to a .sarp file or the spec text, got {type(spec).__name__}")
 
 
 def _guard(fn, text: str, path: str):  # type: ignore[no-untyped-def]

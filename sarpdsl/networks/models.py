@@ -15,7 +15,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
 import tempfile
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -24,8 +26,10 @@ import torch
 from torch import nn
 
 from sarpdsl.errors import ModelFormatError
+from sarpdsl.files import check_input_file, plain_message
 
-__all__ = ["mlp", "architecture", "from_architecture", "save_model", "load_model", "model_hash", "atomic_write_bytes"]
+__all__ = ["mlp", "architecture", "from_architecture", "save_model", "load_model", "model_hash", "atomic_write_bytes",
+           "model_dtype", "CONVERT_HINT"]
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
@@ -137,9 +141,16 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
 
 
 def save_model(model: nn.Module, path: str | os.PathLike[str]) -> None:
-    """Save an MLP in the safe format, atomically."""
+    """Save an MLP in the safe format, atomically.
+
+    ``model``: an ``nn.Sequential`` MLP, or any ``nn.Module`` whose forward is a chain of Linear
+    layers and activations (traced into that form; see `sarpdsl.networks.tracing.as_mlp`).
+    """
     import io
 
+    from sarpdsl.networks.tracing import as_mlp
+
+    model = as_mlp(model)
     payload = {
         "format": FORMAT_TAG,
         "version": 1,
@@ -151,20 +162,53 @@ def save_model(model: nn.Module, path: str | os.PathLike[str]) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+CONVERT_HINT = (
+    "supported: the safe .sarpmodel format (write it with sarpdsl.save_model(module, path)) "
+    "or an ONNX MLP (.onnx, e.g. sarpdsl.export_onnx(module, path))"
+)
+_PICKLE_STREAM = "a Python pickle stream"
+
+
+def _what_file(path: Path) -> str:
+    """A few words on what a file that is not a torch archive holds."""
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(8)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    if head[:1] == b"\x80":  # pickle protocol >= 2 opcode
+        return _PICKLE_STREAM
+    if head.startswith(b"\x93NUMPY"):
+        return "it is a NumPy .npy file"
+    if head.startswith(b"\x08") or b"onnx" in head.lower():
+        return "it looks like an ONNX file; give it the .onnx suffix"
+    return "not a torch archive"
+
+
 def load_model(path: str | os.PathLike[str]) -> nn.Sequential:
     """Load a model saved by `save_model` without executing any pickled code."""
-    path = Path(path)
-    if not path.is_file():
-        raise ModelFormatError(f"{path}: no such model file")
+    path = check_input_file(path, "model file", ModelFormatError)
+    is_archive = zipfile.is_zipfile(path)  # torch.save writes a zip archive
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError, ...
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ModelFormatError(
-            f"{path}: not a safe sarpdsl model file (refusing to execute pickled code): {msg}"
-        ) from exc
+    except pickle.UnpicklingError as exc:
+        pickled = is_archive or _what_file(path) == _PICKLE_STREAM  # a zip archive or a legacy torch pickle stream
+        if pickled and "weights only load failed" in str(exc).lower():  # it needs pickled code to load
+            raise ModelFormatError(
+                f"{path}: holds pickled Python objects (a whole module saved with torch.save(module, path)?); "
+                f"refusing to execute pickled code; {CONVERT_HINT}"
+            ) from None
+        raise ModelFormatError(f"{path}: not a safe sarpdsl model file ({_what_file(path)}); {CONVERT_HINT}") from None
+    except Exception as exc:  # RuntimeError, EOFError, KeyError, ... for files that are not torch archives
+        detail = plain_message(exc) if is_archive else _what_file(path)
+        raise ModelFormatError(f"{path}: not a safe sarpdsl model file ({detail}); {CONVERT_HINT}") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT_TAG:
-        raise ModelFormatError(f"{path}: not a sarpdsl model file (missing format tag {FORMAT_TAG!r})")
+        if isinstance(payload, dict) and payload and all(isinstance(v, torch.Tensor) for v in payload.values()):
+            raise ModelFormatError(
+                f"{path}: holds a bare state_dict (weights without the architecture); load it into your module and "
+                f"{CONVERT_HINT}"
+            )
+        raise ModelFormatError(f"{path}: not a sarpdsl model file (missing format tag {FORMAT_TAG!r}); {CONVERT_HINT}")
     try:
         arch = json.loads(payload["arch"])
         model = from_architecture(arch)
@@ -172,9 +216,16 @@ def load_model(path: str | os.PathLike[str]) -> nn.Sequential:
     except ModelFormatError:
         raise
     except Exception as exc:
-        raise ModelFormatError(f"{path}: corrupt model file: {exc}") from exc
+        raise ModelFormatError(f"{path}: corrupt model file: {plain_message(exc)}") from exc
     model.eval()
     return model
+
+
+def model_dtype(model: nn.Module) -> torch.dtype:
+    """The floating dtype of the model's parameters (float32 for a model without parameters)."""
+    for p in model.parameters():
+        return p.dtype
+    return torch.float32
 
 
 def model_hash(model: nn.Module) -> str:

@@ -28,7 +28,8 @@ import torch
 from torch import nn
 
 from sarpdsl.errors import ModelFormatError
-from sarpdsl.networks.models import architecture, atomic_write_bytes, load_model
+from sarpdsl.files import check_input_file, plain_message
+from sarpdsl.networks.models import atomic_write_bytes, load_model
 
 __all__ = ["export_onnx", "import_onnx", "load_any_model", "sequential_to_onnx", "OPSET"]
 
@@ -69,8 +70,9 @@ def sequential_to_onnx(
     onnx = _onnx()
     from onnx import TensorProto, helper, numpy_helper
 
-    architecture(model)  # raises ModelFormatError on anything but the MLP subset
-    assert isinstance(model, nn.Sequential)  # architecture() checked it
+    from sarpdsl.networks.tracing import as_mlp
+
+    model = as_mlp(model)  # a plain nn.Module MLP is traced; anything else raises ModelFormatError
     first = _first_linear(model)
     if first is None:
         if input_dim is None:
@@ -128,7 +130,10 @@ def sequential_to_onnx(
 def export_onnx(
     model: nn.Module, path: str | os.PathLike[str], input_dim: int | None = None, *, dtype: torch.dtype | None = None
 ) -> None:
-    """Write an MLP ``nn.Sequential`` to ``path`` as ONNX, atomically. See `sequential_to_onnx`."""
+    """Write an MLP (``nn.Sequential``, or an ``nn.Module`` chain of layers) to ``path`` as ONNX, atomically.
+
+    See `sequential_to_onnx`.
+    """
     proto = sequential_to_onnx(model, input_dim, dtype=dtype)
     atomic_write_bytes(path, proto.SerializeToString())
 
@@ -150,13 +155,11 @@ def import_onnx(path: str | os.PathLike[str]) -> nn.Sequential:
     onnx = _onnx()
     from onnx import numpy_helper
 
-    path = Path(path)
-    if not path.is_file():
-        raise ModelFormatError(f"{path}: no such model file")
+    path = check_input_file(path, "model file", ModelFormatError)
     try:
         proto = onnx.load(str(path))
     except Exception as exc:  # protobuf DecodeError, external-data errors, ...
-        raise ModelFormatError(f"{path}: not a readable ONNX file: {exc}") from exc
+        raise ModelFormatError(f"{path}: not a readable ONNX file: {plain_message(exc)}") from None
     graph = proto.graph
     if len(graph.node) == 0 and len(graph.output) == 0:
         raise ModelFormatError(f"{path}: not an ONNX model (empty graph)")

@@ -27,6 +27,7 @@ are signed/unbounded percentages).
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import numpy as np
@@ -36,6 +37,7 @@ from torch import nn
 from sarpdsl.errors import DataError
 from sarpdsl.ir import SpecIR
 from sarpdsl.networks.compose import check_models
+from sarpdsl.networks.models import model_dtype
 from sarpdsl.repairing.penalty import compile_penalty
 
 __all__ = ["evaluate", "as_tensor", "safe_mask"]
@@ -108,7 +110,12 @@ def evaluate(
     check_models(spec.layout, original_policy, predictor)
     check_models(spec.layout, repaired_policy, predictor)
     lay = spec.layout
-    s = as_tensor("states", states)
+    dtype = model_dtype(repaired_policy)  # float32 or float64 (a policy.double() or a float64 ONNX file)
+    if model_dtype(original_policy) != dtype:
+        original_policy = copy.deepcopy(original_policy).to(dtype)
+    if predictor is not None and model_dtype(predictor) != dtype:
+        predictor = copy.deepcopy(predictor).to(dtype)  # evaluated in the policy's precision
+    s = as_tensor("states", states, dtype)
     lay.check_batch("states", s, lay.state)
     pen = compile_penalty(spec)
     xb = _forward(spec, original_policy, predictor, s, batch)
@@ -158,7 +165,7 @@ def evaluate(
 
     out["SE_action"] = None
     if expert_actions is not None:
-        a_star = as_tensor("expert actions", expert_actions)
+        a_star = as_tensor("expert actions", expert_actions, dtype)
         if a_star.shape[0] != n:
             raise DataError(f"expert actions have {a_star.shape[0]} rows, but states have {n}")
         lay.check_batch("expert actions", a_star, lay.action)
@@ -167,7 +174,7 @@ def evaluate(
     if true_features is not None:
         if lay.feature is None:
             raise DataError("true features were given, but the spec declares no feature tensor")
-        z_star = as_tensor("true features", true_features)
+        z_star = as_tensor("true features", true_features, dtype)
         if z_star.shape[0] != n:
             raise DataError(f"true features have {z_star.shape[0]} rows, but states have {n}")
         lay.check_batch("true features", z_star, lay.feature)

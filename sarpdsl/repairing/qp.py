@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import os
 import time
 import warnings
 from collections.abc import Sequence
@@ -436,7 +437,7 @@ def _post_check(
 
 
 def qp_repair(
-    spec: SpecIR,
+    spec: SpecIR | str | os.PathLike[str],
     policy: nn.Module,
     predictor: nn.Module | None,
     states: Any,
@@ -475,6 +476,12 @@ def qp_repair(
     the time limit, and `InfeasibleRepairError` (with a `ConflictReport`) if no last-layer
     change satisfies the constraints.
     """
+    from sarpdsl.language.spec import as_spec
+    from sarpdsl.networks.tracing import as_mlp
+
+    spec = as_spec(spec)
+    policy = as_mlp(policy, "policy")
+    predictor = None if predictor is None else as_mlp(predictor, "predictor")
     if blas_threads is not None and (not isinstance(blas_threads, int) or blas_threads < 1):
         raise RepairError(f"blas_threads must be a positive integer or None, got {blas_threads!r}")
     limiter: Any = contextlib.nullcontext()

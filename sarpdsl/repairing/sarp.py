@@ -56,7 +56,8 @@ from torch import nn
 from sarpdsl.errors import DataError, RepairError
 from sarpdsl.ir import RepairOptions, SpecIR, TensorDecl
 from sarpdsl.networks.compose import check_models, joint_forward
-from sarpdsl.networks.models import model_hash
+from sarpdsl.networks.models import model_dtype, model_hash
+from sarpdsl.networks.tracing import as_mlp
 from sarpdsl.repairing.checkpoint import load_checkpoint, save_checkpoint
 from sarpdsl.repairing.metrics import as_tensor, evaluate, safe_mask
 from sarpdsl.repairing.penalty import CompiledPenalty, compile_penalty
@@ -138,11 +139,9 @@ def _jsonable(v: Any) -> Any:
 
 
 def _as_spec(spec: SpecIR | str | os.PathLike[str]) -> SpecIR:
-    if isinstance(spec, SpecIR):
-        return spec
-    from sarpdsl.language.spec import load_spec  # the front end; imported lazily (it pulls in lark)
+    from sarpdsl.language.spec import as_spec  # the front end; imported lazily (it pulls in lark)
 
-    return load_spec(str(spec))
+    return as_spec(spec)
 
 
 def load_data(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
@@ -151,21 +150,21 @@ def load_data(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     ``.npy``: the states array. ``.npz``: arrays named ``states`` (required), ``actions`` (expert
     labels) and ``features`` (true future features). Loaded with ``allow_pickle=False``.
     """
+    from sarpdsl.files import load_array
+
     p = Path(path)
-    if not p.is_file():
-        raise DataError(f"{p}: no such data file")
-    try:
-        if p.suffix == ".npz":
-            with np.load(p, allow_pickle=False) as z:
-                if "states" not in z.files:
-                    raise DataError(f"{p}: an .npz data file needs an array named `states`; it has {sorted(z.files)}")
+    loaded = load_array(p, "data file")
+    out: dict[str, np.ndarray]
+    if isinstance(loaded, np.lib.npyio.NpzFile):
+        with loaded as z:
+            if "states" not in z.files:
+                raise DataError(f"{p}: an .npz data file needs an array named `states`; it has {sorted(z.files)}")
+            try:
                 out = {k: np.asarray(z[k]) for k in ("states", "actions", "features") if k in z.files}
-        else:
-            out = {"states": np.asarray(np.load(p, allow_pickle=False))}
-    except DataError:
-        raise
-    except Exception as exc:  # ValueError (pickled object arrays), OSError, zipfile errors
-        raise DataError(f"{p}: cannot read data ({exc})") from exc
+            except ValueError as exc:  # an object array inside the archive
+                raise DataError(f"{p}: cannot read data ({exc})") from None
+    else:
+        out = {"states": np.asarray(loaded)}
     return out
 
 
@@ -305,8 +304,12 @@ def safety_check(
     -> {"passed", "violations" (samples), "violating_scalars", "max_residual", "n", "tolerance"}.
     """
     spec = _as_spec(spec)
+    policy = as_mlp(policy, "policy")
+    predictor = None if predictor is None else as_mlp(predictor, "predictor")
     check_models(spec.layout, policy, predictor)
-    s = as_tensor("states", states)
+    if predictor is not None and model_dtype(predictor) != model_dtype(policy):
+        predictor = copy.deepcopy(predictor).to(model_dtype(policy))
+    s = as_tensor("states", states, model_dtype(policy))
     spec.layout.check_batch("states", s, spec.layout.state)
     pen = compile_penalty(spec)
     r, _ = _full(spec, pen, policy, predictor, s)
@@ -358,7 +361,8 @@ def repair(
 ) -> RepairResult:
     """Repair ``policy`` so that every repair-set state satisfies the spec's repair constraints.
 
-    spec: a `SpecIR` or a path to a ``.sarp`` file. policy: nn.Sequential MLP (N, Ds) -> (N, Da);
+    spec: a `SpecIR`, a path to a ``.sarp`` file or the spec text. policy: an MLP (N, Ds) -> (N, Da), an
+    ``nn.Sequential`` or an ``nn.Module`` whose forward chains Linear layers and activations;
     predictor: (N, P) -> (N, Dz) or None when the spec declares none; it is never modified.
     data: states (N, Ds) or a mapping with ``states`` and optionally ``actions`` (N, Da).
     ``options``: any `RepairOptions` field (mu0, beta, eta, mu_max, epochs, outer_iterations,
@@ -383,9 +387,13 @@ def repair(
     if not spec.constraints:
         raise RepairError(f"{spec.path}: the spec has no repair constraints (only monitors?), nothing to repair")
     opts = _options(spec.options, options)
+    policy = as_mlp(policy, "policy")  # a plain nn.Module chain of layers is traced into nn.Sequential
+    predictor = None if predictor is None else as_mlp(predictor, "predictor")
     check_models(spec.layout, policy, predictor)
     params0 = list(policy.parameters())
     dtype = params0[0].dtype if params0 else torch.float32
+    if predictor is not None and model_dtype(predictor) != dtype:
+        predictor = copy.deepcopy(predictor).to(dtype)  # a float32/float64 mix: run both in the policy's dtype
     s, a_star = _data(spec, data, dtype)
     if bc_weight < 0 or not math.isfinite(bc_weight):
         raise RepairError(f"bc_weight must be finite and >= 0, got {bc_weight!r}")

@@ -49,24 +49,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def load_samples(path: str | os.PathLike[str], state_size: int, state_name: str = "state") -> np.ndarray:
     """Read states (M, Ds) float64 from .npy (never unpickling) or .npz; validate shape and finiteness."""
+    from sarpdsl.files import load_array
+
     p = Path(path)
-    if not p.is_file():
-        raise DataError(f"{p}: no such samples file")
-    try:
-        loaded = np.load(p, allow_pickle=False)
-    except ValueError as exc:  # object arrays need pickle: refuse
-        raise DataError(f"{p}: not a plain numeric .npy/.npz file (pickled objects are refused): {exc}") from exc
-    except OSError as exc:
-        raise DataError(f"{p}: cannot read samples: {exc}") from exc
+    loaded = load_array(p, "samples file")
     if isinstance(loaded, np.lib.npyio.NpzFile):
         with loaded:
             keys = list(loaded.keys())
-            if "states" in keys:
-                arr = loaded["states"]
-            elif len(keys) == 1:
-                arr = loaded[keys[0]]
-            else:
+            if "states" not in keys and len(keys) != 1:
                 raise DataError(f"{p}: .npz holds {keys}; expected one array or one named `states`")
+            try:
+                arr = loaded["states" if "states" in keys else keys[0]]
+            except ValueError as exc:  # an object array inside the archive needs pickle
+                raise DataError(f"{p}: cannot read samples ({exc})") from None
     else:
         arr = loaded
     if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):

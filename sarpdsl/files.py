@@ -1,0 +1,132 @@
+"""Checks on the files a user names, so that each mistake gets one line that says what is wrong.
+
+Input files: `check_input_file` tells "no such file" from "is a directory" from "not a regular
+file"; `load_array` reads ``.npy`` / ``.npz`` without pickle and says "not a NumPy .npy file"
+for anything else. Output paths: `check_output_dir` and `check_output_file` run *before* any
+work starts (a finished certification must not be lost to a typo in ``--out``).
+Base layer: imports only the standard library, numpy and `sarpdsl.errors`.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import stat
+import zipfile
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from sarpdsl.errors import DataError, OutputError
+
+__all__ = ["plain_message", "check_input_file", "load_array", "check_output_dir", "check_output_file"]
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+_NPY_MAGIC = b"\x93NUMPY"
+
+
+def plain_message(exc: BaseException) -> str:
+    """The first line of an exception's text, without ANSI escape codes (torch colours some of its errors)."""
+    text = _ANSI.sub("", str(exc)).strip()
+    return text.splitlines()[0].strip() if text else type(exc).__name__
+
+
+def check_input_file(path: str | os.PathLike[str], what: str, error: type[Exception] = DataError) -> Path:
+    """``path`` as a Path if it is a regular file; else ``error`` saying "no such", "is a directory" or
+    "not a regular file" (a named pipe or a device would block or never end)."""
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+    except FileNotFoundError:
+        raise error(f"{p}: no such {what}") from None
+    except OSError as exc:
+        raise error(f"{p}: cannot read {what}: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(mode):
+        raise error(f"{p}: is a directory, expected a {what}")
+    if not stat.S_ISREG(mode):
+        raise error(f"{p}: not a regular file, expected a {what}")
+    return p
+
+
+def _head(p: Path, n: int = 8) -> bytes:
+    try:
+        with p.open("rb") as fh:
+            return fh.read(n)
+    except OSError as exc:
+        raise DataError(f"{p}: cannot read: {exc.strerror or exc}") from None
+
+
+def load_array(path: str | os.PathLike[str], what: str = "data file") -> np.ndarray | np.lib.npyio.NpzFile:
+    """Read a ``.npy`` array or an ``.npz`` archive (by content, never unpickling).
+
+    -> ndarray for ``.npy``; an open ``NpzFile`` for ``.npz`` (use it as a context manager).
+    Anything else is a one-line `DataError`: not a NumPy file, object arrays, truncated data.
+    """
+    p = check_input_file(path, what)
+    head = _head(p)
+    if not head.startswith(_NPY_MAGIC) and not zipfile.is_zipfile(p):
+        kind = "an .npz archive" if p.suffix.lower() == ".npz" else "a NumPy .npy file"
+        shown = head[:6].decode("ascii", "replace") if head else ""
+        detail = "it is empty" if not head else f"it starts with {shown!r}, not the .npy header"
+        raise DataError(f"{p}: not {kind} ({detail}); save arrays with numpy.save or numpy.savez")
+    try:
+        return np.load(p, allow_pickle=False)
+    except ValueError as exc:
+        if "pickle" in str(exc).lower():
+            raise DataError(f"{p}: holds Python objects (an object array), which need pickle and are refused; "
+                            "save a numeric array") from None
+        raise DataError(f"{p}: cannot read the {what}: {plain_message(exc)}") from None
+    except (OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise DataError(f"{p}: cannot read the {what}: {plain_message(exc)}") from None
+
+
+def _nearest_existing(p: Path) -> Path:
+    q = p.absolute()
+    while not q.exists() and q != q.parent:
+        q = q.parent
+    return q
+
+
+def _check_creatable(p: Path, what: str) -> None:
+    """A path that does not exist yet: its nearest existing ancestor must be a writable directory."""
+    anc = _nearest_existing(p)
+    if not anc.is_dir():
+        raise OutputError(f"{what} {p}: cannot be created, {anc} is a file, not a directory")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise OutputError(f"{what} {p}: cannot be created, directory {anc} is not writable")
+
+
+def check_output_dir(path: str | os.PathLike[str], files: Iterable[str] = (), what: str = "--out") -> Path:
+    """``path`` is (or can become) a writable directory, and each of ``files`` inside it can be replaced.
+
+    Raises `OutputError` in one line; creates nothing.
+    """
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir():
+            raise OutputError(f"{what} {p}: is a file, expected a directory (its outputs are written into it)")
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise OutputError(f"{what} {p}: the directory is not writable")
+        for name in files:
+            target = p / name
+            if target.is_dir():
+                raise OutputError(f"{what} {p}: {target} is a directory; it must be a file or absent")
+    else:
+        _check_creatable(p, what)
+    return p
+
+
+def check_output_file(path: str | os.PathLike[str], what: str = "--out") -> Path:
+    """``path`` names a file that can be written (absent, or an existing regular file); `OutputError` otherwise."""
+    p = Path(path)
+    if p.is_dir():
+        raise OutputError(f"{what} {p}: is a directory, expected a file name (e.g. {p / 'certificate.html'})")
+    if p.exists():
+        if not p.is_file():
+            raise OutputError(f"{what} {p}: not a regular file")
+        if not os.access(p.parent, os.W_OK | os.X_OK):
+            raise OutputError(f"{what} {p}: directory {p.parent} is not writable")
+    else:
+        _check_creatable(p.parent, what)
+    return p
