@@ -26,6 +26,8 @@ from sarpdsl.certification.certificate import Certificate, ConstraintResult, com
 from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_spec
 from sarpdsl.certification.falsify import PlainModels
 from sarpdsl.certification.procedure import ChunkTask, ItemResult, Options, run_chunk, solve_chunk
+from sarpdsl.certification.progress import ChunkProgress, accepts_on_result, start_line
+from sarpdsl.certification.queue import InProcessExecutor
 from sarpdsl.errors import CertificationError, DataError
 from sarpdsl.ir import CertifyDomain, Constraint, SpecIR
 from sarpdsl.networks.models import model_hash
@@ -50,19 +52,6 @@ class Executor(Protocol):
     """Anything with ``map(fn, items) -> list`` preserving order (e.g. `queue.DaskExecutor`)."""
 
     def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]: ...
-
-
-class _LocalMap:
-    def __init__(self, progress: bool) -> None:
-        self.progress = progress
-
-    def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
-        out = []
-        for k, item in enumerate(items):
-            out.append(fn(item))
-            if self.progress:
-                print(f"  certify: chunk {k + 1}/{len(items)} done", file=sys.stderr, flush=True)
-        return out
 
 
 def _select_domains(spec: SpecIR, domains: Sequence[str | CertifyDomain] | None) -> list[CertifyDomain]:
@@ -159,6 +148,8 @@ def certify(
     in the time left, so runs end close to the budget. Running out of time gives UNKNOWN, never a
     different HOLDS/VIOLATED verdict.
     executor: ``.map(fn, items)``; None runs chunks in-process. Chunks are ``chunk_size`` root boxes.
+    progress: print a start line and, per finished chunk, boxes done and HOLDS/VIOLATED/UNKNOWN so far
+    to stderr (see `certification.progress`).
     -> `Certificate`. Overall verdict: VIOLATED if any entry is, else UNKNOWN if any, else HOLDS.
     """
     from sarpdsl.language.spec import as_spec
@@ -207,8 +198,17 @@ def certify(
             task = ChunkTask(net=net, models=models, constraints=cons, options=opts, n_boxes_total=n)
             jobs.append((task, lo[start:stop], hi[start:stop], start))
             owners.append(k)
-    runner: Executor = executor if executor is not None else _LocalMap(progress)
-    results = runner.map(run_chunk, jobs)
+    runner: Executor = executor if executor is not None else InProcessExecutor()
+    if progress:
+        names = list(dict.fromkeys(p[0].name for p in plans))
+        n_cons = sum(len(p[1]) for p in plans)
+        print(start_line(total_boxes, len(jobs), names, n_cons, float(time_budget)), file=sys.stderr, flush=True)
+    if progress and accepts_on_result(runner):
+        results = runner.map(run_chunk, jobs, on_result=ChunkProgress([j[1].shape[0] for j in jobs]))  # type: ignore[call-arg]
+    else:
+        results = runner.map(run_chunk, jobs)
+        if progress:
+            ChunkProgress([sum(j[1].shape[0] for j in jobs)])(0, [r for chunk in results for r in chunk])
     if len(results) != len(jobs):
         raise CertificationError(f"executor returned {len(results)} results for {len(jobs)} chunks")
     per_plan: list[list[ItemResult]] = [[] for _ in plans]

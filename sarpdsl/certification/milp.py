@@ -26,6 +26,7 @@ import numpy as np
 
 from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, CompiledNet
 from sarpdsl.errors import BackendError, CertificationError
+from sarpdsl.stdout import stdout_to_stderr
 
 __all__ = ["MilpResult", "milp_max_rows", "count_unstable"]
 
@@ -159,7 +160,8 @@ def milp_max_rows(
         if cutoff is not None:
             cut.value = float(cutoff[i])
         try:
-            prob.solve(solver=cp.HIGHS, time_limit=float(remaining), **opts)
+            with stdout_to_stderr():  # HiGHS prints its banner to fd 1; stdout carries only results
+                prob.solve(solver=cp.HIGHS, time_limit=float(remaining), **opts)
         except cp.error.SolverError as exc:
             raise BackendError(f"HiGHS failed on the MILP: {exc}") from exc
         status = prob.status

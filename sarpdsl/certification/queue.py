@@ -1,7 +1,8 @@
 """Box-queue executors: where the certifier's per-chunk work runs.
 
 An executor has one method, ``map(fn, items) -> list``, returning ``[fn(item) for item in
-items]`` in the order of ``items``. ``fn`` must be a picklable module-level function and
+items]`` in the order of ``items``; the two here also take ``on_result(index, result)``, called
+as each item finishes (certify's progress lines). ``fn`` must be a picklable module-level function and
 every item picklable, so the same call can run in this process or on a cluster; results
 are then identical as long as ``fn`` is deterministic (the certifier seeds every box).
 
@@ -40,8 +41,13 @@ class InProcessExecutor:
 
     name = "in-process"
 
-    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
-        return [fn(item) for item in items]
+    def map(self, fn: Callable[[T], R], items: Sequence[T], on_result: Callable[[int, R], None] | None = None) -> list[R]:
+        out = []
+        for k, item in enumerate(items):
+            out.append(fn(item))
+            if on_result is not None:
+                on_result(k, out[-1])
+        return out
 
     def close(self) -> None:
         pass
@@ -87,7 +93,7 @@ class DaskExecutor:
                 raise BackendError(f"cannot connect to the Dask scheduler at {self.address!r}: {exc}") from exc
         return self._client
 
-    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+    def map(self, fn: Callable[[T], R], items: Sequence[T], on_result: Callable[[int, R], None] | None = None) -> list[R]:
         items = list(items)
         if not items:
             return []
@@ -95,6 +101,12 @@ class DaskExecutor:
         # pure=False: never deduplicate or reuse results by argument hash; every box is solved.
         futures = client.map(fn, items, pure=False)
         try:
+            if on_result is not None:
+                from distributed import as_completed
+
+                index = {f.key: k for k, f in enumerate(futures)}
+                for fut in as_completed(futures):
+                    on_result(index[fut.key], fut.result())
             return list(client.gather(futures))
         except BaseException:
             client.cancel(futures)

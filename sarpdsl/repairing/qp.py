@@ -51,6 +51,7 @@ from sarpdsl.ir import SpecIR
 from sarpdsl.networks.compose import check_models, joint_forward
 from sarpdsl.networks.models import architecture
 from sarpdsl.repairing.qp_encode import EncodedRows, encode_constraints
+from sarpdsl.stdout import stdout_to_stderr
 
 __all__ = ["qp_repair", "QPRepairResult", "ConflictReport", "DEFAULT_SOLVERS"]
 
@@ -292,7 +293,8 @@ def _run_chain(build: Any, chain: list[str], time_left: float | None) -> _Solve:
         prob, var = build()
         t1 = time.perf_counter()
         try:
-            prob.solve(solver=name, **_solver_kwargs(name, time_left))
+            with stdout_to_stderr():  # solver banners (HiGHS) must not reach stdout
+                prob.solve(solver=name, **_solver_kwargs(name, time_left))
             status = str(prob.status)
             err = None
         except (cp.error.SolverError, ValueError, ArithmeticError) as exc:

@@ -2,8 +2,9 @@
 
 Certifies the policy (and predictor) against every ``certify`` domain of the spec, writes
 ``DIR/certificate.json`` and ``DIR/certificate.html`` (both atomically) and prints one line
-per constraint and domain. Exit status: 0 only if every entry HOLDS, 1 if any entry is
-VIOLATED or UNKNOWN (or there is nothing to certify), 2 on errors.
+per constraint and domain. Progress (boxes done, verdicts so far) goes to stderr unless
+``--no-progress``. Exit status: 0 only if every entry HOLDS, 1 if any entry is VIOLATED or
+UNKNOWN, 2 on errors (including a spec with no ``certify`` domain: nothing to certify).
 """
 
 from __future__ import annotations
@@ -21,9 +22,11 @@ import numpy as np
 from sarpdsl.errors import CertificationError, DataError
 
 NAME = "certify"
+OUTPUT_NAMES = ("certificate.json", "certificate.html")
 HELP = "prove the spec's constraints over its certify domains; write certificate.json and certificate.html"
 
-__all__ = ["NAME", "HELP", "add_arguments", "run", "load_samples", "load_models", "write_certificate", "summary_lines"]
+__all__ = ["NAME", "HELP", "add_arguments", "run", "load_samples", "load_models", "warn_unused_samples", "write_certificate",
+           "summary_lines", "OUTPUT_NAMES"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,6 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed for falsification and sampling (default 0)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:8786) to farm boxes out to")
     p.add_argument("--no-html", action="store_true", help="write only certificate.json")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
 
 
 def load_samples(path: str | os.PathLike[str], state_size: int, state_name: str = "state") -> np.ndarray:
@@ -74,6 +78,13 @@ def load_samples(path: str | os.PathLike[str], state_size: int, state_name: str 
     if not np.all(np.isfinite(arr)):
         raise DataError(f"{p}: samples contain NaN or infinite values")
     return arr
+
+
+def warn_unused_samples(spec: Any, samples_arg: str | None) -> None:
+    """``--samples`` only feeds `around samples` domains: say so on stderr when none uses it."""
+    if samples_arg and not any(d.kind == "around_samples" for d in spec.domains):
+        print(f"note: --samples {samples_arg} is not used: the spec declares no `around samples` certify domain",
+              file=sys.stderr)
 
 
 def load_models(policy_path: str, predictor_path: str | None) -> tuple[Any, Any]:
@@ -143,12 +154,15 @@ def run(args: argparse.Namespace) -> int:
         raise DataError(f"--margin must be a finite number >= 0, got {args.margin!r} (a negative margin would accept violations)")
     if args.time_budget is not None and not (math.isfinite(args.time_budget) and args.time_budget > 0):
         raise DataError(f"--time-budget must be a positive number of seconds, got {args.time_budget!r}")
+    from sarpdsl.files import check_output_dir
+    out = check_output_dir(args.out, OUTPUT_NAMES)  # before any work: a finished run must not be lost to --out
     spec = load_spec(args.spec)
+    if not spec.domains:
+        raise CertificationError(f"{args.spec}: the spec declares no `certify` domain; nothing to certify")
     policy, predictor = load_models(args.policy, args.predictor)
     check_models(spec.layout, policy, predictor)  # shape errors before any work, naming both shapes
     samples = load_samples(args.samples, spec.layout.state.size, f"state `{spec.layout.state.name}`") if args.samples else None
-    if not spec.domains:
-        print(f"{args.spec}: the spec declares no `certify` domain; nothing to certify", file=sys.stderr)
+    warn_unused_samples(spec, args.samples)
     from sarpdsl.certification import certify
     options: dict[str, Any] = {"backend": args.backend, "margin": args.margin, "seed": args.seed}
     if args.time_budget is not None:
@@ -167,7 +181,7 @@ def run(args: argparse.Namespace) -> int:
             predictor,
             samples=samples,
             executor=executor,
-            progress=sys.stderr.isatty(),
+            progress=not args.no_progress,
             policy_path=str(args.policy),
             predictor_path=str(args.predictor) if args.predictor else None,
             **options,
@@ -177,7 +191,6 @@ def run(args: argparse.Namespace) -> int:
         if close is not None:
             close()
     data = cert.to_json()
-    out = Path(args.out)
     written = write_certificate(data, out, html=not args.no_html)
     for line in summary_lines(data):
         print(line)

@@ -39,6 +39,8 @@ def run(args: argparse.Namespace) -> int:
     from sarpdsl.errors import DataError
 
     out = Path(args.out) if args.out else Path("runs") / f"prosthesis-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    from sarpdsl.files import check_output_dir
+    check_output_dir(out, ("report.html", "report.json"))  # before hours of work
     cases = CASES if args.cases is None else tuple(c.strip() for c in args.cases.split(",") if c.strip())
     if not cases:
         raise DataError("--cases is empty")

@@ -10,6 +10,7 @@ docs/reports-and-export.md for the layout and how to re-check with other verifie
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 NAME = "export"
 HELP = "write the composed network as ONNX and every certify query as a VNN-LIB file"
@@ -35,12 +36,21 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from sarpdsl.certification.export import export_queries
-    from sarpdsl.cli.commands.certify import load_models, load_samples
+    from sarpdsl.cli.commands.certify import load_models, load_samples, warn_unused_samples
+    from sarpdsl.errors import CertificationError
+    from sarpdsl.files import check_output_dir
     from sarpdsl.language.spec import load_spec
 
+    check_output_dir(args.out, ("network.onnx", "instances.csv", "manifest.json"))
+    if Path(args.out, "vnnlib").exists() and not Path(args.out, "vnnlib").is_dir():
+        from sarpdsl.errors import OutputError
+        raise OutputError(f"--out {args.out}: {Path(args.out, 'vnnlib')} is a file; the queries go into that directory")
     spec = load_spec(args.spec)
+    if not spec.domains:
+        raise CertificationError(f"{args.spec}: the spec declares no `certify` domain, so there is nothing to export")
     policy, predictor = load_models(args.policy, args.predictor)
     samples = load_samples(args.samples, spec.layout.state.size, f"state `{spec.layout.state.name}`") if args.samples else None
+    warn_unused_samples(spec, args.samples)
     res = export_queries(
         spec,
         policy,

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -62,11 +61,13 @@ def _load(path: str) -> nn.Sequential:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sarpdsl.files import check_output_dir
     from sarpdsl.language.spec import load_spec
     from sarpdsl.networks.models import atomic_write_bytes, save_model
     from sarpdsl.repairing.metrics import evaluate
     from sarpdsl.repairing.report import report_html, report_json
     from sarpdsl.repairing.sarp import load_data, repair
+    out = check_output_dir(args.out, (*OUTPUT_NAMES, CHECKPOINT_NAME))  # before any work starts
     spec = load_spec(args.spec)
     policy = _load(args.policy)
     predictor = _load(args.predictor) if args.predictor else None
@@ -76,7 +77,6 @@ def run(args: argparse.Namespace) -> int:
         from sarpdsl.repairing.metrics import as_tensor
         spec.layout.check_batch(f"{args.eval_data}: states", as_tensor("evaluation states", held_out["states"]),
                                 spec.layout.state)
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     options: dict[str, Any] = {
         name: getattr(args, f"opt_{name}") for name in RepairOptions.field_names() if getattr(args, f"opt_{name}") is not None
@@ -113,6 +113,10 @@ def run(args: argparse.Namespace) -> int:
           f"{result.violations_before} -> {result.violations_after} violating samples; "
           f"{len(result.history)} outer iterations, {result.elapsed:.1f} s; stop reason {result.stop_reason}",
           file=sys.stderr if result.interrupted else sys.stdout)
+    if result.margin > 0 and not result.margin_reached and not result.interrupted:
+        achieved = "n/a" if result.achieved_margin is None else f"{result.achieved_margin:.4g}"
+        print(f"note: repair margin {result.margin:g} not reached on the repair set (achieved margin {achieved}; "
+              "a margin of 0 would mean the SafetyCheck boundary)", file=sys.stderr)
     if evaluation is not None:
         e_text = "n/a" if evaluation["E"] is None else f"{evaluation['E']:.2f}%"
         print(f"evaluation split ({evaluation['n']} samples): {evaluation['safe_pct_before']:.2f}% -> "

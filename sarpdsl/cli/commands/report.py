@@ -22,14 +22,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sarpdsl.certification.report import load_certificate, render_certificate_html
+    from sarpdsl.errors import OutputError
+    from sarpdsl.files import check_output_file
     from sarpdsl.networks.models import atomic_write_bytes
     src = Path(args.certificate)
-    cert = load_certificate(src)
     out = Path(args.out) if args.out else src.with_suffix(".html")
+    check_output_file(out, "--out" if args.out else "the default output")  # before reading: one line, exit 2
     if out.resolve() == src.resolve():
-        from sarpdsl.errors import CertificationError
-
-        raise CertificationError(f"{out}: refusing to overwrite the certificate JSON with HTML; pass another --out")
+        raise OutputError(f"{out}: refusing to overwrite the certificate JSON with HTML; pass another --out")
+    cert = load_certificate(src)
     atomic_write_bytes(out, render_certificate_html(cert).encode("utf-8"))
     print(f"{cert['verdict']}: wrote {out}")
     return 0
