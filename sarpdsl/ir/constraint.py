@@ -39,6 +39,10 @@ class Constraint:
     names instance k for reports, e.g. ``"t=3, sensor=2"``.
     ``role`` is ``"repair"`` for constraints repair enforces and the certifier proves, and
     ``"monitor"`` for evaluation-only predicates (e.g. ``min(scan) >= 0.3``).
+    ``weight`` scales the constraint's penalty in repair; ``repair_margin`` (in the constraint's
+    unit, set by ``margin NAME = ...`` in the spec's ``repair { }`` block) is the margin repair
+    aims for on this constraint only. Neither changes the residual, so neither changes what is
+    checked or certified.
     """
 
     name: str
@@ -50,6 +54,7 @@ class Constraint:
     tolerance: float = 0.0
     strict: bool = False
     weight: float = 1.0
+    repair_margin: float | None = None  # repair aims for residual <= -repair_margin; None: the repair-wide margin
     unit: str | None = None
     axes: tuple[str, ...] = ()
     axis_sizes: tuple[int, ...] = ()

@@ -330,8 +330,16 @@ class CertifyDecl(Stmt):
 
 @dataclass(frozen=True)
 class RepairOption(Node):
+    """``name = value`` (a repair-wide option) or ``name target = value unit`` (per constraint).
+
+    ``target`` is the constraint a per-constraint option (``margin``, ``weight``) applies to,
+    e.g. ``margin ankle_rate = 0.5 deg``; None for a repair-wide option such as ``mu0 = 5``.
+    """
+
     name: str
     value: float
+    target: str | None = None
+    unit: str | None = None
     span: Span = field(default=NO_SPAN, compare=False, repr=False)
 
 

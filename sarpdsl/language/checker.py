@@ -15,7 +15,7 @@ them into IR expressions of shape (K,).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Literal
 
 import numpy as np
@@ -51,6 +51,7 @@ MAX_TENSOR_SIZE = 10**7  # entries per declared tensor
 MAX_INSTANCES = 10**6  # scalar constraint instances per spec (sum of K over all constraints)
 MAX_ELEMENTS = 10**7  # gathered entries per constraint (K times reduction sizes)
 MAX_ABS_NUMBER = 1e15  # larger literals are almost surely typos
+PER_CONSTRAINT_OPTIONS = ("margin", "weight")  # repair options a `repair { }` block may set for one constraint
 DEFAULT_STRICT_MARGIN = 1e-6  # margin of a strict < or > when neither the comparison nor the spec states one
 
 # ---- units -------------------------------------------------------------------------------
@@ -200,6 +201,7 @@ class CheckedConstraint:
     atoms: tuple[CheckedAtom, ...]
     span: Span
     source: str
+    repair_margin: float | None = None  # from `margin NAME = ...` in the repair block
 
 
 @dataclass(frozen=True, eq=False)
@@ -277,6 +279,7 @@ class _Checker:
         self.tensor_units: dict[str, str | None] = {}
         self.scope: list[_Var] = []
         self.total_instances = 0
+        self.weighted: set[str] = set()  # constraints that state `weight W` on their own line
         self._source_lines: list[str] | None = None
 
     # -- errors
@@ -363,6 +366,7 @@ class _Checker:
         predictor: np.ndarray | None = None
         predictor_span: Span | None = None
         pending: list[A.Stmt] = []
+        per_constraint: list[A.RepairOption] = []
         for s in stmts:
             if isinstance(s, A.ConstDecl):
                 self.const(s)
@@ -382,6 +386,7 @@ class _Checker:
                 if options is not None:
                     raise self.err("the spec has two `repair { ... }` blocks", s.span, hint="merge them into one")
                 options = self.repair(s)
+                per_constraint = [o for o in s.options if o.target is not None]
             else:
                 pending.append(s)
         if feature is not None and predictor is None:
@@ -414,7 +419,10 @@ class _Checker:
                 if name in cnames:
                     raise self.err(f"constraint `{name}` is already declared at {cnames[name]}", s.span)
                 cnames[name] = s.span
+                if s.weight is not None:
+                    self.weighted.add(name)
                 constraints.append(self.constraint(s, name))
+        constraints = self.per_constraint_options(per_constraint, constraints)
         domains: list[CheckedDomain] = []
         dnames: dict[str, Span] = {}
         for s in pending:
@@ -572,10 +580,26 @@ class _Checker:
         return np.concatenate(parts).astype(np.int64)
 
     def repair(self, s: A.RepairBlock) -> RepairOptions:
+        """The repair-wide options; per-constraint ones (``margin NAME = v``) are checked later."""
         types = {f.name: f.type for f in fields(RepairOptions)}
         values: dict[str, float | int] = {}
         spans: dict[str, Span] = {}
         for o in s.options:
+            if o.target is not None:
+                if o.name not in PER_CONSTRAINT_OPTIONS:
+                    raise self.err(
+                        f"`{o.name}` cannot be set per constraint",
+                        o.span,
+                        hint=f"per-constraint repair options are {' and '.join(PER_CONSTRAINT_OPTIONS)}, "
+                        f"e.g. `margin {o.target} = 0.5`; write `{o.name} = ...` for the whole repair",
+                    )
+                continue
+            if o.unit is not None:
+                raise self.err(
+                    f"repair option `{o.name}` takes no unit",
+                    o.span,
+                    hint="only a per-constraint margin (`margin NAME = 0.5 deg`) has a unit, the constraint's",
+                )
             if o.name not in types:
                 raise self.err(
                     f"unknown repair option `{o.name}`",
@@ -613,6 +637,56 @@ class _Checker:
         if opts.mu_max < opts.mu0:
             raise self.err(f"`mu_max` ({opts.mu_max!r}) is below `mu0` ({opts.mu0!r})", s.span)
         return opts
+
+    def per_constraint_options(
+        self, options: list[A.RepairOption], constraints: list[CheckedConstraint]
+    ) -> list[CheckedConstraint]:
+        """Apply ``margin NAME = v [unit]`` and ``weight NAME = w`` to the named repair constraints."""
+        by_name = {c.name: i for i, c in enumerate(constraints)}
+        seen: dict[tuple[str, str], Span] = {}
+        out = list(constraints)
+        for o in options:
+            assert o.target is not None
+            if o.target not in by_name:
+                repairable = [c.name for c in constraints if c.role == "repair"]
+                raise self.err(
+                    f"`{o.name} {o.target}`: no constraint named `{o.target}`",
+                    o.span,
+                    hint=did_you_mean(o.target, repairable)
+                    or (f"constraints are {', '.join(repairable)}" if repairable else "the spec declares no constraint"),
+                )
+            c = out[by_name[o.target]]
+            if c.role == "monitor":
+                raise self.err(f"`{o.target}` is a monitor: repair does not enforce it, so it has no {o.name}", o.span)
+            key = (o.name, o.target)
+            if key in seen:
+                raise self.err(f"`{o.name} {o.target}` is set twice (first at {seen[key]})", o.span)
+            seen[key] = o.span
+            v = self.number(o.value, o.span, f"`{o.name} {o.target}`")
+            if o.name == "weight":
+                if o.unit is not None:
+                    raise self.err("a weight takes no unit", o.span)
+                if v <= 0:
+                    raise self.err(f"`weight {o.target}` must be > 0, got {v!r}", o.span)
+                if c.name in self.weighted:
+                    raise self.err(
+                        f"the weight of `{o.target}` is set twice (on the constraint at {c.span} and here)", o.span
+                    )
+                out[by_name[o.target]] = replace(c, weight=v)
+            else:
+                if v < 0:
+                    raise self.err(f"`margin {o.target}` must be >= 0, got {v!r}", o.span)
+                if o.unit is not None:
+                    units = {a.unit for a in c.atoms}
+                    if units != {_unit(o.unit)}:
+                        shown = ", ".join(sorted(_show_unit(u) for u in units))
+                        raise self.err(
+                            f"`margin {o.target}` is in `{o.unit}`, but `{o.target}` is in {shown}",
+                            o.span,
+                            hint="a per-constraint margin is in the constraint's unit (or give a bare number)",
+                        )
+                out[by_name[o.target]] = replace(c, repair_margin=v)
+        return out
 
     # -- indices
     def affine(self, e: A.IExpr) -> _Affine:

@@ -131,6 +131,7 @@ def _lower_atom(spec: CheckedSpec, cc: CheckedConstraint, atom: CheckedAtom, nam
         tolerance=float(atom.tolerance or 0.0),
         strict=strict,
         weight=cc.weight,
+        repair_margin=cc.repair_margin,
         unit=unit_name(atom.unit),
         axes=tuple(a.name for a in axes),
         axis_sizes=tuple(a.size for a in axes),

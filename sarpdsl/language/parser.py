@@ -559,8 +559,13 @@ class _ToAst:
         )
 
     def repair_option(self, meta: Any, c: list[Any]) -> A.RepairOption:
-        v = self._number(c[-1])
-        return A.RepairOption(str(c[0]), -v if len(c) > 2 else v, span=self._span(meta))
+        unit = str(c[-1]) if c[-1].type == "UNIT" else None
+        toks = c[:-1] if unit is not None else c
+        v = self._number(toks[-1])
+        negative = any(t.type == "MINUS" for t in toks)
+        names = [str(t) for t in toks if t.type == "NAME"]
+        return A.RepairOption(names[0], -v if negative else v, names[1] if len(names) > 1 else None, unit,
+                              span=self._span(meta))
 
     def repair_block(self, meta: Any, c: list[Any]) -> A.RepairBlock:
         return A.RepairBlock(tuple(c), span=self._span(meta))

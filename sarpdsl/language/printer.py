@@ -135,7 +135,10 @@ def print_stmt(s: A.Stmt) -> str:
     if isinstance(s, A.RepairBlock):
         if not s.options:
             return "repair {}"
-        body = "\n".join(f"    {o.name} = {_signed(o.value)}" for o in s.options)
+        body = "\n".join(
+            f"    {o.name}" + (f" {o.target}" if o.target else "") + f" = {_signed(o.value)}" + (f" {o.unit}" if o.unit else "")
+            for o in s.options
+        )
         return "repair {\n" + body + "\n}"
     raise TypeError(f"cannot print {type(s).__name__}")  # pragma: no cover - internal
 

@@ -80,7 +80,12 @@ class RepairResult:
     tolerance - max residual (>= 0 iff safe). ``history`` has one dict per outer iteration (keys:
     iteration, epochs, loss, penalty, violations, violating_scalars, margin_violations,
     stop_violations, achieved_margin, max_residual, lambda_max, lambda_mean, mu, time, safe,
-    margin_reached); ``mu`` and ``lambda_*`` are the values used during that iteration.
+    margin_reached, margin_violations_by); ``mu`` and ``lambda_*`` are the values used during that iteration.
+    ``margin`` is the repair-wide margin; ``per_constraint[name]`` = {margin, weight, unit,
+    violations (samples with residual > tolerance), margin_violations (samples short of this
+    constraint's margin), max_residual, achieved_margin (tolerance - max residual, in the
+    constraint's unit), margin_reached} for each repair constraint, on the returned policy.
+    ``margin_reached`` is True iff every constraint reached its own margin.
     """
 
     policy: nn.Sequential
@@ -105,6 +110,11 @@ class RepairResult:
     elapsed: float = 0.0
     cpu_time: float = 0.0
     info: dict[str, Any] = field(default_factory=dict)
+    per_constraint: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def margins_not_reached(self) -> list[str]:
+        """Names of the constraints whose repair margin was not reached on the repair set."""
+        return [n for n, d in self.per_constraint.items() if not d["margin_reached"]]
 
     def to_dict(self) -> dict[str, Any]:
         """Everything but the models, JSON-able (with the models' sha256 hashes)."""
@@ -225,7 +235,8 @@ def _options(base: RepairOptions, overrides: Mapping[str, Any]) -> RepairOptions
 
 
 _EXTRA_KEYS = ("method", "seed", "layers", "bc_weight", "smooth_weight", "augment", "eps", "augment_copies", "pgd_steps",
-               "stop_fraction", "reset_optimizer", "cap_lr_decay", "progress", "checkpoint", "resume", "callback")
+               "stop_fraction", "reset_optimizer", "cap_lr_decay", "progress", "checkpoint", "resume", "callback",
+               "margins", "weights", "targets")
 
 
 def _time_diff_axis(decl: TensorDecl) -> int:
@@ -354,6 +365,9 @@ def repair(
     resume: bool = False,
     callback: Callable[[dict[str, Any]], None] | None = None,
     qp_options: Mapping[str, Any] | None = None,
+    margins: Mapping[str, float] | None = None,
+    weights: Mapping[str, float] | None = None,
+    targets: Any = None,
     **options: Any,
 ) -> RepairResult:
     """Repair ``policy`` so that every repair-set state satisfies the spec's repair constraints.
@@ -373,6 +387,17 @@ def repair(
     ``checkpoint``: a file written atomically after every outer iteration; ``resume=True``
     continues from it. ``callback(history_entry)`` runs after each outer iteration.
     Ctrl-C returns the best iterate so far with ``interrupted=True``.
+
+    Per constraint (keys: a constraint's name, e.g. ``"speed.2"``, or its declaration's, ``"speed"``,
+    which covers every part of a chain; the full name wins; unknown names raise `RepairError`):
+    ``margins={"pressure_limit": 2.0}`` (>= 0, in the constraint's unit) overrides the spec's
+    ``margin NAME = ...`` and the repair-wide ``margin``; ``weights={"ankle_rate": 2.0}`` (> 0)
+    overrides the spec's weights. The SafetyCheck and ``margin_reached`` then use each
+    constraint's own margin; ``result.per_constraint`` reports each one.
+    ``targets``: (N, Da) actions, one row per repair state, that replace π_orig(s_i) in the
+    distance term (and the smoothness term) for the rows that are finite; a row of NaN keeps
+    π_orig(s_i). Meant for feasibility witnesses at states where π_orig is unsafe
+    (`FeasibilityResult.repair_targets`). Metrics still compare with π_orig.
     """
     t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
     spec = _as_spec(spec)
@@ -405,6 +430,8 @@ def repair(
         raise RepairError("resume=True needs a checkpoint path")
     if not isinstance(policy, nn.Sequential):
         raise RepairError(f"the policy must be an nn.Sequential MLP, got {type(policy).__name__}")
+    pen = compile_penalty(spec, default_margin=opts.margin, margins=margins, weights=weights)
+    target_t = _targets(spec, targets, s)
 
     config: dict[str, Any] = {
         "method": method,
@@ -425,11 +452,24 @@ def repair(
     }
     if smooth_weight > 0:  # only when used, so that existing checkpoints keep their config key
         config["smooth_weight"] = float(smooth_weight)
+    assert pen.margins is not None
+    per_margin, per_weight = pen.by_constraint(pen.margins), pen.by_constraint(pen.weights)
+    if margins or any(c.repair_margin is not None for c in spec.constraints):
+        config["margins"] = per_margin  # only when set, for the same reason
+    if weights:
+        config["weights"] = per_weight
+    if target_t is not None:
+        config["targets"] = {"rows": int(torch.isfinite(target_t[:, 0]).sum()), "sha256": _hash_tensor(target_t)}
 
     if method == "qp":
+        if len(set(per_margin.values())) > 1:
+            raise RepairError("method='qp' takes one margin for every constraint; per-constraint margins "
+                              f"{per_margin} differ (use method='sarp' or 'penalty')")
+        if target_t is not None:
+            raise RepairError("method='qp' does not support targets (use method='sarp' or 'penalty')")
+        if per_margin:
+            opts = replace(opts, margin=next(iter(per_margin.values())))
         return _repair_qp(spec, policy, predictor, s, a_star, opts, config, seed, qp_options, t_wall0, t_cpu0)
-
-    pen = compile_penalty(spec)
     work = copy.deepcopy(policy)
     lin = _linear_layers(work)
     chosen = _select_layers(work, layers)
@@ -452,11 +492,27 @@ def repair(
     try:
         return _run(spec, pen, policy, work, predictor, trainable, s, a_star, opts, config, method, int(seed),
                     bc_weight, augment, eps_vec, int(augment_copies), int(pgd_steps), progress,
-                    None if checkpoint is None else Path(checkpoint), resume, callback, t_wall0, t_cpu0)
+                    None if checkpoint is None else Path(checkpoint), resume, callback, t_wall0, t_cpu0,
+                    target_t)
     finally:
         if predictor is not None:
             for p, flag in zip(predictor.parameters(), pred_flags):
                 p.requires_grad_(flag)
+
+
+def _targets(spec: SpecIR, targets: Any, s: torch.Tensor) -> torch.Tensor | None:
+    """targets (N, Da) with finite or all-NaN rows -> a tensor, or None."""
+    if targets is None:
+        return None
+    t = torch.as_tensor(np.asarray(targets, dtype=np.float64), dtype=s.dtype)
+    if t.dim() != 2 or t.shape[0] != s.shape[0]:
+        raise DataError(f"targets have shape {tuple(t.shape)}, but the repair states have shape {tuple(s.shape)}: "
+                        f"expected ({s.shape[0]}, {spec.layout.action.size})")
+    spec.layout.check_batch("targets", t, spec.layout.action)
+    nan_rows = torch.isnan(t).all(dim=1)
+    if not bool((torch.isfinite(t).all(dim=1) | nan_rows).all()):
+        raise DataError("every target row must be all finite (a target) or all NaN (keep the original action)")
+    return t
 
 
 def _config_key(config: Mapping[str, Any], policy: nn.Module, predictor: nn.Module | None,
@@ -470,7 +526,7 @@ def _config_key(config: Mapping[str, Any], policy: nn.Module, predictor: nn.Modu
 
 
 def _perturb(spec: SpecIR, pen: CompiledPenalty, policy: nn.Module, predictor: nn.Module | None,
-             sb: torch.Tensor, eps: torch.Tensor, copies: int, mode: str, steps: int, margin: float,
+             sb: torch.Tensor, eps: torch.Tensor, copies: int, mode: str, steps: int, margin: float | torch.Tensor,
              g: torch.Generator) -> torch.Tensor:
     """Perturbed copies of a minibatch, (copies·B, Ds), every entry within ``sb ± eps``."""
     base = sb.repeat(copies, 1)
@@ -508,16 +564,20 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
          a_star: torch.Tensor | None, opts: RepairOptions, config: dict[str, Any], method: str, seed: int,
          bc_weight: float, augment: str, eps: torch.Tensor | None, copies: int, pgd_steps: int,
          progress: bool, ckpt: Path | None, resume: bool, callback: Callable[[dict[str, Any]], None] | None,
-         t_wall0: float, t_cpu0: float) -> RepairResult:
+         t_wall0: float, t_cpu0: float, targets: torch.Tensor | None = None) -> RepairResult:
     n = s.shape[0]
     lay = spec.layout
     weights = pen.weights.to(s.dtype)
-    tol, margin = float(opts.tolerance), float(opts.margin)
+    tol = float(opts.tolerance)
+    assert pen.margins is not None
+    margin = pen.margins.to(s.dtype)  # (C_total,): each column's repair margin, in its constraint's unit
     stop_margin = float(config["stop_fraction"]) * margin
     key = _config_key(config, original, predictor, s, a_star)
     with torch.no_grad():
         r0, a0 = _full(spec, pen, original, predictor, s)
     viol0 = int((~safe_mask(r0, tol)).sum())
+    if targets is not None:  # witnesses replace π_orig(s) in the distance terms where given
+        a0 = torch.where(torch.isfinite(targets), targets, a0)
     smooth_weight = float(config.get("smooth_weight", 0.0))
     d0 = _time_diff(a0, lay.action) if smooth_weight > 0 else None
 
@@ -648,6 +708,8 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                 "max_residual": float(r.max()), "lambda_max": float(lam.max()) if lam.numel() else 0.0,
                 "lambda_mean": float(lam.mean()) if lam.numel() else 0.0, "mu": mu, "time": elapsed(),
                 "safe": bool(ok.all()), "margin_reached": bool(ok_margin.all()),
+                "margin_violations_by": {name: int((r[:, sl] + margin[sl] > tol).any(dim=1).sum())
+                                         for name, sl in pen.slices.items()},
             }
             history.append(entry)
             cand = (float(entry["violations"]), float(entry["stop_violations"]), fid)
@@ -692,9 +754,10 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
         metrics = evaluate(spec, original, work, predictor, s, expert_actions=a_star, tolerance=tol)
     interrupted = interrupted or bool(late_sigint)  # stop_reason still says how the loop ended
     lam_by = {name: lam[sl].tolist() for name, sl in pen.slices.items()}
+    per_constraint = _per_constraint_report(pen, r_best, tol)
     return RepairResult(
         policy=work, original_policy=original, history=history, metrics=metrics, config=config,
-        safe=bool(ok_best.all()), interrupted=interrupted, method=method, tolerance=tol, margin=margin,
+        safe=bool(ok_best.all()), interrupted=interrupted, method=method, tolerance=tol, margin=float(opts.margin),
         margin_reached=bool(safe_mask(r_best + margin, tol).all()), stop_reason=stop_reason or "outer_iterations",
         best_iteration=best_iter, violations_before=viol0, violations_after=int((~ok_best).sum()),
         max_residual_after=float(r_best.max()) if r_best.numel() else None,
@@ -702,7 +765,26 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
         elapsed=elapsed(), cpu_time=time.process_time() - t_cpu0,
         info={"constraint_columns": pen.total, "checkpoint": None if ckpt is None else str(ckpt),
               "resumed_from_iteration": start_iter if resume else None},
+        per_constraint=per_constraint,
     )
+
+
+def _per_constraint_report(pen: CompiledPenalty, r: torch.Tensor, tol: float) -> dict[str, dict[str, Any]]:
+    """r: (N, C_total) residuals of the returned policy -> the per-constraint SafetyCheck."""
+    assert pen.margins is not None
+    out: dict[str, dict[str, Any]] = {}
+    for c in pen.constraints:
+        sl = pen.slices[c.name]
+        rc = r[:, sl]
+        m = float(pen.margins[sl][0]) if rc.shape[1] else 0.0
+        mx = float(rc.max()) if rc.numel() else None
+        short = int((rc + m > tol).any(dim=1).sum()) if rc.numel() else 0
+        out[c.name] = {
+            "margin": m, "weight": float(pen.weights[sl][0]) if rc.shape[1] else float(c.weight), "unit": c.unit,
+            "violations": int((rc > tol).any(dim=1).sum()) if rc.numel() else 0, "margin_violations": short,
+            "max_residual": mx, "achieved_margin": None if mx is None else tol - mx, "margin_reached": short == 0,
+        }
+    return out
 
 
 def _repair_qp(spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, s: torch.Tensor,
@@ -719,7 +801,7 @@ def _repair_qp(spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, s: 
     config["qp_options"] = _jsonable(kw)
     out = qp_repair(spec, policy, predictor, s, **kw)
     repaired = out.policy
-    pen = compile_penalty(spec)
+    pen = compile_penalty(spec, default_margin=float(opts.margin))
     tol = float(opts.tolerance)
     r0, _ = _full(spec, pen, policy, predictor, s)
     r1, _ = _full(spec, pen, repaired, predictor, s)
@@ -739,5 +821,5 @@ def _repair_qp(spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, s: 
         violations_before=int((~safe_mask(r0, tol)).sum()), violations_after=n_viol1,
         max_residual_after=float(r1.max()), achieved_margin=float(tol - r1.max()), elapsed=wall,
         cpu_time=time.process_time() - t_cpu0,
-        info={"qp": _jsonable(dict(getattr(out, "info", {}) or {}))},
+        info={"qp": _jsonable(dict(getattr(out, "info", {}) or {}))}, per_constraint=_per_constraint_report(pen, r1, tol),
     )

@@ -66,6 +66,8 @@ def _constraint_lines(c: Constraint, full: bool) -> list[str]:
         extra.append(f"tolerance {_num(c.tolerance)}")
     if c.weight != 1.0:
         extra.append(f"weight {_num(c.weight)}")
+    if c.repair_margin is not None:
+        extra.append(f"repair margin {_num(c.repair_margin)}")
     where = f"{c.span.line}:{c.span.column}"
     src = " ".join(c.source.split())
     if len(src) > _MAX_RESIDUAL_CHARS:
