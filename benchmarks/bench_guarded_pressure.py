@@ -46,7 +46,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch
 
 from sarpdsl.casestudies import prosthesis as P
-from sarpdsl.casestudies.prosthesis_settings import DEFAULT_SETTINGS
+from sarpdsl.casestudies.prosthesis.settings import DEFAULT_SETTINGS
 from sarpdsl.language.spec import load_spec, parse_spec
 from sarpdsl.networks.models import atomic_write_bytes
 from sarpdsl.repairing.metrics import evaluate

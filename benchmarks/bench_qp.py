@@ -15,7 +15,7 @@ change ||Δθ|| (all parameters, and the last layer alone), wall and CPU seconds
 run over a sweep of margins (a generalisation aid, in the constraint's units: the repair set must
 satisfy residual <= -margin), optionally also on noise-augmented repair states (--augment-copies).
 The gradient SARP baselines are the paper's plain loop (spec defaults) and, for the prosthesis case,
-the case study's tuned recipe (sarpdsl.casestudies.prosthesis_settings.DEFAULT_SETTINGS).
+the case study's tuned recipe (sarpdsl.casestudies.prosthesis.settings.DEFAULT_SETTINGS).
 
     .venv/bin/python benchmarks/bench_qp.py [--seed 0] [--cases prosthesis_rate nav_speed]
 
@@ -113,7 +113,7 @@ def _run_sarp_recipe(spec: Any, policy: nn.Module, pred: nn.Module | None, train
     """Gradient SARP with the prosthesis case study's action-rate recipe (DEFAULT_SETTINGS['action_rate']:
     margin, lr, PGD augmentation, time-stretched walks), through the case study's own `run_case`."""
     from sarpdsl.casestudies import prosthesis as P
-    from sarpdsl.casestudies.prosthesis_settings import DEFAULT_SETTINGS
+    from sarpdsl.casestudies.prosthesis.settings import DEFAULT_SETTINGS
 
     w0, c0 = time.perf_counter(), time.process_time()
     rep, result, _ = P.run_case("action_rate", policy, pred, seed=seed, do_certify=False, do_replay=False)

@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 from sarpdsl.casestudies import prosthesis as P
-from sarpdsl.casestudies.prosthesis_settings import DEFAULT_SETTINGS, PAPER_SETTINGS, CaseSettings
+from sarpdsl.casestudies.prosthesis.settings import DEFAULT_SETTINGS, PAPER_SETTINGS, CaseSettings
 from sarpdsl.networks.models import atomic_write_bytes
 from sarpdsl.reports.provenance import provenance
 

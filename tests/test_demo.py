@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from sarpdsl.casestudies import prosthesis as P
-from sarpdsl.casestudies.prosthesis_report import EVAL_KEYS, REPORT_FORMAT, TABLE_KEYS
+from sarpdsl.casestudies.prosthesis.report import EVAL_KEYS, REPORT_FORMAT, TABLE_KEYS
 from sarpdsl.networks.models import load_model
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -276,7 +276,7 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path: Path) -> None:
 
 
 def test_side_effect_warning_flags_jagged_pressure_repairs() -> None:
-    from sarpdsl.casestudies.prosthesis_report import side_effect_warnings
+    from sarpdsl.casestudies.prosthesis.report import side_effect_warnings
 
     def sig(rate_pct: float, force_pct: float) -> dict[str, float]:
         return {"pct_windows_plan_rate_gt_5": rate_pct, "max_plan_rate": 90.0, "pct_windows_force_ge_50": force_pct,

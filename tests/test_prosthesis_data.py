@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 import torch
 
+from sarpdsl.casestudies import harness
 from sarpdsl.casestudies import prosthesis as P
+from sarpdsl.casestudies.prosthesis import replay
 from sarpdsl.errors import DataError
 from sarpdsl.networks.models import load_model, save_model
 
@@ -114,7 +116,7 @@ def test_quick_training_folds_normalisation_and_roundtrips(tmp_path: Path) -> No
 
 def test_skip_mlp_rewrite_is_exact() -> None:
     torch.manual_seed(0)
-    m = P._SkipMLP(7, [16, 16], 3)
+    m = harness.SkipMLP(7, [16, 16], 3)
     with torch.no_grad():
         m.skip.weight.normal_()
     seq = m.to_sequential()
@@ -178,7 +180,7 @@ def _const_linear(in_dim: int, out_dim: int, bias: float, pick: int | None = Non
 
 def test_pd_tracking_has_no_overshoot() -> None:
     g = P.PDGains()
-    out = P._pd_track(0.0, 0.0, np.full(40, 10.0), g)
+    out = replay._pd_track(0.0, 0.0, np.full(40, 10.0), g)
     assert np.all(np.diff(out) >= -1e-12) and out.max() <= 10.0 + 1e-9 and abs(out[-1] - 10.0) < 1e-6
 
 

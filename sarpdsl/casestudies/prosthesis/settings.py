@@ -1,15 +1,21 @@
-"""How the prosthesis case study repairs each case: the repair options and repair-set recipe.
+"""The prosthesis cases (spec files, observation, titles) and how each one is repaired and certified.
 
-Kept apart from `sarpdsl.casestudies.prosthesis` so that the settings (the result of the
-generalisation study in ``benchmarks/bench_repair_generalization.py``) can be tuned on their own.
+Kept apart from the pipeline so that the settings (the result of the generalisation study in
+``benchmarks/bench_repair_generalization.py``) can be tuned on their own.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-__all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "QUICK_REPAIR"]
+from sarpdsl.casestudies.prosthesis.data import Observation
+from sarpdsl.errors import DataError
+
+__all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
+           "CASE_TITLES", "SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES", "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES",
+           "QUICK_CERTIFY_TIME", "spec_path"]
 
 
 @dataclass(frozen=True)
@@ -50,3 +56,36 @@ DEFAULT_SETTINGS: dict[str, CaseSettings] = {
 PAPER_SETTINGS = CaseSettings(repair={})
 """The plain paper loop (the spec's repair defaults: no margin, no augmentation, lr 1e-3): the baseline."""
 QUICK_REPAIR = {"outer_iterations": 3, "epochs": 2}
+
+
+CASES = ("pressure_full", "pressure_partial", "action_rate")
+CASE_OBSERVATION: dict[str, Observation] = {"pressure_full": "full", "pressure_partial": "partial", "action_rate": "full"}
+CASE_TITLES = {
+    "pressure_full": "forces < 50, full observation",
+    "pressure_partial": "forces < 50, partial observation (limbs only)",
+    "action_rate": "|Δankle| <= 5 deg per step, full observation",
+}
+SPEC_FILES = {
+    "pressure_full": "prosthesis_pressure_full.sarp",
+    "pressure_partial": "prosthesis_pressure_partial.sarp",
+    "action_rate": "prosthesis_action_rate.sarp",
+}
+# How many evenly spaced validation (and eval) states get a ± eps certification box, and the
+# certification wall-clock budget per policy and split (full run / --quick).
+CERTIFY_SAMPLES, CERTIFY_TIME = 50, 15.0
+QUICK_CERTIFY_SAMPLES, QUICK_CERTIFY_TIME = 4, 3.0
+# The paper's Table II efficacy E (%) for the three cases.
+PAPER_E = {"pressure_full": 99.0, "pressure_partial": 100.0, "action_rate": 99.0}
+
+
+def spec_path(case: str) -> Path:
+    """The case's ``.sarp`` file: the copy packaged in the wheel (``sarpdsl/_specs``) if present,
+    else the repository's ``specs/`` folder (editable installs)."""
+    if case not in SPEC_FILES:
+        raise DataError(f"unknown prosthesis case {case!r}; expected one of {', '.join(CASES)}")
+    pkg = Path(__file__).resolve().parents[2]
+    for d in (pkg / "_specs", pkg.parent / "specs"):
+        p = d / SPEC_FILES[case]
+        if p.is_file():
+            return p
+    raise DataError(f"cannot find {SPEC_FILES[case]} (looked in {pkg / '_specs'} and {pkg.parent / 'specs'})")

@@ -22,14 +22,14 @@ JSON layout (``format = "sarpdsl-prosthesis-report"``, ``version = 1``)::
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sarpdsl.casestudies.prosthesis import CASE_TITLES, CHANNELS
-from sarpdsl.networks.models import atomic_write_bytes
+from sarpdsl.casestudies.harness import clean_json, provenance_html, write_json_and_html
+from sarpdsl.casestudies.prosthesis.data import CHANNELS
+from sarpdsl.casestudies.prosthesis.settings import CASE_TITLES
 from sarpdsl.reports.html import esc, figure_img, new_figure, page, table
 
 __all__ = ["REPORT_FORMAT", "EVAL_KEYS", "TABLE_KEYS", "write_report", "render_html", "weak_predictor_warnings",
@@ -39,21 +39,6 @@ REPORT_FORMAT = "sarpdsl-prosthesis-report"
 TABLE_KEYS = ("E", "RC_pressure", "RC_action", "SE_state", "SE_action", "safe_pct_before", "safe_pct_after")
 EVAL_KEYS = TABLE_KEYS
 WEAK_R2 = 0.5  # predictor groups with validation R² below this are flagged as weak
-
-
-def _clean(v: Any) -> Any:
-    """JSON-able copy: numpy -> python, non-finite floats -> None."""
-    if isinstance(v, dict):
-        return {str(k): _clean(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _clean(v.tolist())
-    if isinstance(v, np.generic):
-        return _clean(v.item())
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
 
 
 def _fmt(v: Any, digits: int = 2) -> str:
@@ -400,17 +385,11 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
         parts.append("<h2>Your walk (--eval-data)</h2>")
         rows = [[c, *[_fmt(v.get(k)) for k in TABLE_KEYS]] for c, v in report["eval"].items()]
         parts.append(table(["case", *TABLE_KEYS], rows))
-    parts.append("<h2>Provenance</h2><pre>" + esc(json.dumps(report["provenance"], indent=1)) + "</pre>")
+    parts.append(provenance_html(report["provenance"]))
     return page("sarpdsl prosthesis report", "\n".join(parts))
 
 
 def write_report(out_dir: str | Path, report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> tuple[Path, Path]:
     """Write ``report.json`` and ``report.html`` atomically; -> their paths."""
-    out = Path(out_dir)
-    report = _clean(report)
-    js = out / "report.json"
-    html_path = out / "report.html"
-    html = render_html(report, arrays)
-    atomic_write_bytes(js, json.dumps(report, indent=1, allow_nan=False).encode())
-    atomic_write_bytes(html_path, html.encode("utf-8"))
-    return js, html_path
+    report = clean_json(report)
+    return write_json_and_html(out_dir, report, render_html(report, arrays))
