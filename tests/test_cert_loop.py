@@ -126,3 +126,29 @@ def test_loop_rejects_bad_inputs() -> None:
         repair_until_certified(spec, policy, None, states, rounds=0)
     with pytest.raises(DataError, match=r"expected \(N, 2\)"):
         repair_until_certified(spec, policy, None, states[:, :1], rounds=1)
+
+
+def test_loop_adds_extra_states_and_stops_on_its_time_budget() -> None:
+    """``extra_states`` rows join the repair set after each uncertified round; ``time_budget``
+    stops the loop before a new round once it is spent."""
+    spec, policy, states = _toy()
+
+    class _Same:
+        def __init__(self, p: nn.Module) -> None:
+            self.policy, self.safe = p, False
+
+    seen: list[int] = []
+
+    def same(spec: Any, p: nn.Module, f: Any, data: Any, seed: int = 0) -> _Same:
+        seen.append(np.asarray(data).shape[0])
+        return _Same(p)
+
+    extra = np.full((3, 2), 0.9)
+    out = repair_until_certified(spec, policy, None, states, rounds=3, certify_options=CERTIFY_OPTIONS,
+                                 repair_fn=same, extra_states=lambda p: extra)
+    assert [e["added_extra_states"] for e in out.history] == [3, 3, 0]
+    assert seen == [256, 256 + 1 + 3, 256 + 2 * (1 + 3)]
+    np.testing.assert_array_equal(out.repair_states[257:260], extra)
+    timed = repair_until_certified(spec, policy, None, states, rounds=3, certify_options=CERTIFY_OPTIONS,
+                                   repair_fn=same, time_budget=0.0)
+    assert timed.rounds == 1 and timed.stop_reason == "time budget spent" and not timed.certified

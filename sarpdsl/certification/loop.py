@@ -3,8 +3,10 @@
 Each round repairs the *original* policy (so the result stays close to it; the paper's
 minimal-deviation repair) on the growing repair set, certifies the repaired policy, and
 adds every verified counterexample (one per violated root box and constraint) and,
-optionally, points sampled from UNKNOWN regions. It stops when every (constraint, domain)
-HOLDS, when the round budget is spent, or when a round finds nothing new to add.
+optionally, points sampled from UNKNOWN regions and states from an ``extra_states`` callback
+(e.g. closed-loop states where the repaired policy breaks the spec). It stops when every
+(constraint, domain) HOLDS, when the round or time budget is spent, or when a round finds
+nothing new to add.
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ class LoopResult:
     """``policy``: the last repaired policy; ``certificate``: its certificate; ``certified``: all HOLDS.
 
     ``history``: one dict per round with keys round, repair_set, added_counterexamples,
-    added_unknown_samples, holds, violated, unknown, verdict, repair_safe, repair_s, certify_s.
+    added_unknown_samples, added_extra_states, holds, violated, unknown, verdict, repair_safe,
+    repair_s, certify_s.
     """
 
     policy: nn.Module
@@ -92,6 +95,8 @@ def repair_until_certified(
     seed: int = 0,
     certify_options: Mapping[str, Any] | None = None,
     repair_fn: Callable[..., Any] | None = None,
+    extra_states: Callable[[nn.Module], np.ndarray] | None = None,
+    time_budget: float | None = None,
     progress: bool = False,
     **repair_options: Any,
 ) -> LoopResult:
@@ -104,6 +109,9 @@ def repair_until_certified(
     repair_fn: the repair engine (default `sarpdsl.repairing.sarp.repair`), called as
     ``repair_fn(spec, policy, predictor, data, seed=..., **repair_options)`` and returning an
     object with ``.policy`` and ``.safe``.
+    extra_states: called with each uncertified round's repaired policy; the (M, Ds) states it
+    returns are added to the repair set with the counterexamples (M = 0 adds nothing).
+    time_budget: wall-clock seconds; no new round starts once they are spent (None: no limit).
     """
     from sarpdsl.certification import certify
     if rounds < 1:
@@ -123,6 +131,7 @@ def repair_until_certified(
     cert: Certificate | None = None
     result: Any = None
     stop_reason = "round budget spent"
+    t_start = time.perf_counter()
     r = 0
     for r in range(1, rounds + 1):
         t0 = time.perf_counter()
@@ -144,6 +153,7 @@ def repair_until_certified(
             "certify_s": t2 - t1,
             "added_counterexamples": 0,
             "added_unknown_samples": 0,
+            "added_extra_states": 0,
         }
         history.append(entry)
         if progress:
@@ -152,6 +162,9 @@ def repair_until_certified(
             stop_reason = "certified"
             break
         if r == rounds:
+            break
+        if time_budget is not None and time.perf_counter() - t_start >= time_budget:
+            stop_reason = "time budget spent"
             break
         new = cert.box_counterexamples
         if new.shape[0] == 0:
@@ -165,6 +178,10 @@ def repair_until_certified(
         new = new.reshape(-1, ds)
         entry["added_counterexamples"] = int(new.shape[0] - added_unknown)
         entry["added_unknown_samples"] = int(added_unknown)
+        if extra_states is not None:
+            extra_s = np.asarray(extra_states(result.policy), dtype=np.float64).reshape(-1, ds)
+            entry["added_extra_states"] = int(extra_s.shape[0])
+            new = np.concatenate([new, extra_s], 0)
         if new.shape[0] == 0:
             stop_reason = "nothing to add (UNKNOWN without counterexamples; try sample_unknown=True or a larger budget)"
             break
