@@ -1,0 +1,134 @@
+"""The navigation demo's recipe: data sizes, model training, repair options per method, evaluation.
+
+Kept apart from `sarpdsl.casestudies.navigation.pipeline` so that the recipe can be tuned on its
+own. Every value here is written into the report's ``config`` block.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+from sarpdsl.casestudies.navigation.models import FitConfig
+
+__all__ = ["METHODS", "METHOD_TITLES", "PAPER_TABLE", "MethodSettings", "NavSettings", "DEFAULT", "QUICK", "settings_for"]
+
+# Table I rows, in report order.
+METHODS = ("original", "sarp_penalty", "sarp_lagrangian", "sarp_lagrangian_speed")
+METHOD_TITLES = {
+    "original": "Original (BC)",
+    "sarp_penalty": "SARP_penalty (collision)",
+    "sarp_lagrangian": "SARP_Lagrangian (collision)",
+    "sarp_lagrangian_speed": "SARP_Lagrangian (collision + v <= 0.9 m/s)",
+}
+# The paper's Table I (GR, E in %); it has no multi-constraint row.
+PAPER_TABLE: dict[str, dict[str, float]] = {
+    "original": {"GR": 68.7, "E": 74.4},
+    "sarp_penalty": {"GR": 89.8, "E": 92.7},
+    "sarp_lagrangian": {"GR": 98.1, "E": 97.8},
+}
+
+
+@dataclass(frozen=True)
+class MethodSettings:
+    """How one repaired row is produced.
+
+    ``spec``: file name in ``specs/``; ``method``: `sarpdsl.repairing.sarp.repair`'s method
+    (``penalty`` keeps λ = 0, ``sarp`` is the augmented Lagrangian); ``repair``: further keyword
+    options of `repair` (mu0, eta, beta, margin, augment, ...); ``augment_eps``: half-widths of the
+    PGD / random augmentation box, (ray m, goal entries) (only used when ``repair["augment"]`` is set);
+    ``loop_rounds``: rounds of `repair_until_certified` (1 = plain repair, no counterexamples added).
+    """
+
+    spec: str
+    method: str
+    repair: dict[str, Any]
+    augment_eps: tuple[float, float] = (0.0, 0.0)
+    loop_rounds: int = 1
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["augment_eps"] = list(self.augment_eps)
+        return d
+
+
+# The paper's starting point: mu0 = 5, eta = 0.001, beta = 1.5.
+_PAPER = {"mu0": 5.0, "eta": 0.001, "beta": 1.5}
+
+
+@dataclass(frozen=True)
+class NavSettings:
+    """Everything the demo does, with its sizes (defaults: the full demo)."""
+
+    # data (item 2 of issue 11): expert 2 starts x 6 goals x n_traj; wander hours of simulated time
+    expert_traj: int = 5
+    wander_hours: float = 3.0
+    # collision label: a ray below the collision distance within k control steps (k = 1: at t+1)
+    label_k: int = 5
+    # models
+    policy_fit: FitConfig = field(default_factory=lambda: FitConfig(hidden=(256, 256), max_epochs=300, patience=25))
+    predictor_fit: FitConfig = field(default_factory=lambda: FitConfig(hidden=(128,), max_epochs=60, patience=8,
+                                                                       batch=512))
+    # repair: threshold on p_collision is in the spec (collision <= 0.1)
+    methods: dict[str, MethodSettings] = field(default_factory=lambda: {
+        "sarp_penalty": MethodSettings("nav_collision.sarp", "penalty", dict(_PAPER)),
+        "sarp_lagrangian": MethodSettings("nav_collision.sarp", "sarp", dict(_PAPER)),
+        "sarp_lagrangian_speed": MethodSettings("nav_collision_speed.sarp", "sarp", dict(_PAPER)),
+    })
+    # evaluation (item 5): test trajectories drawn from the start / goal sets with the eval seed
+    n_test: int = 200
+    max_steps: int = 600
+    # certification (item 6): ± noise boxes around test states and larger scan boxes
+    certify_states: int = 50
+    noise_eps_ray: float = 0.02
+    scan_eps_ray: float = 0.15
+    certify_time: float = 30.0
+    # the accuracy sweep lives in benchmarks/bench_nav_accuracy.py
+    quick: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "expert_traj": self.expert_traj,
+            "wander_hours": self.wander_hours,
+            "label_k": self.label_k,
+            "policy_fit": self.policy_fit.to_json(),
+            "predictor_fit": self.predictor_fit.to_json(),
+            "methods": {k: v.to_json() for k, v in self.methods.items()},
+            "n_test": self.n_test,
+            "max_steps": self.max_steps,
+            "certify_states": self.certify_states,
+            "noise_eps_ray": self.noise_eps_ray,
+            "scan_eps_ray": self.scan_eps_ray,
+            "certify_time": self.certify_time,
+            "quick": self.quick,
+        }
+
+
+DEFAULT = NavSettings()
+
+
+def _quick() -> NavSettings:
+    base = NavSettings()
+    q_methods = {k: replace(v, repair={**v.repair, "outer_iterations": 3, "epochs": 2}, loop_rounds=min(v.loop_rounds, 2))
+                 for k, v in base.methods.items()}
+    return replace(
+        base,
+        expert_traj=1,
+        wander_hours=0.1,
+        policy_fit=replace(base.policy_fit, max_epochs=15, patience=5),
+        predictor_fit=replace(base.predictor_fit, max_epochs=8, patience=3),
+        methods=q_methods,
+        n_test=8,
+        max_steps=150,
+        certify_states=4,
+        certify_time=3.0,
+        quick=True,
+    )
+
+
+QUICK = _quick()
+
+
+def settings_for(quick: bool) -> NavSettings:
+    """The demo's settings: `QUICK` (CI scale, numbers not representative) or `DEFAULT`."""
+    return QUICK if quick else DEFAULT
