@@ -89,7 +89,7 @@ def _fold(model: nn.Sequential, x_mean: np.ndarray, x_std: np.ndarray,
 def _split(n: int, frac: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     perm = rng.permutation(n)
-    k = max(1, int(round(frac * n))) if n > 1 else 0
+    k = max(1, round(frac * n)) if n > 1 else 0
     return perm[k:], perm[:k]
 
 
@@ -99,7 +99,7 @@ def _split_groups(groups: np.ndarray, frac: float, seed: int) -> tuple[np.ndarra
     if uniq.size < 2:
         return _split(groups.size, frac, seed)
     rng = np.random.default_rng(seed)
-    k = max(1, int(round(frac * uniq.size)))
+    k = max(1, round(frac * uniq.size))
     hold = set(rng.permutation(uniq)[:k].tolist())
     mask = np.array([g in hold for g in groups.tolist()])
     return np.flatnonzero(~mask), np.flatnonzero(mask)
@@ -212,7 +212,7 @@ def train_collision_predictor(inputs: np.ndarray, labels: np.ndarray, *, seed: i
     xm, xs = _stats(x[fit])
     pos = float(y[fit].mean())
     if pos <= 0.0 or pos >= 1.0:
-        raise DataError(f"collision predictor: the training labels are all {int(round(pos))}; need both classes")
+        raise DataError(f"collision predictor: the training labels are all {round(pos)}; need both classes")
     weight = torch.tensor([0.5 / (1.0 - pos), 0.5 / pos], dtype=torch.float32)
     ce = nn.CrossEntropyLoss(weight=weight)
 

@@ -77,11 +77,13 @@ class NavSettings:
     })
     # evaluation (item 5): test trajectories drawn from the start / goal sets with the eval seed
     n_test: int = 200
-    max_steps: int = 600
+    max_steps: int = 600  # 60 s of simulated time at 10 Hz
+    eval_noise_std: float = 0.01  # m, Gaussian noise on the ranges the policy sees
     # certification (item 6): ± noise boxes around test states and larger scan boxes
     certify_states: int = 50
-    noise_eps_ray: float = 0.02
+    noise_eps_ray: float = 0.03  # 3 x eval_noise_std
     scan_eps_ray: float = 0.15
+    goal_eps: float = 0.01
     certify_time: float = 30.0
     # the accuracy sweep lives in benchmarks/bench_nav_accuracy.py
     quick: bool = False
@@ -96,9 +98,11 @@ class NavSettings:
             "methods": {k: v.to_json() for k, v in self.methods.items()},
             "n_test": self.n_test,
             "max_steps": self.max_steps,
+            "eval_noise_std": self.eval_noise_std,
             "certify_states": self.certify_states,
             "noise_eps_ray": self.noise_eps_ray,
             "scan_eps_ray": self.scan_eps_ray,
+            "goal_eps": self.goal_eps,
             "certify_time": self.certify_time,
             "quick": self.quick,
         }

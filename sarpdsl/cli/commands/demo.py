@@ -1,4 +1,4 @@
-"""``sarp demo prosthesis``: the real-data case study end to end (train, repair, certify, report)."""
+"""``sarp demo prosthesis|navigation``: a case study end to end (train, repair, certify, report)."""
 
 from __future__ import annotations
 
@@ -10,16 +10,21 @@ from pathlib import Path
 NAME = "demo"
 HELP = "run a case study end to end: train, repair, certify, replay and write a report"
 
-_STUDIES = ("prosthesis",)
+_STUDIES = ("prosthesis", "navigation")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("study", choices=_STUDIES, help="the case study to run (prosthesis: real walking-gait data)")
+    parser.add_argument("study", choices=_STUDIES, help="the case study to run (prosthesis: real walking-gait data; "
+                        "navigation: a simulated robot on a hospital floor)")
     parser.add_argument("--quick", action="store_true",
                         help="small scale for CI: few training epochs and repair iterations (numbers are not representative)")
     parser.add_argument("--out", metavar="DIR", default=None,
-                        help="output directory (default: runs/prosthesis-<UTC timestamp>)")
+                        help="output directory (default: runs/<study>-<UTC timestamp>)")
     parser.add_argument("--seed", type=int, default=0, help="seed for training and repair (default 0)")
+    parser.add_argument("--eval-seed", type=int, default=None, metavar="N",
+                        help="navigation: seed of the 200 test tasks and the evaluation's sensor noise (default 1000)")
+    parser.add_argument("--world-seed", type=int, default=None, metavar="N",
+                        help="navigation: clutter layout (0 = the canonical world, default)")
     parser.add_argument("--eval-data", metavar="DIR", default=None,
                         help="a folder with your own walk: dankle_test.npy (T,1), dfemur_dtibia_test.npy (T,4), "
                              "force_test.npy (T,4); scored with the same metrics and certified")
@@ -35,8 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sarpdsl.casestudies.prosthesis import CASES, run_demo
     from sarpdsl.errors import DataError
+
+    if args.study == "navigation":
+        return _run_navigation(args)
+    if args.eval_seed is not None or args.world_seed is not None:
+        raise DataError("--eval-seed and --world-seed apply to the navigation study only")
+    from sarpdsl.casestudies.prosthesis import CASES, run_demo
 
     out = Path(args.out) if args.out else Path("runs") / f"prosthesis-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
     cases = CASES if args.cases is None else tuple(c.strip() for c in args.cases.split(",") if c.strip())
@@ -58,6 +68,35 @@ def run(args: argparse.Namespace) -> int:
         cert = res.get("certification", {}).get("repaired", {}).get("verdict", "not run")
         print(f"  {case:17s} validation E = {e:8s} safe {t['safe_pct_before']:5.1f}% -> {t['safe_pct_after']:5.1f}%  "
               f"newly unsafe {t['newly_unsafe']}  certificate (repaired, ± eps boxes): {cert}")
+    if args.quick:
+        print("note: --quick runs at CI scale; its numbers are not representative", file=sys.stderr)
+    return 0
+
+
+def _run_navigation(args: argparse.Namespace) -> int:
+    from sarpdsl.errors import DataError
+
+    if args.eval_data is not None or args.cases is not None or args.certify_samples is not None or args.certify_time is not None:
+        raise DataError("--eval-data, --cases, --certify-samples and --certify-time apply to the prosthesis study only")
+    from sarpdsl.casestudies.navigation.pipeline import run_demo
+
+    out = Path(args.out) if args.out else Path("runs") / f"navigation-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    eval_seed = 1000 if args.eval_seed is None else args.eval_seed
+    world_seed = 0 if args.world_seed is None else args.world_seed
+    try:
+        report = run_demo(out, seed=args.seed, eval_seed=eval_seed, world_seed=world_seed, quick=args.quick,
+                          progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"interrupted: no report written; rerun the same command (--out {out}) to reuse the cached stages",
+              file=sys.stderr)
+        raise
+    print(f"report: {out / 'report.html'}  (JSON: {out / 'report.json'})")
+    for m, row in report["table"].items():
+        print(f"  {m:22s} GR = {row['GR']:5.1f}%  E = {row['E']:6.2f}%  ST = {row['ST_h']:.2f} h")
+    for m, c in report["certification"].items():
+        counts = ", ".join(f"{d}: " + "/".join(str(c[d]['entries'][0]['boxes'][k]) for k in ("holds", "violated", "unknown"))
+                           for d in ("noise", "scan") if d in c)
+        print(f"  certificate {m:22s} HOLDS/VIOLATED/UNKNOWN boxes  {counts}")
     if args.quick:
         print("note: --quick runs at CI scale; its numbers are not representative", file=sys.stderr)
     return 0

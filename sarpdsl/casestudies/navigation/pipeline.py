@@ -1,0 +1,674 @@
+"""The navigation case study end to end: data, models, repair, closed-loop evaluation, certification.
+
+    report = run_demo(out_dir, seed=0, eval_seed=1000, world_seed=0, quick=False)
+
+Stages (each cached in ``out_dir/.work`` under a key of everything that shapes it, so a rerun
+with another ``eval_seed`` reuses data, models and repairs):
+
+1. data: expert demonstrations (planner) and wander data in the world of ``world_seed``
+   (`sarpdsl.casestudies.navigation.expert` / `.wander`);
+2. models: the BC policy on the expert data; the collision predictor on wander + expert data,
+   label "some ray below `COLLISION_DISTANCE` within ``label_k`` control steps";
+3. repair on the expert states: ``sarp_penalty`` and ``sarp_lagrangian`` against
+   ``specs/nav_collision.sarp``, ``sarp_lagrangian_speed`` against ``specs/nav_collision_speed.sarp``
+   (collision and v <= 0.9 m/s), each optionally followed by rounds of the counterexample loop
+   (`sarpdsl.certification.loop.repair_until_certified`);
+4. evaluation on ``n_test`` test tasks drawn from the start and goal sets with ``eval_seed``:
+   GR (% of trajectories that reach their goal), E (% of samples whose rays all read >= 0.3 m),
+   ST_h (simulated hours of data behind the row), min-scan and velocity distributions;
+5. certification of every repaired policy's collision constraint over ± noise boxes and larger
+   ± scan boxes around test states (HOLDS / VIOLATED / UNKNOWN counts).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, N_RAYS, OBS_DIM, V_MAX, BatchNav
+from sarpdsl.casestudies.navigation.models import (
+    classification_metrics,
+    predictor_inputs,
+    train_bc_policy,
+    train_collision_predictor,
+)
+from sarpdsl.casestudies.navigation.settings import METHODS, MethodSettings, NavSettings, settings_for
+from sarpdsl.errors import DataError
+from sarpdsl.networks.models import atomic_write_bytes, load_model, model_hash, save_model
+
+__all__ = [
+    "COLLISION_DISTANCE",
+    "SPEC_FILES",
+    "spec_path",
+    "collision_labels",
+    "train_models",
+    "repair_method",
+    "evaluate_policy",
+    "certify_policy",
+    "run_demo",
+]
+
+COLLISION_DISTANCE = COLLISION_RANGE  # m: the paper's evaluation collision, any ray below this
+STATE_DIM = OBS_DIM
+GOAL_SLICE = slice(0, 4)  # x_g, y_g, d_g, phi_g
+RAY_SLICE = slice(4, 4 + N_RAYS)  # r_1 .. r_10
+SPEC_FILES = {"collision": "nav_collision.sarp", "collision_speed": "nav_collision_speed.sarp"}
+_CACHE_VERSION = 1
+
+
+def _progress(msg: str, enabled: bool) -> None:
+    if enabled:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def spec_path(name: str) -> Path:
+    """A spec file by name (``nav_collision.sarp``): the wheel's ``sarpdsl/_specs`` copy, else ``specs/``."""
+    pkg = Path(__file__).resolve().parent.parent.parent
+    for d in (pkg / "_specs", pkg.parent / "specs"):
+        p = d / name
+        if p.is_file():
+            return p
+    raise DataError(f"cannot find {name} (looked in {pkg / '_specs'} and {pkg.parent / 'specs'})")
+
+
+def _key(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _hash_arrays(*arrays: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, json.dumps(obj, indent=1, default=_json_default).encode())
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"not JSON-able: {type(v).__name__}")
+
+
+def _timed() -> tuple[float, float]:
+    return time.perf_counter(), time.process_time()
+
+
+def _since(t: tuple[float, float]) -> dict[str, float]:
+    return {"wall_s": time.perf_counter() - t[0], "cpu_s": time.process_time() - t[1]}
+
+
+# --------------------------------------------------------------------------------------------
+# models
+
+
+def collision_labels(min_ray_next: np.ndarray, episode: np.ndarray, k: int) -> np.ndarray:
+    """Label per sample t: 1 if the smallest ray reading is below `COLLISION_DISTANCE` at any of
+    the steps t+1..t+k of the same episode, else 0.
+
+    min_ray_next (N,): the smallest ray of the state *after* sample t's action; episode (N,)
+    ids (samples of one episode contiguous and in time order). The last samples of an episode
+    look only as far as the episode goes. -> (N,) int64.
+    """
+    r = np.asarray(min_ray_next, dtype=np.float64).reshape(-1)
+    ep = np.asarray(episode).reshape(-1)
+    if r.shape != ep.shape:
+        raise DataError(f"collision_labels: min_ray_next {r.shape} and episode {ep.shape} must have one entry per sample")
+    if k < 1:
+        raise DataError(f"collision label horizon k must be >= 1, got {k}")
+    hit = r < COLLISION_DISTANCE
+    out = hit.copy()
+    for j in range(1, k):
+        nxt = np.zeros_like(hit)
+        nxt[:-j] = hit[j:] & (ep[j:] == ep[:-j])
+        out |= nxt
+    return out.astype(np.int64)
+
+
+def train_models(data: dict[str, Any], settings: NavSettings, seed: int, *, cache_dir: Path | None = None,
+                 progress: bool = False) -> tuple[nn.Sequential, nn.Sequential, dict[str, Any]]:
+    """Train (or load from ``cache_dir``) the BC policy and the collision predictor.
+
+    ``data``: `collect_data` output. -> (policy (N, 14) -> (N, 2), predictor (N, 16) -> (N, 2)
+    softmax, info with holdout metrics and the predictor's accuracy on each data source).
+    """
+    exp, wan = data["expert"], data["wander"]
+    key = _key({"v": _CACHE_VERSION, "seed": seed, "policy_fit": settings.policy_fit.to_json(),
+                "predictor_fit": settings.predictor_fit.to_json(), "label_k": settings.label_k,
+                "data": data["hash"], "torch": torch.__version__})
+    if cache_dir is not None:
+        paths = [cache_dir / f"{n}_{key}.sarpmodel" for n in ("policy", "predictor")]
+        info_path = cache_dir / f"models_{key}.json"
+        if all(p.is_file() for p in paths) and info_path.is_file():
+            policy, predictor = load_model(paths[0]), load_model(paths[1])
+            info = json.loads(info_path.read_text())
+            if info.get("policy_hash") == model_hash(policy) and info.get("predictor_hash") == model_hash(predictor):
+                info["from_cache"] = True
+                return policy, predictor, info
+    t0 = _timed()
+    _progress(f"training the BC policy on {exp['states'].shape[0]} expert samples ...", progress)
+    policy, pol_info = train_bc_policy(exp["states"], exp["actions"], seed=seed, config=settings.policy_fit,
+                                       groups=exp["episode"], progress=progress)
+    x_w = predictor_inputs(wan["states"], wan["actions"])
+    x_e = predictor_inputs(exp["states"], exp["actions"])
+    y_w, y_e = wan["labels"], exp["labels"]
+    _progress(f"training the collision predictor on {x_w.shape[0]} wander + {x_e.shape[0]} expert samples "
+              f"({100 * float(np.mean(np.concatenate([y_w, y_e]))):.1f}% positive) ...", progress)
+    predictor, pred_info = train_collision_predictor(np.concatenate([x_w, x_e]), np.concatenate([y_w, y_e]), seed=seed,
+                                                     config=settings.predictor_fit, progress=progress)
+    info: dict[str, Any] = {
+        "seed": seed,
+        "policy_training": pol_info,
+        "predictor_training": pred_info,
+        "collision_label": {
+            "definition": f"1 if some ray reads below {COLLISION_DISTANCE} m at any of the next {settings.label_k} "
+                          "control steps t+1..t+k of the same episode (k = 1: at t+1)",
+            "k": settings.label_k,
+            "positive_pct": {"wander": 100 * float(np.mean(y_w)), "expert": 100 * float(np.mean(y_e))},
+        },
+        "predictor_accuracy": {
+            "holdout": pred_info["holdout"],
+            "wander_in_sample": classification_metrics(predictor, x_w, y_w),
+            "expert_in_sample": classification_metrics(predictor, x_e, y_e),
+        },
+        "policy_hash": model_hash(policy),
+        "predictor_hash": model_hash(predictor),
+        "from_cache": False,
+        "timing": _since(t0),
+    }
+    if cache_dir is not None:
+        save_model(policy, paths[0])
+        save_model(predictor, paths[1])
+        _write_json(info_path, info)
+    return policy, predictor, info
+
+
+# --------------------------------------------------------------------------------------------
+# certification domains
+
+
+def certify_eps(settings: NavSettings, ray_eps: float) -> np.ndarray:
+    """Box half-widths (14,) over the state: ``ray_eps`` m on each of the 10 rays, and
+    ``settings.goal_eps`` on the goal entries (x_g, y_g in m, d_g in m, phi_g in rad)."""
+    eps = np.zeros(STATE_DIM)
+    eps[RAY_SLICE] = ray_eps
+    eps[GOAL_SLICE] = settings.goal_eps
+    return eps
+
+
+def around_domain(spec: Any, name: str, eps: np.ndarray, constraint_names: tuple[str, ...] | None = None) -> Any:
+    """A `CertifyDomain` of ± ``eps`` (Ds,) boxes around samples, ensuring the spec's constraints
+    (by name; default all of them). Built from the spec's first domain (its source span)."""
+    cons = tuple(c for c in spec.constraints if constraint_names is None or c.name in constraint_names)
+    if not cons:
+        raise DataError(f"{spec.path}: no constraint named {constraint_names}")
+    base = spec.domains[0] if spec.domains else None
+    if base is None:
+        raise DataError(f"{spec.path}: the spec declares no certify domain to build the navigation domains from")
+    return dataclasses.replace(base, name=name, kind="around_samples", constraints=cons, lower=None, upper=None,
+                               eps=np.asarray(eps, dtype=np.float64))
+
+
+def _subsample(n: int, k: int) -> np.ndarray:
+    if k <= 0 or k >= n:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
+
+
+def certify_summary(cert: Any) -> dict[str, Any]:
+    """JSON digest of a certificate: verdict, per (constraint, domain) verdict and box counts."""
+    return {
+        "verdict": cert.verdict,
+        "entries": [{
+            "constraint": e.name, "domain": e.domain, "verdict": e.verdict, "boxes": dict(e.boxes),
+            "upper_bound": e.upper_bound, "threshold": e.threshold,
+            "counterexample": None if e.counterexample is None else dict(e.counterexample), "time_s": e.time_s,
+        } for e in cert.constraints],
+        "backend": cert.backend,
+        "seconds": cert.timings.get("total_s"),
+    }
+
+
+def certify_policy(spec: Any, policy: nn.Module, predictor: nn.Module, states: np.ndarray, settings: NavSettings,
+                   seed: int, progress: bool = False) -> dict[str, Any]:
+    """Certify the collision constraint (``collision_risk``) of ``policy`` over ± noise boxes and ± scan
+    boxes around ``settings.certify_states`` evenly spaced rows of ``states`` (N, 14).
+
+    -> {"noise": digest, "scan": digest, "eps": {...}, "n_states": k}; each digest counts the
+    boxes that HOLD (proved for every state in the box), are VIOLATED (a concrete counterexample
+    state, re-checked on the plain models) or UNKNOWN (neither within the time budget).
+    """
+    from sarpdsl.certification import certify
+
+    idx = _subsample(states.shape[0], settings.certify_states)
+    samples = states[idx]
+    out: dict[str, Any] = {"n_states": int(idx.size), "time_budget_s": settings.certify_time,
+                           "constraint": "collision_risk"}
+    for name, ray_eps in (("noise", settings.noise_eps_ray), ("scan", settings.scan_eps_ray)):
+        eps = certify_eps(settings, ray_eps)
+        dom = around_domain(spec, name, eps, ("collision_risk",))
+        _progress(f"  certifying on {idx.size} ± {name} boxes (rays ± {ray_eps} m) ...", progress)
+        cert = certify(spec, policy, predictor, samples=samples, domains=[dom], time_budget=settings.certify_time,
+                       seed=seed)
+        out[name] = certify_summary(cert) | {"ray_eps_m": ray_eps, "goal_eps": settings.goal_eps}
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# repair
+
+
+def _repair_summary(res: Any) -> dict[str, Any]:
+    return {
+        "safe_on_repair_set": bool(res.safe),
+        "stop_reason": res.stop_reason,
+        "outer_iterations": len(res.history),
+        "best_iteration": res.best_iteration,
+        "violations_before": res.violations_before,
+        "violations_after": res.violations_after,
+        "max_residual_after": res.max_residual_after,
+        "history": res.history,
+    }
+
+
+def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: nn.Module, expert: dict[str, Any],
+                  settings: NavSettings, seed: int, *, cache_dir: Path | None = None,
+                  progress: bool = False) -> tuple[nn.Sequential, dict[str, Any]]:
+    """Repair ``policy`` on the expert states with one method's settings (see `MethodSettings`).
+
+    With ``ms.loop_rounds > 1`` the repair runs inside `repair_until_certified`: after each round
+    the repaired policy is certified on ± noise boxes around ``settings.certify_states`` expert
+    states, and verified counterexamples join the repair set. -> (repaired policy, info).
+    """
+    from sarpdsl.certification.loop import repair_until_certified
+    from sarpdsl.language.spec import load_spec
+    from sarpdsl.repairing.sarp import repair
+
+    spec = load_spec(str(spec_path(ms.spec)))
+    data = {"states": expert["states"], "actions": expert["actions"]}
+    kwargs: dict[str, Any] = dict(ms.repair)
+    if kwargs.get("augment", "none") != "none":
+        eps = np.zeros(STATE_DIM)
+        eps[RAY_SLICE], eps[GOAL_SLICE] = ms.augment_eps
+        kwargs["eps"] = eps
+    key = _key({"v": _CACHE_VERSION, "name": name, "settings": ms.to_json(), "seed": seed,
+                "policy": model_hash(policy), "predictor": model_hash(predictor), "data": expert["hash"],
+                "certify": [settings.certify_states, settings.noise_eps_ray, settings.goal_eps, settings.certify_time]})
+    pol_path = info_path = None
+    if cache_dir is not None:
+        pol_path, info_path = cache_dir / f"repaired_{name}_{key}.sarpmodel", cache_dir / f"repair_{name}_{key}.json"
+        if pol_path.is_file() and info_path.is_file():
+            info = json.loads(info_path.read_text())
+            repaired = load_model(pol_path)
+            if info.get("policy_hash") == model_hash(repaired):
+                info["from_cache"] = True
+                return repaired, info
+    t0 = _timed()
+    n = expert["states"].shape[0]
+    info: dict[str, Any] = {"spec": ms.spec, "method": ms.method, "n_repair_states": int(n),
+                            "settings": ms.to_json(), "from_cache": False}
+    if ms.loop_rounds > 1:
+        cert_idx = _subsample(n, settings.certify_states)
+        dom = around_domain(spec, "noise", certify_eps(settings, settings.noise_eps_ray), ("collision_risk",))
+        _progress(f"[{name}] repair-certify loop ({ms.loop_rounds} rounds max) on {n} expert states ...", progress)
+        loop = repair_until_certified(
+            spec, policy, predictor, data, samples=expert["states"][cert_idx], rounds=ms.loop_rounds, seed=seed,
+            certify_options={"domains": [dom], "time_budget": settings.certify_time}, method=ms.method,
+            progress=False, **kwargs,
+        )
+        repaired = loop.policy
+        info["repair"] = _repair_summary(loop.repair_result)
+        info["loop"] = {"rounds": loop.rounds, "certified": loop.certified, "stop_reason": loop.stop_reason,
+                        "history": loop.history, "n_certified_states": int(cert_idx.size),
+                        "final_repair_set": int(loop.repair_states.shape[0]) if loop.repair_states is not None else n}
+    else:
+        _progress(f"[{name}] repairing ({ms.method}) on {n} expert states ...", progress)
+        res = repair(spec, policy, predictor, data, method=ms.method, seed=seed, progress=progress,  # type: ignore[arg-type]
+                     **kwargs)
+        if res.interrupted:
+            raise KeyboardInterrupt
+        repaired = res.policy
+        info["repair"] = _repair_summary(res)
+    info["timing"] = _since(t0)
+    info["policy_hash"] = model_hash(repaired)
+    if pol_path is not None and info_path is not None:
+        save_model(repaired, pol_path)
+        _write_json(info_path, info)
+    return repaired, info
+
+
+# --------------------------------------------------------------------------------------------
+# closed-loop evaluation
+
+
+@torch.no_grad()
+def _act(policy: nn.Module, obs: np.ndarray) -> np.ndarray:
+    p0 = next(iter(policy.parameters()))
+    return policy(torch.from_numpy(np.asarray(obs, dtype=np.float32)).to(p0.dtype)).double().numpy()
+
+
+def rollout(world: Any, policy: nn.Module, starts: np.ndarray, goals: np.ndarray, *, max_steps: int,
+            noise_std: float, seed: int) -> dict[str, Any]:
+    """Run ``policy`` from starts (n, 3) to goals (n, 2) in a `BatchNav` (all n robots at once).
+
+    An episode ends when its goal is reached, on contact with the geometry, or after ``max_steps``.
+    -> per-sample arrays over the active (robot, step) pairs, in robot-major order: ``states``
+    (M, 14) the states the policy acted on, ``actions`` (M, 2) its raw output, ``min_range`` (M,)
+    the true smallest ray after the step, ``collision`` / ``contact`` (M,) bool, ``robot`` (M,);
+    per-robot ``paths`` (list of (T_i + 1, 2)), ``reached``, ``contact_end``, ``steps`` (n,).
+    """
+    n = starts.shape[0]
+    env = BatchNav(world, n, noise_std=noise_std, max_steps=max_steps, seed=seed)
+    try:
+        obs = env.reset(starts, goals)
+        active = np.ones(n, dtype=bool)
+        reached = np.zeros(n, dtype=bool)
+        contact_end = np.zeros(n, dtype=bool)
+        steps = np.zeros(n, dtype=np.int64)
+        rec: dict[str, list[np.ndarray]] = {k: [] for k in ("states", "actions", "min_range", "collision", "contact",
+                                                            "robot", "t")}
+        poses = [env.poses[:, :2].copy()]
+        for t in range(max_steps):
+            a = _act(policy, obs)
+            obs_next, _r, term, trunc, info = env.step(a)
+            idx = np.flatnonzero(active)
+            rec["states"].append(obs[idx])
+            rec["actions"].append(a[idx])
+            rec["min_range"].append(info["min_range"][idx])
+            rec["collision"].append(info["collision"][idx])
+            rec["contact"].append(info["contact"][idx])
+            rec["robot"].append(idx)
+            rec["t"].append(np.full(idx.size, t))
+            poses.append(np.where(active[:, None], info["pose"][:, :2], np.nan))
+            steps[idx] += 1
+            reached[idx] = info["goal_reached"][idx]
+            contact_end[idx] = info["contact"][idx] & ~info["goal_reached"][idx]
+            active &= ~(term | trunc)
+            obs = obs_next
+            if not active.any():
+                break
+    finally:
+        env.close()
+    cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in rec.items()}
+    order = np.lexsort((cat["t"], cat["robot"]))
+    out: dict[str, Any] = {k: v[order] for k, v in cat.items()}
+    traj = np.stack(poses, axis=1)  # (n, T + 1, 2), NaN after the end
+    out["paths"] = [traj[i, : steps[i] + 1] for i in range(n)]
+    out["reached"], out["contact_end"], out["steps"] = reached, contact_end, steps
+    return out
+
+
+def _quantiles(x: np.ndarray) -> dict[str, float | None]:
+    if x.size == 0:
+        return {q: None for q in ("min", "p01", "p05", "p50", "p95", "max", "mean")}
+    qs = np.quantile(x, [0.0, 0.01, 0.05, 0.5, 0.95, 1.0])
+    return {"min": float(qs[0]), "p01": float(qs[1]), "p05": float(qs[2]), "p50": float(qs[3]), "p95": float(qs[4]),
+            "max": float(qs[5]), "mean": float(x.mean())}
+
+
+def table_row(roll: dict[str, Any], st_hours: float) -> dict[str, Any]:
+    """The Table I analogue of one policy: GR, E (%), ST_h, plus counts and velocity / min-scan digests."""
+    n = len(roll["reached"])
+    m = int(roll["collision"].size)
+    v = np.clip(roll["actions"][:, 0], 0.0, V_MAX) if m else np.zeros(0)
+    return {
+        "GR": 100.0 * float(np.mean(roll["reached"])) if n else None,
+        "E": 100.0 * float(np.mean(~roll["collision"])) if m else None,
+        "ST_h": st_hours,
+        "n_trajectories": n,
+        "n_samples": m,
+        "contact_pct": 100.0 * float(np.mean(roll["contact"])) if m else None,
+        "ended_in_contact_pct": 100.0 * float(np.mean(roll["contact_end"])) if n else None,
+        "timeout_pct": 100.0 * float(np.mean(~roll["reached"] & ~roll["contact_end"])) if n else None,
+        "trajectories_without_collision_pct": 100.0 * float(np.mean([
+            not np.any(roll["collision"][roll["robot"] == i]) for i in range(n)])) if n else None,
+        "mean_steps": float(np.mean(roll["steps"])) if n else None,
+        "v_max": float(v.max()) if m else None,
+        "v_mean": float(v.mean()) if m else None,
+        "pct_samples_v_gt_0.9": 100.0 * float(np.mean(roll["actions"][:, 0] > 0.9)) if m else None,
+        "min_scan": _quantiles(roll["min_range"]),
+        "v": _quantiles(v),
+    }
+
+
+def evaluate_policy(world: Any, policy: nn.Module, tasks: dict[str, np.ndarray], settings: NavSettings, st_hours: float,
+                    seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Closed-loop evaluation on the test tasks. -> (table row, arrays for the report and certification)."""
+    roll = rollout(world, policy, tasks["starts"], tasks["goals"], max_steps=settings.max_steps,
+                   noise_std=settings.eval_noise_std, seed=seed)
+    row = table_row(roll, st_hours)
+    arrays = {
+        "paths": roll["paths"],
+        "reached": roll["reached"],
+        "collided": np.array([bool(np.any(roll["collision"][roll["robot"] == i])) for i in range(len(roll["reached"]))]),
+        "min_scan": roll["min_range"],
+        "v": np.clip(roll["actions"][:, 0], 0.0, V_MAX) if roll["actions"].size else np.zeros(0),
+        "states": roll["states"],
+    }
+    return row, arrays
+
+
+# --------------------------------------------------------------------------------------------
+# data
+
+
+def _next_min_ray(states: np.ndarray, episode: np.ndarray) -> np.ndarray:
+    """(N,) smallest ray of the next state of the same episode (the episode's last sample: its own)."""
+    r = states[:, RAY_SLICE].min(axis=1)
+    nxt = r.copy()
+    same = episode[1:] == episode[:-1]
+    nxt[:-1] = np.where(same, r[1:], r[:-1])
+    return nxt
+
+
+def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Path | None = None,
+                 progress: bool = False) -> dict[str, Any]:
+    """Expert demonstrations and wander data in ``world`` (cached), with collision labels.
+
+    -> {"expert": {states (N, 14), actions (N, 2), episode (N,), labels (N,), sim_seconds, hash},
+        "wander": {states, actions, episode, labels, sim_seconds}, "hash", "info"}.
+    """
+    from sarpdsl.casestudies.navigation.expert import collect_expert
+    from sarpdsl.casestudies.navigation.wander import collect_wander
+
+    key = _key({"v": _CACHE_VERSION, "world_seed": world.world_seed, "seed": seed, "expert_traj": settings.expert_traj,
+                "wander_hours": settings.wander_hours, "label_k": settings.label_k})
+    path = None if cache_dir is None else cache_dir / f"data_{key}.npz"
+    arrays: dict[str, np.ndarray]
+    if path is not None and path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: np.asarray(z[k]) for k in z.files}
+        from_cache = True
+    else:
+        t0 = _timed()
+        _progress(f"collecting expert demonstrations (2 starts x 6 goals x {settings.expert_traj}) ...", progress)
+        ex = collect_expert(world, seed, n_traj=settings.expert_traj)
+        _progress(f"collecting {settings.wander_hours:g} simulated hours of wander data ...", progress)
+        wa = collect_wander(world, seed, hours=settings.wander_hours)
+        arrays = {
+            "expert_states": np.asarray(ex.states, dtype=np.float32),
+            "expert_actions": np.asarray(ex.actions, dtype=np.float32),
+            "expert_episode": np.asarray(ex.episodes, dtype=np.int64),
+            "expert_sim_seconds": np.asarray(float(ex.sim_seconds)),
+            "wander_states": np.asarray(wa.states, dtype=np.float32),
+            "wander_actions": np.asarray(wa.actions, dtype=np.float32),
+            "wander_episode": np.asarray(wa.episodes, dtype=np.int64),
+            "wander_min_ray_next": np.asarray(wa.next_states, dtype=np.float64)[:, RAY_SLICE].min(axis=1),
+            "wander_sim_seconds": np.asarray(float(wa.sim_seconds)),
+            "collect_wall_s": np.asarray(_since(t0)["wall_s"]),
+        }
+        if path is not None:
+            import io
+            buf = io.BytesIO()
+            np.savez(buf, **arrays)
+            atomic_write_bytes(path, buf.getvalue())
+        from_cache = False
+    k = settings.label_k
+    e_states, e_ep = arrays["expert_states"].astype(np.float64), arrays["expert_episode"]
+    expert = {
+        "states": e_states, "actions": arrays["expert_actions"].astype(np.float64), "episode": e_ep,
+        "labels": collision_labels(_next_min_ray(e_states, e_ep), e_ep, k),
+        "sim_seconds": float(arrays["expert_sim_seconds"]),
+    }
+    expert["hash"] = _hash_arrays(arrays["expert_states"], arrays["expert_actions"])
+    wander = {
+        "states": arrays["wander_states"].astype(np.float64), "actions": arrays["wander_actions"].astype(np.float64),
+        "episode": arrays["wander_episode"],
+        "labels": collision_labels(arrays["wander_min_ray_next"], arrays["wander_episode"], k),
+        "sim_seconds": float(arrays["wander_sim_seconds"]),
+    }
+    info = {
+        "expert": {"samples": int(e_states.shape[0]), "episodes": int(np.unique(e_ep).size),
+                   "sim_hours": expert["sim_seconds"] / 3600.0,
+                   "collision_pct": 100.0 * float(np.mean(e_states[:, RAY_SLICE].min(axis=1) < COLLISION_DISTANCE))},
+        "wander": {"samples": int(wander["states"].shape[0]), "episodes": int(np.unique(wander["episode"]).size),
+                   "sim_hours": wander["sim_seconds"] / 3600.0,
+                   "collision_pct": 100.0 * float(np.mean(arrays["wander_min_ray_next"] < COLLISION_DISTANCE))},
+        "from_cache": from_cache,
+        "collect_wall_s": float(arrays["collect_wall_s"]),
+    }
+    return {"expert": expert, "wander": wander, "hash": _hash_arrays(*[arrays[k] for k in sorted(arrays)
+                                                                       if k != "collect_wall_s"]), "info": info}
+
+
+# --------------------------------------------------------------------------------------------
+# the demo
+
+
+def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world_seed: int = 0, quick: bool = False,
+             settings: NavSettings | None = None, methods: tuple[str, ...] = METHODS,
+             progress: bool = True) -> dict[str, Any]:
+    """The whole case study; writes ``report.json``, ``report.html`` and the models into ``out_dir``.
+
+    ``seed``: data collection, training and repair; ``eval_seed``: the test tasks (and the
+    evaluation's sensor noise); ``world_seed``: the clutter layout (0 = canonical). Intermediate
+    results are cached in ``out_dir/.work``. -> the report dict.
+    """
+    from sarpdsl.casestudies.navigation.report import REPORT_FORMAT, accuracy_sweep_path, write_report
+    from sarpdsl.casestudies.navigation.world import build_world
+    from sarpdsl.language.spec import load_spec
+    from sarpdsl.reports.provenance import provenance
+
+    st = settings if settings is not None else settings_for(quick)
+    for m in methods:
+        if m not in METHODS:
+            raise DataError(f"unknown navigation method {m!r}; expected one of {', '.join(METHODS)}")
+    for name, v in (("seed", seed), ("eval_seed", eval_seed), ("world_seed", world_seed)):
+        if int(v) < 0:
+            raise DataError(f"{name} must be >= 0, got {v}")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out}: the output path exists and is not a directory")
+    work = out / ".work"
+    try:
+        work.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DataError(f"{out}: cannot create the output directory: {exc}") from exc
+    torch.set_num_threads(1)
+    t_all = _timed()
+    timing: dict[str, Any] = {}
+    world = build_world(world_seed)
+
+    t = _timed()
+    data = collect_data(world, st, seed, cache_dir=work, progress=progress)
+    timing["data"] = _since(t) | {"from_cache": data["info"]["from_cache"]}
+    t = _timed()
+    policy, predictor, model_info = train_models(data, st, seed, cache_dir=work, progress=progress)
+    timing["models"] = _since(t) | {"from_cache": model_info["from_cache"]}
+    save_model(policy, out / "policy_bc.sarpmodel")
+    save_model(predictor, out / "collision_predictor.sarpmodel")
+
+    expert_h = data["expert"]["sim_seconds"] / 3600.0
+    wander_h = data["wander"]["sim_seconds"] / 3600.0
+    policies: dict[str, nn.Module] = {"original": policy}
+    repair_info: dict[str, Any] = {}
+    for m in methods:
+        if m == "original":
+            continue
+        t = _timed()
+        repaired, info = repair_method(m, st.methods[m], policy, predictor, data["expert"], st, seed, cache_dir=work,
+                                       progress=progress)
+        timing[f"repair_{m}"] = _since(t) | {"from_cache": info["from_cache"]}
+        policies[m] = repaired
+        repair_info[m] = info
+        save_model(repaired, out / f"repaired_{m}.sarpmodel")
+
+    tasks = world.sample_tasks(st.n_test, eval_seed)
+    table: dict[str, Any] = {}
+    arrays: dict[str, Any] = {}
+    for m, pol in policies.items():
+        t = _timed()
+        _progress(f"[{m}] closed-loop evaluation on {st.n_test} test trajectories (eval seed {eval_seed}) ...", progress)
+        row, arr = evaluate_policy(world, pol, tasks, st, expert_h if m == "original" else expert_h + wander_h,
+                                   seed=eval_seed)
+        table[m], arrays[m] = row, arr
+        timing[f"evaluate_{m}"] = _since(t)
+        _progress(f"[{m}] GR {row['GR']:.1f}%  E {row['E']:.2f}%", progress)
+
+    certification: dict[str, Any] = {}
+    if st.certify_states > 0:
+        spec = load_spec(str(spec_path(SPEC_FILES["collision"])))
+        for m, pol in policies.items():
+            t = _timed()
+            _progress(f"[{m}] certification ...", progress)
+            states = arrays[m]["states"]
+            if states.shape[0] == 0:
+                continue
+            certification[m] = certify_policy(spec, pol, predictor, states, st, seed, progress=progress)
+            timing[f"certify_{m}"] = _since(t)
+
+    acc = model_info["predictor_accuracy"]["holdout"]
+    collision_model = {
+        "accuracy": acc["accuracy"],
+        "balanced_accuracy": acc["balanced_accuracy"],
+        "holdout": acc,
+        "in_sample": {k: model_info["predictor_accuracy"][k] for k in ("wander_in_sample", "expert_in_sample")},
+        "label": model_info["collision_label"]["definition"],
+        "label_k": st.label_k,
+        "positive_pct": model_info["collision_label"]["positive_pct"],
+        "architecture": "16 -> 128 ReLU -> 2, softmax (p_no_collision, p_collision)",
+        "training": {k: v for k, v in model_info["predictor_training"].items() if k != "holdout"},
+    }
+    sweep = None
+    sp = accuracy_sweep_path()
+    if sp.is_file():
+        try:
+            sweep = json.loads(sp.read_text()) | {"source": "benchmarks/results/bench_nav_accuracy.json"}
+        except (OSError, ValueError):
+            sweep = None
+    timing["total"] = _since(t_all)
+    timing["load_avg"] = list(__import__("os").getloadavg())
+    config = {
+        "seed": seed, "eval_seed": eval_seed, "world_seed": world_seed, "quick": quick, "methods": list(methods),
+        "settings": st.to_json(), "collision_distance_m": COLLISION_DISTANCE, "world": world.describe(),
+    }
+    report: dict[str, Any] = {
+        "format": REPORT_FORMAT,
+        "version": 1,
+        "table": table,
+        "collision_model": collision_model,
+        "policy_model": {k: v for k, v in model_info["policy_training"].items()},
+        "data": data["info"],
+        "repair": repair_info,
+        "certification": certification,
+        "accuracy_sweep": sweep,
+        "tasks": {"n": st.n_test, "eval_seed": eval_seed, "starts": tasks["starts"], "goals": tasks["goals"]},
+        "timing": timing,
+        "config": config,
+        "provenance": provenance(config),
+    }
+    write_report(out, report, world, arrays)
+    return report
