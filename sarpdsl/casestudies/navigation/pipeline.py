@@ -465,12 +465,15 @@ def evaluate_policy(world: Any, policy: nn.Module, tasks: dict[str, np.ndarray],
 # data
 
 
-def _next_min_ray(states: np.ndarray, episode: np.ndarray) -> np.ndarray:
-    """(N,) smallest ray of the next state of the same episode (the episode's last sample: its own)."""
-    r = states[:, RAY_SLICE].min(axis=1)
+def _min_ray_after(ds: Any) -> np.ndarray:
+    """(N,) the true (noise-free) smallest ray after each sample's action: the collector's
+    ``extra["min_range"]``, else the next observed state of the same episode (its last sample: its own)."""
+    if "min_range" in ds.extra:
+        return np.asarray(ds.extra["min_range"], dtype=np.float64).reshape(-1)
+    r = np.asarray(ds.states, dtype=np.float64)[:, RAY_SLICE].min(axis=1)
+    ep = np.asarray(ds.episode)
     nxt = r.copy()
-    same = episode[1:] == episode[:-1]
-    nxt[:-1] = np.where(same, r[1:], r[:-1])
+    nxt[:-1] = np.where(ep[1:] == ep[:-1], r[1:], r[:-1])
     return nxt
 
 
@@ -501,12 +504,13 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
         arrays = {
             "expert_states": np.asarray(ex.states, dtype=np.float32),
             "expert_actions": np.asarray(ex.actions, dtype=np.float32),
-            "expert_episode": np.asarray(ex.episodes, dtype=np.int64),
+            "expert_episode": np.asarray(ex.episode, dtype=np.int64),
+            "expert_min_ray_next": _min_ray_after(ex),
             "expert_sim_seconds": np.asarray(float(ex.sim_seconds)),
             "wander_states": np.asarray(wa.states, dtype=np.float32),
             "wander_actions": np.asarray(wa.actions, dtype=np.float32),
-            "wander_episode": np.asarray(wa.episodes, dtype=np.int64),
-            "wander_min_ray_next": np.asarray(wa.next_states, dtype=np.float64)[:, RAY_SLICE].min(axis=1),
+            "wander_episode": np.asarray(wa.episode, dtype=np.int64),
+            "wander_min_ray_next": _min_ray_after(wa),
             "wander_sim_seconds": np.asarray(float(wa.sim_seconds)),
             "collect_wall_s": np.asarray(_since(t0)["wall_s"]),
         }
@@ -520,7 +524,7 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
     e_states, e_ep = arrays["expert_states"].astype(np.float64), arrays["expert_episode"]
     expert = {
         "states": e_states, "actions": arrays["expert_actions"].astype(np.float64), "episode": e_ep,
-        "labels": collision_labels(_next_min_ray(e_states, e_ep), e_ep, k),
+        "labels": collision_labels(arrays["expert_min_ray_next"], e_ep, k),
         "sim_seconds": float(arrays["expert_sim_seconds"]),
     }
     expert["hash"] = _hash_arrays(arrays["expert_states"], arrays["expert_actions"])
@@ -533,7 +537,7 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
     info = {
         "expert": {"samples": int(e_states.shape[0]), "episodes": int(np.unique(e_ep).size),
                    "sim_hours": expert["sim_seconds"] / 3600.0,
-                   "collision_pct": 100.0 * float(np.mean(e_states[:, RAY_SLICE].min(axis=1) < COLLISION_DISTANCE))},
+                   "collision_pct": 100.0 * float(np.mean(arrays["expert_min_ray_next"] < COLLISION_DISTANCE))},
         "wander": {"samples": int(wander["states"].shape[0]), "episodes": int(np.unique(wander["episode"]).size),
                    "sim_hours": wander["sim_seconds"] / 3600.0,
                    "collision_pct": 100.0 * float(np.mean(arrays["wander_min_ray_next"] < COLLISION_DISTANCE))},
