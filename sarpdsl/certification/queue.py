@@ -102,11 +102,9 @@ class DaskExecutor:
         futures = client.map(fn, items, pure=False)
         try:
             if on_result is not None:
-                from distributed import as_completed
-
-                index = {f.key: k for k, f in enumerate(futures)}
-                for fut in as_completed(futures):
-                    on_result(index[fut.key], fut.result())
+                # in submission order: `distributed.as_completed` needs a default client, and ours is not one
+                for k, fut in enumerate(futures):
+                    on_result(k, fut.result())
             return list(client.gather(futures))
         except BaseException:
             client.cancel(futures)
