@@ -1,10 +1,34 @@
 """sarpdsl: safety-aware repair of learned robot policies with predictive models, and certification.
 
-Public API (lazily imported so ``import sarpdsl`` stays fast)::
+The public API is ``sarpdsl.__all__`` (imported lazily, so ``import sarpdsl`` stays fast). Every
+function that takes a spec takes a path to a ``.sarp`` file, the spec text, or a `SpecIR`; every
+function that takes a model takes an ``nn.Sequential`` MLP or an ``nn.Module`` whose forward chains
+Linear layers and activations, in float32 or float64. Example (run by tests/test_api_names.py)::
 
-    spec = sarpdsl.load_spec("specs/prosthesis_pressure_full.sarp")
-    result = sarpdsl.repair(spec, policy, predictor, data)
-    cert = sarpdsl.certify(spec, result.policy, predictor, samples=states)
+    import numpy as np
+    import torch
+
+    import sarpdsl
+
+    SPEC = '''
+    state  x[4]
+    action a[2]
+    constraint a_max: a <= 0.2
+    certify box:
+        over x in [-0.5, 0.5]
+        ensure a_max
+    '''
+    spec = sarpdsl.load_spec("specs/toy_box.sarp")       # a file; SPEC (the text) works the same
+    torch.manual_seed(0)
+    policy = sarpdsl.mlp(4, [16], 2)                      # or your own nn.Module
+    states = np.random.default_rng(0).uniform(-0.5, 0.5, (256, 4))
+    result = sarpdsl.repair(SPEC, policy, None, states, progress=False)
+    print("repair:", result.violations_before, "->", result.violations_after, "violating states")
+    cert = sarpdsl.certify(SPEC, result.policy, time_budget=10)
+    print("certify:", cert.verdict)                       # safe on the samples is not safe on the box
+    loop = sarpdsl.repair_until_certified(SPEC, policy, None, states, margin=0.02,
+                                          certify_options={"time_budget": 10})
+    print("repair until certified:", loop.certificate.verdict, "after", loop.rounds, "rounds")
 """
 
 from __future__ import annotations
@@ -66,5 +90,13 @@ __all__ = [
 
 def __getattr__(name: str) -> Any:
     if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        # Cache it: later lookups skip this hook. No submodule may be named like a public name
+        # (tests/test_api_names.py), so an import can never rebind it to a module.
+        globals()[name] = value
+        return value
     raise AttributeError(f"module 'sarpdsl' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY})

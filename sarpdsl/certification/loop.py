@@ -10,6 +10,7 @@ HOLDS, when the round budget is spent, or when a round finds nothing new to add.
 from __future__ import annotations
 
 import os
+import sys
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -102,6 +103,7 @@ def repair_until_certified(
     added to a data set with expert actions are labelled with the *original* policy's action.
     samples: states for ``around samples`` certify domains (passed to `certify`).
     certify_options: keyword arguments for `certify` (backend, margin, time_budget, ...).
+    progress: one stderr line per round (and the default repair engine's progress bar).
     repair_fn: the repair engine (default `sarpdsl.repairing.sarp.repair`), called as
     ``repair_fn(spec, policy, predictor, data, seed=..., **repair_options)`` and returning an
     object with ``.policy`` and ``.safe``.
@@ -118,6 +120,7 @@ def repair_until_certified(
     if repair_fn is None:
         from sarpdsl.repairing.sarp import repair as default_repair
         repair_fn = default_repair
+        repair_options.setdefault("progress", progress)  # the engine's own progress bar follows ours
     run_repair: Callable[..., Any] = repair_fn
     states, actions, _ = _split_data(data)
     ds = spec.layout.state.size
@@ -154,7 +157,7 @@ def repair_until_certified(
         }
         history.append(entry)
         if progress:
-            print(f"round {r}: {cert.verdict} ({counts}), repair set {states.shape[0]}")
+            print(f"round {r}: {cert.verdict} ({counts}), repair set {states.shape[0]}", file=sys.stderr)
         if cert.all_hold:
             stop_reason = "certified"
             break
