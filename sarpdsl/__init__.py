@@ -44,6 +44,8 @@ _LAZY = {
     "Certificate": "sarpdsl.certification",
     "repair_until_certified": "sarpdsl.certification",
     "qp_repair": "sarpdsl.repairing.qp",
+    "feasibility": "sarpdsl.repairing.ceiling",
+    "FeasibilityResult": "sarpdsl.repairing.ceiling",
 }
 
 __all__ = [

@@ -1,0 +1,555 @@
+"""The feasibility ceiling: per state, is there ANY admissible action that satisfies the spec?
+
+`feasibility(spec, predictor, states, ...)` searches directly over actions, state by state,
+for a *witness*: an action ``a`` with every residual of ``x = [s, a, f(g(s, a))]`` <= tolerance.
+No policy can be safe at a state through this predictor where no admissible action is, so
+the share of states with a witness bounds what any repair can reach (on those states).
+
+Search: projected gradient (Adam on ``sum_j w_j relu(r_j + aim)`` over the constraints that
+are not projected), from ``restarts`` starting points per state: π(s) (when a policy is given),
+the expert action (when given) and random admissible actions. Action-only constraints that
+are polyhedral -- boxes ``lo <= a <= hi``, rate limits ``|a_{t+1} - a_t| <= r``, any affine
+``g·a <= h`` or ``|g·a + c| <= h`` -- are not penalised but enforced by the Euclidean
+projection onto their intersection ``P = {a : G a <= h}``, computed by projected gradient
+ascent on the dual (FISTA; warm-started during the search, run to a KKT check at the end).
+Every reported witness is re-checked on the real models and the spec's own residuals;
+a state without one is "no witness found after R restarts", which is an *upper bound* on
+what repair can reach there, not a proof. A state is "proven_infeasible" only when a sound
+bound (the certification compiler + CROWN backend) shows that some residual is > tolerance
+for every action in the box hull of ``P`` (a superset of the admissible actions).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from sarpdsl.errors import DataError, RepairError
+from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Layout, Linear, Reduce, SpecIR, TensorDecl
+from sarpdsl.repairing.metrics import as_tensor
+from sarpdsl.repairing.penalty import compile_penalty
+
+__all__ = ["ActionPolytope", "FeasibilityResult", "action_polytope", "feasibility"]
+
+_SHRINK = 1e-6  # project onto {G a <= h - shrink}: a converged projection is then strictly admissible
+_PROOF_SLACK = 1e-5  # a proof needs lower bound > tolerance + slack (float32 models, float64 bounds)
+
+
+# ----------------------------------------------------------------------------- action polytope
+
+
+@dataclass(frozen=True, eq=False)
+class ActionPolytope:
+    """``P = {a : G a <= h}``, a (Da,) the flat action; G (M, Da), h (M,) float64.
+
+    ``names``: the constraints P encodes exactly; ``lower``/``upper`` (Da,): the box hull of the
+    single-entry rows (±inf where a coordinate has none).
+    """
+
+    G: torch.Tensor
+    h: torch.Tensor
+    names: tuple[str, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @property
+    def rows(self) -> int:
+        return int(self.G.shape[0])
+
+    @property
+    def bounded(self) -> bool:
+        return bool(np.all(np.isfinite(self.lower)) and np.all(np.isfinite(self.upper)))
+
+    def violation(self, a: torch.Tensor) -> torch.Tensor:
+        """a (B, Da) -> (B,) max_i (G a - h)_i (<= 0 iff a is in P; -inf without rows)."""
+        if self.rows == 0:
+            return torch.full((a.shape[0],), -math.inf, dtype=a.dtype)
+        return (a.to(self.G.dtype) @ self.G.T - self.h).amax(dim=1).to(a.dtype)
+
+    def project(self, y: torch.Tensor, lam: torch.Tensor | None = None, *, iterations: int = 2000,
+                tol: float = 1e-9) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Euclidean projection of each row of y (B, Da) onto ``{G a <= h - shrink}``.
+
+        Dual: maximise ``-½||Gᵀλ||² + λᵀ(G y - h')`` over λ >= 0 (FISTA, warm start ``lam`` (B, M));
+        the primal point is ``a = y - Gᵀλ``. Stops when every row passes the KKT check (primal
+        violation <= tol, complementary slackness |λ_i (G a - h')_i| <= tol·(1 + |h'_i|)).
+        -> (a (B, Da) in y's dtype, λ (B, M), converged (B,) bool).
+        """
+        if self.rows == 0:
+            return y.clone(), torch.zeros((y.shape[0], 0), dtype=torch.float64), torch.ones(y.shape[0], dtype=torch.bool)
+        G, h = self.G, self.h - _SHRINK * (1.0 + self.h.abs())
+        yy = y.detach().to(torch.float64)
+        step = 1.0 / self._lipschitz
+        lam = torch.zeros((y.shape[0], self.rows), dtype=torch.float64) if lam is None else lam.clone()
+        z, t = lam.clone(), 1.0
+        gy = yy @ G.T - h
+        converged = torch.zeros(y.shape[0], dtype=torch.bool)
+        for it in range(iterations):
+            grad = gy - (z @ G) @ G.T  # = G a(z) - h'
+            lam_next = torch.clamp(z + step * grad, min=0.0)
+            t_next = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
+            z = lam_next + ((t - 1.0) / t_next) * (lam_next - lam)
+            lam, t = lam_next, t_next
+            if it % 25 == 24 or it == iterations - 1:
+                slack = gy - (lam @ G) @ G.T
+                converged = (slack.amax(dim=1) <= tol) & ((lam * slack).abs() <= tol * (1.0 + h.abs())).all(dim=1)
+                if bool(converged.all()):
+                    break
+        a = yy - lam @ G
+        return a.to(y.dtype), lam, converged
+
+    @cached_property
+    def _lipschitz(self) -> float:
+        gg = self.G @ self.G.T
+        return float(torch.linalg.eigvalsh(gg).max().clamp(min=1e-12))
+
+
+def _reads(e: Expr) -> np.ndarray:
+    idx = [n.index.reshape(-1) for n in e.walk() if isinstance(n, Gather)]
+    return np.unique(np.concatenate(idx)) if idx else np.zeros(0, dtype=np.int64)
+
+
+def _affine_in_action(e: Expr, layout: Layout) -> tuple[np.ndarray, np.ndarray] | None:
+    """An action-only expression of shape (K,) -> (c0 (K,), G (K, Da)) if it is affine in a, else None."""
+    da, off = layout.action.size, layout.action_offset
+    if len(e.shape) != 1:
+        return None
+    x = torch.zeros((da + 1 + 4, layout.joint_dim), dtype=torch.float64)
+    x[1 : da + 1, off : off + da] = torch.eye(da, dtype=torch.float64)
+    g = torch.Generator().manual_seed(1234)
+    x[da + 1 :, off : off + da] = torch.randn((4, da), generator=g, dtype=torch.float64) * 10.0
+    v = e.evaluate(x).reshape(x.shape[0], -1)
+    c0 = v[0]
+    gmat = (v[1 : da + 1] - c0).T  # (K, Da)
+    pred = c0 + x[da + 1 :, off : off + da] @ gmat.T
+    if not torch.allclose(pred, v[da + 1 :], rtol=1e-9, atol=1e-9 * (1.0 + float(v.abs().max()))):
+        return None
+    return c0.numpy(), gmat.numpy()
+
+
+def action_polytope(spec: SpecIR) -> tuple[ActionPolytope, tuple[Constraint, ...]]:
+    """Split the spec's repair constraints: the polyhedral action-only ones -> `ActionPolytope`;
+    the rest (reading the state or the feature, or not polyhedral) are returned to be penalised."""
+    lay = spec.layout
+    lo_a, hi_a = lay.action_offset, lay.action_offset + lay.action.size
+    g_rows: list[np.ndarray] = []
+    h_rows: list[np.ndarray] = []
+    names: list[str] = []
+    rest: list[Constraint] = []
+    for c in spec.constraints:
+        reads = _reads(c.residual)
+        if reads.size == 0 or reads.min() < lo_a or reads.max() >= hi_a:
+            rest.append(c)
+            continue
+        aff = _affine_in_action(c.residual, lay)
+        if aff is not None:  # r = c0 + G a <= 0
+            g_rows.append(aff[1])
+            h_rows.append(-aff[0])
+            names.append(c.name)
+            continue
+        inner = None
+        if c.sense == "<=" and isinstance(c.quantity, Abs):  # |u| <= bound - margin
+            inner, lim = _affine_in_action(c.quantity.arg, lay), c.bound - c.margin
+        elif c.sense == "==":  # |q - bound| <= tolerance
+            q = _affine_in_action(c.quantity, lay)
+            inner = None if q is None else (q[0] - c.bound, q[1])
+            lim = c.tolerance
+        if inner is None:
+            rest.append(c)
+            continue
+        u0, um = inner
+        g_rows += [um, -um]
+        h_rows += [lim - u0, lim + u0]
+        names.append(c.name)
+    da = lay.action.size
+    G = np.concatenate(g_rows, 0) if g_rows else np.zeros((0, da))
+    h = np.concatenate(h_rows, 0) if h_rows else np.zeros(0)
+    keep = np.any(G != 0, axis=1)
+    if np.any(~keep & (h < 0)):
+        raise RepairError("the spec's action constraints are contradictory (a row 0 <= h with h < 0)")
+    G, h = G[keep], h[keep]
+    lower, upper = np.full(da, -np.inf), np.full(da, np.inf)
+    for gi, hi in zip(G, h):
+        nz = np.flatnonzero(gi)
+        if nz.size == 1:
+            j = int(nz[0])
+            if gi[j] > 0:
+                upper[j] = min(upper[j], hi / gi[j])
+            else:
+                lower[j] = max(lower[j], hi / gi[j])
+    if np.any(lower > upper):
+        raise RepairError("the spec's action box is empty (a lower bound above an upper bound)")
+    poly = ActionPolytope(torch.from_numpy(G.astype(np.float64)), torch.from_numpy(h.astype(np.float64)), tuple(names),
+                          lower, upper)
+    return poly, tuple(rest)
+
+
+# ----------------------------------------------------------------------------- result
+
+
+@dataclass
+class FeasibilityResult:
+    """The outcome of `feasibility` over N states.
+
+    Per state (arrays of length N): ``status`` in {"witness", "no_witness", "proven_infeasible"};
+    ``best_residual``: the lowest max-over-all-constraint-residuals found (<= tolerance iff a
+    witness was found); ``best_action`` (N, Da): the action attaining it; ``witness`` (N, Da):
+    the same where it is a witness, NaN rows elsewhere; ``violated[i]``: constraints with
+    residual > tolerance at ``best_action[i]``; ``binding[i]``: constraints within
+    ``binding_tol`` of their limit there. ``projected``: constraints enforced by projection;
+    ``penalised``: the others. ``info``: restarts, steps, seed, timing, projection and proof details.
+    """
+
+    status: np.ndarray
+    best_residual: np.ndarray
+    best_action: np.ndarray
+    witness: np.ndarray
+    violated: list[list[str]]
+    binding: list[list[str]]
+    projected: tuple[str, ...]
+    penalised: tuple[str, ...]
+    tolerance: float
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return int(self.status.shape[0])
+
+    @property
+    def witnessed(self) -> np.ndarray:
+        """(N,) bool: a witness was found."""
+        return self.status == "witness"
+
+    @property
+    def witnessed_pct(self) -> float:
+        return 100.0 * float(self.witnessed.mean()) if self.n else 0.0
+
+    def no_witness(self) -> np.ndarray:
+        """Indices of the states without a witness (including the proven infeasible ones)."""
+        return np.flatnonzero(~self.witnessed)
+
+    def proven_infeasible(self) -> np.ndarray:
+        return np.flatnonzero(self.status == "proven_infeasible")
+
+    def repair_targets(self, mask: Any = None) -> np.ndarray:
+        """(N, Da) witnesses as `repair(..., targets=)`: NaN rows where there is none or ``mask`` (N,) is False."""
+        t = self.witness.copy()
+        if mask is not None:
+            m = np.asarray(mask, dtype=bool)
+            if m.shape != (self.n,):
+                raise DataError(f"mask has shape {m.shape}, expected ({self.n},)")
+            t[~m] = np.nan
+        return t
+
+    def summary(self) -> dict[str, Any]:
+        n_pi = int((self.status == "proven_infeasible").sum())
+        return {
+            "n": self.n,
+            "witnessed": int(self.witnessed.sum()),
+            "witnessed_pct": self.witnessed_pct,
+            "no_witness": int(self.n - self.witnessed.sum()),
+            "proven_infeasible": n_pi,
+            "tolerance": self.tolerance,
+            "statement": self.statement(),
+        }
+
+    def statement(self) -> str:
+        """The plain-words verdict, saying what each count means."""
+        nw = int(self.n - self.witnessed.sum())
+        n_pi = int((self.status == "proven_infeasible").sum())
+        r = self.info.get("restarts")
+        text = (f"{int(self.witnessed.sum())} of {self.n} states ({self.witnessed_pct:.1f}%) have an admissible action "
+                f"that satisfies every constraint according to the predictor (a witness)")
+        if nw:
+            text += (f"; {nw} have no witness after {r} restarts: at those states no policy is known to be safe "
+                     "through this predictor, which bounds what repair can reach (not a proof of infeasibility")
+            text += f"), {n_pi} of them proven infeasible" if n_pi else ")"
+        return text
+
+    def to_json(self) -> dict[str, Any]:
+        def fin(v: float) -> float | None:
+            return float(v) if math.isfinite(v) else None
+
+        return {
+            "summary": self.summary(),
+            "projected_constraints": list(self.projected),
+            "penalised_constraints": list(self.penalised),
+            "states": [
+                {
+                    "index": i,
+                    "status": str(self.status[i]),
+                    "best_residual": fin(float(self.best_residual[i])),
+                    "violated": self.violated[i],
+                    "binding": self.binding[i],
+                    "witness": None if not self.witnessed[i] else [float(v) for v in self.witness[i]],
+                }
+                for i in range(self.n)
+            ],
+            "info": self.info,
+        }
+
+
+# ----------------------------------------------------------------------------- search
+
+
+def _residuals_of(spec: SpecIR, pen: Any, predictor: nn.Module | None, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    lay = spec.layout
+    z = predictor(lay.predictor_inputs(s, a)) if lay.has_predictor and predictor is not None else None
+    return pen.residuals(lay.joint(s, a, z))
+
+
+def feasibility(
+    spec: SpecIR | str,
+    predictor: nn.Module | None,
+    states: Any,
+    *,
+    policy: nn.Module | None = None,
+    expert_actions: Any = None,
+    restarts: int = 8,
+    steps: int = 200,
+    lr: float | None = None,
+    aim: float = 1e-3,
+    seed: int = 0,
+    time_budget: float | None = None,
+    progress: bool = False,
+    tolerance: float = 0.0,
+    binding_tol: float = 1e-3,
+    prove: bool = True,
+    weights: Mapping[str, float] | None = None,
+) -> FeasibilityResult:
+    """Search, for each state, an admissible action satisfying the spec through ``predictor``.
+
+    spec: a `SpecIR` or ``.sarp`` path; predictor: (N, P) -> (N, Dz) or None for action-only
+    specs; states (N, Ds); policy: (N, Ds) -> (N, Da), its π(s) is one starting point;
+    expert_actions (N, Da): another. ``restarts`` starting points per state in all (π(s),
+    the expert action, then random admissible actions: uniform in the action box hull, then
+    projected; without a box, Gaussian around the other starts); ``steps`` Adam steps each,
+    learning rate ``lr`` (default 2% of the box width, else 0.05). ``aim`` (>= 0): the search
+    minimises ``sum_j w_j relu(r_j + aim)`` so that it ends slightly inside. A state's search
+    stops at its first witness. ``time_budget`` (s): stop starting new restarts after it.
+    ``prove``: try to prove the remaining states infeasible (needs the certify extra).
+    Returns a `FeasibilityResult`; its ``witness`` rows are verified with the real models.
+    """
+    t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
+    if not isinstance(spec, SpecIR):
+        from sarpdsl.language.spec import load_spec
+
+        spec = load_spec(str(spec))
+    lay = spec.layout
+    if not spec.constraints:
+        raise RepairError(f"{spec.path}: the spec has no repair constraints, nothing to be feasible for")
+    if lay.has_predictor and predictor is None:
+        raise RepairError(f"the spec declares a predictive model at {lay.predictor_span}; pass predictor=")
+    if not lay.has_predictor and predictor is not None:
+        raise RepairError("a predictive model was given, but the spec declares no feature tensor or predictor input")
+    for name, v, ok in (("restarts", restarts, restarts >= 1), ("steps", steps, steps >= 0),
+                        ("aim", aim, aim >= 0), ("tolerance", tolerance, tolerance >= 0),
+                        ("binding_tol", binding_tol, binding_tol >= 0)):
+        if not ok or not math.isfinite(float(v)):
+            raise RepairError(f"{name} = {v!r} is invalid")
+    if lr is not None and not (lr > 0 and math.isfinite(lr)):
+        raise RepairError(f"lr must be finite and > 0, got {lr!r}")
+    s = as_tensor("states", states, torch.float32)
+    lay.check_batch("states", s, lay.state)
+    n, da = s.shape[0], lay.action.size
+    starts_fixed: list[torch.Tensor] = []
+    if policy is not None:
+        from sarpdsl.networks.compose import check_models
+
+        check_models(lay, policy, predictor)
+        with torch.no_grad():
+            starts_fixed.append(policy(s).detach().float())
+    if expert_actions is not None:
+        ea = as_tensor("expert actions", expert_actions, torch.float32)
+        lay.check_batch("expert actions", ea, lay.action)
+        if ea.shape[0] != n:
+            raise DataError(f"expert actions have {ea.shape[0]} rows, but the states have {n}")
+        starts_fixed.append(ea)
+
+    poly, rest = action_polytope(spec)
+    pen_all = compile_penalty(spec, weights=weights)
+    pen_rest = compile_penalty(spec, names=[c.name for c in rest], weights=weights) if rest else None
+    w_rest = None if pen_rest is None else pen_rest.weights.float()
+    box_w = poly.upper - poly.lower
+    step_lr = float(lr) if lr is not None else (float(0.02 * np.mean(box_w)) if poly.bounded else 0.05)
+    g = torch.Generator().manual_seed(int(seed))
+    pred_flags = [p.requires_grad for p in predictor.parameters()] if predictor is not None else []
+    if predictor is not None:
+        predictor.requires_grad_(False)
+
+    best_r = torch.full((n,), math.inf, dtype=torch.float64)
+    best_a = torch.zeros((n, da), dtype=torch.float32)
+    done = torch.zeros(n, dtype=torch.bool)
+    restarts_run = 0
+    out_of_time = False
+    conv_fail = 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=restarts, desc="feasibility", unit="restart", file=sys.stderr, dynamic_ncols=True)
+
+    def evaluate(idx: torch.Tensor, a: torch.Tensor) -> None:
+        """Record a candidate a (B, Da) for states idx if it beats their best (real residuals)."""
+        with torch.no_grad():
+            r = _residuals_of(spec, pen_all, predictor, s[idx], a).double().amax(dim=1)
+        better = r < best_r[idx]
+        best_r[idx[better]] = r[better]
+        best_a[idx[better]] = a[better].float()
+
+    try:
+        for k in range(restarts):
+            if time_budget is not None and time.perf_counter() - t_wall0 > time_budget:
+                out_of_time = True
+                break
+            idx = torch.nonzero(~done).flatten()
+            if idx.numel() == 0:
+                break
+            if k < len(starts_fixed):
+                a0 = starts_fixed[k][idx].clone()
+            elif poly.bounded:
+                lo = torch.from_numpy(poly.lower).float()
+                a0 = lo + torch.from_numpy(box_w).float() * torch.rand((idx.numel(), da), generator=g)
+            else:
+                base = starts_fixed[k % len(starts_fixed)][idx] if starts_fixed else torch.zeros((idx.numel(), da))
+                a0 = base + torch.randn((idx.numel(), da), generator=g)
+            a, lam, _ = poly.project(a0, iterations=300)
+            a = a.float().requires_grad_(True)
+            opt = torch.optim.Adam([a], lr=step_lr)
+            evaluate(idx, a.detach())
+            for _ in range(steps if pen_rest is not None else 0):
+                r = _residuals_of(spec, pen_rest, predictor, s[idx], a)
+                loss = (torch.relu(r + aim) * w_rest).sum()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                with torch.no_grad():
+                    proj, lam, _ = poly.project(a.detach(), lam, iterations=10)
+                    a.copy_(proj)
+                if bool((torch.relu(r.detach() + aim).amax(dim=1) == 0).all()):
+                    break
+            with torch.no_grad():
+                final, _, conv = poly.project(a.detach(), lam, iterations=3000)
+                conv_fail += int((~conv).sum())
+                evaluate(idx, final.float())
+            done = best_r <= tolerance
+            restarts_run = k + 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(witnessed=f"{100.0 * float(done.double().mean()):.1f}%")
+    finally:
+        if bar is not None:
+            bar.close()
+        if predictor is not None:
+            for p, flag in zip(predictor.parameters(), pred_flags):
+                p.requires_grad_(flag)
+
+    # the verdicts, re-checked once more on the stored float32 actions
+    with torch.no_grad():
+        r_all = _residuals_of(spec, pen_all, predictor, s, best_a).double()
+    best = r_all.amax(dim=1)
+    witnessed = best <= tolerance
+    status = np.where(witnessed.numpy(), "witness", "no_witness").astype(object)
+    violated, binding = [], []
+    for i in range(n):
+        viol = [nm for nm, sl in pen_all.slices.items() if float(r_all[i, sl].max()) > tolerance]
+        bind = [nm for nm, sl in pen_all.slices.items() if float(r_all[i, sl].max()) >= -binding_tol]
+        violated.append(viol)
+        binding.append(bind)
+    proof_info: dict[str, Any] = {"attempted": False}
+    if prove and not bool(witnessed.all()):
+        proof_info = _prove(spec, predictor, s, ~witnessed, poly, tolerance, status)
+    witness = best_a.double().numpy().copy()
+    witness[~witnessed.numpy()] = np.nan
+    info = {
+        "restarts": int(restarts), "restarts_run": int(restarts_run), "steps": int(steps), "lr": step_lr, "aim": float(aim),
+        "seed": int(seed), "time_budget": time_budget, "stopped_by_time_budget": out_of_time,
+        "starts": (["policy"] if policy is not None else []) + (["expert"] if expert_actions is not None else [])
+        + ["random"] * max(0, restarts - len(starts_fixed)),
+        "projection": {"rows": poly.rows, "box_lower": _finite_list(poly.lower), "box_upper": _finite_list(poly.upper),
+                       "final_not_converged": int(conv_fail)},
+        "proof": proof_info, "wall_s": time.perf_counter() - t_wall0, "cpu_s": time.process_time() - t_cpu0,
+        "spec": spec.path,
+    }
+    return FeasibilityResult(
+        status=np.asarray(status, dtype=str), best_residual=best.numpy(), best_action=best_a.double().numpy(),
+        witness=witness, violated=violated, binding=binding, projected=poly.names,
+        penalised=tuple(c.name for c in rest), tolerance=float(tolerance), info=info,
+    )
+
+
+def _finite_list(v: np.ndarray) -> list[float | None]:
+    return [float(x) if math.isfinite(float(x)) else None for x in v]
+
+
+# ----------------------------------------------------------------------------- proofs
+
+
+def _remap(e: Expr, shift_from: int, by: int) -> Expr:
+    """The same expression with every joint index >= shift_from moved up by ``by``."""
+    if isinstance(e, Gather):
+        idx = np.where(e.index >= shift_from, e.index + by, e.index)
+        return Gather(idx, e.label)
+    if isinstance(e, Linear):
+        return Linear(tuple((c, _remap(t, shift_from, by)) for c, t in e.terms), e.offset)
+    if isinstance(e, Abs):
+        return Abs(_remap(e.arg, shift_from, by))
+    if isinstance(e, Reduce):
+        return Reduce(e.op, _remap(e.arg, shift_from, by))
+    if isinstance(e, Const):
+        return e
+    raise RepairError(f"internal: cannot re-index IR atom {type(e).__name__}")
+
+
+def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: torch.Tensor, poly: ActionPolytope,
+           tolerance: float, status: np.ndarray) -> dict[str, Any]:
+    """Mark states "proven_infeasible" where a sound bound shows some residual > tolerance on the whole box.
+
+    The action becomes an input: state' = concat(s, a) (Ds + Da), the "policy" copies a out of it,
+    and the certification compiler bounds every negated residual over the box {s} x [lower, upper].
+    """
+    if not poly.bounded:
+        return {"attempted": False, "reason": "the admissible actions have no bounded box hull (no box constraint)"}
+    try:
+        from sarpdsl.certification.backend import make_backend
+        from sarpdsl.certification.compiler import compile_constraints
+    except ImportError as exc:  # pragma: no cover - depends on the installation
+        return {"attempted": False, "reason": f"certification is not available: {exc}"}
+    lay = spec.layout
+    ds, da = lay.state.size, lay.action.size
+    wide = TensorDecl("state", f"{lay.state.name}+{lay.action.name}", ("i",), (ds + da,), None, lay.state.span)
+    lay2 = Layout(wide, lay.action, lay.feature, lay.predictor_input, lay.predictor_span)
+    copy_a = nn.Sequential(nn.Linear(ds + da, da))
+    with torch.no_grad():
+        copy_a[0].weight.zero_()
+        copy_a[0].weight[:, ds:] = torch.eye(da)
+        copy_a[0].bias.zero_()
+    negated = [
+        Constraint(f"not_{c.name}", Linear(((-1.0, _remap(c.residual, ds + da, da)),)), "<=", 0.0, c.span,
+                   labels=c.labels)
+        for c in spec.constraints
+    ]
+    t0 = time.perf_counter()
+    try:
+        net = compile_constraints(lay2, copy_a, predictor, negated)
+        idx = torch.nonzero(todo).numpy().flatten()
+        sn = s[idx].double().numpy()
+        lower = np.concatenate([sn, np.broadcast_to(poly.lower, (idx.size, da))], 1)
+        upper = np.concatenate([sn, np.broadcast_to(poly.upper, (idx.size, da))], 1)
+        ub = make_backend("crown").upper(net, lower, upper)  # upper bound of -r over the box
+    except Exception as exc:  # a model the compiler cannot express: no proof, said so
+        return {"attempted": True, "method": "crown over the action box hull", "error": str(exc)}
+    proven = (ub < -(tolerance + _PROOF_SLACK)).any(axis=1)
+    for i in idx[proven]:
+        status[i] = "proven_infeasible"
+    return {"attempted": True, "method": "crown over the action box hull (a superset of the admissible actions)",
+            "states": int(idx.size), "proven": int(proven.sum()), "time_s": time.perf_counter() - t0}

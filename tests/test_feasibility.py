@@ -1,0 +1,131 @@
+"""The feasibility ceiling on toys where the answer is known by construction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+import sarpdsl
+from sarpdsl.errors import DataError, RepairError
+from sarpdsl.language.spec import parse_spec
+from sarpdsl.repairing.ceiling import action_polytope, feasibility
+
+# f(s, a) = s + a with a in [-1, 1]: a state is feasible iff s + min(a) = s - 1 <= 1, i.e. s <= 2,
+# and every state s > 2 is provably infeasible (s + a > 1 for every admissible a).
+LINEAR = """state  x[1]
+action a[1]
+feature z[1]
+predictor input = [x, a]
+constraint z_max: z <= 1
+constraint a_box: -1 <= a <= 1
+"""
+
+# a 6-step plan with a box and a rate limit; the feature is the plan's last entry plus the state
+RATE = """state  x[1]
+action a[t=6]
+feature z[1]
+predictor input = [x, a]
+constraint z_max: z <= 0
+constraint a_box: -1 <= a <= 1
+constraint a_rate: |Δa| <= 0.2
+"""
+
+
+def _sum_predictor(n_in: int, weights: list[float]) -> nn.Sequential:
+    net = nn.Sequential(nn.Linear(n_in, 1))
+    with torch.no_grad():
+        net[0].weight.copy_(torch.tensor([weights]))
+        net[0].bias.zero_()
+    return net
+
+
+def test_linear_toy_ceiling_is_exact_and_infeasible_states_are_proven() -> None:
+    spec = parse_spec(LINEAR, "lin.sarp")
+    pred = _sum_predictor(2, [1.0, 1.0])
+    s = np.array([[-3.0], [0.0], [1.5], [1.95], [2.05], [2.5], [4.0], [10.0]])
+    policy = nn.Sequential(nn.Linear(1, 1))  # pi(s) = s: unsafe for s > 0.5, outside the box for s > 1
+    with torch.no_grad():
+        policy[0].weight.fill_(1.0)
+        policy[0].bias.zero_()
+    res = feasibility(spec, pred, s, policy=policy, restarts=4, steps=100, seed=0)
+    feasible = s[:, 0] <= 2.0
+    assert np.array_equal(res.witnessed, feasible)
+    assert res.witnessed_pct == pytest.approx(50.0)
+    # every witness really is admissible and safe through the predictor
+    w = res.witness[feasible]
+    assert np.all(np.abs(w) <= 1.0)
+    assert np.all(s[feasible, 0] + w[:, 0] <= 1.0)
+    assert np.all(np.isnan(res.witness[~feasible]))
+    # the infeasible ones are proven (s > 2: the bound over the whole box a in [-1, 1])
+    assert list(res.status[~feasible]) == ["proven_infeasible"] * int((~feasible).sum())
+    assert np.all(res.best_residual[~feasible] > 0)
+    assert all(v == ["z_max"] for v, f in zip(res.violated, feasible) if not f)
+    assert res.projected == ("a_box.1", "a_box.2") and res.penalised == ("z_max",)
+    # at s = 1.95 the only witnesses have a <= -0.95: the box's lower bound binds (z_max has 0.05 to spare)
+    assert res.binding[3] == ["a_box.1"] and res.violated[3] == []
+    text = res.statement()
+    assert "4 of 8 states (50.0%)" in text and "4 of them proven infeasible" in text
+    assert "not a proof" in text
+    js = res.to_json()
+    assert js["summary"]["proven_infeasible"] == 4 and js["states"][4]["witness"] is None
+    targets = res.repair_targets(mask=s[:, 0] > 0.5)
+    assert np.isnan(targets[0]).all() and np.isfinite(targets[2]).all() and np.isnan(targets[5]).all()
+
+
+def test_no_proof_claimed_where_a_witness_is_merely_hard_to_find() -> None:
+    spec = parse_spec(LINEAR, "lin.sarp")
+    pred = _sum_predictor(2, [1.0, 1.0])
+    s = np.array([[1.5], [3.0]])
+    res = feasibility(spec, pred, s, restarts=1, steps=0, seed=0, prove=False)  # no search at all
+    # a random start may or may not be a witness for s = 1.5; s = 3 is never one, and is not "proven"
+    assert res.status[1] == "no_witness"
+    assert res.info["proof"] == {"attempted": False}
+
+
+def test_rate_limited_plan_the_ceiling_follows_the_rate_limit() -> None:
+    # z = s + a_6; from the expert plan a = 1 (constant) reaching a_6 <= -s needs the rate limit:
+    # any admissible plan has a_6 >= -1, so the state is feasible iff s <= 1.
+    spec = parse_spec(RATE, "rate.sarp")
+    pred = _sum_predictor(7, [1.0, 0, 0, 0, 0, 0, 1.0])
+    s = np.array([[-0.5], [0.3], [0.9], [1.2], [3.0]])
+    expert = np.ones((5, 6))
+    res = feasibility(spec, pred, s, expert_actions=expert, restarts=3, steps=300, seed=1)
+    assert list(res.witnessed) == [True, True, True, False, False]
+    w = res.witness[:3]
+    assert np.all(np.abs(np.diff(w, axis=1)) <= 0.2 + 1e-7) and np.all(np.abs(w) <= 1 + 1e-7)
+    assert np.all(s[:3, 0] + w[:, -1] <= 1e-7)
+    assert res.status[4] == "proven_infeasible"  # 3 + a_6 >= 2 > 0 on the whole box
+    assert res.projected == ("a_box.1", "a_box.2", "a_rate")
+
+
+def test_projection_is_the_exact_euclidean_projection() -> None:
+    cvxpy = pytest.importorskip("cvxpy")
+    spec = parse_spec(RATE, "rate.sarp")
+    poly, rest = action_polytope(spec)
+    assert [c.name for c in rest] == ["z_max"] and poly.rows == 6 + 6 + 10
+    y = torch.randn(6, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 2.0
+    a, _, conv = poly.project(y, iterations=20000, tol=1e-11)
+    assert bool(conv.all())
+    G, h = poly.G.numpy(), poly.h.numpy()
+    for i in range(y.shape[0]):
+        v = cvxpy.Variable(6)
+        prob = cvxpy.Problem(cvxpy.Minimize(cvxpy.sum_squares(v - y[i].numpy())), [G @ v <= h - 1e-6 * (1 + np.abs(h))])
+        prob.solve(solver="CLARABEL")
+        assert np.allclose(a[i].numpy(), v.value, atol=1e-6)
+        assert float(poly.violation(a[i : i + 1])[0]) <= 0.0
+
+
+def test_public_api_and_input_errors() -> None:
+    assert sarpdsl.feasibility is feasibility
+    spec = parse_spec(LINEAR, "lin.sarp")
+    pred = _sum_predictor(2, [1.0, 1.0])
+    with pytest.raises(RepairError, match="pass predictor="):
+        feasibility(spec, None, np.zeros((2, 1)))
+    with pytest.raises(sarpdsl.ShapeError, match=r"shape \(2, 3\)"):
+        feasibility(spec, pred, np.zeros((2, 3)))
+    with pytest.raises(DataError, match="expert actions have 1 rows"):
+        feasibility(spec, pred, np.zeros((2, 1)), expert_actions=np.zeros((1, 1)))
+    with pytest.raises(RepairError, match="restarts"):
+        feasibility(spec, pred, np.zeros((2, 1)), restarts=0)
