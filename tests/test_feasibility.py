@@ -129,3 +129,30 @@ def test_public_api_and_input_errors() -> None:
         feasibility(spec, pred, np.zeros((2, 1)), expert_actions=np.zeros((1, 1)))
     with pytest.raises(RepairError, match="restarts"):
         feasibility(spec, pred, np.zeros((2, 1)), restarts=0)
+
+
+def test_cli_feasible_writes_json_and_html(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from sarpdsl.cli import main
+    from sarpdsl.networks.models import save_model
+
+    spec_path = tmp_path / "lin.sarp"
+    spec_path.write_text(LINEAR)
+    save_model(_sum_predictor(2, [1.0, 1.0]), tmp_path / "f.sarpmodel")
+    np.save(tmp_path / "s.npy", np.array([[0.0], [1.0], [3.0]]))
+    np.save(tmp_path / "a.npy", np.zeros((3, 1)))
+    out = tmp_path / "out"
+    code = main([ "feasible", str(spec_path), "--predictor", str(tmp_path / "f.sarpmodel"), "--samples",
+                  str(tmp_path / "s.npy"), "--expert", str(tmp_path / "a.npy"), "--out", str(out), "--restarts", "2",
+                  "--steps", "50", "--no-progress"])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "2/3 states with a witness (66.67%), 1 without, 1 proven infeasible" in text
+    body = json.loads((out / "feasibility.json").read_text())
+    assert body["summary"]["witnessed"] == 2 and body["states"][2]["status"] == "proven_infeasible"
+    assert "versions" in body["provenance"]
+    assert "Feasibility ceiling" in (out / "report.html").read_text()
+    code = main(["feasible", str(spec_path), "--predictor", str(tmp_path / "f.sarpmodel"), "--samples",
+                 str(tmp_path / "missing.npy"), "--out", str(out)])
+    assert code == 2 and "no such data file" in capsys.readouterr().err
