@@ -126,3 +126,33 @@ def test_loop_rejects_bad_inputs() -> None:
         repair_until_certified(spec, policy, None, states, rounds=0)
     with pytest.raises(DataError, match=r"expected \(N, 2\)"):
         repair_until_certified(spec, policy, None, states[:, :1], rounds=1)
+
+
+def test_loop_history_has_boxes_and_times_and_resumes_from_its_checkpoint(tmp_path: Any) -> None:
+    spec, policy, states = _toy()
+    ckpt = tmp_path / "loop.sarpckpt"
+    full = repair_until_certified(spec, policy, None, states, rounds=4, certify_options=CERTIFY_OPTIONS,
+                                  checkpoint=ckpt, **REPAIR_OPTIONS)
+    assert full.certified and full.rounds == len(full.history) >= 2
+    for e in full.history:
+        assert e["boxes"]["total"] >= 1 and e["time_s"] >= e["certify_s"]
+        assert e["added_states"] == e["added_counterexamples"] + e["added_unknown_samples"]
+    assert full.history[-1]["boxes"]["holds"] == full.history[-1]["boxes"]["total"]
+    assert full.summary()["rounds"] == full.rounds and "certificate" not in full.summary()
+    # resuming a finished loop repeats nothing and returns the same result
+    calls: list[int] = []
+
+    def counting(*args: Any, **kwargs: Any) -> Any:
+        calls.append(1)
+        return repair(*args, **kwargs)
+
+    again = repair_until_certified(spec, policy, None, states, rounds=4, certify_options=CERTIFY_OPTIONS,
+                                   checkpoint=ckpt, resume=True, repair_fn=counting, **REPAIR_OPTIONS)
+    assert calls == [] and again.certified and again.history == full.history
+    assert _action(again.policy, states).tolist() == _action(full.policy, states).tolist()
+    # a checkpoint of another loop is refused
+    from sarpdsl.errors import RepairError
+
+    with pytest.raises(RepairError, match="different repair-certify loop"):
+        repair_until_certified(spec, policy, None, states[:100], rounds=4, certify_options=CERTIFY_OPTIONS,
+                               checkpoint=ckpt, resume=True, **REPAIR_OPTIONS)

@@ -4,11 +4,19 @@ Each round repairs the *original* policy (so the result stays close to it; the p
 minimal-deviation repair) on the growing repair set, certifies the repaired policy, and
 adds every verified counterexample (one per violated root box and constraint) and,
 optionally, points sampled from UNKNOWN regions. It stops when every (constraint, domain)
-HOLDS, when the round budget is spent, or when a round finds nothing new to add.
+HOLDS, when the round budget or the time budget is spent, or when a round finds nothing new
+to add. With ``checkpoint`` the loop state (repair set, history, the last repaired policy and
+its certificate) is written atomically after every round, and ``resume=True`` continues after
+the last completed round. Ctrl-C during a round returns the last completed round's result
+with ``stop_reason="interrupted"`` (or re-raises when no round has completed).
 """
 
 from __future__ import annotations
 
+import copy
+import hashlib
+import json
+import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -19,7 +27,7 @@ import torch
 from torch import nn
 
 from sarpdsl.certification.certificate import Certificate
-from sarpdsl.errors import DataError
+from sarpdsl.errors import DataError, RepairError
 from sarpdsl.ir import SpecIR
 
 __all__ = ["LoopResult", "repair_until_certified"]
@@ -29,8 +37,11 @@ __all__ = ["LoopResult", "repair_until_certified"]
 class LoopResult:
     """``policy``: the last repaired policy; ``certificate``: its certificate; ``certified``: all HOLDS.
 
-    ``history``: one dict per round with keys round, repair_set, added_counterexamples,
-    added_unknown_samples, holds, violated, unknown, verdict, repair_safe, repair_s, certify_s.
+    ``rounds``: rounds run (repair + certify each). ``history``: one dict per round with keys
+    round, repair_set (states repaired on), added_counterexamples, added_unknown_samples,
+    added_states (their sum: what the next round adds), holds / violated / unknown (counts of
+    (constraint, domain) entries), verdict, boxes ({total, holds, violated, unknown} summed over
+    the entries: with one constraint, the root boxes), repair_safe, repair_s, certify_s, time_s.
     """
 
     policy: nn.Module
@@ -42,14 +53,13 @@ class LoopResult:
     repair_result: Any = None
     repair_states: np.ndarray | None = None
 
+    def summary(self) -> dict[str, Any]:
+        """The loop without the certificate: certified, rounds, stop_reason, history."""
+        return {"certified": self.certified, "rounds": self.rounds, "stop_reason": self.stop_reason,
+                "history": self.history}
+
     def to_json(self) -> dict[str, Any]:
-        return {
-            "certified": self.certified,
-            "rounds": self.rounds,
-            "stop_reason": self.stop_reason,
-            "history": self.history,
-            "certificate": self.certificate.to_json(),
-        }
+        return {**self.summary(), "certificate": self.certificate.to_json()}
 
 
 def _split_data(data: Any) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
@@ -93,6 +103,9 @@ def repair_until_certified(
     certify_options: Mapping[str, Any] | None = None,
     repair_fn: Callable[..., Any] | None = None,
     progress: bool = False,
+    time_budget: float | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    resume: bool = False,
     **repair_options: Any,
 ) -> LoopResult:
     """Repair and certify until every domain is certified or ``rounds`` rounds are spent.
@@ -104,6 +117,9 @@ def repair_until_certified(
     repair_fn: the repair engine (default `sarpdsl.repairing.sarp.repair`), called as
     ``repair_fn(spec, policy, predictor, data, seed=..., **repair_options)`` and returning an
     object with ``.policy`` and ``.safe``.
+    time_budget: seconds for the whole loop; no new round starts after it (a round is not cut).
+    checkpoint / resume: see the module docstring; a checkpoint of a different loop (spec,
+    models, data or options changed) is refused. progress: one line per round on stderr.
     """
     from sarpdsl.certification import certify
     if rounds < 1:
@@ -123,15 +139,75 @@ def repair_until_certified(
     cert: Certificate | None = None
     result: Any = None
     stop_reason = "round budget spent"
-    r = 0
-    for r in range(1, rounds + 1):
+    t_start = time.perf_counter()
+    ckpt = None if checkpoint is None else os.fspath(checkpoint)
+    if resume and ckpt is None:
+        raise DataError("resume=True needs a checkpoint path")
+    key = _loop_key(spec, policy, predictor, states, actions, samples, rounds, sample_unknown, unknown_per_region, seed,
+                    sorted(copt.items()), sorted((k, v) for k, v in repair_options.items() if k != "progress"))
+    start_round, finished, r = 1, False, 0
+    last_policy: nn.Module | None = None
+    if resume and ckpt is not None and os.path.isfile(ckpt):
+        from sarpdsl.repairing.checkpoint import load_checkpoint
+
+        body = load_checkpoint(ckpt)
+        if body.get("loop_key") != key:
+            raise RepairError(f"{ckpt}: the checkpoint belongs to a different repair-certify loop "
+                              "(spec, models, data or options changed); delete it or run without resume")
+        states = body["states"].numpy()
+        actions = None if body["actions"] is None else body["actions"].numpy()
+        history = json.loads(body["history"])
+        r = int(body["round"])
+        start_round = r + 1
+        stop_reason = str(body["stop_reason"])
+        finished = bool(body["finished"])
+        rng.bit_generator.state = json.loads(body["rng"])
+        last_policy = copy.deepcopy(policy)
+        last_policy.load_state_dict(body["policy"])
+        cert = Certificate.from_json(json.loads(body["certificate"]))
+        result = _Resumed(last_policy, bool(history[-1]["repair_safe"]) if history else False)
+
+    def save(finished_now: bool) -> None:
+        if ckpt is None or result is None or cert is None:
+            return
+        from sarpdsl.repairing.checkpoint import save_checkpoint
+
+        save_checkpoint(ckpt, {
+            "loop_key": key, "round": r, "states": torch.from_numpy(np.ascontiguousarray(states)),
+            "actions": None if actions is None else torch.from_numpy(np.ascontiguousarray(actions)),
+            "history": json.dumps(history), "stop_reason": stop_reason, "finished": finished_now,
+            "rng": json.dumps(rng.bit_generator.state),
+            "policy": {k: v.detach().clone() for k, v in result.policy.state_dict().items()},
+            "certificate": json.dumps(cert.to_json()),
+        })
+
+    for r in range(start_round, rounds + 1):
+        if finished:
+            r -= 1
+            break
+        if time_budget is not None and history and time.perf_counter() - t_start > time_budget:
+            r -= 1
+            stop_reason = "time budget spent"
+            break
         t0 = time.perf_counter()
         round_data: Any = states if actions is None else {"states": states, "actions": actions}
-        result = run_repair(spec, policy, predictor, round_data, seed=seed + r - 1, **repair_options)
-        t1 = time.perf_counter()
-        cert = certify(spec, result.policy, predictor, samples=samples, **copt)
+        try:
+            new_result = run_repair(spec, policy, predictor, round_data, seed=seed + r - 1, **repair_options)
+            if getattr(new_result, "interrupted", False):
+                raise KeyboardInterrupt
+            t1 = time.perf_counter()
+            new_cert = certify(spec, new_result.policy, predictor, samples=samples, **copt)
+        except KeyboardInterrupt:
+            if result is None:
+                raise
+            r -= 1
+            stop_reason = "interrupted"
+            break
+        result, cert = new_result, new_cert
         t2 = time.perf_counter()
         counts = {v: sum(1 for c in cert.constraints if c.verdict == v) for v in ("HOLDS", "VIOLATED", "UNKNOWN")}
+        boxes = {k: int(sum(int(c.boxes.get(k, 0)) for c in cert.constraints))
+                 for k in ("total", "holds", "violated", "unknown")}
         entry: dict[str, Any] = {
             "round": r,
             "repair_set": int(states.shape[0]),
@@ -139,19 +215,28 @@ def repair_until_certified(
             "violated": counts["VIOLATED"],
             "unknown": counts["UNKNOWN"],
             "verdict": cert.verdict,
+            "boxes": boxes,
             "repair_safe": bool(getattr(result, "safe", False)),
             "repair_s": t1 - t0,
             "certify_s": t2 - t1,
+            "time_s": t2 - t0,
             "added_counterexamples": 0,
             "added_unknown_samples": 0,
+            "added_states": 0,
         }
         history.append(entry)
         if progress:
-            print(f"round {r}: {cert.verdict} ({counts}), repair set {states.shape[0]}")
+            import sys
+
+            print(f"round {r}: {cert.verdict} (entries {counts}, boxes {boxes['holds']}/{boxes['total']} hold), "
+                  f"repair set {states.shape[0]}, {t2 - t0:.1f} s", file=sys.stderr)
         if cert.all_hold:
             stop_reason = "certified"
+            save(True)
             break
         if r == rounds:
+            stop_reason = "round budget spent"
+            save(True)
             break
         new = cert.box_counterexamples
         if new.shape[0] == 0:
@@ -165,8 +250,10 @@ def repair_until_certified(
         new = new.reshape(-1, ds)
         entry["added_counterexamples"] = int(new.shape[0] - added_unknown)
         entry["added_unknown_samples"] = int(added_unknown)
+        entry["added_states"] = int(new.shape[0])
         if new.shape[0] == 0:
             stop_reason = "nothing to add (UNKNOWN without counterexamples; try sample_unknown=True or a larger budget)"
+            save(True)
             break
         states = np.concatenate([states, new], 0)
         if actions is not None:
@@ -174,14 +261,37 @@ def repair_until_certified(
                 p0 = next(iter(policy.parameters()))
                 a_new = policy(torch.from_numpy(new).to(p0.dtype)).detach().cpu().numpy().astype(np.float64)
             actions = np.concatenate([actions, a_new], 0)
+        save(False)
     assert cert is not None and result is not None
     return LoopResult(
         policy=result.policy,
         certificate=cert,
         certified=cert.all_hold,
-        rounds=r,
+        rounds=len(history),
         stop_reason=stop_reason,
         history=history,
         repair_result=result,
         repair_states=states,
     )
+
+
+@dataclass
+class _Resumed:
+    """The repaired policy of the last completed round, restored from a loop checkpoint."""
+
+    policy: nn.Module
+    safe: bool
+
+
+def _loop_key(spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, states: np.ndarray,
+              actions: np.ndarray | None, samples: np.ndarray | None, *rest: Any) -> str:
+    """A hash of everything the loop's outcome depends on (the checkpoint's identity)."""
+    from sarpdsl.networks.models import model_hash
+
+    h = hashlib.sha256(spec.source.encode())
+    h.update(model_hash(policy).encode())  # type: ignore[arg-type]
+    h.update((model_hash(predictor) if predictor is not None else "none").encode())  # type: ignore[arg-type]
+    for arr in (states, actions, samples):
+        h.update(b"none" if arr is None else np.ascontiguousarray(np.asarray(arr, dtype=np.float64)).tobytes())
+    h.update(json.dumps([repr(x) for x in rest], sort_keys=True).encode())
+    return h.hexdigest()
