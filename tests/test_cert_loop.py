@@ -156,3 +156,43 @@ def test_loop_history_has_boxes_and_times_and_resumes_from_its_checkpoint(tmp_pa
     with pytest.raises(RepairError, match="different repair-certify loop"):
         repair_until_certified(spec, policy, None, states[:100], rounds=4, certify_options=CERTIFY_OPTIONS,
                                checkpoint=ckpt, resume=True, **REPAIR_OPTIONS)
+
+
+LOOP_SPEC = """state x[2]
+action a[1]
+constraint a_max: a <= 1
+certify box:
+    over x in [-1, 1]
+    ensure a_max
+"""
+
+
+def test_cli_repair_until_certified_reports_the_rounds(tmp_path: Any, capsys: Any) -> None:
+    import json
+
+    from sarpdsl.cli import main
+    from sarpdsl.networks.models import save_model
+
+    _, policy, states = _toy()
+    (tmp_path / "toy.sarp").write_text(LOOP_SPEC)
+    save_model(policy, tmp_path / "p.sarpmodel")
+    np.save(tmp_path / "s.npy", states)
+    out = tmp_path / "out"
+    argv = ["repair", str(tmp_path / "toy.sarp"), "--policy", str(tmp_path / "p.sarpmodel"), "--data",
+            str(tmp_path / "s.npy"), "--out", str(out), "--until-certified", "--rounds", "4", "--certify-time", "10",
+            "--margin", "0.05", "--epochs", "20", "--outer-iterations", "20", "--lr", "0.01", "--no-progress"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "round 1: repair set 256, VIOLATED" in text and "loop: certified after" in text
+    body = json.loads((out / "repair.json").read_text())
+    loop = body["loop"]
+    assert loop["certified"] and loop["rounds"] == len(loop["history"]) >= 2
+    assert loop["history"][0]["added_states"] >= 1
+    assert loop["history"][1]["repair_set"] == 256 + loop["history"][0]["added_states"]
+    cert = json.loads((out / "certificate.json").read_text())
+    assert cert["verdict"] == "HOLDS"
+    html = (out / "repair.html").read_text()
+    assert "Repair-certify loop" in html and "states added" in html
+    assert (out / "loop.sarpckpt").is_file()
+    assert main([*argv[:8], "--until-certified", "--rounds", "0"]) == 2
+    assert "--rounds must be >= 1" in capsys.readouterr().err

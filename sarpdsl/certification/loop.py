@@ -124,6 +124,7 @@ def repair_until_certified(
     from sarpdsl.certification import certify
     if rounds < 1:
         raise DataError(f"rounds must be >= 1, got {rounds}")
+    own_repair = repair_fn is None
     if repair_fn is None:
         from sarpdsl.repairing.sarp import repair as default_repair
         repair_fn = default_repair
@@ -192,7 +193,8 @@ def repair_until_certified(
         t0 = time.perf_counter()
         round_data: Any = states if actions is None else {"states": states, "actions": actions}
         try:
-            new_result = run_repair(spec, policy, predictor, round_data, seed=seed + r - 1, **repair_options)
+            extra = {"progress": progress} if own_repair else {}  # the default repair's own bar
+            new_result = run_repair(spec, policy, predictor, round_data, seed=seed + r - 1, **extra, **repair_options)
             if getattr(new_result, "interrupted", False):
                 raise KeyboardInterrupt
             t1 = time.perf_counter()

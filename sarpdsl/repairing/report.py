@@ -33,21 +33,26 @@ METRIC_HELP = {
 
 
 def report_json(result: RepairResult, spec: SpecIR, *, inputs: dict[str, Any] | None = None,
-                evaluation: dict[str, Any] | None = None) -> dict[str, Any]:
+                evaluation: dict[str, Any] | None = None, loop: dict[str, Any] | None = None) -> dict[str, Any]:
     """The JSON body of ``repair.json`` (stable top-level keys: format, spec, constraints, inputs,
-    result, evaluation, provenance). ``evaluation``: `sarpdsl.repairing.metrics.evaluate` on a held-out split, or None."""
+    result, evaluation, loop, provenance). ``evaluation``: `sarpdsl.repairing.metrics.evaluate` on a
+    held-out split, or None. ``loop``: `LoopResult.summary()` of a repair-certify loop, or None.
+    Each constraint entry has the weight and repair margin the repair used."""
+    pc = result.per_constraint
     return {
         "format": "sarpdsl-repair-report",
         "version": 1,
         "spec": spec.path,
         "constraints": [
             {"name": c.name, "count": c.count, "residual": str(c.residual)[:500], "threshold": c.threshold_text(),
-             "unit": c.unit, "weight": c.weight}
+             "unit": c.unit, "weight": pc.get(c.name, {}).get("weight", c.weight),
+             "repair_margin": pc.get(c.name, {}).get("margin", result.margin)}
             for c in spec.constraints
         ],
         "inputs": dict(inputs or {}),
         "result": result.to_dict(),
         "evaluation": None if evaluation is None else _jsonable(evaluation),
+        "loop": None if loop is None else _jsonable(loop),
         "provenance": provenance(result.config),
     }
 
@@ -80,9 +85,41 @@ def _plots(history: list[dict[str, Any]]) -> str:
     return loss_img + viol_img
 
 
+def _loop_section(loop: dict[str, Any]) -> str:
+    e = _html.esc
+    verdict = "HOLDS" if loop["certified"] else "not certified"
+    parts = ["<h2>Repair-certify loop</h2>",
+             f"<p>{e(verdict)} after {int(loop['rounds'])} round(s); stop reason <code>{e(loop['stop_reason'])}</code>. "
+             "Each round repairs the original policy on the repair set, certifies the spec's domains, and adds the "
+             "verified counterexamples (and any sampled UNKNOWN points) to the repair set. The policy in this "
+             "report is the last round's.</p>"]
+    rows = [[h["round"], h["repair_set"], h.get("added_states", h["added_counterexamples"]), h["verdict"], h["holds"],
+             h["violated"], h["unknown"], f"{h['boxes']['holds']}/{h['boxes']['total']}" if "boxes" in h else "-",
+             h["repair_s"], h["certify_s"], h.get("time_s", h["repair_s"] + h["certify_s"])] for h in loop["history"]]
+    parts.append(_html.table(["round", "repair set", "states added", "verdict", "HOLDS", "VIOLATED", "UNKNOWN",
+                              "boxes holding", "repair (s)", "certify (s)", "round (s)"], rows, left_cols=0))
+    return "\n".join(parts)
+
+
+def _margin_section(result: RepairResult) -> str:
+    pc = result.per_constraint
+    if not pc or all(d["margin"] == 0 for d in pc.values()):
+        return ""
+    rows = [[name, d["unit"] or "-", d["weight"], d["margin"], d["achieved_margin"], d["margin_violations"],
+             "reached" if d["margin_reached"] else "NOT reached"] for name, d in pc.items()]
+    short = result.margins_not_reached()
+    text = ("every constraint reached its margin on every repair sample" if not short else
+            f"not reached for {', '.join(short)}: those samples satisfy the constraint, but with less room than asked")
+    return ("<h2>Repair margins per constraint</h2>"
+            f"<p>Repair aims for residual &lt;= tolerance - margin, each constraint in its own unit; {_html.esc(text)}.</p>"
+            + _html.table(["constraint", "unit", "weight", "margin", "achieved margin (tolerance - max residual)",
+                           "samples short of the margin", "margin"], rows))
+
+
 def report_html(result: RepairResult, spec: SpecIR, *, inputs: dict[str, Any] | None = None,
-                evaluation: dict[str, Any] | None = None) -> str:
-    """A self-contained HTML report of one repair (``evaluation``: metrics on a held-out split)."""
+                evaluation: dict[str, Any] | None = None, loop: dict[str, Any] | None = None) -> str:
+    """A self-contained HTML report of one repair (``evaluation``: metrics on a held-out split;
+    ``loop``: `LoopResult.summary()` when the repair ran in the repair-certify loop)."""
     e = _html.esc
     m = result.metrics
     verdict = "HOLDS" if result.safe else "VIOLATED"
@@ -100,9 +137,12 @@ def report_html(result: RepairResult, spec: SpecIR, *, inputs: dict[str, Any] | 
     if not result.safe:
         parts.append('<p class="note">Some repair samples still violate the spec: do not deploy this policy as repaired. '
                      "Try more outer iterations, a larger time budget, or a different method.</p>")
-    if result.margin > 0:
+    if result.margin > 0 and len({d["margin"] for d in result.per_constraint.values()}) <= 1:
         parts.append(f"<p>Safety margin {result.margin:g}: {'reached' if result.margin_reached else 'not reached'} "
                      "on every repair sample (residual &lt;= tolerance - margin).</p>")
+    if loop is not None:
+        parts.append(_loop_section(loop))
+    parts.append(_margin_section(result))
     parts.append("<h2>Constraints</h2>")
     rows = []
     for c in spec.constraints:

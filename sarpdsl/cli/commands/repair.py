@@ -5,6 +5,14 @@ last, ``DIR/repair.json``; each atomically. ``--eval FILE`` also scores the repa
 split (same file format as ``--data``). ``DIR/checkpoint.sarpckpt`` is updated after every
 outer iteration; ``--resume`` continues from it. Exit status: 0 when the SafetyCheck passed,
 1 when it did not, 130 when interrupted (the best result so far is still written), 2 on errors.
+
+``--until-certified`` runs the repair-certify loop (`repair_until_certified`): repair, certify
+the spec's domains (``around samples`` boxes around ``--certify-samples``, default the repair
+states), add the counterexamples to the repair set, repeat, for at most ``--rounds`` rounds with
+``--certify-time`` seconds of certification per round. It also writes ``DIR/certificate.json``
+(the last round's certificate); the reports show every round. ``DIR/loop.sarpckpt`` is written
+after every round and ``--resume`` continues after the last completed one. Exit status then:
+0 when certified, 1 when not, 130 when interrupted.
 """
 
 from __future__ import annotations
@@ -24,7 +32,8 @@ NAME = "repair"
 HELP = "repair a policy so that the spec's constraints hold on the repair data (SARP)"
 
 CHECKPOINT_NAME = "checkpoint.sarpckpt"
-OUTPUT_NAMES = ("policy.sarpmodel", "repair.html", "repair.json")
+LOOP_CHECKPOINT_NAME = "loop.sarpckpt"
+OUTPUT_NAMES = ("policy.sarpmodel", "repair.html", "repair.json", "certificate.json")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,6 +55,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also repair perturbed states within ± eps (random samples or worst-case PGD)")
     p.add_argument("--eps", type=float, help="perturbation radius for --augment (default: the spec's around-samples eps)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--constraint-margin", action="append", default=[], metavar="NAME=VALUE",
+                   help="repair margin of one constraint, in its unit (repeatable; overrides the spec's)")
+    p.add_argument("--constraint-weight", action="append", default=[], metavar="NAME=VALUE",
+                   help="penalty weight of one constraint (repeatable; overrides the spec's)")
+    p.add_argument("--targets", metavar="T.npy",
+                   help="(N, Da) actions replacing pi_orig(s) in the distance term; NaN rows keep pi_orig(s) "
+                        "(e.g. the witnesses of `sarp feasible`)")
+    lp = p.add_argument_group("repair-certify loop")
+    lp.add_argument("--until-certified", action="store_true",
+                    help="repair, certify, add the counterexamples, repeat (see --rounds, --certify-time)")
+    lp.add_argument("--rounds", type=int, default=3, help="at most this many rounds (default 3)")
+    lp.add_argument("--certify-time", type=float, default=60.0, help="certification seconds per round (default 60)")
+    lp.add_argument("--certify-samples", metavar="FILE",
+                    help="states for the spec's `around samples` domains (default: the repair states)")
+    lp.add_argument("--certify-backend", default="auto", help="bound backend for the loop's certification")
     g = p.add_argument_group("repair options (override the spec's repair { } block)")
     for name in RepairOptions.field_names():
         default = getattr(RepairOptions(), name)
@@ -59,6 +83,21 @@ def _load(path: str) -> nn.Sequential:
     except ImportError:  # ONNX support not installed: the safe format only
         from sarpdsl.networks.models import load_model as load_any_model
     return load_any_model(path)
+
+
+def _pairs(items: list[str], flag: str) -> dict[str, float]:
+    from sarpdsl.errors import RepairError
+
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise RepairError(f"{flag} takes NAME=VALUE, got {item!r}")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError as exc:
+            raise RepairError(f"{flag} {item!r}: {value!r} is not a number") from exc
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -90,11 +129,26 @@ def run(args: argparse.Namespace) -> int:
     repair_data: dict[str, np.ndarray] = {"states": data["states"]}
     if "actions" in data:
         repair_data["actions"] = data["actions"]
-    result = repair(
-        spec, policy, predictor, repair_data, method=args.method, seed=args.seed, layers=args.layers,
-        bc_weight=args.bc_weight, augment=args.augment, eps=args.eps, progress=not args.no_progress,
-        checkpoint=None if args.method == "qp" else ckpt, resume=args.resume, **options,
-    )
+    per_constraint: dict[str, Any] = {}
+    if args.constraint_margin:
+        per_constraint["margins"] = _pairs(args.constraint_margin, "--constraint-margin")
+    if args.constraint_weight:
+        per_constraint["weights"] = _pairs(args.constraint_weight, "--constraint-weight")
+    if args.targets:
+        if args.until_certified:
+            from sarpdsl.errors import RepairError
+            raise RepairError("--targets cannot be combined with --until-certified (the repair set grows each round)")
+        per_constraint["targets"] = load_data(args.targets)["states"]  # a plain (N, Da) .npy array
+    loop = None
+    if args.until_certified:
+        loop = _run_loop(args, spec, policy, predictor, repair_data, out, options, per_constraint)
+        result = loop.repair_result
+    else:
+        result = repair(
+            spec, policy, predictor, repair_data, method=args.method, seed=args.seed, layers=args.layers,
+            bc_weight=args.bc_weight, augment=args.augment, eps=args.eps, progress=not args.no_progress,
+            checkpoint=None if args.method == "qp" else ckpt, resume=args.resume, **per_constraint, **options,
+        )
     if "features" in data:  # true future features: also the predicted-state side effect SE_state
         result.metrics = evaluate(spec, policy, result.policy, predictor, data["states"], data.get("actions"),
                                   data["features"], tolerance=result.tolerance)
@@ -104,9 +158,14 @@ def run(args: argparse.Namespace) -> int:
                               held_out.get("features"), tolerance=result.tolerance)
     inputs = {"spec": args.spec, "policy": args.policy, "predictor": args.predictor, "data": args.data,
               "n_samples": int(data["states"].shape[0]), "eval": args.eval_data}
+    loop_body = None if loop is None else loop.summary()
     save_model(result.policy, out / "policy.sarpmodel")
-    atomic_write_bytes(out / "repair.html", report_html(result, spec, inputs=inputs, evaluation=evaluation).encode())
-    body = report_json(result, spec, inputs=inputs, evaluation=evaluation)
+    if loop is not None:
+        atomic_write_bytes(out / "certificate.json",
+                           (json.dumps(loop.certificate.to_json(), indent=1, allow_nan=False) + "\n").encode())
+    atomic_write_bytes(out / "repair.html",
+                       report_html(result, spec, inputs=inputs, evaluation=evaluation, loop=loop_body).encode())
+    body = report_json(result, spec, inputs=inputs, evaluation=evaluation, loop=loop_body)
     atomic_write_bytes(out / "repair.json", (json.dumps(body, indent=1, allow_nan=False) + "\n").encode())
     status = "PASSED" if result.safe else "FAILED"
     print(f"SafetyCheck {status} on {result.metrics['n']} repair samples (tolerance {result.tolerance:g}): "
@@ -117,8 +176,54 @@ def run(args: argparse.Namespace) -> int:
         e_text = "n/a" if evaluation["E"] is None else f"{evaluation['E']:.2f}%"
         print(f"evaluation split ({evaluation['n']} samples): {evaluation['safe_pct_before']:.2f}% -> "
               f"{evaluation['safe_pct_after']:.2f}% safe, efficacy E = {e_text}, {evaluation['newly_unsafe']} newly unsafe")
-    print(f"wrote {out / 'policy.sarpmodel'}, {out / 'repair.json'}, {out / 'repair.html'}")
+    if loop is not None:
+        for h in loop.history:
+            print(f"round {h['round']}: repair set {h['repair_set']}, {h['verdict']} (entries {h['holds']} HOLDS, "
+                  f"{h['violated']} VIOLATED, {h['unknown']} UNKNOWN; boxes {h['boxes']['holds']}/{h['boxes']['total']} "
+                  f"hold), added {h['added_states']} states, {h['time_s']:.1f} s")
+        print(f"loop: {'certified' if loop.certified else 'not certified'} after {loop.rounds} rounds "
+              f"({loop.stop_reason})")
+    print(f"wrote {out / 'policy.sarpmodel'}, {out / 'repair.json'}, {out / 'repair.html'}"
+          + (f", {out / 'certificate.json'}" if loop is not None else ""))
+    if loop is not None:
+        if loop.stop_reason == "interrupted":
+            print(f"interrupted: the last completed round was written; continue with --resume "
+                  f"(checkpoint {out / LOOP_CHECKPOINT_NAME})", file=sys.stderr)
+            return 130
+        return 0 if loop.certified else 1
     if result.interrupted:
         print(f"interrupted: best result so far written; continue with --resume (checkpoint {ckpt})", file=sys.stderr)
         return 130
     return 0 if result.safe else 1
+
+
+def _run_loop(args: argparse.Namespace, spec: Any, policy: nn.Module, predictor: nn.Module | None,
+              repair_data: dict[str, np.ndarray], out: Path, options: dict[str, Any],
+              per_constraint: dict[str, Any]) -> Any:
+    """``--until-certified``: the repair-certify loop, checkpointed per round in DIR/loop.sarpckpt."""
+    from sarpdsl.certification.loop import repair_until_certified
+    from sarpdsl.errors import RepairError
+    from sarpdsl.repairing.sarp import RepairResult, load_data
+
+    if args.rounds < 1:
+        raise RepairError(f"--rounds must be >= 1, got {args.rounds}")
+    if not args.certify_time > 0:
+        raise RepairError(f"--certify-time must be > 0 seconds, got {args.certify_time}")
+    samples = load_data(args.certify_samples)["states"] if args.certify_samples else repair_data["states"]
+    ckpt = out / LOOP_CHECKPOINT_NAME
+    if not args.resume and ckpt.exists():
+        ckpt.unlink()
+    kw: dict[str, Any] = dict(
+        samples=samples, rounds=args.rounds, seed=args.seed, progress=not args.no_progress,
+        certify_options={"time_budget": float(args.certify_time), "backend": args.certify_backend},
+        checkpoint=ckpt, method=args.method, layers=args.layers, bc_weight=args.bc_weight, augment=args.augment,
+        eps=args.eps, **per_constraint, **options,
+    )
+    loop = repair_until_certified(spec, policy, predictor, repair_data, resume=args.resume, **kw)
+    if not isinstance(loop.repair_result, RepairResult):
+        # the checkpoint held a finished loop but not its repair report: run it again from the start
+        print("note: the loop checkpoint was complete but holds no repair report; running the loop again",
+              file=sys.stderr)
+        ckpt.unlink(missing_ok=True)
+        loop = repair_until_certified(spec, policy, predictor, repair_data, **kw)
+    return loop
