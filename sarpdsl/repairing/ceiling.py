@@ -423,9 +423,17 @@ def feasibility(
                 base = starts_fixed[k % len(starts_fixed)][idx] if starts_fixed else torch.zeros((idx.numel(), da))
                 a0 = base + torch.randn((idx.numel(), da), generator=g)
             a, lam, _ = poly.project(a0, iterations=300)
+            evaluate(idx, a.float())
+            open_ = best_r[idx] > tolerance  # a start that already is a witness needs no search
+            idx, a, lam = idx[open_], a[open_], lam[open_]
+            if idx.numel() == 0:
+                done = best_r <= tolerance
+                restarts_run = k + 1
+                if bar is not None:
+                    bar.update(1)
+                continue
             a = a.float().requires_grad_(True)
             opt = torch.optim.Adam([a], lr=step_lr)
-            evaluate(idx, a.detach())
             for _ in range(steps if pen_rest is not None else 0):
                 r = _residuals_of(spec, pen_rest, predictor, s[idx], a)
                 loss = (torch.relu(r + aim) * w_rest).sum()
