@@ -39,7 +39,8 @@ from sarpdsl.errors import DataError, ShapeError
 
 __all__ = [
     "H", "Q", "CHANNELS", "LIMB_CHANNELS", "FORCE_CHANNELS", "DATA_DIR", "Observation", "Walk", "Windows",
-    "load_walk", "window_walk", "load_windows", "split_holdout", "warp_walk", "sensor_noise", "state_channels",
+    "load_walk", "window_walk", "load_windows", "split_holdout",
+    "split_tune_heldout", "TUNE_FRAC", "warp_walk", "sensor_noise", "state_channels",
     "state_eps", "CERTIFY_EPS_SCALE", "certify_eps", "certify_domains", "predictor_inputs", "check_observation",
 ]
 
@@ -221,6 +222,21 @@ def split_holdout(windows: Windows, holdout_frac: float = 0.2) -> tuple[Windows,
     if fit.size < 2 or hold.size < 2:
         raise DataError(f"too few windows ({len(windows)}) to split off a holdout of {holdout_frac:.0%}")
     return windows.subset(fit), windows.subset(hold)
+
+
+TUNE_FRAC = 0.5
+
+
+def split_tune_heldout(windows: Windows, tune_frac: float = TUNE_FRAC) -> tuple[Windows, Windows]:
+    """The honest protocol's split of the validation windows by *time*: (tune, heldout).
+
+    ``tune`` = windows lying entirely in the first ``tune_frac`` of the rows (may be looked at
+    while choosing the recipe); ``heldout`` = windows starting after that cut (never looked at
+    while tuning). Windows straddling the cut are in neither, so no row is shared. On the
+    shipped validation walk (900 rows): 411 tune and 411 held-out windows.
+    """
+    tune, heldout = split_holdout(windows, 1.0 - tune_frac)
+    return tune, heldout
 
 
 def warp_walk(walk: Walk, speed: float = 1.0, force_scale: float = 1.0) -> Walk:

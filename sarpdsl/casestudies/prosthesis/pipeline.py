@@ -28,6 +28,7 @@ from sarpdsl.casestudies.prosthesis.data import (
     certify_eps,
     load_walk,
     sensor_noise,
+    split_tune_heldout,
     state_eps,
     warp_walk,
     window_walk,
@@ -41,19 +42,31 @@ from sarpdsl.casestudies.prosthesis.settings import (
     CASES,
     CERTIFY_SAMPLES,
     CERTIFY_TIME,
-    DEFAULT_SETTINGS,
+    DEFAULT_VARIANT,
+    FEASIBILITY_OPTIONS,
+    FEASIBILITY_QUICK,
+    GUARD_ANKLE_RANGE,
+    GUARD_ANKLE_RATE,
+    LOOP_CERTIFY_SAMPLES,
+    LOOP_CERTIFY_TIME,
+    LOOP_REPLAY_STATES,
+    LOOP_ROUNDS,
+    LOOP_TIME,
     PAPER_E,
     QUICK_CERTIFY_SAMPLES,
     QUICK_CERTIFY_TIME,
+    QUICK_LOOP,
     QUICK_REPAIR,
-    SPEC_FILES,
+    VARIANT_SETTINGS,
     CaseSettings,
+    check_variant,
     spec_path,
 )
 from sarpdsl.errors import DataError
 from sarpdsl.networks.models import model_hash, save_model
 
-__all__ = ["case_signals", "signal_summary", "table_row", "run_case", "run_demo"]
+__all__ = ["case_signals", "signal_summary", "table_row", "constraint_safe", "witness_search", "witness_scores",
+           "run_case", "run_demo", "eval_digest", "EVAL_DIGEST_KEYS"]
 
 
 def _sig_max(x: np.ndarray) -> np.ndarray:
@@ -78,13 +91,20 @@ def case_signals(policy: nn.Module, predictor: nn.Module, windows: Windows) -> d
 
 def signal_summary(sig: dict[str, np.ndarray]) -> dict[str, float]:
     """Open-loop side-effect digest of `case_signals` over the windows: the largest predicted
-    force and plan rate, and the share (%) of windows whose prediction reaches 50 or whose plan
-    changes by more than 5 deg in one step (both constraints are shown for every case)."""
+    force and plan rate, the share (%) of windows whose prediction reaches 50 or whose plan
+    changes by more than 5 deg in one step (both constraints are shown for every case), the
+    planned ankle range, and the share (%) of windows whose whole plan is inside the guards of
+    the guarded specs (ankle within `GUARD_ANKLE_RANGE`, |Δankle| <= `GUARD_ANKLE_RATE`)."""
+    lo, hi = GUARD_ANKLE_RANGE
+    inside = (sig["ankle"].min(axis=1) >= lo) & (sig["ankle"].max(axis=1) <= hi) & (sig["max_rate"] <= GUARD_ANKLE_RATE)
     return {
         "max_predicted_force": float(sig["max_force"].max()),
         "pct_windows_force_ge_50": 100.0 * float(np.mean(sig["max_force"] >= 50.0)),
         "max_plan_rate": float(sig["max_rate"].max()),
         "pct_windows_plan_rate_gt_5": 100.0 * float(np.mean(sig["max_rate"] > 5.0)),
+        "ankle_min": float(sig["ankle"].min()),
+        "ankle_max": float(sig["ankle"].max()),
+        "pct_windows_inside_guards": 100.0 * float(np.mean(inside)),
     }
 
 
@@ -112,6 +132,83 @@ def table_row(metrics: dict[str, Any], pressure_metrics: dict[str, Any]) -> dict
 
 
 
+def constraint_safe(spec: Any, policy: nn.Module, predictor: nn.Module, states: np.ndarray) -> dict[str, np.ndarray]:
+    """Per repair constraint of ``spec``, which of the (N, Ds) ``states`` satisfy it with the
+    policy's plan according to the predictor: {constraint name: (N,) bool, "all": (N,) bool}."""
+    from sarpdsl.networks.compose import joint_forward
+    from sarpdsl.repairing.metrics import safe_mask
+    from sarpdsl.repairing.penalty import compile_penalty
+
+    pen = compile_penalty(spec)
+    with torch.no_grad():
+        x = joint_forward(spec.layout, policy, predictor, torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32)))
+        r = pen.residuals(x)
+    out = {name: safe_mask(r[:, sl], 0.0).numpy() for name, sl in pen.slices.items()}
+    out["all"] = safe_mask(r, 0.0).numpy()
+    return out
+
+
+def witness_search(spec: Any, predictor: nn.Module, states: np.ndarray, expert_actions: np.ndarray | None,
+                   policy: nn.Module, seed: int, quick: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Feasibility witnesses (`sarpdsl.feasibility`) at the (M, Ds) ``states``:
+    -> (witnessed (M,) bool, witness actions (M, Da), NaN rows where none was found)."""
+    from sarpdsl import feasibility
+
+    da = spec.layout.action.size
+    if states.shape[0] == 0:
+        return np.zeros(0, dtype=bool), np.zeros((0, da))
+    res = feasibility(spec, predictor, states, policy=policy, expert_actions=expert_actions, seed=seed,
+                      **(FEASIBILITY_QUICK if quick else FEASIBILITY_OPTIONS))
+    wit = np.asarray(res.witnessed, dtype=bool)
+    acts = np.asarray(res.repair_targets, dtype=np.float64).reshape(states.shape[0], da)
+    return wit, acts
+
+
+def _split_block(spec: Any, pspec: Any, policy: nn.Module, repaired: nn.Module, predictor: nn.Module, w: Windows,
+                 witnessed: np.ndarray | None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Scores of one split: (JSON block, plot arrays). ``witnessed`` (N,) bool: a feasibility
+    witness exists at the window's state (None: not searched)."""
+    from sarpdsl.repairing.metrics import evaluate
+
+    m = evaluate(spec, policy, repaired, predictor, w.states, w.actions, w.features)
+    pm = m if pspec is spec else evaluate(pspec, policy, repaired, predictor, w.states, w.actions, w.features)
+    before, after = case_signals(policy, predictor, w), case_signals(repaired, predictor, w)
+    block: dict[str, Any] = {
+        "n": len(w),
+        "table": table_row(m, pm),
+        "metrics": m,
+        "E": m["E"],
+        "signals": {"original": signal_summary(before), "repaired": signal_summary(after)},
+    }
+    if pspec is not spec:  # the pressure limit alone, for comparison with the paper's E
+        block["E_pressure_only"] = pm["E"]
+    block.update(witness_scores(constraint_safe(spec, policy, predictor, w.states)["all"],
+                                constraint_safe(spec, repaired, predictor, w.states)["all"], witnessed))
+    return block, {"before": before, "after": after}
+
+
+def witness_scores(safe_before: np.ndarray, safe_after: np.ndarray, witnessed: np.ndarray | None) -> dict[str, Any]:
+    """``E_witnessed``: % of the unsafe-before windows *with a witness* that are safe after repair;
+    ``witnessed_pct``: % of the unsafe-before windows that have a witness (what any repair can
+    reach through this predictor); ``safe_after_unwitnessed_pct``: % of the unsafe-before windows
+    *without* a witness that are safe after repair (0 unless the search missed a witness).
+    All None when undefined (no unsafe window, or no search)."""
+    unsafe = ~safe_before
+    out: dict[str, Any] = {"n_unsafe_before": int(unsafe.sum()), "n_witnessed": None, "E_witnessed": None,
+                           "witnessed_pct": None, "safe_after_unwitnessed_pct": None}
+    if witnessed is None or not unsafe.any():
+        return out
+    w = unsafe & witnessed
+    nw = ~witnessed & unsafe
+    out["n_witnessed"] = int(w.sum())
+    out["witnessed_pct"] = 100.0 * float(w.sum()) / float(unsafe.sum())
+    if w.any():
+        out["E_witnessed"] = 100.0 * float((w & safe_after).sum()) / float(w.sum())
+    if nw.any():
+        out["safe_after_unwitnessed_pct"] = 100.0 * float((nw & safe_after).sum()) / float(nw.sum())
+    return out
+
+
 def run_case(
     case: str,
     policy: nn.Module,
@@ -119,6 +216,7 @@ def run_case(
     *,
     seed: int = 0,
     quick: bool = False,
+    variant: str = DEFAULT_VARIANT,
     settings: CaseSettings | None = None,
     train_walk: Walk | None = None,
     validation_walk: Walk | None = None,
@@ -129,31 +227,44 @@ def run_case(
     certify_eval_original: bool = True,
     do_certify: bool = True,
     do_replay: bool = True,
+    do_loop: bool = True,
+    do_feasibility: bool = True,
     checkpoint: str | Path | None = None,
     progress: bool = False,
 ) -> tuple[nn.Sequential, dict[str, Any], dict[str, Any]]:
-    """Repair one case on the train split and score it on validation (and on ``eval_walk``).
+    """Repair one case on the train split (inside the repair-certify loop) and score it.
 
-    Returns ``(repaired_policy, result, arrays)``: ``result`` is JSON-able (repair summary,
-    metrics on train / validation / eval, the Table II rows, certification digests, closed-loop
-    replay summaries); ``arrays`` holds numpy signals for the report's plots.
+    Returns ``(repaired_policy, result, arrays)``: ``result`` is JSON-able (repair and loop
+    summaries, metrics on train / validation / its tune and held-out halves / eval, the Table II
+    rows, witnessed efficacy, certification digests, closed-loop replay summaries); ``arrays``
+    holds numpy signals for the report's plots.
+    ``variant``: ``guarded`` (pressure cases repair against the specs with ankle guards) or
+    ``paper`` (the unguarded specs). ``do_loop``: run `repair_until_certified` (certify ± eps
+    boxes around train states, add counterexamples and violating closed-loop train-walk states,
+    repair again) instead of one repair. ``do_feasibility``: search feasibility witnesses for
+    the unsafe-before windows (E_witnessed, witnessed_pct).
     ``certify_eps8`` (8,): per-channel box half-width (default `certify_eps` of the train
     split's `sensor_noise`). A Ctrl-C during repair saves the checkpoint and re-raises
     KeyboardInterrupt (rerunning with the same ``checkpoint`` resumes).
     ``certify_eval_original=False`` certifies only the repaired policy around ``eval_walk`` states.
     """
+    from sarpdsl.certification.loop import repair_until_certified
     from sarpdsl.language.spec import load_spec
-    from sarpdsl.repairing.metrics import evaluate
     from sarpdsl.repairing.sarp import repair
+
     if case not in CASES:
         raise DataError(f"unknown prosthesis case {case!r}; expected one of {', '.join(CASES)}")
+    variant = check_variant(variant)
     obs = CASE_OBSERVATION[case]
-    st = settings if settings is not None else DEFAULT_SETTINGS[case]
-    spec = load_spec(str(spec_path(case)))
-    pspec = spec if case.startswith("pressure") else load_spec(str(spec_path("pressure_full")))
+    st = settings if settings is not None else VARIANT_SETTINGS[variant][case]
+    spec = load_spec(str(spec_path(case, variant)))
+    pspec = load_spec(str(spec_path(case if case.startswith("pressure") else "pressure_full", "paper")))
+    if pspec.path == spec.path:
+        pspec = spec
     tw = train_walk if train_walk is not None else load_walk("train")
     vw = validation_walk if validation_walk is not None else load_walk("validation")
     tr, va = window_walk(tw, obs), window_walk(vw, obs)
+    va_tune, va_held = split_tune_heldout(va)
     repair_sets = [tr] + [window_walk(warp_walk(tw, sp, fs), obs) for sp, fs in st.warps]
     s_rep = np.concatenate([w.states for w in repair_sets])
     a_rep = np.concatenate([w.actions for w in repair_sets])
@@ -163,32 +274,106 @@ def run_case(
     noise = sensor_noise(tw)
     if kwargs.get("augment", "none") != "none":
         kwargs["eps"] = state_eps(noise, obs, st.augment_eps_scale)
-    resume = checkpoint is not None and Path(checkpoint).is_file()
-    _progress(f"[{case}] repairing on {s_rep.shape[0]} states ({len(repair_sets)} walk variants)"
-              f"{' (resuming from its checkpoint)' if resume else ''} ...", progress)
-    sw = Stopwatch()
-    res = repair(
-        spec, policy, predictor, {"states": s_rep, "actions": a_rep}, seed=seed, progress=progress,
-        checkpoint=checkpoint, resume=resume, **kwargs,
-    )
-    repair_wall, repair_cpu = sw.wall_s, sw.cpu_s
-    if res.interrupted:  # the checkpoint holds the last finished outer iteration
-        raise KeyboardInterrupt
-    repaired = res.policy
     eps8 = certify_eps(noise) if certify_eps8 is None else np.asarray(certify_eps8, dtype=np.float64)
     cert_doms = certify_domains(spec, eps8, obs)
+    timing: dict[str, Any] = {}
 
-    def score(w: Windows) -> tuple[dict[str, Any], dict[str, Any]]:
-        m = evaluate(spec, policy, repaired, predictor, w.states, w.actions, w.features)
-        pm = m if pspec is spec else evaluate(pspec, policy, repaired, predictor, w.states, w.actions, w.features)
-        return m, pm
+    # repair targets from feasibility witnesses at the repair states whose original plan is unsafe
+    targets: np.ndarray | None = None
+    if st.witness_targets and do_feasibility:
+        sw = Stopwatch()
+        unsafe_rep = ~constraint_safe(spec, policy, predictor, s_rep)["all"]
+        _progress(f"[{case}] feasibility witnesses as repair targets at {int(unsafe_rep.sum())} unsafe repair states ...",
+                  progress)
+        wit_rep, acts_rep = witness_search(spec, predictor, s_rep[unsafe_rep], a_rep[unsafe_rep], policy, seed, quick)
+        targets = np.full(a_rep.shape, np.nan)
+        rows = np.flatnonzero(unsafe_rep)[wit_rep]
+        targets[rows] = acts_rep[wit_rep]
+        timing["witness_targets"] = sw.to_json() | {"rows": int(rows.size)}
 
-    m_tr, pm_tr = score(tr)
-    m_va, pm_va = score(va)
+    ckpt = None if checkpoint is None else Path(checkpoint)
+    round_log: list[dict[str, Any]] = []
+
+    def repair_round(spec_: Any, pol: nn.Module, pred: nn.Module | None, data: Any, seed: int = 0,
+                     **opts: Any) -> Any:
+        states = np.asarray(data["states"], dtype=np.float32)
+        key = hashlib.sha256(states.tobytes()).hexdigest()[:10]
+        ck = None if ckpt is None else ckpt.with_name(f"{ckpt.stem}_{key}{ckpt.suffix}")
+        resume = ck is not None and ck.is_file()
+        extra: dict[str, Any] = {}
+        if targets is not None:
+            extra["targets"] = np.concatenate([targets, np.full((states.shape[0] - targets.shape[0], targets.shape[1]),
+                                                                np.nan)])
+        _progress(f"[{case}] round {len(round_log) + 1}: repairing on {states.shape[0]} states "
+                  f"({len(repair_sets)} walk variants + added states){' (resuming from its checkpoint)' if resume else ''} ...",
+                  progress)
+        res = repair(spec_, pol, pred, {"states": states, "actions": np.asarray(data["actions"], dtype=np.float32)},
+                     seed=seed, progress=progress, checkpoint=ck, resume=resume, **extra, **opts)
+        if res.interrupted:  # the checkpoint holds the last finished outer iteration
+            raise KeyboardInterrupt
+        round_log.append({"repair_wall_s": res.elapsed, "repair_cpu_s": res.cpu_time, "repair_set": int(states.shape[0])})
+        return res
+
+    def replay_violations(pol: nn.Module) -> np.ndarray:
+        rp = closed_loop_replay(pol, predictor, tw, obs)
+        bad = np.flatnonzero(~constraint_safe(spec, pol, predictor, rp["states"])["all"])
+        pick = bad[subsample(bad.size, int(loop_cfg["replay_states"]))] if bad.size else bad
+        round_log[-1].update({"replay_steps": int(rp["states"].shape[0]), "replay_violating_steps": int(bad.size)})
+        return rp["states"][pick]
+
+    loop_cfg = QUICK_LOOP if quick else {"rounds": LOOP_ROUNDS, "certify_samples": LOOP_CERTIFY_SAMPLES,
+                                         "certify_time": LOOP_CERTIFY_TIME, "time": LOOP_TIME,
+                                         "replay_states": LOOP_REPLAY_STATES}
+    sw = Stopwatch()
+    data = {"states": s_rep, "actions": a_rep}
+    loop_out: dict[str, Any] | None = None
+    if do_loop:
+        loop_idx = subsample(len(tr), int(loop_cfg["certify_samples"]))
+        loop = repair_until_certified(
+            spec, policy, predictor, data, samples=tr.states[loop_idx], rounds=int(loop_cfg["rounds"]), seed=seed,
+            certify_options={"domains": cert_doms, "time_budget": float(loop_cfg["certify_time"])},
+            repair_fn=repair_round, extra_states=replay_violations if do_replay else None,
+            time_budget=float(loop_cfg["time"]), **kwargs)
+        res = loop.repair_result
+        repaired = res.policy
+        history = []
+        for k, h in enumerate(loop.history):
+            h = dict(h) | (round_log[k] if k < len(round_log) else {})
+            history.append(h)
+            _progress(f"[{case}] round {h['round']}: certificate on {loop_idx.size} train boxes {h['verdict']}, "
+                      f"+{h['added_counterexamples']} counterexamples, +{h['added_extra_states']} closed-loop states",
+                      progress)
+        loop_out = {"rounds": loop.rounds, "certified": loop.certified, "stop_reason": loop.stop_reason,
+                    "history": history, "certify_boxes": int(loop_idx.size), "certify_sample_rows": loop_idx.tolist(),
+                    "certify_time_budget_s": float(loop_cfg["certify_time"]), "max_rounds": int(loop_cfg["rounds"]),
+                    "time_budget_s": float(loop_cfg["time"]),
+                    "final_repair_set": int(loop.repair_states.shape[0]) if loop.repair_states is not None else None,
+                    "certificate": certify_summary(loop.certificate, loop_idx)}
+    else:
+        res = repair_round(spec, policy, predictor, data, seed=seed, **kwargs)
+        repaired = res.policy
+    timing["repair_loop"] = sw.to_json()
+
+    # feasibility witnesses at the unsafe-before windows of every scored split
+    def witnessed_for(w: Windows, name: str) -> np.ndarray | None:
+        if not do_feasibility:
+            return None
+        sw = Stopwatch()
+        unsafe = ~constraint_safe(spec, policy, predictor, w.states)["all"]
+        _progress(f"[{case}] feasibility search at {int(unsafe.sum())} unsafe-before {name} windows ...", progress)
+        wit = np.zeros(len(w), dtype=bool)
+        wit[unsafe] = witness_search(spec, predictor, w.states[unsafe], w.actions[unsafe], policy, seed, quick)[0]
+        timing[f"feasibility_{name}"] = sw.to_json()
+        return wit
+
+    wit_va = witnessed_for(va, "validation")
+    tune_rows = np.searchsorted(va.start, va_tune.start)
+    held_rows = np.searchsorted(va.start, va_held.start)
     result: dict[str, Any] = {
         "case": case,
+        "variant": variant,
         "title": CASE_TITLES[case],
-        "spec": SPEC_FILES[case],
+        "spec": spec_path(case, variant).name,
         "observation": obs,
         "paper_E": PAPER_E[case],
         "settings": {**st.to_json(), "quick_overrides": QUICK_REPAIR if quick else {}},
@@ -198,32 +383,45 @@ def run_case(
             "interrupted": res.interrupted,
             "outer_iterations": len(res.history),
             "best_iteration": res.best_iteration,
-            "n_repair_states": int(s_rep.shape[0]),
+            "n_repair_states": round_log[-1]["repair_set"],
+            "n_base_repair_states": int(s_rep.shape[0]),
             "violations_before": res.violations_before,
             "violations_after": res.violations_after,
             "max_residual_after": res.max_residual_after,
             "tolerance": res.tolerance,
             "margin": res.margin,
-            "wall_s": repair_wall,
-            "cpu_s": repair_cpu,
+            "per_constraint": getattr(res, "per_constraint", {}),
+            "wall_s": res.elapsed,
+            "cpu_s": res.cpu_time,
             "history": res.history,
         },
-        "train": {"table": table_row(m_tr, pm_tr), "metrics": m_tr},
-        "validation": {"table": table_row(m_va, pm_va), "metrics": m_va},
+    }
+    if loop_out is not None:
+        result["loop"] = loop_out
+    result["train"] = _split_block(spec, pspec, policy, repaired, predictor, tr, None)[0]
+    result["validation"], sig_va = _split_block(spec, pspec, policy, repaired, predictor, va, wit_va)
+    result["tune"] = _split_block(spec, pspec, policy, repaired, predictor, va_tune,
+                                  None if wit_va is None else wit_va[tune_rows])[0]
+    result["heldout"] = _split_block(spec, pspec, policy, repaired, predictor, va_held,
+                                     None if wit_va is None else wit_va[held_rows])[0]
+    result["protocol"] = {
+        "tune": f"the train split and validation windows in rows 0..{int(va_tune.start.max()) + H + Q - 1} "
+                f"({len(va_tune)} windows): may have been looked at while choosing the recipe",
+        "heldout": f"validation windows starting at row {int(va_held.start.min())} or later ({len(va_held)} windows): "
+                   "not looked at while tuning",
     }
     arrays: dict[str, Any] = {
-        "validation_before": case_signals(policy, predictor, va),
-        "validation_after": case_signals(repaired, predictor, va),
+        "validation_before": sig_va["before"],
+        "validation_after": sig_va["after"],
         "validation_expert_ankle": va.actions,
         "validation_true_forces": va.features.reshape(len(va), Q, 8)[:, :, 4:],
     }
-    result["validation"]["signals"] = {
-        "original": signal_summary(arrays["validation_before"]),
-        "repaired": signal_summary(arrays["validation_after"]),
-    }
     if do_certify:
+        sw = Stopwatch()
         result["certification"] = _certify_both(spec, cert_doms, policy, repaired, predictor, va.states,
                                                 certify_samples, certify_time_budget, seed, progress, case)
+        result["validation"].update(_verdict_keys(result["certification"]))
+        timing["certify_validation"] = sw.to_json()
     if do_replay:
         _progress(f"[{case}] closed-loop replay of the validation walk ...", progress)
         rp_orig = closed_loop_replay(policy, predictor, vw, obs)
@@ -232,14 +430,23 @@ def run_case(
         arrays["replay"] = {"original": rp_orig, "repaired": rp_rep, "recorded_ankle": vw.ankle[H:]}
     if eval_walk is not None:
         ev = window_walk(eval_walk, obs)
-        m_ev, pm_ev = score(ev)
-        ev_out: dict[str, Any] = {"table": table_row(m_ev, pm_ev), "metrics": m_ev, "n": len(ev)}
+        ev_out, _ = _split_block(spec, pspec, policy, repaired, predictor, ev, witnessed_for(ev, "eval"))
         if do_certify:
             ev_out["certification"] = _certify_both(spec, cert_doms, policy, repaired, predictor, ev.states,
                                                     certify_samples, certify_time_budget, seed, progress, f"{case}/eval",
                                                     original=certify_eval_original)
+            ev_out.update(_verdict_keys(ev_out["certification"]))
         result["eval"] = ev_out
+    result["timing"] = timing
     return repaired, result, arrays
+
+
+def _verdict_keys(cert: dict[str, Any]) -> dict[str, Any]:
+    """``certification_verdict`` (of the repaired policy) and its box counts summed over constraints."""
+    rep = cert["repaired"]
+    boxes = {k: sum(int(e["boxes"].get(k, 0)) for e in rep["entries"]) for k in ("holds", "violated", "unknown", "total")}
+    # a box HOLDS only if every constraint holds on it; the per-constraint sums are what is reported
+    return {"certification_verdict": rep["verdict"], "certification_boxes": boxes | {"n_boxes": rep["n_boxes"]}}
 
 
 def _certify_both(spec: Any, domains: list[Any], original_policy: nn.Module, repaired: nn.Module, predictor: nn.Module,
@@ -280,9 +487,16 @@ def run_demo(
     cases: Sequence[str] = CASES,
     certify_samples: int | None = None,
     certify_time_budget: float | None = None,
+    variant: str = DEFAULT_VARIANT,
+    loop: bool = True,
+    feasibility: bool = True,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Train, repair, certify and replay every case; write models and the report into ``out_dir``.
+
+    ``variant``: ``guarded`` (default: the pressure cases repair against the specs with ankle
+    guards) or ``paper`` (the paper's unguarded specs and recipe). ``loop``: each case runs the
+    repair-certify loop (`run_case`); ``feasibility``: witnessed efficacy per case.
 
     Writes ``report.json``, ``report.html`` (only once everything is done; both atomic), the
     trained models ``policy_<obs>.sarpmodel`` / ``predictor_<obs>.sarpmodel`` and the repaired
@@ -295,6 +509,7 @@ def run_demo(
     for c in cases:
         if c not in CASES:
             raise DataError(f"unknown prosthesis case {c!r}; expected one of {', '.join(CASES)}")
+    variant = check_variant(variant)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise DataError(f"{out}: the output path exists and is not a directory")
@@ -335,10 +550,11 @@ def run_demo(
         sw = Stopwatch()
         try:
             repaired, res, arr = run_case(
-                case, policy, predictor, seed=seed, quick=quick, train_walk=train_walk, validation_walk=val_walk,
-                eval_walk=eval_walk, certify_samples=n_cert, certify_time_budget=t_cert, certify_eps8=eps8,
-                do_certify=n_cert > 0, certify_eval_original=not quick,
-                checkpoint=work / _checkpoint_name(case, seed, quick, policy, predictor),
+                case, policy, predictor, seed=seed, quick=quick, variant=variant, train_walk=train_walk,
+                validation_walk=val_walk, eval_walk=eval_walk, certify_samples=n_cert, certify_time_budget=t_cert,
+                certify_eps8=eps8, do_certify=n_cert > 0, certify_eval_original=not quick, do_loop=loop,
+                do_feasibility=feasibility,
+                checkpoint=work / _checkpoint_name(case, variant, seed, quick, policy, predictor),
                 progress=progress,
             )
         except KeyboardInterrupt:
@@ -349,13 +565,18 @@ def run_demo(
         results[case] = res
         arrays[case] = arr
         t = res["validation"]["table"]
-        _progress(f"[{case}] validation: E = {_pct(t['E'])}, safe {t['safe_pct_before']:.1f}% -> {t['safe_pct_after']:.1f}%, "
-                  f"newly unsafe {t['newly_unsafe']}", progress)
+        _progress(f"[{case}] validation: E = {_pct(t['E'])}, E_witnessed = {_pct(res['validation']['E_witnessed'])}, "
+                  f"safe {t['safe_pct_before']:.1f}% -> {t['safe_pct_after']:.1f}%, newly unsafe {t['newly_unsafe']}; "
+                  f"held-out half: E = {_pct(res['heldout']['E'])}, E_witnessed = {_pct(res['heldout']['E_witnessed'])}",
+                  progress)
     timing["total_wall_s"] = total.wall_s
     timing["total_cpu_s"] = total.cpu_s
     config = {
         "seed": seed,
         "quick": quick,
+        "variant": variant,
+        "loop": loop,
+        "feasibility": feasibility,
         "cases": list(cases),
         "H": H,
         "Q": Q,
@@ -364,7 +585,12 @@ def run_demo(
         "certify_eps_scale": CERTIFY_EPS_SCALE,
         "certify_eval_original": not quick,
         "eval_data": None if eval_data is None else str(eval_data),
-        "settings": {c: DEFAULT_SETTINGS[c].to_json() for c in cases},
+        "settings": {c: VARIANT_SETTINGS[variant][c].to_json() for c in cases},
+        "loop_settings": QUICK_LOOP if quick else {"rounds": LOOP_ROUNDS, "certify_samples": LOOP_CERTIFY_SAMPLES,
+                                                   "certify_time": LOOP_CERTIFY_TIME, "time": LOOP_TIME,
+                                                   "replay_states": LOOP_REPLAY_STATES},
+        "feasibility_options": FEASIBILITY_QUICK if quick else FEASIBILITY_OPTIONS,
+        "guards": {"ankle_range_deg": list(GUARD_ANKLE_RANGE), "ankle_rate_deg_per_step": GUARD_ANKLE_RATE},
         "train_config": (TrainConfig.quick() if quick else TrainConfig()).to_json(),
         "replay_gains": asdict(PDGains()),
     }
@@ -379,24 +605,32 @@ def run_demo(
         "provenance": provenance(config),
     }
     if eval_walk is not None:
-        report["eval"] = {
-            c: {k: results[c]["eval"]["table"][k] for k in
-                ("E", "RC_pressure", "RC_action", "SE_state", "SE_action", "safe_pct_before", "safe_pct_after")}
-            | {"n": results[c]["eval"]["n"],
-               "certification_verdict": results[c]["eval"].get("certification", {}).get("repaired", {}).get("verdict")}
-            for c in cases
-        }
+        report["eval"] = {c: eval_digest(results[c]["eval"]) for c in cases}
     write_report(out, report, arrays)
     return report
 
 
-def _checkpoint_name(case: str, seed: int, quick: bool, policy: nn.Module, predictor: nn.Module) -> str:
+EVAL_DIGEST_KEYS = ("E", "RC_pressure", "RC_action", "SE_state", "SE_action", "safe_pct_before", "safe_pct_after")
+
+
+def eval_digest(block: dict[str, Any]) -> dict[str, Any]:
+    """``eval.<case>`` of the report: the Table II keys, witnessed efficacy, both policies'
+    signals and the repaired policy's certificate verdict with box counts."""
+    out = {k: block["table"][k] for k in EVAL_DIGEST_KEYS} | {"n": block["n"]}
+    for k in ("E_witnessed", "witnessed_pct", "n_witnessed", "n_unsafe_before", "safe_after_unwitnessed_pct",
+              "E_pressure_only", "signals", "certification_verdict", "certification_boxes"):
+        out[k] = block.get(k)
+    return out
+
+
+def _checkpoint_name(case: str, variant: str, seed: int, quick: bool, policy: nn.Module, predictor: nn.Module) -> str:
     """Repair checkpoint file name, keyed by everything that shapes the repair: a changed recipe
-    or model starts a fresh repair instead of tripping over a stale checkpoint."""
-    st = DEFAULT_SETTINGS[case]
+    or model starts a fresh repair instead of tripping over a stale checkpoint. Each round of
+    the loop appends a hash of its repair set."""
+    st = VARIANT_SETTINGS[variant][case]
     key = json.dumps({"case": case, "seed": seed, "settings": st.to_json(), "quick": QUICK_REPAIR if quick else None,
                       "policy": model_hash(policy), "predictor": model_hash(predictor)}, sort_keys=True, default=str)
-    return f"repair_{case}_s{seed}{'_quick' if quick else ''}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.ckpt"
+    return f"repair_{case}_{variant}_s{seed}{'_quick' if quick else ''}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.ckpt"
 
 
 def _pct(v: float | None) -> str:

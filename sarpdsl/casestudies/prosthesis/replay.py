@@ -57,8 +57,9 @@ def closed_loop_replay(
       4. the next state row takes the *recorded* limb channels (the human's thigh and shank move
          as recorded) and the *predicted* forces of the first predicted step (in full
          observation the forces are fed back into the policy's state).
-    Returns arrays over the replayed steps (ankle command, executed ankle, one-step predicted
-    forces, horizon-maximum predicted force, plan rate) and a summary with
+    Returns arrays over the replayed steps (``states`` (n_steps, 10*C): what the policy saw;
+    ankle command, executed ankle, one-step predicted forces, horizon-maximum predicted force,
+    plan rate) and a summary with
     ``max_predicted_force`` (over every 30-step prediction), ``max_rolled_force`` (one-step
     predictions fed back), ``max_action_rate`` (|Δ executed ankle| per step),
     ``max_plan_rate`` (largest |Δ| inside any 30-step plan), and the share of steps whose
@@ -71,6 +72,7 @@ def closed_loop_replay(
     n_steps = walk.rows - H if steps is None else min(steps, walk.rows - H)
     theta = float(walk.ankle[H - 1])
     omega = float(walk.ankle[H - 1] - walk.ankle[H - 2])
+    states = np.empty((n_steps, H * c), dtype=np.float32)
     cmd = np.empty(n_steps)
     executed = np.empty(n_steps)
     rolled_force = np.empty((n_steps, 4))
@@ -79,6 +81,7 @@ def closed_loop_replay(
     for k in range(n_steps):
         t = H + k  # the row about to happen
         state = rows[t - H : t, :c].reshape(1, H * c).astype(np.float32)
+        states[k] = state[0]
         plan = policy(torch.from_numpy(state)).numpy()[0].astype(np.float64)
         plan_rate[k] = float(np.abs(np.diff(plan)).max())
         ankle_future = _pd_track(theta, omega, plan, g)
@@ -109,6 +112,7 @@ def closed_loop_replay(
     }
     return {
         "summary": summary,
+        "states": states,
         "ankle_command": cmd,
         "ankle_executed": executed,
         "rolled_force": rolled_force,

@@ -13,30 +13,48 @@ from typing import Any
 from sarpdsl.casestudies.prosthesis.data import Observation
 from sarpdsl.errors import DataError
 
-__all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
-           "CASE_TITLES", "SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES", "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES",
-           "QUICK_CERTIFY_TIME", "spec_path"]
+__all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SETTINGS", "GUARDED_CASE_SETTINGS",
+           "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
+           "CASE_TITLES", "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
+           "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
+           "LOOP_ROUNDS", "LOOP_CERTIFY_SAMPLES", "LOOP_CERTIFY_TIME", "LOOP_TIME", "LOOP_REPLAY_STATES", "QUICK_LOOP",
+           "FEASIBILITY_OPTIONS", "FEASIBILITY_QUICK",
+           "check_variant", "spec_path"]
 
 
 @dataclass(frozen=True)
 class CaseSettings:
     """How the demo repairs one case (keyword arguments of `sarpdsl.repairing.sarp.repair` and the repair set).
 
-    ``repair``: options passed to `sarpdsl.repairing.sarp.repair` (margin, augment, epochs, ...);
-    ``augment_eps_scale``: the ± eps box for ``augment`` is this multiple of the estimated
-    per-channel sensor noise; ``warps``: (speed, force_scale) variations of the train walk
-    (`warp_walk`) added to the repair set, so that repair sees more than one stretch of gait.
+    ``repair``: options passed to `sarpdsl.repairing.sarp.repair` (margin, per-constraint
+    ``margins``, augment, epochs, ...); ``augment_eps_scale``: the ± eps box for ``augment`` is
+    this multiple of the estimated per-channel sensor noise; ``warps``: (speed, force_scale)
+    variations of the train walk (`warp_walk`) added to the repair set, so that repair sees more
+    than one stretch of gait; ``witness_targets``: at repair states where the original plan is
+    unsafe, pull the policy towards the feasibility witness instead of the original plan.
     """
 
     repair: dict[str, Any]
     augment_eps_scale: float = 0.0
     warps: tuple[tuple[float, float], ...] = ()
+    witness_targets: bool = False
 
     def to_json(self) -> dict[str, Any]:
-        return {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
+        out = {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
+        if self.witness_targets:  # only when set, so that older checkpoint names stay valid
+            out["witness_targets"] = True
+        return out
 
 
-# The robust recipe (benchmarks/bench_repair_generalization.py; tuned on seeds 0-2, checked on 3, 4):
+# How the recipes were chosen, honestly. The *paper* recipe below (lr, margins, PGD boxes, warps)
+# came from benchmarks/bench_repair_generalization.py, which compared candidates by their E on the
+# whole validation split for seeds 0-2 (checked on seeds 3, 4). Validation numbers of that recipe
+# are therefore in-sample. The *guarded* recipe was chosen on the tuning part only: the train
+# split and the first half of validation (`data.split_tune_heldout`); the second half of
+# validation was not looked at until the recipe was fixed, and is reported separately
+# (`cases.<case>.heldout`).
+#
+# Paper recipe, as measured then:
 # * lr 1e-4 instead of the spec default 1e-3, which overshoots on these policies: after the first
 #   outer iteration (mu = 5) the action-rate policy (seed 0) had 293 violating train windows
 #   (111 before) and a mean squared action change of 436 deg^2; at 1e-4: 71 and 4;
@@ -47,15 +65,45 @@ class CaseSettings:
 # * action rate also repairs time-stretched copies of the train walk (speed 0.9 and 1.1).
 # Smaller margins / boxes left some validation windows unsafe (pressure_full margin 3: E 99.1% on
 # seed 0; pressure_partial margin 2, 4 x noise: E 99.5% on seed 0); larger ones raise SE_action.
-DEFAULT_SETTINGS: dict[str, CaseSettings] = {
+PAPER_CASE_SETTINGS: dict[str, CaseSettings] = {
     "pressure_full": CaseSettings(repair={"lr": 1e-4, "margin": 5.0, "augment": "pgd"}, augment_eps_scale=12.0),
     "pressure_partial": CaseSettings(repair={"lr": 1e-4, "margin": 3.0, "augment": "pgd"}, augment_eps_scale=6.0),
     "action_rate": CaseSettings(repair={"lr": 1e-4, "margin": 2.0, "augment": "pgd"}, augment_eps_scale=2.0,
                                 warps=((0.9, 1.0), (1.1, 1.0))),
 }
+# Guarded recipe: the pressure cases repair against the guarded specs, with a margin per
+# constraint in its own unit (force units for the pressure limit, degrees for the guards).
+GUARDED_CASE_SETTINGS: dict[str, CaseSettings] = {
+    "pressure_full": CaseSettings(
+        repair={"lr": 1e-4, "margins": {"pressure_limit": 5.0, "ankle_range": 1.0, "ankle_rate": 0.5}, "augment": "pgd"},
+        augment_eps_scale=12.0),
+    "pressure_partial": CaseSettings(
+        repair={"lr": 1e-4, "margins": {"pressure_limit": 3.0, "ankle_range": 1.0, "ankle_rate": 0.5}, "augment": "pgd"},
+        augment_eps_scale=6.0),
+    "action_rate": PAPER_CASE_SETTINGS["action_rate"],
+}
+VARIANTS = ("guarded", "paper")
+DEFAULT_VARIANT = "guarded"
+VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {"guarded": GUARDED_CASE_SETTINGS, "paper": PAPER_CASE_SETTINGS}
+DEFAULT_SETTINGS = VARIANT_SETTINGS[DEFAULT_VARIANT]
 PAPER_SETTINGS = CaseSettings(repair={})
 """The plain paper loop (the spec's repair defaults: no margin, no augmentation, lr 1e-3): the baseline."""
 QUICK_REPAIR = {"outer_iterations": 3, "epochs": 2}
+
+# The guards of the guarded specs (kept in step with specs/prosthesis_pressure_*_guarded.sarp by
+# tests/test_prosthesis_data.py); every case reports the share of plans inside them.
+GUARD_ANKLE_RANGE = (-20.0, 70.0)
+GUARD_ANKLE_RATE = 8.0
+
+# The repair-certify loop of every case (`repair_until_certified`): certify ± sigma boxes around
+# LOOP_CERTIFY_SAMPLES evenly spaced repair (train) states, LOOP_CERTIFY_TIME seconds per round,
+# add the counterexamples and the closed-loop train-walk states that break the spec (at most
+# LOOP_REPLAY_STATES), repair again; at most LOOP_ROUNDS rounds and LOOP_TIME seconds per case.
+LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STATES = 3, 20, 8.0, 150.0, 100
+# Feasibility search (`sarpdsl.feasibility`) for E_witnessed and witness repair targets.
+FEASIBILITY_OPTIONS: dict[str, Any] = {}
+FEASIBILITY_QUICK: dict[str, Any] = {}
+QUICK_LOOP = {"rounds": 2, "certify_samples": 4, "certify_time": 2.0, "time": 60.0, "replay_states": 20}
 
 
 CASES = ("pressure_full", "pressure_partial", "action_rate")
@@ -65,11 +113,17 @@ CASE_TITLES = {
     "pressure_partial": "forces < 50, partial observation (limbs only)",
     "action_rate": "|Δankle| <= 5 deg per step, full observation",
 }
-SPEC_FILES = {
+SPEC_FILES = {  # the paper variant (unguarded)
     "pressure_full": "prosthesis_pressure_full.sarp",
     "pressure_partial": "prosthesis_pressure_partial.sarp",
     "action_rate": "prosthesis_action_rate.sarp",
 }
+GUARDED_SPEC_FILES = {
+    "pressure_full": "prosthesis_pressure_full_guarded.sarp",
+    "pressure_partial": "prosthesis_pressure_partial_guarded.sarp",
+    "action_rate": "prosthesis_action_rate.sarp",
+}
+VARIANT_SPEC_FILES = {"guarded": GUARDED_SPEC_FILES, "paper": SPEC_FILES}
 # How many evenly spaced validation (and eval) states get a ± eps certification box, and the
 # certification wall-clock budget per policy and split (full run / --quick).
 CERTIFY_SAMPLES, CERTIFY_TIME = 50, 15.0
@@ -78,14 +132,22 @@ QUICK_CERTIFY_SAMPLES, QUICK_CERTIFY_TIME = 4, 3.0
 PAPER_E = {"pressure_full": 99.0, "pressure_partial": 100.0, "action_rate": 99.0}
 
 
-def spec_path(case: str) -> Path:
-    """The case's ``.sarp`` file: the copy packaged in the wheel (``sarpdsl/_specs``) if present,
-    else the repository's ``specs/`` folder (editable installs)."""
+def check_variant(variant: str) -> str:
+    if variant not in VARIANTS:
+        raise DataError(f"unknown prosthesis variant {variant!r}; expected one of {', '.join(VARIANTS)}")
+    return variant
+
+
+def spec_path(case: str, variant: str = "paper") -> Path:
+    """The case's ``.sarp`` file in ``variant`` (``paper``: the unguarded specs; ``guarded``: the
+    pressure cases with the ankle guards): the copy packaged in the wheel (``sarpdsl/_specs``) if
+    present, else the repository's ``specs/`` folder (editable installs)."""
     if case not in SPEC_FILES:
         raise DataError(f"unknown prosthesis case {case!r}; expected one of {', '.join(CASES)}")
+    name = VARIANT_SPEC_FILES[check_variant(variant)][case]
     pkg = Path(__file__).resolve().parents[2]
     for d in (pkg / "_specs", pkg.parent / "specs"):
-        p = d / SPEC_FILES[case]
+        p = d / name
         if p.is_file():
             return p
-    raise DataError(f"cannot find {SPEC_FILES[case]} (looked in {pkg / '_specs'} and {pkg.parent / 'specs'})")
+    raise DataError(f"cannot find {name} (looked in {pkg / '_specs'} and {pkg.parent / 'specs'})")

@@ -31,6 +31,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--certify-time", type=float, default=None, metavar="SECONDS",
                         help="time budget (s) of the certification splitting phase, per policy and split "
                              "(default 15; 3 with --quick)")
+    parser.add_argument("--variant", choices=("guarded", "paper"), default="guarded",
+                        help="guarded (default): the pressure cases repair against specs with ankle guards taken from the "
+                             "expert's plans; paper: the paper's unguarded specs, for comparison")
+    parser.add_argument("--no-loop", action="store_true",
+                        help="one repair per case instead of the repair-certify loop (faster; no counterexample feedback)")
+    parser.add_argument("--no-feasibility", action="store_true",
+                        help="skip the feasibility search (no E_witnessed / witnessed_pct)")
     parser.add_argument("--no-progress", action="store_true", help="do not print progress to stderr")
 
 
@@ -45,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = run_demo(
             out, seed=args.seed, quick=args.quick, eval_data=args.eval_data, cases=cases,
-            certify_samples=args.certify_samples, certify_time_budget=args.certify_time, progress=not args.no_progress,
+            certify_samples=args.certify_samples, certify_time_budget=args.certify_time, variant=args.variant,
+            loop=not args.no_loop, feasibility=not args.no_feasibility, progress=not args.no_progress,
         )
     except KeyboardInterrupt:
         # trained models and repair checkpoints already on disk are reused by the same command
@@ -56,8 +64,14 @@ def run(args: argparse.Namespace) -> int:
         t = res["validation"]["table"]
         e = "n/a" if t["E"] is None else f"{t['E']:.2f}%"
         cert = res.get("certification", {}).get("repaired", {}).get("verdict", "not run")
+        hv = res["heldout"]
+        eh = "n/a" if hv["E"] is None else f"{hv['E']:.2f}%"
+        ew = "n/a" if hv.get("E_witnessed") is None else f"{hv['E_witnessed']:.2f}%"
+        loop = res.get("loop")
+        rounds = f"  loop: {loop['rounds']} round(s), certified on train boxes: {loop['certified']}" if loop else ""
         print(f"  {case:17s} validation E = {e:8s} safe {t['safe_pct_before']:5.1f}% -> {t['safe_pct_after']:5.1f}%  "
-              f"newly unsafe {t['newly_unsafe']}  certificate (repaired, ± eps boxes): {cert}")
+              f"newly unsafe {t['newly_unsafe']}  held-out E = {eh}, E_witnessed = {ew}  "
+              f"certificate (repaired, ± eps boxes): {cert}{rounds}")
     if args.quick:
         print("note: --quick runs at CI scale; its numbers are not representative", file=sys.stderr)
     return 0
