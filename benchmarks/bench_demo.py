@@ -4,6 +4,8 @@
     .venv/bin/python benchmarks/bench_demo.py --seeds 0 1 2   # a cold run per seed, warm rerun of the first
     .venv/bin/python benchmarks/bench_demo.py --predictor-study   # predictor variants -> bench_predictor_study.json
 
+    .venv/bin/python benchmarks/bench_demo.py --seeds 0 1 2 --no-warm --variant guarded
+
 Runs exactly what ``sarp demo prosthesis --out DIR`` runs (`sarpdsl.casestudies.prosthesis.run_demo`):
 training, repair, certification, closed-loop replay, report. "Cold" deletes DIR first (no trained
 models, no repair checkpoints); "warm" reruns into the same DIR (training and repair come from the
@@ -54,17 +56,33 @@ def _loadavg() -> list[float] | None:
         return None
 
 
+_SPLIT_KEYS = ("E", "E_witnessed", "witnessed_pct", "n_unsafe_before", "n_witnessed", "E_pressure_only")
+
+
+def _split(block: dict[str, Any]) -> dict[str, Any]:
+    """One split's digest: the issue's keys plus both policies' plan signals."""
+    return {k: block.get(k) for k in _SPLIT_KEYS} | {"n": block["n"], "table": block["table"],
+                                                      "signals": block["signals"]}
+
+
 def _digest(report: dict[str, Any]) -> dict[str, Any]:
-    """Per case: validation/train tables, certification counts and seconds, replay maxima, repair info."""
+    """Per case: validation/train tables, tune/held-out digests, loop rounds, certification counts
+    and seconds, replay maxima, repair info."""
     out: dict[str, Any] = {}
     for case, res in report["cases"].items():
         d: dict[str, Any] = {
             "validation": res["validation"]["table"],
             "train": res["train"]["table"],
+            "splits": {k: _split(res[k]) for k in ("validation", "tune", "heldout")},
             "paper_E": res["paper_E"],
+            "case_timing": res.get("timing"),
             "repair": {k: res["repair"][k] for k in ("stop_reason", "safe_on_repair_set", "outer_iterations",
                                                       "n_repair_states", "wall_s", "cpu_s")},
         }
+        if "loop" in res:
+            lp = res["loop"]
+            d["loop"] = {k: lp[k] for k in ("rounds", "certified", "stop_reason", "certify_boxes", "final_repair_set")} | {
+                "history": lp["history"]}
         if "certification" in res:
             d["certification"] = {}
             for who in ("original", "repaired"):
@@ -84,11 +102,11 @@ def _digest(report: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _one(out: Path, seed: int, certify_samples: int | None, certify_time: float | None) -> dict[str, Any]:
+def _one(out: Path, seed: int, certify_samples: int | None, certify_time: float | None, variant: str) -> dict[str, Any]:
     t0, c0 = time.perf_counter(), time.process_time()
     load0 = _loadavg()
     report = P.run_demo(out, seed=seed, quick=False, certify_samples=certify_samples,
-                        certify_time_budget=certify_time, progress=True)
+                        certify_time_budget=certify_time, variant=variant, progress=True)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     stages = dict(report["timing"])
     for case, res in report["cases"].items():
@@ -148,12 +166,24 @@ def predictor_study(json_path: Path, seed: int) -> int:
     return 0
 
 
+def _holds_pct(case_digest: dict[str, Any]) -> float | None:
+    """% of the repaired policy's validation boxes x constraints that HOLD."""
+    c = case_digest.get("certification", {}).get("repaired")
+    if not c:
+        return None
+    total = c["holds"] + c["violated"] + c["unknown"]
+    return 100.0 * c["holds"] / total if total else None
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2 = the machine's cores)")
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench_demo"), help="work directory (deleted for cold runs)")
     ap.add_argument("--no-warm", action="store_true", help="skip the warm-cache rerun (of the first seed)")
+    ap.add_argument("--variant", choices=("guarded", "paper"), default="guarded")
+    ap.add_argument("--baseline", default=str(ROOT / "benchmarks" / "results" / "bench_demo_before_issue10.json"),
+                    help="an earlier bench_demo.json whose certificate box counts are shown next to the new ones")
     ap.add_argument("--certify-samples", type=int, default=None)
     ap.add_argument("--certify-time", type=float, default=None)
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "bench_demo.json"))
@@ -164,16 +194,18 @@ def main() -> int:
         return predictor_study(ROOT / "benchmarks" / "results" / "bench_predictor_study.json", args.seeds[0])
     torch.set_num_threads(args.threads)
     runs: list[dict[str, Any]] = []
+    baseline_path = Path(args.baseline)
+    baseline = json.loads(baseline_path.read_text())["runs"] if baseline_path.is_file() else []
     for seed in args.seeds:
         out = Path(args.out) / f"seed{seed}"
         if out.exists():
             shutil.rmtree(out)  # cold: no cached models, no repair checkpoints
         print(f"== seed {seed}: cold run", file=sys.stderr, flush=True)
-        cold = _one(out, seed, args.certify_samples, args.certify_time)
+        cold = _one(out, seed, args.certify_samples, args.certify_time, args.variant)
         entry: dict[str, Any] = {"seed": seed, "cold": cold}
         if not args.no_warm and seed == args.seeds[0]:
             print(f"== seed {seed}: warm run (cached training and repair)", file=sys.stderr, flush=True)
-            warm = _one(out, seed, args.certify_samples, args.certify_time)
+            warm = _one(out, seed, args.certify_samples, args.certify_time, args.variant)
             entry["warm"] = {k: warm[k] for k in ("wall_s", "cpu_s", "loadavg_before", "loadavg_after", "stages")}
             # the cache must reproduce the cold run's numbers exactly
             entry["warm_reproduces_cold"] = all(
@@ -192,12 +224,25 @@ def main() -> int:
             "validation_E_max": max(es_f) if es_f else None,
             "certificate_repaired_per_seed": [r["cold"]["cases"][case].get("certification", {}).get("repaired", {})
                                               .get("verdict") for r in runs],
+            "validation_boxes_holds_pct_per_seed": [_holds_pct(r["cold"]["cases"][case]) for r in runs],
+            "baseline_validation_boxes_holds_pct_per_seed": [_holds_pct(b["cold"]["cases"][case]) for b in baseline
+                                                             if case in b["cold"]["cases"]],
+            "loop_rounds_per_seed": [r["cold"]["cases"][case].get("loop", {}).get("rounds") for r in runs],
+            "loop_certified_per_seed": [r["cold"]["cases"][case].get("loop", {}).get("certified") for r in runs],
         }
+        for split in ("tune", "heldout", "validation"):
+            for k in ("E", "E_witnessed", "witnessed_pct"):
+                summary[case][f"{split}_{k}_per_seed"] = [r["cold"]["cases"][case]["splits"][split][k] for r in runs]
+            for who in ("original", "repaired"):
+                for k in ("pct_windows_inside_guards", "pct_windows_plan_rate_gt_5", "max_plan_rate"):
+                    summary[case][f"{split}_{who}_{k}_per_seed"] = [
+                        r["cold"]["cases"][case]["splits"][split]["signals"][who][k] for r in runs]
     cold_walls = [r["cold"]["wall_s"] for r in runs]
     config = {"seeds": args.seeds, "threads": args.threads, "cases": list(P.CASES),
               "certify_samples": args.certify_samples or P.CERTIFY_SAMPLES,
               "certify_time_budget_s": args.certify_time or P.CERTIFY_TIME,
-              "settings": {c: P.DEFAULT_SETTINGS[c].to_json() for c in P.CASES}}
+              "variant": args.variant, "baseline": str(baseline_path.relative_to(ROOT)) if baseline else None,
+              "settings": {c: P.VARIANT_SETTINGS[args.variant][c].to_json() for c in P.CASES}}
     result = {
         "benchmark": "bench_demo",
         "what": "sarp demo prosthesis (full scale, all three cases): train + repair + certify + replay + report",
@@ -218,8 +263,9 @@ def main() -> int:
     atomic_write_bytes(path, json.dumps(result, indent=1, default=float).encode())
     print(f"wrote {path}; cold wall {', '.join(f'{w:.0f}' for w in cold_walls)} s (budget {BUDGET_S:.0f} s)")
     for case, s in summary.items():
-        print(f"  {case:17s} validation E per seed {s['validation_E_per_seed']}  "
-              f"certificate {s['certificate_repaired_per_seed']}")
+        print(f"  {case:17s} held-out E {s['heldout_E_per_seed']} E_witnessed {s['heldout_E_witnessed_per_seed']} "
+              f"witnessed {s['heldout_witnessed_pct_per_seed']}  certificate {s['certificate_repaired_per_seed']} "
+              f"HOLDS % {s['validation_boxes_holds_pct_per_seed']} (before: {s['baseline_validation_boxes_holds_pct_per_seed']})")
     return 0
 
 

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from sarpdsl.casestudies import prosthesis as P
-from sarpdsl.casestudies.prosthesis.report import EVAL_KEYS, REPORT_FORMAT, TABLE_KEYS
+from sarpdsl.casestudies.prosthesis.report import EVAL_KEYS, REPORT_FORMAT, SIGNAL_KEYS, TABLE_KEYS, WITNESS_KEYS
 from sarpdsl.networks.models import load_model
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -79,9 +79,29 @@ def test_report_files_and_documented_keys(demo: dict[str, Any]) -> None:
     assert set(rep["eval"]) == set(P.CASES)
     for ev in rep["eval"].values():
         assert set(EVAL_KEYS) <= set(ev)
-        assert all(_num_or_none(ev[k]) for k in EVAL_KEYS)
+        assert all(_num_or_none(ev[k]) for k in TABLE_KEYS + WITNESS_KEYS)
         assert ev["n"] == 220 - P.H - P.Q + 1
         assert ev["certification_verdict"] in ("HOLDS", "VIOLATED", "UNKNOWN")
+        b = ev["certification_boxes"]
+        assert b["total"] == b["holds"] + b["violated"] + b["unknown"] > 0
+        for who in ("original", "repaired"):
+            assert set(SIGNAL_KEYS) <= set(ev["signals"][who])
+    # the issue's keys under cases.<case>: validation, its two halves, the loop
+    for case, res in rep["cases"].items():
+        assert res["variant"] == "guarded"
+        for split in ("validation", "tune", "heldout"):
+            b = res[split]
+            assert set(WITNESS_KEYS) <= set(b) and all(_num_or_none(b[k]) for k in ("E", *WITNESS_KEYS)), (case, split)
+            for who in ("original", "repaired"):
+                assert set(SIGNAL_KEYS) <= set(b["signals"][who])
+        assert res["tune"]["n"] + res["heldout"]["n"] <= res["validation"]["n"]
+        assert res["validation"]["certification_verdict"] == res["certification"]["repaired"]["verdict"]
+        lp = res["loop"]
+        assert 1 <= lp["rounds"] == len(lp["history"]) <= lp["max_rounds"]
+        assert isinstance(lp["certified"], bool)
+        assert lp["certified"] == (lp["history"][-1]["verdict"] == "HOLDS")
+        for h, nxt in zip(lp["history"], lp["history"][1:], strict=False):
+            assert nxt["repair_set"] == h["repair_set"] + h["added_counterexamples"] + h["added_extra_states"]
     # provenance and timing
     assert {"versions", "torch_threads", "config"} <= set(rep["provenance"])
     assert rep["timing"]["total_wall_s"] > 0 and rep["timing"]["total_cpu_s"] > 0
@@ -90,7 +110,8 @@ def test_report_files_and_documented_keys(demo: dict[str, Any]) -> None:
 
 def test_docs_list_every_eval_key() -> None:
     doc = (ROOT / "docs" / "prosthesis.md").read_text()
-    for k in EVAL_KEYS:
+    for k in (*EVAL_KEYS, *SIGNAL_KEYS, "loop.rounds", "loop.certified", "cases.<case>.heldout", "cases.<case>.tune",
+              "pct_windows_inside_guards", "E_pressure_only"):
         assert f"`{k}`" in doc, k
     assert "eval.<case>" in doc and "LICENSE" in doc
 
@@ -118,14 +139,17 @@ def test_certification_summary(demo: dict[str, Any]) -> None:
 
 
 def _windows_safe(case: str, policy: torch.nn.Module, predictor: torch.nn.Module, w: P.Windows) -> np.ndarray:
-    """Plain re-computation of each case's constraint (not via sarpdsl.repairing.metrics): (N,) bool."""
+    """Plain re-computation of each case's guarded constraints (not via sarpdsl.repairing.metrics): (N,) bool."""
     with torch.no_grad():
         s = torch.from_numpy(w.states)
         a = policy(s)
         z = predictor(torch.cat([s, a], dim=1)).numpy().reshape(len(w), P.Q, 8)
+    an = a.numpy()
+    rate = np.abs(np.diff(an, axis=1)).max(axis=1)
     if case == "action_rate":
-        return np.abs(np.diff(a.numpy(), axis=1)).max(axis=1) <= 5.0
-    return z[:, :, 4:].max(axis=(1, 2)) <= 50.0 - 0.1  # the specs' `pressure < 50 margin 0.1`
+        return rate <= 5.0
+    guards = (an.min(axis=1) >= -20.0) & (an.max(axis=1) <= 70.0) & (rate <= 8.0)
+    return (z[:, :, 4:].max(axis=(1, 2)) <= 50.0 - 0.1) & guards  # `pressure < 50 margin 0.1` + the guards
 
 
 def test_report_numbers_match_saved_models(demo: dict[str, Any]) -> None:
@@ -190,21 +214,27 @@ def test_html_is_self_contained_and_complete(demo: dict[str, Any]) -> None:
 
 
 def test_rerun_uses_caches_and_reproduces(demo: dict[str, Any], tmp_path: Path) -> None:
-    """A second run into a directory holding the first run's cache skips training and repair and
-    reports the same validation numbers (no --eval-data this time: no `eval` block)."""
+    """A second run into a directory holding the first run's cache skips training and resumes the
+    repair from its checkpoint (no --eval-data this time: no `eval` block)."""
     out2 = tmp_path / "again"
     shutil.copytree(demo["out"] / ".work", out2 / ".work")
+    # --no-loop: the loop's certification runs on a time budget, so which counterexamples a round
+    # adds can differ between runs; a single repair is the first run's round 1, from its checkpoint
     proc = _sarp("demo", "prosthesis", "--quick", "--out", str(out2), "--cases", "pressure_partial",
-                 "--no-progress", "--certify-samples", "0")
+                 "--certify-samples", "0", "--no-loop")
     assert proc.returncode == 0, proc.stderr[-4000:]
+    assert "resuming from its checkpoint" in proc.stderr
     rep2 = json.loads((out2 / "report.json").read_text())
     assert "eval" not in rep2 and set(rep2["cases"]) == {"pressure_partial"}
     assert rep2["models"]["partial"]["from_cache"] is True
     assert rep2["timing"]["train_partial"]["from_cache"] is True
-    assert "certification" not in rep2["cases"]["pressure_partial"]
-    a = demo["report"]["cases"]["pressure_partial"]["validation"]["table"]
-    b = rep2["cases"]["pressure_partial"]["validation"]["table"]
-    assert a == b
+    assert "certification" not in rep2["cases"]["pressure_partial"] and "loop" not in rep2["cases"]["pressure_partial"]
+    first = demo["report"]["cases"]["pressure_partial"]
+    r1 = first["loop"]["history"][0]
+    assert rep2["cases"]["pressure_partial"]["repair"]["outer_iterations"] == r1["outer_iterations"]
+    assert rep2["cases"]["pressure_partial"]["repair"]["n_repair_states"] == r1["repair_set"]
+    if first["loop"]["rounds"] == 1:  # then the first run's policy is that round's: same numbers
+        assert first["validation"]["table"] == rep2["cases"]["pressure_partial"]["validation"]["table"]
 
 
 def test_bad_eval_data_is_a_clear_error(tmp_path: Path) -> None:

@@ -149,19 +149,18 @@ def constraint_safe(spec: Any, policy: nn.Module, predictor: nn.Module, states: 
 
 
 def witness_search(spec: Any, predictor: nn.Module, states: np.ndarray, expert_actions: np.ndarray | None,
-                   policy: nn.Module, seed: int, quick: bool) -> tuple[np.ndarray, np.ndarray]:
+                   policy: nn.Module, seed: int, quick: bool) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Feasibility witnesses (`sarpdsl.feasibility`) at the (M, Ds) ``states``:
-    -> (witnessed (M,) bool, witness actions (M, Da), NaN rows where none was found)."""
+    -> (witnessed (M,) bool, witness actions (M, Da) with NaN rows where none was found, summary)."""
     from sarpdsl import feasibility
 
     da = spec.layout.action.size
     if states.shape[0] == 0:
-        return np.zeros(0, dtype=bool), np.zeros((0, da))
+        return np.zeros(0, dtype=bool), np.zeros((0, da)), {"n": 0}
     res = feasibility(spec, predictor, states, policy=policy, expert_actions=expert_actions, seed=seed,
                       **(FEASIBILITY_QUICK if quick else FEASIBILITY_OPTIONS))
-    wit = np.asarray(res.witnessed, dtype=bool)
-    acts = np.asarray(res.repair_targets, dtype=np.float64).reshape(states.shape[0], da)
-    return wit, acts
+    summary = res.summary() | {"wall_s": res.info.get("wall_s"), "cpu_s": res.info.get("cpu_s")}
+    return np.asarray(res.witnessed, dtype=bool), np.asarray(res.witness, dtype=np.float64), summary
 
 
 def _split_block(spec: Any, pspec: Any, policy: nn.Module, repaired: nn.Module, predictor: nn.Module, w: Windows,
@@ -285,7 +284,7 @@ def run_case(
         unsafe_rep = ~constraint_safe(spec, policy, predictor, s_rep)["all"]
         _progress(f"[{case}] feasibility witnesses as repair targets at {int(unsafe_rep.sum())} unsafe repair states ...",
                   progress)
-        wit_rep, acts_rep = witness_search(spec, predictor, s_rep[unsafe_rep], a_rep[unsafe_rep], policy, seed, quick)
+        wit_rep, acts_rep, _ = witness_search(spec, predictor, s_rep[unsafe_rep], a_rep[unsafe_rep], policy, seed, quick)
         targets = np.full(a_rep.shape, np.nan)
         rows = np.flatnonzero(unsafe_rep)[wit_rep]
         targets[rows] = acts_rep[wit_rep]
@@ -311,7 +310,9 @@ def run_case(
                      seed=seed, progress=progress, checkpoint=ck, resume=resume, **extra, **opts)
         if res.interrupted:  # the checkpoint holds the last finished outer iteration
             raise KeyboardInterrupt
-        round_log.append({"repair_wall_s": res.elapsed, "repair_cpu_s": res.cpu_time, "repair_set": int(states.shape[0])})
+        round_log.append({"repair_wall_s": res.elapsed, "repair_cpu_s": res.cpu_time, "repair_set": int(states.shape[0]),
+                          "outer_iterations": len(res.history), "repair_stop_reason": res.stop_reason,
+                          "safe_on_repair_set": res.safe, "resumed": resume})
         return res
 
     def replay_violations(pol: nn.Module) -> np.ndarray:
@@ -362,10 +363,12 @@ def run_case(
         unsafe = ~constraint_safe(spec, policy, predictor, w.states)["all"]
         _progress(f"[{case}] feasibility search at {int(unsafe.sum())} unsafe-before {name} windows ...", progress)
         wit = np.zeros(len(w), dtype=bool)
-        wit[unsafe] = witness_search(spec, predictor, w.states[unsafe], w.actions[unsafe], policy, seed, quick)[0]
+        wit[unsafe], _, summary = witness_search(spec, predictor, w.states[unsafe], w.actions[unsafe], policy, seed, quick)
+        feas_out[name] = summary
         timing[f"feasibility_{name}"] = sw.to_json()
         return wit
 
+    feas_out: dict[str, Any] = {}
     wit_va = witnessed_for(va, "validation")
     tune_rows = np.searchsorted(va.start, va_tune.start)
     held_rows = np.searchsorted(va.start, va_held.start)
@@ -437,6 +440,8 @@ def run_case(
                                                     original=certify_eval_original)
             ev_out.update(_verdict_keys(ev_out["certification"]))
         result["eval"] = ev_out
+    if feas_out:
+        result["feasibility"] = feas_out
     result["timing"] = timing
     return repaired, result, arrays
 

@@ -1,16 +1,21 @@
 """The prosthesis demo report: ``report.json`` (stable keys) and a self-contained ``report.html``.
 
-JSON layout (``format = "sarpdsl-prosthesis-report"``, ``version = 1``)::
+JSON layout (``format = "sarpdsl-prosthesis-report"``, ``version = 1``; every key is documented
+in ``docs/prosthesis.md``)::
 
-    cases.<case>.validation.table   Table II analogue on the validation split:
-                                    E, RC_pressure, RC_action, SE_state, SE_action,
-                                    safe_pct_before, safe_pct_after, newly_unsafe, n, n_unsafe_before
-    cases.<case>.train.table        the same on the repair (train) split
+    cases.<case>.validation         the whole validation split: table (Table II analogue), E,
+                                    E_witnessed, witnessed_pct, signals.{original,repaired},
+                                    certification_verdict, certification_boxes
+    cases.<case>.tune / .heldout    the same (without certification) on the first half of
+                                    validation (tuning part) and on the second half (held out)
+    cases.<case>.train              the same on the repair (train) split
+    cases.<case>.loop               the repair-certify loop: rounds, certified, history per round
     cases.<case>.certification      {repaired, original}: verdict, box counts, bounds
+    cases.<case>.feasibility        witness search summaries per split
     cases.<case>.replay             {original, repaired}: closed-loop replay summaries
-    cases.<case>.repair             stop reason, iterations, wall/CPU seconds, ...
-    eval.<case>                     only with --eval-data: E, RC_pressure, RC_action, SE_state,
-                                    SE_action, safe_pct_before, safe_pct_after (+ certification)
+    cases.<case>.repair             the last round's repair: stop reason, iterations, seconds, ...
+    eval.<case>                     only with --eval-data: the Table II keys, E_witnessed,
+                                    witnessed_pct, signals, certification_verdict and box counts
     models.<observation>            training info and predictor accuracy
     noise                           per-channel sensor-noise estimate and the certify eps
     timing                          wall and CPU seconds per stage
@@ -32,12 +37,15 @@ from sarpdsl.casestudies.prosthesis.data import CHANNELS
 from sarpdsl.casestudies.prosthesis.settings import CASE_TITLES
 from sarpdsl.reports.html import esc, figure_img, new_figure, page, table
 
-__all__ = ["REPORT_FORMAT", "EVAL_KEYS", "TABLE_KEYS", "write_report", "render_html", "weak_predictor_warnings",
+__all__ = ["REPORT_FORMAT", "EVAL_KEYS", "TABLE_KEYS", "WITNESS_KEYS", "SIGNAL_KEYS", "protocol_rows", "loop_rows",
+           "write_report", "render_html", "weak_predictor_warnings",
            "cert_sentences", "replay_sentence", "side_effect_warnings"]
 
 REPORT_FORMAT = "sarpdsl-prosthesis-report"
 TABLE_KEYS = ("E", "RC_pressure", "RC_action", "SE_state", "SE_action", "safe_pct_before", "safe_pct_after")
-EVAL_KEYS = TABLE_KEYS
+WITNESS_KEYS = ("E_witnessed", "witnessed_pct")
+SIGNAL_KEYS = ("pct_windows_plan_rate_gt_5", "max_plan_rate", "ankle_min", "ankle_max", "max_predicted_force")
+EVAL_KEYS = TABLE_KEYS + WITNESS_KEYS + ("signals", "certification_verdict", "certification_boxes")
 WEAK_R2 = 0.5  # predictor groups with validation R² below this are flagged as weak
 
 
@@ -174,8 +182,12 @@ def _summary_row(case: str, res: dict[str, Any]) -> list[Any]:
     if rp:
         force = f"{_fmt(rp['original']['max_predicted_force'], 1)} → {_fmt(rp['repaired']['max_predicted_force'], 1)}"
         rate = f"{_fmt(rp['original']['max_action_rate'])} → {_fmt(rp['repaired']['max_action_rate'])}"
-    return [case, _fmt(res["paper_E"], 0), _fmt(t["E"]), _fmt(t["safe_pct_before"]), _fmt(t["safe_pct_after"]),
-            t["newly_unsafe"], cert["verdict"] if cert else "not run", counts, force, rate]
+    held = res.get("heldout", {})
+    loop = res.get("loop")
+    rounds = f"{loop['rounds']} ({'certified' if loop['certified'] else 'not certified'})" if loop else "off"
+    return [case, _fmt(res["paper_E"], 0), _fmt(t["E"]), _fmt(res["validation"].get("E_witnessed")),
+            _fmt(held.get("E")), _fmt(held.get("E_witnessed")), _fmt(res["validation"].get("witnessed_pct")),
+            t["newly_unsafe"], rounds, cert["verdict"] if cert else "not run", counts, force, rate]
 
 
 def replay_sentence(case: str, rp: dict[str, Any]) -> str:
@@ -273,12 +285,51 @@ def _cert_section(cert: dict[str, Any], where: str = "validation") -> str:
         "<ul>" + "".join(f"<li>{esc(t)}</li>" for t in cert_sentences(cert, where)) + "</ul>")
 
 
+_PROTOCOL_HELP = (
+    "<p><b>Which numbers are in-sample.</b> The guarded recipe was chosen on the <i>tuning part</i>: the train split "
+    "and the first half of the validation walk. The second half (<i>held out</i>) was not looked at while tuning; its "
+    "numbers are the honest estimate for a new stretch of walking. E witnessed: efficacy over the unsafe-before windows "
+    "at which a feasibility search found an admissible plan that satisfies the spec through the predictor (a witness); "
+    "witnessed %: the share of unsafe-before windows with a witness, i.e. what any repair can reach at all.</p>"
+)
+
+
+def _arrow(sg: dict[str, Any], key: str, digits: int = 1) -> str:
+    return f"{_fmt(sg['original'].get(key), digits)} → {_fmt(sg['repaired'].get(key), digits)}"
+
+
+def protocol_rows(res: dict[str, Any]) -> list[list[Any]]:
+    """One row per split (train, tune, held out, whole validation, your walk) of one case."""
+    rows = []
+    for key, label in (("train", "train (repair set)"), ("tune", "validation, 1st half (tuning part)"),
+                       ("heldout", "validation, 2nd half (held out)"), ("validation", "validation, whole"),
+                       ("eval", "your walk (--eval-data)")):
+        b = res.get(key)
+        if not b or "signals" not in b:
+            continue
+        sg = b["signals"]
+        r = sg["repaired"]
+        rows.append([label, b.get("n", b["table"]["n"]), _fmt(b["table"]["E"]), _fmt(b.get("E_witnessed")),
+                     _fmt(b.get("witnessed_pct")), _arrow(sg, "pct_windows_inside_guards"),
+                     _arrow(sg, "pct_windows_plan_rate_gt_5"), _arrow(sg, "max_plan_rate"),
+                     f"{_fmt(r.get('ankle_min'), 1)} .. {_fmt(r.get('ankle_max'), 1)} deg"])
+    return rows
+
+
+def loop_rows(loop: dict[str, Any]) -> list[list[Any]]:
+    """One row per round of the repair-certify loop."""
+    return [[h["round"], h["repair_set"], h["verdict"], f"{h['holds']} / {h['violated']} / {h['unknown']}",
+             h["added_counterexamples"], h.get("added_extra_states", 0), h.get("replay_violating_steps", "n/a"),
+             _fmt(h.get("repair_s"), 1), _fmt(h.get("certify_s"), 1)] for h in loop["history"]]
+
+
 def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> str:
     """The self-contained HTML page (inline PNG plots, every value escaped)."""
     parts: list[str] = ["<h1>Prosthesis case study: SARP repair and certification on real gait data</h1>"]
     cfg = report["config"]
     parts.append(
-        f"<p>Seed {esc(cfg['seed'])}; {'quick (CI-scale) run: numbers are NOT representative' if cfg['quick'] else 'full run'}; "
+        f"<p>Seed {esc(cfg['seed'])}; variant <b>{esc(cfg.get('variant', 'paper'))}</b>; "
+        f"{'quick (CI-scale) run: numbers are NOT representative' if cfg['quick'] else 'full run'}; "
         f"total wall time {esc(_fmt(report['timing']['total_wall_s'], 1))} s, "
         f"CPU {esc(_fmt(report['timing']['total_cpu_s'], 1))} s. "
         f"Repair on the train split, scores on the validation split (never used for training, model selection or repair).</p>"
@@ -298,9 +349,11 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
                      + "</ul></div>")
     parts.append("<h2>Summary (validation split)</h2>")
     parts.append(table(
-        ["case", "paper E %", "E %", "safe % before", "safe % after", "newly unsafe", "certificate (repaired)",
-         "boxes HOLDS / VIOLATED / UNKNOWN", "replay max force orig → rep", "replay max rate orig → rep"],
+        ["case", "paper E %", "E %", "E witnessed %", "held-out E %", "held-out E witnessed %", "witnessed % of unsafe",
+         "newly unsafe", "loop rounds", "certificate (repaired)", "boxes HOLDS / VIOLATED / UNKNOWN",
+         "replay max force orig → rep", "replay max rate orig → rep"],
         [_summary_row(c, r) for c, r in report["cases"].items()], left_cols=1))
+    parts.append(_PROTOCOL_HELP)
     # Table II
     parts.append("<h2>Table II analogue</h2><p>E: % of originally unsafe samples that are safe after repair; RC: relative "
                  "change (%) of the predicted pressure and of the actions; SE: relative change (%) of the prediction error "
@@ -318,6 +371,26 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
             f"SafetyCheck on the repair set: {'passed' if r['safe_on_repair_set'] else 'NOT passed'}. "
             f"Settings: <code>{esc(json.dumps(res['settings']))}</code></p>"
         )
+        parts.append("<h4>Which data: tuning part vs held out</h4>")
+        parts.append(table(["split", "n", "E %", "E witnessed %", "witnessed % of unsafe", "plans inside guards % (orig → rep)",
+                            "plans with |Δankle| > 5 % (orig → rep)", "max plan rate (orig → rep)",
+                            "planned ankle range (repaired)"], protocol_rows(res), left_cols=1))
+        if res.get("feasibility", {}).get("validation"):
+            parts.append(f"<p>Feasibility (validation, unsafe-before windows): "
+                         f"{esc(res['feasibility']['validation'].get('statement', ''))}.</p>")
+        if res.get("loop"):
+            lp = res["loop"]
+            parts.append(f"<h4>Repair-certify loop ({esc(lp['rounds'])} of at most {esc(lp['max_rounds'])} rounds; "
+                         f"stop: {esc(lp['stop_reason'])})</h4>")
+            parts.append(table(["round", "repair set", "certificate on train boxes", "constraints HOLDS / VIOLATED / UNKNOWN",
+                                "counterexamples added", "closed-loop states added", "violating replay steps",
+                                "repair s", "certify s"], loop_rows(lp), left_cols=1))
+            parts.append(f"<p>Each round repairs the original policy on the growing repair set, then certifies it on "
+                         f"± eps boxes around {esc(lp['certify_boxes'])} evenly spaced train states "
+                         f"({esc(_fmt(lp['certify_time_budget_s'], 0))} s budget); the verified counterexamples and the "
+                         "states of a closed-loop replay of the train walk where the repaired policy breaks the spec are "
+                         "added for the next round. The validation certificate below is computed once, after the loop; "
+                         "validation states never enter the loop.</p>")
         arr = arrays.get(case)
         if arr:
             b, a = arr["validation_before"], arr["validation_after"]
@@ -383,8 +456,10 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
     )
     if "eval" in report:
         parts.append("<h2>Your walk (--eval-data)</h2>")
-        rows = [[c, *[_fmt(v.get(k)) for k in TABLE_KEYS]] for c, v in report["eval"].items()]
-        parts.append(table(["case", *TABLE_KEYS], rows))
+        ev_keys = TABLE_KEYS + WITNESS_KEYS
+        rows = [[c, *[_fmt(v.get(k)) for k in ev_keys], v.get("certification_verdict") or "not run"]
+                for c, v in report["eval"].items()]
+        parts.append(table(["case", *ev_keys, "certificate (repaired)"], rows))
     parts.append(provenance_html(report["provenance"]))
     return page("sarpdsl prosthesis report", "\n".join(parts))
 

@@ -101,8 +101,12 @@ GUARD_ANKLE_RATE = 8.0
 # LOOP_REPLAY_STATES), repair again; at most LOOP_ROUNDS rounds and LOOP_TIME seconds per case.
 LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STATES = 3, 20, 8.0, 150.0, 100
 # Feasibility search (`sarpdsl.feasibility`) for E_witnessed and witness repair targets.
-FEASIBILITY_OPTIONS: dict[str, Any] = {}
-FEASIBILITY_QUICK: dict[str, Any] = {}
+# 6 restarts (π(s), the expert's plan, 4 random admissible plans) of 150 projected-Adam steps:
+# on seed 0's pressure_full validation windows, 4 x 100 found witnesses at 67.0% of the unsafe
+# ones and 8 x 200 (with the infeasibility proof) at 70.5%, at 4 x the CPU time; no state was
+# proven infeasible, so the proof is skipped here (a missing witness is not a proof).
+FEASIBILITY_OPTIONS: dict[str, Any] = {"restarts": 6, "steps": 150, "prove": False}
+FEASIBILITY_QUICK: dict[str, Any] = {"restarts": 2, "steps": 30, "prove": False}
 QUICK_LOOP = {"rounds": 2, "certify_samples": 4, "certify_time": 2.0, "time": 60.0, "replay_states": 20}
 
 

@@ -1,0 +1,98 @@
+"""Choosing the guarded prosthesis recipe on the *tuning part* only (the honest protocol).
+
+Runs `prosthesis.run_case` (guarded variant, one repair per case: no loop, certification or
+replay, to keep each candidate cheap) for candidate recipes and prints / writes only numbers on
+the tuning part: the train split and the first half of validation (`data.split_tune_heldout`).
+`run_case` also scores the held-out second half of validation internally; this script
+neither prints nor writes those numbers, so they cannot steer the choice. Writes
+``benchmarks/results/bench_prosthesis_tuning.json`` (wall + CPU seconds and the machine load per run).
+
+    python benchmarks/bench_prosthesis_tuning.py --seeds 0 --cases pressure_full pressure_partial
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch
+
+from sarpdsl.casestudies import prosthesis as P
+from sarpdsl.casestudies.prosthesis.settings import GUARDED_CASE_SETTINGS, CaseSettings
+from sarpdsl.networks.models import atomic_write_bytes
+from sarpdsl.reports.provenance import provenance
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "benchmarks" / "results" / "bench_prosthesis_tuning.json"
+
+
+def _candidates(case: str) -> dict[str, CaseSettings]:
+    base = GUARDED_CASE_SETTINGS[case]
+    rep = dict(base.repair)
+    m = dict(rep.get("margins", {}))
+    return {
+        "base": base,
+        "targets": dataclasses.replace(base, witness_targets=True),
+        "smooth1": dataclasses.replace(base, repair=rep | {"smooth_weight": 1.0}),
+        "targets_smooth1": dataclasses.replace(base, repair=rep | {"smooth_weight": 1.0}, witness_targets=True),
+        "targets_m8": dataclasses.replace(base, repair=rep | {"margins": m | {"pressure_limit": 8.0}}, witness_targets=True),
+    }
+
+
+def _digest(block: dict[str, Any]) -> dict[str, Any]:
+    keys = ("E", "E_witnessed", "witnessed_pct", "n_unsafe_before", "n_witnessed", "E_pressure_only")
+    return {k: block.get(k) for k in keys} | {"table": block["table"], "signals": block["signals"]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--cases", nargs="+", default=["pressure_full", "pressure_partial"])
+    ap.add_argument("--configs", nargs="+", default=None)
+    ap.add_argument("--cache", default=str(ROOT / "runs" / "model-cache"))
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    old = json.loads(OUT.read_text()) if OUT.is_file() else {"runs": []}
+    runs: list[dict[str, Any]] = old.get("runs", [])
+    tw, vw = P.load_walk("train"), P.load_walk("validation")
+    for seed in args.seeds:
+        for case in args.cases:
+            obs = P.CASE_OBSERVATION[case]
+            policy, predictor, _ = P.train_models(obs, seed, cache_dir=args.cache)
+            for name, st in _candidates(case).items():
+                if args.configs and name not in args.configs:
+                    continue
+                t0, c0, load0 = time.perf_counter(), time.process_time(), os.getloadavg()
+                _, res, _ = P.run_case(case, policy, predictor, seed=seed, variant="guarded", settings=st, train_walk=tw,
+                                       validation_walk=vw, do_certify=False, do_replay=False, do_loop=False)
+                row = {"seed": seed, "case": case, "config": name, "settings": st.to_json(),
+                       "train": _digest(res["train"]), "tune": _digest(res["tune"]),
+                       "repair": {k: res["repair"][k] for k in ("safe_on_repair_set", "stop_reason", "outer_iterations",
+                                                               "violations_after", "per_constraint")},
+                       "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+                       "load_before": list(load0), "load_after": list(os.getloadavg())}
+                runs = [r for r in runs if (r["seed"], r["case"], r["config"]) != (seed, case, name)] + [row]
+                t, g = row["tune"], row["tune"]["signals"]["repaired"]
+                print(f"seed {seed} {case:16s} {name:16s} tune E {t['E']:.1f} E_w {t['E_witnessed']} wit {t['witnessed_pct']} "
+                      f"inside guards {g['pct_windows_inside_guards']:.1f}% rate>5 {g['pct_windows_plan_rate_gt_5']:.1f}% "
+                      f"(orig {row['tune']['signals']['original']['pct_windows_plan_rate_gt_5']:.1f}%) "
+                      f"wall {row['wall_s']:.0f}s cpu {row['cpu_s']:.0f}s", flush=True)
+                out = {"benchmark": "bench_prosthesis_tuning",
+                       "what": "guarded prosthesis recipes scored on the tuning part only (train + first half of validation)",
+                       "runs": runs, "provenance": provenance({"seeds": args.seeds, "cases": args.cases,
+                                                               "threads": args.threads})}
+                atomic_write_bytes(OUT, json.dumps(out, indent=1, default=str).encode())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
