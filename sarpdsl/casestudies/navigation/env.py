@@ -251,7 +251,7 @@ class BatchNav:
         truncated = (self.steps >= self.max_steps) & ~terminated
         info = {
             "collision": collision,
-            "contact": contact,
+            "contact": contact.copy(),  # a copy: reset_some overwrites self.contact in place
             "min_range": ranges.min(axis=1),
             "goal_reached": reached,
             "cost": collision.astype(float),
