@@ -290,7 +290,7 @@ def _wall_with_doors(axis: str, fixed: float, lo: float, hi: float, doors: list[
 
 
 _STARTS = np.array([[1.5, 2.0, 0.0], [1.5, 5.2, 0.0]])
-_GOALS = np.array([[12.6, 1.6], [12.6, 3.6], [12.6, 5.6], [10.6, 6.2], [5.6, 8.0], [7.6, 1.3]])
+_GOALS = np.array([[12.6, 1.6], [12.6, 3.6], [12.6, 5.6], [10.6, 6.05], [5.6, 8.0], [7.6, 1.3]])
 
 
 def _fixed_boxes() -> list[Box]:
