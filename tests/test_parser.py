@@ -135,12 +135,13 @@ def test_nav_collision_and_monitor() -> None:
     np.testing.assert_allclose(_q(spec, "collision_risk", x)[:, 0], x[:, 14 + 2 + 1].numpy())
     (m,) = spec.monitors
     assert m.name == "clearance" and m.role == "monitor" and m.sense == ">=" and m.bound == 0.3 and m.unit == "m"
-    np.testing.assert_allclose(m.quantity.evaluate(x).numpy()[:, 0], x[:, :10].numpy().min(axis=1))
+    np.testing.assert_allclose(m.quantity.evaluate(x).numpy()[:, 0], x[:, 4:14].numpy().min(axis=1))  # r_1..r_10
     assert [k.name for k in spec.constraints] == ["collision_risk"]
     (dom,) = spec.domains
     assert dom.kind == "box" and dom.lower is not None and dom.upper is not None
-    np.testing.assert_array_equal(dom.lower, [0.12] * 10 + [0, -1, -1, 0])
-    np.testing.assert_array_equal(dom.upper, [3.5] * 10 + [5, 1, 1, 0.9])
+    # state layout [x_g, y_g, d_g, phi_g, r_1..r_10] (docs/navigation.md)
+    np.testing.assert_array_equal(dom.lower, [-12, -12, 0, -3.1416] + [0.12] * 10)
+    np.testing.assert_array_equal(dom.upper, [12, 12, 12, 3.1416] + [3.5] * 10)
 
 
 def test_nav_speed_chain_without_predictor() -> None:

@@ -1,7 +1,7 @@
 """Small hand-built specs (IR objects, no parser needed) for tests, benchmarks and examples.
 
 They follow the layouts in docs/ARCHITECTURE.md. ``navigation_spec`` mirrors
-``specs/nav_collision.sarp``: state obs[14] (10 rays, goal distance, sin, cos, speed),
+``specs/nav_collision.sarp``: state obs[14] = [x_g, y_g, d_g, phi_g, r_1..r_10] (docs/navigation.md),
 action act[2] (v, w), feature p[2] = softmax(no-collision, collision) of a predictor on
 concat(state, action).
 """
@@ -58,11 +58,11 @@ def toy_spec(
 
 
 def navigation_spec(p_max: float = 0.1, *, lower: np.ndarray | None = None, upper: np.ndarray | None = None) -> SpecIR:
-    """Navigation: ``p[collision] <= p_max`` over a global box (rays in [0.12, 3.5] m, goal features, speed)."""
+    """Navigation: ``p[collision] <= p_max`` over a global box (goal features, then rays in [0.12, 3.5] m)."""
     layout = toy_layout(14, 2, 2)
-    if lower is None or upper is None:
-        lower = np.array([0.12] * 10 + [0.0, -1.0, -1.0, 0.0])
-        upper = np.array([3.5] * 10 + [5.0, 1.0, 1.0, 1.0])
+    if lower is None or upper is None:  # the workspace box of specs/nav_collision.sarp
+        lower = np.array([-12.0, -12.0, 0.0, -3.1416] + [0.12] * 10)
+        upper = np.array([12.0, 12.0, 12.0, 3.1416] + [3.5] * 10)
     collision = Gather(np.array([layout.feature_offset + 1]), "p_collision")
     c = constraint("collision", collision, "<=", p_max, labels=("p[collision]",))
     return toy_spec(layout, [c], lower=lower, upper=upper)
