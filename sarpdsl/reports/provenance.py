@@ -9,7 +9,10 @@ from typing import Any
 
 __all__ = ["versions", "provenance"]
 
-_PACKAGES = ("sarpdsl", "torch", "numpy", "lark", "bound-propagation", "cvxpy", "clarabel", "highspy", "onnx", "onnxruntime")
+_PACKAGES = (
+    "sarpdsl", "torch", "numpy", "lark", "bound-propagation", "cvxpy", "clarabel", "highspy", "onnx", "onnxruntime",
+    "pybullet", "gymnasium",
+)
 
 
 def versions() -> dict[str, str]:
