@@ -467,14 +467,20 @@ def evaluate_policy(world: Any, policy: nn.Module, tasks: dict[str, np.ndarray],
 
 def _min_ray_after(ds: Any) -> np.ndarray:
     """(N,) the true (noise-free) smallest ray after each sample's action: the collector's
-    ``extra["min_range"]``, else the next observed state of the same episode (its last sample: its own)."""
-    if "min_range" in ds.extra:
-        return np.asarray(ds.extra["min_range"], dtype=np.float64).reshape(-1)
+    ``extra["min_range"]`` / ``extra["min_range_next"]``, else the next observed state of the same
+    episode (its last sample: its own)."""
+    for name in ("min_range_next", "min_range"):
+        if name in ds.extra:
+            return np.asarray(ds.extra[name], dtype=np.float64).reshape(-1)
     r = np.asarray(ds.states, dtype=np.float64)[:, RAY_SLICE].min(axis=1)
     ep = np.asarray(ds.episode)
     nxt = r.copy()
     nxt[:-1] = np.where(ep[1:] == ep[:-1], r[1:], r[:-1])
     return nxt
+
+
+def _collector_k(arrays: dict[str, np.ndarray]) -> int:
+    return int(arrays["wander_label_k"]) if "wander_label_k" in arrays else -1
 
 
 def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Path | None = None,
@@ -500,7 +506,7 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
         _progress(f"collecting expert demonstrations (2 starts x 6 goals x {settings.expert_traj}) ...", progress)
         ex = collect_expert(world, seed, n_traj=settings.expert_traj)
         _progress(f"collecting {settings.wander_hours:g} simulated hours of wander data ...", progress)
-        wa = collect_wander(world, seed, hours=settings.wander_hours)
+        wa = collect_wander(world, seed, hours=settings.wander_hours, k=settings.label_k, progress=progress)
         arrays = {
             "expert_states": np.asarray(ex.states, dtype=np.float32),
             "expert_actions": np.asarray(ex.actions, dtype=np.float32),
@@ -511,7 +517,9 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
             "wander_actions": np.asarray(wa.actions, dtype=np.float32),
             "wander_episode": np.asarray(wa.episode, dtype=np.int64),
             "wander_min_ray_next": _min_ray_after(wa),
+            "wander_k_known": np.asarray(wa.extra.get("k_known", np.ones(len(wa.states), dtype=bool)), dtype=bool),
             "wander_sim_seconds": np.asarray(float(wa.sim_seconds)),
+            "wander_label_k": np.asarray(int(wa.meta.get("k", -1))),
             "collect_wall_s": np.asarray(_since(t0)["wall_s"]),
         }
         if path is not None:
@@ -528,17 +536,23 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
         "sim_seconds": float(arrays["expert_sim_seconds"]),
     }
     expert["hash"] = _hash_arrays(arrays["expert_states"], arrays["expert_actions"])
+    # a wander episode that ends without contact (time limit) leaves the label of its last k - 1
+    # samples unknown unless positive: those samples are not used to train the predictor
+    w_labels = collision_labels(arrays["wander_min_ray_next"], arrays["wander_episode"], k)
+    keep = arrays["wander_k_known"] | (w_labels == 1) if k == _collector_k(arrays) else np.ones(w_labels.size, bool)
     wander = {
-        "states": arrays["wander_states"].astype(np.float64), "actions": arrays["wander_actions"].astype(np.float64),
-        "episode": arrays["wander_episode"],
-        "labels": collision_labels(arrays["wander_min_ray_next"], arrays["wander_episode"], k),
+        "states": arrays["wander_states"][keep].astype(np.float64),
+        "actions": arrays["wander_actions"][keep].astype(np.float64),
+        "episode": arrays["wander_episode"][keep],
+        "labels": w_labels[keep],
         "sim_seconds": float(arrays["wander_sim_seconds"]),
     }
     info = {
         "expert": {"samples": int(e_states.shape[0]), "episodes": int(np.unique(e_ep).size),
                    "sim_hours": expert["sim_seconds"] / 3600.0,
                    "collision_pct": 100.0 * float(np.mean(arrays["expert_min_ray_next"] < COLLISION_DISTANCE))},
-        "wander": {"samples": int(wander["states"].shape[0]), "episodes": int(np.unique(wander["episode"]).size),
+        "wander": {"samples": int(arrays["wander_states"].shape[0]), "samples_with_known_label": int(keep.sum()),
+                   "episodes": int(np.unique(arrays["wander_episode"]).size),
                    "sim_hours": wander["sim_seconds"] / 3600.0,
                    "collision_pct": 100.0 * float(np.mean(arrays["wander_min_ray_next"] < COLLISION_DISTANCE))},
         "from_cache": from_cache,
