@@ -51,6 +51,7 @@ class FitConfig:
     weight_decay: float = 0.0
     holdout_frac: float = 0.15
     time_budget: float = 0.0  # seconds; 0 = no limit
+    input_noise: float = 0.0  # std of Gaussian noise added to the normalised inputs while training
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -131,7 +132,10 @@ def _train_loop(model: nn.Module, loss_fn: Any, xf: torch.Tensor, yf: torch.Tens
         perm = torch.randperm(xf.shape[0], generator=gen)
         for k in range(0, xf.shape[0], cfg.batch):
             idx = perm[k : k + cfg.batch]
-            loss = loss_fn(model(xf[idx]), yf[idx])
+            xb = xf[idx]
+            if cfg.input_noise > 0:
+                xb = xb + cfg.input_noise * torch.randn(xb.shape, generator=gen)
+            loss = loss_fn(model(xb), yf[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -80,7 +80,7 @@ def _map_plot(world: Any, traj: dict[str, Any], title: str) -> str:
     ax.plot([], [], color="tab:green", label="reached, no ray < 0.3 m")
     ax.plot([], [], color="tab:orange", label="reached, some ray < 0.3 m")
     ax.plot([], [], color="tab:red", label="goal not reached")
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.06), ncol=3)
     ax.set_title(title, fontsize=10)
     return figure_img(fig, title)
 
