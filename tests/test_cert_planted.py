@@ -104,9 +104,11 @@ def test_spent_budget_is_unknown_with_its_volume() -> None:
     entry = cert.constraints[0]
     assert entry.verdict == "UNKNOWN" and cert.verdict == "UNKNOWN" and not cert.all_hold
     assert entry.counterexample is None
-    assert entry.volume_fraction["unknown"] == 1.0 and entry.boxes["unknown"] == 1
+    assert entry.volume_fraction["open"] == 1.0 and entry.boxes["unknown"] == 1
     assert entry.upper_bound >= exact.value
-    assert "undecided 100.000% (budget spent)" in cert.summary()
+    assert "open 100.000% (budget spent)" in cert.summary()
+    # the gap is visible: a value verified at a concrete input, at most the true maximum
+    assert entry.best_found is not None and entry.best_found["value"] <= exact.value + 1e-6 <= entry.upper_bound + 1e-6
     # the same query with a budget is decided
     assert certify(spec, policy, None, time_budget=20.0).constraints[0].verdict == "HOLDS"
 
@@ -152,7 +154,15 @@ def test_planted_collision_with_softmax_predictor() -> None:
     cert2 = certify(safe, policy, predictor, time_budget=10)
     assert cert2.verdict == "HOLDS"
     # the bound is on the probability itself (monotone rewrite through the logit): sigmoid(8 * (0.85 - 0.9))
-    assert cert2.constraints[0].upper_bound == pytest.approx(1 / (1 + np.exp(0.4)), abs=1e-6)
+    exact = 1 / (1 + np.exp(0.4))
+    c2 = cert2.constraints[0]
+    # float32 semantics (default): the exact maximum of the float32-cast model (bias -7.2 rounds to
+    # float32) plus the float32 error budget it reports
+    exact32 = 1 / (1 + np.exp(-(8 * 0.85 + float(np.float32(-7.2)))))
+    assert exact32 <= c2.upper_bound <= exact32 + c2.error_budget["max_inference"] + c2.error_budget["max_arithmetic"] + 1e-9
+    assert 0.0 < c2.error_budget["max_inference"] < 1e-4
+    c64 = certify(safe, policy, predictor, time_budget=10, semantics="float64").constraints[0]
+    assert c64.upper_bound == pytest.approx(exact, abs=1e-6) and c64.error_budget["max_inference"] == 0.0
 
 
 class _PicklingExecutor:
@@ -181,21 +191,24 @@ def test_certificate_json_schema_and_round_trip(tmp_path) -> None:
     cert = certify(spec, policy, None, time_budget=5, policy_path="p.sarpmodel")
     d = cert.to_json()
     assert set(d) == {
-        "format", "version", "verdict", "spec", "models", "backend", "margin", "dtype", "seed",
+        "format", "version", "verdict", "spec", "models", "backend", "margin", "dtype", "error_model", "seed",
         "constraints", "regions", "timings", "provenance",
     }
-    assert d["format"] == "sarpdsl-certificate" and d["version"] == 1 and d["dtype"] == "float64"
+    assert d["format"] == "sarpdsl-certificate" and d["version"] == 2 and d["dtype"] == "float32"
+    assert d["error_model"]["semantics"] == "float32" and d["error_model"]["unit_roundoff"] == 2.0**-24
     assert set(d["spec"]) == {"path", "sha256"}
     assert d["models"]["policy"]["path"] == "p.sarpmodel" and d["models"]["predictor"] is None
     c = d["constraints"][0]
     assert set(c) == {
         "name", "domain", "sense", "unit", "source", "verdict", "upper_bound", "threshold", "margin",
-        "worst_instance", "counterexample", "boxes", "volume_fraction", "time_s",
+        "worst_instance", "counterexample", "best_found", "boxes", "volume_fraction", "error_budget", "proofs", "time_s",
     }
     assert c["unit"] == "rad" and c["sense"] == "<="
     assert set(c["counterexample"]) == {"state", "value", "instance", "box"}
     assert set(c["boxes"]) == {"total", "holds", "violated", "unknown"}
-    assert set(c["volume_fraction"]) == {"holds", "violated", "unknown"}
+    assert set(c["volume_fraction"]) == {"holds", "refuted_at_point", "open"}
+    assert set(c["best_found"]) == {"value", "state", "box", "instance"}
+    assert set(c["error_budget"]) == {"max_inference", "max_arithmetic", "per_box"}
     for r in d["regions"]:
         assert set(r) == {"constraint", "domain", "box", "lower", "upper", "verdict"}
     assert set(d["timings"]) == {"total_s", "bound_s", "falsify_s", "split_s"}

@@ -16,6 +16,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
+from fractions import Fraction
 from typing import Any, Protocol
 
 import numpy as np
@@ -23,7 +24,8 @@ from torch import nn
 
 from sarpdsl.certification.certificate import Certificate, ConstraintResult, combine_verdicts
 from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_spec
-from sarpdsl.certification.falsify import PlainModels
+from sarpdsl.certification.falsify import PlainModels, verify_states
+from sarpdsl.certification.fperror import SEMANTICS, error_model_info
 from sarpdsl.certification.procedure import ChunkTask, ItemResult, Options, run_chunk, solve_chunk
 from sarpdsl.errors import CertificationError, DataError
 from sarpdsl.ir import CertifyDomain, Constraint, SpecIR
@@ -137,13 +139,19 @@ def certify(
     region_cap: int = 2000,
     policy_path: str | None = None,
     predictor_path: str | None = None,
+    semantics: str = "float32",
 ) -> Certificate:
     """Certify every (constraint, domain) pair of ``spec`` for the given models.
 
     samples: (N, Ds) states (or (N, *state sizes)) for ``around samples`` domains.
     domains: names (or CertifyDomain objects) to certify; default: all of the spec's domains.
     backend: ``auto`` | ``ibp`` | ``crown`` | ``alpha-crown`` | ``crown-ibp`` | ``best`` (see backend.py).
-    margin: HOLDS requires upper_bound <= threshold - margin (absorbs float64 and solver round-off).
+    margin: HOLDS requires upper_bound <= threshold - margin. The float error is not left to the
+    margin: every bound includes a rigorous budget (`fperror`), so the margin only absorbs the
+    MILP solver's tolerances.
+    semantics: ``float32`` (default): HOLDS speaks about float32 inference of the models (their
+    parameters cast to float32, the state rounded to float32), counterexamples are verified that
+    way; ``float64``: about float64 inference on float64 copies.
     time_budget: wall-clock seconds for bounding, falsification and splitting together, shared by the
     chunks in proportion to their boxes (each chunk counts from its own start, so with an executor
     running chunks in parallel the wall time is lower). Not covered: compiling the networks, the
@@ -162,11 +170,13 @@ def certify(
         raise CertificationError("time_budget, max_depth and max_nodes must be >= 0 and chunk_size >= 1")
     if milp not in ("auto", "never", "always"):
         raise CertificationError(f"milp must be auto, never or always, got {milp!r}")
+    if semantics not in SEMANTICS:
+        raise CertificationError(f"semantics must be float32 or float64, got {semantics!r}")
     t_total = time.perf_counter()
     samples_arr = _check_samples(spec, samples)
     doms = _select_domains(spec, domains)
     ds = spec.layout.state.size
-    models = PlainModels.of(spec.layout, policy, predictor)
+    models = PlainModels.of(spec.layout, policy, predictor, semantics)  # the certified net is compiled from these
     plans: list[tuple[CertifyDomain, tuple[Constraint, ...], CompiledNet, np.ndarray, np.ndarray]] = []
     for dom in doms:
         cons = tuple(dom.constraints)
@@ -192,6 +202,7 @@ def certify(
                 max_nodes=int(max_nodes),
                 seed=int(seed),
                 milp=milp,
+                semantics=semantics,
             )
             task = ChunkTask(net=net, models=models, constraints=cons, options=opts, n_boxes_total=n)
             jobs.append((task, lo[start:stop], hi[start:stop], start))
@@ -218,30 +229,71 @@ def certify(
             verdict = combine_verdicts([r.verdict for r in mine])
             worst = max(mine, key=lambda r: r.upper)
             ub_res = worst.upper
-            upper = ub_res + thr
-            if verdict == "HOLDS" and not upper <= thr - margin:
-                upper = min(upper, thr - margin)  # ub_res <= -margin already; this only absorbs one rounding
+            # round the oriented bound up (never clamp it): the error model left room for this rounding
+            upper = _round_up(ub_res + thr, ub_res, thr)
+            if verdict == "HOLDS" and not (ub_res <= -margin and upper <= thr - margin):
+                raise CertificationError(
+                    f"internal inconsistency: `{con.name}` @ {dom.name} HOLDS but its bound {upper!r} exceeds "
+                    f"threshold - margin = {thr - margin!r}"
+                )
+            start = net.constraint_rows[ci][0]
             cex = None
             violated = [r for r in mine if r.verdict == "VIOLATED" and r.cex_state is not None]
             all_cex += [np.asarray(r.cex_state, dtype=np.float64) for r in violated]
             if violated:
                 v = max(violated, key=lambda r: r.cex_residual)
                 assert v.cex_state is not None
-                start = net.constraint_rows[ci][0]
                 cex = {
                     "state": v.cex_state.tolist(),
                     "value": v.cex_residual + thr,
                     "instance": _label(net, start + v.cex_instance),
                     "box": v.box,
                 }
+            best_found = None
+            found = [r for r in mine if r.best_state is not None and math.isfinite(r.best_found)]
+            if found:
+                bf = max(found, key=lambda r: r.best_found)
+                assert bf.best_state is not None
+                real = verify_states(models, con, bf.best_state[None, :])[0]
+                best_found = {
+                    "value": bf.best_found + thr,
+                    "state": bf.best_state.tolist(),
+                    "box": bf.box,
+                    "instance": _label(net, start + int(np.argmax(real))),
+                }
+                if best_found["value"] > upper:
+                    raise CertificationError(
+                        f"internal inconsistency: `{con.name}` @ {dom.name}: a verified value {best_found['value']!r} "
+                        f"exceeds the proven bound {upper!r}"
+                    )
             counts = {"total": n_boxes}
             for name in ("HOLDS", "VIOLATED", "UNKNOWN"):
                 counts[name.lower()] = sum(1 for r in mine if r.verdict == name)
             fractions = {
                 "holds": float(np.mean([r.holds for r in mine])),
-                "violated": float(np.mean([r.violated for r in mine])),
-                "unknown": float(np.mean([r.unknown for r in mine])),
+                "refuted_at_point": float(np.mean([r.violated for r in mine])),
+                "open": float(np.mean([r.unknown for r in mine])),
             }
+            if verdict == "HOLDS" and fractions["holds"] != 1.0:  # cross-check of the leaf bookkeeping
+                raise CertificationError(
+                    f"internal inconsistency: `{con.name}` @ {dom.name} HOLDS but only "
+                    f"{fractions['holds']!r} of its volume is proved"
+                )
+            budget = {
+                "max_inference": max(r.err_inference for r in mine),
+                "max_arithmetic": max(r.err_arith for r in mine),
+                "per_box": [r.err_inference + r.err_arith for r in mine],
+            }
+            proofs = [
+                {
+                    "box": r.box,
+                    "lower": lo[r.box].tolist(),
+                    "upper": _hi[r.box].tolist(),
+                    "leaves": [(path, method, bound + thr) for path, method, bound in r.proofs],
+                }
+                for r in mine
+                if r.verdict == "HOLDS"
+            ]
             t_con = sum(r.bound_s + r.falsify_s + r.split_s for r in mine)
             for r in mine:
                 timings["bound_s"] += r.bound_s
@@ -275,6 +327,9 @@ def certify(
                     boxes=counts,
                     volume_fraction=fractions,
                     time_s=float(t_con),
+                    best_found=best_found,
+                    error_budget=budget,
+                    proofs=proofs,
                 )
             )
     timings["total_s"] = time.perf_counter() - t_total
@@ -286,6 +341,7 @@ def certify(
         "max_nodes": max_nodes,
         "seed": seed,
         "milp": milp,
+        "semantics": semantics,
         "chunk_size": chunk_size,
         "executor": type(runner).__name__,
         "domains": [
@@ -307,8 +363,17 @@ def certify(
         regions=regions,
         timings=timings,
         provenance=provenance(config),
+        dtype=semantics,
+        error_model=error_model_info(semantics),
         box_counterexamples=np.stack(all_cex) if all_cex else np.zeros((0, ds)),
     )
+
+
+def _round_up(value: float, a: float, b: float) -> float:
+    """The smallest float >= a + b (exactly), given value = fl(a + b): a sound upper bound on the sum."""
+    if not math.isfinite(value):
+        return value
+    return value if Fraction(value) >= Fraction(a) + Fraction(b) else math.nextafter(value, math.inf)
 
 
 def _backend_label(backend: str, milp: str) -> str:

@@ -1,17 +1,24 @@
 """The certificate: per (constraint, domain) verdicts, bounds, counterexamples, provenance; stable JSON.
 
-JSON schema (version 1; documented in docs/certification.md, read by the HTML report)::
+JSON schema (version 2; documented in docs/certification.md, read by the HTML report and `recheck`)::
 
-    {"format": "sarpdsl-certificate", "version": 1,
+    {"format": "sarpdsl-certificate", "version": 2,
      "verdict": "HOLDS|VIOLATED|UNKNOWN",
      "spec": {"path", "sha256"},
      "models": {"policy": {"sha256", "path"}, "predictor": {...} | null},
-     "backend", "margin", "dtype": "float64", "seed",
+     "backend", "margin", "dtype": "float32|float64", "seed",
+     "error_model": {...},                 # what the float error budget covers (fperror.py)
      "constraints": [{"name", "domain", "sense", "unit", "source", "verdict", "upper_bound", "threshold",
-                      "margin", "worst_instance", "counterexample", "boxes", "volume_fraction", "time_s"}],
+                      "margin", "worst_instance", "counterexample", "best_found", "boxes",
+                      "volume_fraction": {"holds", "refuted_at_point", "open"},
+                      "error_budget": {"max_inference", "max_arithmetic", "per_box"},
+                      "proofs": [{"box", "lower", "upper", "leaves": [[path, method, bound], ...]}],
+                      "time_s"}],
      "regions": [{"constraint", "domain", "box", "lower", "upper", "verdict"}],
      "timings": {"total_s", "bound_s", "falsify_s", "split_s"},
      "provenance": {...}}
+
+Version 1 certificates (float64 semantics, no proofs) are still read.
 """
 
 from __future__ import annotations
@@ -30,8 +37,10 @@ from sarpdsl.networks.models import atomic_write_bytes
 __all__ = ["Certificate", "ConstraintResult", "FORMAT_TAG", "VERDICTS", "combine_verdicts"]
 
 FORMAT_TAG = "sarpdsl-certificate"
-VERSION = 1
+VERSION = 2
+READABLE_VERSIONS = (1, 2)
 VERDICTS = ("HOLDS", "VIOLATED", "UNKNOWN")
+VOLUME_KEYS = ("holds", "refuted_at_point", "open")
 
 
 def combine_verdicts(verdicts: list[str]) -> str:
@@ -62,7 +71,16 @@ class ConstraintResult:
     """One (constraint, domain) entry. Oriented quantities: see the module docstring / docs.
 
     ``upper_bound``: sound upper bound of the oriented quantity over the whole domain and
-    all instances; HOLDS requires ``upper_bound <= threshold - margin``.
+    all instances (for UNKNOWN: the largest bound over the open and proved leaves after
+    splitting); HOLDS requires ``upper_bound <= threshold - margin``.
+    ``best_found``: the largest oriented value verified at a concrete input, ``{"value", "state",
+    "box", "instance"}`` (None if no input was evaluated); the true maximum lies in
+    [best_found.value, upper_bound].
+    ``volume_fraction``: ``holds`` (proved), ``refuted_at_point`` (leaves in which a violating
+    point was found; the rest of such a leaf is not known to violate) and ``open``; sum 1.
+    ``error_budget``: the largest float32-inference and float64-arithmetic terms added to a bound,
+    and per root box the largest total term (oriented-quantity units).
+    ``proofs``: for every proved root box, its leaves ``[split path, method, bound]``.
     """
 
     name: str
@@ -79,6 +97,9 @@ class ConstraintResult:
     boxes: dict[str, int]
     volume_fraction: dict[str, float]
     time_s: float
+    best_found: dict[str, Any] | None = None
+    error_budget: dict[str, Any] = field(default_factory=dict)
+    proofs: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -100,14 +121,41 @@ class ConstraintResult:
                 "instance": str(self.counterexample["instance"]),
                 "box": int(self.counterexample["box"]),
             },
+            "best_found": None
+            if self.best_found is None
+            else {
+                "value": _num(self.best_found["value"]),
+                "state": [float(v) for v in self.best_found["state"]],
+                "box": int(self.best_found["box"]),
+                "instance": str(self.best_found.get("instance", "")),
+            },
             "boxes": {k: int(self.boxes.get(k, 0)) for k in ("total", "holds", "violated", "unknown")},
-            "volume_fraction": {k: float(self.volume_fraction.get(k, 0.0)) for k in ("holds", "violated", "unknown")},
+            "volume_fraction": {k: float(self.volume_fraction.get(k, 0.0)) for k in VOLUME_KEYS},
+            "error_budget": {
+                "max_inference": _num(self.error_budget.get("max_inference", 0.0)),
+                "max_arithmetic": _num(self.error_budget.get("max_arithmetic", 0.0)),
+                "per_box": [_num(v) for v in self.error_budget.get("per_box", [])],
+            },
+            "proofs": [
+                {
+                    "box": int(p["box"]),
+                    "lower": [float(v) for v in p["lower"]],
+                    "upper": [float(v) for v in p["upper"]],
+                    "leaves": [[str(path), str(method), _num(bound)] for path, method, bound in p["leaves"]],
+                }
+                for p in self.proofs
+            ],
             "time_s": float(self.time_s),
         }
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> ConstraintResult:
         cex = d.get("counterexample")
+        best = d.get("best_found")
+        vf = {k: float(v) for k, v in d.get("volume_fraction", {}).items()}
+        if "open" not in vf and "unknown" in vf:  # version 1: "violated" was a whole-leaf volume
+            vf = {"holds": vf.get("holds", 0.0), "refuted_at_point": vf.get("violated", 0.0), "open": vf["unknown"]}
+        budget = d.get("error_budget") or {}
         return cls(
             name=str(d["name"]),
             domain=str(d["domain"]),
@@ -128,8 +176,30 @@ class ConstraintResult:
                 "box": int(cex.get("box", 0)),
             },
             boxes={k: int(v) for k, v in d.get("boxes", {}).items()},
-            volume_fraction={k: float(v) for k, v in d.get("volume_fraction", {}).items()},
+            volume_fraction=vf,
             time_s=float(d.get("time_s", 0.0)),
+            best_found=None
+            if best is None
+            else {
+                "value": _float(best["value"]),
+                "state": [float(v) for v in best["state"]],
+                "box": int(best.get("box", 0)),
+                "instance": str(best.get("instance", "")),
+            },
+            error_budget={
+                "max_inference": _float(budget.get("max_inference", 0.0)),
+                "max_arithmetic": _float(budget.get("max_arithmetic", 0.0)),
+                "per_box": [_float(v) for v in budget.get("per_box", [])],
+            },
+            proofs=[
+                {
+                    "box": int(p["box"]),
+                    "lower": [float(v) for v in p["lower"]],
+                    "upper": [float(v) for v in p["upper"]],
+                    "leaves": [(str(a), str(b), _float(c)) for a, b, c in p["leaves"]],
+                }
+                for p in d.get("proofs", [])
+            ],
         )
 
 
@@ -147,6 +217,7 @@ class Certificate:
     timings: dict[str, float] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
     dtype: str = "float64"
+    error_model: dict[str, Any] = field(default_factory=dict)
     # not in the JSON: every verified counterexample (one per violated root box and constraint), (M, Ds)
     box_counterexamples: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
@@ -188,12 +259,14 @@ class Certificate:
                 f"proved; volume proved {frac.get('holds', 0.0):.3%}"
             )
             if c.verdict == "UNKNOWN":
-                line += f", undecided {frac.get('unknown', 0.0):.3%} (budget spent)"
+                line += f", open {frac.get('open', 0.0):.3%} (budget spent)"
+                if c.best_found is not None:
+                    line += f"; best found {float(c.best_found['value']):.6g}{unit} (the maximum lies between)"
             cex = c.counterexample
             if c.verdict == "VIOLATED" and cex is not None:
                 state = [float(v) for v in cex.get("state", [])]
                 shown = ", ".join(f"{v:.6g}" for v in state[:6]) + (", ..." if len(state) > 6 else "")
-                line += f"; counterexample value {float(cex['value']):.6g}{unit} at s = [{shown}] (plain models, float64)"
+                line += f"; counterexample value {float(cex['value']):.6g}{unit} at s = [{shown}] (plain models, {self.dtype})"
             lines.append(line)
         return "\n".join(lines)
 
@@ -207,6 +280,7 @@ class Certificate:
             "backend": self.backend,
             "margin": float(self.margin),
             "dtype": self.dtype,
+            "error_model": self.error_model,
             "seed": int(self.seed),
             "constraints": [c.to_json() for c in self.constraints],
             "regions": [
@@ -235,8 +309,11 @@ class Certificate:
     def from_json(cls, d: dict[str, Any]) -> Certificate:
         if not isinstance(d, dict) or d.get("format") != FORMAT_TAG:
             raise CertificationError(f"not a sarpdsl certificate (missing format tag {FORMAT_TAG!r})")
-        if int(d.get("version", -1)) != VERSION:
-            raise CertificationError(f"unsupported certificate version {d.get('version')!r}; this sarpdsl reads {VERSION}")
+        if d.get("version") not in READABLE_VERSIONS:
+            raise CertificationError(
+                f"unsupported certificate version {d.get('version')!r}; "
+                f"this sarpdsl reads {', '.join(map(str, READABLE_VERSIONS))}"
+            )
         try:
             return cls(
                 spec=dict(d["spec"]),
@@ -249,6 +326,7 @@ class Certificate:
                 timings={k: float(v) for k, v in d.get("timings", {}).items()},
                 provenance=dict(d.get("provenance", {})),
                 dtype=str(d.get("dtype", "float64")),
+                error_model=dict(d.get("error_model") or {}),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CertificationError(f"malformed certificate JSON: {exc}") from exc

@@ -2,8 +2,9 @@
 
 The search (PGD with random restarts, plus box centres and random/vertex samples) runs on
 the compiled float64 network, which is the same function as the plain models. A candidate
-only counts after `verify_states` re-evaluates it through the *plain torch models*
-(`sarpdsl.networks.compose.joint_forward` + `Constraint.residual.evaluate`, in float64) and finds a
+only counts after `verify_states` re-evaluates it through the *plain torch models* in the
+covered dtype (`PlainModels.semantics`: float32 models on the float32-rounded state, or float64;
+`Constraint.residual.evaluate` in float64 on the exact state and the model outputs) and finds a
 residual > 0.
 """
 
@@ -17,6 +18,7 @@ import torch
 from torch import nn
 
 from sarpdsl.certification.compiler import CompiledNet
+from sarpdsl.certification.fperror import covered_dtype, float32_joint_forward
 from sarpdsl.ir import Constraint, Layout
 from sarpdsl.networks.compose import joint_forward
 
@@ -25,24 +27,36 @@ __all__ = ["PlainModels", "pgd_maximize", "verify_states"]
 
 @dataclass
 class PlainModels:
-    """Float64 copies of the user's models plus the spec layout, for re-verification."""
+    """Copies of the user's models in the covered dtype plus the spec layout, for re-verification.
+
+    ``semantics``: "float64" (float64 copies) or "float32" (float32 copies: the models that run
+    on a float32 device; the certified network is compiled from these exact weights).
+    """
 
     layout: Layout
     policy: nn.Module
     predictor: nn.Module | None
+    semantics: str = "float64"
 
     @classmethod
-    def of(cls, layout: Layout, policy: nn.Module, predictor: nn.Module | None) -> PlainModels:
-        p = copy.deepcopy(policy).to(torch.float64).eval()
-        f = copy.deepcopy(predictor).to(torch.float64).eval() if predictor is not None else None
-        return cls(layout, p, f)
+    def of(cls, layout: Layout, policy: nn.Module, predictor: nn.Module | None, semantics: str = "float64") -> PlainModels:
+        dtype = covered_dtype(semantics)
+        p = copy.deepcopy(policy).to(dtype).eval()
+        f = copy.deepcopy(predictor).to(dtype).eval() if predictor is not None else None
+        return cls(layout, p, f, semantics)
 
 
 def verify_states(models: PlainModels, constraint: Constraint, states: np.ndarray) -> np.ndarray:
-    """states (M, Ds) -> residuals (M, K) of ``constraint`` through the plain models, float64."""
+    """states (M, Ds) -> residuals (M, K) of ``constraint`` through the plain models in their dtype.
+
+    The residual arithmetic is float64 on the exact state and the (upcast) model outputs.
+    """
     s = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float64))
     with torch.no_grad():
-        x = joint_forward(models.layout, models.policy, models.predictor, s)
+        if models.semantics == "float32":
+            x = float32_joint_forward(models.layout, models.policy, models.predictor, s)
+        else:
+            x = joint_forward(models.layout, models.policy, models.predictor, s)
         return constraint.residual.evaluate(x).numpy().astype(np.float64)
 
 

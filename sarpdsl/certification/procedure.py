@@ -14,6 +14,12 @@ For every (root box, constraint) *item*:
 4. what is left when the node/depth/time budget is spent is UNKNOWN, with the fraction of
    the root box's volume it covers (bisection halves volume, so a node at depth d covers 2^-d).
 
+Every bound is made sound for the covered semantics by `fperror.ErrorModel` (float32 inference
+error and the float64 bound computation's own error, per box and row; ``Options.semantics``).
+Each proved leaf records its split path from the root box (``"d:b,..."``: bisect dimension d
+and keep the lower (b=0) or upper (b=1) half) and the method that closed it, so that
+`recheck` can rebuild the same leaves bit for bit and re-prove them independently.
+
 `solve_chunk` is a module-level, picklable function so executors (e.g. Dask) can run chunks
 remotely. Seeds are per (root box, constraint) so results do not depend on chunking, except
 through the wall-clock ``time_budget`` (set node/depth budgets for exact reproducibility).
@@ -32,7 +38,9 @@ import numpy as np
 from sarpdsl.certification.backend import Backend, make_backend, preactivation_bounds
 from sarpdsl.certification.compiler import ACT_SIGMOID, ACT_TANH, CompiledNet
 from sarpdsl.certification.falsify import PlainModels, pgd_maximize, verify_states
+from sarpdsl.certification.fperror import ErrorModel, decision_margin
 from sarpdsl.certification.milp import count_unstable, milp_max_rows
+from sarpdsl.errors import CertificationError
 from sarpdsl.ir import Constraint
 
 __all__ = ["Options", "ChunkTask", "ItemResult", "solve_chunk", "run_chunk"]
@@ -80,6 +88,7 @@ class Options:
     falsify_share: float = 0.25  # root falsification beyond the first round may use this share of the time left
     batch: int = 512
     region_cap: int = 64
+    semantics: str = "float32"  # the arithmetic HOLDS speaks about: "float32" inference or "float64"
 
 
 @dataclass
@@ -114,6 +123,13 @@ class ItemResult:
     bound_s: float = 0.0
     falsify_s: float = 0.0
     split_s: float = 0.0
+    # best residual verified at a concrete input (covered dtype) and that input; -inf/None if none
+    best_found: float = -math.inf
+    best_state: np.ndarray | None = None
+    # proved leaves: (split path from the root box, method that closed it, residual bound)
+    proofs: list[tuple[str, str, float]] = field(default_factory=list)
+    err_inference: float = 0.0  # largest float32-inference error term added to a bound of this item
+    err_arith: float = 0.0  # largest float64 bound-arithmetic error term added
 
 
 @dataclass
@@ -139,6 +155,12 @@ class _Item:
     bound_s: float = 0.0
     falsify_s: float = 0.0
     split_s: float = 0.0
+    best_found: float = -math.inf
+    best_state: np.ndarray | None = None
+    proofs: list[tuple[str, str, float]] = field(default_factory=list)
+    root_method: str = ""
+    err_inference: float = 0.0
+    err_arith: float = 0.0
 
 
 @dataclass(order=True)
@@ -152,22 +174,35 @@ class _Node:
     ub: float = field(compare=False)
     score: np.ndarray | None = field(compare=False)  # (Ds,) split scores
     row_ub: np.ndarray | None = field(default=None, compare=False)  # (K,) residual bounds of the item's rows
+    path: str = field(default="", compare=False)  # split path from the root box, "d:b,d:b,..."
 
 
 class _Bounder:
-    def __init__(self, net: CompiledNet, opts: Options) -> None:
+    def __init__(self, task: ChunkTask) -> None:
+        net, opts = task.net, task.options
         self.net = net
         self.opts = opts
         name = opts.backend
         self.main: Backend = make_backend("crown-ibp" if name == "auto" else name)
         self.root_extra: Backend | None = make_backend("alpha-crown") if name == "auto" else None
+        m = task.models
+        self.errors = ErrorModel(net, m.layout, m.policy, m.predictor, task.constraints, opts.semantics)
 
-    def rows_ub(self, lower: np.ndarray, upper: np.ndarray, extra: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
-        """-> (residual upper bounds (B, R), slopes (B, R, Ds) or None)."""
+    def rows_ub(
+        self, lower: np.ndarray, upper: np.ndarray, extra: bool = False
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
+        """-> (sound residual upper bounds (B, R), slopes (B, R, Ds) or None, float32 and float64 error terms (B, R))."""
         raw, slopes = self.main.upper_with_slopes(self.net, lower, upper)
         if extra and self.root_extra is not None:
             raw = np.minimum(raw, self.root_extra.upper(self.net, lower, upper))
-        return self.net.post_numpy(raw), slopes
+        res, inf32, arith = self.errors.residual_upper(raw, lower, upper)
+        return res, slopes, inf32, arith
+
+
+def _note_errors(it: _Item, inf32: np.ndarray, arith: np.ndarray) -> None:
+    """Record the largest error terms added to this item's rows (inf32, arith: (R,) for one box)."""
+    it.err_inference = max(it.err_inference, float(np.max(inf32[it.rows])))
+    it.err_arith = max(it.err_arith, float(np.max(arith[it.rows])))
 
 
 def _item_bound(res_ub: np.ndarray, rows: np.ndarray) -> tuple[float, int]:
@@ -192,12 +227,12 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
     """
     opts = task.options
     net = task.net
-    margin = float(opts.margin)
+    margin = decision_margin(opts.margin, task.net.thresholds)  # + room for rounding residual + threshold
     lower_chunk = np.asarray(lower_chunk, dtype=np.float64)
     upper_chunk = np.asarray(upper_chunk, dtype=np.float64)
     nb = lower_chunk.shape[0]
     n_con = len(net.constraint_rows)
-    bounder = _Bounder(net, opts)
+    bounder = _Bounder(task)
     t_start = time.perf_counter()
     deadline = t_start + max(0.0, float(opts.time_budget))
     items: list[_Item] = []
@@ -208,25 +243,29 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
 
     # 1. bound every root box in one call
     t0 = time.perf_counter()
-    res_ub, slopes = bounder.rows_ub(lower_chunk, upper_chunk)
+    res_ub, slopes, inf32, arith = bounder.rows_ub(lower_chunk, upper_chunk)
     per_box_bound = (time.perf_counter() - t0) / max(1, nb)  # wall s per box of one batched bound call
     root_scores: dict[int, np.ndarray] = {}
     root_rows: dict[int, np.ndarray] = {}
     for i, it in enumerate(items):
         b = i // n_con
         it.root_ub, it.worst_row = _item_bound(res_ub[b], it.rows)
+        it.root_method = bounder.main.name
+        _note_errors(it, inf32[b], arith[b])
         root_rows[i] = res_ub[b][it.rows].copy()
         root_scores[i] = _split_scores(slopes[b] if slopes is not None else None, it.worst_row, it.root_lower, it.root_upper)
     open_idx = [i for i, it in enumerate(items) if it.root_ub > -margin]
     if open_idx and bounder.root_extra is not None:
         boxes = sorted({i // n_con for i in open_idx})
-        extra_ub, _ = bounder.rows_ub(lower_chunk[boxes], upper_chunk[boxes], extra=True)
+        extra_ub, _, inf32_x, arith_x = bounder.rows_ub(lower_chunk[boxes], upper_chunk[boxes], extra=True)
         pos = {b: k for k, b in enumerate(boxes)}
         for i in open_idx:
             ub, row = _item_bound(extra_ub[pos[i // n_con]], items[i].rows)
             root_rows[i] = np.minimum(root_rows[i], extra_ub[pos[i // n_con]][items[i].rows])
+            _note_errors(items[i], inf32_x[pos[i // n_con]], arith_x[pos[i // n_con]])
             if ub < items[i].root_ub:
                 items[i].root_ub, items[i].worst_row = ub, row
+                items[i].root_method = f"{bounder.main.name}+alpha-crown"
     bound_time = time.perf_counter() - t0
     for it in items:
         it.bound_s = bound_time / max(1, len(items))
@@ -235,6 +274,7 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
             it.holds = 1.0
             it.leaf_ubs.append(it.root_ub)
             it.leaves.append((it.root_lower, it.root_upper, "HOLDS"))
+            it.proofs.append(("", it.root_method, it.root_ub))
     open_idx = [i for i, it in enumerate(items) if it.verdict is None]
 
     # 2. falsify the undecided root boxes, within a share of the time left
@@ -260,8 +300,19 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
             # the search stopped early, so the leaves do not partition the box: use the root bound
             upper = max(it.root_ub, it.cex_residual)
         else:
-            # leaves (proved, unknown and still-open nodes) partition the root box
+            # leaves (proved, unknown and still-open nodes) partition the root box: the best
+            # proven bound is the largest leaf bound (never the root bound once split)
             upper = min(it.root_ub, max(it.leaf_ubs)) if it.leaf_ubs else it.root_ub
+        if verdict == "HOLDS" and it.holds != 1.0:
+            raise CertificationError(
+                f"internal: box {it.box} constraint {it.constraint} HOLDS but its proved leaves cover {it.holds!r} of it"
+            )
+        if it.best_found > upper:
+            raise CertificationError(
+                f"internal: box {it.box} constraint {it.constraint}: a verified value {it.best_found!r} exceeds "
+                f"the proven bound {upper!r}"
+            )
+        # open = neither proved nor a leaf in which a violating point was found
         unknown = max(0.0, 1.0 - it.holds - it.violated)
         out.append(
             ItemResult(
@@ -282,6 +333,11 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
                 bound_s=it.bound_s,
                 falsify_s=it.falsify_s,
                 split_s=it.split_s,
+                best_found=float(it.best_found),
+                best_state=it.best_state,
+                proofs=list(it.proofs) if verdict == "HOLDS" else [],
+                err_inference=it.err_inference,
+                err_arith=it.err_arith,
             )
         )
     return out
@@ -309,12 +365,15 @@ def _falsify(
     if not idx:
         return []
     seeds = [_seed(task.options.seed, items[i].box, items[i].constraint, salt) for i in idx]
-    xs, vals = pgd_maximize(
+    xs, _vals = pgd_maximize(
         task.net, [items[i].rows for i in idx], np.stack(lowers), np.stack(uppers), seeds, restarts=restarts, steps=steps,
         samples=samples,
     )
     found = [False] * len(idx)
-    cand = [j for j in range(len(idx)) if vals[j] > 0 and items[idx[j]].verdict is None]
+    # every best point is re-evaluated on the plain models in the covered dtype (cheap next to
+    # the search): float32 rounding can violate where the float64 search value is below zero,
+    # and the values give `best_found`
+    cand = [j for j in range(len(idx)) if items[idx[j]].verdict is None]
     by_con: dict[int, list[int]] = {}
     for j in cand:
         by_con.setdefault(items[idx[j]].constraint, []).append(j)
@@ -325,6 +384,7 @@ def _falsify(
             if it.verdict is not None:
                 continue
             k = int(np.argmax(r))
+            _note_found(it, float(r[k]), xs[j])
             if float(r[k]) > 0.0:
                 it.verdict = "VIOLATED"
                 it.cex_state = xs[j].copy()
@@ -334,6 +394,12 @@ def _falsify(
                 it.leaves.append((lowers[j], uppers[j], "VIOLATED"))
                 found[j] = True
     return found
+
+
+def _note_found(it: _Item, value: float, state: np.ndarray) -> None:
+    if value > it.best_found:
+        it.best_found = value
+        it.best_state = np.asarray(state, dtype=np.float64).copy()
 
 
 def _root_falsify(task: ChunkTask, items: list[_Item], open_idx: list[int], deadline: float) -> None:
@@ -398,7 +464,7 @@ def _branch_and_bound(
     """
     opts = task.options
     net = task.net
-    margin = float(opts.margin)
+    margin = decision_margin(opts.margin, task.net.thresholds)  # + room for rounding residual + threshold
     # pre-activation bounds for the MILP cost a few CROWN passes per batch: only for moderate nets
     use_milp = opts.milp != "never" and net.relu_only and net.n_relu() <= 2048
     clock = _Clock(deadline, per_box_bound)
@@ -410,11 +476,12 @@ def _branch_and_bound(
                                    root_rows.get(i)))
         seq += 1
     # MILP directly on small root problems, then a cutoff MILP on moderately small hard ones
+    errors = bounder.errors
     if use_milp and heap:
-        heap = _milp_nodes(task, items, heap, force=False, clock=clock)
+        heap = _milp_nodes(task, items, heap, force=False, clock=clock, errors=errors)
     if use_milp and heap and opts.milp_root_share > 0 and len(heap) <= opts.milp_root_max_boxes:
         heap = _milp_nodes(task, items, heap, force=False, clock=clock, cutoff=True,
-                           max_unstable=opts.milp_root_unstable, share=opts.milp_root_share)
+                           max_unstable=opts.milp_root_unstable, share=opts.milp_root_share, errors=errors)
     child_cost = 3.0 * per_box_bound  # bound + falsify + pre-activation bounds, until measured
 
     def finalize(node: _Node, verdict: str, ub: float) -> None:
@@ -423,6 +490,7 @@ def _branch_and_bound(
         it.leaf_ubs.append(ub)
         if verdict == "HOLDS":
             it.holds += frac
+            it.proofs.append((node.path, bounder.main.name, ub))
         else:
             it.unknown_leaves += 1
         if len(it.leaves) < opts.region_cap:
@@ -449,6 +517,7 @@ def _branch_and_bound(
             break
         # bisect each node along its best-scored dimension
         kids_lo, kids_hi, parents = [], [], []
+        kid_paths: list[str] = []
         for node in batch:
             score = node.score if node.score is not None else node.upper - node.lower
             d = int(np.argmax(score))
@@ -462,21 +531,25 @@ def _branch_and_bound(
             kids_lo += [node.lower, lo2]
             kids_hi += [hi1, node.upper]
             parents += [node, node]
+            prefix = f"{node.path}," if node.path else ""
+            kid_paths += [f"{prefix}{d}:0", f"{prefix}{d}:1"]
             items[node.item].nodes += 2
         if not parents:
             continue
         lo_arr, hi_arr = np.stack(kids_lo), np.stack(kids_hi)
-        res_ub, slopes = bounder.rows_ub(lo_arr, hi_arr)
+        res_ub, slopes, inf32, arith = bounder.rows_ub(lo_arr, hi_arr)
         undecided: list[_Node] = []
         for k, parent in enumerate(parents):
             it = items[parent.item]
+            _note_errors(it, inf32[k], arith[k])
             ub, row = _item_bound(res_ub[k], it.rows)
             ub = min(ub, parent.ub)  # the parent's bound is sound for the child as well
             rows_ub = res_ub[k][it.rows]
             if parent.row_ub is not None:
                 rows_ub = np.minimum(rows_ub, parent.row_ub)
             child = _Node(-ub, seq, parent.item, lo_arr[k], hi_arr[k], parent.depth + 1, ub,
-                          _split_scores(slopes[k] if slopes is not None else None, row, lo_arr[k], hi_arr[k]), rows_ub)
+                          _split_scores(slopes[k] if slopes is not None else None, row, lo_arr[k], hi_arr[k]), rows_ub,
+                          kid_paths[k])
             seq += 1
             if it.verdict is not None:
                 continue
@@ -490,7 +563,7 @@ def _branch_and_bound(
                              restarts=2, steps=10, salt=seq)
             rest = [n for n, f in zip(undecided, found) if not f and items[n.item].verdict is None]
             if use_milp and rest:
-                rest_heap = _milp_nodes(task, items, rest, force=opts.milp == "always", clock=clock)
+                rest_heap = _milp_nodes(task, items, rest, force=opts.milp == "always", clock=clock, errors=errors)
                 rest = rest_heap
             for n in rest:
                 heapq.heappush(heap, n)
@@ -530,6 +603,7 @@ def _milp_nodes(
     cutoff: bool = False,
     max_unstable: int | None = None,
     share: float | None = None,
+    errors: ErrorModel,
 ) -> list[_Node]:
     """Run the exact MILP on nodes with few unstable ReLUs; return the nodes still open.
 
@@ -541,7 +615,7 @@ def _milp_nodes(
     """
     opts = task.options
     net = task.net
-    margin = float(opts.margin)
+    margin = decision_margin(opts.margin, task.net.thresholds)  # + room for rounding residual + threshold
     limit_unstable = opts.milp_max_unstable if max_unstable is None else max_unstable
     live = [n for n in nodes if items[n.item].verdict is None]
     if not live:
@@ -550,7 +624,9 @@ def _milp_nodes(
     if clock.left() < 3.0 * clock.per_box_bound * len(live) + clock.build_s:
         heapq.heapify(live)
         return live
-    pre = preactivation_bounds(net, np.stack([n.lower for n in live]), np.stack([n.upper for n in live]))
+    live_lo, live_hi = np.stack([n.lower for n in live]), np.stack([n.upper for n in live])
+    pre = preactivation_bounds(net, live_lo, live_hi)
+    pre = errors.widen_preactivations(pre, live_lo, live_hi)  # big-M constants must contain the exact values
     unstable = count_unstable(pre, net)
     candidates = sum(1 for k in range(len(live)) if force or unstable[k] <= limit_unstable)
     keep: list[_Node] = []
@@ -568,7 +644,12 @@ def _milp_nodes(
         row_ub = node.row_ub if node.row_ub is not None else np.full(it.rows.size, np.inf)
         order = np.argsort(-row_ub)
         open_rows = it.rows[order][row_ub[order] > -margin]
-        cut = _raw_cutoffs(net, open_rows, margin) if cutoff else None
+        cut = None
+        if cutoff:
+            # the cutoff must leave room for the error budget added to the MILP's bound below
+            _, inf32_n, arith_n = errors.residual_upper(np.zeros((1, net.out_dim)), node.lower[None], node.upper[None])
+            budget = float(np.max((inf32_n + arith_n)[0, open_rows]))
+            cut = _raw_cutoffs(net, open_rows, margin + 2.0 * budget) if math.isfinite(budget) else None
         t_m = time.perf_counter()
         res = milp_max_rows(
             net,
@@ -594,8 +675,13 @@ def _milp_nodes(
                 it.cex_instance = kk
                 it.violated = 0.5**node.depth
                 it.leaves.append((node.lower, node.upper, "VIOLATED"))
+                _note_found(it, float(real[kk]), res.state)
                 continue
-        milp_res = net.post_numpy(_scatter_rows(net, open_rows, res.upper))
+            _note_found(it, float(np.max(real)), res.state)
+        raw_rows = _scatter_rows(net, open_rows, res.upper)
+        milp_all, inf32_m, arith_m = errors.residual_upper(raw_rows[None], node.lower[None], node.upper[None])
+        milp_res = milp_all[0]
+        _note_errors(it, np.where(np.isfinite(inf32_m[0]), inf32_m[0], 0.0), np.where(np.isfinite(arith_m[0]), arith_m[0], 0.0))
         new_rows = row_ub.copy()
         open_set = set(open_rows.tolist())
         for j, r in enumerate(it.rows.tolist()):
@@ -607,6 +693,7 @@ def _milp_nodes(
             frac = 0.5**node.depth
             it.holds += frac
             it.leaf_ubs.append(ub)
+            it.proofs.append((node.path, "milp-cutoff" if cut is not None else "milp", ub))
             if len(it.leaves) < opts.region_cap:
                 it.leaves.append((node.lower, node.upper, "HOLDS"))
             continue

@@ -169,15 +169,15 @@ def _summary_section(cert: dict[str, Any]) -> str:
                 _in_spec_terms(c),
                 "/".join(str(boxes.get(k, "—")) for k in ("holds", "violated", "unknown")) + f" of {boxes.get('total', '—')}",
                 _pct(vf.get("holds")),
-                _pct(vf.get("violated")),
-                _pct(vf.get("unknown")),
+                _pct(vf.get("refuted_at_point", vf.get("violated"))),  # version 1 certificates: "violated"
+                _pct(vf.get("open", vf.get("unknown"))),
                 c.get("worst_instance", "—"),
                 _num(c.get("time_s"), 4),
             ]
         )
     header = [
         "constraint", "domain", "verdict", "upper bound", "threshold", "slack", "margin", "in spec terms",
-        "boxes H/V/U", "vol. holds", "vol. violated", "vol. unknown", "worst instance", "time (s)",
+        "boxes H/V/U", "vol. proved", "vol. refuted at a point", "vol. open", "worst instance", "time (s)",
     ]  # fmt: skip
     sources = [[c["name"], c["domain"], c.get("sense", "—"), c.get("unit") or "—", c.get("source", "")] for c in cons]
     return (

@@ -126,7 +126,10 @@ def summary_lines(cert: dict[str, Any]) -> list[str]:
         )
         vf = c.get("volume_fraction") or {}
         if c["verdict"] == "UNKNOWN":
-            line += f"; undecided volume {100 * float(vf.get('unknown', float('nan'))):.3g}%"
+            line += f"; open volume {100 * float(vf.get('open', vf.get('unknown', float('nan')))):.3g}%"
+            best = c.get("best_found")
+            if isinstance(best, dict):
+                line += f"; best found {_g(best.get('value'))}{unit} (the maximum lies between it and the bound)"
         cex = c.get("counterexample")
         if c["verdict"] == "VIOLATED" and isinstance(cex, dict):
             state = cex.get("state") or []

@@ -1,0 +1,422 @@
+"""Rigorous floating-point error budgets that turn exact-arithmetic bounds into sound verdicts.
+
+Two error sources separate a certified bound from the model that runs:
+
+1. **float32 inference** (``semantics="float32"``, the default). The deployed policy and
+   predictor run in float32 (their parameters cast to float32, the state rounded to float32).
+   For every affine map ``y = W x + b`` with n inputs, any summation order (blocked, parallel,
+   FMA or not) gives the standard forward error bound
+
+       |fl(W x' + b) - (W x' + b)| <= gamma_{n+1} (|W| |x'| + |b|) + (n+1) eta,
+       gamma_k = k u / (1 - k u),  u = 2^-24,  eta = 2^-126 (underflow, also flush-to-zero),
+
+   and an input error |x' - x| <= e propagates as |W| e. ReLU is exact in floating point and
+   1-Lipschitz (errors pass through unchanged); tanh is 1-Lipschitz, sigmoid 1/4-Lipschitz, a
+   2-class softmax is ``sigmoid(l_k - l_other)`` (plus one rounding of the subtraction).
+   For tanh, sigmoid and softmax we *assume* the float32 library result is within
+   ``ACT_ULPS`` = 16 ulp of the exact function value (torch's vectorised float32 kernels are
+   specified at 1-4 ulp); ReLU-only models need no such assumption. ``|x'|`` is bounded by the
+   interval magnitude of the exact value plus its error, the interval coming from a rigorous
+   float64 IBP (below). The errors of the action and feature vectors then pass through the
+   spec's residual expression (gathers, constants, linear combinations, abs, max/min/sum, all
+   Lipschitz with known constants) to a per-row bound on |residual(float32 models) -
+   residual(exact models)|. The residual itself is a mathematical function of the model
+   outputs (it is evaluated exactly, not in float32). Weight rounding: the certified network
+   is compiled from the float32 weights (upcasting to float64 is exact), so the stored
+   weights carry no rounding error; a float64 user model is covered *as its float32 cast*.
+
+2. **float64 bound computation** (both semantics). The compiler fuses affine maps (e.g.
+   the policy's last layer into the predictor's first, the residual coefficients into the
+   output layer) in float64, and CROWN / IBP run in float64 with no directed rounding. Each of
+   these is a sum of products whose error obeys the same analysis with u = 2^-53:
+   a CROWN backward step computes ``lam' = (lam * slope) W`` and the bound stays valid for the
+   computed lam' (the relaxation inequalities hold for any multiplier) up to ``|lam' -
+   exact| |h|``; with |lam| <= products of |W| (relaxation slopes lie in [0, 1]) these terms
+   sum to the forward-error propagation ``e_L`` of the compiled network at u = 2^-53. The
+   constants (biases, relaxation intercepts), the slope divisions, the concretisation and the
+   intermediate bounds each add terms of the same form; an intermediate bound that is off by
+   its own error violates the relaxation of its neuron by at most that error, which gives the
+   recursion C_L = 8 + sum_{j<L} C_j, i.e. a total of at most 8 * 2^L * e_L. The compile-time
+   fusions add at most twice the forward-error propagation of the plain models at u = 2^-53.
+   The float64 IBP used for the magnitudes is widened outward by its own forward error bound.
+   This covers the native CROWN and IBP exactly as implemented; for bound_propagation's
+   tanh/sigmoid relaxations and alpha-CROWN the same argument is applied to the same
+   relaxations (their tangent lines are evaluated in float64), which we argue but have not
+   audited line by line. The exact MILP relies on HiGHS's tolerances (1e-9) as before; its
+   big-M bounds are widened by this budget.
+
+`ErrorModel.residual_upper` adds both budgets to upper bounds on the compiled network's raw
+outputs. `decision_margin` adds room for the one rounding of residual + threshold, so that the
+certificate's oriented bound (rounded up) still satisfies upper_bound <= threshold - margin.
+Shapes: boxes are (B, Ds) float64; bounds and budgets are (B, R) with R residual rows.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, ACT_SIGMOID, ACT_TANH, POST_NONE, CompiledNet
+from sarpdsl.errors import CertificationError
+from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Layout, Linear, Reduce
+
+__all__ = [
+    "SEMANTICS",
+    "U32",
+    "U64",
+    "ACT_ULPS",
+    "gamma",
+    "ErrorModel",
+    "covered_dtype",
+    "decision_margin",
+    "error_model_info",
+    "float32_joint_forward",
+    "residual_error",
+]
+
+SEMANTICS = ("float32", "float64")
+U32 = 2.0**-24
+U64 = 2.0**-53
+ETA32 = 2.0**-126  # absolute error per operation from underflow (also covers flush-to-zero)
+ETA64 = 2.0**-1022
+ACT_ULPS = 16  # assumed accuracy of float32 tanh / sigmoid / exp (ulp)
+_F32_MAX = 3.0e38  # below float32's 3.4e38: magnitudes above it may overflow
+
+# activation codes of plain-model steps (beyond the compiler's codes)
+_ACT_SOFTMAX2 = 100
+
+
+def gamma(n: int, u: float) -> float:
+    """gamma_n = n u / (1 - n u): the relative error bound of an n-term sum of products."""
+    nu = n * u
+    if nu >= 0.5:
+        return math.inf
+    return nu / (1.0 - nu)
+
+
+def decision_margin(margin: float, thresholds: list[float]) -> float:
+    """The residual margin the procedure decides HOLDS with: ``margin`` plus 8 ulp of the oriented values."""
+    scale = max([abs(float(t)) for t in thresholds] + [0.0]) + abs(float(margin)) + 1.0
+    return float(margin) + 8.0 * U64 * scale
+
+
+def error_model_info(semantics: str) -> dict[str, object]:
+    """What the error budget covers, for the certificate's ``error_model`` block."""
+    covered_dtype(semantics)
+    info: dict[str, object] = {
+        "semantics": semantics,
+        "bound_arithmetic": "float64 CROWN/IBP/compiler fusions: forward-error budget at u = 2^-53, "
+        "times 8 * 2^L for CROWN's backward pass and intermediate bounds; MILP leaves rest on HiGHS tolerances (1e-9)",
+        "float32_matmul_precision": torch.get_float32_matmul_precision(),
+    }
+    if semantics == "float32":
+        info.update(
+            {
+                "inference": "float32 models (parameters cast to float32, state rounded to float32), any summation "
+                "order: |fl(Wx+b) - (Wx+b)| <= gamma_{n+1} (|W||x| + |b|) + (n+1) 2^-126, u = 2^-24, propagated "
+                "through |W|, ReLU (exact, 1-Lipschitz) and the residual expression (evaluated exactly)",
+                "unit_roundoff": U32,
+                "activation_ulps_assumed": ACT_ULPS,
+                "activation_assumption": "tanh, sigmoid and exp in float32 within 16 ulp (not needed for ReLU models)",
+                "accumulation": "float32 (torch float32_matmul_precision 'highest', onnxruntime float32); "
+                "no bfloat16/TF32 reduced-precision accumulation",
+            }
+        )
+    else:
+        info["inference"] = "float64 models on float64 inputs: only the bound arithmetic budget applies"
+    return info
+
+
+def covered_dtype(semantics: str) -> torch.dtype:
+    if semantics not in SEMANTICS:
+        raise CertificationError(f"semantics must be float32 or float64, got {semantics!r}")
+    return torch.float32 if semantics == "float32" else torch.float64
+
+
+def float32_joint_forward(layout: Layout, policy: nn.Module, predictor: nn.Module | None, s: torch.Tensor) -> torch.Tensor:
+    """The joint vector x = [s, a, z] (N, D) float64 with a, z from float32 inference.
+
+    ``policy``/``predictor`` must be float32 modules; s (N, Ds) float64 is rounded to float32
+    for the models, but x carries the exact s (the residual reads the true state).
+    """
+    s64 = s.to(torch.float64)
+    s32 = s64.to(torch.float32)
+    a32 = policy(s32)
+    z32 = predictor(layout.predictor_inputs(s32, a32)) if layout.feature is not None and predictor is not None else None
+    return layout.joint(s64, a32.to(torch.float64), None if z32 is None else z32.to(torch.float64))
+
+
+# ---- rigorous float64 interval arithmetic -------------------------------------------------
+
+
+def _affine_interval(
+    lo: np.ndarray, hi: np.ndarray, w: np.ndarray, b: np.ndarray, wabs: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sound enclosure of {W x + b : lo <= x <= hi}; lo, hi (B, n) -> (B, m), widened by its own float64 error."""
+    n = w.shape[1]
+    mag = np.maximum(np.abs(lo), np.abs(hi))
+    c = 0.5 * (lo + hi)
+    r = 0.5 * (hi - lo) + 4.0 * U64 * mag  # the rounded centre/radius still enclose [lo, hi]
+    yc = c @ w.T + b
+    yr = r @ wabs.T
+    slack = 2.0 * gamma(n + 3, U64) * (mag @ wabs.T + yr + np.abs(b)) + (n + 3) * ETA64
+    return yc - yr - slack, yc + yr + slack
+
+
+def _act_interval(code: int, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if code == ACT_IDENTITY:
+        return lo, hi
+    if code == ACT_RELU:
+        return np.maximum(lo, 0.0), np.maximum(hi, 0.0)
+    pad = 8.0 * U64  # float64 tanh/sigmoid are accurate to a few ulp; outputs are bounded by 1
+    if code == ACT_TANH:
+        return np.maximum(np.tanh(lo) - pad, -1.0), np.minimum(np.tanh(hi) + pad, 1.0)
+    if code == ACT_SIGMOID:
+        return np.maximum(_sigmoid(lo) - pad, 0.0), np.minimum(_sigmoid(hi) + pad, 1.0)
+    raise CertificationError(f"internal: unknown activation code {code}")
+
+
+def _sigmoid(v: np.ndarray) -> np.ndarray:
+    with np.errstate(over="ignore"):
+        return 1.0 / (1.0 + np.exp(-v))
+
+
+# ---- plain-model steps ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Step:
+    """One plain-model operation: an affine map (weight (m, n), bias (m,)) or an activation (weight None)."""
+
+    code: int
+    weight: np.ndarray | None = None
+    bias: np.ndarray | None = None
+    wabs: np.ndarray | None = None
+
+
+def _plain_steps(model: nn.Module, what: str) -> list[_Step]:
+    """An nn.Sequential MLP as the operations it runs (consecutive Linears stay separate roundings)."""
+    if not isinstance(model, nn.Sequential):
+        raise CertificationError(f"the {what} must be an nn.Sequential MLP, got {type(model).__name__}")
+    steps: list[_Step] = []
+    for i, layer in enumerate(model):
+        if isinstance(layer, nn.Identity):
+            continue
+        if isinstance(layer, nn.Linear):
+            w = layer.weight.detach().cpu().to(torch.float64).numpy().copy()
+            b = layer.bias.detach().cpu().to(torch.float64).numpy().copy() if layer.bias is not None else np.zeros(w.shape[0])
+            steps.append(_Step(ACT_IDENTITY, w, b, np.abs(w)))
+        elif isinstance(layer, nn.ReLU):
+            steps.append(_Step(ACT_RELU))
+        elif isinstance(layer, nn.Tanh):
+            steps.append(_Step(ACT_TANH))
+        elif isinstance(layer, nn.Sigmoid):
+            steps.append(_Step(ACT_SIGMOID))
+        elif isinstance(layer, nn.Softmax):
+            steps.append(_Step(_ACT_SOFTMAX2))
+        else:
+            raise CertificationError(f"{what} layer {i}: unsupported layer type {type(layer).__name__} for certification")
+    return steps
+
+
+def _run_steps(
+    steps: list[_Step], lo: np.ndarray, hi: np.ndarray, err: np.ndarray, u: float, eta: float, act_ulps: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Propagate (exact-value interval, evaluation-error bound) through plain-model steps.
+
+    lo, hi: (B, n) enclosure of the exact input; err: (B, n) bound on |computed - exact| input.
+    -> (lo, hi, err) of the output. ``u``/``eta``: unit roundoff and underflow term of the
+    arithmetic the model runs in; ``act_ulps``: assumed accuracy of tanh/sigmoid/exp.
+    """
+    for st in steps:
+        if st.weight is not None:
+            assert st.bias is not None and st.wabs is not None
+            n = st.weight.shape[1]
+            mag = np.maximum(np.abs(lo), np.abs(hi)) + err  # magnitude of the computed input
+            err = err @ st.wabs.T + gamma(n + 1, u) * (mag @ st.wabs.T + np.abs(st.bias)) + (n + 1) * eta
+            lo, hi = _affine_interval(lo, hi, st.weight, st.bias, st.wabs)
+        elif st.code == ACT_RELU:
+            lo, hi = _act_interval(ACT_RELU, lo, hi)  # relu is exact and 1-Lipschitz: err unchanged
+        elif st.code in (ACT_TANH, ACT_SIGMOID):
+            lo, hi = _act_interval(st.code, lo, hi)
+            lip = 1.0 if st.code == ACT_TANH else 0.25
+            out_mag = np.maximum(np.abs(lo), np.abs(hi))
+            err = lip * err + 2.0 * act_ulps * u * out_mag + eta
+        elif st.code == _ACT_SOFTMAX2:
+            if lo.shape[1] != 2:
+                raise CertificationError(f"softmax over {lo.shape[1]} classes: only the 2-class softmax is supported")
+            mag = np.maximum(np.abs(lo), np.abs(hi)) + err
+            # p_k = sigmoid(l_k - l_other): 1/4-Lipschitz in the difference; one rounding of l_k - max
+            diff_err = err.sum(1, keepdims=True) + u * mag.sum(1, keepdims=True)
+            new_lo = _sigmoid(lo - hi[:, ::-1]) - 8.0 * U64
+            new_hi = _sigmoid(hi - lo[:, ::-1]) + 8.0 * U64
+            lo, hi = np.maximum(new_lo, 0.0), np.minimum(new_hi, 1.0)
+            err = np.broadcast_to(0.25 * diff_err, lo.shape) + 4.0 * act_ulps * u + eta
+        else:
+            raise CertificationError(f"internal: unknown step code {st.code}")
+    return lo, hi, err
+
+
+# ---- error through the residual expression ----------------------------------------------------
+
+
+def _bcast(v: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """(B, *s) -> (B, *shape), aligning trailing dims (a Const is (B,))."""
+    if v.ndim == 1 and shape:
+        v = v.reshape((v.shape[0],) + (1,) * len(shape))
+    return np.broadcast_to(v, (v.shape[0], *shape))
+
+
+def residual_error(e: Expr, err_x: np.ndarray) -> np.ndarray:
+    """Bound on |e(x') - e(x)| given |x' - x| <= err_x (B, D), elementwise: (B, *e.shape).
+
+    Every IR atom is Lipschitz: gathers pick errors, constants have none, a linear combination
+    sums |coef| * error, |.| is 1-Lipschitz, max/min take the largest error, sum adds them.
+    """
+    if isinstance(e, Gather):
+        return err_x[:, e.index.reshape(-1)].reshape((err_x.shape[0], *e.shape))
+    if isinstance(e, Const):
+        return np.zeros(err_x.shape[0])
+    if isinstance(e, Linear):
+        out = np.zeros((err_x.shape[0], *e.shape))
+        for c, t in e.terms:
+            out = out + abs(float(c)) * _bcast(residual_error(t, err_x), e.shape)
+        return out
+    if isinstance(e, Abs):
+        return residual_error(e.arg, err_x)
+    if isinstance(e, Reduce):
+        inner = residual_error(e.arg, err_x)
+        return inner.sum(-1) if e.op == "sum" else inner.max(-1)
+    raise CertificationError(f"no floating-point error rule for IR node {type(e).__name__} ({e})")
+
+
+# ---- the error model ------------------------------------------------------------------------
+
+
+class ErrorModel:
+    """Error budgets for one compiled network and its plain (covered-dtype) models.
+
+    ``semantics``: "float32" (the models run in float32) or "float64" (they run in float64;
+    only the bound computation's own error is added). ``policy``/``predictor`` are the covered
+    models (float32 copies for float32 semantics); the compiled net must have been built from them.
+    """
+
+    def __init__(
+        self,
+        net: CompiledNet,
+        layout: Layout,
+        policy: nn.Module,
+        predictor: nn.Module | None,
+        constraints: tuple[Constraint, ...] | list[Constraint],
+        semantics: str = "float32",
+    ) -> None:
+        covered_dtype(semantics)
+        self.net = net
+        self.layout = layout
+        self.semantics = semantics
+        self.constraints = tuple(constraints)
+        self.policy_steps = _plain_steps(policy, "policy")
+        self.predictor_steps = _plain_steps(predictor, "predictor") if predictor is not None else None
+        widths = [net.in_dim] + [lay.in_dim for lay in net.layers] + [lay.out_dim for lay in net.layers]
+        self.n_max = max(widths)
+        self.compiled = [(lay.weight, lay.bias, np.abs(lay.weight), lay.act) for lay in net.layers]
+        self.crown_factor = 8.0 * 2.0 ** len(net.layers)
+        post = net.post_kind != POST_NONE
+        self.post_round = np.where(post, 8.0 * U64 * (np.abs(net.post_scale) + np.abs(net.post_offset)), 0.0)
+
+    # -- plain models ---------------------------------------------------------------------
+    def _plain(
+        self, lower: np.ndarray, upper: np.ndarray, u: float, eta: float, act_ulps: float, input_rounding: bool
+    ) -> np.ndarray:
+        """Bound on |residual(models in precision u) - residual(exact models)|, (B, R)."""
+        lay = self.layout
+        mag_s = np.maximum(np.abs(lower), np.abs(upper))
+        if input_rounding and float(mag_s.max(initial=0.0)) > _F32_MAX:
+            return np.full((lower.shape[0], self.net.out_dim), math.inf)
+        e_s = (u * mag_s + eta) if input_rounding else np.zeros_like(lower)
+        a_lo, a_hi, e_a = _run_steps(self.policy_steps, lower, upper, e_s, u, eta, act_ulps)
+        parts_err = [np.zeros_like(lower), e_a]
+        mags = [a_lo, a_hi]
+        if self.predictor_steps is not None:
+            assert lay.predictor_input is not None
+            idx = lay.predictor_input
+            p_lo = np.concatenate([lower, a_lo], 1)[:, idx]
+            p_hi = np.concatenate([upper, a_hi], 1)[:, idx]
+            p_err = np.concatenate([e_s, e_a], 1)[:, idx]
+            z_lo, z_hi, e_z = _run_steps(self.predictor_steps, p_lo, p_hi, p_err, u, eta, act_ulps)
+            parts_err.append(e_z)
+            mags += [z_lo, z_hi]
+        if input_rounding and max(float(np.abs(m).max(initial=0.0)) for m in mags) > _F32_MAX:
+            return np.full((lower.shape[0], self.net.out_dim), math.inf)
+        err_x = np.concatenate(parts_err, 1)
+        rows = [residual_error(c.residual, err_x).reshape(lower.shape[0], -1) for c in self.constraints]
+        out = np.concatenate(rows, 1)
+        return np.where(np.isfinite(out), out, math.inf)
+
+    def inference_error(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        """(B, R) bound on |residual of float32 inference - exact residual| (zeros for float64 semantics)."""
+        if self.semantics == "float64":
+            return np.zeros((lower.shape[0], self.net.out_dim))
+        return self._plain(lower, upper, U32, ETA32, ACT_ULPS, True)
+
+    # -- compiled network -----------------------------------------------------------------
+    def _compiled_forward(self, lower: np.ndarray, upper: np.ndarray) -> list[np.ndarray]:
+        """Forward-error propagation e_l (B, n_l) of every compiled layer's pre-activations at u = 2^-53."""
+        lo, hi = lower, upper
+        err = np.zeros_like(lower)
+        out = []
+        for w, b, wabs, act in self.compiled:
+            n = w.shape[1]
+            mag = np.maximum(np.abs(lo), np.abs(hi)) + err
+            err = err @ wabs.T + gamma(n + 4, U64) * (mag @ wabs.T + np.abs(b)) + (n + 4) * ETA64
+            lo, hi = _affine_interval(lo, hi, w, b, wabs)
+            out.append(err)
+            # relu/identity are 1-Lipschitz; tanh/sigmoid too (plus a few ulp of their float64 evaluation)
+            new_lo, new_hi = lo.copy(), hi.copy()
+            for code in (ACT_RELU, ACT_TANH, ACT_SIGMOID):
+                sel = act == code
+                if np.any(sel):
+                    new_lo[:, sel], new_hi[:, sel] = _act_interval(code, lo[:, sel], hi[:, sel])
+            smooth = (act == ACT_TANH) | (act == ACT_SIGMOID)
+            err = err + np.where(smooth, 8.0 * U64, 0.0)
+            lo, hi = new_lo, new_hi
+        return out
+
+    def bound_error(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """-> (raw-space budget (B, R) of the float64 bound computation, residual-space compile-rounding budget (B, R))."""
+        e = self._compiled_forward(lower, upper)
+        raw = self.crown_factor * e[-1]
+        # fused products A @ B have inner sums of up to n_max terms: a unit roundoff of n_max * u is generous
+        fuse = 2.0 * self._plain(lower, upper, U64 * self.n_max, ETA64, 8.0, False)
+        return np.where(np.isfinite(raw), raw, math.inf), fuse
+
+    def widen_preactivations(
+        self, pre: list[tuple[np.ndarray, np.ndarray]], lower: np.ndarray, upper: np.ndarray
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Widen per-layer pre-activation bounds (the MILP's big-M constants) by their float64 error budget."""
+        e = self._compiled_forward(lower, upper)
+        return [(lb - self.crown_factor * ek, ub + self.crown_factor * ek) for (lb, ub), ek in zip(pre, e)]
+
+    def residual_upper(
+        self, raw_ub: np.ndarray, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sound residual upper bounds for the covered semantics from raw-output upper bounds.
+
+        raw_ub (B, R) bounds the compiled net's raw outputs in exact arithmetic *as computed in
+        float64*; lower, upper (B, Ds) the boxes. -> (residual upper bounds (B, R),
+        float32-inference term (B, R), bound-arithmetic term (B, R)) where the terms are the
+        amounts added (the arithmetic term in residual space: post(raw + e) - post(raw) + rest).
+        """
+        raw_e, fuse = self.bound_error(lower, upper)
+        inf32 = self.inference_error(lower, upper)
+        post_plain = self.net.post_numpy(raw_ub)
+        post_wide = self.net.post_numpy(raw_ub + raw_e)
+        arith = (post_wide - post_plain) + self.post_round[None, :] + fuse
+        arith = np.where(np.isnan(arith), math.inf, arith)
+        res = post_wide + self.post_round[None, :] + fuse + inf32
+        res = np.where(np.isnan(res), math.inf, res)
+        return res, inf32, arith
