@@ -176,7 +176,7 @@ def test_projection_picks_dims_that_separate_verdicts() -> None:
     "mutate,match",
     [
         (lambda c: c.update(format="sarpdsl-repair"), "not a sarpdsl certificate"),
-        (lambda c: c.update(version=2), "version 2"),
+        (lambda c: c.update(version=3), "version 3"),
         (lambda c: c.update(verdict="SAFE"), "overall verdict"),
         (lambda c: c["constraints"][0].pop("threshold"), "lacks key"),
         (lambda c: c["constraints"][1].update(verdict="PROVED"), "PROVED"),

@@ -32,7 +32,8 @@ from sarpdsl.reports.html import esc, figure_img, new_figure, page, table
 __all__ = ["render_certificate_html", "validate_certificate", "load_certificate", "pick_projection_dims"]
 
 FORMAT_TAG = "sarpdsl-certificate"
-VERSION = 1
+VERSION = 2
+READABLE_VERSIONS = (1, 2)  # version 2 adds best_found, error_budget, proofs and the new volume keys
 VERDICTS = ("HOLDS", "VIOLATED", "UNKNOWN")
 _COLORS = {"HOLDS": "#2ca02c", "VIOLATED": "#d62728", "UNKNOWN": "#ff9f1c"}
 _MAX_BOUND_PANELS = 30
@@ -44,15 +45,16 @@ _CONSTRAINT_KEYS = ("name", "domain", "verdict", "upper_bound", "threshold")
 
 
 def validate_certificate(cert: Any, *, source: str = "certificate") -> dict[str, Any]:
-    """Check that ``cert`` is a version-1 sarpdsl certificate dict; return it. Raises CertificationError."""
+    """Check that ``cert`` is a sarpdsl certificate dict (version 1 or 2); return it. Raises CertificationError."""
     if not isinstance(cert, dict):
         raise CertificationError(f"{source}: expected a JSON object, got {type(cert).__name__}")
     tag = cert.get("format")
     if tag != FORMAT_TAG:
         raise CertificationError(f"{source}: not a sarpdsl certificate (format tag is {tag!r}, expected {FORMAT_TAG!r})")
-    if cert.get("version") != VERSION:
+    if cert.get("version") not in READABLE_VERSIONS:
         raise CertificationError(
-            f"{source}: certificate version {cert.get('version')!r} is not supported (this sarpdsl reads version {VERSION})"
+            f"{source}: certificate version {cert.get('version')!r} is not supported "
+            f"(this sarpdsl reads versions {', '.join(map(str, READABLE_VERSIONS))})"
         )
     if cert.get("verdict") not in VERDICTS:
         raise CertificationError(f"{source}: overall verdict {cert.get('verdict')!r} is not one of {', '.join(VERDICTS)}")
