@@ -218,6 +218,8 @@ class Certificate:
     provenance: dict[str, Any] = field(default_factory=dict)
     dtype: str = "float64"
     error_model: dict[str, Any] = field(default_factory=dict)
+    # the overall verdict as written in a loaded JSON (None if built in memory); `recheck` compares it
+    declared_verdict: str | None = None
     # not in the JSON: every verified counterexample (one per violated root box and constraint), (M, Ds)
     box_counterexamples: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
@@ -327,6 +329,7 @@ class Certificate:
                 provenance=dict(d.get("provenance", {})),
                 dtype=str(d.get("dtype", "float64")),
                 error_model=dict(d.get("error_model") or {}),
+                declared_verdict=None if d.get("verdict") is None else str(d.get("verdict")),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CertificationError(f"malformed certificate JSON: {exc}") from exc

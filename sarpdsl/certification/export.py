@@ -43,6 +43,7 @@ import os
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from decimal import Decimal
 from pathlib import Path
 from typing import Any
 
@@ -398,11 +399,16 @@ def reference_outputs(
 
 
 def _dec(v: float) -> str:
-    """A VNN-LIB decimal literal (positional, shortest round-trip, never an exponent)."""
+    """A VNN-LIB decimal literal: the *exact* value of the float64 (positional, never an exponent).
+
+    Every binary float has a finite decimal expansion (``Decimal(float)`` is exact), so a verifier
+    reading the literal as an exact rational gets the same box the certifier used; the shortest
+    round-trip decimal would be up to half an ulp off.
+    """
     f = float(v)
     if not np.isfinite(f):
         raise DataError(f"cannot write the non-finite number {f!r} into a VNN-LIB query")
-    text = np.format_float_positional(f, unique=True, trim="0")
+    text = format(Decimal(f), "f")
     return text if "." in text else text + ".0"
 
 

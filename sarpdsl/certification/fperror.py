@@ -415,7 +415,8 @@ class ErrorModel:
         inf32 = self.inference_error(lower, upper)
         post_plain = self.net.post_numpy(raw_ub)
         post_wide = self.net.post_numpy(raw_ub + raw_e)
-        arith = (post_wide - post_plain) + self.post_round[None, :] + fuse
+        with np.errstate(invalid="ignore"):  # inf - inf where a bound is infinite: no finite term to report
+            arith = (post_wide - post_plain) + self.post_round[None, :] + fuse
         arith = np.where(np.isnan(arith), math.inf, arith)
         res = post_wide + self.post_round[None, :] + fuse + inf32
         res = np.where(np.isnan(res), math.inf, res)
