@@ -170,7 +170,8 @@ def test_plain_module_subclass_repairs_certifies_and_saves(files: dict[str, Path
     assert torch.equal(sarpdsl.load_model(path)(x), policy(x))
 
 
-@pytest.mark.parametrize(("cls", "words"), [(SkipPolicy, "`[...] (indexing)` (Python operator)"), (NormPolicy, "`self.norm` (LayerNorm)")])
+@pytest.mark.parametrize(("cls", "words"), [(SkipPolicy, "`[...] (indexing)` (Python operator)"),
+                                            (NormPolicy, "`self.norm` (LayerNorm)")])
 def test_untraceable_module_names_the_first_unsupported_operation(cls: type[nn.Module], words: str,
                                                                    files: dict[str, Path]) -> None:
     with pytest.raises(ModelFormatError, match="unsupported operation") as exc:
