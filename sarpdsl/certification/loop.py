@@ -193,8 +193,8 @@ def repair_until_certified(
         t0 = time.perf_counter()
         round_data: Any = states if actions is None else {"states": states, "actions": actions}
         try:
-            extra = {"progress": progress} if own_repair else {}  # the default repair's own bar
-            new_result = run_repair(spec, policy, predictor, round_data, seed=seed + r - 1, **extra, **repair_options)
+            bar_kw = {"progress": progress} if own_repair else {}  # the default repair's own bar
+            new_result = run_repair(spec, policy, predictor, round_data, seed=seed + r - 1, **bar_kw, **repair_options)
             if getattr(new_result, "interrupted", False):
                 raise KeyboardInterrupt
             t1 = time.perf_counter()

@@ -434,9 +434,10 @@ def feasibility(
                 continue
             a = a.float().requires_grad_(True)
             opt = torch.optim.Adam([a], lr=step_lr)
+            assert pen_rest is None or w_rest is not None
             for _ in range(steps if pen_rest is not None else 0):
                 r = _residuals_of(spec, pen_rest, predictor, s[idx], a)
-                loss = (torch.relu(r + aim) * w_rest).sum()
+                loss = (torch.relu(r + aim) * w_rest).sum()  # type: ignore[operator]
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -536,11 +537,12 @@ def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: tor
     ds, da = lay.state.size, lay.action.size
     wide = TensorDecl("state", f"{lay.state.name}+{lay.action.name}", ("i",), (ds + da,), None, lay.state.span)
     lay2 = Layout(wide, lay.action, lay.feature, lay.predictor_input, lay.predictor_span)
-    copy_a = nn.Sequential(nn.Linear(ds + da, da))
+    lin = nn.Linear(ds + da, da)
     with torch.no_grad():
-        copy_a[0].weight.zero_()
-        copy_a[0].weight[:, ds:] = torch.eye(da)
-        copy_a[0].bias.zero_()
+        lin.weight.zero_()
+        lin.weight[:, ds:] = torch.eye(da)
+        lin.bias.zero_()
+    copy_a = nn.Sequential(lin)
     negated = [
         Constraint(f"not_{c.name}", Linear(((-1.0, _remap(c.residual, ds + da, da)),)), "<=", 0.0, c.span,
                    labels=c.labels)

@@ -700,7 +700,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                 fid += smooth_weight * float(((_time_diff(a_full, lay.action) - d0) ** 2).sum(dim=1).mean())
             pen_val = float(0.5 * mu * (vbar**2).sum(dim=1).mean() + ((lam * vbar.mean(dim=0)).sum() if use_lambda else 0.0))
             k += 1
-            entry = {
+            entry: dict[str, Any] = {
                 "iteration": k, "epochs": k * opts.epochs, "loss": fid, "penalty": pen_val,
                 "violations": int((~ok).sum()), "violating_scalars": int((r > tol).sum()),
                 "margin_violations": int((~ok_margin).sum()), "stop_violations": int((~ok_stop).sum()),

@@ -71,7 +71,7 @@ def report_html(result: Any, inputs: dict[str, Any], prov: dict[str, Any]) -> st
         "proof. \"proven_infeasible\" is proved by a sound bound over the box hull of the admissible actions.</p>",
         f"<p>Projected exactly: {esc(', '.join(result.projected) or 'none')}. "
         f"Penalised: {esc(', '.join(result.penalised) or 'none')}.</p>",
-        f"<h2>Hardest states (up to 50, by best residual)</h2>",
+        "<h2>Hardest states (up to 50, by best residual)</h2>",
         table(["state", "status", "best residual", "violated", "binding"], rows, left_cols=2),
         "<h2>Inputs and provenance</h2>",
         f"<pre>{esc(json.dumps({'inputs': inputs, 'info': result.info, 'provenance': prov}, indent=1))}</pre>",
@@ -83,9 +83,9 @@ def run(args: argparse.Namespace) -> int:
     from sarpdsl.errors import DataError
     from sarpdsl.language.spec import load_spec
     from sarpdsl.networks.models import atomic_write_bytes
-    from sarpdsl.reports.provenance import provenance
     from sarpdsl.repairing.ceiling import feasibility
     from sarpdsl.repairing.sarp import load_data
+    from sarpdsl.reports.provenance import provenance
 
     spec = load_spec(args.spec)
     predictor = _load(args.predictor) if args.predictor else None
