@@ -172,6 +172,11 @@ def run(args: argparse.Namespace) -> int:
           f"{result.violations_before} -> {result.violations_after} violating samples; "
           f"{len(result.history)} outer iterations, {result.elapsed:.1f} s; stop reason {result.stop_reason}",
           file=sys.stderr if result.interrupted else sys.stdout)
+    short = [n for n in result.margins_not_reached() if result.per_constraint[n]["margin"] > 0]
+    if short:
+        print("repair margin not reached for " + ", ".join(
+            f"{n} (asked {result.per_constraint[n]['margin']:g}, achieved {result.per_constraint[n]['achieved_margin']:.3g})"
+            for n in short))
     if evaluation is not None:
         e_text = "n/a" if evaluation["E"] is None else f"{evaluation['E']:.2f}%"
         print(f"evaluation split ({evaluation['n']} samples): {evaluation['safe_pct_before']:.2f}% -> "
