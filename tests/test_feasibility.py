@@ -156,3 +156,19 @@ def test_cli_feasible_writes_json_and_html(tmp_path, capsys) -> None:  # type: i
     code = main(["feasible", str(spec_path), "--predictor", str(tmp_path / "f.sarpmodel"), "--samples",
                  str(tmp_path / "missing.npy"), "--out", str(out)])
     assert code == 2 and "no such data file" in capsys.readouterr().err
+
+
+def test_aims_ask_for_witnesses_with_room_to_spare() -> None:
+    spec = parse_spec(LINEAR, "lin.sarp")
+    pred = _sum_predictor(2, [1.0, 1.0])
+    s = np.array([[0.0], [0.5], [1.5]])
+    expert = np.full((3, 1), 0.9)  # z = s + 0.9: a witness for s = 0 without room, not for s >= 0.5
+    plain = feasibility(spec, pred, s, expert_actions=expert, restarts=1, steps=200, seed=0)
+    roomy = feasibility(spec, pred, s, expert_actions=expert, restarts=1, steps=200, seed=0, aims={"z_max": 0.4})
+    assert plain.witnessed.all() and roomy.witnessed.all()
+    assert plain.witness[0, 0] == pytest.approx(0.9)  # already a witness: kept as it is
+    z_roomy = s[:, 0] + roomy.witness[:, 0]
+    assert np.all(z_roomy <= 1.0 - 0.4 + 1e-6)  # s = 1.5 reaches z = 0.6 with a = -0.9 (inside the box)
+    assert roomy.info["aims"] == {"z_max": 0.4}
+    with pytest.raises(RepairError, match="did you mean `z_max`"):
+        feasibility(spec, pred, s, aims={"z_mx": 1.0})

@@ -318,6 +318,7 @@ def feasibility(
     steps: int = 200,
     lr: float | None = None,
     aim: float = 1e-3,
+    aims: Mapping[str, float] | None = None,
     seed: int = 0,
     time_budget: float | None = None,
     progress: bool = False,
@@ -334,7 +335,10 @@ def feasibility(
     the expert action, then random admissible actions: uniform in the action box hull, then
     projected; without a box, Gaussian around the other starts); ``steps`` Adam steps each,
     learning rate ``lr`` (default 2% of the box width, else 0.05). ``aim`` (>= 0): the search
-    minimises ``sum_j w_j relu(r_j + aim)`` so that it ends slightly inside. A state's search
+    minimises ``sum_j w_j relu(r_j + aim_j)`` so that it ends slightly inside; ``aims``
+    ({constraint or declaration name: value >= 0}, in the constraint's unit) sets it per
+    constraint, e.g. ``aims={"pressure_limit": 1.0}`` for witnesses with room to spare (a
+    witness still only needs residual <= tolerance). A state's search
     stops at its first witness. ``time_budget`` (s): stop starting new restarts after it.
     ``prove``: try to prove the remaining states infeasible (needs the certify extra).
     Returns a `FeasibilityResult`; its ``witness`` rows are verified with the real models.
@@ -377,8 +381,10 @@ def feasibility(
 
     poly, rest = action_polytope(spec)
     pen_all = compile_penalty(spec, weights=weights)
-    pen_rest = compile_penalty(spec, names=[c.name for c in rest], weights=weights) if rest else None
+    pen_rest = (compile_penalty(spec, names=[c.name for c in rest], weights=weights, default_margin=float(aim),
+                                margins=aims) if rest else None)
     w_rest = None if pen_rest is None else pen_rest.weights.float()
+    aim_vec = None if pen_rest is None or pen_rest.margins is None else pen_rest.margins.float()
     box_w = poly.upper - poly.lower
     step_lr = float(lr) if lr is not None else (float(0.02 * np.mean(box_w)) if poly.bounded else 0.05)
     g = torch.Generator().manual_seed(int(seed))
@@ -424,7 +430,12 @@ def feasibility(
                 a0 = base + torch.randn((idx.numel(), da), generator=g)
             a, lam, _ = poly.project(a0, iterations=300)
             evaluate(idx, a.float())
-            open_ = best_r[idx] > tolerance  # a start that already is a witness needs no search
+            if pen_rest is not None and aim_vec is not None:  # a start that already meets the aim needs no search
+                with torch.no_grad():
+                    rr = _residuals_of(spec, pen_rest, predictor, s[idx], a.float())
+                open_ = ((rr + aim_vec) > 0).any(dim=1) | (best_r[idx] > tolerance)
+            else:
+                open_ = best_r[idx] > tolerance
             idx, a, lam = idx[open_], a[open_], lam[open_]
             if idx.numel() == 0:
                 done = best_r <= tolerance
@@ -437,14 +448,14 @@ def feasibility(
             assert pen_rest is None or w_rest is not None
             for _ in range(steps if pen_rest is not None else 0):
                 r = _residuals_of(spec, pen_rest, predictor, s[idx], a)
-                loss = (torch.relu(r + aim) * w_rest).sum()  # type: ignore[operator]
+                loss = (torch.relu(r + aim_vec) * w_rest).sum()  # type: ignore[operator]
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
                 with torch.no_grad():
                     proj, lam, _ = poly.project(a.detach(), lam, iterations=10)
                     a.copy_(proj)
-                if bool((torch.relu(r.detach() + aim).amax(dim=1) == 0).all()):
+                if bool((torch.relu(r.detach() + aim_vec).amax(dim=1) == 0).all()):  # type: ignore[operator]
                     break
             with torch.no_grad():
                 final, _, conv = poly.project(a.detach(), lam, iterations=3000)
@@ -481,6 +492,7 @@ def feasibility(
     witness[~witnessed.numpy()] = np.nan
     info = {
         "restarts": int(restarts), "restarts_run": int(restarts_run), "steps": int(steps), "lr": step_lr, "aim": float(aim),
+        "aims": None if pen_rest is None or not aims else pen_rest.by_constraint(pen_rest.margins),  # type: ignore[arg-type]
         "seed": int(seed), "time_budget": time_budget, "stopped_by_time_budget": out_of_time,
         "starts": (["policy"] if policy is not None else []) + (["expert"] if expert_actions is not None else [])
         + ["random"] * max(0, restarts - len(starts_fixed)),
