@@ -159,3 +159,32 @@ def test_targets_replace_the_original_action_in_the_distance_term() -> None:
     partial[np.flatnonzero(~bad.numpy())[0], 0] = 0.0
     with pytest.raises(DataError, match="all finite"):
         repair(spec, policy, None, s, targets=partial, **kw)
+
+
+def test_cli_constraint_margin_and_weight(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    import json
+    from pathlib import Path
+
+    from sarpdsl.cli import main
+    from sarpdsl.networks.models import mlp, save_model
+
+    spec = Path(__file__).resolve().parent.parent / "specs" / "toy_per_constraint.sarp"
+    torch.manual_seed(0)
+    save_model(mlp(2, [8], 3), tmp_path / "p.sarpmodel")
+    save_model(mlp(5, [8], 1), tmp_path / "f.sarpmodel")
+    np.save(tmp_path / "s.npy", np.random.default_rng(0).normal(size=(64, 2)).astype(np.float32))
+    base = ["repair", str(spec), "--policy", str(tmp_path / "p.sarpmodel"), "--predictor", str(tmp_path / "f.sarpmodel"),
+            "--data", str(tmp_path / "s.npy"), "--out", str(tmp_path / "out"), "--outer-iterations", "2", "--epochs", "1",
+            "--no-progress"]
+    code = main([*base, "--constraint-margin", "a_rate=0.3", "--constraint-weight", "z_max=1.5"])
+    assert code in (0, 1)
+    body = json.loads((tmp_path / "out" / "repair.json").read_text())
+    by = {c["name"]: c for c in body["constraints"]}
+    assert by["a_rate"]["repair_margin"] == 0.3 and by["a_box.1"]["repair_margin"] == 0.5  # API over spec over default
+    assert by["z_max"]["repair_margin"] == 0.05 and by["z_max"]["weight"] == 1.5 and by["a_rate"]["weight"] == 2.0
+    assert body["result"]["per_constraint"]["a_rate"]["margin"] == 0.3
+    capsys.readouterr()
+    assert main([*base, "--constraint-margin", "a_rat=0.3"]) == 2
+    assert "did you mean `a_rate`?" in capsys.readouterr().err
+    assert main([*base, "--constraint-weight", "z_max"]) == 2
+    assert "NAME=VALUE" in capsys.readouterr().err
