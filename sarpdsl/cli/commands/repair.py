@@ -172,10 +172,12 @@ def run(args: argparse.Namespace) -> int:
           f"{result.violations_before} -> {result.violations_after} violating samples; "
           f"{len(result.history)} outer iterations, {result.elapsed:.1f} s; stop reason {result.stop_reason}",
           file=sys.stderr if result.interrupted else sys.stdout)
-    if result.margin > 0 and not result.margin_reached and not result.interrupted:
-        achieved = "n/a" if result.achieved_margin is None else f"{result.achieved_margin:.4g}"
-        print(f"note: repair margin {result.margin:g} not reached on the repair set (achieved margin {achieved}; "
-              "a margin of 0 would mean the SafetyCheck boundary)", file=sys.stderr)
+    short = [n for n in result.margins_not_reached() if result.per_constraint[n]["margin"] > 0]
+    for n in short if not result.interrupted else []:
+        pc = result.per_constraint[n]
+        achieved = "n/a" if pc.get("achieved_margin") is None else f"{pc['achieved_margin']:.3g}"
+        print(f"note: repair margin {pc['margin']:g} not reached on the repair set for {n} (achieved margin {achieved}; "
+              "0 is the SafetyCheck boundary)", file=sys.stderr)
     if evaluation is not None:
         e_text = "n/a" if evaluation["E"] is None else f"{evaluation['E']:.2f}%"
         print(f"evaluation split ({evaluation['n']} samples): {evaluation['safe_pct_before']:.2f}% -> "
