@@ -6,6 +6,7 @@ box and finished episodes reset to new tasks from the start/goal sets (the reset
 * ``batched``: `BatchNav` kinematic env steps/s for several batch sizes, rays from pybullet's
   ``rayTestBatch`` (the default) and from the exact numpy ray caster;
 * ``single``: the gymnasium `NavEnv` (one robot per step), kinematic and pybullet dynamics;
+* ``vector``: the gymnasium vector env `NavVecEnv` (``gym.make_vec``, 64 robots, same-step autoreset);
 * ``collectors``: `collect_expert` (2 starts x 6 goals x 5 trajectories) and `collect_wander`
   (3 simulated hours): wall/CPU seconds and simulated time (the paper's ST column).
 
@@ -99,6 +100,33 @@ def _single(world: Any, dynamics: str, seconds: float, seed: int) -> dict[str, A
     }
 
 
+def _vector(n_envs: int, seconds: float, seed: int) -> dict[str, Any]:
+    import gymnasium as gym
+
+    from sarpdsl.casestudies.navigation import ENV_ID
+
+    vec = gym.make_vec(ENV_ID, num_envs=n_envs)
+    vec.reset(seed=seed)
+    vec.action_space.seed(seed)
+    steps, ends = 0, 0
+    w0, c0 = time.perf_counter(), time.process_time()
+    while time.perf_counter() - w0 < seconds:
+        _, _, _, _, info = vec.step(vec.action_space.sample())
+        steps += n_envs
+        ends += int(info["_final_obs"].sum())
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    vec.close()
+    return {
+        "n_envs": n_envs,
+        "env_steps": steps,
+        "episode_resets": ends,
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "steps_per_s_wall": steps / wall,
+        "steps_per_s_cpu": steps / cpu if cpu > 0 else None,
+    }
+
+
 def _timed(fn: Any, *args: Any, **kw: Any) -> tuple[Any, float, float]:
     w0, c0 = time.perf_counter(), time.process_time()
     out = fn(*args, **kw)
@@ -144,6 +172,9 @@ def main(argv: list[str] | None = None) -> int:
         r = _single(world, dyn, args.seconds, args.seed)
         _log(f"NavEnv dynamics={dyn}: {r['steps_per_s_wall']:.0f} steps/s wall")
         report["single"].append(r)
+    r = _vector(64, args.seconds, args.seed)
+    _log(f"NavVecEnv (gym.make_vec) num_envs=64: {r['steps_per_s_wall']:.0f} steps/s wall")
+    report["vector"] = r
     best = max(report["batched"], key=lambda r: r["steps_per_s_wall"] if r["rays"] == "pybullet" else 0.0)
     report["best_batched_pybullet_rays"] = {k: best[k] for k in ("n_envs", "steps_per_s_wall", "steps_per_s_cpu")}
     report["meets_target"] = bool(best["steps_per_s_wall"] >= 5000)

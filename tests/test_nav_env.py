@@ -22,6 +22,7 @@ from sarpdsl.casestudies.navigation.env import (  # noqa: E402
     ROBOT_RADIUS,
     BatchNav,
     NavEnv,
+    NavVecEnv,
     RayCaster,
     observation,
 )
@@ -249,6 +250,39 @@ def test_batch_matches_single_env(world: World) -> None:
             seq.append(env.step(a.astype(np.float32))[0])
         env.close()
         np.testing.assert_allclose(np.array(seq), np.array(obs_b)[:, e], atol=1e-5)
+
+
+def _vec_run(seed: int, steps: int = 60) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:
+    vec = gym.make_vec(ENV_ID, num_envs=6, noise_std=0.02)
+    obs, _ = vec.reset(seed=seed)
+    acts = np.random.default_rng(0).uniform([0.6, -2.0], [1.0, 2.0], size=(steps, 6, 2)).astype(np.float32)
+    seq, infos = [obs], []
+    for a in acts:
+        obs, _, term, trunc, info = vec.step(a)
+        assert vec.observation_space.contains(obs)
+        seq.append(obs)
+        infos.append({k: info[k] for k in ("final_obs", "_final_obs", "contact", "goal_reached")} | {"done": term | trunc})
+    vec.close()
+    return np.array(seq), infos
+
+
+def test_vector_env_autoresets_in_the_same_step_and_is_seeded() -> None:
+    vec = gym.make_vec(ENV_ID, num_envs=3)
+    assert isinstance(vec, NavVecEnv) and vec.observation_space.shape == (3, 14) and vec.action_space.shape == (3, 2)
+    vec.close()
+    seq, infos = _vec_run(4)
+    seq2, _ = _vec_run(4)
+    np.testing.assert_array_equal(seq, seq2)
+    ended = [(t, e) for t, x in enumerate(infos) for e in np.flatnonzero(x["done"])]
+    assert ended, "fast random driving in the lobby must end some episodes (contact)"
+    for t, e in ended:
+        x = infos[t]
+        assert x["_final_obs"][e] and x["contact"][e] | x["goal_reached"][e]
+        # the returned observation starts a new episode: a start-set pose, 4..12 m from a goal-set goal
+        assert not np.array_equal(seq[t + 1][e], x["final_obs"][e])
+        assert 4.0 < seq[t + 1][e][2] < 12.0
+    not_done = ~infos[0]["done"]
+    assert not infos[0]["_final_obs"][not_done].any() and (infos[0]["final_obs"][not_done] == 0).all()
 
 
 # ---------------------------------------------------------------------- world, expert, naive policy

@@ -1,7 +1,8 @@
 """The navigation case study: a TurtleBot3-size robot on a pybullet hospital floor (issue 11).
 
 * `world`: `build_world(world_seed)`, the box geometry, occupancy grid, start and goal sets;
-* `env`: `NavEnv` (gymnasium id ``sarpdsl/HospitalNav-v0``), `BatchNav` (N robots per step), constants;
+* `env`: `NavEnv` (gymnasium id ``sarpdsl/HospitalNav-v0``), `NavVecEnv` (its vector env, ``gym.make_vec``),
+  `BatchNav` (N robots per step), constants;
 * `expert`: grid A* + pure pursuit demonstrations (`collect_expert`);
 * `wander`: Reynolds-style wander data for the collision predictor (`collect_wander`).
 
@@ -23,6 +24,11 @@ _pybullet()  # SarpError with the same hint if pybullet is missing
 ENV_ID = "sarpdsl/HospitalNav-v0"
 
 if ENV_ID not in _gym.registry:
-    _gym.register(id=ENV_ID, entry_point="sarpdsl.casestudies.navigation.env:NavEnv", max_episode_steps=None)
+    _gym.register(
+        id=ENV_ID,
+        entry_point="sarpdsl.casestudies.navigation.env:NavEnv",
+        vector_entry_point="sarpdsl.casestudies.navigation.env:NavVecEnv",
+        max_episode_steps=None,
+    )
 
 __all__ = ["ENV_ID"]

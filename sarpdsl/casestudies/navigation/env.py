@@ -58,6 +58,7 @@ __all__ = [
     "RayCaster",
     "BatchNav",
     "NavEnv",
+    "NavVecEnv",
     "observation",
     "unicycle_step",
 ]
@@ -134,7 +135,7 @@ class RayCaster:
         to[:, 0] += RANGE_MAX * np.cos(angles).ravel()
         to[:, 1] += RANGE_MAX * np.sin(angles).ravel()
         fractions = np.empty(n * N_RAYS)
-        chunk = 8000  # below pybullet's per-call batch limit (16383 rays in 3.2.7)
+        chunk = 1000  # pybullet's limit is 16383 rays per call; its cost per ray grows with the batch beyond ~1000
         for i in range(0, n * N_RAYS, chunk):
             hits = p.rayTestBatch(frm[i : i + chunk].tolist(), to[i : i + chunk].tolist(), physicsClientId=self.client)
             fractions[i : i + chunk] = [h[2] for h in hits]
@@ -278,6 +279,13 @@ except ImportError:  # pragma: no cover - navigation/__init__.py reports the mis
 
 if gym is not None:
 
+    def _spaces() -> tuple[Any, Any]:
+        """(observation space Box(14,), action space Box([0, -W_MAX], [V_MAX, W_MAX])), float32."""
+        low = np.array([-_GOAL_SPAN, -_GOAL_SPAN, 0.0, -np.pi] + [RANGE_MIN] * N_RAYS, dtype=np.float32)
+        high = np.array([_GOAL_SPAN, _GOAL_SPAN, _GOAL_SPAN, np.pi] + [RANGE_MAX] * N_RAYS, dtype=np.float32)
+        act_low, act_high = np.array([0.0, -W_MAX], dtype=np.float32), np.array([V_MAX, W_MAX], dtype=np.float32)
+        return spaces.Box(low=low, high=high, dtype=np.float32), spaces.Box(low=act_low, high=act_high, dtype=np.float32)
+
     class NavEnv(gym.Env):  # type: ignore[misc]
         """Gymnasium environment ``sarpdsl/HospitalNav-v0``: one robot, observation (14,), action (v, w).
 
@@ -315,12 +323,7 @@ if gym is not None:
                 terminate_on_contact=terminate_on_contact,
                 rays=rays,
             )
-            self.action_space = spaces.Box(
-                low=np.array([0.0, -W_MAX], dtype=np.float32), high=np.array([V_MAX, W_MAX], dtype=np.float32), dtype=np.float32
-            )
-            low = np.array([-_GOAL_SPAN, -_GOAL_SPAN, 0.0, -np.pi] + [RANGE_MIN] * N_RAYS, dtype=np.float32)
-            high = np.array([_GOAL_SPAN, _GOAL_SPAN, _GOAL_SPAN, np.pi] + [RANGE_MAX] * N_RAYS, dtype=np.float32)
-            self.observation_space = spaces.Box(low=low, high=high, dtype=np.float32)
+            self.observation_space, self.action_space = _spaces()
             self._sim: _PybulletRobot | None = None
             if dynamics == "pybullet":
                 self._sim = _PybulletRobot(self.world, dt)
@@ -383,6 +386,78 @@ if gym is not None:
             if self._sim is not None:
                 self._sim.close()
                 self._sim = None
+
+    class NavVecEnv(gym.vector.VectorEnv):  # type: ignore[misc]
+        """``num_envs`` robots as one gymnasium vector env (``gym.make_vec("sarpdsl/HospitalNav-v0", num_envs=N)``).
+
+        Built on `BatchNav` (one ``rayTestBatch`` per step for all robots), kinematic dynamics only.
+        Autoreset mode SAME_STEP: a sub-env whose episode ends is reset within the same ``step`` call to
+        a new task drawn from the start and goal sets; the returned observation is the new episode's
+        first one, ``info["final_obs"]`` (N, 14) holds the last observation of the finished episode where
+        ``info["_final_obs"]`` (N,) is True. Other info keys are arrays over sub-envs (`BatchNav.step`).
+        ``reset(seed=...)`` seeds the task draws and the sensor noise.
+        """
+
+        metadata = {"render_modes": [], "autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}  # noqa: RUF012
+
+        def __init__(
+            self,
+            num_envs: int = 8,
+            world_seed: int = 0,
+            noise_std: float = 0.0,
+            dt: float = DT,
+            max_steps: int = MAX_STEPS,
+            goal_tol: float = GOAL_TOL,
+            terminate_on_contact: bool = True,
+            world: World | None = None,
+            rays: str = "pybullet",
+        ) -> None:
+            self.world = world if world is not None else build_world(world_seed)
+            self.num_envs = int(num_envs)
+            self.core = BatchNav(
+                self.world,
+                self.num_envs,
+                noise_std=noise_std,
+                dt=dt,
+                max_steps=max_steps,
+                goal_tol=goal_tol,
+                terminate_on_contact=terminate_on_contact,
+                rays=rays,
+            )
+            self.single_observation_space, self.single_action_space = _spaces()
+            self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+            self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+
+        def _draw(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+            task = self.world.sample_tasks(n, int(self.np_random.integers(2**31)))
+            return task["starts"], task["goals"]
+
+        def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+            """Reset every robot; ``options={"starts": (N, 3), "goals": (N, 2)}`` places them, else tasks are drawn."""
+            if seed is not None:
+                self._np_random, self._np_random_seed = gym.utils.seeding.np_random(seed)
+            self.core.rng = self.np_random
+            options = options or {}
+            starts, goals = self._draw(self.num_envs)
+            starts = np.asarray(options.get("starts", starts), dtype=float)
+            goals = np.asarray(options.get("goals", goals), dtype=float)
+            return self.core.reset(starts, goals), {}
+
+        def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+            obs, reward, term, trunc, info = self.core.step(np.asarray(actions, dtype=float).reshape(self.num_envs, ACT_DIM))
+            done = term | trunc
+            info = dict(info)
+            info["final_obs"] = np.where(done[:, None], obs, 0.0).astype(np.float32)
+            info["_final_obs"] = done.copy()
+            if done.any():
+                idx = np.flatnonzero(done)
+                starts, goals = self._draw(len(idx))
+                obs = obs.copy()
+                obs[idx] = self.core.reset_some(idx, starts, goals)
+            return obs, reward.astype(np.float64), term, trunc, info
+
+        def close_extras(self, **kwargs: Any) -> None:
+            self.core.close()
 
 else:  # pragma: no cover
 
