@@ -77,13 +77,13 @@ def main() -> int:
     for frac in args.fractions:
         for k in range(args.per_level):
             t0, c0 = time.perf_counter(), time.process_time()
-            sub_rng = np.random.default_rng([args.seed, 1000 + k, int(round(frac * 1e6))])
+            sub_rng = np.random.default_rng([args.seed, 1000 + k, round(frac * 1e6)])
             n_sub = max(1, round(frac * pool_eps.size))
             chosen = set(sub_rng.permutation(pool_eps)[:n_sub].tolist())
             mask = np.array([e in chosen for e in wan["episode"].tolist()])
             x = np.concatenate([x_all[mask], x_exp])
             y = np.concatenate([wan["labels"][mask], exp["labels"]])
-            pred, pinfo = train_collision_predictor(x, y, seed=args.seed * 100 + k, config=st.predictor_fit)
+            pred, _pinfo = train_collision_predictor(x, y, seed=args.seed * 100 + k, config=st.predictor_fit)
             acc = classification_metrics(pred, x_test, y_test)
             repaired, rinfo = NP.repair_method(args.method, ms, policy, pred, exp, st, args.seed, progress=False)
             row, _ = NP.evaluate_policy(world, repaired, tasks, st, 0.0, seed=args.eval_seed)

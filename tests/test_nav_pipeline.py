@@ -17,18 +17,18 @@ import torch
 pytest.importorskip("pybullet")
 pytest.importorskip("gymnasium")
 
-from sarpdsl.casestudies.navigation import pipeline as NP  # noqa: E402
-from sarpdsl.casestudies.navigation.models import (  # noqa: E402
+from sarpdsl.casestudies.navigation import pipeline as NP
+from sarpdsl.casestudies.navigation.models import (
     FitConfig,
     classification_metrics,
     predictor_inputs,
     train_bc_policy,
     train_collision_predictor,
 )
-from sarpdsl.casestudies.navigation.report import REPORT_FORMAT, TABLE_KEYS  # noqa: E402
-from sarpdsl.casestudies.navigation.settings import METHODS  # noqa: E402
-from sarpdsl.errors import DataError  # noqa: E402
-from sarpdsl.networks.models import load_model  # noqa: E402
+from sarpdsl.casestudies.navigation.report import REPORT_FORMAT, TABLE_KEYS
+from sarpdsl.casestudies.navigation.settings import METHODS
+from sarpdsl.errors import DataError
+from sarpdsl.networks.models import load_model
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -50,7 +50,7 @@ def test_models_fold_normalisation_and_softmax() -> None:
     s = rng.uniform(0.12, 3.5, (800, 14))
     s[:, :4] = rng.normal(0, 5, (800, 4))
     act = np.stack([0.2 * s[:, 4] - 0.1 * s[:, 9], 0.1 * s[:, 3]], 1)
-    pol, info = train_bc_policy(s, act, seed=0, config=FitConfig(hidden=(256, 256), max_epochs=30, patience=10),
+    pol, _info = train_bc_policy(s, act, seed=0, config=FitConfig(hidden=(256, 256), max_epochs=30, patience=10),
                                 groups=np.arange(800) // 40)
     assert [m.__class__.__name__ for m in pol] == ["Linear", "ReLU", "Linear", "ReLU", "Linear"]
     assert pol[0].out_features == 256 and pol[2].out_features == 256
@@ -61,7 +61,7 @@ def test_models_fold_normalisation_and_softmax() -> None:
     a = rng.uniform([0, -2], [1, 2], (800, 2))
     x = predictor_inputs(s, a)
     y = (s[:, 4:].min(1) - 0.5 * a[:, 0] < 0.6).astype(int)
-    pred, pinfo = train_collision_predictor(x, y, seed=0, config=FitConfig(hidden=(128,), max_epochs=40, patience=10))
+    pred, _pinfo = train_collision_predictor(x, y, seed=0, config=FitConfig(hidden=(128,), max_epochs=40, patience=10))
     assert isinstance(pred[-1], torch.nn.Softmax) and pred[0].in_features == 16 and pred[0].out_features == 128
     m = classification_metrics(pred, x, y)
     assert m["accuracy"] > 0.8, m

@@ -154,10 +154,10 @@ def train_models(data: dict[str, Any], settings: NavSettings, seed: int, *, cach
         info_path = cache_dir / f"models_{key}.json"
         if all(p.is_file() for p in paths) and info_path.is_file():
             policy, predictor = load_model(paths[0]), load_model(paths[1])
-            info = json.loads(info_path.read_text())
-            if info.get("policy_hash") == model_hash(policy) and info.get("predictor_hash") == model_hash(predictor):
-                info["from_cache"] = True
-                return policy, predictor, info
+            cached = json.loads(info_path.read_text())
+            if cached.get("policy_hash") == model_hash(policy) and cached.get("predictor_hash") == model_hash(predictor):
+                cached["from_cache"] = True
+                return policy, predictor, cached
     t0 = _timed()
     _progress(f"training the BC policy on {exp['states'].shape[0]} expert samples ...", progress)
     policy, pol_info = train_bc_policy(exp["states"], exp["actions"], seed=seed, config=settings.policy_fit,
@@ -311,13 +311,14 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
     if cache_dir is not None:
         pol_path, info_path = cache_dir / f"repaired_{name}_{key}.sarpmodel", cache_dir / f"repair_{name}_{key}.json"
         if pol_path.is_file() and info_path.is_file():
-            info = json.loads(info_path.read_text())
-            repaired = load_model(pol_path)
-            if info.get("policy_hash") == model_hash(repaired):
-                info["from_cache"] = True
-                return repaired, info
+            cached = json.loads(info_path.read_text())
+            from_disk = load_model(pol_path)
+            if cached.get("policy_hash") == model_hash(from_disk):
+                cached["from_cache"] = True
+                return from_disk, cached
     t0 = _timed()
     n = expert["states"].shape[0]
+    repaired: nn.Sequential
     info: dict[str, Any] = {"spec": ms.spec, "method": ms.method, "n_repair_states": int(n),
                             "settings": ms.to_json(), "from_cache": False}
     if ms.loop_rounds > 1:
@@ -329,6 +330,7 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
             certify_options={"domains": [dom], "time_budget": settings.certify_time}, method=ms.method,
             progress=False, **kwargs,
         )
+        assert isinstance(loop.policy, nn.Sequential)  # repair returns nn.Sequential copies
         repaired = loop.policy
         info["repair"] = _repair_summary(loop.repair_result)
         info["loop"] = {"rounds": loop.rounds, "certified": loop.certified, "stop_reason": loop.stop_reason,
@@ -525,12 +527,12 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
         if path is not None:
             import io
             buf = io.BytesIO()
-            np.savez(buf, **arrays)
+            np.savez(buf, allow_pickle=False, **arrays)
             atomic_write_bytes(path, buf.getvalue())
         from_cache = False
     k = settings.label_k
     e_states, e_ep = arrays["expert_states"].astype(np.float64), arrays["expert_episode"]
-    expert = {
+    expert: dict[str, Any] = {
         "states": e_states, "actions": arrays["expert_actions"].astype(np.float64), "episode": e_ep,
         "labels": collision_labels(arrays["expert_min_ray_next"], e_ep, k),
         "sim_seconds": float(arrays["expert_sim_seconds"]),
@@ -540,7 +542,7 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
     # samples unknown unless positive: those samples are not used to train the predictor
     w_labels = collision_labels(arrays["wander_min_ray_next"], arrays["wander_episode"], k)
     keep = arrays["wander_k_known"] | (w_labels == 1) if k == _collector_k(arrays) else np.ones(w_labels.size, bool)
-    wander = {
+    wander: dict[str, Any] = {
         "states": arrays["wander_states"][keep].astype(np.float64),
         "actions": arrays["wander_actions"][keep].astype(np.float64),
         "episode": arrays["wander_episode"][keep],
