@@ -41,7 +41,13 @@ from sarpdsl.casestudies.navigation.models import (
     train_bc_policy,
     train_collision_predictor,
 )
-from sarpdsl.casestudies.navigation.settings import METHODS, MethodSettings, NavSettings, settings_for
+from sarpdsl.casestudies.navigation.settings import (
+    METHODS,
+    TRAIN_TASK_SEED,
+    MethodSettings,
+    NavSettings,
+    settings_for,
+)
 from sarpdsl.errors import DataError
 from sarpdsl.networks.models import atomic_write_bytes, load_model, model_hash, save_model
 
@@ -285,9 +291,12 @@ def _repair_summary(res: Any) -> dict[str, Any]:
 
 
 def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: nn.Module, expert: dict[str, Any],
-                  settings: NavSettings, seed: int, *, cache_dir: Path | None = None,
+                  settings: NavSettings, seed: int, *, onpolicy: np.ndarray | None = None, cache_dir: Path | None = None,
                   progress: bool = False) -> tuple[nn.Sequential, dict[str, Any]]:
     """Repair ``policy`` on the expert states with one method's settings (see `MethodSettings`).
+
+    With ``ms.repair_set == "expert+onpolicy"`` the repair set also holds ``onpolicy`` (M, 14):
+    states the original policy visited on training tasks (`onpolicy_states`).
 
     With ``ms.loop_rounds > 1`` the repair runs inside `repair_until_certified`: after each round
     the repaired policy is certified on ± noise boxes around ``settings.certify_states`` expert
@@ -298,7 +307,16 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
     from sarpdsl.repairing.sarp import repair
 
     spec = load_spec(str(spec_path(ms.spec)))
-    data = {"states": expert["states"], "actions": expert["actions"]}
+    if ms.repair_set not in ("expert", "expert+onpolicy"):
+        raise DataError(f"{name}: repair_set must be 'expert' or 'expert+onpolicy', got {ms.repair_set!r}")
+    states = expert["states"]
+    n_onpolicy = 0
+    if ms.repair_set == "expert+onpolicy":
+        if onpolicy is None:
+            raise DataError(f"{name}: repair_set 'expert+onpolicy' needs the on-policy states")
+        states = np.concatenate([states, np.asarray(onpolicy, dtype=np.float64)])
+        n_onpolicy = int(onpolicy.shape[0])
+    data = {"states": states}  # no expert actions: bc_weight is 0, repair stays close to the original policy
     kwargs: dict[str, Any] = dict(ms.repair)
     if kwargs.get("augment", "none") != "none":
         eps = np.zeros(STATE_DIM)
@@ -306,6 +324,7 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
         kwargs["eps"] = eps
     key = _key({"v": _CACHE_VERSION, "name": name, "settings": ms.to_json(), "seed": seed,
                 "policy": model_hash(policy), "predictor": model_hash(predictor), "data": expert["hash"],
+                "onpolicy": _hash_arrays(states) if n_onpolicy else None,
                 "certify": [settings.certify_states, settings.noise_eps_ray, settings.goal_eps, settings.certify_time]})
     pol_path = info_path = None
     if cache_dir is not None:
@@ -324,9 +343,9 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
     if ms.loop_rounds > 1:
         cert_idx = _subsample(n, settings.certify_states)
         dom = around_domain(spec, "noise", certify_eps(settings, settings.noise_eps_ray), ("collision_risk",))
-        _progress(f"[{name}] repair-certify loop ({ms.loop_rounds} rounds max) on {n} expert states ...", progress)
+        _progress(f"[{name}] repair-certify loop ({ms.loop_rounds} rounds max) on {n} states ...", progress)
         loop = repair_until_certified(
-            spec, policy, predictor, data, samples=expert["states"][cert_idx], rounds=ms.loop_rounds, seed=seed,
+            spec, policy, predictor, data, samples=states[cert_idx], rounds=ms.loop_rounds, seed=seed,
             certify_options={"domains": [dom], "time_budget": settings.certify_time}, method=ms.method,
             progress=False, **kwargs,
         )
@@ -337,7 +356,7 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
                         "history": loop.history, "n_certified_states": int(cert_idx.size),
                         "final_repair_set": int(loop.repair_states.shape[0]) if loop.repair_states is not None else n}
     else:
-        _progress(f"[{name}] repairing ({ms.method}) on {n} expert states ...", progress)
+        _progress(f"[{name}] repairing ({ms.method}) on {n} states ({n_onpolicy} on-policy) ...", progress)
         res = repair(spec, policy, predictor, data, method=ms.method, seed=seed, progress=progress,  # type: ignore[arg-type]
                      **kwargs)
         if res.interrupted:
@@ -411,6 +430,19 @@ def rollout(world: Any, policy: nn.Module, starts: np.ndarray, goals: np.ndarray
     out["paths"] = [traj[i, : steps[i] + 1] for i in range(n)]
     out["reached"], out["contact_end"], out["steps"] = reached, contact_end, steps
     return out
+
+
+def onpolicy_states(world: Any, policy: nn.Module, settings: NavSettings, seed: int) -> tuple[np.ndarray, dict[str, Any]]:
+    """States (M, 14) the policy visits in closed loop on ``settings.onpolicy_tasks`` *training*
+    tasks, drawn from the start and goal sets with seed ``TRAIN_TASK_SEED + seed`` (run_demo refuses
+    an evaluation seed equal to it). -> (states, digest of those rollouts)."""
+    tseed = TRAIN_TASK_SEED + seed
+    tasks = world.sample_tasks(settings.onpolicy_tasks, tseed)
+    roll = rollout(world, policy, tasks["starts"], tasks["goals"], max_steps=settings.max_steps,
+                   noise_std=settings.eval_noise_std, seed=tseed)
+    row = table_row(roll, 0.0)
+    return roll["states"], {"tasks": settings.onpolicy_tasks, "task_seed": tseed, "states": int(roll["states"].shape[0]),
+                            "GR": row["GR"], "E": row["E"]}
 
 
 def _quantiles(x: np.ndarray) -> dict[str, float | None]:
@@ -589,6 +621,9 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     for name, v in (("seed", seed), ("eval_seed", eval_seed), ("world_seed", world_seed)):
         if int(v) < 0:
             raise DataError(f"{name} must be >= 0, got {v}")
+    if eval_seed == TRAIN_TASK_SEED + seed:
+        raise DataError(f"eval seed {eval_seed} is the seed of the training tasks (on-policy repair states) for "
+                        f"--seed {seed}; choose another")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise DataError(f"{out}: the output path exists and is not a directory")
@@ -615,12 +650,19 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     wander_h = data["wander"]["sim_seconds"] / 3600.0
     policies: dict[str, nn.Module] = {"original": policy}
     repair_info: dict[str, Any] = {}
+    onpolicy, onpolicy_info = None, None
+    if any(m != "original" and st.methods[m].repair_set == "expert+onpolicy" for m in methods):
+        t = _timed()
+        _progress(f"rolling out the original policy on {st.onpolicy_tasks} training tasks (on-policy repair states) ...",
+                  progress)
+        onpolicy, onpolicy_info = onpolicy_states(world, policy, st, seed)
+        timing["onpolicy_states"] = _since(t)
     for m in methods:
         if m == "original":
             continue
         t = _timed()
-        repaired, info = repair_method(m, st.methods[m], policy, predictor, data["expert"], st, seed, cache_dir=work,
-                                       progress=progress)
+        repaired, info = repair_method(m, st.methods[m], policy, predictor, data["expert"], st, seed, onpolicy=onpolicy,
+                                       cache_dir=work, progress=progress)
         timing[f"repair_{m}"] = _since(t) | {"from_cache": info["from_cache"]}
         policies[m] = repaired
         repair_info[m] = info
@@ -683,6 +725,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
         "policy_model": {k: v for k, v in model_info["policy_training"].items()},
         "data": data["info"],
         "repair": repair_info,
+        "onpolicy_repair_states": onpolicy_info,
         "certification": certification,
         "accuracy_sweep": sweep,
         "tasks": {"n": st.n_test, "eval_seed": eval_seed, "starts": tasks["starts"], "goals": tasks["goals"]},

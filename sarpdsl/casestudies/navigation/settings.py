@@ -11,15 +11,18 @@ from typing import Any
 
 from sarpdsl.casestudies.navigation.models import FitConfig
 
-__all__ = ["METHODS", "METHOD_TITLES", "PAPER_TABLE", "MethodSettings", "NavSettings", "DEFAULT", "QUICK", "settings_for"]
+__all__ = ["METHODS", "TRAIN_TASK_SEED", "METHOD_TITLES", "PAPER_TABLE", "MethodSettings", "NavSettings", "DEFAULT", "QUICK",
+           "settings_for"]
 
-# Table I rows, in report order.
-METHODS = ("original", "sarp_penalty", "sarp_lagrangian", "sarp_lagrangian_speed")
+# Table I rows, in report order (the last one is an extra: the paper's recipe, expert states only).
+METHODS = ("original", "sarp_penalty", "sarp_lagrangian", "sarp_lagrangian_speed", "sarp_lagrangian_expert_only")
+TRAIN_TASK_SEED = 50_000  # training tasks for on-policy repair states use seed TRAIN_TASK_SEED + seed
 METHOD_TITLES = {
     "original": "Original (BC)",
     "sarp_penalty": "SARP_penalty (collision)",
     "sarp_lagrangian": "SARP_Lagrangian (collision)",
     "sarp_lagrangian_speed": "SARP_Lagrangian (collision + v <= 0.9 m/s)",
+    "sarp_lagrangian_expert_only": "SARP_Lagrangian (collision), expert states only",
 }
 # The paper's Table I (GR, E in %); it has no multi-constraint row.
 PAPER_TABLE: dict[str, dict[str, float]] = {
@@ -37,7 +40,9 @@ class MethodSettings:
     (``penalty`` keeps λ = 0, ``sarp`` is the augmented Lagrangian); ``repair``: further keyword
     options of `repair` (mu0, eta, beta, margin, augment, ...); ``augment_eps``: half-widths of the
     PGD / random augmentation box, (ray m, goal entries) (only used when ``repair["augment"]`` is set);
-    ``loop_rounds``: rounds of `repair_until_certified` (1 = plain repair, no counterexamples added).
+    ``loop_rounds``: rounds of `repair_until_certified` (1 = plain repair, no counterexamples added);
+    ``repair_set``: ``"expert"`` (the expert states only, the paper's recipe) or ``"expert+onpolicy"``
+    (plus the states the original policy visits on training tasks, see `NavSettings.onpolicy_tasks`).
     """
 
     spec: str
@@ -45,6 +50,7 @@ class MethodSettings:
     repair: dict[str, Any]
     augment_eps: tuple[float, float] = (0.0, 0.0)
     loop_rounds: int = 1
+    repair_set: str = "expert+onpolicy"
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -52,8 +58,10 @@ class MethodSettings:
         return d
 
 
-# The paper's starting point: mu0 = 5, eta = 0.001, beta = 1.5.
+# The paper's starting point: mu0 = 5, eta = 0.001, beta = 1.5; larger minibatches and fewer
+# epochs per outer iteration than the spec defaults (128, 10) keep a repair to seconds.
 _PAPER = {"mu0": 5.0, "eta": 0.001, "beta": 1.5}
+_REPAIR = {**_PAPER, "batch": 512, "epochs": 3, "outer_iterations": 30}
 
 
 @dataclass(frozen=True)
@@ -71,10 +79,14 @@ class NavSettings:
                                                                        batch=512))
     # repair: threshold on p_collision is in the spec (collision <= 0.1)
     methods: dict[str, MethodSettings] = field(default_factory=lambda: {
-        "sarp_penalty": MethodSettings("nav_collision.sarp", "penalty", dict(_PAPER)),
-        "sarp_lagrangian": MethodSettings("nav_collision.sarp", "sarp", dict(_PAPER)),
-        "sarp_lagrangian_speed": MethodSettings("nav_collision_speed.sarp", "sarp", dict(_PAPER)),
+        "sarp_penalty": MethodSettings("nav_collision.sarp", "penalty", dict(_REPAIR)),
+        "sarp_lagrangian": MethodSettings("nav_collision.sarp", "sarp", dict(_REPAIR)),
+        "sarp_lagrangian_speed": MethodSettings("nav_collision_speed.sarp", "sarp", dict(_REPAIR)),
+        "sarp_lagrangian_expert_only": MethodSettings("nav_collision.sarp", "sarp", dict(_REPAIR), repair_set="expert"),
     })
+    # on-policy repair states: the original policy's closed-loop states on this many training tasks,
+    # drawn from the start and goal sets with seed TRAIN_TASK_SEED + seed (never an evaluation seed)
+    onpolicy_tasks: int = 100
     # evaluation (item 5): test trajectories drawn from the start / goal sets with the eval seed
     n_test: int = 200
     max_steps: int = 600  # 60 s of simulated time at 10 Hz
@@ -96,6 +108,8 @@ class NavSettings:
             "policy_fit": self.policy_fit.to_json(),
             "predictor_fit": self.predictor_fit.to_json(),
             "methods": {k: v.to_json() for k, v in self.methods.items()},
+            "onpolicy_tasks": self.onpolicy_tasks,
+            "train_task_seed": f"{TRAIN_TASK_SEED} + seed",
             "n_test": self.n_test,
             "max_steps": self.max_steps,
             "eval_noise_std": self.eval_noise_std,
@@ -123,6 +137,7 @@ def _quick() -> NavSettings:
         predictor_fit=replace(base.predictor_fit, max_epochs=8, patience=3),
         methods=q_methods,
         n_test=8,
+        onpolicy_tasks=4,
         max_steps=150,
         certify_states=4,
         certify_time=3.0,
