@@ -50,7 +50,7 @@ def test_unknown_reports_the_refined_proven_bound_and_best_found() -> None:
 
 def test_volume_accounting_for_a_counterexample() -> None:
     """A counterexample proves a violation at one point: its leaf is `refuted_at_point`, not `violated volume`."""
-    spec, policy, lo, hi = _hard_case(gap=-0.05)
+    spec, policy, _, _ = _hard_case(gap=-0.05)
     e = certify(spec, policy, None, time_budget=5, backend="crown-ibp").constraints[0]
     assert e.verdict == "VIOLATED"
     vf = e.volume_fraction

@@ -173,3 +173,8 @@ def test_cli_recheck_exit_codes(tmp_path: Path) -> None:
     (out / "bad.json").write_text(json.dumps(d))
     assert main(["recheck", str(out / "bad.json"), "--policy", str(ppath)]) == 1
     assert main(["recheck", str(tmp_path / "missing.json"), "--policy", str(ppath)]) == 2
+    out64 = tmp_path / "cert64"
+    assert main(["certify", str(spec_path), "--policy", str(ppath), "--out", str(out64), "--time-budget", "5",
+                 "--no-html", "--semantics", "float64"]) == 0
+    assert json.loads((out64 / "certificate.json").read_text())["dtype"] == "float64"
+    assert main(["recheck", str(out64), "--policy", str(ppath)]) == 0

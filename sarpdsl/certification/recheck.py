@@ -16,7 +16,8 @@ For every (constraint, domain) entry of the certificate:
   for bit by the same float64 bisection), and every leaf is re-proved by an *independent* method:
   bound_propagation's CROWN (the certifier uses its own native CROWN on piecewise-linear nets;
   on tanh/sigmoid nets, where the certifier itself falls back to the library, this is a
-  re-computation with the library's CROWN ∩ IBP, not an independent implementation), then the exact MILP (HiGHS, IBP big-M constants) on leaves
+  re-computation with the library's CROWN ∩ IBP, not an independent implementation), then
+  the exact MILP (HiGHS, IBP big-M constants) on leaves
   with few unstable ReLUs, then further bisection with the independent engine, within
   ``time_budget`` seconds. The float error budget of `fperror` is added as in `certify`;
 * **UNKNOWN**: ``best_found`` is re-evaluated and must not exceed the reported bound (nor the
@@ -265,7 +266,8 @@ def recheck_certificate(
     if model_hash(policy) != (cert.models.get("policy") or {}).get("sha256"):
         problems.append("the policy is not the certified policy (sha256 of its parameters differs)")
     pred_rec = cert.models.get("predictor")
-    if (predictor is None) != (pred_rec is None) or (predictor is not None and model_hash(predictor) != pred_rec.get("sha256")):
+    pred_hash = None if pred_rec is None else pred_rec.get("sha256")
+    if (predictor is None) != (pred_rec is None) or (predictor is not None and model_hash(predictor) != pred_hash):
         problems.append("the predictor is not the certified predictor")
     declared = cert.declared_verdict if cert.declared_verdict is not None else cert.verdict
     if combine_verdicts([c.verdict for c in cert.constraints]) != declared or not cert.constraints:

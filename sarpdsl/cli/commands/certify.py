@@ -43,6 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--milp", choices=("auto", "never", "always"), default=None,
                    help="exact MILP at small ReLU leaves (default auto)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed for falsification and sampling (default 0)")
+    p.add_argument("--semantics", choices=("float32", "float64"), default="float32",
+                   help="arithmetic the verdicts cover: float32 inference (default) or float64")  # fmt: skip
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:8786) to farm boxes out to")
     p.add_argument("--no-html", action="store_true", help="write only certificate.json")
 
@@ -158,7 +160,8 @@ def run(args: argparse.Namespace) -> int:
     if not spec.domains:
         print(f"{args.spec}: the spec declares no `certify` domain; nothing to certify", file=sys.stderr)
     from sarpdsl.certification import certify
-    options: dict[str, Any] = {"backend": args.backend, "margin": args.margin, "seed": args.seed}
+    options: dict[str, Any] = {"backend": args.backend, "margin": args.margin, "seed": args.seed,
+                               "semantics": args.semantics}
     if args.time_budget is not None:
         options["time_budget"] = args.time_budget
     if args.max_depth is not None:
