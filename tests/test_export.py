@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from decimal import Decimal
 from pathlib import Path
 from typing import Any
 
@@ -267,8 +268,11 @@ def test_vnnlib_numbers_are_plain_decimals() -> None:
     text = vnnlib_query(np.array([1e-7, -2.5]), np.array([3e5, 0.0]), OutputSlice("c", 0, 1, 1e-6, "<=", ("k",), None), 1)
     body = "\n".join(line for line in text.splitlines() if not line.startswith(";"))
     assert "e" not in body.replace("declare-const", "").replace("Real", "").replace("assert", "")
-    assert "(assert (>= Y_0 0.000001))" in text
-    assert "(assert (>= X_0 0.0000001))" in text and "(assert (<= X_0 300000.0))" in text
+    # exact decimal values of the float64s (an exact-rational reader gets the certified box)
+    thr, x0 = 1e-6, 1e-7
+    assert f"(assert (>= Y_0 {Decimal(thr):f}))" in text and "(assert (>= Y_0 0.00000099999999999999995474811" in text
+    assert f"(assert (>= X_0 {Decimal(x0):f}))" in text and "(assert (<= X_0 300000.0))" in text
+    assert "(assert (>= X_1 -2.5))" in text
     with pytest.raises(DataError, match="lower > upper"):
         vnnlib_query(np.array([1.0]), np.array([0.0]), OutputSlice("c", 0, 1, 0.0, "<=", ("k",), None), 1)
 

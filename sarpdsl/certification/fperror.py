@@ -244,7 +244,8 @@ def _run_steps(
         elif st.code in (ACT_TANH, ACT_SIGMOID):
             lo, hi = _act_interval(st.code, lo, hi)
             lip = 1.0 if st.code == ACT_TANH else 0.25
-            out_mag = np.maximum(np.abs(lo), np.abs(hi))
+            # the library rounds the value at the *computed* input: its magnitude is within lip * err of the exact one
+            out_mag = np.maximum(np.abs(lo), np.abs(hi)) + lip * err
             err = lip * err + 2.0 * act_ulps * u * out_mag + eta
         elif st.code == _ACT_SOFTMAX2:
             if lo.shape[1] != 2:
