@@ -49,6 +49,7 @@ __all__ = [
 ]
 
 BACKENDS = ("ibp", "crown", "alpha-crown", "crown-ibp", "best", "crown-bp")
+CHUNK_BYTES = 1_500_000_000  # memory budget of one chunk of boxes in the native engines
 
 
 def _import_bp():  # type: ignore[no-untyped-def]
@@ -289,9 +290,11 @@ class NativeCrown(Backend):
 
     name = "crown"
 
-    def __init__(self, fallback: Backend | None = None, *, max_elements: int = 4_000_000) -> None:
+    def __init__(self, fallback: Backend | None = None, *, max_bytes: int = CHUNK_BYTES) -> None:
         self.fallback = fallback
-        self.max_elements = max_elements  # per chunk, of the (B, rows, width) coefficient tensor
+        # byte budget of one chunk of boxes: few large tensor operations degrade far less than many
+        # small ones when another process holds a core (see benchmarks/bench_alpha.py)
+        self.max_bytes = max_bytes
 
     @staticmethod
     def applies(net: CompiledNet) -> bool:
@@ -337,10 +340,14 @@ class NativeCrown(Backend):
     def _chunks(self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray):  # type: ignore[no-untyped-def]
         lower = np.ascontiguousarray(lower, dtype=np.float64)
         upper = np.ascontiguousarray(upper, dtype=np.float64)
-        width = max([lay.out_dim for lay in net.layers] + [net.in_dim, 1])
-        step = max(1, int(self.max_elements // (2 * width * width)))
+        step = self.chunk_boxes(net)
         for i in range(0, lower.shape[0], step):
             yield lower[i : i + step], upper[i : i + step]
+
+    def chunk_boxes(self, net: CompiledNet) -> int:
+        """Boxes per chunk: about 10 live (B, width, width) float64 tensors in a backward pass fit ``max_bytes``."""
+        width = max([lay.out_dim for lay in net.layers] + [net.in_dim, 1])
+        return max(1, int(self.max_bytes // (80 * width * width)))
 
     def _weights(self, net: CompiledNet) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         key = ("native", "weights")

@@ -1,0 +1,364 @@
+"""Native α-CROWN for piecewise-linear layered nets (identity and ReLU neurons), batched over boxes.
+
+CROWN bounds a linear function of the outputs by substituting, layer by layer from the back,
+a linear relaxation of every ReLU: above by the chord ``u (z - l) / (u - l)``, below by
+``α z`` for any α in [0, 1]. CROWN fixes α (0 or 1, whichever is tighter in area); α-CROWN
+treats α as free parameters and minimises the bound itself by projected gradient descent.
+
+Here every *bounded row* has its own α: one per (box, output row, direction, unstable ReLU).
+A lower bound on f is computed as minus an upper bound on -f, so upper and lower bounds are
+rows of one batch with separate α (the library `bound_propagation` shares one α per neuron
+across all outputs and both directions, which is why its α-CROWN can end up looser than
+CROWN on some outputs). Per row the bound is a function of that row's α alone, so the summed
+bound is minimised jointly with Adam, batched as large GEMMs over boxes x rows.
+
+* α starts at CROWN's adaptive choice, so iteration 0 is CROWN's bound (with the same
+  intermediate bounds, CROWN ∩ IBP from `NativeCrown`);
+* after each projected Adam step (α clipped to [0, 1]) the bound is re-evaluated and the best
+  value per row over all iterations is kept; the result is finally intersected with CROWN's
+  (∩ IBP) output bounds, so it is never looser than CROWN on any row;
+* ``intermediate=True`` first tightens the hidden layers front to back: each unstable ReLU's
+  pre-activation lower and upper bounds become rows with their own α over the earlier layers,
+  optimised the same way and intersected with the previous bounds (a neuron proved stable
+  stops being relaxed); the final rows are then optimised over the tightened relaxations.
+
+Every value computed is a valid bound for any α in [0, 1], so soundness does not depend on
+the optimiser converging. Boxes are processed in chunks sized from a byte budget
+(``memory_bytes``), so the work is a few large tensor operations rather than many small ones
+(which stall when another process holds a core).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from sarpdsl.certification.backend import Backend, NativeCrown, _per_box_indices, _sanitize
+from sarpdsl.certification.compiler import ACT_RELU, CompiledNet
+from sarpdsl.errors import CertificationError
+
+__all__ = ["NativeAlphaCrown", "DEFAULT_ITERATIONS", "DEFAULT_LR", "DEFAULT_MEMORY_BYTES"]
+
+# chosen by measurement on the prosthesis full-observation graph (benchmarks/bench_alpha.py)
+DEFAULT_ITERATIONS = 20
+DEFAULT_LR = 0.5
+DEFAULT_LR_DECAY = 0.98
+DEFAULT_MEMORY_BYTES = 1_500_000_000
+# bytes per (box, row, neuron) entry of one backward pass: α, its gradient and two Adam moments,
+# and the tensors autograd keeps per layer (coefficients, clamped parts, relaxed products)
+_BYTES_PER_ENTRY = 8 * 11
+
+
+@dataclass
+class _Layer:
+    """One hidden layer's relaxation in one chunk of boxes, in per-box compressed coordinates.
+
+    Stable inactive ReLUs are dropped (their output is 0). Each box keeps its unstable ReLUs
+    first (``qu`` columns, padded), then its live stable neurons (active ReLUs and identity
+    neurons, slope 1, padded): ``cols`` (B, q) neuron indices; padding has ``valid`` False
+    and contributes exactly 0 (its weights, biases and slopes are zeroed).
+    ``slope_up``/``icpt_up`` (B, qu): the chord of the unstable ReLUs; ``alpha0`` (B, qu):
+    CROWN's adaptive lower slope there (1 if u >= -l else 0); ``bias`` (B, q): the layer's
+    bias at ``cols``; ``weight`` (B, q, q_prev): the layer's weight restricted to ``cols`` and
+    the previous layer's ``cols`` (all inputs for the first layer).
+    """
+
+    cols: torch.Tensor
+    valid: torch.Tensor
+    qu: int
+    slope_up: torch.Tensor
+    icpt_up: torch.Tensor
+    alpha0: torch.Tensor
+    bias: torch.Tensor
+    weight: torch.Tensor
+
+    @staticmethod
+    def build(
+        ws: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]], bounds: list[tuple[torch.Tensor, torch.Tensor]], k: int
+    ) -> list[_Layer]:
+        """The compressed relaxations of hidden layers 0 .. k-1 from their pre-activation bounds (each (B, n_j))."""
+        out: list[_Layer] = []
+        prev_cols: torch.Tensor | None = None
+        prev_valid: torch.Tensor | None = None
+        for j in range(k):
+            w, b, relu = ws[j]
+            lb, ub = bounds[j]
+            unstable = relu & (lb < 0) & (ub > 0)
+            live = ~(relu & (ub <= 0)) & ~unstable
+            u_idx, u_ok = _per_box_indices(unstable)
+            a_idx, a_ok = _per_box_indices(live)
+            cols = torch.cat([u_idx, a_idx], 1)
+            valid = torch.cat([u_ok, a_ok], 1)
+            zero = torch.zeros((), dtype=lb.dtype)
+            lu, uu = torch.gather(lb, 1, u_idx), torch.gather(ub, 1, u_idx)
+            su = torch.where(u_ok, uu / torch.where(u_ok, uu - lu, torch.ones_like(uu)), zero)
+            cu = torch.where(u_ok, -su * lu, zero)
+            alpha0 = torch.where(u_ok, (uu >= -lu).to(lb.dtype), zero)
+            bias = torch.where(valid, b[cols], zero)
+            if prev_cols is None:
+                wc = w[cols]  # (B, q, Ds)
+            else:
+                assert prev_valid is not None
+                wc = w[cols.unsqueeze(2), prev_cols.unsqueeze(1)] * prev_valid.unsqueeze(1)
+            wc = wc * valid.unsqueeze(2)
+            out.append(_Layer(cols, valid, int(u_idx.shape[1]), su, cu, alpha0, bias, wc))
+            prev_cols, prev_valid = cols, valid
+        return out
+
+
+class NativeAlphaCrown(Backend):
+    """α-CROWN with per-row, per-direction slopes for identity/ReLU nets; other nets use ``fallback``.
+
+    iterations: projected Adam steps (0 gives CROWN); lr: Adam step size on α (decayed by
+    ``lr_decay`` per step); intermediate: also optimise every hidden layer's bounds (about
+    3-4x the cost); memory_bytes: budget for one chunk of boxes (the chunk size is derived
+    from it; at least one box is always processed).
+    """
+
+    name = "alpha-crown"
+
+    def __init__(
+        self,
+        *,
+        iterations: int = DEFAULT_ITERATIONS,
+        lr: float = DEFAULT_LR,
+        lr_decay: float = DEFAULT_LR_DECAY,
+        intermediate: bool = False,
+        memory_bytes: int = DEFAULT_MEMORY_BYTES,
+        fallback: Backend | None = None,
+    ) -> None:
+        if not (isinstance(iterations, int) and iterations >= 0):
+            raise CertificationError(f"alpha-CROWN iterations must be an integer >= 0, got {iterations!r}")
+        if not (math.isfinite(lr) and lr > 0):
+            raise CertificationError(f"alpha-CROWN learning rate must be a positive number, got {lr!r}")
+        if not (math.isfinite(lr_decay) and 0 < lr_decay <= 1):
+            raise CertificationError(f"alpha-CROWN lr decay must be in (0, 1], got {lr_decay!r}")
+        if not memory_bytes > 0:
+            raise CertificationError(f"alpha-CROWN memory budget must be positive, got {memory_bytes!r}")
+        self.iterations = iterations
+        self.lr = float(lr)
+        self.lr_decay = float(lr_decay)
+        self.intermediate = bool(intermediate)
+        self.memory_bytes = int(memory_bytes)
+        self.fallback = fallback
+        self.crown = NativeCrown(max_bytes=memory_bytes)
+
+    @staticmethod
+    def applies(net: CompiledNet) -> bool:
+        return net.relu_only
+
+    def _fallback(self) -> Backend:
+        if self.fallback is None:
+            from sarpdsl.certification.backend import BoundPropagationBackend
+
+            self.fallback = BoundPropagationBackend("alpha-crown")
+        return self.fallback
+
+    def upper(self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        return self.upper_with_slopes(net, lower, upper)[0]
+
+    def upper_with_slopes(
+        self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        if not self.applies(net):
+            return self._fallback().upper_with_slopes(net, lower, upper)
+        _, ub, slopes = self.bounds(net, lower, upper, want_lower=False)
+        assert ub is not None
+        return ub, slopes
+
+    def bounds(
+        self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray, *, want_lower: bool = True, want_upper: bool = True
+    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """Sound bounds on the raw outputs over boxes ``[lower[b], upper[b]]`` (each (B, Ds)).
+
+        -> (lower bounds (B, R) or None, upper bounds (B, R) or None, input slopes (B, R, Ds) of
+        the best linear upper bound, or None without ``want_upper``).
+        """
+        if not self.applies(net):
+            raise CertificationError("the native alpha-CROWN needs a network of identity and ReLU neurons only")
+        if not (want_lower or want_upper):
+            raise CertificationError("alpha-CROWN: ask for the lower or the upper bound (or both)")
+        lower = np.ascontiguousarray(lower, dtype=np.float64)
+        upper = np.ascontiguousarray(upper, dtype=np.float64)
+        if lower.ndim != 2 or lower.shape[1] != net.in_dim or upper.shape != lower.shape:
+            raise CertificationError(
+                f"box bounds have shapes {lower.shape} and {upper.shape}, the network expects (B, {net.in_dim}) for both"
+            )
+        lbs, ubs, sls = [], [], []
+        step = self.chunk_boxes(net, want_lower and want_upper)
+        for i in range(0, lower.shape[0], step):
+            lb, ub, sl = self._chunk(net, lower[i : i + step], upper[i : i + step], want_lower, want_upper)
+            lbs.append(lb)
+            ubs.append(ub)
+            sls.append(sl)
+        n = lower.shape[0]
+        r = net.out_dim
+
+        def cat(parts: list[np.ndarray | None], shape: tuple[int, ...]) -> np.ndarray | None:
+            if not parts:
+                return np.zeros(shape)
+            if any(p is None for p in parts):
+                return None
+            return np.concatenate(parts, 0)  # type: ignore[arg-type]
+
+        return (
+            cat(lbs, (n, r)) if want_lower else None,
+            cat(ubs, (n, r)) if want_upper else None,
+            cat(sls, (n, r, net.in_dim)) if want_upper else None,
+        )
+
+    def chunk_boxes(self, net: CompiledNet, both: bool = False) -> int:
+        """Boxes per chunk: the largest backward pass (rows x sum of widths it crosses) fits ``memory_bytes``."""
+        widths = [lay.out_dim for lay in net.layers]
+        cost = (2 if both else 1) * net.out_dim * sum(widths[:-1])
+        if self.intermediate:
+            for k in range(1, len(widths) - 1):
+                n_relu = int(np.sum(net.layers[k].act == ACT_RELU))
+                cost = max(cost, 2 * n_relu * sum(widths[:k]))
+        return max(1, int(self.memory_bytes // (_BYTES_PER_ENTRY * max(cost, 1))))
+
+    # ---- one chunk ----------------------------------------------------------------------------
+    def _chunk(
+        self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray, want_lower: bool, want_upper: bool
+    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        pre = self.crown.all_bounds(net, lower, upper)  # CROWN ∩ IBP, every layer (the last: outputs)
+        ws = self.crown._weights(net)
+        lo = torch.from_numpy(lower)
+        hi = torch.from_numpy(upper)
+        c, r = (lo + hi) / 2, (hi - lo) / 2
+        nb = lower.shape[0]
+        bounds = [(torch.from_numpy(lb).clone(), torch.from_numpy(ub).clone()) for lb, ub in pre]
+        n_hidden = len(ws) - 1
+        if self.intermediate:
+            for k in range(1, n_hidden):
+                lb_k, ub_k = bounds[k]
+                idx, valid = _per_box_indices(ws[k][2] & (lb_k < 0) & (ub_k > 0))
+                if idx.shape[1] == 0:
+                    continue
+                ones = torch.ones(idx.shape, dtype=torch.float64)
+                best, _ = self._optimise(ws, _Layer.build(ws, bounds, k), k, torch.cat([idx, idx], 1),
+                                         torch.cat([ones, -ones], 1), c, r, want_slopes=False)
+                q = idx.shape[1]
+                inf = torch.full_like(best[:, :q], math.inf)
+                # padding repeats a real row (its bound is sound for that row too); masked anyway
+                bounds[k] = (
+                    lb_k.scatter_reduce(1, idx, torch.where(valid, -best[:, q:], -inf), reduce="amax", include_self=True),
+                    ub_k.scatter_reduce(1, idx, torch.where(valid, best[:, :q], inf), reduce="amin", include_self=True),
+                )
+        layers = _Layer.build(ws, bounds, n_hidden)
+        n_out = ws[-1][0].shape[0]
+        out_rows = torch.arange(n_out).unsqueeze(0).expand(nb, -1)
+        parts, signs = [], []
+        if want_upper:
+            parts.append(out_rows)
+            signs.append(torch.ones(nb, n_out, dtype=torch.float64))
+        if want_lower:
+            parts.append(out_rows)
+            signs.append(-torch.ones(nb, n_out, dtype=torch.float64))
+        best, lam = self._optimise(ws, layers, n_hidden, torch.cat(parts, 1), torch.cat(signs, 1), c, r,
+                                   want_slopes=want_upper)
+        crown_lb, crown_ub = bounds[-1]
+        relu_out = ws[-1][2]
+        ub_np = lb_np = sl_np = None
+        if want_upper:
+            ub = torch.minimum(best[:, :n_out], crown_ub)
+            ub = torch.where(relu_out, ub.clamp(min=0.0), ub)
+            ub_np = _sanitize(ub)
+            assert lam is not None
+            sl_np = lam[:, :n_out].numpy().copy()
+        if want_lower:
+            lb = torch.maximum(-best[:, -n_out:], crown_lb)
+            lb = torch.where(relu_out, lb.clamp(min=0.0), lb)
+            lb_np = -_sanitize(-lb)
+        return lb_np, ub_np, sl_np
+
+    def _optimise(
+        self,
+        ws: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+        layers: list[_Layer],
+        k: int,
+        rows: torch.Tensor,
+        sign: torch.Tensor,
+        c: torch.Tensor,
+        r: torch.Tensor,
+        *,
+        want_slopes: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Minimise upper bounds of ``sign * z_k[rows]`` (z_k: layer k's pre-activations) over α.
+
+        rows (B, m) long, sign (B, m) of ±1 -> (best bound (B, m), input slopes (B, m, Ds) of the
+        best iterate, or None). The α of every (box, row, unstable ReLU of layer j) is separate:
+        tensors (B, m, qu_j), started at CROWN's choice.
+        """
+        nb, m = rows.shape
+        w, b, _ = ws[k]
+        prev = layers[k - 1]
+        lam0 = w[rows.unsqueeze(2), prev.cols.unsqueeze(1)] * (prev.valid.unsqueeze(1) * sign.unsqueeze(-1))
+        const0 = b[rows] * sign
+        alphas = [lay.alpha0.unsqueeze(1).expand(nb, m, -1).clone() for lay in layers]
+        opt = [j for j in range(k) if layers[j].qu > 0]
+        moments = {j: (torch.zeros_like(alphas[j]), torch.zeros_like(alphas[j])) for j in opt}
+        best = torch.full((nb, m), math.inf, dtype=torch.float64)
+        best_lam = torch.zeros((nb, m, c.shape[1]), dtype=torch.float64) if want_slopes else None
+        beta1, beta2, eps = 0.9, 0.999, 1e-8
+        steps = self.iterations if opt else 0
+        for t in range(steps + 1):
+            track = t < steps
+            for j in opt:
+                alphas[j].requires_grad_(track)
+            with torch.set_grad_enabled(track):
+                bound, lam = _backward(layers, alphas, lam0, const0, c, r)
+            with torch.no_grad():
+                val = torch.where(torch.isfinite(bound), bound, torch.full_like(bound, math.inf))
+                better = val < best
+                best = torch.where(better, val, best)
+                if best_lam is not None:
+                    best_lam = torch.where(better.unsqueeze(-1), lam.detach(), best_lam)
+            if not track:
+                break
+            grads = torch.autograd.grad(bound.sum(), [alphas[j] for j in opt])
+            lr = self.lr * self.lr_decay**t
+            with torch.no_grad():
+                for j, g in zip(opt, grads):
+                    a = alphas[j].detach()
+                    m1, m2 = moments[j]
+                    m1.mul_(beta1).add_(g, alpha=1 - beta1)
+                    m2.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+                    step = (m1 / (1 - beta1 ** (t + 1))) / ((m2 / (1 - beta2 ** (t + 1))).sqrt_().add_(eps))
+                    alphas[j] = a.sub_(step.mul_(lr)).clamp_(0.0, 1.0)
+        return best, best_lam
+
+
+def _backward(
+    layers: list[_Layer],
+    alphas: list[torch.Tensor],
+    lam: torch.Tensor,
+    const: torch.Tensor,
+    c: torch.Tensor,
+    r: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Upper bound of ``lam . h_{k-1} + const`` over the boxes (center c, radius r, each (B, Ds)) for slopes α.
+
+    lam (B, m, q_{k-1}) in the compressed coordinates of the last layer in ``layers``, const (B, m)
+    -> (bound (B, m), input coefficients (B, m, Ds)). At each layer the unstable columns'
+    positive part takes the chord and the negative part the line α z; live stable columns
+    have slope 1. Sound for any α in [0, 1].
+    """
+    for j in range(len(layers) - 1, -1, -1):
+        lay = layers[j]
+        qu = lay.qu
+        lam_s = lam[..., qu:]
+        const = const + torch.bmm(lam_s, lay.bias[:, qu:].unsqueeze(-1)).squeeze(-1)
+        nxt = torch.bmm(lam_s, lay.weight[:, qu:])
+        if qu:
+            lam_u = lam[..., :qu]
+            coef = lam_u * torch.where(lam_u > 0, lay.slope_up.unsqueeze(1), alphas[j])
+            const = const + torch.bmm(lam_u.clamp(min=0.0), lay.icpt_up.unsqueeze(-1)).squeeze(-1)
+            const = const + torch.bmm(coef, lay.bias[:, :qu].unsqueeze(-1)).squeeze(-1)
+            nxt = torch.baddbmm(nxt, coef, lay.weight[:, :qu])
+        lam = nxt
+    bound = const + torch.bmm(lam, c.unsqueeze(-1)).squeeze(-1) + torch.bmm(lam.abs(), r.unsqueeze(-1)).squeeze(-1)
+    return bound, lam
