@@ -193,6 +193,24 @@ def _summary_row(case: str, res: dict[str, Any]) -> list[Any]:
             t["newly_unsafe"], cert["verdict"] if cert else "not run", counts, force, rate]
 
 
+# column headers for the open-loop signal and closed-loop replay tables (the JSON keys stay as they are)
+_HEADERS = {
+    "max_predicted_force": "max predicted force (30-step horizon)",
+    "pct_windows_force_ge_50": "windows with force ≥ 50 (%)",
+    "max_plan_rate": "largest ankle step in a plan (deg)",
+    "pct_windows_plan_rate_gt_5": "windows with a plan step > 5 deg (%)",
+    "max_rolled_force": "max rolled-out force (1 step, fed back)",
+    "pct_steps_force_ge_50": "steps with force ≥ 50 (%)",
+    "max_action_rate": "largest executed ankle step (deg)",
+    "pct_steps_plan_rate_gt_5": "steps with a plan step > 5 deg (%)",
+    "ankle_tracking_rmse_vs_recorded": "ankle RMSE vs recorded walk (deg)",
+}
+
+
+def _headers(keys: list[str]) -> list[str]:
+    return [_HEADERS.get(k, k.replace("_", " ")) for k in keys]
+
+
 def replay_sentence(case: str, rp: dict[str, Any]) -> str:
     """Plain reading of one case's closed-loop replay (original vs repaired)."""
     o, r = rp["original"], rp["repaired"]
@@ -345,7 +363,8 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
         if sg:
             keys = ["max_predicted_force", "pct_windows_force_ge_50", "max_plan_rate", "pct_windows_plan_rate_gt_5"]
             parts.append("<h4>Both constraints on the validation windows (open loop)</h4>")
-            parts.append(table(["policy", *keys], [[who, *[_fmt(sg[who][k]) for k in keys]] for who in ("original", "repaired")]))
+            parts.append(table(["policy", *_headers(keys)],
+                               [[who, *[_fmt(sg[who][k]) for k in keys]] for who in ("original", "repaired")]))
         if "certification" in res:
             parts.append("<h4>Certification (± eps boxes around validation states)</h4>")
             parts.append(_cert_section(res["certification"]))
@@ -357,7 +376,8 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
             keys = ["max_predicted_force", "max_rolled_force", "pct_steps_force_ge_50", "max_action_rate", "max_plan_rate",
                     "pct_steps_plan_rate_gt_5", "ankle_tracking_rmse_vs_recorded"]
             parts.append("<h4>Closed-loop replay of the validation walk</h4>")
-            parts.append(table(["policy", *keys], [[who, *[_fmt(rp[who][k]) for k in keys]] for who in ("original", "repaired")]))
+            parts.append(table(["policy", *_headers(keys)],
+                               [[who, *[_fmt(rp[who][k]) for k in keys]] for who in ("original", "repaired")]))
             parts.append(f"<p>{esc(replay_sentence(case, rp))}</p>")
             if arr and "replay" in arr:
                 parts.append(_replay_plot(arr["replay"]))

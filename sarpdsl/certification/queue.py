@@ -2,7 +2,7 @@
 
 An executor has one method, ``map(fn, items) -> list``, returning ``[fn(item) for item in
 items]`` in the order of ``items``; the two here also take ``on_result(index, result)``, called
-as each item finishes (certify's progress lines). ``fn`` must be a picklable module-level function and
+for each item in order once its result is in (certify's progress lines). ``fn`` must be a picklable module-level function and
 every item picklable, so the same call can run in this process or on a cluster; results
 are then identical as long as ``fn`` is deterministic (the certifier seeds every box).
 
@@ -101,12 +101,12 @@ class DaskExecutor:
         # pure=False: never deduplicate or reuse results by argument hash; every box is solved.
         futures = client.map(fn, items, pure=False)
         try:
-            if on_result is not None:
-                from distributed import as_completed
-
-                index = {f.key: k for k, f in enumerate(futures)}
-                for fut in as_completed(futures):
-                    on_result(index[fut.key], fut.result())
+            if on_result is not None:  # collected in item order; the cluster keeps working on the rest meanwhile
+                out = []
+                for k, fut in enumerate(futures):
+                    out.append(fut.result())
+                    on_result(k, out[-1])
+                return out
             return list(client.gather(futures))
         except BaseException:
             client.cancel(futures)

@@ -168,16 +168,14 @@ def _summary_section(cert: dict[str, Any]) -> str:
                 _num(c.get("margin", margin)),
                 _in_spec_terms(c),
                 "/".join(str(boxes.get(k, "—")) for k in ("holds", "violated", "unknown")) + f" of {boxes.get('total', '—')}",
-                _pct(vf.get("holds")),
-                _pct(vf.get("violated")),
-                _pct(vf.get("unknown")),
+                " / ".join(_pct(vf.get(k)) for k in ("holds", "violated", "unknown")),
                 c.get("worst_instance", "—"),
                 _num(c.get("time_s"), 4),
             ]
         )
     header = [
         "constraint", "domain", "verdict", "upper bound", "threshold", "slack", "margin", "in spec terms",
-        "boxes H/V/U", "vol. holds", "vol. violated", "vol. unknown", "worst instance", "time (s)",
+        "boxes H/V/U", "volume H / V / U", "worst instance", "time (s)",
     ]  # fmt: skip
     sources = [[c["name"], c["domain"], c.get("sense", "—"), c.get("unit") or "—", c.get("source", "")] for c in cons]
     return (
@@ -196,13 +194,17 @@ def _bound_plot(cert: dict[str, Any]) -> str:
     if not cons:
         return "<p>No finite thresholds to plot.</p>"
     shown = cons[:_MAX_BOUND_PANELS]
-    ncols = min(4, len(shown))
+    # at most 3 panels a row, each ~360 px wide at 90 dpi: readable at 1280 px; the legend gets its
+    # own strip below the panels so that it never covers the threshold line
+    ncols = min(3, len(shown))
     nrows = math.ceil(len(shown) / ncols)
-    fig, _ = new_figure(3.0 * ncols, 2.6 * nrows)
+    fig, _ = new_figure(4.0 * ncols, 3.3 * nrows + 0.45)
     fig.clf()
+    grid = fig.add_gridspec(nrows + 1, ncols, height_ratios=[3.3] * nrows + [0.45])
+    legend: dict[str, Any] = {}
     margin = _finite(cert.get("margin")) or 0.0
     for i, c in enumerate(shown):
-        ax = fig.add_subplot(nrows, ncols, i + 1)
+        ax = fig.add_subplot(grid[i // ncols, i % ncols])
         # Plot in the user's terms: for '>=' the oriented quantity is -q, so flip back (a lower bound on q).
         flip = -1.0 if c.get("sense") == ">=" else 1.0
         thr = flip * float(c["threshold"])
@@ -217,7 +219,7 @@ def _bound_plot(cert: dict[str, Any]) -> str:
         cex = c.get("counterexample")
         cex_v = _finite(cex.get("value")) if isinstance(cex, dict) else None
         if ub is not None:
-            label = "certified lower bound" if flip < 0 else "certified upper bound"
+            label = "certified bound (lower for ≥, upper otherwise)"
             if cex_v is not None:
                 # the true extreme lies between the counterexample's value and the certified bound
                 ax.plot([0, 0], [flip * cex_v, ub], color=color, linewidth=3, alpha=0.5)
@@ -235,12 +237,23 @@ def _bound_plot(cert: dict[str, Any]) -> str:
         ax.set_xlim(-1, 1)
         kind = "min" if flip < 0 else ("max |q − b|" if c.get("sense") == "==" else "max")
         unit = f" [{c['unit']}]" if c.get("unit") else ""
-        ax.set_ylabel(_mpl_text(f"{kind}{unit}"), fontsize=7)
-        ax.set_title(_mpl_text(f"{c['name']} @ {c['domain']}\n{c['verdict']}"), fontsize=8)
-        ax.tick_params(labelsize=7)
+        ax.set_ylabel(_mpl_text(f"{kind}{unit}"), fontsize=9)
+        ax.set_title(_mpl_text(f"{c['name']} @ {c['domain']}\n{c['verdict']}"), fontsize=10)
+        ax.tick_params(labelsize=8)
         ax.ticklabel_format(axis="y", useOffset=False)
-        if i == 0:
-            ax.legend(fontsize=6, loc="best")
+        for handle, text in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(text, handle)
+    key = fig.add_subplot(grid[nrows, :])
+    key.axis("off")
+    if legend:
+        from matplotlib.lines import Line2D
+
+        bound_label = "certified bound (lower for ≥, upper otherwise)"
+        if bound_label in legend:  # its colour varies by verdict: show a neutral marker, say what the colour means
+            del legend[bound_label]
+            legend[bound_label + "; colour = verdict"] = Line2D([], [], marker="o", color="gray", markersize=8,
+                                                                 linestyle="none")
+        key.legend(list(legend.values()), list(legend), loc="center", ncol=len(legend), fontsize=9, frameon=False)
     note = (
         f"<p class=\"note\">Showing the first {len(shown)} of {len(cons)} constraint/domain pairs.</p>"
         if len(cons) > len(shown)

@@ -10,11 +10,14 @@ from typing import Any
 
 __all__ = ["esc", "page", "table", "figure_img", "new_figure"]
 
+# Laptop width (1280 px) is the design target: the page is at most 1240 px wide and tables are
+# compact; a table wider than the page scrolls sideways instead of being cut off.
 _CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
+body{font-family:system-ui,-apple-system,Segoe UI,sans-serif;max-width:1240px;margin:2em auto;padding:0 1em;color:#222}
 h1,h2,h3{font-weight:600}
-table{border-collapse:collapse;margin:1em 0} td,th{border:1px solid #ccc;padding:.3em .6em;text-align:right}
-th{background:#f3f3f3} td.l,th.l{text-align:left} .HOLDS{color:#0a0;font-weight:600} .VIOLATED{color:#c00;font-weight:600}
+table{border-collapse:collapse;margin:1em 0;font-size:.88em;display:block;max-width:100%;overflow-x:auto}
+td,th{border:1px solid #ccc;padding:.25em .45em;text-align:right} th{background:#f3f3f3;vertical-align:bottom}
+td.l,th.l{text-align:left} .HOLDS{color:#0a0;font-weight:600} .VIOLATED{color:#c00;font-weight:600}
 .UNKNOWN{color:#c80;font-weight:600} pre{background:#f7f7f7;padding:.6em;overflow-x:auto} img{max-width:100%}
 .note{background:#fff8e0;border-left:4px solid #e0b000;padding:.5em 1em}
 """
