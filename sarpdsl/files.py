@@ -117,11 +117,14 @@ def check_output_dir(path: str | os.PathLike[str], files: Iterable[str] = (), wh
     return p
 
 
-def check_output_file(path: str | os.PathLike[str], what: str = "--out") -> Path:
-    """``path`` names a file that can be written (absent, or an existing regular file); `OutputError` otherwise."""
+def check_output_file(path: str | os.PathLike[str], what: str = "--out", hint: str = "") -> Path:
+    """``path`` names a file that can be written (absent, or an existing regular file); `OutputError` otherwise.
+
+    ``hint`` is appended to the "is a directory" message (e.g. "pass --out FILE.html").
+    """
     p = Path(path)
     if p.is_dir():
-        raise OutputError(f"{what} {p}: is a directory, expected a file name (e.g. {p / 'certificate.html'})")
+        raise OutputError(f"{what} {p}: is a directory, expected a file name" + (f"; {hint}" if hint else ""))
     if p.exists():
         if not p.is_file():
             raise OutputError(f"{what} {p}: not a regular file")

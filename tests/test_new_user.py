@@ -347,13 +347,11 @@ def test_highs_banner_does_not_reach_stdout(capfd: pytest.CaptureFixture[str]) -
 # ----------------------------------------------------------------------------- real processes
 
 
-@pytest.mark.parametrize("case", ["out_file", "dir_policy"])
-def test_cli_subprocess_one_line_exit_2(case: str, files: dict[str, Path]) -> None:
-    if case == "out_file":
-        argv = ["certify", str(files["spec"]), "--policy", str(files["policy"]), "--out", str(files["file"])]
-    else:
-        argv = ["certify", str(files["spec"]), "--policy", str(files["dir"]), "--out", str(files["dir"] / "c")]
+def test_cli_subprocess_one_line_exit_2(files: dict[str, Path]) -> None:
+    # a real process: exit status 2, one line on stderr, nothing on stdout (in-process cases above cover the rest)
+    argv = ["certify", str(files["spec"]), "--policy", str(files["dir"]), "--out", str(files["file"])]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-m", "sarpdsl", *argv], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("error: ") and "Traceback" not in proc.stderr
+    assert "is a file, expected a directory" in proc.stderr  # the output path is checked first

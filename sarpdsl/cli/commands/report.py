@@ -27,7 +27,10 @@ def run(args: argparse.Namespace) -> int:
     from sarpdsl.networks.models import atomic_write_bytes
     src = Path(args.certificate)
     out = Path(args.out) if args.out else src.with_suffix(".html")
-    check_output_file(out, "--out" if args.out else "the default output")  # before reading: one line, exit 2
+    if args.out:  # before reading anything: one line, exit 2
+        check_output_file(out, "--out", f"e.g. --out {out / (src.stem + '.html')}")
+    else:
+        check_output_file(out, "the default output", "pass --out FILE.html")
     if out.resolve() == src.resolve():
         raise OutputError(f"{out}: refusing to overwrite the certificate JSON with HTML; pass another --out")
     cert = load_certificate(src)
