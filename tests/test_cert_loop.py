@@ -136,7 +136,7 @@ def test_loop_history_has_boxes_and_times_and_resumes_from_its_checkpoint(tmp_pa
     assert full.certified and full.rounds == len(full.history) >= 2
     for e in full.history:
         assert e["boxes"]["total"] >= 1 and e["time_s"] >= e["certify_s"]
-        assert e["added_states"] == e["added_counterexamples"] + e["added_unknown_samples"]
+        assert e["added_states"] == e["added_counterexamples"] + e["added_unknown_samples"] + e["added_feedback_states"]
     assert full.history[-1]["boxes"]["holds"] == full.history[-1]["boxes"]["total"]
     assert full.summary()["rounds"] == full.rounds and "certificate" not in full.summary()
     # resuming a finished loop repeats nothing and returns the same result
@@ -196,3 +196,27 @@ def test_cli_repair_until_certified_reports_the_rounds(tmp_path: Any, capsys: An
     assert (out / "loop.sarpckpt").is_file()
     assert main([*argv[:8], "--until-certified", "--rounds", "0"]) == 2
     assert "--rounds must be >= 1" in capsys.readouterr().err
+
+
+def test_feedback_states_join_the_repair_set() -> None:
+    """States from a feedback hook (e.g. closed-loop replay) are added like counterexamples."""
+    spec, policy, states = _toy()
+
+    class _Same:
+        def __init__(self, p: nn.Module) -> None:
+            self.policy, self.safe = p, False
+
+    seen: list[int] = []
+    extra = np.array([[0.9, 0.95], [0.95, 0.9]])
+
+    def feedback(p: nn.Module) -> np.ndarray:
+        seen.append(1)
+        return extra
+
+    out = repair_until_certified(spec, policy, None, states, rounds=2, certify_options=CERTIFY_OPTIONS,
+                                 repair_fn=lambda spec, p, f, data, seed=0: _Same(p), feedback=feedback)
+    h = out.history
+    assert len(seen) == 2 and h[0]["added_feedback_states"] == 2
+    assert h[1]["repair_set"] == 256 + h[0]["added_states"] == 256 + h[0]["added_counterexamples"] + 2
+    assert out.repair_states is not None
+    np.testing.assert_array_equal(out.repair_states[-2:], extra)

@@ -39,7 +39,7 @@ class LoopResult:
 
     ``rounds``: rounds run (repair + certify each). ``history``: one dict per round with keys
     round, repair_set (states repaired on), added_counterexamples, added_unknown_samples,
-    added_states (their sum: what the next round adds), holds / violated / unknown (counts of
+    added_feedback_states, added_states (their sum: what the next round adds), holds / violated / unknown (counts of
     (constraint, domain) entries), verdict, boxes ({total, holds, violated, unknown} summed over
     the entries: with one constraint, the root boxes), repair_safe, repair_s, certify_s, time_s.
     """
@@ -104,6 +104,7 @@ def repair_until_certified(
     repair_fn: Callable[..., Any] | None = None,
     progress: bool = False,
     time_budget: float | None = None,
+    feedback: Callable[[nn.Module], Any] | None = None,
     checkpoint: str | os.PathLike[str] | None = None,
     resume: bool = False,
     **repair_options: Any,
@@ -118,6 +119,10 @@ def repair_until_certified(
     ``repair_fn(spec, policy, predictor, data, seed=..., **repair_options)`` and returning an
     object with ``.policy`` and ``.safe``.
     time_budget: seconds for the whole loop; no new round starts after it (a round is not cut).
+    feedback: ``feedback(repaired_policy) -> states (M, Ds)`` after each round's certification,
+    e.g. the closed-loop replay states where the repaired policy violates the spec; they join
+    the repair set like counterexamples (``added_feedback_states``), and a round that is
+    certified but has feedback states goes on (``certified`` still reports the certificate).
     checkpoint / resume: see the module docstring; a checkpoint of a different loop (spec,
     models, data or options changed) is refused. progress: one line per round on stderr.
     """
@@ -224,6 +229,7 @@ def repair_until_certified(
             "time_s": t2 - t0,
             "added_counterexamples": 0,
             "added_unknown_samples": 0,
+            "added_feedback_states": 0,
             "added_states": 0,
         }
         history.append(entry)
@@ -232,7 +238,11 @@ def repair_until_certified(
 
             print(f"round {r}: {cert.verdict} (entries {counts}, boxes {boxes['holds']}/{boxes['total']} hold), "
                   f"repair set {states.shape[0]}, {t2 - t0:.1f} s", file=sys.stderr)
-        if cert.all_hold:
+        fed = np.zeros((0, ds))
+        if feedback is not None:
+            fed = np.asarray(feedback(result.policy), dtype=np.float64).reshape(-1, ds)
+            entry["added_feedback_states"] = int(fed.shape[0])
+        if cert.all_hold and fed.shape[0] == 0:
             stop_reason = "certified"
             save(True)
             break
@@ -240,9 +250,10 @@ def repair_until_certified(
             stop_reason = "round budget spent"
             save(True)
             break
-        new = cert.box_counterexamples
-        if new.shape[0] == 0:
-            new = cert.counterexamples()
+        new = cert.box_counterexamples.reshape(-1, ds) if not cert.all_hold else np.zeros((0, ds))
+        if new.shape[0] == 0 and not cert.all_hold:
+            new = cert.counterexamples().reshape(-1, ds)
+        new = np.concatenate([new, fed], 0)
         added_unknown = 0
         if sample_unknown:
             extra = _sample_regions(cert, unknown_per_region, rng)
@@ -250,7 +261,7 @@ def repair_until_certified(
                 added_unknown = extra.shape[0]
                 new = np.concatenate([new.reshape(-1, ds), extra], 0)
         new = new.reshape(-1, ds)
-        entry["added_counterexamples"] = int(new.shape[0] - added_unknown)
+        entry["added_counterexamples"] = int(new.shape[0] - added_unknown - fed.shape[0])
         entry["added_unknown_samples"] = int(added_unknown)
         entry["added_states"] = int(new.shape[0])
         if new.shape[0] == 0:
