@@ -172,3 +172,15 @@ def test_aims_ask_for_witnesses_with_room_to_spare() -> None:
     assert roomy.info["aims"] == {"z_max": 0.4}
     with pytest.raises(RepairError, match="did you mean `z_max`"):
         feasibility(spec, pred, s, aims={"z_mx": 1.0})
+
+
+def test_action_only_spec_is_decided_by_the_projection_alone() -> None:
+    spec = parse_spec("state x[1]\naction a[t=6]\nconstraint a_box: -1 <= a <= 1\nconstraint a_rate: |Δa| <= 0.2\n"
+                      "constraint reach: max(a) >= 0.5\n", "act.sarp")
+    poly, rest = action_polytope(spec)
+    assert poly.names == ("a_box.1", "a_box.2", "a_rate") and [c.name for c in rest] == ["reach"]  # max: not polyhedral
+    jagged = np.array([[-3.0, 3.0, -3.0, 3.0, -3.0, 3.0]] * 2)
+    res = feasibility(spec, None, np.zeros((2, 1)), expert_actions=jagged, restarts=2, steps=200, seed=0)
+    assert res.witnessed.all()
+    w = res.witness
+    assert np.all(np.abs(np.diff(w, axis=1)) <= 0.2) and np.all(np.abs(w) <= 1) and np.all(w.max(axis=1) >= 0.5)
