@@ -3,7 +3,7 @@
 Each round repairs the *original* policy (so the result stays close to it; the paper's
 minimal-deviation repair) on the growing repair set, certifies the repaired policy, and
 adds every verified counterexample (one per violated root box and constraint) and,
-optionally, points sampled from UNKNOWN regions and states from an ``extra_states`` callback
+optionally, points sampled from UNKNOWN regions and states from a ``feedback`` callback
 (e.g. closed-loop states where the repaired policy breaks the spec). It stops when every (constraint, domain)
 HOLDS, when the round budget or the time budget is spent, or when a round finds nothing new
 to add. With ``checkpoint`` the loop state (repair set, history, the last repaired policy and
@@ -40,7 +40,7 @@ class LoopResult:
 
     ``rounds``: rounds run (repair + certify each). ``history``: one dict per round with keys
     round, repair_set (states repaired on), added_counterexamples, added_unknown_samples,
-    added_extra_states, added_states (their sum: what the next round adds), holds / violated / unknown (counts of
+    added_feedback_states, added_states (their sum: what the next round adds), holds / violated / unknown (counts of
     (constraint, domain) entries), verdict, boxes ({total, holds, violated, unknown} summed over
     the entries: with one constraint, the root boxes), repair_safe, repair_s, certify_s, time_s.
     """
@@ -103,9 +103,9 @@ def repair_until_certified(
     seed: int = 0,
     certify_options: Mapping[str, Any] | None = None,
     repair_fn: Callable[..., Any] | None = None,
-    extra_states: Callable[[nn.Module], np.ndarray] | None = None,
     progress: bool = False,
     time_budget: float | None = None,
+    feedback: Callable[[nn.Module], Any] | None = None,
     checkpoint: str | os.PathLike[str] | None = None,
     resume: bool = False,
     **repair_options: Any,
@@ -119,9 +119,11 @@ def repair_until_certified(
     repair_fn: the repair engine (default `sarpdsl.repairing.sarp.repair`), called as
     ``repair_fn(spec, policy, predictor, data, seed=..., **repair_options)`` and returning an
     object with ``.policy`` and ``.safe``.
-    extra_states: called with each uncertified round's repaired policy; the (M, Ds) states it
-    returns are added to the repair set with the counterexamples (M = 0 adds nothing).
     time_budget: seconds for the whole loop; no new round starts after it (a round is not cut).
+    feedback: ``feedback(repaired_policy) -> states (M, Ds)`` after each round's certification,
+    e.g. the closed-loop replay states where the repaired policy violates the spec; they join
+    the repair set like counterexamples (``added_feedback_states``), and a round that is
+    certified but has feedback states goes on (``certified`` still reports the certificate).
     checkpoint / resume: see the module docstring; a checkpoint of a different loop (spec,
     models, data or options changed) is refused. progress: one line per round on stderr.
     """
@@ -234,7 +236,7 @@ def repair_until_certified(
             "time_s": t2 - t0,
             "added_counterexamples": 0,
             "added_unknown_samples": 0,
-            "added_extra_states": 0,
+            "added_feedback_states": 0,
             "added_states": 0,
         }
         history.append(entry)
@@ -243,7 +245,10 @@ def repair_until_certified(
 
             print(f"round {r}: {cert.verdict} (entries {counts}, boxes {boxes['holds']}/{boxes['total']} hold), "
                   f"repair set {states.shape[0]}, {t2 - t0:.1f} s", file=sys.stderr)
-        if cert.all_hold:
+        fed = np.zeros((0, ds))
+        if feedback is not None:
+            fed = np.asarray(feedback(result.policy), dtype=np.float64).reshape(-1, ds)
+        if cert.all_hold and fed.shape[0] == 0:
             stop_reason = "certified"
             save(True)
             break
@@ -251,9 +256,11 @@ def repair_until_certified(
             stop_reason = "round budget spent"
             save(True)
             break
-        new = cert.box_counterexamples
-        if new.shape[0] == 0:
-            new = cert.counterexamples()
+        entry["added_feedback_states"] = int(fed.shape[0])  # only what a next round repairs on
+        new = cert.box_counterexamples.reshape(-1, ds) if not cert.all_hold else np.zeros((0, ds))
+        if new.shape[0] == 0 and not cert.all_hold:
+            new = cert.counterexamples().reshape(-1, ds)
+        new = np.concatenate([new, fed], 0)
         added_unknown = 0
         if sample_unknown:
             extra = _sample_regions(cert, unknown_per_region, rng)
@@ -261,12 +268,8 @@ def repair_until_certified(
                 added_unknown = extra.shape[0]
                 new = np.concatenate([new.reshape(-1, ds), extra], 0)
         new = new.reshape(-1, ds)
-        entry["added_counterexamples"] = int(new.shape[0] - added_unknown)
+        entry["added_counterexamples"] = int(new.shape[0] - added_unknown - fed.shape[0])
         entry["added_unknown_samples"] = int(added_unknown)
-        if extra_states is not None:
-            extra_s = np.asarray(extra_states(result.policy), dtype=np.float64).reshape(-1, ds)
-            entry["added_extra_states"] = int(extra_s.shape[0])
-            new = np.concatenate([new, extra_s], 0)
         entry["added_states"] = int(new.shape[0])
         if new.shape[0] == 0:
             stop_reason = "nothing to add (UNKNOWN without counterexamples; try sample_unknown=True or a larger budget)"

@@ -333,7 +333,7 @@ def run_case(
         loop = repair_until_certified(
             spec, policy, predictor, data, samples=tr.states[loop_idx], rounds=int(loop_cfg["rounds"]), seed=seed,
             certify_options={"domains": cert_doms, "time_budget": float(loop_cfg["certify_time"])},
-            repair_fn=repair_round, extra_states=replay_violations if do_replay else None,
+            repair_fn=repair_round, feedback=replay_violations if do_replay else None,
             time_budget=float(loop_cfg["time"]), **kwargs)
         res = loop.repair_result
         repaired = res.policy
@@ -342,7 +342,7 @@ def run_case(
             h = dict(h) | (round_log[k] if k < len(round_log) else {})
             history.append(h)
             _progress(f"[{case}] round {h['round']}: certificate on {loop_idx.size} train boxes {h['verdict']}, "
-                      f"+{h['added_counterexamples']} counterexamples, +{h['added_extra_states']} closed-loop states",
+                      f"+{h['added_counterexamples']} counterexamples, +{h['added_feedback_states']} closed-loop states",
                       progress)
         loop_out = {"rounds": loop.rounds, "certified": loop.certified, "stop_reason": loop.stop_reason,
                     "history": history, "certify_boxes": int(loop_idx.size), "certify_sample_rows": loop_idx.tolist(),

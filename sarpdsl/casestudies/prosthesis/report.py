@@ -337,7 +337,7 @@ def protocol_rows(res: dict[str, Any]) -> list[list[Any]]:
 def loop_rows(loop: dict[str, Any]) -> list[list[Any]]:
     """One row per round of the repair-certify loop."""
     return [[h["round"], h["repair_set"], h["verdict"], f"{h['holds']} / {h['violated']} / {h['unknown']}",
-             h["added_counterexamples"], h.get("added_extra_states", 0), h.get("replay_violating_steps", "n/a"),
+             h["added_counterexamples"], h.get("added_feedback_states", 0), h.get("replay_violating_steps", "n/a"),
              _fmt(h.get("repair_s"), 1), _fmt(h.get("certify_s"), 1)] for h in loop["history"]]
 
 
