@@ -38,12 +38,16 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
     base = GUARDED_CASE_SETTINGS[case]
     rep = dict(base.repair)
     m = dict(rep.get("margins", {}))
+    m2 = m | {"ankle_range": 2.0, "ankle_rate": 3.0}
     return {
         "base": base,
         "targets": dataclasses.replace(base, witness_targets=True),
         "smooth1": dataclasses.replace(base, repair=rep | {"smooth_weight": 1.0}),
-        "targets_smooth1": dataclasses.replace(base, repair=rep | {"smooth_weight": 1.0}, witness_targets=True),
-        "targets_m8": dataclasses.replace(base, repair=rep | {"margins": m | {"pressure_limit": 8.0}}, witness_targets=True),
+        "tgt_drop_m2": dataclasses.replace(base, repair=rep | {"margins": m2}, witness_targets=True, drop_unwitnessed=True),
+        "tgt_drop_m2_smooth1": dataclasses.replace(base, repair=rep | {"margins": m2, "smooth_weight": 1.0},
+                                                   witness_targets=True, drop_unwitnessed=True),
+        "drop_m2_smooth1": dataclasses.replace(base, repair=rep | {"margins": m2, "smooth_weight": 1.0},
+                                               drop_unwitnessed=True),
     }
 
 
@@ -61,8 +65,6 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    old = json.loads(OUT.read_text()) if OUT.is_file() else {"runs": []}
-    runs: list[dict[str, Any]] = old.get("runs", [])
     tw, vw = P.load_walk("train"), P.load_walk("validation")
     for seed in args.seeds:
         for case in args.cases:
@@ -80,6 +82,8 @@ def main() -> int:
                                                                "violations_after", "per_constraint")},
                        "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
                        "load_before": list(load0), "load_after": list(os.getloadavg())}
+                # re-read before writing: several of these scripts may run at once (different cases)
+                runs = json.loads(OUT.read_text()).get("runs", []) if OUT.is_file() else []
                 runs = [r for r in runs if (r["seed"], r["case"], r["config"]) != (seed, case, name)] + [row]
                 t, g = row["tune"], row["tune"]["signals"]["repaired"]
                 print(f"seed {seed} {case:16s} {name:16s} tune E {t['E']:.1f} E_w {t['E_witnessed']} wit {t['witnessed_pct']} "

@@ -229,3 +229,48 @@ def test_run_demo_rejects_bad_arguments_before_training(tmp_path: Path) -> None:
         P.run_demo(tmp_path / "o", quick=True, cases=("pressure",), progress=False)
     with pytest.raises(DataError, match="no such data file"):
         P.run_demo(tmp_path / "o", quick=True, eval_data=tmp_path, progress=False)
+
+
+def test_tune_heldout_split_shares_no_row() -> None:
+    va = P.load_windows("validation", "full")
+    tune, held = P.split_tune_heldout(va)
+    assert (len(tune), len(held)) == (411, 411)
+    assert int(tune.start.max()) + P.H + P.Q - 1 < int(held.start.min())
+
+
+def test_witness_scores_count_only_witnessed_unsafe_windows() -> None:
+    from sarpdsl.casestudies.prosthesis.pipeline import witness_scores
+
+    before = np.array([True, False, False, False, False, True])
+    after = np.array([True, True, False, True, False, False])
+    wit = np.array([False, True, True, False, False, True])
+    out = witness_scores(before, after, wit)
+    # unsafe before: rows 1-4; witnessed among them: rows 1, 2 (row 1 fixed); unwitnessed: 3 (fixed), 4
+    assert out["n_unsafe_before"] == 4 and out["n_witnessed"] == 2
+    assert out["witnessed_pct"] == pytest.approx(50.0) and out["E_witnessed"] == pytest.approx(50.0)
+    assert out["safe_after_unwitnessed_pct"] == pytest.approx(50.0)
+    assert witness_scores(before, after, None)["E_witnessed"] is None
+    assert witness_scores(np.ones(3, bool), np.ones(3, bool), np.ones(3, bool))["witnessed_pct"] is None
+
+
+@pytest.mark.parametrize("case", ["pressure_full", "pressure_partial"])
+def test_guard_constants_match_the_guarded_specs(case: str) -> None:
+    """`signal_summary`'s inside-guards share uses the same limits as the guarded spec's constraints."""
+    from sarpdsl.casestudies.prosthesis.pipeline import case_signals, constraint_safe, signal_summary
+    from sarpdsl.language.spec import load_spec
+
+    spec = load_spec(str(P.spec_path(case, "guarded")))
+    obs = P.CASE_OBSERVATION[case]
+    w = P.load_windows("validation", obs).subset(slice(0, 400))
+    torch.manual_seed(0)
+    policy = torch.nn.Sequential(torch.nn.Linear(w.state_dim, 30))
+    with torch.no_grad():  # plan_t = 25 + x0 (20 + 6 (-1)^t): rate 12 |x0| (> 8 for |x0| > 2/3), > 70 deg for x0 > 1.73
+        policy[0].weight.zero_()
+        policy[0].weight[:, 0] = 20.0 + 6.0 * torch.tensor([(-1.0) ** t for t in range(30)])
+        policy[0].bias.fill_(25.0)
+    predictor = torch.nn.Sequential(torch.nn.Linear(w.state_dim + 30, 240))
+    masks = constraint_safe(spec, policy, predictor, w.states)
+    inside = masks["ankle_range"] & masks["ankle_rate"]
+    assert 0 < inside.sum() < len(w)  # the test can tell the two sides apart
+    got = signal_summary(case_signals(policy, predictor, w))["pct_windows_inside_guards"]
+    assert got == pytest.approx(100.0 * inside.mean())

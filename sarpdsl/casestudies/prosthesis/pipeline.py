@@ -134,7 +134,8 @@ def table_row(metrics: dict[str, Any], pressure_metrics: dict[str, Any]) -> dict
 
 def constraint_safe(spec: Any, policy: nn.Module, predictor: nn.Module, states: np.ndarray) -> dict[str, np.ndarray]:
     """Per repair constraint of ``spec``, which of the (N, Ds) ``states`` satisfy it with the
-    policy's plan according to the predictor: {constraint name: (N,) bool, "all": (N,) bool}."""
+    policy's plan according to the predictor: {constraint name: (N,) bool, "all": (N,) bool}
+    (a chained constraint appears both per part, ``name.1``, and as ``name``)."""
     from sarpdsl.networks.compose import joint_forward
     from sarpdsl.repairing.metrics import safe_mask
     from sarpdsl.repairing.penalty import compile_penalty
@@ -144,6 +145,10 @@ def constraint_safe(spec: Any, policy: nn.Module, predictor: nn.Module, states: 
         x = joint_forward(spec.layout, policy, predictor, torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32)))
         r = pen.residuals(x)
     out = {name: safe_mask(r[:, sl], 0.0).numpy() for name, sl in pen.slices.items()}
+    for name in list(out):  # a chain `a <= x <= b` compiles to parts `name.1`, `name.2`: also their conjunction
+        if "." in name:
+            base = name.rsplit(".", 1)[0]
+            out[base] = out[name] & out.get(base, np.ones_like(out[name]))
     out["all"] = safe_mask(r, 0.0).numpy()
     return out
 
@@ -277,18 +282,30 @@ def run_case(
     cert_doms = certify_domains(spec, eps8, obs)
     timing: dict[str, Any] = {}
 
-    # repair targets from feasibility witnesses at the repair states whose original plan is unsafe
+    # feasibility at the repair states whose original plan is unsafe: witnesses as repair targets,
+    # and (drop_unwitnessed) no repair states where no admissible plan is known to be safe
     targets: np.ndarray | None = None
-    if st.witness_targets and do_feasibility:
+    if (st.witness_targets or st.drop_unwitnessed) and do_feasibility:
         sw = Stopwatch()
         unsafe_rep = ~constraint_safe(spec, policy, predictor, s_rep)["all"]
-        _progress(f"[{case}] feasibility witnesses as repair targets at {int(unsafe_rep.sum())} unsafe repair states ...",
-                  progress)
-        wit_rep, acts_rep, _ = witness_search(spec, predictor, s_rep[unsafe_rep], a_rep[unsafe_rep], policy, seed, quick)
-        targets = np.full(a_rep.shape, np.nan)
+        _progress(f"[{case}] feasibility search at {int(unsafe_rep.sum())} unsafe repair states ...", progress)
+        wit_rep, acts_rep, summary = witness_search(spec, predictor, s_rep[unsafe_rep], a_rep[unsafe_rep], policy, seed,
+                                                    quick)
         rows = np.flatnonzero(unsafe_rep)[wit_rep]
-        targets[rows] = acts_rep[wit_rep]
-        timing["witness_targets"] = sw.to_json() | {"rows": int(rows.size)}
+        if st.witness_targets:
+            targets = np.full(a_rep.shape, np.nan)
+            targets[rows] = acts_rep[wit_rep]
+        keep = np.ones(s_rep.shape[0], dtype=bool)
+        if st.drop_unwitnessed:
+            keep = ~unsafe_rep
+            keep[rows] = True
+            s_rep, a_rep = s_rep[keep], a_rep[keep]
+            targets = None if targets is None else targets[keep]
+        timing["feasibility_repair_set"] = sw.to_json()
+        feas_repair = summary | {"targets": int(rows.size) if st.witness_targets else 0,
+                                 "dropped_unwitnessed": int((~keep).sum())}
+    else:
+        feas_repair = None
 
     ckpt = None if checkpoint is None else Path(checkpoint)
     round_log: list[dict[str, Any]] = []
@@ -368,7 +385,7 @@ def run_case(
         timing[f"feasibility_{name}"] = sw.to_json()
         return wit
 
-    feas_out: dict[str, Any] = {}
+    feas_out: dict[str, Any] = {} if feas_repair is None else {"repair_set": feas_repair}
     wit_va = witnessed_for(va, "validation")
     tune_rows = np.searchsorted(va.start, va_tune.start)
     held_rows = np.searchsorted(va.start, va_held.start)

@@ -31,18 +31,24 @@ class CaseSettings:
     this multiple of the estimated per-channel sensor noise; ``warps``: (speed, force_scale)
     variations of the train walk (`warp_walk`) added to the repair set, so that repair sees more
     than one stretch of gait; ``witness_targets``: at repair states where the original plan is
-    unsafe, pull the policy towards the feasibility witness instead of the original plan.
+    unsafe, pull the policy towards the feasibility witness instead of the original plan;
+    ``drop_unwitnessed``: leave out of the repair set the unsafe states where the feasibility
+    search found no admissible safe plan (no policy is known to be safe there; repairing them only
+    drags the policy out of the guards).
     """
 
     repair: dict[str, Any]
     augment_eps_scale: float = 0.0
     warps: tuple[tuple[float, float], ...] = ()
     witness_targets: bool = False
+    drop_unwitnessed: bool = False
 
     def to_json(self) -> dict[str, Any]:
         out = {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
         if self.witness_targets:  # only when set, so that older checkpoint names stay valid
             out["witness_targets"] = True
+        if self.drop_unwitnessed:
+            out["drop_unwitnessed"] = True
         return out
 
 
