@@ -182,6 +182,7 @@ def main() -> int:
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench_demo"), help="work directory (deleted for cold runs)")
     ap.add_argument("--no-warm", action="store_true", help="skip the warm-cache rerun (of the first seed)")
     ap.add_argument("--variant", choices=("guarded", "paper"), default="guarded")
+    ap.add_argument("--append", action="store_true", help="keep the other seeds' runs already in --json")
     ap.add_argument("--baseline", default=str(ROOT / "benchmarks" / "results" / "bench_demo_before_issue10.json"),
                     help="an earlier bench_demo.json whose certificate box counts are shown next to the new ones")
     ap.add_argument("--certify-samples", type=int, default=None)
@@ -196,6 +197,11 @@ def main() -> int:
     runs: list[dict[str, Any]] = []
     baseline_path = Path(args.baseline)
     baseline = json.loads(baseline_path.read_text())["runs"] if baseline_path.is_file() else []
+    path = Path(args.json)
+    if args.append and path.is_file():  # keep the other seeds' runs of an earlier invocation (same variant)
+        old = json.loads(path.read_text())
+        if old.get("config", {}).get("variant") == args.variant:
+            runs = [r for r in old.get("runs", []) if r["seed"] not in args.seeds]
     for seed in args.seeds:
         out = Path(args.out) / f"seed{seed}"
         if out.exists():
@@ -211,7 +217,14 @@ def main() -> int:
             entry["warm_reproduces_cold"] = all(
                 warm["cases"][c]["validation"] == cold["cases"][c]["validation"] for c in cold["cases"])
         runs.append(entry)
+        runs.sort(key=lambda r: r["seed"])
         print(f"   cold {cold['wall_s']:.1f} s wall / {cold['cpu_s']:.1f} s CPU", file=sys.stderr, flush=True)
+        _write(path, runs, baseline, baseline_path, args)  # after every seed, so a cut-off run keeps what it did
+    return 0
+
+
+def _write(path: Path, runs: list[dict[str, Any]], baseline: list[dict[str, Any]], baseline_path: Path,
+           args: argparse.Namespace) -> None:
     summary: dict[str, Any] = {}
     for case in P.CASES:
         es = [r["cold"]["cases"][case]["validation"]["E"] for r in runs]
@@ -238,7 +251,7 @@ def main() -> int:
                     summary[case][f"{split}_{who}_{k}_per_seed"] = [
                         r["cold"]["cases"][case]["splits"][split]["signals"][who][k] for r in runs]
     cold_walls = [r["cold"]["wall_s"] for r in runs]
-    config = {"seeds": args.seeds, "threads": args.threads, "cases": list(P.CASES),
+    config = {"seeds": [r["seed"] for r in runs], "threads": args.threads, "cases": list(P.CASES),
               "certify_samples": args.certify_samples or P.CERTIFY_SAMPLES,
               "certify_time_budget_s": args.certify_time or P.CERTIFY_TIME,
               "variant": args.variant, "baseline": str(baseline_path.relative_to(ROOT)) if baseline else None,
@@ -253,12 +266,13 @@ def main() -> int:
         "config": config,
         "budget_s": BUDGET_S,
         "cold_wall_s_max": max(cold_walls),
+        "cold_cpu_s_max": max(r["cold"]["cpu_s"] for r in runs),
+        "cold_loadavg_before_after": [[r["cold"]["loadavg_before"], r["cold"]["loadavg_after"]] for r in runs],
         "within_budget": max(cold_walls) <= BUDGET_S,
         "summary": summary,
         "runs": runs,
         "provenance": provenance(config),
     }
-    path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, json.dumps(result, indent=1, default=float).encode())
     print(f"wrote {path}; cold wall {', '.join(f'{w:.0f}' for w in cold_walls)} s (budget {BUDGET_S:.0f} s)")
@@ -266,7 +280,8 @@ def main() -> int:
         print(f"  {case:17s} held-out E {s['heldout_E_per_seed']} E_witnessed {s['heldout_E_witnessed_per_seed']} "
               f"witnessed {s['heldout_witnessed_pct_per_seed']}  certificate {s['certificate_repaired_per_seed']} "
               f"HOLDS % {s['validation_boxes_holds_pct_per_seed']} (before: {s['baseline_validation_boxes_holds_pct_per_seed']})")
-    return 0
+
+
 
 
 if __name__ == "__main__":

@@ -270,7 +270,10 @@ def test_violated_counterexamples_are_real(demo: dict[str, Any]) -> None:
                     st = torch.from_numpy(s)[None, :]
                     a = pol(st)
                     z = pred.double()(torch.cat([st, a], dim=1)).numpy().reshape(P.Q, 8)
-                value = (np.abs(np.diff(a.numpy()[0])).max() if case == "action_rate" else z[:, 4:].max())
+                an = a.numpy()[0]
+                value = {"pressure_limit": z[:, 4:].max(), "action_rate": np.abs(np.diff(an)).max(),
+                         "ankle_rate": np.abs(np.diff(an)).max(), "ankle_range.1": (-an).max(),  # -20 <= ankle
+                         "ankle_range.2": an.max()}[e["constraint"]]
                 assert value > e["threshold"] and value == pytest.approx(cx["value"], rel=1e-4, abs=1e-4), (case, who)
                 checked += 1
     assert checked > 0  # the quick models are far from certified: some counterexample must exist

@@ -105,7 +105,7 @@ GUARD_ANKLE_RATE = 8.0
 # LOOP_CERTIFY_SAMPLES evenly spaced repair (train) states, LOOP_CERTIFY_TIME seconds per round,
 # add the counterexamples and the closed-loop train-walk states that break the spec (at most
 # LOOP_REPLAY_STATES), repair again; at most LOOP_ROUNDS rounds and LOOP_TIME seconds per case.
-LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STATES = 3, 20, 8.0, 150.0, 100
+LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STATES = 3, 20, 8.0, 240.0, 100
 # Feasibility search (`sarpdsl.feasibility`) for E_witnessed and witness repair targets.
 # 6 restarts (π(s), the expert's plan, 4 random admissible plans) of 150 projected-Adam steps:
 # on seed 0's pressure_full validation windows, 4 x 100 found witnesses at 67.0% of the unsafe
@@ -113,7 +113,7 @@ LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STA
 # proven infeasible, so the proof is skipped here (a missing witness is not a proof).
 FEASIBILITY_OPTIONS: dict[str, Any] = {"restarts": 6, "steps": 150, "prove": False}
 FEASIBILITY_QUICK: dict[str, Any] = {"restarts": 2, "steps": 30, "prove": False}
-QUICK_LOOP = {"rounds": 2, "certify_samples": 4, "certify_time": 2.0, "time": 60.0, "replay_states": 20}
+QUICK_LOOP = {"rounds": 2, "certify_samples": 4, "certify_time": 2.0, "time": 90.0, "replay_states": 20}
 
 
 CASES = ("pressure_full", "pressure_partial", "action_rate")
