@@ -26,9 +26,15 @@ from sarpdsl.casestudies.navigation.env import (  # noqa: E402
     RayCaster,
     observation,
 )
-from sarpdsl.casestudies.navigation.expert import collect_expert, plan_path, rollout  # noqa: E402
+from sarpdsl.casestudies.navigation.expert import (  # noqa: E402
+    PLAN_STRIDE,
+    collect_expert,
+    plan_path,
+    rollout,
+    route_noise_field,
+)
 from sarpdsl.casestudies.navigation.wander import _within_k, collect_wander  # noqa: E402
-from sarpdsl.casestudies.navigation.world import Box, World, build_world  # noqa: E402
+from sarpdsl.casestudies.navigation.world import Box, World, build_world, world_connected  # noqa: E402
 from sarpdsl.errors import SarpError, ShapeError  # noqa: E402
 
 
@@ -328,6 +334,32 @@ def test_planned_paths_keep_clear(world: World) -> None:
         for g in world.goals:
             path = plan_path(world, s[:2], g)
             assert world.clearance(path[1:-1]).min() >= 0.4 - 1e-9
+
+
+def _hausdorff(a: np.ndarray, b: np.ndarray) -> float:
+    d = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1])
+    return float(max(d.min(axis=0).max(), d.min(axis=1).max()))
+
+
+def test_route_noise_varies_the_routes(world: World) -> None:
+    """Demonstrations take different routes between the same start and goal (as a joystick operator would)."""
+    shape = world.clearance_grid()[::PLAN_STRIDE, ::PLAN_STRIDE].shape
+    rng = np.random.default_rng(0)
+    start, goal = world.starts[0, :2], world.goals[1]
+    plain = [plan_path(world, start, goal) for _ in range(2)]
+    assert _hausdorff(*plain) == 0.0  # without a cost field the planner is deterministic
+    noisy = [plan_path(world, start, goal, cost_field=route_noise_field(shape, rng, 1.5)) for _ in range(6)]
+    assert max(_hausdorff(a, b) for a in noisy for b in noisy) > 1.0
+    for p in noisy:
+        assert world.clearance(p[1:-1]).min() >= 0.4 - 1e-9
+
+
+def test_moved_clutter_keeps_the_routes_in_the_lobby() -> None:
+    for seed in (1, 2):
+        w = build_world(seed)
+        assert world_connected(w)  # within the lobby and corridor (TASK_REGION)
+        run = collect_expert(w, seed=0, n_traj=1)
+        assert run.extra["reached"].all() and run.extra["steps"].max() < 400
 
 
 class _StraightToGoal:

@@ -46,17 +46,45 @@ V_CRUISE = 1.0  # m/s
 _SQRT2 = math.sqrt(2.0)
 
 
-def plan_path(world: World, start: Sequence[float], goal: Sequence[float]) -> np.ndarray:
+def route_noise_field(shape: tuple[int, int], rng: np.random.Generator, sigma: float, cell: int = 10) -> np.ndarray:
+    """(H, W) positive multiplicative cost field exp(sigma * n): n a standard normal field on a coarse
+    grid of ``cell`` x ``cell`` planning cells (1 m at 0.1 m cells), bilinearly interpolated."""
+    h, w = shape
+    ch, cw = h // cell + 2, w // cell + 2
+    coarse = rng.standard_normal((ch, cw))
+    yi, xi = np.arange(h) / cell, np.arange(w) / cell
+    y0, x0 = np.floor(yi).astype(int), np.floor(xi).astype(int)
+    fy, fx = (yi - y0)[:, None], (xi - x0)[None, :]
+    c00, c01 = coarse[y0][:, x0], coarse[y0][:, x0 + 1]
+    c10, c11 = coarse[y0 + 1][:, x0], coarse[y0 + 1][:, x0 + 1]
+    field = (1 - fy) * ((1 - fx) * c00 + fx * c01) + fy * ((1 - fx) * c10 + fx * c11)
+    return np.exp(sigma * field)
+
+
+def plan_path(
+    world: World,
+    start: Sequence[float],
+    goal: Sequence[float],
+    *,
+    clearance_min: float | None = None,
+    cost_field: np.ndarray | None = None,
+) -> np.ndarray:
     """(K, 2) waypoints from ``start`` (x, y) to ``goal`` (x, y): A* on the inflated 0.1 m grid.
 
-    The first waypoint is the start and the last the goal. DataError if the start or the goal is not
-    in free space or no path exists.
+    ``clearance_min`` (default PLAN_CLEARANCE) blocks cells closer to a box; ``cost_field`` (H, W) of
+    the planning grid multiplies every cell's cost (`route_noise_field`: varied routes). The first
+    waypoint is the start and the last the goal. DataError if the start or the goal is not in free
+    space or no path exists.
     """
     clearance = world.clearance_grid()[::PLAN_STRIDE, ::PLAN_STRIDE]
     h, w = clearance.shape
     step = GRID_RESOLUTION * PLAN_STRIDE
-    free = clearance >= PLAN_CLEARANCE
+    free = clearance >= (PLAN_CLEARANCE if clearance_min is None else clearance_min)
     penalty = 1.0 + CLEARANCE_WEIGHT * np.clip(PREFERRED_CLEARANCE - clearance, 0.0, None) / PREFERRED_CLEARANCE
+    if cost_field is not None:
+        if cost_field.shape != penalty.shape:
+            raise DataError(f"cost_field must have the planning grid's shape {penalty.shape}, got {cost_field.shape}")
+        penalty = penalty * cost_field
     x0, _, y0, _ = world.bounds
     offset = -(x0 + 0.5 * GRID_RESOLUTION), -(y0 + 0.5 * GRID_RESOLUTION)
 
@@ -219,6 +247,8 @@ def collect_expert(
     *,
     noise_v: float = 0.05,
     noise_w: float = 0.15,
+    route_sigma: float = 1.5,
+    clearance_min: float | None = None,
     start_jitter: float = 0.25,
     heading_jitter: float = 0.5,
     dt: float = DT,
@@ -244,7 +274,11 @@ def collect_expert(
     starts[:, :2] += rng.uniform(-start_jitter, start_jitter, size=(len(si), 2))
     starts[:, 2] += rng.uniform(-heading_jitter, heading_jitter, size=len(si))
     goals = world.goals[gi].copy()
-    controllers = [PurePursuit(plan_path(world, s[:2], g)) for s, g in zip(starts, goals)]
+    shape = world.clearance_grid()[::PLAN_STRIDE, ::PLAN_STRIDE].shape
+    controllers = []
+    for s, g in zip(starts, goals):
+        field = route_noise_field(shape, rng, route_sigma) if route_sigma > 0 else None
+        controllers.append(PurePursuit(plan_path(world, s[:2], g, clearance_min=clearance_min, cost_field=field)))
     run = rollout(world, starts, goals, controllers, rng=rng, noise=(noise_v, noise_w), max_steps=max_steps, dt=dt)
     per_episode = ("reached", "collided", "contact", "steps", "starts", "goals", "start_index", "goal_index")
     extra = {k: run[k] for k in ("reached", "collided", "contact", "steps", "min_range")}
@@ -259,6 +293,8 @@ def collect_expert(
         "n_goals": n_goals,
         "n_traj": n_traj,
         "noise": {"v": noise_v, "w": noise_w, "start_jitter": start_jitter, "heading_jitter": heading_jitter},
+        "route_sigma": route_sigma,
+        "clearance_min": PLAN_CLEARANCE if clearance_min is None else clearance_min,
         "per_episode": list(per_episode),
         "range_max": RANGE_MAX,
     }

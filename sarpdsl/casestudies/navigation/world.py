@@ -22,9 +22,9 @@ height used only for drawing it in pybullet. Geometry helpers here are exact for
 The START SET holds two poses at the lobby's west end and the GOAL SET six goals: four at the
 lobby's east end, one between the south beds and one in the corridor behind the opening
 (`World.starts`, `World.goals`). ``world_seed=0`` is the canonical layout; other
-seeds move and turn the movable clutter (beds, carts, chairs, plants) at random, keeping every
-start-goal pair connected for the planner (checked on the inflated grid) and the start and goal
-areas free.
+seeds move and turn the movable clutter (beds, carts, chairs, plants, cabinets) at random, keeping
+the start and goal areas free and every start-goal pair connected for the planner (on the inflated
+grid) without leaving the lobby and the corridor (no forced detour through the treatment room).
 """
 
 from __future__ import annotations
@@ -45,6 +45,8 @@ __all__ = [
     "cast_rays",
     "FLOOR",
     "GRID_RESOLUTION",
+    "TASK_REGION",
+    "world_connected",
 ]
 
 FLOOR = (0.0, 20.0, 0.0, 14.0)  # x_min, x_max, y_min, y_max (m)
@@ -369,17 +371,23 @@ def _astar_connected(free: np.ndarray, a: tuple[int, int], b: tuple[int, int]) -
     return False
 
 
+_FIXED_CLEARANCE: dict[str, np.ndarray] = {}
+
+
 def build_world(world_seed: int = 0, *, check_connected: bool = True) -> World:
     """The hospital floor. ``world_seed=0``: canonical; other seeds move and turn the movable clutter.
 
     Moved clutter keeps 0.9 m away from the start and goal sets and every start-goal pair stays
-    connected on the grid inflated by the planner's clearance (up to 50 redraws, else DataError).
+    connected within the lobby and corridor (`TASK_REGION`) on the grid inflated by the planner's
+    clearance (up to 50 redraws, else DataError).
     """
     if not isinstance(world_seed, int | np.integer) or world_seed < 0:
         raise DataError(f"world_seed must be a non-negative integer, got {world_seed!r}")
     fixed, movable = _fixed_boxes(), _movable_boxes()
     if world_seed == 0:
         return World(fixed + movable, _STARTS, _GOALS, 0)
+    if "fixed" not in _FIXED_CLEARANCE:  # the walls never move: their clearance grid is computed once
+        _FIXED_CLEARANCE["fixed"] = World(fixed, _STARTS, _GOALS).clearance_grid()
     rng = np.random.default_rng([11, int(world_seed)])
     keep_out = np.concatenate([_STARTS[:, :2], _GOALS])
     for _ in range(50):
@@ -396,14 +404,27 @@ def build_world(world_seed: int = 0, *, check_connected: bool = True) -> World:
                 cand = b
             moved.append(cand)
         world = World(fixed + moved, _STARTS, _GOALS, int(world_seed))
+        world._clearance = np.minimum(_FIXED_CLEARANCE["fixed"], World(moved, _STARTS, _GOALS).clearance_grid())
         if not check_connected or world_connected(world):
             return world
     raise DataError(f"world_seed {world_seed}: could not place the clutter with every start-goal pair connected")
 
 
-def world_connected(world: World, clearance: float = 0.4) -> bool:
-    """Is every goal reachable from every start over cells at least ``clearance`` m from any box?"""
+TASK_REGION = (0.0, 14.0, 0.0, 9.0)  # x0, x1, y0, y1 (m): the lobby and the corridor west of the treatment room
+
+
+def world_connected(world: World, clearance: float = 0.4, region: tuple[float, float, float, float] | None = TASK_REGION) -> bool:
+    """Is every goal reachable from every start over cells at least ``clearance`` m from any box?
+
+    With ``region`` only cells whose centre lies in that (x0, x1, y0, y1) rectangle count: the default
+    keeps the routes in the lobby and the corridor, so moved clutter may not force the long detour
+    through the treatment room.
+    """
     free = world.free_mask(clearance)
+    if region is not None:
+        centres = world.cell_centres()
+        x, y = centres[..., 0], centres[..., 1]
+        free = free & (x >= region[0]) & (x <= region[1]) & (y >= region[2]) & (y <= region[3])
     return all(
         _astar_connected(free, world.to_cell(s[:2]), world.to_cell(g)) for s in world.starts for g in world.goals
     )
