@@ -8,13 +8,16 @@ box and finished episodes reset to new tasks from the start/goal sets (the reset
 * ``single``: the gymnasium `NavEnv` (one robot per step), kinematic and pybullet dynamics;
 * ``vector``: the gymnasium vector env `NavVecEnv` (``gym.make_vec``, 64 robots, same-step autoreset);
 * ``collectors``: `collect_expert` (2 starts x 6 goals x 5 trajectories) and `collect_wander`
-  (3 simulated hours): wall/CPU seconds and simulated time (the paper's ST column).
+  (3 simulated hours): wall/CPU seconds and simulated time (the paper's ST column);
+* ``bc_check`` (``--bc-check``): a quick 2 x 256 BC policy trained on the expert data with and
+  without route noise and run on 200 tasks (why the expert's routes vary: without it BC does not
+  collide). In-sample for the world and the data seed; the task seed is ``--eval-seed``.
 
 Every entry records wall and CPU seconds; the report records the load average before and after
 (os.getloadavg) so contention on the shared machine is visible. Target: >= 5,000 kinematic env
 steps/s on 2 cores (batched).
 
-    .venv/bin/python benchmarks/bench_nav_env.py [--seconds 3] [--seed 0] [--skip-collectors]
+    .venv/bin/python benchmarks/bench_nav_env.py [--seconds 3] [--seed 0] [--skip-collectors] [--bc-check]
 
 Writes benchmarks/results/bench_nav_env.json (atomically).
 """
@@ -127,6 +130,64 @@ def _vector(n_envs: int, seconds: float, seed: int) -> dict[str, Any]:
     }
 
 
+def _bc_check(world: Any, route_sigma: float, seed: int, eval_seed: int, epochs: int = 40) -> dict[str, Any]:
+    """Does behaviour cloning on the expert data collide? A plain 2 x 256 ReLU BC policy (MSE, Adam,
+    ``epochs`` epochs, inputs standardised), run on 200 tasks of ``eval_seed`` with 0.01 m range noise
+    and a 600-step limit. A sanity check of the data, not the case study's pipeline (navpipe's)."""
+    import torch
+
+    from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, BatchNav
+    from sarpdsl.casestudies.navigation.expert import collect_expert
+    from sarpdsl.networks.models import mlp
+
+    w0, c0 = time.perf_counter(), time.process_time()
+    data = collect_expert(world, seed, route_sigma=route_sigma)
+    x, y = torch.tensor(data.states), torch.tensor(data.actions)
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    torch.manual_seed(seed)
+    net = mlp(14, [256, 256], 2)
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    for _ in range(epochs):
+        perm = torch.randperm(len(x))
+        for i in range(0, len(x), 128):
+            b = perm[i : i + 128]
+            loss = ((net((x[b] - mu) / sd) - y[b]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    tasks = world.sample_tasks(200, eval_seed)
+    env = BatchNav(world, 200, noise_std=0.01, max_steps=600, seed=eval_seed)
+    obs = env.reset(tasks["starts"], tasks["goals"])
+    alive = np.ones(200, bool)
+    reached, contact = np.zeros(200, bool), np.zeros(200, bool)
+    clear, total = 0, 0
+    while alive.any():
+        with torch.no_grad():
+            act = net((torch.from_numpy(obs) - mu) / sd).numpy()
+        obs, _, term, trunc, info = env.step(act)
+        clear += int((alive & (info["min_range"] >= COLLISION_RANGE)).sum())
+        total += int(alive.sum())
+        reached |= alive & info["goal_reached"]
+        contact |= alive & info["contact"]
+        alive &= ~(term | trunc)
+    env.close()
+    x_ = data.extra
+    return {
+        "route_sigma": route_sigma,
+        "expert_reached_pct": 100.0 * float(x_["reached"].mean()),
+        "expert_E_pct": 100.0 * float((x_["min_range"] >= COLLISION_RANGE).mean()),
+        "bc_final_train_mse": float(loss.detach()),
+        "bc_GR_pct": 100.0 * float(reached.mean()),
+        "bc_E_pct": 100.0 * clear / total,
+        "bc_contact_pct": 100.0 * float(contact.mean()),
+        "bc_timeout_pct": 100.0 * float((~reached & ~contact).mean()),
+        "eval_seed": eval_seed,
+        "epochs": epochs,
+        "wall_s": time.perf_counter() - w0,
+        "cpu_s": time.process_time() - c0,
+    }
+
+
 def _timed(fn: Any, *args: Any, **kw: Any) -> tuple[Any, float, float]:
     w0, c0 = time.perf_counter(), time.process_time()
     out = fn(*args, **kw)
@@ -139,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 16, 64, 256])
     ap.add_argument("--skip-collectors", action="store_true")
+    ap.add_argument("--bc-check", action="store_true", help="also train a quick BC policy with and without route noise")
+    ap.add_argument("--eval-seed", type=int, default=12345, help="task seed of the BC check")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
 
@@ -212,6 +275,13 @@ def main(argv: list[str] | None = None) -> int:
             "env_steps_per_s_wall": len(wan) / wall,
         }
         _log(f"wander: {len(wan)} samples, ST {wan.sim_hours:.2f} h in {wall:.1f} s")
+    if args.bc_check:
+        report["bc_check"] = []
+        for sigma in (0.0, 1.5):
+            r = _bc_check(world, sigma, args.seed, args.eval_seed)
+            gr, e, c = r["bc_GR_pct"], r["bc_E_pct"], r["bc_contact_pct"]
+            _log(f"BC check route_sigma={sigma}: GR {gr:.1f} %, E {e:.1f} %, contact {c:.1f} %")
+            report["bc_check"].append(r)
     report["total_wall_s"] = time.perf_counter() - w0
     report["total_cpu_s"] = time.process_time() - c0
     report["load_average_before"] = list(load_before)
