@@ -4,6 +4,9 @@ collision vs contact, the expert, a naive policy, wander labels, bad input."""
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -440,3 +443,18 @@ def test_bad_input_gives_sarp_errors(world: World) -> None:
     env.close()
     with pytest.raises(SarpError):
         build_world(-1)
+
+
+@pytest.mark.parametrize("missing", ["gymnasium", "pybullet"])
+def test_import_without_the_nav_extra_is_a_one_line_sarp_error(missing: str) -> None:
+    code = (
+        f"import sys; sys.modules[{missing!r}] = None\n"  # makes `import {missing}` raise ImportError
+        "from sarpdsl.errors import SarpError\n"
+        "try:\n    import sarpdsl.casestudies.navigation\nexcept SarpError as e:\n    print('SARP', e)\n"
+    )
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=120,
+                         env={"PYTHONPATH": str(root), "PATH": "/usr/bin:/bin"})
+    lines = out.stdout.strip().splitlines()
+    assert out.returncode == 0 and len(lines) == 1 and lines[0].startswith("SARP "), (out.stdout, out.stderr)
+    assert missing in lines[0] and "sarpdsl[nav]" in lines[0]

@@ -24,7 +24,8 @@ touches a box: exact disc-vs-rotated-box distance), ``min_range`` (true, m), ``p
 ``goal_reached`` (d_g < goal_tol) and ``cost`` (float(collision), for safe-RL baselines).
 
 `BatchNav` steps N independent robots at once (numpy kinematics, one ``rayTestBatch`` call for all
-N*10 rays); `NavEnv` is the gymnasium environment (id ``sarpdsl/HospitalNav-v0``) built on it.
+N*10 rays, split into calls of at most 1,000 rays); `NavEnv` is the gymnasium environment (id
+``sarpdsl/HospitalNav-v0``) built on it, `NavVecEnv` its vector form (``gym.make_vec``).
 """
 
 from __future__ import annotations
