@@ -441,8 +441,13 @@ def onpolicy_states(world: Any, policy: nn.Module, settings: NavSettings, seed: 
     roll = rollout(world, policy, tasks["starts"], tasks["goals"], max_steps=settings.max_steps,
                    noise_std=settings.eval_noise_std, seed=tseed)
     row = table_row(roll, 0.0)
-    return roll["states"], {"tasks": settings.onpolicy_tasks, "task_seed": tseed, "states": int(roll["states"].shape[0]),
-                            "GR": row["GR"], "E": row["E"]}
+    # a state that already reads a ray below the collision distance violates the constraint whatever
+    # the action (the label looks at t+1..t+k): such states cannot be repaired and are left out
+    states = roll["states"]
+    ok = states[:, RAY_SLICE].min(axis=1) >= COLLISION_DISTANCE
+    return states[ok], {"tasks": settings.onpolicy_tasks, "task_seed": tseed, "states_visited": int(states.shape[0]),
+                        "states_used": int(ok.sum()), "GR": row["GR"], "E": row["E"],
+                        "rule": f"visited states whose smallest ray reads >= {COLLISION_DISTANCE} m"}
 
 
 def _quantiles(x: np.ndarray) -> dict[str, float | None]:
