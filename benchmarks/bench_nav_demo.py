@@ -98,13 +98,32 @@ def _summary(runs: list[dict[str, Any]], variant: str) -> dict[str, Any]:
     return out
 
 
+def _merge(paths: list[Path], out: Path) -> int:
+    parts = [json.loads(p.read_text()) for p in paths]
+    runs = [r for part in parts for r in part["runs"]]
+    base = parts[0]
+    cold_walls = [r["wall_s"] for r in runs if r["cold"]]
+    base.update(runs=runs, summary={v: _summary(runs, v) for v in sorted({r["variant"] for r in runs})},
+                cold_wall_s_max=max(cold_walls) if cold_walls else None,
+                within_budget=bool(cold_walls) and max(cold_walls) <= BUDGET_S,
+                merged_from=[p.name for p in paths])
+    base["config"]["seeds"] = sorted({r["seed"] for r in runs})
+    atomic_write_bytes(out, json.dumps(base, indent=1, default=float).encode())
+    print(f"wrote {out} ({len(runs)} runs from {len(paths)} files)")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--variants", action="store_true", help="also the untuned eval seed and world seeds 1 and 2")
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench_nav_demo"), help="work directory (deleted for cold runs)")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "bench_nav_demo.json"))
+    ap.add_argument("--merge", nargs="+", metavar="JSON", default=None,
+                    help="only merge result files of earlier (e.g. parallel) runs into --json")
     args = ap.parse_args()
+    if args.merge:
+        return _merge([Path(p) for p in args.merge], Path(args.json))
     torch.set_num_threads(1)
     runs: list[dict[str, Any]] = []
     for seed in args.seeds:

@@ -688,12 +688,17 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     certification: dict[str, Any] = {}
     if st.certify_states > 0:
         spec = load_spec(str(spec_path(SPEC_FILES["collision"])))
+        h0 = model_hash(policy)
         for m, pol in policies.items():
-            t = _timed()
-            _progress(f"[{m}] certification ...", progress)
             states = arrays[m]["states"]
             if states.shape[0] == 0:
                 continue
+            if m != "original" and model_hash(pol) == h0 and "original" in certification:
+                # repair returned the original weights (nothing to repair): same policy, same test states
+                certification[m] = dict(certification["original"]) | {"same_policy_as": "original"}
+                continue
+            t = _timed()
+            _progress(f"[{m}] certification ...", progress)
             certification[m] = certify_policy(spec, pol, predictor, states, st, seed, progress=progress)
             timing[f"certify_{m}"] = _since(t)
 

@@ -92,11 +92,11 @@ def _run_navigation(args: argparse.Namespace) -> int:
         raise
     print(f"report: {out / 'report.html'}  (JSON: {out / 'report.json'})")
     for m, row in report["table"].items():
-        print(f"  {m:22s} GR = {row['GR']:5.1f}%  E = {row['E']:6.2f}%  ST = {row['ST_h']:.2f} h")
+        print(f"  {m:28s} GR = {row['GR']:5.1f}%  E = {row['E']:6.2f}%  ST = {row['ST_h']:.2f} h")
     for m, c in report["certification"].items():
         counts = ", ".join(f"{d}: " + "/".join(str(c[d]['entries'][0]['boxes'][k]) for k in ("holds", "violated", "unknown"))
                            for d in ("noise", "scan") if d in c)
-        print(f"  certificate {m:22s} HOLDS/VIOLATED/UNKNOWN boxes  {counts}")
+        print(f"  certificate {m:28s} HOLDS/VIOLATED/UNKNOWN boxes  {counts}")
     if args.quick:
         print("note: --quick runs at CI scale; its numbers are not representative", file=sys.stderr)
     return 0
