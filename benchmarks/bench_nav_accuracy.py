@@ -47,7 +47,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--eval-seed", type=int, default=4242)
-    ap.add_argument("--fractions", type=float, nargs="+", default=[0.01, 0.05, 0.25, 1.0])
+    ap.add_argument("--fractions", type=float, nargs="+", default=[0.01, 0.1, 1.0])
     ap.add_argument("--per-level", type=int, default=5)
     ap.add_argument("--test-frac", type=float, default=0.2)
     ap.add_argument("--method", default="sarp_lagrangian")
@@ -72,6 +72,7 @@ def main() -> int:
     x_test, y_test = x_all[in_test], wan["labels"][in_test]
     x_exp = predictor_inputs(exp["states"], exp["actions"])
     tasks = world.sample_tasks(st.n_test, args.eval_seed)
+    onpolicy, onpolicy_info = NP.onpolicy_states(world, policy, st, args.seed)
     ms = dataclasses.replace(st.methods[args.method], loop_rounds=1)
     runs: list[dict[str, Any]] = []
     for frac in args.fractions:
@@ -85,7 +86,8 @@ def main() -> int:
             y = np.concatenate([wan["labels"][mask], exp["labels"]])
             pred, _pinfo = train_collision_predictor(x, y, seed=args.seed * 100 + k, config=st.predictor_fit)
             acc = classification_metrics(pred, x_test, y_test)
-            repaired, rinfo = NP.repair_method(args.method, ms, policy, pred, exp, st, args.seed, progress=False)
+            repaired, rinfo = NP.repair_method(args.method, ms, policy, pred, exp, st, args.seed, onpolicy=onpolicy,
+                                               progress=False)
             row, _ = NP.evaluate_policy(world, repaired, tasks, st, 0.0, seed=args.eval_seed)
             runs.append({
                 "fraction": frac, "replicate": k, "n_train": int(x.shape[0]), "wander_episodes": n_sub,
@@ -111,6 +113,7 @@ def main() -> int:
         "accuracy_measured_on": f"{len(test_eps)} held-out wander episodes ({int(in_test.sum())} samples, "
                                 f"{int(y_test.sum())} positive), never used to train any predictor",
         "levels": levels,
+        "onpolicy_repair_states": onpolicy_info,
         "runs": runs,
         "wall_s": time.perf_counter() - t_all,
         "cpu_s": time.process_time() - c_all,
