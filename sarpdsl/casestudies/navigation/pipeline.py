@@ -441,8 +441,13 @@ def onpolicy_states(world: Any, policy: nn.Module, settings: NavSettings, seed: 
     roll = rollout(world, policy, tasks["starts"], tasks["goals"], max_steps=settings.max_steps,
                    noise_std=settings.eval_noise_std, seed=tseed)
     row = table_row(roll, 0.0)
-    return roll["states"], {"tasks": settings.onpolicy_tasks, "task_seed": tseed, "states": int(roll["states"].shape[0]),
-                            "GR": row["GR"], "E": row["E"]}
+    # a state that already reads a ray below the collision distance violates the constraint whatever
+    # the action (the label looks at t+1..t+k): such states cannot be repaired and are left out
+    states = roll["states"]
+    ok = states[:, RAY_SLICE].min(axis=1) >= COLLISION_DISTANCE
+    return states[ok], {"tasks": settings.onpolicy_tasks, "task_seed": tseed, "states_visited": int(states.shape[0]),
+                        "states_used": int(ok.sum()), "GR": row["GR"], "E": row["E"],
+                        "rule": f"visited states whose smallest ray reads >= {COLLISION_DISTANCE} m"}
 
 
 def _quantiles(x: np.ndarray) -> dict[str, float | None]:
@@ -683,12 +688,17 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     certification: dict[str, Any] = {}
     if st.certify_states > 0:
         spec = load_spec(str(spec_path(SPEC_FILES["collision"])))
+        h0 = model_hash(policy)
         for m, pol in policies.items():
-            t = _timed()
-            _progress(f"[{m}] certification ...", progress)
             states = arrays[m]["states"]
             if states.shape[0] == 0:
                 continue
+            if m != "original" and model_hash(pol) == h0 and "original" in certification:
+                # repair returned the original weights (nothing to repair): same policy, same test states
+                certification[m] = dict(certification["original"]) | {"same_policy_as": "original"}
+                continue
+            t = _timed()
+            _progress(f"[{m}] certification ...", progress)
             certification[m] = certify_policy(spec, pol, predictor, states, st, seed, progress=progress)
             timing[f"certify_{m}"] = _since(t)
 

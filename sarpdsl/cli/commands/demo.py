@@ -94,9 +94,11 @@ def _run_navigation(args: argparse.Namespace) -> int:
 
     if args.eval_data is not None or args.cases is not None or args.certify_samples is not None or args.certify_time is not None:
         raise DataError("--eval-data, --cases, --certify-samples and --certify-time apply to the prosthesis study only")
+    out = Path(args.out) if args.out else Path("runs") / f"navigation-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    if out.exists() and not out.is_dir():  # before the heavy imports: a typo fails fast
+        raise DataError(f"{out}: the output path exists and is not a directory")
     from sarpdsl.casestudies.navigation.pipeline import run_demo
 
-    out = Path(args.out) if args.out else Path("runs") / f"navigation-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
     eval_seed = 1000 if args.eval_seed is None else args.eval_seed
     world_seed = 0 if args.world_seed is None else args.world_seed
     try:
@@ -108,11 +110,11 @@ def _run_navigation(args: argparse.Namespace) -> int:
         raise
     print(f"report: {out / 'report.html'}  (JSON: {out / 'report.json'})")
     for m, row in report["table"].items():
-        print(f"  {m:22s} GR = {row['GR']:5.1f}%  E = {row['E']:6.2f}%  ST = {row['ST_h']:.2f} h")
+        print(f"  {m:28s} GR = {row['GR']:5.1f}%  E = {row['E']:6.2f}%  ST = {row['ST_h']:.2f} h")
     for m, c in report["certification"].items():
         counts = ", ".join(f"{d}: " + "/".join(str(c[d]['entries'][0]['boxes'][k]) for k in ("holds", "violated", "unknown"))
                            for d in ("noise", "scan") if d in c)
-        print(f"  certificate {m:22s} HOLDS/VIOLATED/UNKNOWN boxes  {counts}")
+        print(f"  certificate {m:28s} HOLDS/VIOLATED/UNKNOWN boxes  {counts}")
     if args.quick:
         print("note: --quick runs at CI scale; its numbers are not representative", file=sys.stderr)
     return 0
