@@ -107,7 +107,7 @@ def test_float32_budget_dominates_observed_float32_error(case) -> None:
         assert float(budget.max()) < 1e-2  # and not vacuous
         # the float64 bound-arithmetic budget is orders of magnitude smaller, but present
         raw_e, fuse = em.bound_error(lo[None], hi[None])
-        assert 0.0 < float(raw_e.max()) < 1e-8 and float(fuse.max()) < 1e-8
+        assert 0.0 < float(raw_e.max()) < 1e-6 and float(fuse.max()) < 1e-6
 
 
 def test_float64_semantics_adds_no_inference_error_and_records_dtype() -> None:

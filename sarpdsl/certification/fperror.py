@@ -153,17 +153,64 @@ def float32_joint_forward(layout: Layout, policy: nn.Module, predictor: nn.Modul
 # ---- rigorous float64 interval arithmetic -------------------------------------------------
 
 
-def _affine_interval(
-    lo: np.ndarray, hi: np.ndarray, w: np.ndarray, b: np.ndarray, wabs: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Sound enclosure of {W x + b : lo <= x <= hi}; lo, hi (B, n) -> (B, m), widened by its own float64 error."""
-    n = w.shape[1]
+def _mm(a: np.ndarray, bt: torch.Tensor) -> np.ndarray:
+    """a (B, n) @ bt (n, m) in float64 through torch (respects torch's thread setting)."""
+    return (torch.from_numpy(np.ascontiguousarray(a)) @ bt).numpy()
+
+
+@dataclass(frozen=True)
+class _Affine:
+    """An affine map ``W x + b`` (W (m, n)) with the transposed float64 tensors the products need."""
+
+    wt: torch.Tensor  # W.T (n, m)
+    wabst: torch.Tensor  # |W|.T (n, m)
+    babs: np.ndarray  # |b| (m,)
+    bias: np.ndarray
+
+    @staticmethod
+    def of(w: np.ndarray, b: np.ndarray) -> _Affine:
+        wt = torch.from_numpy(np.ascontiguousarray(w.T, dtype=np.float64))
+        return _Affine(wt, wt.abs(), np.abs(b), np.asarray(b, dtype=np.float64))
+
+    @property
+    def n(self) -> int:
+        return int(self.wt.shape[0])
+
+
+@dataclass
+class _Channel:
+    """One error bound being propagated: err (B, n) for arithmetic with unit roundoff u."""
+
+    err: np.ndarray
+    u: float
+    eta: float
+    act_ulps: float
+
+
+def _affine_step(lo: np.ndarray, hi: np.ndarray, aff: _Affine, chans: list[_Channel]) -> tuple[np.ndarray, np.ndarray]:
+    """Propagate the exact-value interval and every error channel through ``W x + b``.
+
+    Channel update: |fl(W x' + b) - (W x + b)| <= |W| e + gamma_{n+1} (|W| |x'| + |b|) + (n+1) eta
+    with |x'| <= mag + e, computed as one product (e + gamma mag') @ |W|. The interval is widened by
+    its own float64 error, bounded through the first channel's product (which dominates
+    gamma_k * mag @ |W|).
+    """
+    n = aff.n
     mag = np.maximum(np.abs(lo), np.abs(hi))
+    slack_src = None
+    for ch in chans:
+        g = gamma(n + 1, ch.u)
+        prod = _mm(ch.err + g * (mag + ch.err), aff.wabst)
+        if slack_src is None and g > 0:
+            slack_src = prod / g  # >= mag @ |W|
+        ch.err = prod + g * aff.babs + (n + 1) * ch.eta
     c = 0.5 * (lo + hi)
     r = 0.5 * (hi - lo) + 4.0 * U64 * mag  # the rounded centre/radius still enclose [lo, hi]
-    yc = c @ w.T + b
-    yr = r @ wabs.T
-    slack = 2.0 * gamma(n + 3, U64) * (mag @ wabs.T + yr + np.abs(b)) + (n + 3) * ETA64
+    yc = _mm(c, aff.wt) + aff.bias
+    yr = _mm(r, aff.wabst)
+    if slack_src is None:
+        slack_src = _mm(mag, aff.wabst)
+    slack = 2.0 * gamma(n + 3, U64) * (slack_src + yr + aff.babs) + (n + 3) * ETA64
     return yc - yr - slack, yc + yr + slack
 
 
@@ -190,12 +237,10 @@ def _sigmoid(v: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Step:
-    """One plain-model operation: an affine map (weight (m, n), bias (m,)) or an activation (weight None)."""
+    """One plain-model operation: an affine map or an activation (``affine`` None)."""
 
     code: int
-    weight: np.ndarray | None = None
-    bias: np.ndarray | None = None
-    wabs: np.ndarray | None = None
+    affine: _Affine | None = None
 
 
 def _plain_steps(model: nn.Module, what: str) -> list[_Step]:
@@ -209,7 +254,7 @@ def _plain_steps(model: nn.Module, what: str) -> list[_Step]:
         if isinstance(layer, nn.Linear):
             w = layer.weight.detach().cpu().to(torch.float64).numpy().copy()
             b = layer.bias.detach().cpu().to(torch.float64).numpy().copy() if layer.bias is not None else np.zeros(w.shape[0])
-            steps.append(_Step(ACT_IDENTITY, w, b, np.abs(w)))
+            steps.append(_Step(ACT_IDENTITY, _Affine.of(w, b)))
         elif isinstance(layer, nn.ReLU):
             steps.append(_Step(ACT_RELU))
         elif isinstance(layer, nn.Tanh):
@@ -223,43 +268,39 @@ def _plain_steps(model: nn.Module, what: str) -> list[_Step]:
     return steps
 
 
-def _run_steps(
-    steps: list[_Step], lo: np.ndarray, hi: np.ndarray, err: np.ndarray, u: float, eta: float, act_ulps: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Propagate (exact-value interval, evaluation-error bound) through plain-model steps.
+def _run_steps(steps: list[_Step], lo: np.ndarray, hi: np.ndarray, chans: list[_Channel]) -> tuple[np.ndarray, np.ndarray]:
+    """Propagate the exact-value interval lo, hi (B, n) and the error channels through plain-model steps.
 
-    lo, hi: (B, n) enclosure of the exact input; err: (B, n) bound on |computed - exact| input.
-    -> (lo, hi, err) of the output. ``u``/``eta``: unit roundoff and underflow term of the
-    arithmetic the model runs in; ``act_ulps``: assumed accuracy of tanh/sigmoid/exp.
+    Each channel's ``err`` bounds |computed - exact| for arithmetic with its unit roundoff ``u``,
+    underflow term ``eta`` and assumed accuracy ``act_ulps`` of tanh/sigmoid/exp; updated in place.
+    -> (lo, hi) of the output.
     """
     for st in steps:
-        if st.weight is not None:
-            assert st.bias is not None and st.wabs is not None
-            n = st.weight.shape[1]
-            mag = np.maximum(np.abs(lo), np.abs(hi)) + err  # magnitude of the computed input
-            err = err @ st.wabs.T + gamma(n + 1, u) * (mag @ st.wabs.T + np.abs(st.bias)) + (n + 1) * eta
-            lo, hi = _affine_interval(lo, hi, st.weight, st.bias, st.wabs)
+        if st.affine is not None:
+            lo, hi = _affine_step(lo, hi, st.affine, chans)
         elif st.code == ACT_RELU:
-            lo, hi = _act_interval(ACT_RELU, lo, hi)  # relu is exact and 1-Lipschitz: err unchanged
+            lo, hi = _act_interval(ACT_RELU, lo, hi)  # relu is exact and 1-Lipschitz: errors unchanged
         elif st.code in (ACT_TANH, ACT_SIGMOID):
             lo, hi = _act_interval(st.code, lo, hi)
             lip = 1.0 if st.code == ACT_TANH else 0.25
-            # the library rounds the value at the *computed* input: its magnitude is within lip * err of the exact one
-            out_mag = np.maximum(np.abs(lo), np.abs(hi)) + lip * err
-            err = lip * err + 2.0 * act_ulps * u * out_mag + eta
+            base = np.maximum(np.abs(lo), np.abs(hi))
+            for ch in chans:
+                # the library rounds the value at the *computed* input: within lip * err of the exact one
+                ch.err = lip * ch.err + 2.0 * ch.act_ulps * ch.u * (base + lip * ch.err) + ch.eta
         elif st.code == _ACT_SOFTMAX2:
             if lo.shape[1] != 2:
                 raise CertificationError(f"softmax over {lo.shape[1]} classes: only the 2-class softmax is supported")
-            mag = np.maximum(np.abs(lo), np.abs(hi)) + err
-            # p_k = sigmoid(l_k - l_other): 1/4-Lipschitz in the difference; one rounding of l_k - max
-            diff_err = err.sum(1, keepdims=True) + u * mag.sum(1, keepdims=True)
+            mag = np.maximum(np.abs(lo), np.abs(hi))
             new_lo = _sigmoid(lo - hi[:, ::-1]) - 8.0 * U64
             new_hi = _sigmoid(hi - lo[:, ::-1]) + 8.0 * U64
+            for ch in chans:
+                # p_k = sigmoid(l_k - l_other): 1/4-Lipschitz in the difference; one rounding of l_k - max
+                diff_err = ch.err.sum(1, keepdims=True) + ch.u * (mag + ch.err).sum(1, keepdims=True)
+                ch.err = np.broadcast_to(0.25 * diff_err, lo.shape) + 4.0 * ch.act_ulps * ch.u + ch.eta
             lo, hi = np.maximum(new_lo, 0.0), np.minimum(new_hi, 1.0)
-            err = np.broadcast_to(0.25 * diff_err, lo.shape) + 4.0 * act_ulps * u + eta
         else:
             raise CertificationError(f"internal: unknown step code {st.code}")
-    return lo, hi, err
+    return lo, hi
 
 
 # ---- error through the residual expression ----------------------------------------------------
@@ -324,58 +365,66 @@ class ErrorModel:
         self.predictor_steps = _plain_steps(predictor, "predictor") if predictor is not None else None
         widths = [net.in_dim] + [lay.in_dim for lay in net.layers] + [lay.out_dim for lay in net.layers]
         self.n_max = max(widths)
-        self.compiled = [(lay.weight, lay.bias, np.abs(lay.weight), lay.act) for lay in net.layers]
+        self.compiled = [(_Affine.of(lay.weight, lay.bias), lay.act) for lay in net.layers]
         self.crown_factor = 8.0 * 2.0 ** len(net.layers)
         post = net.post_kind != POST_NONE
         self.post_round = np.where(post, 8.0 * U64 * (np.abs(net.post_scale) + np.abs(net.post_offset)), 0.0)
 
     # -- plain models ---------------------------------------------------------------------
-    def _plain(
-        self, lower: np.ndarray, upper: np.ndarray, u: float, eta: float, act_ulps: float, input_rounding: bool
-    ) -> np.ndarray:
-        """Bound on |residual(models in precision u) - residual(exact models)|, (B, R)."""
+    def _plain(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """-> (float32-inference budget, compile-fusion budget), each (B, R), residual space.
+
+        One interval pass through the plain models carries two error channels: float32
+        inference (u = 2^-24, the state rounded to float32, activations within ACT_ULPS) and the
+        float64 fusions of the compiler (inner sums of up to n_max terms: unit roundoff n_max * 2^-53).
+        """
         lay = self.layout
+        nb = lower.shape[0]
         mag_s = np.maximum(np.abs(lower), np.abs(upper))
-        if input_rounding and float(mag_s.max(initial=0.0)) > _F32_MAX:
-            return np.full((lower.shape[0], self.net.out_dim), math.inf)
-        e_s = (u * mag_s + eta) if input_rounding else np.zeros_like(lower)
-        a_lo, a_hi, e_a = _run_steps(self.policy_steps, lower, upper, e_s, u, eta, act_ulps)
-        parts_err = [np.zeros_like(lower), e_a]
-        mags = [a_lo, a_hi]
+        f32 = self.semantics == "float32"
+        chans = [_Channel(np.zeros_like(lower), U64 * self.n_max, ETA64, 8.0)]
+        if f32:
+            chans.append(_Channel(U32 * mag_s + ETA32, U32, ETA32, ACT_ULPS))
+        s_errs = [ch.err.copy() for ch in chans]
+        a_lo, a_hi = _run_steps(self.policy_steps, lower, upper, chans)
+        parts = [[np.zeros_like(lower), ch.err] for ch in chans]
+        mags = [mag_s, a_lo, a_hi]
         if self.predictor_steps is not None:
             assert lay.predictor_input is not None
             idx = lay.predictor_input
             p_lo = np.concatenate([lower, a_lo], 1)[:, idx]
             p_hi = np.concatenate([upper, a_hi], 1)[:, idx]
-            p_err = np.concatenate([e_s, e_a], 1)[:, idx]
-            z_lo, z_hi, e_z = _run_steps(self.predictor_steps, p_lo, p_hi, p_err, u, eta, act_ulps)
-            parts_err.append(e_z)
+            for ch, e_s in zip(chans, s_errs):
+                ch.err = np.concatenate([e_s, ch.err], 1)[:, idx]
+            z_lo, z_hi = _run_steps(self.predictor_steps, p_lo, p_hi, chans)
+            for part, ch in zip(parts, chans):
+                part.append(ch.err)
             mags += [z_lo, z_hi]
-        if input_rounding and max(float(np.abs(m).max(initial=0.0)) for m in mags) > _F32_MAX:
-            return np.full((lower.shape[0], self.net.out_dim), math.inf)
-        err_x = np.concatenate(parts_err, 1)
-        rows = [residual_error(c.residual, err_x).reshape(lower.shape[0], -1) for c in self.constraints]
-        out = np.concatenate(rows, 1)
-        return np.where(np.isfinite(out), out, math.inf)
+        out = []
+        for part in parts:
+            err_x = np.concatenate(part, 1)
+            rows = np.concatenate([residual_error(c.residual, err_x).reshape(nb, -1) for c in self.constraints], 1)
+            out.append(np.where(np.isfinite(rows), rows, math.inf))
+        fuse = 2.0 * out[0]
+        if not f32:
+            return np.zeros_like(fuse), fuse
+        if max(float(np.abs(m).max(initial=0.0)) for m in mags) > _F32_MAX:  # float32 may overflow
+            return np.full_like(fuse, math.inf), fuse
+        return out[1], fuse
 
     def inference_error(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
         """(B, R) bound on |residual of float32 inference - exact residual| (zeros for float64 semantics)."""
-        if self.semantics == "float64":
-            return np.zeros((lower.shape[0], self.net.out_dim))
-        return self._plain(lower, upper, U32, ETA32, ACT_ULPS, True)
+        return self._plain(lower, upper)[0]
 
     # -- compiled network -----------------------------------------------------------------
     def _compiled_forward(self, lower: np.ndarray, upper: np.ndarray) -> list[np.ndarray]:
         """Forward-error propagation e_l (B, n_l) of every compiled layer's pre-activations at u = 2^-53."""
         lo, hi = lower, upper
-        err = np.zeros_like(lower)
+        ch = _Channel(np.zeros_like(lower), 3.0 * U64, 4.0 * ETA64, 8.0)  # gamma_{n+1}(3u) >= gamma_{n+4}(u), n >= 1
         out = []
-        for w, b, wabs, act in self.compiled:
-            n = w.shape[1]
-            mag = np.maximum(np.abs(lo), np.abs(hi)) + err
-            err = err @ wabs.T + gamma(n + 4, U64) * (mag @ wabs.T + np.abs(b)) + (n + 4) * ETA64
-            lo, hi = _affine_interval(lo, hi, w, b, wabs)
-            out.append(err)
+        for aff, act in self.compiled:
+            lo, hi = _affine_step(lo, hi, aff, [ch])
+            out.append(ch.err)
             # relu/identity are 1-Lipschitz; tanh/sigmoid too (plus a few ulp of their float64 evaluation)
             new_lo, new_hi = lo.copy(), hi.copy()
             for code in (ACT_RELU, ACT_TANH, ACT_SIGMOID):
@@ -383,16 +432,14 @@ class ErrorModel:
                 if np.any(sel):
                     new_lo[:, sel], new_hi[:, sel] = _act_interval(code, lo[:, sel], hi[:, sel])
             smooth = (act == ACT_TANH) | (act == ACT_SIGMOID)
-            err = err + np.where(smooth, 8.0 * U64, 0.0)
+            ch.err = ch.err + np.where(smooth, 8.0 * U64, 0.0)
             lo, hi = new_lo, new_hi
         return out
 
     def bound_error(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """-> (raw-space budget (B, R) of the float64 bound computation, residual-space compile-rounding budget (B, R))."""
-        e = self._compiled_forward(lower, upper)
-        raw = self.crown_factor * e[-1]
-        # fused products A @ B have inner sums of up to n_max terms: a unit roundoff of n_max * u is generous
-        fuse = 2.0 * self._plain(lower, upper, U64 * self.n_max, ETA64, 8.0, False)
+        raw = self.crown_factor * self._compiled_forward(lower, upper)[-1]
+        fuse = self._plain(lower, upper)[1]
         return np.where(np.isfinite(raw), raw, math.inf), fuse
 
     def widen_preactivations(
@@ -412,8 +459,9 @@ class ErrorModel:
         float32-inference term (B, R), bound-arithmetic term (B, R)) where the terms are the
         amounts added (the arithmetic term in residual space: post(raw + e) - post(raw) + rest).
         """
-        raw_e, fuse = self.bound_error(lower, upper)
-        inf32 = self.inference_error(lower, upper)
+        raw_e = self.crown_factor * self._compiled_forward(lower, upper)[-1]
+        raw_e = np.where(np.isfinite(raw_e), raw_e, math.inf)
+        inf32, fuse = self._plain(lower, upper)
         post_plain = self.net.post_numpy(raw_ub)
         post_wide = self.net.post_numpy(raw_ub + raw_e)
         with np.errstate(invalid="ignore"):  # inf - inf where a bound is infinite: no finite term to report
