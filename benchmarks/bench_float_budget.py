@@ -11,8 +11,8 @@ largest float32-vs-float64 difference observed on 2,000 sampled states per box (
 same boxes).
 
 Part 2 (certify, both semantics): `certify()` on the 64 local boxes of the nav spec
-(p[collision] <= 0.1) with time_budget 20 s, semantics float32 and float64: verdict counts,
-wall/CPU seconds, and the error budget the certificate reports.
+(p[collision] <= 0.1) with time_budget 20 s, semantics float32 and float64 (after one untimed
+warm-up call): verdict counts, wall/CPU seconds, and the error budget the certificate reports.
 
 Part 3 (constructed nets, tests/test_cert_float32.py): the cancelling-weights nets, verdict in
 each semantics and the float32 / float64 maxima over 2,001 grid points.
@@ -140,6 +140,8 @@ def part2(seed: int, budget: float) -> list[dict[str, Any]]:
     span = dom.upper - dom.lower
     local = CertifyDomain("local", "around_samples", tuple(dom.constraints), dom.span, eps=0.02 * span)
     res = []
+    # warm-up (one-off imports: torch._dynamo via alpha-CROWN takes seconds cold), untimed
+    certify(spec, policy, predictor, samples=samples[:2], domains=[local], time_budget=1.0, seed=seed)
     for semantics in ("float32", "float64"):
         print(f"[part2] {semantics}: load {_load()}", flush=True)
         with Timer() as t:
