@@ -221,7 +221,8 @@ def part2(args: argparse.Namespace) -> dict[str, Any]:
         spec = toy_spec(layout, [constraint("a0", a0, "<=", thr)], lower=lo, upper=hi)
         for budget in (20.0, 120.0):
             with Timer() as t:
-                cert = certify(spec, policy, None, time_budget=budget, seed=0)
+                # the ground truth is the float64 model's MILP maximum: certify that semantics
+                cert = certify(spec, policy, None, time_budget=budget, seed=0, semantics="float64")
             c = cert.constraints[0]
             row: dict[str, Any] = {"threshold": thr, "delta": delta, "expected": expect, "time_budget_s": budget,
                                    "verdict": c.verdict, "upper_bound": c.upper_bound, "wall_s": t.wall, "cpu_s": t.cpu,
