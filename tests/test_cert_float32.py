@@ -138,3 +138,27 @@ def test_holds_entries_are_consistent_without_clamping() -> None:
         assert e.volume_fraction == {"holds": 1.0, "refuted_at_point": 0.0, "open": 0.0}
         assert len(e.proofs) == 1 and sum(0.5 ** len(p.split(",")) if p else 1.0 for p, _, _ in e.proofs[0]["leaves"]) == 1.0
         assert all(b <= e.threshold - e.margin for _, _, b in e.proofs[0]["leaves"])
+
+
+def test_counterexample_sign_is_exact_at_ties() -> None:
+    """A residual within float64 rounding of 0 is re-evaluated exactly: 0 is not a violation, one ulp above is."""
+    from sarpdsl.certification.falsify import PlainModels, _exact, verify_states
+
+    layout = toy_layout(1, 1)
+    pol = nn.Sequential(nn.Linear(1, 1))
+    with torch.no_grad():
+        pol[0].weight.fill_(1.0)
+        pol[0].bias.zero_()
+    a = Gather(np.array([layout.action_offset]), "a")
+    con = constraint("a", a, "<=", 0.1)
+    models = PlainModels.of(layout, pol, None, "float64")
+    r = verify_states(models, con, np.array([[0.1], [np.nextafter(0.1, 1.0)], [0.0999]]))[:, 0]
+    assert r[0] == 0.0 and r[1] > 0.0 and r[2] < 0.0
+    # the exact evaluator agrees with the float64 one on every atom of a composed spec
+    layout, pol, pred, cons = composed_example(1, "relu", "softmax")
+    x = joint_forward(layout, pol.double(), pred.double(), torch.randn(3, 6, dtype=torch.float64)).detach()
+    for c in cons:
+        ref = c.residual.evaluate(x).numpy()
+        for m in range(3):
+            ex = np.array([float(v) for v in _exact(c.residual, x[m].numpy()).reshape(-1)])
+            np.testing.assert_allclose(ex, ref[m], rtol=1e-12, atol=1e-12)

@@ -11,15 +11,18 @@ residual > 0.
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
+from fractions import Fraction
 
 import numpy as np
 import torch
 from torch import nn
 
 from sarpdsl.certification.compiler import CompiledNet
-from sarpdsl.certification.fperror import covered_dtype, float32_joint_forward
-from sarpdsl.ir import Constraint, Layout
+from sarpdsl.certification.fperror import covered_dtype, float32_joint_forward, residual_error
+from sarpdsl.errors import CertificationError
+from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Layout, Linear, Reduce
 from sarpdsl.networks.compose import joint_forward
 
 __all__ = ["PlainModels", "pgd_maximize", "verify_states"]
@@ -49,7 +52,9 @@ class PlainModels:
 def verify_states(models: PlainModels, constraint: Constraint, states: np.ndarray) -> np.ndarray:
     """states (M, Ds) -> residuals (M, K) of ``constraint`` through the plain models in their dtype.
 
-    The residual arithmetic is float64 on the exact state and the (upcast) model outputs.
+    The residual (the spec's arithmetic on the exact state and the upcast model outputs) is
+    evaluated in float64; where a value is within float64 rounding of 0 it is re-evaluated in
+    exact rational arithmetic, so the sign (violated or not) is always exact.
     """
     s = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float64))
     with torch.no_grad():
@@ -57,7 +62,47 @@ def verify_states(models: PlainModels, constraint: Constraint, states: np.ndarra
             x = float32_joint_forward(models.layout, models.policy, models.predictor, s)
         else:
             x = joint_forward(models.layout, models.policy, models.predictor, s)
-        return constraint.residual.evaluate(x).numpy().astype(np.float64)
+        res = constraint.residual.evaluate(x).numpy().astype(np.float64)
+    xs = x.numpy()
+    # magnitude of the terms summed (sum |coef| |x|, as residual_error computes it) + the constants
+    consts = 1.0 + abs(float(constraint.bound)) + abs(float(constraint.tolerance)) + abs(float(constraint.margin))
+    scale = residual_error(constraint.residual, np.abs(xs)).reshape(res.shape) + consts
+    close = np.flatnonzero(np.any(np.abs(res) <= 1e-9 * scale, axis=1))
+    for m in close.tolist():
+        exact = _exact(constraint.residual, xs[m]).reshape(-1)
+        res[m] = [_sign_safe_float(v) for v in exact]
+    return res
+
+
+def _sign_safe_float(v: Fraction) -> float:
+    """Nearest float to v, never 0 (or of the other sign) when v is not 0."""
+    f = float(v)
+    if v > 0 and f <= 0.0:
+        return math.ulp(0.0)
+    if v < 0 and f >= 0.0:
+        return -math.ulp(0.0)
+    return f
+
+
+def _exact(e: Expr, x: np.ndarray) -> np.ndarray:
+    """The IR expression at one joint vector x (D,) in exact rationals: object array of shape e.shape."""
+    if isinstance(e, Gather):
+        return np.array([Fraction(float(x[i])) for i in e.index.reshape(-1)], dtype=object).reshape(e.shape)
+    if isinstance(e, Const):
+        return np.array(Fraction(float(e.value)), dtype=object)
+    if isinstance(e, Linear):
+        out = np.full(e.shape, Fraction(float(e.offset)), dtype=object)
+        for c, t in e.terms:
+            out = out + Fraction(float(c)) * np.broadcast_to(_exact(t, x), e.shape)
+        return out
+    if isinstance(e, Abs):
+        return np.vectorize(abs, otypes=[object])(_exact(e.arg, x))
+    if isinstance(e, Reduce):
+        inner = _exact(e.arg, x)
+        if e.op == "sum":
+            return np.sum(inner, axis=-1)
+        return np.max(inner, axis=-1) if e.op == "max" else np.min(inner, axis=-1)
+    raise CertificationError(f"no exact evaluation rule for IR node {type(e).__name__}")
 
 
 def pgd_maximize(

@@ -405,6 +405,8 @@ class ErrorModel:
             err_x = np.concatenate(part, 1)
             rows = np.concatenate([residual_error(c.residual, err_x).reshape(nb, -1) for c in self.constraints], 1)
             out.append(np.where(np.isfinite(rows), rows, math.inf))
+        # twice the channel: the compiler's fusions, and (float64 semantics) float64 inference itself,
+        # whose error is the same propagation at u = 2^-53 <= n_max 2^-53
         fuse = 2.0 * out[0]
         if not f32:
             return np.zeros_like(fuse), fuse
