@@ -167,6 +167,9 @@ def _summary_section(cert: dict[str, Any]) -> str:
                 _num(c.get("upper_bound")),
                 _num(c.get("threshold")),
                 _num(slack),
+                _num((c.get("best_found") or {}).get("value")) if isinstance(c.get("best_found"), dict) else "—",
+                _num((c.get("error_budget") or {}).get("max_inference")) + " / "
+                + _num((c.get("error_budget") or {}).get("max_arithmetic")),
                 _num(c.get("margin", margin)),
                 _in_spec_terms(c),
                 "/".join(str(boxes.get(k, "—")) for k in ("holds", "violated", "unknown")) + f" of {boxes.get('total', '—')}",
@@ -178,7 +181,8 @@ def _summary_section(cert: dict[str, Any]) -> str:
             ]
         )
     header = [
-        "constraint", "domain", "verdict", "upper bound", "threshold", "slack", "margin", "in spec terms",
+        "constraint", "domain", "verdict", "upper bound", "threshold", "slack", "best found",
+        "float error budget (inference / arithmetic)", "margin", "in spec terms",
         "boxes H/V/U", "vol. proved", "vol. refuted at a point", "vol. open", "worst instance", "time (s)",
     ]  # fmt: skip
     sources = [[c["name"], c["domain"], c.get("sense", "—"), c.get("unit") or "—", c.get("source", "")] for c in cons]
@@ -186,7 +190,10 @@ def _summary_section(cert: dict[str, Any]) -> str:
         "<h2>Summary</h2>"
         "<p>Upper bounds and thresholds are in the oriented form: the quantity itself for <code>&lt;=</code>, "
         "minus the quantity for <code>&gt;=</code>, and |quantity − bound| for <code>==</code>. "
-        "HOLDS requires upper bound ≤ threshold − margin. Slack = threshold − upper bound.</p>"
+        "HOLDS requires upper bound ≤ threshold − margin. Slack = threshold − upper bound. "
+        "Best found: the largest value verified at a concrete input (the true maximum lies between it and "
+        "the upper bound). The float error budget (largest terms added to a bound) makes the bound hold for "
+        f"the covered arithmetic: {esc(str(cert.get('dtype', 'float64')))} inference (see docs/certification.md).</p>"
         + table(header, rows, left_cols=3)
         + "<h3>Constraint sources</h3>"
         + table(["constraint", "domain", "sense", "unit", "source"], sources, left_cols=5)
