@@ -178,3 +178,18 @@ def test_cli_recheck_exit_codes(tmp_path: Path) -> None:
                  "--no-html", "--semantics", "float64"]) == 0
     assert json.loads((out64 / "certificate.json").read_text())["dtype"] == "float64"
     assert main(["recheck", str(out64), "--policy", str(ppath)]) == 0
+
+
+def test_recheck_flags_a_lowered_bound_and_needs_samples_for_local_domains() -> None:
+    layout, a, lo, hi, policy = _planted()
+    spec = toy_spec(layout, [constraint("a", a, "<=", 1.6)], lower=lo, upper=hi, eps=0.1)
+    samples = np.array([[0.0, 0.0], [0.5, -0.5]])
+    cert = certify(spec, policy, None, samples=samples, time_budget=5, backend="crown-ibp")
+    assert cert.verdict == "HOLDS"
+    d = json.loads(cert.dumps())
+    assert recheck_certificate(Certificate.from_json(copy.deepcopy(d)), spec, policy, None, samples=samples).ok
+    assert not recheck_certificate(Certificate.from_json(copy.deepcopy(d)), spec, policy, None).ok  # boxes unknown
+    moved = samples + 0.01  # other boxes than the certified ones
+    assert not recheck_certificate(Certificate.from_json(copy.deepcopy(d)), spec, policy, None, samples=moved).ok
+    d["constraints"][0]["upper_bound"] = -5.0  # claims a tighter bound than its own proof leaves
+    assert not recheck_certificate(Certificate.from_json(d), spec, policy, None, samples=samples).ok

@@ -259,6 +259,9 @@ def recheck_certificate(
     t0 = time.perf_counter()
     problems: list[str] = []
     semantics = cert.dtype
+    if samples is not None:  # (N, Ds) or (N, *state sizes), as certify accepts them
+        samples = np.asarray(samples, dtype=np.float64)
+        samples = samples.reshape(samples.shape[0], -1)
     if semantics not in SEMANTICS:
         raise CertificationError(f"the certificate covers dtype {semantics!r}; recheck knows {', '.join(SEMANTICS)}")
     if hashlib.sha256(spec.source.encode()).hexdigest() != cert.spec.get("sha256"):
@@ -433,6 +436,10 @@ def _check_proofs(
             chk.fail(f"the proof of box {b} is for a different box than the domain's")
             return
         paths = [str(leaf[0]) for leaf in p["leaves"]]
+        worst_leaf = max((float(leaf[2]) for leaf in p["leaves"]), default=math.inf)
+        if not entry.upper_bound >= worst_leaf:
+            chk.fail(f"upper_bound {entry.upper_bound!r} is below the bound {worst_leaf!r} of a proof leaf of box {b}")
+            return
         if not _partitions(paths):
             chk.fail(f"the proof leaves of box {b} do not partition it")
             return
