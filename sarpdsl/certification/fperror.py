@@ -279,7 +279,11 @@ def _run_steps(steps: list[_Step], lo: np.ndarray, hi: np.ndarray, chans: list[_
         if st.affine is not None:
             lo, hi = _affine_step(lo, hi, st.affine, chans)
         elif st.code == ACT_RELU:
-            lo, hi = _act_interval(ACT_RELU, lo, hi)  # relu is exact and 1-Lipschitz: errors unchanged
+            # relu is exact and 1-Lipschitz: errors pass unchanged, except where both the exact and
+            # the computed pre-activation are <= 0 (hi + err <= 0): both outputs are exactly 0 there
+            for ch in chans:
+                ch.err = np.where(hi + ch.err <= 0.0, 0.0, ch.err)
+            lo, hi = _act_interval(ACT_RELU, lo, hi)
         elif st.code in (ACT_TANH, ACT_SIGMOID):
             lo, hi = _act_interval(st.code, lo, hi)
             lip = 1.0 if st.code == ACT_TANH else 0.25
