@@ -140,7 +140,8 @@ def summary_lines(cert: dict[str, Any]) -> list[str]:
         lines.append(line)
     counts = {k: sum(c["verdict"] == k for c in cert["constraints"]) for k in ("HOLDS", "VIOLATED", "UNKNOWN")}
     lines.append(
-        f"overall: {cert['verdict']} ({counts['HOLDS']} HOLDS, {counts['VIOLATED']} VIOLATED, {counts['UNKNOWN']} UNKNOWN)"
+        f"overall: {cert['verdict']} ({counts['HOLDS']} HOLDS, {counts['VIOLATED']} VIOLATED, {counts['UNKNOWN']} UNKNOWN); "
+        f"verdicts cover {cert.get('dtype', 'float64')} inference"
     )
     return lines
 
