@@ -17,7 +17,7 @@ For every (constraint, domain) entry of the certificate:
   bound_propagation's CROWN (the certifier uses its own native CROWN on piecewise-linear nets;
   on tanh/sigmoid nets, where the certifier itself falls back to the library, this is a
   re-computation with the library's CROWN ∩ IBP, not an independent implementation), then
-  the exact MILP (HiGHS, IBP big-M constants) on leaves
+  the exact MILP (HiGHS, big-M constants from the library's CROWN ∩ IBP) on leaves
   with few unstable ReLUs, then further bisection with the independent engine, within
   ``time_budget`` seconds. The float error budget of `fperror` is added as in `certify`;
 * **UNKNOWN**: ``best_found`` is re-evaluated and must not exceed the reported bound (nor the
@@ -144,7 +144,7 @@ class _Prover:
     """Independent re-proof of leaves of one constraint: other bound engine, exact MILP, bisection."""
 
     def __init__(self, net: CompiledNet, errors: ErrorModel, rows: np.ndarray, margin: float, deadline: float,
-                 milp_max_unstable: int = 40, max_extra_depth: int = 12) -> None:
+                 milp_max_unstable: int = 128, max_extra_depth: int = 12) -> None:
         self.net = net
         self.errors = errors
         self.rows = rows
@@ -171,18 +171,28 @@ class _Prover:
         """Sound residual bound from the exact MILP on one box, or None if not applicable/solved."""
         if not self.net.relu_only or time.perf_counter() > self.deadline:
             return None
-        pre = preactivation_bounds(self.net, lo[None], hi[None], method="ibp")  # independent of CROWN
+        pre = self._library_preactivations(lo[None], hi[None])
         pre = self.errors.widen_preactivations(pre, lo[None], hi[None])
         if int(count_unstable(pre, self.net)[0]) > self.milp_max_unstable:
             return None
         left = self.deadline - time.perf_counter()
-        res = milp_max_rows(self.net, self.rows, lo, hi, [(p[0][0], p[1][0]) for p in pre], time_limit=max(0.1, min(20.0, left)))
+        res = milp_max_rows(self.net, self.rows, lo, hi, [(p[0][0], p[1][0]) for p in pre], time_limit=max(0.1, min(60.0, left)))
         if not res.exact:
             return None
         raw = np.full((1, self.net.out_dim), math.inf)
         raw[0, self.rows] = res.upper
         out, _, _ = self.errors.residual_upper(raw, lo[None], hi[None])
         return float(out[0, self.rows].max())
+
+    def _library_preactivations(self, lo: np.ndarray, hi: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per-layer pre-activation bounds from bound_propagation's CROWN ∩ IBP (not the native CROWN)."""
+        ibp = preactivation_bounds(self.net, lo, hi, method="ibp")
+        crown = BoundPropagationBackend("crown")
+        out = []
+        for depth, (lb, ub) in enumerate(ibp):
+            clb, cub = crown.interval(self.net, depth, lo, hi)
+            out.append((np.maximum(lb, clb), np.minimum(ub, cub)))
+        return out
 
     def prove(self, lo: np.ndarray, hi: np.ndarray) -> tuple[list[str], list[str]]:
         """Re-prove boxes lo, hi (N, Ds). -> (method per box or "", failure message per box or "")."""
