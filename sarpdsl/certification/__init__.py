@@ -137,23 +137,30 @@ def certify(
     region_cap: int = 2000,
     policy_path: str | None = None,
     predictor_path: str | None = None,
+    alpha_iterations: int | None = None,
+    alpha_lr: float | None = None,
+    alpha_intermediate: bool | None = None,
 ) -> Certificate:
     """Certify every (constraint, domain) pair of ``spec`` for the given models.
 
     samples: (N, Ds) states (or (N, *state sizes)) for ``around samples`` domains.
     domains: names (or CertifyDomain objects) to certify; default: all of the spec's domains.
-    backend: ``auto`` | ``ibp`` | ``crown`` | ``alpha-crown`` | ``crown-ibp`` | ``best`` (see backend.py).
+    backend: ``auto`` | ``ibp`` | ``crown`` | ``alpha-crown`` | ``crown-ibp`` | ``best`` | ``crown-bp`` |
+    ``alpha-crown-bp`` (see backend.py).
     margin: HOLDS requires upper_bound <= threshold - margin (absorbs float64 and solver round-off).
     time_budget: wall-clock seconds for bounding, falsification and splitting together, shared by the
     chunks in proportion to their boxes (each chunk counts from its own start, so with an executor
     running chunks in parallel the wall time is lower). Not covered: compiling the networks, the
-    one-off import cost of the first call (torch._dynamo via alpha-CROWN, several seconds cold) and
+    one-off import cost of the first call (torch._dynamo via the library's alpha-CROWN, used on
+    sigmoid/tanh nets, several seconds cold) and
     assembling the certificate. The root bound pass and one falsification round of 8 PGD restarts
     per box always run, even past the budget (without them no box gets a verdict); every later step
     (more restarts, a branch-and-bound batch, a MILP) starts only if its measured cost estimate fits
     in the time left, so runs end close to the budget. Running out of time gives UNKNOWN, never a
     different HOLDS/VIOLATED verdict.
     executor: ``.map(fn, items)``; None runs chunks in-process. Chunks are ``chunk_size`` root boxes.
+    alpha_iterations / alpha_lr / alpha_intermediate: the native alpha-CROWN's settings (see
+    `Options`; None = the defaults chosen in benchmarks/bench_alpha.py).
     -> `Certificate`. Overall verdict: VIOLATED if any entry is, else UNKNOWN if any, else HOLDS.
     """
     if not (margin >= 0 and math.isfinite(margin)):
@@ -162,6 +169,17 @@ def certify(
         raise CertificationError("time_budget, max_depth and max_nodes must be >= 0 and chunk_size >= 1")
     if milp not in ("auto", "never", "always"):
         raise CertificationError(f"milp must be auto, never or always, got {milp!r}")
+    alpha: dict[str, Any] = {}
+    if alpha_iterations is not None:
+        if not (isinstance(alpha_iterations, int) and alpha_iterations >= 0):
+            raise CertificationError(f"alpha_iterations must be an integer >= 0, got {alpha_iterations!r}")
+        alpha["alpha_iterations"] = alpha_iterations
+    if alpha_lr is not None:
+        if not (math.isfinite(alpha_lr) and alpha_lr > 0):
+            raise CertificationError(f"alpha_lr must be a positive number, got {alpha_lr!r}")
+        alpha["alpha_lr"] = float(alpha_lr)
+    if alpha_intermediate is not None:
+        alpha["alpha_intermediate"] = bool(alpha_intermediate)
     t_total = time.perf_counter()
     samples_arr = _check_samples(spec, samples)
     doms = _select_domains(spec, domains)
@@ -192,6 +210,7 @@ def certify(
                 max_nodes=int(max_nodes),
                 seed=int(seed),
                 milp=milp,
+                **alpha,
             )
             task = ChunkTask(net=net, models=models, constraints=cons, options=opts, n_boxes_total=n)
             jobs.append((task, lo[start:stop], hi[start:stop], start))
@@ -286,6 +305,7 @@ def certify(
         "max_nodes": max_nodes,
         "seed": seed,
         "milp": milp,
+        "alpha": {k: getattr(Options, k) for k in ("alpha_iterations", "alpha_lr", "alpha_intermediate")} | alpha,
         "chunk_size": chunk_size,
         "executor": type(runner).__name__,
         "domains": [

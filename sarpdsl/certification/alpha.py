@@ -40,12 +40,13 @@ from sarpdsl.certification.backend import Backend, NativeCrown, _per_box_indices
 from sarpdsl.certification.compiler import ACT_RELU, CompiledNet
 from sarpdsl.errors import CertificationError
 
-__all__ = ["NativeAlphaCrown", "DEFAULT_ITERATIONS", "DEFAULT_LR", "DEFAULT_MEMORY_BYTES"]
+__all__ = ["NativeAlphaCrown", "DEFAULT_ITERATIONS", "DEFAULT_LR", "DEFAULT_INTERMEDIATE", "DEFAULT_MEMORY_BYTES"]
 
 # chosen by measurement on the prosthesis full-observation graph (benchmarks/bench_alpha.py)
 DEFAULT_ITERATIONS = 20
 DEFAULT_LR = 0.5
 DEFAULT_LR_DECAY = 0.98
+DEFAULT_INTERMEDIATE = False
 DEFAULT_MEMORY_BYTES = 1_500_000_000
 # bytes per (box, row, neuron) entry of one backward pass: α, its gradient and two Adam moments,
 # and the tensors autograd keeps per layer (coefficients, clamped parts, relaxed products)
@@ -114,8 +115,11 @@ class NativeAlphaCrown(Backend):
 
     iterations: projected Adam steps (0 gives CROWN); lr: Adam step size on α (decayed by
     ``lr_decay`` per step); intermediate: also optimise every hidden layer's bounds (about
-    3-4x the cost); memory_bytes: budget for one chunk of boxes (the chunk size is derived
-    from it; at least one box is always processed).
+    3x the cost); memory_bytes: budget for one chunk of boxes (the chunk size is derived
+    from it; at least one box is always processed); search_dtype: precision of the search
+    for α (float32 halves its cost; the reported bound is always re-evaluated in float64 at
+    the slopes found, and any slopes in [0, 1] give a sound bound); intersect_crown: take the
+    elementwise best with CROWN ∩ IBP (off only to test the engine on its own).
     """
 
     name = "alpha-crown"
@@ -126,8 +130,10 @@ class NativeAlphaCrown(Backend):
         iterations: int = DEFAULT_ITERATIONS,
         lr: float = DEFAULT_LR,
         lr_decay: float = DEFAULT_LR_DECAY,
-        intermediate: bool = False,
+        intermediate: bool = DEFAULT_INTERMEDIATE,
         memory_bytes: int = DEFAULT_MEMORY_BYTES,
+        search_dtype: torch.dtype = torch.float32,
+        intersect_crown: bool = True,
         fallback: Backend | None = None,
     ) -> None:
         if not (isinstance(iterations, int) and iterations >= 0):
@@ -143,6 +149,10 @@ class NativeAlphaCrown(Backend):
         self.lr_decay = float(lr_decay)
         self.intermediate = bool(intermediate)
         self.memory_bytes = int(memory_bytes)
+        if search_dtype not in (torch.float32, torch.float64):
+            raise CertificationError(f"alpha-CROWN search dtype must be float32 or float64, got {search_dtype!r}")
+        self.search_dtype = search_dtype
+        self.intersect_crown = bool(intersect_crown)
         self.fallback = fallback
         self.crown = NativeCrown(max_bytes=memory_bytes)
 
@@ -261,6 +271,8 @@ class NativeAlphaCrown(Backend):
         best, lam = self._optimise(ws, layers, n_hidden, torch.cat(parts, 1), torch.cat(signs, 1), c, r,
                                    want_slopes=want_upper)
         crown_lb, crown_ub = bounds[-1]
+        if not self.intersect_crown:  # tests: α-CROWN's own bound
+            crown_lb, crown_ub = torch.full_like(crown_lb, -math.inf), torch.full_like(crown_ub, math.inf)
         relu_out = ws[-1][2]
         ub_np = lb_np = sl_np = None
         if want_upper:
@@ -298,38 +310,66 @@ class NativeAlphaCrown(Backend):
         prev = layers[k - 1]
         lam0 = w[rows.unsqueeze(2), prev.cols.unsqueeze(1)] * (prev.valid.unsqueeze(1) * sign.unsqueeze(-1))
         const0 = b[rows] * sign
-        alphas = [lay.alpha0.unsqueeze(1).expand(nb, m, -1).clone() for lay in layers]
         opt = [j for j in range(k) if layers[j].qu > 0]
-        moments = {j: (torch.zeros_like(alphas[j]), torch.zeros_like(alphas[j])) for j in opt}
-        best = torch.full((nb, m), math.inf, dtype=torch.float64)
-        best_lam = torch.zeros((nb, m, c.shape[1]), dtype=torch.float64) if want_slopes else None
+        alphas = [lay.alpha0.unsqueeze(1).expand(nb, m, -1) for lay in layers]
+        if opt and self.iterations > 0:
+            found = self._search(layers, [alphas[j] for j in opt], opt, lam0, const0, c, r)
+            for j, a in zip(opt, found):
+                alphas[j] = a
+        # the reported bound: float64, at the best slopes found (sound for any slopes in [0, 1])
+        with torch.no_grad():
+            bound, lam = _backward(layers, alphas, lam0, const0, c, r)
+        bound = torch.where(torch.isfinite(bound), bound, torch.full_like(bound, math.inf))
+        return bound, (lam if want_slopes else None)
+
+    def _search(
+        self,
+        layers: list[_Layer],
+        start: list[torch.Tensor],
+        opt: list[int],
+        lam0: torch.Tensor,
+        const0: torch.Tensor,
+        c: torch.Tensor,
+        r: torch.Tensor,
+    ) -> list[torch.Tensor]:
+        """Projected Adam on α of the layers ``opt`` from ``start`` (each (B, m, qu_j)), in ``search_dtype``.
+
+        -> per layer, the α of the iterate with the lowest bound, per row (iteration 0 included).
+        """
+        dt = self.search_dtype
+        lays = [_Layer(lay.cols, lay.valid, lay.qu, *(x.to(dt) for x in (lay.slope_up, lay.icpt_up, lay.alpha0,
+                                                                          lay.bias, lay.weight))) for lay in layers]
+        lam0, const0, c, r = (x.to(dt) for x in (lam0, const0, c, r))
+        alphas: list[torch.Tensor] = [lay.alpha0.unsqueeze(1).expand(lam0.shape[0], lam0.shape[1], -1) for lay in lays]
+        for j, a in zip(opt, start):
+            alphas[j] = a.to(dt).clone()
+        best_alpha = [alphas[j].clone() for j in opt]
+        best = torch.full(const0.shape, math.inf, dtype=dt)
+        moments = [(torch.zeros_like(alphas[j]), torch.zeros_like(alphas[j])) for j in opt]
         beta1, beta2, eps = 0.9, 0.999, 1e-8
-        steps = self.iterations if opt else 0
-        for t in range(steps + 1):
-            track = t < steps
+        for t in range(self.iterations + 1):
+            track = t < self.iterations
             for j in opt:
                 alphas[j].requires_grad_(track)
             with torch.set_grad_enabled(track):
-                bound, lam = _backward(layers, alphas, lam0, const0, c, r)
+                bound, _ = _backward(lays, alphas, lam0, const0, c, r)
             with torch.no_grad():
-                val = torch.where(torch.isfinite(bound), bound, torch.full_like(bound, math.inf))
-                better = val < best
-                best = torch.where(better, val, best)
-                if best_lam is not None:
-                    best_lam = torch.where(better.unsqueeze(-1), lam.detach(), best_lam)
+                better = (bound < best).unsqueeze(-1)
+                best = torch.where(better.squeeze(-1), bound, best)
+                for q, j in enumerate(opt):
+                    best_alpha[q] = torch.where(better, alphas[j].detach(), best_alpha[q])
             if not track:
                 break
             grads = torch.autograd.grad(bound.sum(), [alphas[j] for j in opt])
             lr = self.lr * self.lr_decay**t
             with torch.no_grad():
-                for j, g in zip(opt, grads):
-                    a = alphas[j].detach()
-                    m1, m2 = moments[j]
+                for q, (j, g) in enumerate(zip(opt, grads)):
+                    m1, m2 = moments[q]
                     m1.mul_(beta1).add_(g, alpha=1 - beta1)
                     m2.mul_(beta2).addcmul_(g, g, value=1 - beta2)
                     step = (m1 / (1 - beta1 ** (t + 1))) / ((m2 / (1 - beta2 ** (t + 1))).sqrt_().add_(eps))
-                    alphas[j] = a.sub_(step.mul_(lr)).clamp_(0.0, 1.0)
-        return best, best_lam
+                    alphas[j] = alphas[j].detach().sub_(step.mul_(lr)).clamp_(0.0, 1.0)
+        return [a.to(torch.float64) for a in best_alpha]
 
 
 def _backward(

@@ -8,18 +8,21 @@ Methods:
   * ``crown``        CROWN with ``adaptive_relu=True`` (the lower ReLU slope is 0 or 1,
                      whichever is tighter; this matches auto_LiRPA's CROWN); intermediate
                      bounds are CROWN bounds intersected with IBP (done by the library);
-  * ``alpha-crown``  alpha-CROWN (optimised lower ReLU slopes and sigmoid tangents);
+  * ``alpha-crown``  alpha-CROWN (optimised lower ReLU slopes); on piecewise-linear nets the
+                     native `alpha.NativeAlphaCrown` (one slope per output row, direction and
+                     unstable ReLU; never looser than CROWN), else the library's (sigmoid/tanh);
   * ``best``         elementwise minimum of IBP, CROWN and alpha-CROWN (each is sound,
-                     so the minimum is; alpha-CROWN can come out looser than CROWN).
+                     so the minimum is; the library's alpha-CROWN can come out looser than CROWN).
   * ``crown-ibp``    the cheap default of the procedure: min(CROWN, IBP);
-  * ``crown-bp``     the library's CROWN even where the native one applies (for cross-checks).
+  * ``crown-bp``     the library's CROWN even where the native one applies (for cross-checks);
+  * ``alpha-crown-bp`` the library's alpha-CROWN even where the native one applies (cross-checks).
 
 On piecewise-linear networks (identity and ReLU neurons only) ``crown`` runs `NativeCrown`,
 a batched implementation of the same CROWN (adaptive lower ReLU slope, intermediate bounds
 CROWN ∩ IBP) that bounds only the ReLUs that can be unstable and the requested outputs, in
 large float64 GEMMs: about 10x faster than the library on wide nets. Its bounds are checked
 against the library's and against dense sampling in the soundness tests. Tanh/sigmoid nets
-and alpha-CROWN always use the library.
+always use the library.
 
 All computation is float64. NaN or infinite bounds are replaced by +inf (never trusted).
 """
@@ -48,7 +51,7 @@ __all__ = [
     "BACKENDS",
 ]
 
-BACKENDS = ("ibp", "crown", "alpha-crown", "crown-ibp", "best", "crown-bp")
+BACKENDS = ("ibp", "crown", "alpha-crown", "crown-ibp", "best", "crown-bp", "alpha-crown-bp")
 CHUNK_BYTES = 1_500_000_000  # memory budget of one chunk of boxes in the native engines
 
 
@@ -235,21 +238,37 @@ class BestOfBackend(Backend):
         return best, slopes
 
 
-def make_backend(name: str) -> Backend:
-    """``ibp | crown | alpha-crown | crown-ibp | best | crown-bp`` -> a Backend."""
-    if name in ("ibp", "alpha-crown"):
+def make_backend(name: str, *, alpha_iterations: int | None = None, alpha_lr: float | None = None,
+                 alpha_intermediate: bool = False) -> Backend:
+    """``ibp | crown | alpha-crown | crown-ibp | best | crown-bp | alpha-crown-bp`` -> a Backend.
+
+    ``alpha_*``: settings of the native alpha-CROWN (``alpha-crown``, ``best``); None = its defaults.
+    """
+    if name in ("alpha-crown", "best"):
+        from sarpdsl.certification.alpha import NativeAlphaCrown  # alpha imports this module
+
+        kw: dict[str, object] = {"intermediate": alpha_intermediate}
+        if alpha_iterations is not None:
+            kw["iterations"] = alpha_iterations
+        if alpha_lr is not None:
+            kw["lr"] = alpha_lr
+        if name == "alpha-crown":
+            return NativeAlphaCrown(fallback=BoundPropagationBackend("alpha-crown"), **kw)  # type: ignore[arg-type]
+        # the native alpha-CROWN already includes CROWN ∩ IBP; other nets take the minimum of the library's
+        lib = BestOfBackend([NativeCrown(), BoundPropagationBackend("alpha-crown"), BoundPropagationBackend("ibp")], "best")
+        best = NativeAlphaCrown(fallback=lib, **kw)  # type: ignore[arg-type]
+        best.name = "best"
+        return best
+    if name == "ibp":
         return BoundPropagationBackend(name)
+    if name == "alpha-crown-bp":
+        return BoundPropagationBackend("alpha-crown")
     if name == "crown":
         return NativeCrown()
     if name == "crown-bp":
         return BoundPropagationBackend("crown")
     if name == "crown-ibp":
         return BestOfBackend([NativeCrown(), BoundPropagationBackend("ibp")], "crown-ibp")
-    if name == "best":
-        return BestOfBackend(
-            [NativeCrown(), BoundPropagationBackend("alpha-crown"), BoundPropagationBackend("ibp")],
-            "best",
-        )
     raise CertificationError(f"unknown backend {name!r}; expected one of {', '.join(BACKENDS)}")
 
 

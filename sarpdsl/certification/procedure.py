@@ -29,6 +29,9 @@ from typing import Any
 
 import numpy as np
 
+from sarpdsl.certification.alpha import DEFAULT_INTERMEDIATE as ALPHA_INTERMEDIATE
+from sarpdsl.certification.alpha import DEFAULT_ITERATIONS as ALPHA_ITERATIONS
+from sarpdsl.certification.alpha import DEFAULT_LR as ALPHA_LR
 from sarpdsl.certification.backend import Backend, make_backend, preactivation_bounds
 from sarpdsl.certification.compiler import ACT_SIGMOID, ACT_TANH, CompiledNet
 from sarpdsl.certification.falsify import PlainModels, pgd_maximize, verify_states
@@ -43,7 +46,10 @@ class Options:
     """Procedure settings (all recorded in the certificate's provenance).
 
     backend: ``auto`` (CROWN ∩ IBP everywhere, alpha-CROWN on undecided root boxes, MILP at
-    small ReLU nodes) or one of ``ibp | crown | alpha-crown | crown-ibp | best``.
+    small ReLU nodes) or one of ``ibp | crown | alpha-crown | crown-ibp | best | crown-bp | alpha-crown-bp``.
+    alpha_iterations / alpha_lr / alpha_intermediate: the native alpha-CROWN's projected Adam
+    steps, step size, and whether it also tightens the hidden layers' bounds (see alpha.py);
+    used by ``auto``'s root escalation, ``alpha-crown`` and ``best`` on piecewise-linear nets.
     time_budget: wall-clock seconds for the whole chunk, counted from the start of `solve_chunk`:
     root bounds, falsification and splitting (0 = bound + one falsification round, no splitting).
     The root bound pass and the first falsification round (``pgd_restarts`` per box) always run,
@@ -80,6 +86,9 @@ class Options:
     falsify_share: float = 0.25  # root falsification beyond the first round may use this share of the time left
     batch: int = 512
     region_cap: int = 64
+    alpha_iterations: int = ALPHA_ITERATIONS
+    alpha_lr: float = ALPHA_LR
+    alpha_intermediate: bool = ALPHA_INTERMEDIATE
 
 
 @dataclass
@@ -159,8 +168,10 @@ class _Bounder:
         self.net = net
         self.opts = opts
         name = opts.backend
-        self.main: Backend = make_backend("crown-ibp" if name == "auto" else name)
-        self.root_extra: Backend | None = make_backend("alpha-crown") if name == "auto" else None
+        alpha = {"alpha_iterations": opts.alpha_iterations, "alpha_lr": opts.alpha_lr,
+                 "alpha_intermediate": opts.alpha_intermediate}
+        self.main: Backend = make_backend("crown-ibp" if name == "auto" else name, **alpha)  # type: ignore[arg-type]
+        self.root_extra: Backend | None = make_backend("alpha-crown", **alpha) if name == "auto" else None  # type: ignore[arg-type]
 
     def rows_ub(self, lower: np.ndarray, upper: np.ndarray, extra: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """-> (residual upper bounds (B, R), slopes (B, R, Ds) or None)."""

@@ -33,7 +33,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", help="states for `around samples` domains: .npy (M, Ds) or .npz with one array or `states`")
     p.add_argument("--out", default="certificate", help="output directory (default: ./certificate)")
     p.add_argument("--backend", default="auto",
-                   help="bound backend: auto (default), ibp, crown, alpha-crown, crown-ibp, best or crown-bp (library CROWN)")
+                   help="bound backend: auto (default), ibp, crown, alpha-crown, crown-ibp, best, "
+                        "crown-bp or alpha-crown-bp (the library's CROWN / alpha-CROWN)")
+    p.add_argument("--alpha-iterations", type=int, default=None, metavar="N",
+                   help="projected Adam steps of the native alpha-CROWN (default 20; 0 = CROWN)")
+    p.add_argument("--alpha-lr", type=float, default=None, metavar="LR",
+                   help="step size of the native alpha-CROWN's slopes (default 0.5)")
+    p.add_argument("--alpha-intermediate", action="store_true",
+                   help="native alpha-CROWN also optimises the hidden layers' bounds (tighter, ~3x slower)")
     p.add_argument("--margin", type=float, default=1e-6, help="HOLDS requires upper bound <= threshold - margin (default 1e-6)")
     p.add_argument("--time-budget", type=float, default=None,
                    help="seconds for bounding, falsification and splitting per box chunk (default 60; "
@@ -164,6 +171,16 @@ def run(args: argparse.Namespace) -> int:
         options["max_nodes"] = args.max_nodes
     if args.milp is not None:
         options["milp"] = args.milp
+    if args.alpha_iterations is not None:
+        if args.alpha_iterations < 0:
+            raise DataError(f"--alpha-iterations must be >= 0, got {args.alpha_iterations}")
+        options["alpha_iterations"] = args.alpha_iterations
+    if args.alpha_lr is not None:
+        if not (math.isfinite(args.alpha_lr) and args.alpha_lr > 0):
+            raise DataError(f"--alpha-lr must be a positive number, got {args.alpha_lr!r}")
+        options["alpha_lr"] = args.alpha_lr
+    if args.alpha_intermediate:
+        options["alpha_intermediate"] = True
     executor = make_executor(args.scheduler)
     try:
         cert = certify(
