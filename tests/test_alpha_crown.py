@@ -99,7 +99,7 @@ def _composed_relu(seed: int) -> CompiledNet:
     s2 = Gather(np.arange(ds).reshape(2, 3), "s")
     delta_a = Linear(((1.0, Gather(np.arange(ao + 1, ao + da))), (-1.0, Gather(np.arange(ao, ao + da - 1)))))
     cons = [
-        constraint("z_hi", z, "<=", 0.7),
+        constraint("a_hi", a, "<=", 0.5),
         constraint("z_lo", z, ">=", 0.2),
         constraint("rate", Abs(delta_a), "<=", 0.3),
         constraint("spread", Linear(((1.0, Reduce("max", s2)), (-1.0, Reduce("min", s2)), (0.3, Reduce("sum", s2)))),
@@ -210,7 +210,8 @@ def test_certify_passes_alpha_options_and_records_them() -> None:
     spec = toy_spec(layout, [constraint("a0", a0, "<=", 100.0)], lower=-np.ones(4), upper=np.ones(4))
     cert = certify(spec, policy, None, backend="alpha-crown", alpha_iterations=3, alpha_lr=0.2, time_budget=1.0)
     assert cert.verdict == "HOLDS"
-    assert cert.provenance["config"]["alpha"] == {"alpha_iterations": 3, "alpha_lr": 0.2,
-                                                         "alpha_intermediate": False}
-    with pytest.raises(CertificationError):
-        certify(spec, policy, None, alpha_iterations=-2)
+    assert cert.provenance["config"]["alpha"] == {"escalation": "alpha-crown", "alpha_iterations": 3, "alpha_lr": 0.2,
+                                                  "alpha_intermediate": False}
+    for bad in ({"alpha_iterations": -2}, {"alpha_lr": -1.0}, {"escalation": "magic"}):
+        with pytest.raises(CertificationError):
+            certify(spec, policy, None, **bad)  # type: ignore[arg-type]

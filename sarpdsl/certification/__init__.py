@@ -140,6 +140,7 @@ def certify(
     alpha_iterations: int | None = None,
     alpha_lr: float | None = None,
     alpha_intermediate: bool | None = None,
+    escalation: str | None = None,
 ) -> Certificate:
     """Certify every (constraint, domain) pair of ``spec`` for the given models.
 
@@ -160,7 +161,8 @@ def certify(
     different HOLDS/VIOLATED verdict.
     executor: ``.map(fn, items)``; None runs chunks in-process. Chunks are ``chunk_size`` root boxes.
     alpha_iterations / alpha_lr / alpha_intermediate: the native alpha-CROWN's settings (see
-    `Options`; None = the defaults chosen in benchmarks/bench_alpha.py).
+    `Options`; None = the defaults chosen in benchmarks/bench_alpha.py). escalation: the backend
+    ``auto`` applies to undecided root boxes (default ``alpha-crown``; ``alpha-crown-bp`` = the library's).
     -> `Certificate`. Overall verdict: VIOLATED if any entry is, else UNKNOWN if any, else HOLDS.
     """
     if not (margin >= 0 and math.isfinite(margin)):
@@ -180,6 +182,12 @@ def certify(
         alpha["alpha_lr"] = float(alpha_lr)
     if alpha_intermediate is not None:
         alpha["alpha_intermediate"] = bool(alpha_intermediate)
+    if escalation is not None:
+        from sarpdsl.certification.backend import BACKENDS
+
+        if escalation not in BACKENDS:
+            raise CertificationError(f"unknown escalation backend {escalation!r}; expected one of {', '.join(BACKENDS)}")
+        alpha["escalation"] = escalation
     t_total = time.perf_counter()
     samples_arr = _check_samples(spec, samples)
     doms = _select_domains(spec, domains)
@@ -305,7 +313,8 @@ def certify(
         "max_nodes": max_nodes,
         "seed": seed,
         "milp": milp,
-        "alpha": {k: getattr(Options, k) for k in ("alpha_iterations", "alpha_lr", "alpha_intermediate")} | alpha,
+        "alpha": {k: getattr(Options, k) for k in ("escalation", "alpha_iterations", "alpha_lr", "alpha_intermediate")}
+        | alpha,
         "chunk_size": chunk_size,
         "executor": type(runner).__name__,
         "domains": [

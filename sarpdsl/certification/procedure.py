@@ -47,6 +47,8 @@ class Options:
 
     backend: ``auto`` (CROWN ∩ IBP everywhere, alpha-CROWN on undecided root boxes, MILP at
     small ReLU nodes) or one of ``ibp | crown | alpha-crown | crown-ibp | best | crown-bp | alpha-crown-bp``.
+    escalation: the backend ``auto`` applies to undecided root boxes (``alpha-crown``; the library's
+    ``alpha-crown-bp`` reproduces the behaviour before the native alpha-CROWN, for comparisons).
     alpha_iterations / alpha_lr / alpha_intermediate: the native alpha-CROWN's projected Adam
     steps, step size, and whether it also tightens the hidden layers' bounds (see alpha.py);
     used by ``auto``'s root escalation, ``alpha-crown`` and ``best`` on piecewise-linear nets.
@@ -86,6 +88,7 @@ class Options:
     falsify_share: float = 0.25  # root falsification beyond the first round may use this share of the time left
     batch: int = 512
     region_cap: int = 64
+    escalation: str = "alpha-crown"
     alpha_iterations: int = ALPHA_ITERATIONS
     alpha_lr: float = ALPHA_LR
     alpha_intermediate: bool = ALPHA_INTERMEDIATE
@@ -171,7 +174,7 @@ class _Bounder:
         alpha = {"alpha_iterations": opts.alpha_iterations, "alpha_lr": opts.alpha_lr,
                  "alpha_intermediate": opts.alpha_intermediate}
         self.main: Backend = make_backend("crown-ibp" if name == "auto" else name, **alpha)  # type: ignore[arg-type]
-        self.root_extra: Backend | None = make_backend("alpha-crown", **alpha) if name == "auto" else None  # type: ignore[arg-type]
+        self.root_extra: Backend | None = make_backend(opts.escalation, **alpha) if name == "auto" else None  # type: ignore[arg-type]
 
     def rows_ub(self, lower: np.ndarray, upper: np.ndarray, extra: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """-> (residual upper bounds (B, R), slopes (B, R, Ds) or None)."""

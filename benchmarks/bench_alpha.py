@@ -1,0 +1,304 @@
+"""α-CROWN benchmark: native α-CROWN against native CROWN and the library's α-CROWN, on the prosthesis graph.
+
+Graph: the prosthesis full-observation case (specs/prosthesis_pressure_full.sarp): BC policy
+80 -> 512 -> 512 -> 30 composed with the predictor 110 -> 256 -> 256 -> 240, the 120 predicted
+forces as outputs, compiled by sarpdsl.certification.compiler (float64; the real `certify` code
+path). Models: `casestudies.prosthesis.train_models("full", seed, quick=False)` (the demo's
+full-scale models), cached in ``--cache-dir`` (trained there if absent, about 20 s).
+Boxes: the spec's own domain, ± (0.05 limb, 1.0 force) around validation states: 64 evenly
+spaced validation states, and 1024 (all 861 validation states, then 163 evenly spaced ones
+again: the validation split has only 861 windows).
+
+Parts (all in one run, one JSON):
+
+* ``engines``: wall and CPU seconds of one batched call (after a 2-box warm-up), mean and max
+  upper bound in force units (raw output + the 49.9 threshold), rows and boxes proved
+  (bound <= 49.9 - 1e-6), the largest excess over CROWN per output, and soundness against
+  sampled maxima (2,000 points per box, a third box vertices) for: native CROWN, native
+  α-CROWN (defaults, and with ``intermediate``), the library's α-CROWN (64 boxes only: it is
+  slow on the shared machine) and the library's CROWN (64 boxes);
+* ``sweep``: iterations x learning rate of the native α-CROWN on the first 16 of the 64 boxes
+  (the measurement behind the defaults; in-sample on those boxes);
+* ``load``: native CROWN with its old chunking (5 boxes per call, what a 4M-element cap gave on
+  this graph) against the byte-budget chunking, and native α-CROWN, each with and without a
+  competing busy-loop process spawned for the duration of that measurement.
+
+    .venv/bin/python benchmarks/bench_alpha.py [--threads 2] [--parts engines sweep load] [--skip-1024]
+
+The machine is shared: every entry records os.getloadavg() before and after, and CPU seconds
+(time.process_time, all threads of this process) next to wall seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from sarpdsl.casestudies.prosthesis import load_windows, train_models  # noqa: E402
+from sarpdsl.certification.alpha import DEFAULT_ITERATIONS, DEFAULT_LR, NativeAlphaCrown  # noqa: E402
+from sarpdsl.certification.backend import Backend, BoundPropagationBackend, NativeCrown  # noqa: E402
+from sarpdsl.certification.compiler import CompiledNet, compile_spec  # noqa: E402
+from sarpdsl.language.spec import load_spec  # noqa: E402
+from sarpdsl.networks.models import model_hash  # noqa: E402
+from sarpdsl.reports.provenance import provenance  # noqa: E402
+
+OUT = ROOT / "benchmarks" / "results" / "bench_alpha.json"
+MARGIN = 1e-6
+
+
+class Timer:
+    def __enter__(self) -> Timer:
+        self.load_before = _load()
+        self.w, self.c = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.wall = time.perf_counter() - self.w
+        self.cpu = time.process_time() - self.c
+        self.load_after = _load()
+
+    def record(self) -> dict[str, Any]:
+        return {"wall_s": round(self.wall, 3), "cpu_s": round(self.cpu, 3), "load_before": self.load_before,
+                "load_after": self.load_after}
+
+
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def _busy(stop_at: float) -> None:  # the competing CPU load: one spinning process
+    x = 0
+    while time.time() < stop_at:
+        x += 1
+
+
+class BusyLoop:
+    """A busy-loop child process for the duration of a ``with`` block (at most ``limit_s``)."""
+
+    def __init__(self, limit_s: float = 900.0) -> None:
+        self.limit_s = limit_s
+
+    def __enter__(self) -> BusyLoop:
+        ctx = mp.get_context("spawn")
+        self.proc = ctx.Process(target=_busy, args=(time.time() + self.limit_s,), daemon=True)
+        self.proc.start()
+        time.sleep(0.5)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.proc.terminate()
+        self.proc.join(5)
+
+
+def graph(cache_dir: Path, seed: int) -> tuple[Any, CompiledNet, dict[str, Any]]:
+    spec = load_spec(ROOT / "specs" / "prosthesis_pressure_full.sarp")
+    policy, predictor, info = train_models("full", seed, False, cache_dir=cache_dir)
+    net = compile_spec(spec, policy, predictor)
+    meta = {"network": net.describe(), "relu_neurons": net.n_relu(), "outputs": net.out_dim,
+            "threshold": net.thresholds[0], "train_seed": seed, "models_from_cache": bool(info.get("from_cache")),
+            "policy_sha256": model_hash(policy), "predictor_sha256": model_hash(predictor)}
+    return spec, net, meta
+
+
+def boxes(spec: Any, n: int) -> tuple[np.ndarray, np.ndarray, str]:
+    val = load_windows("validation", "full").states.astype(np.float64)
+    if n <= val.shape[0]:
+        idx = np.linspace(0, val.shape[0] - 1, n).round().astype(int)
+        how = f"{n} evenly spaced validation states"
+    else:
+        extra = np.linspace(0, val.shape[0] - 1, n - val.shape[0]).round().astype(int)
+        idx = np.concatenate([np.arange(val.shape[0]), extra])
+        how = f"all {val.shape[0]} validation states + {extra.size} evenly spaced ones again"
+    lo, hi = spec.domains[0].boxes(val[idx])
+    return lo, hi, how
+
+
+def sampled_max(net: CompiledNet, lo: np.ndarray, hi: np.ndarray, per_box: int, seed: int) -> np.ndarray:
+    """(B, R) max raw output over per_box points per box (1/3 vertices, the rest uniform)."""
+    rng = np.random.default_rng(seed)
+    out = np.empty((lo.shape[0], net.out_dim))
+    with torch.no_grad():
+        for b in range(lo.shape[0]):
+            u = rng.random((per_box, lo.shape[1]))
+            u[: per_box // 3] = u[: per_box // 3] < 0.5
+            x = lo[b] + (hi[b] - lo[b]) * u
+            out[b] = net.raw(torch.from_numpy(x)).amax(0).numpy()
+    return out
+
+
+def measure(be: Backend, net: CompiledNet, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, Timer]:
+    be.upper(net, lo[:2], hi[:2])  # warm-up: imports, caches
+    with Timer() as t:
+        ub = be.upper(net, lo, hi)
+    return ub, t
+
+
+def summary(ub: np.ndarray, thr: float, crown: np.ndarray | None, smax: np.ndarray | None) -> dict[str, Any]:
+    force = ub + thr
+    out: dict[str, Any] = {
+        "mean_upper": float(np.mean(force)),
+        "max_upper": float(np.max(force)),
+        "rows_proved": int(np.sum(ub <= -MARGIN)),
+        "boxes_proved": int(np.sum(np.all(ub <= -MARGIN, axis=1))),
+    }
+    if crown is not None:
+        d = ub - crown
+        out |= {"mean_minus_crown": float(np.mean(d)), "max_above_crown": float(np.max(d)),
+                "rows_above_crown": int(np.sum(d > 1e-9 * (1 + np.abs(crown)))),
+                "min_minus_crown": float(np.min(d))}
+    if smax is not None:
+        out["sound_vs_samples"] = bool(np.all(ub >= smax - 1e-9 * (1 + np.abs(smax))))
+        out["mean_gap_to_samples"] = float(np.mean(ub - smax))
+    return out
+
+
+def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
+    thr = net.thresholds[0]
+    res: dict[str, Any] = {}
+    sizes = [64] if args.skip_1024 else [64, 1024]
+    for n in sizes:
+        lo, hi, how = boxes(spec, n)
+        smax = sampled_max(net, lo, hi, 2000, args.seed) if n == 64 else None
+        entry: dict[str, Any] = {"boxes": n, "centres": how, "engines": {}}
+        if smax is not None:
+            entry["sampled_max"] = {"mean": float(np.mean(smax + thr)), "max": float(np.max(smax + thr)),
+                                    "points_per_box": 2000}
+        engines: list[tuple[str, Backend]] = [
+            ("crown (native)", NativeCrown()),
+            (f"alpha-crown (native, {DEFAULT_ITERATIONS} it, lr {DEFAULT_LR})", NativeAlphaCrown()),
+            (f"alpha-crown (native, {DEFAULT_ITERATIONS} it, lr {DEFAULT_LR}, intermediate)",
+             NativeAlphaCrown(intermediate=True)),
+        ]
+        if n == 64:
+            engines += [("alpha-crown-bp (library)", BoundPropagationBackend("alpha-crown")),
+                        ("crown-bp (library)", BoundPropagationBackend("crown"))]
+        crown = None
+        for name, be in engines:
+            if n == 1024 and "intermediate" in name and args.skip_1024_intermediate:
+                continue
+            print(f"[engines] {n} boxes: {name} (load {_load()}) ...", flush=True)
+            ub, t = measure(be, net, lo, hi)
+            if crown is None:
+                crown = ub
+            entry["engines"][name] = t.record() | summary(ub, thr, crown, smax)
+            e = entry["engines"][name]
+            print(f"  wall {t.wall:.1f}s cpu {t.cpu:.1f}s mean {e['mean_upper']:.3f} max {e['max_upper']:.3f} "
+                  f"max above crown {e['max_above_crown']:.4f}", flush=True)
+        res[str(n)] = entry
+    return res
+
+
+def part_sweep(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
+    thr = net.thresholds[0]
+    lo, hi, how = boxes(spec, 64)
+    lo, hi = lo[:16], hi[:16]
+    crown = NativeCrown().upper(net, lo, hi)
+    rows = []
+    for inter in (False, True):
+        for it in (5, 10, 20, 40):
+            for lr in (0.05, 0.1, 0.25, 0.5, 1.0):
+                if inter and (it == 40 or lr in (0.05, 0.25)):
+                    continue  # the intermediate variant costs ~3x: a coarser grid
+                be = NativeAlphaCrown(iterations=it, lr=lr, intermediate=inter)
+                with Timer() as t:
+                    ub = be.upper(net, lo, hi)
+                s = summary(ub, thr, crown, None)
+                rows.append({"iterations": it, "lr": lr, "intermediate": inter} | t.record() | s)
+                print(f"[sweep] it {it:3d} lr {lr:5.2f} inter {inter}: mean {s['mean_upper']:.4f} "
+                      f"cpu {t.cpu:.1f}s wall {t.wall:.1f}s", flush=True)
+    return {"boxes": 16, "centres": "the first 16 of the 64-box set (in-sample for the defaults)",
+            "crown_mean_upper": float(np.mean(crown + thr)), "lr_decay": 0.98, "rows": rows}
+
+
+def part_load(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
+    lo, hi, how = boxes(spec, 64)
+    width = max(lay.out_dim for lay in net.layers)
+    old_bytes = 5 * 80 * width * width  # what the old 4M-element cap gave: 5 boxes per chunk on this graph
+    engines: list[tuple[str, Backend]] = [
+        ("crown, 5 boxes per chunk (old)", NativeCrown(max_bytes=old_bytes)),
+        ("crown, byte budget (new)", NativeCrown()),
+        ("alpha-crown (native, defaults)", NativeAlphaCrown()),
+    ]
+    out: dict[str, Any] = {"boxes": 64, "centres": how, "busy_loop": "one spawned process spinning in Python for the "
+                           "duration of each 'busy' measurement (on top of whatever else runs on the machine)",
+                           "runs": []}
+    for name, be in engines:
+        chunk = be.chunk_boxes(net) if isinstance(be, (NativeCrown, NativeAlphaCrown)) else None
+        for busy in (False, True):
+            be.upper(net, lo[:2], hi[:2])
+            if busy:
+                with BusyLoop():
+                    with Timer() as t:
+                        be.upper(net, lo, hi)
+            else:
+                with Timer() as t:
+                    be.upper(net, lo, hi)
+            out["runs"].append({"engine": name, "chunk_boxes": chunk, "busy_loop": busy} | t.record())
+            print(f"[load] {name} busy={busy}: wall {t.wall:.1f}s cpu {t.cpu:.1f}s load {t.load_after}", flush=True)
+    return out
+
+
+def jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
+    return v
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0, help="training seed of the models and sampling seed")
+    ap.add_argument("--cache-dir", type=Path, default=ROOT / "runs" / "models")
+    ap.add_argument("--parts", nargs="+", default=["engines", "sweep", "load"])
+    ap.add_argument("--skip-1024", action="store_true", help="only the 64-box set in the engines part")
+    ap.add_argument("--skip-1024-intermediate", action="store_true",
+                    help="no intermediate-layer alpha-CROWN at 1024 boxes (too slow on a busy machine)")
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    spec, net, meta = graph(args.cache_dir, args.seed)
+    report: dict[str, Any] = {
+        "benchmark": "bench_alpha",
+        "graph": meta | {"boxes": "spec domain `local`: ± 0.05 on limb channels, ± 1.0 on force channels, all 10 steps"},
+        "units": "bounds in force units: raw output + threshold (49.9 = 50 - margin 0.1); proved = bound <= 49.9 - 1e-6",
+        "machine": {"nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(), "load_start": _load()},
+        "provenance": provenance({"seed": args.seed, "threads": args.threads, "parts": args.parts,
+                                  "alpha_defaults": {"iterations": DEFAULT_ITERATIONS, "lr": DEFAULT_LR}}),
+        "command": " ".join([".venv/bin/python", "benchmarks/bench_alpha.py", *sys.argv[1:]]),
+        "auto_lirpa": "not run: auto_LiRPA is not installed here (not a dependency); the issue's numbers for it "
+                      "were measured on other models and are not comparable to these",
+    }
+    t0, c0 = time.perf_counter(), time.process_time()
+    for part, fn in (("engines", part_engines), ("sweep", part_sweep), ("load", part_load)):
+        if part in args.parts:
+            report[part] = fn(spec, net, args)
+    report["total_wall_s"] = time.perf_counter() - t0
+    report["total_cpu_s"] = time.process_time() - c0
+    report["machine"]["load_end"] = _load()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_suffix(".tmp")
+    tmp.write_text(json.dumps(jsonable(report), indent=2, allow_nan=False))
+    tmp.replace(args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
