@@ -130,6 +130,10 @@ def certify(
     policy_path: str | None = None,
     predictor_path: str | None = None,
     semantics: str = "float32",
+    alpha_iterations: int | None = None,
+    alpha_lr: float | None = None,
+    alpha_intermediate: bool | None = None,
+    escalation: str | None = None,
 ) -> Certificate:
     """Certify every (constraint, domain) pair of ``spec`` for the given models.
 
@@ -139,17 +143,14 @@ def certify(
 
     samples: (N, Ds) states (or (N, *state sizes)) for ``around samples`` domains.
     domains: names (or CertifyDomain objects) to certify; default: all of the spec's domains.
-    backend: ``auto`` | ``ibp`` | ``crown`` | ``alpha-crown`` | ``crown-ibp`` | ``best`` (see backend.py).
+    backend: ``auto`` | ``ibp`` | ``crown`` | ``alpha-crown`` | ``crown-ibp`` | ``best`` | ``crown-bp`` |
+    ``alpha-crown-bp`` (see backend.py).
     margin: HOLDS requires upper_bound <= threshold - margin. The float error is not left to the
-    margin: every bound includes a rigorous budget (`fperror`), so the margin only absorbs the
-    MILP solver's tolerances.
-    semantics: ``float32`` (default): HOLDS speaks about float32 inference of the models (their
-    parameters cast to float32, the state rounded to float32), counterexamples are verified that
-    way; ``float64``: about float64 inference on float64 copies.
     time_budget: wall-clock seconds for bounding, falsification and splitting together, shared by the
     chunks in proportion to their boxes (each chunk counts from its own start, so with an executor
     running chunks in parallel the wall time is lower). Not covered: compiling the networks, the
-    one-off import cost of the first call (torch._dynamo via alpha-CROWN, several seconds cold) and
+    one-off import cost of the first call (torch._dynamo via the library's alpha-CROWN, used on
+    sigmoid/tanh nets, several seconds cold) and
     assembling the certificate. The root bound pass and one falsification round of 8 PGD restarts
     per box always run, even past the budget (without them no box gets a verdict); every later step
     (more restarts, a branch-and-bound batch, a MILP) starts only if its measured cost estimate fits
@@ -158,6 +159,9 @@ def certify(
     executor: ``.map(fn, items)``; None runs chunks in-process. Chunks are ``chunk_size`` root boxes.
     progress: print a start line and, per finished chunk, boxes done and HOLDS/VIOLATED/UNKNOWN so far
     to stderr (see `certification.progress`).
+    alpha_iterations / alpha_lr / alpha_intermediate: the native alpha-CROWN's settings (see
+    `Options`; None = the defaults chosen in benchmarks/bench_alpha.py). escalation: the backend
+    ``auto`` applies to undecided root boxes (default ``alpha-crown``; ``alpha-crown-bp`` = the library's).
     -> `Certificate`. Overall verdict: VIOLATED if any entry is, else UNKNOWN if any, else HOLDS.
     """
     from sarpdsl.language.spec import as_spec
@@ -174,6 +178,23 @@ def certify(
         raise CertificationError(f"milp must be auto, never or always, got {milp!r}")
     if semantics not in SEMANTICS:
         raise CertificationError(f"semantics must be float32 or float64, got {semantics!r}")
+    alpha: dict[str, Any] = {}
+    if alpha_iterations is not None:
+        if not (isinstance(alpha_iterations, int) and alpha_iterations >= 0):
+            raise CertificationError(f"alpha_iterations must be an integer >= 0, got {alpha_iterations!r}")
+        alpha["alpha_iterations"] = alpha_iterations
+    if alpha_lr is not None:
+        if not (math.isfinite(alpha_lr) and alpha_lr > 0):
+            raise CertificationError(f"alpha_lr must be a positive number, got {alpha_lr!r}")
+        alpha["alpha_lr"] = float(alpha_lr)
+    if alpha_intermediate is not None:
+        alpha["alpha_intermediate"] = bool(alpha_intermediate)
+    if escalation is not None:
+        from sarpdsl.certification.backend import BACKENDS
+
+        if escalation not in BACKENDS:
+            raise CertificationError(f"unknown escalation backend {escalation!r}; expected one of {', '.join(BACKENDS)}")
+        alpha["escalation"] = escalation
     t_total = time.perf_counter()
     samples_arr = _check_samples(spec, samples)
     doms = _select_domains(spec, domains)
@@ -205,6 +226,7 @@ def certify(
                 seed=int(seed),
                 milp=milp,
                 semantics=semantics,
+                **alpha,
             )
             task = ChunkTask(net=net, models=models, constraints=cons, options=opts, n_boxes_total=n)
             jobs.append((task, lo[start:stop], hi[start:stop], start))
@@ -353,6 +375,8 @@ def certify(
         "seed": seed,
         "milp": milp,
         "semantics": semantics,
+        "alpha": {k: getattr(Options, k) for k in ("escalation", "alpha_iterations", "alpha_lr", "alpha_intermediate")}
+        | alpha,
         "chunk_size": chunk_size,
         "executor": type(runner).__name__,
         "domains": [
