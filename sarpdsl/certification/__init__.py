@@ -24,7 +24,7 @@ from torch import nn
 from sarpdsl.certification.certificate import Certificate, ConstraintResult, combine_verdicts
 from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_spec
 from sarpdsl.certification.falsify import PlainModels
-from sarpdsl.certification.procedure import ChunkTask, ItemResult, Options, run_chunk, solve_chunk
+from sarpdsl.certification.procedure import SPLIT_MODES, ChunkTask, ItemResult, Options, run_chunk, solve_chunk
 from sarpdsl.errors import CertificationError, DataError
 from sarpdsl.ir import CertifyDomain, Constraint, SpecIR
 from sarpdsl.networks.models import model_hash
@@ -134,6 +134,7 @@ def certify(
     progress: bool = False,
     chunk_size: int = 64,
     milp: str = "auto",
+    split: str = "auto",
     region_cap: int = 2000,
     policy_path: str | None = None,
     predictor_path: str | None = None,
@@ -153,6 +154,9 @@ def certify(
     (more restarts, a branch-and-bound batch, a MILP) starts only if its measured cost estimate fits
     in the time left, so runs end close to the budget. Running out of time gives UNKNOWN, never a
     different HOLDS/VIOLATED verdict.
+    split: how boxes the root bounds leave open are decided: ``auto`` (input splitting for inputs of
+    <= 4 dims, ReLU-split branch and bound with beta-CROWN bounds on other ReLU networks, see
+    `certification.bab`), ``input`` (the earlier cutoff MILP + input splitting) or ``relu``.
     executor: ``.map(fn, items)``; None runs chunks in-process. Chunks are ``chunk_size`` root boxes.
     -> `Certificate`. Overall verdict: VIOLATED if any entry is, else UNKNOWN if any, else HOLDS.
     """
@@ -162,6 +166,8 @@ def certify(
         raise CertificationError("time_budget, max_depth and max_nodes must be >= 0 and chunk_size >= 1")
     if milp not in ("auto", "never", "always"):
         raise CertificationError(f"milp must be auto, never or always, got {milp!r}")
+    if split not in SPLIT_MODES:
+        raise CertificationError(f"split must be one of {', '.join(SPLIT_MODES)}, got {split!r}")
     t_total = time.perf_counter()
     samples_arr = _check_samples(spec, samples)
     doms = _select_domains(spec, domains)
@@ -192,6 +198,7 @@ def certify(
                 max_nodes=int(max_nodes),
                 seed=int(seed),
                 milp=milp,
+                split=split,
             )
             task = ChunkTask(net=net, models=models, constraints=cons, options=opts, n_boxes_total=n)
             jobs.append((task, lo[start:stop], hi[start:stop], start))
@@ -247,7 +254,7 @@ def certify(
                 timings["bound_s"] += r.bound_s
                 timings["falsify_s"] += r.falsify_s
                 timings["split_s"] += r.split_s
-                for leaf_lo, leaf_hi, leaf_verdict in r.leaves:
+                for leaf_lo, leaf_hi, leaf_verdict, leaf_by in r.leaves:
                     if len(regions) < region_cap:
                         regions.append(
                             {
@@ -257,6 +264,7 @@ def certify(
                                 "lower": np.asarray(leaf_lo).tolist(),
                                 "upper": np.asarray(leaf_hi).tolist(),
                                 "verdict": leaf_verdict,
+                                "closed_by": leaf_by,
                             }
                         )
             entries.append(
@@ -286,6 +294,7 @@ def certify(
         "max_nodes": max_nodes,
         "seed": seed,
         "milp": milp,
+        "split": split,
         "chunk_size": chunk_size,
         "executor": type(runner).__name__,
         "domains": [

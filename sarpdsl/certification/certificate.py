@@ -9,7 +9,7 @@ JSON schema (version 1; documented in docs/certification.md, read by the HTML re
      "backend", "margin", "dtype": "float64", "seed",
      "constraints": [{"name", "domain", "sense", "unit", "source", "verdict", "upper_bound", "threshold",
                       "margin", "worst_instance", "counterexample", "boxes", "volume_fraction", "time_s"}],
-     "regions": [{"constraint", "domain", "box", "lower", "upper", "verdict"}],
+     "regions": [{"constraint", "domain", "box", "lower", "upper", "verdict", "closed_by" (HOLDS only)}],
      "timings": {"total_s", "bound_s", "falsify_s", "split_s"},
      "provenance": {...}}
 """
@@ -217,6 +217,7 @@ class Certificate:
                     "lower": [float(v) for v in r["lower"]],
                     "upper": [float(v) for v in r["upper"]],
                     "verdict": str(r["verdict"]),
+                    **({"closed_by": str(r["closed_by"])} if r.get("closed_by") else {}),
                 }
                 for r in self.regions
             ],

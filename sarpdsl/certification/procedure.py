@@ -29,13 +29,17 @@ from typing import Any
 
 import numpy as np
 
+from sarpdsl.certification.bab import BabResult, BabTarget, relu_bab
 from sarpdsl.certification.backend import Backend, make_backend, preactivation_bounds
 from sarpdsl.certification.compiler import ACT_SIGMOID, ACT_TANH, CompiledNet
 from sarpdsl.certification.falsify import PlainModels, pgd_maximize, verify_states
 from sarpdsl.certification.milp import count_unstable, milp_max_rows
+from sarpdsl.errors import CertificationError
 from sarpdsl.ir import Constraint
 
-__all__ = ["Options", "ChunkTask", "ItemResult", "solve_chunk", "run_chunk"]
+__all__ = ["Options", "ChunkTask", "ItemResult", "solve_chunk", "run_chunk", "split_mode", "SPLIT_MODES"]
+
+SPLIT_MODES = ("auto", "input", "relu")
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,11 @@ class Options:
     time; on small hard networks this decides far faster than input splitting, which continues
     only if the MILP times out (on a box the MILP could not decide it rarely can, hence the
     large share). Many open boxes go straight to input splitting.
+    split: what closes the boxes the root bounds leave open (see `split_mode`): ``auto`` (input
+    splitting without the root cutoff MILP when the input has <= ``input_split_max_dim`` dims,
+    else ReLU-split branch and bound (`bab.relu_bab`) on ReLU networks with <= ``relu_bab_max_relus``
+    ReLUs, else ``input``), ``input`` (the earlier behaviour: root cutoff MILP, then input
+    splitting with MILP at small leaves) or ``relu`` (ReLU-split BaB wherever the net is ReLU-only).
     """
 
     backend: str = "auto"
@@ -80,6 +89,9 @@ class Options:
     falsify_share: float = 0.25  # root falsification beyond the first round may use this share of the time left
     batch: int = 512
     region_cap: int = 64
+    split: str = "auto"
+    input_split_max_dim: int = 4
+    relu_bab_max_relus: int = 4096
 
 
 @dataclass
@@ -108,12 +120,15 @@ class ItemResult:
     holds: float
     violated: float
     unknown: float
-    leaves: list[tuple[np.ndarray, np.ndarray, str]] = field(default_factory=list)
+    # (lower (Ds,), upper (Ds,), verdict, closed_by): closed_by names the method that proved a HOLDS leaf
+    # (root:<backend>, input-split, milp, cutoff-milp, relu-bab), "" for other leaves
+    leaves: list[tuple[np.ndarray, np.ndarray, str, str]] = field(default_factory=list)
     nodes: int = 0
     milp_calls: int = 0
     bound_s: float = 0.0
     falsify_s: float = 0.0
     split_s: float = 0.0
+    relu_domains: int = 0  # ReLU-split subdomains bounded (bab.py)
 
 
 @dataclass
@@ -128,7 +143,9 @@ class _Item:
     holds: float = 0.0
     violated: float = 0.0
     leaf_ubs: list[float] = field(default_factory=list)
-    leaves: list[tuple[np.ndarray, np.ndarray, str]] = field(default_factory=list)
+    leaves: list[tuple[np.ndarray, np.ndarray, str, str]] = field(default_factory=list)
+    root_by: str = ""
+    relu_domains: int = 0
     cex_state: np.ndarray | None = None
     cex_residual: float = -math.inf
     cex_instance: int = -1
@@ -215,6 +232,7 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
     for i, it in enumerate(items):
         b = i // n_con
         it.root_ub, it.worst_row = _item_bound(res_ub[b], it.rows)
+        it.root_by = f"root:{bounder.main.name}"
         root_rows[i] = res_ub[b][it.rows].copy()
         root_scores[i] = _split_scores(slopes[b] if slopes is not None else None, it.worst_row, it.root_lower, it.root_upper)
     open_idx = [i for i, it in enumerate(items) if it.root_ub > -margin]
@@ -227,6 +245,7 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
             root_rows[i] = np.minimum(root_rows[i], extra_ub[pos[i // n_con]][items[i].rows])
             if ub < items[i].root_ub:
                 items[i].root_ub, items[i].worst_row = ub, row
+                items[i].root_by = f"root:{bounder.main.name}+alpha-crown"
     bound_time = time.perf_counter() - t0
     for it in items:
         it.bound_s = bound_time / max(1, len(items))
@@ -234,7 +253,7 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
             it.verdict = "HOLDS"
             it.holds = 1.0
             it.leaf_ubs.append(it.root_ub)
-            it.leaves.append((it.root_lower, it.root_upper, "HOLDS"))
+            it.leaves.append((it.root_lower, it.root_upper, "HOLDS", it.root_by))
     open_idx = [i for i, it in enumerate(items) if it.verdict is None]
 
     # 2. falsify the undecided root boxes, within a share of the time left
@@ -248,7 +267,12 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
     # 3. branch and bound
     t0 = time.perf_counter()
     open_idx = [i for i in open_idx if items[i].verdict is None]
-    _branch_and_bound(task, bounder, items, open_idx, root_scores, deadline, root_rows, per_box_bound)
+    mode = split_mode(opts, net)
+    if mode == "relu":
+        _relu_bab_items(task, items, open_idx, deadline, root_rows)
+    else:
+        _branch_and_bound(task, bounder, items, open_idx, root_scores, deadline, root_rows, per_box_bound,
+                          root_cutoff=mode == "input")
     split_time = time.perf_counter() - t0
     for i in open_idx:
         items[i].split_s += split_time / max(1, len(open_idx))
@@ -279,6 +303,7 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
                 leaves=it.leaves[: opts.region_cap],
                 nodes=it.nodes,
                 milp_calls=it.milp_calls,
+                relu_domains=it.relu_domains,
                 bound_s=it.bound_s,
                 falsify_s=it.falsify_s,
                 split_s=it.split_s,
@@ -331,7 +356,7 @@ def _falsify(
                 it.cex_residual = float(r[k])
                 it.cex_instance = k
                 it.violated = fractions[j]
-                it.leaves.append((lowers[j], uppers[j], "VIOLATED"))
+                it.leaves.append((lowers[j], uppers[j], "VIOLATED", ""))
                 found[j] = True
     return found
 
@@ -389,6 +414,7 @@ def _branch_and_bound(
     deadline: float,
     root_rows: dict[int, np.ndarray],
     per_box_bound: float,
+    root_cutoff: bool = True,
 ) -> None:
     """Best-first input splitting until ``deadline``; no step starts that its cost estimate says cannot finish.
 
@@ -412,7 +438,7 @@ def _branch_and_bound(
     # MILP directly on small root problems, then a cutoff MILP on moderately small hard ones
     if use_milp and heap:
         heap = _milp_nodes(task, items, heap, force=False, clock=clock)
-    if use_milp and heap and opts.milp_root_share > 0 and len(heap) <= opts.milp_root_max_boxes:
+    if use_milp and root_cutoff and heap and opts.milp_root_share > 0 and len(heap) <= opts.milp_root_max_boxes:
         heap = _milp_nodes(task, items, heap, force=False, clock=clock, cutoff=True,
                            max_unstable=opts.milp_root_unstable, share=opts.milp_root_share)
     child_cost = 3.0 * per_box_bound  # bound + falsify + pre-activation bounds, until measured
@@ -426,7 +452,7 @@ def _branch_and_bound(
         else:
             it.unknown_leaves += 1
         if len(it.leaves) < opts.region_cap:
-            it.leaves.append((node.lower, node.upper, verdict))
+            it.leaves.append((node.lower, node.upper, verdict, "input-split" if verdict == "HOLDS" else ""))
 
     while heap and time.perf_counter() < deadline:
         # size the batch so that bounding its children is predicted to end before the deadline
@@ -593,7 +619,7 @@ def _milp_nodes(
                 it.cex_residual = float(real[kk])
                 it.cex_instance = kk
                 it.violated = 0.5**node.depth
-                it.leaves.append((node.lower, node.upper, "VIOLATED"))
+                it.leaves.append((node.lower, node.upper, "VIOLATED", ""))
                 continue
         milp_res = net.post_numpy(_scatter_rows(net, open_rows, res.upper))
         new_rows = row_ub.copy()
@@ -608,7 +634,7 @@ def _milp_nodes(
             it.holds += frac
             it.leaf_ubs.append(ub)
             if len(it.leaves) < opts.region_cap:
-                it.leaves.append((node.lower, node.upper, "HOLDS"))
+                it.leaves.append((node.lower, node.upper, "HOLDS", "cutoff-milp" if cutoff else "milp"))
             continue
         node.ub = ub
         node.priority = -ub
@@ -652,3 +678,102 @@ def _raw_zero_crossing(net: CompiledNet, rows: np.ndarray) -> float | None:
     if np.all(net.post_kind[rows] == 0):
         return 0.0
     return None
+
+
+# ---- ReLU-split branch and bound (bab.py) hook ---------------------------------------------------
+
+
+def split_mode(opts: Options, net: CompiledNet) -> str:
+    """The splitting method `solve_chunk` uses after the root bounds: ``input``, ``input-nocut`` or ``relu``.
+
+    ``input-nocut``: input splitting without the root cutoff MILP (tiny input dims, where bisection
+    with smart branching decides quickly and the cutoff MILP would take most of the budget).
+    """
+    if opts.split == "input":
+        return "input"
+    relu_ok = net.relu_only and net.n_relu() > 0
+    if opts.split == "relu":
+        return "relu" if relu_ok else "input"
+    if opts.split != "auto":
+        raise CertificationError(f"split must be one of {', '.join(SPLIT_MODES)}, got {opts.split!r}")
+    if net.in_dim <= opts.input_split_max_dim:
+        return "input-nocut"
+    if relu_ok and net.n_relu() <= opts.relu_bab_max_relus:
+        return "relu"
+    return "input"
+
+
+def _relu_bab_items(
+    task: ChunkTask, items: list[_Item], open_idx: list[int], deadline: float, root_rows: dict[int, np.ndarray]
+) -> None:
+    """ReLU-split BaB (`bab.relu_bab`) on every open row of every open item, until ``deadline``.
+
+    One target per (item, row) whose root bound is not yet <= -margin; an item HOLDS when all its
+    targets close (its root box is then one HOLDS leaf, closed_by ``relu-bab``). Candidate
+    violations are re-verified through the plain models; the first real one makes the item VIOLATED.
+    """
+    opts = task.options
+    margin = float(opts.margin)
+    targets: list[BabTarget] = []
+    for i in open_idx:
+        it = items[i]
+        rows_ub = root_rows.get(i)
+        for j, r in enumerate(it.rows.tolist()):
+            ub = float(rows_ub[j]) if rows_ub is not None else it.root_ub
+            if not ub <= -margin:
+                targets.append(BabTarget(it.root_lower, it.root_upper, int(r), i, ub if math.isfinite(ub) else math.inf))
+    if not targets:
+        return
+
+    def violates(i: int, x: np.ndarray, frac: float, lower: np.ndarray, upper: np.ndarray) -> bool:
+        it = items[i]
+        if it.verdict is not None:
+            return it.verdict == "VIOLATED"
+        real = verify_states(task.models, task.constraints[it.constraint], x[None, :])[0]
+        k = int(np.argmax(real))
+        if float(real[k]) > 0.0:
+            it.verdict = "VIOLATED"
+            it.cex_state = x.copy()
+            it.cex_residual = float(real[k])
+            it.cex_instance = k
+            it.violated = frac
+            it.leaves.append((lower, upper, "VIOLATED", ""))
+            return True
+        return False
+
+    def on_candidate(t: int, x: np.ndarray) -> bool:
+        tg = targets[t]
+        return violates(tg.group, x, 0.0, tg.lower, tg.upper)
+
+    def falsify(ts: list[int], lowers: np.ndarray, uppers: np.ndarray) -> list[bool]:
+        idx = [targets[t].group for t in ts]
+        fresh = [k for k, i in enumerate(idx) if items[i].verdict is None]
+        if not fresh:
+            return [items[i].verdict == "VIOLATED" for i in idx]
+        _falsify(task, items, [idx[k] for k in fresh], [lowers[k] for k in fresh], [uppers[k] for k in fresh],
+                 [0.0] * len(fresh), restarts=2, steps=10, salt=len(targets) + int(time.perf_counter() * 1e3) % 997)
+        return [items[i].verdict == "VIOLATED" for i in idx]
+
+    results = relu_bab(task.net, targets, deadline, margin=margin, on_candidate=on_candidate, falsify=falsify)
+    by_item: dict[int, list[tuple[BabTarget, BabResult]]] = {}
+    for tg, res in zip(targets, results):
+        by_item.setdefault(tg.group, []).append((tg, res))
+    for i, pairs in by_item.items():
+        it = items[i]
+        it.relu_domains += sum(r.domains for _, r in pairs)
+        it.nodes += sum(r.domains for _, r in pairs)
+        if it.verdict is not None:
+            continue
+        # rows proved at the root keep their root bound; BaB's bounds are sound on the whole box
+        worst = max(r.upper for _, r in pairs)
+        if all(r.status == "HOLDS" for _, r in pairs):
+            it.verdict = "HOLDS"
+            it.holds = 1.0
+            rows_ub = root_rows.get(i)
+            proved_rows = [float(v) for v in rows_ub if v <= -margin] if rows_ub is not None else []
+            it.leaf_ubs.append(max([worst, *proved_rows]))
+            it.leaves.append((it.root_lower, it.root_upper, "HOLDS", "relu-bab"))
+        else:
+            it.leaf_ubs.append(worst)
+            it.unknown_leaves += 1
+            it.leaves.append((it.root_lower, it.root_upper, "UNKNOWN", ""))
