@@ -296,10 +296,12 @@ def main() -> int:
         if fresh and (have["exact"] or have["milp_limit_s"] >= args.milp_limit):
             continue
         print(f"[maxima] {case['name']} ({case['shape']}): MILP, limit {args.milp_limit:.0f}s, load {_load()}", flush=True)
-        maxima[case["name"]] = exact_max(case, args.milp_limit)
-        m = maxima[case["name"]]
+        m = exact_max(case, args.milp_limit)
         print(f"  exact {m['exact']} max {m['max']:.9g} upper {m['upper']:.9g} ({m['binaries']} binaries) "
               f"wall {m['milp_wall_s']:.1f}s cpu {m['milp_cpu_s']:.1f}s", flush=True)
+        # re-read before writing: several --maxima-only processes may fill the cache in parallel
+        maxima = json.loads(MAXIMA.read_text()) if MAXIMA.exists() else {}
+        maxima[case["name"]] = m
         _write(MAXIMA, maxima)
     if args.maxima_only:
         return 0
@@ -329,9 +331,15 @@ def main() -> int:
                                 for k, v in FAMILIES.items()},
                    "in_sample": "yes: the generator and the BaB were developed on these cases"})
     runs = report.setdefault("runs", {})
+    # a run over a subset (--only) merges into the label's earlier rows (same case and query replaced)
+    prev = runs.get(args.label, {})
+    new_keys = {(r["case"], r["query"]) for r in rows}
+    kept = [r for r in prev.get("queries", []) if (r["case"], r["query"]) not in new_keys]
+    rows = kept + rows
+    commands = [*prev.get("commands", []), " ".join([".venv/bin/python", "benchmarks/bench_certify_hard.py", *sys.argv[1:]])]
     runs[args.label] = {
         "code_root": str(code_root), "code_commit": _git_commit(code_root), "sarpdsl_file": sarpdsl.__file__,
-        "command": " ".join([".venv/bin/python", "benchmarks/bench_certify_hard.py", *sys.argv[1:]]),
+        "commands": commands,
         "machine": {"nproc": os.cpu_count(), "torch_threads": torch.get_num_threads()},
         "provenance": provenance({"budget": args.budget, "threads": args.threads, "split": args.split,
                                   "only": args.only, "label": args.label}),
