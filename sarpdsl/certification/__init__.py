@@ -27,7 +27,7 @@ from sarpdsl.certification.certificate import Certificate, ConstraintResult, com
 from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_spec
 from sarpdsl.certification.falsify import PlainModels, verify_states
 from sarpdsl.certification.fperror import SEMANTICS, error_model_info
-from sarpdsl.certification.procedure import ChunkTask, ItemResult, Options, run_chunk, solve_chunk
+from sarpdsl.certification.procedure import SPLIT_MODES, ChunkTask, ItemResult, Options, run_chunk, solve_chunk
 from sarpdsl.certification.progress import ChunkProgress, accepts_on_result, start_line
 from sarpdsl.certification.queue import InProcessExecutor
 from sarpdsl.errors import CertificationError, DataError
@@ -126,6 +126,7 @@ def certify(
     progress: bool = False,
     chunk_size: int = 64,
     milp: str = "auto",
+    split: str = "auto",
     region_cap: int = 2000,
     policy_path: str | None = None,
     predictor_path: str | None = None,
@@ -156,6 +157,9 @@ def certify(
     (more restarts, a branch-and-bound batch, a MILP) starts only if its measured cost estimate fits
     in the time left, so runs end close to the budget. Running out of time gives UNKNOWN, never a
     different HOLDS/VIOLATED verdict.
+    split: how boxes the root bounds leave open are decided: ``auto`` (input splitting for inputs of
+    <= 4 dims, ReLU-split branch and bound with beta-CROWN bounds on other ReLU networks, see
+    `certification.bab`), ``input`` (the earlier cutoff MILP + input splitting) or ``relu``.
     executor: ``.map(fn, items)``; None runs chunks in-process. Chunks are ``chunk_size`` root boxes.
     progress: print a start line and, per finished chunk, boxes done and HOLDS/VIOLATED/UNKNOWN so far
     to stderr (see `certification.progress`).
@@ -195,6 +199,8 @@ def certify(
         if escalation not in BACKENDS:
             raise CertificationError(f"unknown escalation backend {escalation!r}; expected one of {', '.join(BACKENDS)}")
         alpha["escalation"] = escalation
+    if split not in SPLIT_MODES:
+        raise CertificationError(f"split must be one of {', '.join(SPLIT_MODES)}, got {split!r}")
     t_total = time.perf_counter()
     samples_arr = _check_samples(spec, samples)
     doms = _select_domains(spec, domains)
@@ -227,6 +233,7 @@ def certify(
                 milp=milp,
                 semantics=semantics,
                 **alpha,
+                split=split,
             )
             task = ChunkTask(net=net, models=models, constraints=cons, options=opts, n_boxes_total=n)
             jobs.append((task, lo[start:stop], hi[start:stop], start))
@@ -332,7 +339,7 @@ def certify(
                 timings["bound_s"] += r.bound_s
                 timings["falsify_s"] += r.falsify_s
                 timings["split_s"] += r.split_s
-                for leaf_lo, leaf_hi, leaf_verdict in r.leaves:
+                for leaf_lo, leaf_hi, leaf_verdict, leaf_by in r.leaves:
                     if len(regions) < region_cap:
                         regions.append(
                             {
@@ -342,6 +349,7 @@ def certify(
                                 "lower": np.asarray(leaf_lo).tolist(),
                                 "upper": np.asarray(leaf_hi).tolist(),
                                 "verdict": leaf_verdict,
+                                "closed_by": leaf_by,
                             }
                         )
             entries.append(
@@ -377,6 +385,7 @@ def certify(
         "semantics": semantics,
         "alpha": {k: getattr(Options, k) for k in ("escalation", "alpha_iterations", "alpha_lr", "alpha_intermediate")}
         | alpha,
+        "split": split,
         "chunk_size": chunk_size,
         "executor": type(runner).__name__,
         "domains": [

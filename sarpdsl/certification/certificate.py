@@ -14,7 +14,7 @@ JSON schema (version 2; documented in docs/certification.md, read by the HTML re
                       "error_budget": {"max_inference", "max_arithmetic", "per_box"},
                       "proofs": [{"box", "lower", "upper", "leaves": [[path, method, bound], ...]}],
                       "time_s"}],
-     "regions": [{"constraint", "domain", "box", "lower", "upper", "verdict"}],
+     "regions": [{"constraint", "domain", "box", "lower", "upper", "verdict", "closed_by" (HOLDS only)}],
      "timings": {"total_s", "bound_s", "falsify_s", "split_s"},
      "provenance": {...}}
 
@@ -293,6 +293,7 @@ class Certificate:
                     "lower": [float(v) for v in r["lower"]],
                     "upper": [float(v) for v in r["upper"]],
                     "verdict": str(r["verdict"]),
+                    **({"closed_by": str(r["closed_by"])} if r.get("closed_by") else {}),
                 }
                 for r in self.regions
             ],

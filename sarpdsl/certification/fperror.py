@@ -455,6 +455,24 @@ class ErrorModel:
         e = self._compiled_forward(lower, upper)
         return [(lb - self.crown_factor * ek, ub + self.crown_factor * ek) for (lb, ub), ek in zip(pre, e)]
 
+    def _terms(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """-> (raw-space bound-arithmetic term, float32-inference term, fused rounding term), each (B, R)."""
+        raw_e = self.crown_factor * self._compiled_forward(lower, upper)[-1]
+        raw_e = np.where(np.isfinite(raw_e), raw_e, math.inf)
+        inf32, fuse = self._plain(lower, upper)
+        return raw_e, inf32, fuse
+
+    def shift_terms(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The box-only parts of `residual_upper`: -> (raw shift (B, R), residual shift (B, R)).
+
+        For a raw-output upper bound ``raw_ub`` computed over (a subset of) the box,
+        ``post(raw_ub + raw_shift) + residual_shift`` is the sound residual upper bound of
+        `residual_upper`; both terms depend on the box only, so a bound refined inside the box (by
+        ReLU-split branch and bound) is made sound with the same terms.
+        """
+        raw_e, inf32, fuse = self._terms(lower, upper)
+        return raw_e, self.post_round[None, :] + fuse + inf32
+
     def residual_upper(
         self, raw_ub: np.ndarray, lower: np.ndarray, upper: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -465,9 +483,7 @@ class ErrorModel:
         float32-inference term (B, R), bound-arithmetic term (B, R)) where the terms are the
         amounts added (the arithmetic term in residual space: post(raw + e) - post(raw) + rest).
         """
-        raw_e = self.crown_factor * self._compiled_forward(lower, upper)[-1]
-        raw_e = np.where(np.isfinite(raw_e), raw_e, math.inf)
-        inf32, fuse = self._plain(lower, upper)
+        raw_e, inf32, fuse = self._terms(lower, upper)
         post_plain = self.net.post_numpy(raw_ub)
         post_wide = self.net.post_numpy(raw_ub + raw_e)
         with np.errstate(invalid="ignore"):  # inf - inf where a bound is infinite: no finite term to report
