@@ -203,6 +203,7 @@ def test_directory_where_a_model_or_data_file_is_expected(files: dict[str, Path]
     status = main(["certify", str(files["local"]), "--policy", str(files["policy"]), "--samples", str(files["dir"]),
                    "--out", str(files["dir"] / "c")])
     _one_line_error(status, capsys.readouterr(), "is a directory", "samples file")
+    _one_line_error(main(["report", str(files["dir"])]), capsys.readouterr(), "is a directory", "certificate file")
     status = main(["certify", str(files["dir"]), "--policy", str(files["policy"]), "--out", str(files["dir"] / "c")])
     line = capsys.readouterr().err
     assert status == 2 and "is a directory" in line and "Traceback" not in line

@@ -75,9 +75,9 @@ def validate_certificate(cert: Any, *, source: str = "certificate") -> dict[str,
 
 def load_certificate(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Read and validate a certificate JSON file."""
-    p = Path(path)
-    if not p.is_file():
-        raise CertificationError(f"{p}: no such certificate file")
+    from sarpdsl.files import check_input_file
+
+    p = check_input_file(path, "certificate file", CertificationError)  # "no such" vs "is a directory"
     try:
         data = json.loads(p.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:

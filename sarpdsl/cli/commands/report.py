@@ -25,7 +25,9 @@ def run(args: argparse.Namespace) -> int:
     from sarpdsl.errors import OutputError
     from sarpdsl.files import check_output_file
     from sarpdsl.networks.models import atomic_write_bytes
-    src = Path(args.certificate)
+    from sarpdsl.errors import CertificationError
+    from sarpdsl.files import check_input_file
+    src = check_input_file(args.certificate, "certificate file", CertificationError)
     out = Path(args.out) if args.out else src.with_suffix(".html")
     if args.out:  # before reading anything: one line, exit 2
         check_output_file(out, "--out", f"e.g. --out {out / (src.stem + '.html')}")
