@@ -22,11 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sarpdsl.certification.report import load_certificate, render_certificate_html
-    from sarpdsl.errors import OutputError
-    from sarpdsl.files import check_output_file
+    from sarpdsl.errors import CertificationError, OutputError
+    from sarpdsl.files import check_input_file, check_output_file
     from sarpdsl.networks.models import atomic_write_bytes
-    from sarpdsl.errors import CertificationError
-    from sarpdsl.files import check_input_file
     src = check_input_file(args.certificate, "certificate file", CertificationError)
     out = Path(args.out) if args.out else src.with_suffix(".html")
     if args.out:  # before reading anything: one line, exit 2
