@@ -5,6 +5,8 @@ function that takes a spec takes a path to a ``.sarp`` file, the spec text, or a
 function that takes a model takes an ``nn.Sequential`` MLP or an ``nn.Module`` whose forward chains
 Linear layers and activations, in float32 or float64. Example (run by tests/test_api_names.py)::
 
+    from pathlib import Path
+
     import numpy as np
     import torch
 
@@ -18,15 +20,16 @@ Linear layers and activations, in float32 or float64. Example (run by tests/test
         over x in [-0.5, 0.5]
         ensure a_max
     '''
-    spec = sarpdsl.load_spec("specs/toy_box.sarp")       # a file; SPEC (the text) works the same
+    Path("limits.sarp").write_text(SPEC)
+    spec = sarpdsl.load_spec("limits.sarp")               # a SpecIR; the path or SPEC itself work as well
     torch.manual_seed(0)
     policy = sarpdsl.mlp(4, [16], 2)                      # or your own nn.Module
     states = np.random.default_rng(0).uniform(-0.5, 0.5, (256, 4))
-    result = sarpdsl.repair(SPEC, policy, None, states, progress=False)
+    result = sarpdsl.repair(spec, policy, None, states, progress=False)
     print("repair:", result.violations_before, "->", result.violations_after, "violating states")
-    cert = sarpdsl.certify(SPEC, result.policy, time_budget=10)
+    cert = sarpdsl.certify(spec, result.policy, time_budget=10)
     print("certify:", cert.verdict)                       # safe on the samples is not safe on the box
-    loop = sarpdsl.repair_until_certified(SPEC, policy, None, states, margin=0.02,
+    loop = sarpdsl.repair_until_certified("limits.sarp", policy, None, states, margin=0.02,
                                           certify_options={"time_budget": 10})
     print("repair until certified:", loop.certificate.verdict, "after", loop.rounds, "rounds")
 """
