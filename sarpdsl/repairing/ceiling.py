@@ -41,7 +41,9 @@ from sarpdsl.repairing.penalty import compile_penalty
 __all__ = ["ActionPolytope", "FeasibilityResult", "action_polytope", "feasibility"]
 
 _SHRINK = 1e-6  # project onto {G a <= h - shrink}: a converged projection is then strictly admissible
-_PROOF_SLACK = 1e-5  # a proof needs lower bound > tolerance + slack (float32 models, float64 bounds)
+# a proof needs lower bound > tolerance + slack·(1 + |bound|): the bounds are float64 maths on the
+# models' weights, the models run in float32 (rounding of order 1e-7 relative per layer)
+_PROOF_SLACK = 1e-4
 
 
 # ----------------------------------------------------------------------------- action polytope
@@ -570,7 +572,7 @@ def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: tor
         ub = make_backend("crown").upper(net, lower, upper)  # upper bound of -r over the box
     except Exception as exc:  # a model the compiler cannot express: no proof, said so
         return {"attempted": True, "method": "crown over the action box hull", "error": str(exc)}
-    proven = (ub < -(tolerance + _PROOF_SLACK)).any(axis=1)
+    proven = (ub < -(tolerance + _PROOF_SLACK * (1.0 + np.abs(ub)))).any(axis=1)
     for i in idx[proven]:
         status[i] = "proven_infeasible"
     return {"attempted": True, "method": "crown over the action box hull (a superset of the admissible actions)",
