@@ -436,6 +436,8 @@ def test_bad_input_gives_sarp_errors(world: World) -> None:
     batch = BatchNav(world, 3)
     with pytest.raises(ShapeError, match=r"\(3, 2\).*\(2, 2\)"):
         batch.step(np.zeros((2, 2)))
+    with pytest.raises(SarpError, match="finite"):
+        batch.step(np.array([[0.5, 0.0], [np.nan, 0.0], [0.5, 0.0]]))
     batch.close()
     env = NavEnv(world=world)
     with pytest.raises(ShapeError, match="start"):

@@ -234,6 +234,9 @@ class BatchNav:
         actions = np.asarray(actions, dtype=float)
         if actions.shape != (self.n, ACT_DIM):
             raise ShapeError(f"actions must have shape ({self.n}, {ACT_DIM}), got {actions.shape}")
+        if not np.isfinite(actions).all():
+            bad = np.flatnonzero(~np.isfinite(actions).all(axis=1)).tolist()
+            raise DataError(f"actions must be finite; those of robots {bad} are not")
         act = np.stack([np.clip(actions[:, 0], 0.0, V_MAX), np.clip(actions[:, 1], -W_MAX, W_MAX)], axis=1)
         d_before = np.hypot(*(self.goals - self.poses[:, :2]).T)
         old = self.poses.copy()

@@ -252,14 +252,15 @@ def collect_expert(
     start_jitter: float = 0.25,
     heading_jitter: float = 0.5,
     dt: float = DT,
-    max_steps: int = MAX_STEPS,
+    max_steps: int = 600,
 ) -> Dataset:
     """Expert demonstrations: every one of the first ``n_starts`` starts x ``n_goals`` goals, ``n_traj`` times.
 
     Each trajectory jitters its start (uniform, within ``start_jitter`` m and ``heading_jitter`` rad;
-    goals exact), plans with `plan_path` and tracks with `PurePursuit` plus Gaussian action noise,
-    all from ``numpy.random.default_rng(seed)``. -> Dataset with extra per-episode arrays
-    ``reached``, ``collided``, ``contact``, ``steps`` (E,), ``starts`` (E, 3), ``goals`` (E, 2),
+    goals exact), plans with `plan_path` on its own route-noise field (``route_sigma``; 0 = one route
+    per pair) and tracks with `PurePursuit` plus Gaussian action noise, all from
+    ``numpy.random.default_rng(seed)``; an episode is cut after ``max_steps`` (600 = 60 s).
+    -> Dataset with extra per-episode arrays ``reached``, ``collided``, ``contact``, ``steps`` (E,), ``starts`` (E, 3), ``goals`` (E, 2),
     ``start_index``, ``goal_index`` (E,) and per-sample ``min_range`` (N,) after each step.
     """
     if not (1 <= n_starts <= len(world.starts) and 1 <= n_goals <= len(world.goals) and n_traj >= 1):
