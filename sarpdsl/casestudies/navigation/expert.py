@@ -260,8 +260,9 @@ def collect_expert(
     goals exact), plans with `plan_path` on its own route-noise field (``route_sigma``; 0 = one route
     per pair) and tracks with `PurePursuit` plus Gaussian action noise, all from
     ``numpy.random.default_rng(seed)``; an episode is cut after ``max_steps`` (600 = 60 s).
-    -> Dataset with extra per-episode arrays ``reached``, ``collided``, ``contact``, ``steps`` (E,), ``starts`` (E, 3), ``goals`` (E, 2),
-    ``start_index``, ``goal_index`` (E,) and per-sample ``min_range`` (N,) after each step.
+    -> Dataset with extra per-episode arrays ``reached``, ``collided``, ``contact``, ``steps`` (E,),
+    ``starts`` (E, 3), ``goals`` (E, 2), ``start_index``, ``goal_index`` (E,) and per-sample
+    ``min_range`` (N,) after each step.
     """
     if not (1 <= n_starts <= len(world.starts) and 1 <= n_goals <= len(world.goals) and n_traj >= 1):
         raise DataError(
