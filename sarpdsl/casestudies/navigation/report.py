@@ -102,6 +102,25 @@ def _hist_plot(arrays: dict[str, Any], key: str, line: float | None, xlabel: str
     return figure_img(fig, title)
 
 
+def _ecdf_plot(arrays: dict[str, Any], key: str, line: float, xmax: float, xlabel: str, title: str) -> str:
+    """Fraction of samples with a value below x (log scale): the tail near the bound is what E counts."""
+    fig, ax = new_figure(5.6, 3.0)
+    for m in METHODS:
+        v = np.sort(np.asarray(arrays.get(m, {}).get(key, np.zeros(0))))
+        if v.size:
+            frac = np.arange(1, v.size + 1) / v.size
+            ax.step(v, frac, where="post", lw=1.1, label=m)
+    ax.axvline(line, color="k", ls="--", lw=1)
+    ax.set_xlim(0.0, xmax)
+    ax.set_yscale("log")
+    ax.set_ylim(1e-4, 1.0)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("fraction of samples below x")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7)
+    return figure_img(fig, title)
+
+
 def _sweep_plot(sweep: dict[str, Any]) -> str:
     fig, ax = new_figure(5.6, 3.2)
     pts = sweep.get("runs", [])
@@ -175,6 +194,8 @@ def render_html(report: dict[str, Any], world: Any, arrays: dict[str, Any]) -> s
         if m in arrays:
             parts.append(_map_plot(world, arrays[m], f"{m}"))
     parts += ["<h2>Distributions</h2>",
+              _ecdf_plot(arrays, "min_scan", 0.3, 1.5, "smallest ray reading (m)",
+                         "min-scan: fraction of samples below x"),
               _hist_plot(arrays, "min_scan", 0.3, "smallest ray reading (m)", "min-scan per sample"),
               _hist_plot(arrays, "v", 0.9, "commanded v (m/s)", "linear velocity per sample")]
     parts += ["<h2>Certification</h2>",
