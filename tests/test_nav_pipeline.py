@@ -50,7 +50,7 @@ def test_models_fold_normalisation_and_softmax() -> None:
     s = rng.uniform(0.12, 3.5, (800, 14))
     s[:, :4] = rng.normal(0, 5, (800, 4))
     act = np.stack([0.2 * s[:, 4] - 0.1 * s[:, 9], 0.1 * s[:, 3]], 1)
-    pol, _info = train_bc_policy(s, act, seed=0, config=FitConfig(hidden=(256, 256), max_epochs=30, patience=10),
+    pol, _info = train_bc_policy(s, act, seed=0, config=FitConfig(hidden=(256, 256), max_epochs=20, patience=10),
                                 groups=np.arange(800) // 40)
     assert [m.__class__.__name__ for m in pol] == ["Linear", "ReLU", "Linear", "ReLU", "Linear"]
     assert pol[0].out_features == 256 and pol[2].out_features == 256
@@ -174,3 +174,10 @@ def test_demo_bad_input_is_one_line(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-m", "sarpdsl", "demo", "prosthesis", "--world-seed", "1"],
                           cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+def test_eval_seed_must_not_be_the_training_task_seed(tmp_path: Path) -> None:
+    from sarpdsl.casestudies.navigation.settings import TRAIN_TASK_SEED
+
+    with pytest.raises(DataError, match="training tasks"):
+        NP.run_demo(tmp_path / "run", seed=3, eval_seed=TRAIN_TASK_SEED + 3, quick=True, progress=False)
