@@ -75,8 +75,9 @@ def main() -> int:
     onpolicy, onpolicy_info = NP.onpolicy_states(world, policy, st, args.seed)
     ms = dataclasses.replace(st.methods[args.method], loop_rounds=1)
     runs: list[dict[str, Any]] = []
-    for frac in args.fractions:
-        for k in range(args.per_level):
+    # replicate-major order: a run cut short still covers every accuracy level
+    for k in range(args.per_level):
+        for frac in args.fractions:
             t0, c0 = time.perf_counter(), time.process_time()
             sub_rng = np.random.default_rng([args.seed, 1000 + k, round(frac * 1e6)])
             n_sub = max(1, round(frac * pool_eps.size))
@@ -98,9 +99,19 @@ def main() -> int:
             })
             print(f"  frac {frac:g} #{k}: acc {acc['accuracy']:.3f} bal {acc['balanced_accuracy']:.3f}  "
                   f"GR {row['GR']:.1f} E {row['E']:.2f}  ({runs[-1]['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+            _write(args, runs, ms, st, test_eps, in_test, y_test, onpolicy_info, t_all, c_all, load0)
+    _write(args, runs, ms, st, test_eps, in_test, y_test, onpolicy_info, t_all, c_all, load0, final=True)
+    return 0
+
+
+def _write(args: argparse.Namespace, runs: list[dict[str, Any]], ms: Any, st: Any, test_eps: set[int],
+           in_test: np.ndarray, y_test: np.ndarray, onpolicy_info: dict[str, Any], t_all: float, c_all: float,
+           load0: list[float], final: bool = False) -> None:
     levels = []
     for frac in args.fractions:
         r = [x for x in runs if x["fraction"] == frac]
+        if not r:
+            continue
         levels.append({"fraction": frac, **{f"{k}_mean": float(np.mean([x[k] for x in r]))
                                             for k in ("accuracy", "balanced_accuracy", "GR", "E")},
                        **{f"{k}_min": float(np.min([x[k] for x in r])) for k in ("GR", "E")}})
@@ -115,6 +126,7 @@ def main() -> int:
         "levels": levels,
         "onpolicy_repair_states": onpolicy_info,
         "runs": runs,
+        "complete": final,
         "wall_s": time.perf_counter() - t_all,
         "cpu_s": time.process_time() - c_all,
         "loadavg_before": load0,
@@ -123,10 +135,11 @@ def main() -> int:
         "provenance": provenance(config),
     }
     atomic_write_bytes(Path(args.json), json.dumps(result, indent=1, default=float).encode())
-    print(f"wrote {args.json}")
-    for lv in levels:
-        print(f"  fraction {lv['fraction']:g}: accuracy {lv['accuracy_mean']:.3f}  GR {lv['GR_mean']:.1f}  E {lv['E_mean']:.2f}")
-    return 0
+    if final:
+        print(f"wrote {args.json}")
+        for lv in levels:
+            print(f"  fraction {lv['fraction']:g}: accuracy {lv['accuracy_mean']:.3f}  GR {lv['GR_mean']:.1f}  "
+                  f"E {lv['E_mean']:.2f}")
 
 
 if __name__ == "__main__":

@@ -10,8 +10,9 @@ models, no repairs cached). With ``--variants`` every seed also gets
 * ``untuned_eval``: the same DIR rerun with ``--eval-seed UNTUNED`` (data, models and repairs come
   from the cache; only the evaluation and certification are redone) -- an eval seed never used
   while choosing the settings;
-* ``world1`` / ``world2``: cold runs with ``--world-seed 1`` / ``2`` (moved clutter), evaluated with
-  the untuned eval seed.
+* ``world1`` / ``world2``: the same DIR rerun with ``--world-seed 1`` / ``2``: the policies trained
+  and repaired in the canonical world, evaluated (untuned eval seed) and certified in a world
+  whose clutter is moved (generalisation; data, models and repairs from the cache).
 
 Writes ``benchmarks/results/bench_nav_demo.json`` (or ``--json``): wall and CPU seconds per run and
 stage, the machine's load average before and after, the Table I analogue of every run next to the
@@ -72,6 +73,7 @@ def _digest(report: dict[str, Any]) -> dict[str, Any]:
 
 
 def _run(out: Path, seed: int, eval_seed: int, world_seed: int, cold: bool) -> dict[str, Any]:
+    """One ``run_demo`` (training world: the canonical one); ``cold`` deletes ``out`` first."""
     if cold and out.exists():
         shutil.rmtree(out)
     load0 = _loadavg()
@@ -131,18 +133,23 @@ def main() -> int:
         plan = [("canonical", base / "world0", TUNE_EVAL_SEED, 0, True)]
         if args.variants:
             plan += [("untuned_eval", base / "world0", UNTUNED_EVAL_SEED, 0, False),
-                     ("world1", base / "world1", UNTUNED_EVAL_SEED, 1, True),
-                     ("world2", base / "world2", UNTUNED_EVAL_SEED, 2, True)]
+                     ("world1", base / "world0", UNTUNED_EVAL_SEED, 1, False),
+                     ("world2", base / "world0", UNTUNED_EVAL_SEED, 2, False)]
         for variant, out, ev, ws, cold in plan:
             print(f"== seed {seed}: {variant}", file=sys.stderr, flush=True)
             runs.append({"variant": variant, **_run(out, seed, ev, ws, cold)})
+            _write(args, runs)  # after every run: a long benchmark keeps what it finished
+    return 0
+
+
+def _write(args: argparse.Namespace, runs: list[dict[str, Any]]) -> None:
     cold_walls = [r["wall_s"] for r in runs if r["cold"]]
     config = {"seeds": args.seeds, "variants": args.variants, "tune_eval_seed": TUNE_EVAL_SEED,
               "untuned_eval_seed": UNTUNED_EVAL_SEED, "settings": DEFAULT.to_json(), "torch_threads": 1}
     result = {
         "benchmark": "bench_nav_demo",
-        "what": "sarp demo navigation (full scale): data + models + 3 repairs + closed-loop evaluation of 4 policies on "
-                "200 test trajectories + certification + report",
+        "what": "sarp demo navigation (full scale): data + models + 5 repaired rows (6 repairs: the loop row repairs "
+                "twice) + closed-loop evaluation of 6 policies on 200 test trajectories + certification + report",
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": {"nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
                     "note": "shared machine: other jobs ran at the same time (see loadavg_before/after)"},
@@ -156,8 +163,7 @@ def main() -> int:
     }
     path = Path(args.json)
     atomic_write_bytes(path, json.dumps(result, indent=1, default=float).encode())
-    print(f"wrote {path}; cold wall {', '.join(f'{w:.0f}' for w in cold_walls)} s (budget {BUDGET_S:.0f} s)")
-    return 0
+    print(f"wrote {path}; cold wall {', '.join(f'{w:.0f}' for w in cold_walls)} s (budget {BUDGET_S:.0f} s)", flush=True)
 
 
 if __name__ == "__main__":

@@ -605,14 +605,17 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
 # the demo
 
 
-def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world_seed: int = 0, quick: bool = False,
-             settings: NavSettings | None = None, methods: tuple[str, ...] = METHODS,
-             progress: bool = True) -> dict[str, Any]:
+def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world_seed: int = 0,
+             train_world_seed: int = 0, quick: bool = False, settings: NavSettings | None = None,
+             methods: tuple[str, ...] = METHODS, progress: bool = True) -> dict[str, Any]:
     """The whole case study; writes ``report.json``, ``report.html`` and the models into ``out_dir``.
 
     ``seed``: data collection, training and repair; ``eval_seed``: the test tasks (and the
-    evaluation's sensor noise); ``world_seed``: the clutter layout (0 = canonical). Intermediate
-    results are cached in ``out_dir/.work``. -> the report dict.
+    evaluation's sensor noise); ``world_seed``: the clutter layout the test trajectories run in
+    (0 = canonical; another seed moves the clutter, a generalisation test); ``train_world_seed``:
+    the layout the data are collected in (and the on-policy repair states), default the canonical
+    one. Intermediate results are cached in ``out_dir/.work`` (a rerun with another eval or world
+    seed reuses data, models and repairs). -> the report dict.
     """
     from sarpdsl.casestudies.navigation.report import REPORT_FORMAT, accuracy_sweep_path, write_report
     from sarpdsl.casestudies.navigation.world import build_world
@@ -623,7 +626,8 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     for m in methods:
         if m not in METHODS:
             raise DataError(f"unknown navigation method {m!r}; expected one of {', '.join(METHODS)}")
-    for name, v in (("seed", seed), ("eval_seed", eval_seed), ("world_seed", world_seed)):
+    for name, v in (("seed", seed), ("eval_seed", eval_seed), ("world_seed", world_seed),
+                    ("train_world_seed", train_world_seed)):
         if int(v) < 0:
             raise DataError(f"{name} must be >= 0, got {v}")
     if eval_seed == TRAIN_TASK_SEED + seed:
@@ -640,10 +644,11 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     torch.set_num_threads(1)
     t_all = _timed()
     timing: dict[str, Any] = {}
-    world = build_world(world_seed)
+    train_world = build_world(train_world_seed)
+    world = train_world if world_seed == train_world_seed else build_world(world_seed)
 
     t = _timed()
-    data = collect_data(world, st, seed, cache_dir=work, progress=progress)
+    data = collect_data(train_world, st, seed, cache_dir=work, progress=progress)
     timing["data"] = _since(t) | {"from_cache": data["info"]["from_cache"]}
     t = _timed()
     policy, predictor, model_info = train_models(data, st, seed, cache_dir=work, progress=progress)
@@ -660,7 +665,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
         t = _timed()
         _progress(f"rolling out the original policy on {st.onpolicy_tasks} training tasks (on-policy repair states) ...",
                   progress)
-        onpolicy, onpolicy_info = onpolicy_states(world, policy, st, seed)
+        onpolicy, onpolicy_info = onpolicy_states(train_world, policy, st, seed)
         timing["onpolicy_states"] = _since(t)
     for m in methods:
         if m == "original":
@@ -724,8 +729,9 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     timing["total"] = _since(t_all)
     timing["load_avg"] = list(__import__("os").getloadavg())
     config = {
-        "seed": seed, "eval_seed": eval_seed, "world_seed": world_seed, "quick": quick, "methods": list(methods),
-        "settings": st.to_json(), "collision_distance_m": COLLISION_DISTANCE, "world": world.describe(),
+        "seed": seed, "eval_seed": eval_seed, "world_seed": world_seed, "train_world_seed": train_world_seed,
+        "quick": quick, "methods": list(methods), "settings": st.to_json(), "collision_distance_m": COLLISION_DISTANCE,
+        "world": world.describe(), "train_world": train_world.describe(),
     }
     report: dict[str, Any] = {
         "format": REPORT_FORMAT,

@@ -173,7 +173,8 @@ def render_html(report: dict[str, Any], world: Any, arrays: dict[str, Any]) -> s
     cfg = report["config"]
     parts = [
         "<h1>Navigation case study: SARP on a pybullet hospital floor</h1>",
-        f"<p>World seed {esc(cfg['world_seed'])}, training seed {esc(cfg['seed'])}, evaluation seed "
+        f"<p>Test world seed {esc(cfg['world_seed'])} (data collected in world {esc(cfg.get('train_world_seed', 0))}), "
+        f"training seed {esc(cfg['seed'])}, evaluation seed "
         f"{esc(cfg['eval_seed'])}; {esc(report['table']['original']['n_trajectories'])} test trajectories.</p>",
     ]
     if cfg.get("quick"):

@@ -24,7 +24,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-seed", type=int, default=None, metavar="N",
                         help="navigation: seed of the 200 test tasks and the evaluation's sensor noise (default 1000)")
     parser.add_argument("--world-seed", type=int, default=None, metavar="N",
-                        help="navigation: clutter layout (0 = the canonical world, default)")
+                        help="navigation: clutter layout of the test trajectories (0 = the canonical world, default; "
+                             "other seeds move the clutter: a generalisation test)")
+    parser.add_argument("--train-world-seed", type=int, default=None, metavar="N",
+                        help="navigation: clutter layout the data are collected in (default 0, the canonical world)")
     parser.add_argument("--eval-data", metavar="DIR", default=None,
                         help="a folder with your own walk: dankle_test.npy (T,1), dfemur_dtibia_test.npy (T,4), "
                              "force_test.npy (T,4); scored with the same metrics and certified")
@@ -44,8 +47,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.study == "navigation":
         return _run_navigation(args)
-    if args.eval_seed is not None or args.world_seed is not None:
-        raise DataError("--eval-seed and --world-seed apply to the navigation study only")
+    if args.eval_seed is not None or args.world_seed is not None or args.train_world_seed is not None:
+        raise DataError("--eval-seed, --world-seed and --train-world-seed apply to the navigation study only")
     from sarpdsl.casestudies.prosthesis import CASES, run_demo
 
     out = Path(args.out) if args.out else Path("runs") / f"prosthesis-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
@@ -85,9 +88,10 @@ def _run_navigation(args: argparse.Namespace) -> int:
 
     eval_seed = 1000 if args.eval_seed is None else args.eval_seed
     world_seed = 0 if args.world_seed is None else args.world_seed
+    train_world_seed = 0 if args.train_world_seed is None else args.train_world_seed
     try:
-        report = run_demo(out, seed=args.seed, eval_seed=eval_seed, world_seed=world_seed, quick=args.quick,
-                          progress=not args.no_progress)
+        report = run_demo(out, seed=args.seed, eval_seed=eval_seed, world_seed=world_seed,
+                          train_world_seed=train_world_seed, quick=args.quick, progress=not args.no_progress)
     except KeyboardInterrupt:
         print(f"interrupted: no report written; rerun the same command (--out {out}) to reuse the cached stages",
               file=sys.stderr)
