@@ -193,3 +193,17 @@ def test_recheck_flags_a_lowered_bound_and_needs_samples_for_local_domains() -> 
     assert not recheck_certificate(Certificate.from_json(copy.deepcopy(d)), spec, policy, None, samples=moved).ok
     d["constraints"][0]["upper_bound"] = -5.0  # claims a tighter bound than its own proof leaves
     assert not recheck_certificate(Certificate.from_json(d), spec, policy, None, samples=samples).ok
+
+
+def test_recheck_proves_root_boxes_when_no_proofs_are_recorded() -> None:
+    """A certificate without proof leaves (version 1) is re-proved from scratch: true claims pass, false ones fail."""
+    layout, a, lo, hi, policy = _planted()
+    spec = toy_spec(layout, [constraint("a", a, "<=", 1.6)], lower=lo, upper=hi)
+    d = json.loads(certify(spec, policy, None, time_budget=5, backend="crown-ibp").dumps())
+    d["constraints"][0]["proofs"] = []
+    rep = recheck_certificate(Certificate.from_json(copy.deepcopy(d)), spec, policy, None)
+    assert rep.ok and "from scratch" in rep.lines()[0]
+    false_spec = toy_spec(layout, [constraint("a", a, "<=", 1.4)], lower=lo, upper=hi)  # max is 1.5
+    d["constraints"][0]["threshold"] = 1.4  # the tamperer edits the threshold consistently (toy specs share a hash)
+    d["constraints"][0]["upper_bound"] = 1.3
+    assert not recheck_certificate(Certificate.from_json(d), false_spec, policy, None).ok
