@@ -48,7 +48,12 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from sarpdsl.casestudies.prosthesis import load_windows, train_models  # noqa: E402
-from sarpdsl.certification.alpha import DEFAULT_ITERATIONS, DEFAULT_LR, NativeAlphaCrown  # noqa: E402
+from sarpdsl.certification.alpha import (  # noqa: E402
+    DEFAULT_INTERMEDIATE,
+    DEFAULT_ITERATIONS,
+    DEFAULT_LR,
+    NativeAlphaCrown,
+)
 from sarpdsl.certification.backend import Backend, BoundPropagationBackend, NativeCrown  # noqa: E402
 from sarpdsl.certification.compiler import CompiledNet, compile_spec  # noqa: E402
 from sarpdsl.language.spec import load_spec  # noqa: E402
@@ -178,16 +183,18 @@ def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[
                                     "points_per_box": 2000}
         engines: list[tuple[str, Backend]] = [
             ("crown (native)", NativeCrown()),
-            (f"alpha-crown (native, {DEFAULT_ITERATIONS} it, lr {DEFAULT_LR})", NativeAlphaCrown()),
-            (f"alpha-crown (native, {DEFAULT_ITERATIONS} it, lr {DEFAULT_LR}, intermediate)",
-             NativeAlphaCrown(intermediate=True)),
+            (f"alpha-crown (native, {DEFAULT_ITERATIONS} it, lr {DEFAULT_LR}, final layer only)",
+             NativeAlphaCrown(intermediate=False)),
+            (f"alpha-crown (native defaults: {DEFAULT_ITERATIONS} it, lr {DEFAULT_LR}, intermediate)",
+             NativeAlphaCrown()),
+            ("alpha-crown (native, 20 it, lr 0.5, intermediate)", NativeAlphaCrown(iterations=20)),
         ]
         if n == 64:
             engines += [("alpha-crown-bp (library)", BoundPropagationBackend("alpha-crown")),
                         ("crown-bp (library)", BoundPropagationBackend("crown"))]
         crown = None
         for name, be in engines:
-            if n == 1024 and "intermediate" in name and args.skip_1024_intermediate:
+            if n == 1024 and ("20 it" in name or ("intermediate" in name and args.skip_1024_intermediate)):
                 continue
             print(f"[engines] {n} boxes: {name} (load {_load()}) ...", flush=True)
             ub, t = measure(be, net, lo, hi)
@@ -203,7 +210,7 @@ def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[
 
 def part_sweep(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
     thr = net.thresholds[0]
-    lo, hi, how = boxes(spec, 64)
+    lo, hi, _ = boxes(spec, 64)
     lo, hi = lo[:16], hi[:16]
     crown = NativeCrown().upper(net, lo, hi)
     rows = []
@@ -280,7 +287,8 @@ def main() -> int:
         "units": "bounds in force units: raw output + threshold (49.9 = 50 - margin 0.1); proved = bound <= 49.9 - 1e-6",
         "machine": {"nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(), "load_start": _load()},
         "provenance": provenance({"seed": args.seed, "threads": args.threads, "parts": args.parts,
-                                  "alpha_defaults": {"iterations": DEFAULT_ITERATIONS, "lr": DEFAULT_LR}}),
+                                  "alpha_defaults": {"iterations": DEFAULT_ITERATIONS, "lr": DEFAULT_LR,
+                                                     "intermediate": DEFAULT_INTERMEDIATE}}),
         "command": " ".join([".venv/bin/python", "benchmarks/bench_alpha.py", *sys.argv[1:]]),
         "auto_lirpa": "not run: auto_LiRPA is not installed here (not a dependency); the issue's numbers for it "
                       "were measured on other models and are not comparable to these",

@@ -211,7 +211,7 @@ def test_certify_passes_alpha_options_and_records_them() -> None:
     cert = certify(spec, policy, None, backend="alpha-crown", alpha_iterations=3, alpha_lr=0.2, time_budget=1.0)
     assert cert.verdict == "HOLDS"
     assert cert.provenance["config"]["alpha"] == {"escalation": "alpha-crown", "alpha_iterations": 3, "alpha_lr": 0.2,
-                                                  "alpha_intermediate": False}
+                                                  "alpha_intermediate": True}
     for bad in ({"alpha_iterations": -2}, {"alpha_lr": -1.0}, {"escalation": "magic"}):
         with pytest.raises(CertificationError):
             certify(spec, policy, None, **bad)  # type: ignore[arg-type]

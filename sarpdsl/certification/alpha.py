@@ -42,11 +42,13 @@ from sarpdsl.errors import CertificationError
 
 __all__ = ["NativeAlphaCrown", "DEFAULT_ITERATIONS", "DEFAULT_LR", "DEFAULT_INTERMEDIATE", "DEFAULT_MEMORY_BYTES"]
 
-# chosen by measurement on the prosthesis full-observation graph (benchmarks/bench_alpha.py)
-DEFAULT_ITERATIONS = 20
+# chosen by measurement on the prosthesis full-observation graph (benchmarks/results/bench_alpha_sweep.json):
+# lr 0.5 is best at every iteration count; the intermediate layers give most of the gain (5 steps with
+# them beat 40 without); 10 -> 20 steps gains 0.016 in the mean bound for 1.7x the time
+DEFAULT_ITERATIONS = 10
 DEFAULT_LR = 0.5
 DEFAULT_LR_DECAY = 0.98
-DEFAULT_INTERMEDIATE = False
+DEFAULT_INTERMEDIATE = True
 DEFAULT_MEMORY_BYTES = 1_500_000_000
 # bytes per (box, row, neuron) entry of one backward pass: α, its gradient and two Adam moments,
 # and the tensors autograd keeps per layer (coefficients, clamped parts, relaxed products)
@@ -115,7 +117,7 @@ class NativeAlphaCrown(Backend):
 
     iterations: projected Adam steps (0 gives CROWN); lr: Adam step size on α (decayed by
     ``lr_decay`` per step); intermediate: also optimise every hidden layer's bounds (about
-    3x the cost); memory_bytes: budget for one chunk of boxes (the chunk size is derived
+    2-3x the cost, and most of the gain); memory_bytes: budget for one chunk of boxes (the chunk size is derived
     from it; at least one box is always processed); search_dtype: precision of the search
     for α (float32 halves its cost; the reported bound is always re-evaluated in float64 at
     the slopes found, and any slopes in [0, 1] give a sound bound); intersect_crown: take the

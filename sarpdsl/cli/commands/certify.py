@@ -36,11 +36,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="bound backend: auto (default), ibp, crown, alpha-crown, crown-ibp, best, "
                         "crown-bp or alpha-crown-bp (the library's CROWN / alpha-CROWN)")
     p.add_argument("--alpha-iterations", type=int, default=None, metavar="N",
-                   help="projected Adam steps of the native alpha-CROWN (default 20; 0 = CROWN)")
+                   help="projected Adam steps of the native alpha-CROWN (default 10; 0 = CROWN)")
     p.add_argument("--alpha-lr", type=float, default=None, metavar="LR",
                    help="step size of the native alpha-CROWN's slopes (default 0.5)")
-    p.add_argument("--alpha-intermediate", action="store_true",
-                   help="native alpha-CROWN also optimises the hidden layers' bounds (tighter, ~3x slower)")
+    p.add_argument("--alpha-intermediate", action=argparse.BooleanOptionalAction, default=None,
+                   help="native alpha-CROWN also optimises the hidden layers' bounds (default on; "
+                        "--no-alpha-intermediate: final layer only, about 2-3x faster, looser)")
     p.add_argument("--margin", type=float, default=1e-6, help="HOLDS requires upper bound <= threshold - margin (default 1e-6)")
     p.add_argument("--time-budget", type=float, default=None,
                    help="seconds for bounding, falsification and splitting per box chunk (default 60; "
@@ -179,8 +180,8 @@ def run(args: argparse.Namespace) -> int:
         if not (math.isfinite(args.alpha_lr) and args.alpha_lr > 0):
             raise DataError(f"--alpha-lr must be a positive number, got {args.alpha_lr!r}")
         options["alpha_lr"] = args.alpha_lr
-    if args.alpha_intermediate:
-        options["alpha_intermediate"] = True
+    if args.alpha_intermediate is not None:
+        options["alpha_intermediate"] = args.alpha_intermediate
     executor = make_executor(args.scheduler)
     try:
         cert = certify(
