@@ -56,6 +56,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed for falsification and sampling (default 0)")
     p.add_argument("--semantics", choices=("float32", "float64"), default="float32",
                    help="arithmetic the verdicts cover: float32 inference (default) or float64")  # fmt: skip
+    p.add_argument("--split", choices=("auto", "input", "relu"), default="auto",
+                   help="what decides boxes the root bounds leave open: auto (input splitting for <= 4 input dims, "
+                        "ReLU-split branch and bound on other ReLU nets), input (cutoff MILP + input splitting) "
+                        "or relu (default auto)")  # fmt: skip
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:8786) to farm boxes out to")
     p.add_argument("--no-html", action="store_true", help="write only certificate.json")
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
@@ -179,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
     warn_unused_samples(spec, args.samples)
     from sarpdsl.certification import certify
     options: dict[str, Any] = {"backend": args.backend, "margin": args.margin, "seed": args.seed,
-                               "semantics": args.semantics}
+                               "semantics": args.semantics, "split": args.split}
     if args.time_budget is not None:
         options["time_budget"] = args.time_budget
     if args.max_depth is not None:
