@@ -323,6 +323,27 @@ def test_certify_progress_on_stderr_and_no_progress(files: dict[str, Path], caps
     assert "certify: " not in capsys.readouterr().err
 
 
+def test_certify_progress_heartbeat_while_a_chunk_works() -> None:
+    import io
+    import time as _time
+
+    from sarpdsl.certification.progress import ChunkProgress
+    from sarpdsl.certification.queue import InProcessExecutor
+
+    class R:
+        verdict = "HOLDS"
+
+    stream = io.StringIO()
+    tracker = ChunkProgress([3, 2], stream=stream)
+    with tracker.heartbeat(0.05):
+        InProcessExecutor().map(lambda n: (_time.sleep(0.3), [R()] * n)[1], [3, 2], on_result=tracker)
+    lines = stream.getvalue().splitlines()
+    assert any("(chunk 1/2 running, " in x and x.startswith("certify: 0/5 boxes") for x in lines), lines
+    assert any(x.startswith("certify: 3/5 boxes (chunk 1/2, ") for x in lines), lines
+    assert lines[-1].startswith("certify: 5/5 boxes (chunk 2/2, ")
+    assert "5 HOLDS, 0 VIOLATED, 0 UNKNOWN" in stream.getvalue()
+
+
 # ----------------------------------------------------------------------------- stdout carries only results
 
 

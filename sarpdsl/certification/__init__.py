@@ -204,7 +204,9 @@ def certify(
         n_cons = sum(len(p[1]) for p in plans)
         print(start_line(total_boxes, len(jobs), names, n_cons, float(time_budget)), file=sys.stderr, flush=True)
     if progress and accepts_on_result(runner):
-        results = runner.map(run_chunk, jobs, on_result=ChunkProgress([j[1].shape[0] for j in jobs]))  # type: ignore[call-arg]
+        tracker = ChunkProgress([j[1].shape[0] for j in jobs])
+        with tracker.heartbeat():
+            results = runner.map(run_chunk, jobs, on_result=tracker)  # type: ignore[call-arg]
     else:
         results = runner.map(run_chunk, jobs)
         if progress:

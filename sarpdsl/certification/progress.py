@@ -5,23 +5,29 @@ of root boxes (``chunk_size`` boxes each), e.g.
 
     certify: 200 root boxes in 4 chunks (domain `local`), 1 constraint, time budget 60 s
     certify: 64/200 boxes (chunk 1/4, 12.3 s): 62 HOLDS, 1 VIOLATED, 1 UNKNOWN
+    certify: 64/200 boxes (chunk 2/4 running, 27.3 s): 62 HOLDS, 1 VIOLATED, 1 UNKNOWN
+
+(the last kind every `HEARTBEAT_S` seconds while a chunk is still working).
 
 Counts are over (root box, constraint) pairs. Stdout is never used (it carries results only).
-The executors in `certification.queue` call `ChunkProgress` as each chunk finishes (in any
-order on a Dask cluster); an executor whose ``map`` has no ``on_result`` gets one line at the end.
+The executors in `certification.queue` call `ChunkProgress` for each chunk in chunk order
+(also on a Dask cluster); an executor whose ``map`` has no ``on_result`` gets one line at the end.
 """
 
 from __future__ import annotations
 
 import inspect
 import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any, TextIO
 
 __all__ = ["ChunkProgress", "accepts_on_result", "start_line", "counts_line"]
 
 VERDICTS = ("HOLDS", "VIOLATED", "UNKNOWN")
+HEARTBEAT_S = 15.0  # seconds between "still running" lines while a chunk works
 
 
 def start_line(total_boxes: int, n_chunks: int, domains: Sequence[str], n_constraints: int, time_budget: float) -> str:
@@ -53,6 +59,29 @@ class ChunkProgress:
         self.done_chunks = 0
         self.counts = dict.fromkeys(VERDICTS, 0)
         self.t0 = time.perf_counter()
+
+    @contextmanager
+    def heartbeat(self, interval: float | None = None) -> Iterator[None]:
+        """While the block runs, a line every ``interval`` seconds (default `HEARTBEAT_S`): a chunk of
+        hard boxes can take the whole budget, and silence for a minute looks like a hang."""
+        every = HEARTBEAT_S if interval is None else interval
+        stop = threading.Event()
+
+        def beat() -> None:
+            while not stop.wait(every):
+                if self.done_chunks >= len(self.boxes):
+                    return
+                line = counts_line(self.done_boxes, self.total, self.counts, time.perf_counter() - self.t0,
+                                   f"{min(self.done_chunks + 1, len(self.boxes))}/{len(self.boxes)} running")
+                print(line, file=self.stream if self.stream is not None else sys.stderr, flush=True)
+
+        thread = threading.Thread(target=beat, name="certify-progress", daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
 
     def __call__(self, index: int, results: Sequence[Any]) -> None:
         self.done_boxes += self.boxes[index]
