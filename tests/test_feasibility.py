@@ -184,3 +184,27 @@ def test_action_only_spec_is_decided_by_the_projection_alone() -> None:
     assert res.witnessed.all()
     w = res.witness
     assert np.all(np.abs(np.diff(w, axis=1)) <= 0.2) and np.all(np.abs(w) <= 1) and np.all(w.max(axis=1) >= 0.5)
+
+
+def test_proofs_are_sound_against_dense_sampling_on_a_relu_predictor() -> None:
+    from sarpdsl.networks.models import mlp
+
+    torch.manual_seed(3)
+    pred = mlp(2, [16, 16], 1)
+    with torch.no_grad():
+        pred[0].weight.mul_(3.0)
+        pred[-1].weight.mul_(3.0)
+    s = np.linspace(-3, 3, 41)[:, None]
+    grid = torch.linspace(-1, 1, 20001)
+    with torch.no_grad():
+        z = torch.stack([pred(torch.stack([torch.full_like(grid, float(v)), grid], 1))[:, 0] for v in s[:, 0]])
+    limit = round(float(z.min(dim=1).values.median()), 3)  # about half of the states are infeasible
+    spec = parse_spec(LINEAR.replace("z <= 1", f"z <= {limit}"), "relu.sarp")
+    res = feasibility(spec, pred, s, restarts=3, steps=150, seed=0)
+    feasible_somewhere = (z <= limit).any(dim=1).numpy()
+    proven = res.status == "proven_infeasible"
+    assert not np.any(proven & feasible_somewhere)  # a proof is never wrong
+    assert not np.any(res.witnessed & ~feasible_somewhere)  # nor is a witness
+    assert proven.any() and res.witnessed.any()  # the toy has both kinds
+    # the search finds (almost) every state the dense grid says is feasible
+    assert int((feasible_somewhere & ~res.witnessed).sum()) <= 2

@@ -16,7 +16,8 @@ Every reported witness is re-checked on the real models and the spec's own resid
 a state without one is "no witness found after R restarts", which is an *upper bound* on
 what repair can reach there, not a proof. A state is "proven_infeasible" only when a sound
 bound (the certification compiler + CROWN backend) shows that some residual is > tolerance
-for every action in the box hull of ``P`` (a superset of the admissible actions).
+for every action in the box hull of ``P`` (a superset of the admissible actions), bisected
+into at most ``proof_boxes`` boxes (a residual may differ from box to box).
 """
 
 from __future__ import annotations
@@ -327,6 +328,7 @@ def feasibility(
     tolerance: float = 0.0,
     binding_tol: float = 1e-3,
     prove: bool = True,
+    proof_boxes: int = 64,
     weights: Mapping[str, float] | None = None,
 ) -> FeasibilityResult:
     """Search, for each state, an admissible action satisfying the spec through ``predictor``.
@@ -342,7 +344,9 @@ def feasibility(
     constraint, e.g. ``aims={"pressure_limit": 1.0}`` for witnesses with room to spare (a
     witness still only needs residual <= tolerance). A state's search
     stops at its first witness. ``time_budget`` (s): stop starting new restarts after it.
-    ``prove``: try to prove the remaining states infeasible (needs the certify extra).
+    ``prove``: try to prove the remaining states infeasible (needs the certify extra): CROWN
+    bounds over the box hull of the admissible actions, bisected into at most ``proof_boxes``
+    boxes per state; a state is proven when some residual is > tolerance on each box.
     Returns a `FeasibilityResult`; its ``witness`` rows are verified with the real models.
     """
     t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
@@ -489,7 +493,7 @@ def feasibility(
         binding.append(bind)
     proof_info: dict[str, Any] = {"attempted": False}
     if prove and not bool(witnessed.all()):
-        proof_info = _prove(spec, predictor, s, ~witnessed, poly, tolerance, status)
+        proof_info = _prove(spec, predictor, s, ~witnessed, poly, tolerance, status, max(1, int(proof_boxes)))
     witness = best_a.double().numpy().copy()
     witness[~witnessed.numpy()] = np.nan
     info = {
@@ -534,7 +538,7 @@ def _remap(e: Expr, shift_from: int, by: int) -> Expr:
 
 
 def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: torch.Tensor, poly: ActionPolytope,
-           tolerance: float, status: np.ndarray) -> dict[str, Any]:
+           tolerance: float, status: np.ndarray, max_boxes: int = 64) -> dict[str, Any]:
     """Mark states "proven_infeasible" where a sound bound shows some residual > tolerance on the whole box.
 
     The action becomes an input: state' = concat(s, a) (Ds + Da), the "policy" copies a out of it,
@@ -563,17 +567,41 @@ def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: tor
         for c in spec.constraints
     ]
     t0 = time.perf_counter()
+    method = (f"CROWN over the action box hull (a superset of the admissible actions), bisected up to "
+              f"{max_boxes} boxes per state")
+    idx = torch.nonzero(todo).numpy().flatten()
     try:
         net = compile_constraints(lay2, copy_a, predictor, negated)
-        idx = torch.nonzero(todo).numpy().flatten()
+        backend = make_backend("crown")
         sn = s[idx].double().numpy()
-        lower = np.concatenate([sn, np.broadcast_to(poly.lower, (idx.size, da))], 1)
-        upper = np.concatenate([sn, np.broadcast_to(poly.upper, (idx.size, da))], 1)
-        ub = make_backend("crown").upper(net, lower, upper)  # upper bound of -r over the box
+        # open boxes: (state row, action lower, action upper); a box is refuted when some residual
+        # is > tolerance on all of it; a state is proven when every box of a cover is refuted
+        owner = np.arange(idx.size)
+        lo = np.broadcast_to(poly.lower, (idx.size, da)).copy()
+        hi = np.broadcast_to(poly.upper, (idx.size, da)).copy()
+        used = np.ones(idx.size, dtype=np.int64)
+        failed = np.zeros(idx.size, dtype=bool)
+        while owner.size:
+            ub = backend.upper(net, np.concatenate([sn[owner], lo], 1), np.concatenate([sn[owner], hi], 1))
+            refuted = (ub < -(tolerance + _PROOF_SLACK * (1.0 + np.abs(ub)))).any(axis=1)
+            owner, lo, hi = owner[~refuted], lo[~refuted], hi[~refuted]
+            over = used[owner] * 2 > max_boxes
+            failed[owner[over]] = True
+            keep = ~over & ~failed[owner]
+            owner, lo, hi = owner[keep], lo[keep], hi[keep]
+            if not owner.size:
+                break
+            dim = np.argmax(hi - lo, axis=1)  # bisect the widest action coordinate
+            mid = 0.5 * (lo[np.arange(owner.size), dim] + hi[np.arange(owner.size), dim])
+            lo2, hi1 = lo.copy(), hi.copy()
+            hi1[np.arange(owner.size), dim] = mid
+            lo2[np.arange(owner.size), dim] = mid
+            np.add.at(used, owner, 1)
+            owner, lo, hi = np.concatenate([owner, owner]), np.concatenate([lo, lo2]), np.concatenate([hi1, hi])
     except Exception as exc:  # a model the compiler cannot express: no proof, said so
-        return {"attempted": True, "method": "crown over the action box hull", "error": str(exc)}
-    proven = (ub < -(tolerance + _PROOF_SLACK * (1.0 + np.abs(ub)))).any(axis=1)
+        return {"attempted": True, "method": method, "error": str(exc)}
+    proven = ~failed
     for i in idx[proven]:
         status[i] = "proven_infeasible"
-    return {"attempted": True, "method": "crown over the action box hull (a superset of the admissible actions)",
-            "states": int(idx.size), "proven": int(proven.sum()), "time_s": time.perf_counter() - t0}
+    return {"attempted": True, "method": method, "states": int(idx.size), "proven": int(proven.sum()),
+            "time_s": time.perf_counter() - t0}
