@@ -17,6 +17,7 @@ For each seed: the case-study models (`prosthesis.train_models("full")`, cached)
    * ``targets_witnessed_only_w10`` (only with ``--configs``): plus weight 10 on both guards;
    * ``targets_witnessed_only_pgd`` (only with ``--configs``): plus margins pressure 2, range 1 deg,
      rate 0.5 deg and PGD worst cases within ± 2 x the estimated sensor noise (fixed before running);
+   * ``witnessed_only_pgd`` (only with ``--configs``): the same without targets (the targets' share);
    scored on the validation walk with `sarpdsl.repairing.metrics.evaluate` (guarded spec):
    E, E_witnessed (E over the originally unsafe validation windows that have a witness),
    newly unsafe, SE_action, and the plans' jaggedness / range. The validation walk is split in
@@ -58,7 +59,7 @@ ROOT = Path(__file__).resolve().parent.parent
 GUARDED = ROOT / "specs" / "prosthesis_pressure_full_guarded.sarp"
 REPAIR = {"lr": 1e-4, "augment": "none", "margins": {"pressure_limit": 1.0, "ankle_range": 0.0, "ankle_rate": 0.0}}
 CONFIGS = ("margins", "targets", "targets_witnessed_only")
-EXTRA_CONFIGS = ("targets_witnessed_only_w10", "targets_witnessed_only_pgd")  # run on request (--configs)
+EXTRA_CONFIGS = ("targets_witnessed_only_w10", "targets_witnessed_only_pgd", "witnessed_only_pgd")  # with --configs
 PGD = {"margins": {"pressure_limit": 2.0, "ankle_range": 1.0, "ankle_rate": 0.5}, "augment": "pgd", "eps_scale": 2.0}
 SEARCH = {"restarts": 4, "steps": 300}
 KEYS = ("E", "safe_pct_before", "safe_pct_after", "n_unsafe_before", "n_unsafe_after", "newly_unsafe", "RC_action",
@@ -133,13 +134,14 @@ def run_seed(seed: int, configs: list[str], cache_dir: str) -> dict[str, Any]:
             kw["targets"] = res_tr.repair_targets(mask=bad_tr)
         if cfg == "targets_witnessed_only_w10":
             kw["weights"] = {"ankle_range": 10.0, "ankle_rate": 10.0}
-        if cfg == "targets_witnessed_only_pgd":
+        if cfg.endswith("witnessed_only_pgd"):
             kw["margins"] = dict(PGD["margins"])
             kw["augment"] = PGD["augment"]
             kw["eps"] = P.state_eps(P.sensor_noise(P.load_walk("train")), "full", PGD["eps_scale"])
-        if cfg.startswith("targets_witnessed_only"):
+        if "witnessed_only" in cfg:
             keep = np.flatnonzero(res_tr.witnessed | ~bad_tr)
-            kw["targets"] = kw["targets"][keep]
+            if "targets" in kw:
+                kw["targets"] = kw["targets"][keep]
         t0, c0 = time.perf_counter(), time.process_time()
         res = repair(spec, policy, predictor, {"states": tr.states[keep], "actions": tr.actions[keep]}, seed=seed,
                      progress=False, **kw)
