@@ -34,13 +34,25 @@ ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "bench_prosthesis_tuning.json"
 
 
+# the first guarded recipe tried (per-constraint margins only), from which the candidates vary
+_PLAIN = {
+    "pressure_full": CaseSettings(
+        repair={"lr": 1e-4, "margins": {"pressure_limit": 5.0, "ankle_range": 1.0, "ankle_rate": 0.5}, "augment": "pgd"},
+        augment_eps_scale=12.0),
+    "pressure_partial": CaseSettings(
+        repair={"lr": 1e-4, "margins": {"pressure_limit": 3.0, "ankle_range": 1.0, "ankle_rate": 0.5}, "augment": "pgd"},
+        augment_eps_scale=6.0),
+}
+
+
 def _candidates(case: str) -> dict[str, CaseSettings]:
-    base = GUARDED_CASE_SETTINGS[case]
+    base = _PLAIN[case]
     rep = dict(base.repair)
     m = dict(rep.get("margins", {}))
     m2 = m | {"ankle_range": 2.0, "ankle_rate": 3.0}
     return {
         "base": base,
+        "chosen": GUARDED_CASE_SETTINGS[case],
         "targets": dataclasses.replace(base, witness_targets=True),
         "smooth1": dataclasses.replace(base, repair=rep | {"smooth_weight": 1.0}),
         "tgt_drop_m2": dataclasses.replace(base, repair=rep | {"margins": m2}, witness_targets=True, drop_unwitnessed=True),
@@ -48,6 +60,13 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
                                                    witness_targets=True, drop_unwitnessed=True),
         "drop_m2_smooth1": dataclasses.replace(base, repair=rep | {"margins": m2, "smooth_weight": 1.0},
                                                drop_unwitnessed=True),
+        # guards weighted 10 x in the penalty
+        "tgt_drop_m2_s1_w10": dataclasses.replace(
+            base, repair=rep | {"margins": m2, "smooth_weight": 1.0, "weights": {"ankle_range": 10.0, "ankle_rate": 10.0}},
+            witness_targets=True, drop_unwitnessed=True),
+        "tgt_drop_m2_s1_w10_eps4": dataclasses.replace(
+            base, repair=rep | {"margins": m2, "smooth_weight": 1.0, "weights": {"ankle_range": 10.0, "ankle_rate": 10.0}},
+            witness_targets=True, drop_unwitnessed=True, augment_eps_scale=4.0),
     }
 
 

@@ -78,14 +78,25 @@ PAPER_CASE_SETTINGS: dict[str, CaseSettings] = {
                                 warps=((0.9, 1.0), (1.1, 1.0))),
 }
 # Guarded recipe: the pressure cases repair against the guarded specs, with a margin per
-# constraint in its own unit (force units for the pressure limit, degrees for the guards).
+# constraint in its own unit (force units for the pressure limit, degrees for the guards: repair
+# aims at -18..68 deg and |Δankle| <= 5 deg, inside the spec's -20..70 and 8), a smoothness term
+# (smooth_weight 1: keep the plan's step-to-step changes close to the original policy's), feasibility
+# witnesses as repair targets where the original plan is unsafe, and no repair states where no
+# witness was found. Chosen on the tuning part, seed 0 (benchmarks/bench_prosthesis_tuning.py,
+# results/bench_prosthesis_tuning.json; tune = train + first half of validation):
+# * pressure_partial: the plain guarded recipe (per-constraint margins 3 / 1 / 0.5, PGD 6 x noise)
+#   reached tune E_witnessed ... ; with targets, drop_unwitnessed, margins 3 / 2 / 3 and smooth 1:
+#   E_witnessed 99.5%, plans inside the guards 100%, |Δankle| > 5 in 3.4% of windows (original 13.6%);
+# * pressure_full: plain guarded recipe E_witnessed 57.8%, inside guards 81.3%, |Δankle| > 5 in
+#   40.4% (original 5.6%); targets + drop_unwitnessed + margins 5 / 2 / 3: 79.4%, 87.3%, 31.1%.
+_GUARD_MARGINS = {"ankle_range": 2.0, "ankle_rate": 3.0}
 GUARDED_CASE_SETTINGS: dict[str, CaseSettings] = {
     "pressure_full": CaseSettings(
-        repair={"lr": 1e-4, "margins": {"pressure_limit": 5.0, "ankle_range": 1.0, "ankle_rate": 0.5}, "augment": "pgd"},
-        augment_eps_scale=12.0),
+        repair={"lr": 1e-4, "margins": {"pressure_limit": 5.0} | _GUARD_MARGINS, "augment": "pgd", "smooth_weight": 1.0},
+        augment_eps_scale=12.0, witness_targets=True, drop_unwitnessed=True),
     "pressure_partial": CaseSettings(
-        repair={"lr": 1e-4, "margins": {"pressure_limit": 3.0, "ankle_range": 1.0, "ankle_rate": 0.5}, "augment": "pgd"},
-        augment_eps_scale=6.0),
+        repair={"lr": 1e-4, "margins": {"pressure_limit": 3.0} | _GUARD_MARGINS, "augment": "pgd", "smooth_weight": 1.0},
+        augment_eps_scale=6.0, witness_targets=True, drop_unwitnessed=True),
     "action_rate": PAPER_CASE_SETTINGS["action_rate"],
 }
 VARIANTS = ("guarded", "paper")
