@@ -101,7 +101,7 @@ def test_report_files_and_documented_keys(demo: dict[str, Any]) -> None:
         assert isinstance(lp["certified"], bool)
         assert lp["certified"] == (lp["history"][-1]["verdict"] == "HOLDS")
         for h, nxt in zip(lp["history"], lp["history"][1:], strict=False):
-            assert nxt["repair_set"] == h["repair_set"] + h["added_counterexamples"] + h["added_extra_states"]
+            assert nxt["repair_set"] == h["repair_set"] + h["added_states"]
     # provenance and timing
     assert {"versions", "torch_threads", "config"} <= set(rep["provenance"])
     assert rep["timing"]["total_wall_s"] > 0 and rep["timing"]["total_cpu_s"] > 0

@@ -129,3 +129,58 @@ def test_public_api_and_input_errors() -> None:
         feasibility(spec, pred, np.zeros((2, 1)), expert_actions=np.zeros((1, 1)))
     with pytest.raises(RepairError, match="restarts"):
         feasibility(spec, pred, np.zeros((2, 1)), restarts=0)
+
+
+def test_cli_feasible_writes_json_and_html(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from sarpdsl.cli import main
+    from sarpdsl.networks.models import save_model
+
+    spec_path = tmp_path / "lin.sarp"
+    spec_path.write_text(LINEAR)
+    save_model(_sum_predictor(2, [1.0, 1.0]), tmp_path / "f.sarpmodel")
+    np.save(tmp_path / "s.npy", np.array([[0.0], [1.0], [3.0]]))
+    np.save(tmp_path / "a.npy", np.zeros((3, 1)))
+    out = tmp_path / "out"
+    code = main([ "feasible", str(spec_path), "--predictor", str(tmp_path / "f.sarpmodel"), "--samples",
+                  str(tmp_path / "s.npy"), "--expert", str(tmp_path / "a.npy"), "--out", str(out), "--restarts", "2",
+                  "--steps", "50", "--no-progress"])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "2/3 states with a witness (66.67%), 1 without, 1 proven infeasible" in text
+    body = json.loads((out / "feasibility.json").read_text())
+    assert body["summary"]["witnessed"] == 2 and body["states"][2]["status"] == "proven_infeasible"
+    assert "versions" in body["provenance"]
+    assert "Feasibility ceiling" in (out / "report.html").read_text()
+    code = main(["feasible", str(spec_path), "--predictor", str(tmp_path / "f.sarpmodel"), "--samples",
+                 str(tmp_path / "missing.npy"), "--out", str(out)])
+    assert code == 2 and "no such data file" in capsys.readouterr().err
+
+
+def test_aims_ask_for_witnesses_with_room_to_spare() -> None:
+    spec = parse_spec(LINEAR, "lin.sarp")
+    pred = _sum_predictor(2, [1.0, 1.0])
+    s = np.array([[0.0], [0.5], [1.5]])
+    expert = np.full((3, 1), 0.9)  # z = s + 0.9: a witness for s = 0 without room, not for s >= 0.5
+    plain = feasibility(spec, pred, s, expert_actions=expert, restarts=1, steps=200, seed=0)
+    roomy = feasibility(spec, pred, s, expert_actions=expert, restarts=1, steps=200, seed=0, aims={"z_max": 0.4})
+    assert plain.witnessed.all() and roomy.witnessed.all()
+    assert plain.witness[0, 0] == pytest.approx(0.9)  # already a witness: kept as it is
+    z_roomy = s[:, 0] + roomy.witness[:, 0]
+    assert np.all(z_roomy <= 1.0 - 0.4 + 1e-6)  # s = 1.5 reaches z = 0.6 with a = -0.9 (inside the box)
+    assert roomy.info["aims"] == {"z_max": 0.4}
+    with pytest.raises(RepairError, match="did you mean `z_max`"):
+        feasibility(spec, pred, s, aims={"z_mx": 1.0})
+
+
+def test_action_only_spec_is_decided_by_the_projection_alone() -> None:
+    spec = parse_spec("state x[1]\naction a[t=6]\nconstraint a_box: -1 <= a <= 1\nconstraint a_rate: |Δa| <= 0.2\n"
+                      "constraint reach: max(a) >= 0.5\n", "act.sarp")
+    poly, rest = action_polytope(spec)
+    assert poly.names == ("a_box.1", "a_box.2", "a_rate") and [c.name for c in rest] == ["reach"]  # max: not polyhedral
+    jagged = np.array([[-3.0, 3.0, -3.0, 3.0, -3.0, 3.0]] * 2)
+    res = feasibility(spec, None, np.zeros((2, 1)), expert_actions=jagged, restarts=2, steps=200, seed=0)
+    assert res.witnessed.all()
+    w = res.witness
+    assert np.all(np.abs(np.diff(w, axis=1)) <= 0.2) and np.all(np.abs(w) <= 1) and np.all(w.max(axis=1) >= 0.5)
