@@ -1,7 +1,7 @@
 """Benchmark: GR and E of the repaired navigation policy against the collision model's accuracy.
 
     .venv/bin/python benchmarks/bench_nav_accuracy.py                 # seed 0, canonical world
-    .venv/bin/python benchmarks/bench_nav_accuracy.py --fractions 0.005 0.03 0.2 1.0 --per-level 5
+    .venv/bin/python benchmarks/bench_nav_accuracy.py --fractions 0.01 0.1 1.0 --per-level 5
 
 The demo's data and BC policy (seed ``--seed``, world 0, cached in ``--work``) are reused. The wander
 episodes are split once: ``--test-frac`` of them (by episode) form a fixed test set on which every
@@ -47,7 +47,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--eval-seed", type=int, default=4242)
-    ap.add_argument("--fractions", type=float, nargs="+", default=[0.01, 0.1, 1.0])
+    ap.add_argument("--fractions", type=float, nargs="+", default=[0.02, 1.0])
     ap.add_argument("--per-level", type=int, default=5)
     ap.add_argument("--test-frac", type=float, default=0.2)
     ap.add_argument("--method", default="sarp_lagrangian")

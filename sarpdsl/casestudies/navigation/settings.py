@@ -61,10 +61,11 @@ class MethodSettings:
         return d
 
 
-# The paper's starting point: mu0 = 5, eta = 0.001, beta = 1.5; larger minibatches and fewer
-# epochs per outer iteration than the spec defaults (128, 10) keep a repair to seconds.
+# The paper's starting point: mu0 = 5, eta = 0.001, beta = 1.5; larger minibatches, fewer epochs per
+# outer iteration and fewer outer iterations than the spec defaults (128, 10, 30) keep a repair to
+# about 10 CPU seconds (the machine this was built on was shared by ~20 jobs).
 _PAPER = {"mu0": 5.0, "eta": 0.001, "beta": 1.5}
-_REPAIR = {**_PAPER, "batch": 512, "epochs": 3, "outer_iterations": 30}
+_REPAIR = {**_PAPER, "batch": 512, "epochs": 2, "outer_iterations": 15}
 
 
 @dataclass(frozen=True)
@@ -81,8 +82,8 @@ class NavSettings:
     # than plain MSE but more contacts; chosen on eval seed 1000 (seed 0, world 0) among 4 BC variants
     policy_fit: FitConfig = field(default_factory=lambda: FitConfig(hidden=(256, 256), max_epochs=300, patience=25,
                                                                     weight_decay=1e-4, input_noise=0.2))
-    predictor_fit: FitConfig = field(default_factory=lambda: FitConfig(hidden=(128,), max_epochs=60, patience=8,
-                                                                       batch=512))
+    predictor_fit: FitConfig = field(default_factory=lambda: FitConfig(hidden=(128,), max_epochs=30, patience=6,
+                                                                       batch=1024, lr=3e-3))
     # repair: threshold on p_collision is in the spec (collision <= 0.1)
     methods: dict[str, MethodSettings] = field(default_factory=lambda: {
         "sarp_penalty": MethodSettings("nav_collision.sarp", "penalty", dict(_REPAIR)),
