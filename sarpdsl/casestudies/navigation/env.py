@@ -24,7 +24,8 @@ touches a box: exact disc-vs-rotated-box distance), ``min_range`` (true, m), ``p
 ``goal_reached`` (d_g < goal_tol) and ``cost`` (float(collision), for safe-RL baselines).
 
 `BatchNav` steps N independent robots at once (numpy kinematics, one ``rayTestBatch`` call for all
-N*10 rays); `NavEnv` is the gymnasium environment (id ``sarpdsl/HospitalNav-v0``) built on it.
+N*10 rays, split into calls of at most 1,000 rays); `NavEnv` is the gymnasium environment (id
+``sarpdsl/HospitalNav-v0``) built on it, `NavVecEnv` its vector form (``gym.make_vec``).
 """
 
 from __future__ import annotations
@@ -233,6 +234,9 @@ class BatchNav:
         actions = np.asarray(actions, dtype=float)
         if actions.shape != (self.n, ACT_DIM):
             raise ShapeError(f"actions must have shape ({self.n}, {ACT_DIM}), got {actions.shape}")
+        if not np.isfinite(actions).all():
+            bad = np.flatnonzero(~np.isfinite(actions).all(axis=1)).tolist()
+            raise DataError(f"actions must be finite; those of robots {bad} are not")
         act = np.stack([np.clip(actions[:, 0], 0.0, V_MAX), np.clip(actions[:, 1], -W_MAX, W_MAX)], axis=1)
         d_before = np.hypot(*(self.goals - self.poses[:, :2]).T)
         old = self.poses.copy()
