@@ -120,6 +120,10 @@ def test_float64_semantics_adds_no_inference_error_and_records_dtype() -> None:
     assert c64.dtype == "float64" and c64.to_json()["error_model"]["semantics"] == "float64"
     c32 = certify(spec, pol, pred, time_budget=2)
     assert c32.dtype == "float32" and c32.to_json()["error_model"]["unit_roundoff"] == 2.0**-24
+    for cert in (c64, c32):  # the budget used, per root box
+        b = cert.constraints[0].error_budget
+        assert len(b["per_box"]) == cert.constraints[0].boxes["total"] and min(b["per_box"]) > 0.0
+    assert c32.constraints[0].error_budget["max_inference"] > 1e3 * c64.constraints[0].error_budget["max_arithmetic"]
     with pytest.raises(CertificationError, match="semantics"):
         certify(spec, pol, pred, semantics="float16")
 
