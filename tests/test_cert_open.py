@@ -90,3 +90,27 @@ def test_certify_raises_on_inconsistent_holds_instead_of_clamping(edit, match) -
     assert certify(spec, policy, None, time_budget=2, backend="crown-ibp").verdict == "HOLDS"
     with pytest.raises(CertificationError, match=match):
         certify(spec, policy, None, time_budget=2, backend="crown-ibp", executor=_Tampering(edit))
+
+
+def test_timed_out_milp_still_gives_a_proven_bound() -> None:
+    """A MILP stopped before any incumbent reports HiGHS's dual bound (max(cutoff, -dual) with a cutoff), not inf."""
+    from sarpdsl.certification.backend import make_backend, preactivation_bounds
+    from sarpdsl.certification.compiler import compile_constraints
+    from sarpdsl.certification.milp import milp_max_rows
+
+    torch.manual_seed(3)
+    policy = mlp(4, [24, 24, 24], 1)
+    layout = toy_layout(4, 1)
+    a = Gather(np.array([layout.action_offset]), "a")
+    net = compile_constraints(layout, policy, None, [constraint("a", a, "<=", 0.0)])
+    lo, hi = -0.3 * np.ones(4), 0.3 * np.ones(4)
+    pre = [(p[0][0], p[1][0]) for p in preactivation_bounds(net, lo[None], hi[None])]
+    s = torch.from_numpy(lo + (hi - lo) * np.random.default_rng(3).random((50_000, 4)))
+    with torch.no_grad():
+        sampled = float(net.raw(s).max())
+    crown = float(make_backend("crown").upper(net, lo[None], hi[None])[0, 0])
+    for cut in (None, np.array([sampled + 1e-3])):
+        res = milp_max_rows(net, np.arange(1), lo, hi, pre, time_limit=2.0, cutoff=cut)
+        assert res.upper[0] >= sampled  # sound (exact maximum 0.0421 from a 9 s MILP)
+        if not res.exact:
+            assert np.isfinite(res.upper[0]) and res.upper[0] < crown  # refined, not the root bound

@@ -176,11 +176,17 @@ def milp_max_rows(
                 gap = max(0.0, float(obj) - float(dual))
             elif n_bin:
                 gap = math.inf
+            no_incumbent = n_bin > 0 and obj is not None and not math.isfinite(float(obj))
             if status == cp.OPTIMAL or math.isfinite(gap):
                 ubr = value + gap + _TOL * (1.0 + abs(value))
+            elif no_incumbent and dual is not None and math.isfinite(float(dual)):
+                # stopped before any feasible point: -dual still bounds the (restricted) maximum;
+                # with a cutoff constraint t >= c the true maximum is at most max(c, -dual)
+                top = -float(dual) if cutoff is None else max(float(cutoff[i]), -float(dual))
+                ubr = top + _TOL * (1.0 + abs(top))
             if status != cp.OPTIMAL:
                 exact = False
-            if x.value is not None and value > best_value:
+            if x.value is not None and value > best_value and not no_incumbent:
                 best_value = value
                 best_state = np.clip(np.asarray(x.value, dtype=np.float64).reshape(-1), lower, upper)
                 best_row = int(r)
