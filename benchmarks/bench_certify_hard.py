@@ -8,13 +8,13 @@ init via `sarpdsl.networks.models.mlp`, ``torch.manual_seed(seed)``) over boxes,
     wide14   14-32-32-2 over a 0.2-wide box around a random centre in [-0.2, 0.2]^14 (output 0)
     deep6    6-32-32-1 over [-0.5, 0.5]^6
     mid8     8-20-20-20-1 over [-0.25, 0.25]^8
-    fat3     3-48-48-1 over [-1, 1]^3
     wide10   10-24-24-24-2 over a 0.3-wide box around a random centre in [-0.2, 0.2]^10 (output 0)
     hard14   14-32-32-2 over [-0.3, 0.3]^14: exactly bench_certify.py's hard instance (torch.manual_seed(seed))
-    hard4    4-24-24-24-1 over [-0.6, 0.6]^4
-    hard2    2-32-32-32-1 over a 2.0 x 0.2 box around a random centre in [-0.5, 0.5]^2
 
-(the hard* families have nearly all ReLUs unstable; their exact MILP takes minutes).
+21 nets, 42 queries. Tried and left out because the exact MILP did not finish (no ground truth):
+3-48-48-1 over [-1, 1]^3 (92 binaries, not optimal after 600 s wall / 77 s CPU on the loaded machine),
+and nets with He-initialised weights over the same boxes (not optimal after 120 s). hard14-s0's maximum
+is the one bench_certify.py computed for the same net (benchmarks/results/bench_certify_hard_seed0.json).
 
 The exact maximum of output 0 over the box comes from the MILP (`sarpdsl.certification.milp`,
 cvxpy + HiGHS, solved to optimality); maxima are cached in
@@ -100,21 +100,23 @@ FAMILIES: dict[str, tuple[int, list[int], int, list[int]]] = {
     "wide14": (14, [32, 32], 2, [0, 1, 2, 3]),
     "deep6": (6, [32, 32], 1, [0, 1, 2]),
     "mid8": (8, [20, 20, 20], 1, [0, 1, 2]),
-    "fat3": (3, [48, 48], 1, [0, 1]),
     "wide10": (10, [24, 24, 24], 2, [0, 1]),
     "hard14": (14, [32, 32], 2, [0]),
-    "hard4": (4, [24, 24, 24], 1, [0]),
-    "hard2": (2, [32, 32, 32], 1, [0]),
 }
+
+
+# fixed per-family seed offsets (families left out keep their numbers, so the nets above do not change)
+_FAMILY_ID = {"thin2d": 1, "cube4": 2, "wide14": 3, "deep6": 4, "mid8": 5, "wide10": 7, "hard14": 8}
 
 
 def make_case(family: str, seed: int) -> dict[str, Any]:
     """-> {"name", "policy", "lower" (Ds,), "upper" (Ds,), "f"} for one generated case."""
     ds, hidden, out, _ = FAMILIES[family]
     # hard14 seed s is exactly bench_certify.py's hard instance (torch.manual_seed(s), [-0.3, 0.3]^14)
-    torch.manual_seed(seed if family == "hard14" else 1000 * (list(FAMILIES).index(family) + 1) + seed)
+    fid = _FAMILY_ID[family]
+    torch.manual_seed(seed if family == "hard14" else 1000 * fid + seed)
     policy = mlp(ds, hidden, out).double()
-    rng = np.random.default_rng(7919 * (list(FAMILIES).index(family) + 1) + seed)
+    rng = np.random.default_rng(7919 * fid + seed)
     if family == "thin2d":
         c = rng.uniform(-0.5, 0.5, 2)
         half = np.array([0.75, 0.05])
@@ -128,16 +130,8 @@ def make_case(family: str, seed: int) -> dict[str, Any]:
         lo, hi = -0.5 * np.ones(6), 0.5 * np.ones(6)
     elif family == "mid8":
         lo, hi = -0.25 * np.ones(8), 0.25 * np.ones(8)
-    elif family == "fat3":
-        lo, hi = -np.ones(3), np.ones(3)
     elif family == "hard14":
         lo, hi = -0.3 * np.ones(14), 0.3 * np.ones(14)
-    elif family == "hard4":
-        lo, hi = -0.6 * np.ones(4), 0.6 * np.ones(4)
-    elif family == "hard2":
-        c = rng.uniform(-0.5, 0.5, 2)
-        half = np.array([1.0, 0.1])
-        lo, hi = c - half, c + half
     elif family == "wide10":
         c = rng.uniform(-0.2, 0.2, 10)
         lo, hi = c - 0.15, c + 0.15
@@ -307,10 +301,11 @@ def main() -> int:
         return 0
     extra: dict[str, Any] = {} if args.split is None else {"split": args.split}
     # warm-up outside the timings: first-call imports (torch._dynamo via alpha-CROWN), HiGHS
-    warm = make_case("cube4", 99)
-    layout, a0 = _layout_and_a0(4, 1)
-    certify(toy_spec(layout, [constraint("w", a0, "<=", 10.0)], lower=warm["lower"], upper=warm["upper"]),
-            warm["policy"], None, time_budget=2)
+    for fam in ("cube4", "deep6"):  # low-dim and higher-dim paths (input splitting / ReLU BaB)
+        warm = make_case(fam, 99)
+        layout, a0 = _layout_and_a0(warm["lower"].size, 1)
+        certify(toy_spec(layout, [constraint("w", a0, "<=", 0.0)], lower=warm["lower"], upper=warm["upper"]),
+                warm["policy"], None, time_budget=2, **extra)
     rows: list[dict[str, Any]] = []
     dropped: list[str] = []
     code_root = Path(args.code_root).resolve() if args.code_root else ROOT

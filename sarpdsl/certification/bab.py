@@ -303,10 +303,9 @@ def _optimise(
     if iters > 0:
         alpha = [a.clone().requires_grad_(True) for a in d.alpha]
         beta = [b.clone().requires_grad_(True) for b in d.beta]
-        groups = [{"params": alpha, "lr": opts.lr_alpha}]
-        if has_split:
-            groups.append({"params": beta, "lr": opts.lr_beta})
-        optim = torch.optim.Adam(groups)
+        params = alpha + (beta if has_split else [])
+        lrs = [opts.lr_alpha] * len(alpha) + [opts.lr_beta] * (len(beta) if has_split else 0)
+        optim = _Adam(params, lrs)
         for _ in range(iters):
             up, ax, _ = evaluate(alpha, beta if has_split else None, False)
             better = up.detach() < best
@@ -316,10 +315,9 @@ def _optimise(
                 for j in range(h):
                     best_alpha[j] = torch.where(better.unsqueeze(1), alpha[j].detach(), best_alpha[j])
                     best_beta[j] = torch.where(better.unsqueeze(1), beta[j].detach(), best_beta[j])
-            optim.zero_grad(set_to_none=True)
             loss = torch.where(torch.isfinite(up), up, torch.zeros_like(up)).sum()
-            loss.backward()
-            optim.step()
+            grads = torch.autograd.grad(loss, params, allow_unused=True)
+            optim.step(grads)
             with torch.no_grad():
                 for a in alpha:
                     a.nan_to_num_(nan=0.5).clamp_(0.0, 1.0)
@@ -337,6 +335,29 @@ def _optimise(
     with torch.no_grad():
         _, _, hs = evaluate(best_alpha, best_beta if has_split else None, True)
     return best, best_ax, hs
+
+
+class _Adam:
+    """Adam (Kingma & Ba) on a list of tensors, in place; written out to avoid torch.optim's import cost."""
+
+    def __init__(self, params: list[torch.Tensor], lrs: list[float], betas: tuple[float, float] = (0.9, 0.999)) -> None:
+        self.params, self.lrs, self.betas = params, lrs, betas
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+        self.t = 0
+
+    def step(self, grads: tuple[torch.Tensor | None, ...]) -> None:
+        self.t += 1
+        b1, b2 = self.betas
+        with torch.no_grad():
+            for p, g, m, v, lr in zip(self.params, grads, self.m, self.v, self.lrs):
+                if g is None:
+                    continue
+                g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
+                m.mul_(b1).add_(g, alpha=1 - b1)
+                v.mul_(b2).addcmul_(g, g, value=1 - b2)
+                step = lr * (m / (1 - b1**self.t)) / ((v / (1 - b2**self.t)).sqrt() + 1e-8)
+                p.sub_(step)
 
 
 def _choose_branch(nn_: _Net, d: _Domains, hs: list[torch.Tensor]) -> torch.Tensor:
