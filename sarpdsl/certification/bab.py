@@ -20,9 +20,11 @@ Bounding one subdomain (all batched over subdomains, torch float64):
    every alpha in [0, 1] and beta >= 0 gives a sound bound (weak duality); alpha and beta are
    optimised by projected Adam on the sum of the bounds, keeping each subdomain's best;
    children start from their parent's alpha and beta (the new split's beta at 0);
-3. **branching**: the unstable, unsplit ReLU with the largest intercept score
-   ``max(a_j, 0) * (-u_j l_j / (u_j - l_j))`` (a_j: the bound's coefficient on relu(z_j), i.e. the
-   bound's loss from the triangle relaxation's intercept; BaBSR-like), ties broken by |a_j| (u_j - l_j);
+3. **branching** (filtered smart branching): the ``branch_candidates`` unstable, unsplit ReLUs with
+   the largest intercept score ``max(a_j, 0) * (-u_j l_j / (u_j - l_j))`` (a_j: the bound's
+   coefficient on relu(z_j), i.e. the bound's loss from the triangle relaxation's intercept;
+   BaBSR-like; ties broken by |a_j| (u_j - l_j)) each get a one-pass estimate of both children's
+   bounds; the candidate with the smallest worse child is split;
 4. **falsification**: the maximiser of each subdomain's linear bound over the box (a vertex) is
    evaluated on the compiled network; the highest-bound subdomains also get a PGD search in a
    small box around it (``falsify`` callback: the procedure's PGD falsifier, re-verified on
@@ -60,7 +62,8 @@ class BabOptions:
     batch: most subdomains split per round (each gives two children);
     alpha_iters / beta_iters: Adam steps on alpha at the root / on alpha and beta per round;
     lr_alpha / lr_beta: Adam step sizes; max_domains: cap on stored open subdomains (memory);
-    falsify_top: subdomains per round that get a PGD search around their bound's maximiser.
+    falsify_top: subdomains per round that get a PGD search around their bound's maximiser;
+    branch_candidates: neurons per subdomain whose children are estimated before choosing (1: plain intercept score).
     """
 
     batch: int = 256
@@ -70,6 +73,7 @@ class BabOptions:
     lr_beta: float = 0.05
     max_domains: int = 200_000
     falsify_top: int = 8
+    branch_candidates: int = 1
 
 
 @dataclass
@@ -360,8 +364,8 @@ class _Adam:
                 p.sub_(step)
 
 
-def _choose_branch(nn_: _Net, d: _Domains, hs: list[torch.Tensor]) -> torch.Tensor:
-    """(N, 2) (layer, neuron) of the unsplit unstable ReLU with the largest intercept score; layer -1 if none."""
+def _candidates(nn_: _Net, d: _Domains, hs: list[torch.Tensor], k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Top-k unsplit unstable ReLUs per subdomain by intercept score -> (layer (N, k), neuron (N, k), valid (N, k))."""
     scores = []
     for j in range(nn_.hidden):
         lb, ub = d.lb[j], d.ub[j]
@@ -372,13 +376,58 @@ def _choose_branch(nn_: _Net, d: _Domains, hs: list[torch.Tensor]) -> torch.Tens
         sc = icpt + 1e-4 * a.abs() * width
         scores.append(torch.where(unstable, sc, torch.full_like(sc, -1.0)))
     allsc = torch.cat(scores, 1)
-    best = allsc.argmax(1)
-    ok = allsc.gather(1, best.unsqueeze(1)).squeeze(1) >= 0
+    k = min(k, allsc.shape[1])
+    top_sc, top = allsc.topk(k, dim=1)
+    valid = top_sc >= 0
     offsets = np.cumsum([0, *nn_.widths])
-    layer = torch.from_numpy(np.searchsorted(offsets, best.numpy(), side="right") - 1).to(torch.long)
-    neuron = best - torch.from_numpy(offsets).to(torch.long)[layer.clamp(max=nn_.hidden - 1)]
-    layer = torch.where(ok, layer, torch.full_like(layer, -1))
-    return torch.stack([layer, neuron], 1)
+    layer = torch.from_numpy(np.searchsorted(offsets, top.numpy(), side="right") - 1).to(torch.long)
+    neuron = top - torch.from_numpy(offsets).to(torch.long)[layer.clamp(max=nn_.hidden - 1)]
+    return layer, neuron, valid
+
+
+def _choose_branch(
+    nn_: _Net, d: _Domains, hs: list[torch.Tensor], centre: torch.Tensor, radius: torch.Tensor, rows: torch.Tensor, k: int,
+) -> torch.Tensor:
+    """(N, 2) (layer, neuron) to split next; layer -1 where no unstable unsplit ReLU is left.
+
+    Filtered smart branching: of the top-k candidates by intercept score, pick the one whose worse
+    child has the smallest bound, each child bounded once with the parent's alpha, beta and
+    intermediate bounds and the candidate's relaxation fixed to its sign (a cheap estimate).
+    """
+    layer, neuron, valid = _candidates(nn_, d, hs, k)
+    n, kk = layer.shape
+    if kk == 0:
+        return torch.full((n, 2), -1, dtype=torch.long)
+    if kk > 1 and bool(valid[:, 1:].any()):
+        reps = 2 * kk
+        relax = []
+        for j in range(nn_.hidden):
+            su, cu, sl, unst = _relax(d.lb[j], d.ub[j], nn_.relu[j])
+            sl = torch.where(unst, d.alpha[j], sl)
+            su, cu, sl = (x.repeat(reps, 1) for x in (su, cu, sl))
+            for v in range(reps):
+                c, sign = v % kk, 1.0 if v < kk else 0.0
+                m = (layer[:, c] == j) & valid[:, c]
+                idx = torch.nonzero(m).squeeze(1)
+                if idx.numel():
+                    rr = v * n + idx
+                    nn_idx = neuron[idx, c]
+                    su[rr, nn_idx] = sign
+                    sl[rr, nn_idx] = sign
+                    cu[rr, nn_idx] = 0.0
+            relax.append((su, cu, sl))
+        bt = [(d.beta[j] * d.split[j].to(torch.float64)).repeat(reps, 1) for j in range(nn_.hidden)]
+        lam0 = torch.nn.functional.one_hot(rows, nn_.net.out_dim).to(torch.float64).unsqueeze(1).repeat(reps, 1, 1)
+        with torch.no_grad():
+            up, _, _ = _backward(nn_, nn_.hidden, lam0, relax, centre.repeat(reps, 1), radius.repeat(reps, 1), bt)
+        est = up[:, 0].reshape(2, kk, n).amax(0).T  # (N, k): the worse child per candidate
+        est = torch.where(valid, est, torch.full_like(est, math.inf))
+        pick = est.argmin(1)
+    else:
+        pick = torch.zeros(n, dtype=torch.long)
+    ar = torch.arange(n)
+    out_layer = torch.where(valid[ar, pick], layer[ar, pick], torch.full((n,), -1, dtype=torch.long))
+    return torch.stack([out_layer, neuron[ar, pick]], 1)
 
 
 def _bound_domains(
@@ -403,7 +452,7 @@ def _bound_domains(
         raw = torch.minimum(raw, d.bound)  # the parent's bound holds on the child too
     raw = torch.where(empty, torch.full_like(raw, -math.inf), raw)
     d.bound = raw
-    d.branch = _choose_branch(nn_, d, hs)
+    d.branch = _choose_branch(nn_, d, hs, centre, radius, rows, opts.branch_candidates)
     x_star = centre + torch.sign(ax) * radius
     return raw, empty, x_star
 
@@ -497,7 +546,7 @@ def relu_bab(
     results = [BabResult("UNKNOWN", float(t.root_ub)) for t in targets]
     if nt == 0:
         return results
-    if nn_.hidden == 0:  # an affine net: CROWN is exact, nothing to split
+    if nn_.hidden == 0 or time.perf_counter() >= deadline:  # affine net (CROWN is exact) or no time at all
         return results
     lo_t = torch.from_numpy(np.stack([np.asarray(t.lower, np.float64) for t in targets]))
     hi_t = torch.from_numpy(np.stack([np.asarray(t.upper, np.float64) for t in targets]))

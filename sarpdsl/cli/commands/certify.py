@@ -42,6 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-nodes", type=int, default=None, help="maximum branch-and-bound nodes (default 20000)")
     p.add_argument("--milp", choices=("auto", "never", "always"), default=None,
                    help="exact MILP at small ReLU leaves (default auto)")  # fmt: skip
+    p.add_argument("--split", choices=("auto", "input", "relu"), default=None,
+                   help="how open boxes are split: auto (default: input splitting for <= 4 input dims, else ReLU-split "
+                        "branch and bound on ReLU nets), input (cutoff MILP + input splitting) or relu")
     p.add_argument("--seed", type=int, default=0, help="seed for falsification and sampling (default 0)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:8786) to farm boxes out to")
     p.add_argument("--no-html", action="store_true", help="write only certificate.json")
@@ -164,6 +167,8 @@ def run(args: argparse.Namespace) -> int:
         options["max_nodes"] = args.max_nodes
     if args.milp is not None:
         options["milp"] = args.milp
+    if args.split is not None:
+        options["split"] = args.split
     executor = make_executor(args.scheduler)
     try:
         cert = certify(
