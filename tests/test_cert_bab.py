@@ -97,7 +97,7 @@ def test_bab_holds_only_when_true_and_matches_the_exact_milp(seed: int) -> None:
         _, _, _, net = _case(seed, ds=4, hidden=(12, 12, 12), thr=thr)
         found: list[np.ndarray] = []
 
-        def on_candidate(t: int, x: np.ndarray, net: CompiledNet = net) -> bool:
+        def on_candidate(t: int, x: np.ndarray, net: CompiledNet = net, found: list[np.ndarray] = found) -> bool:
             with torch.no_grad():
                 v = float(net.residuals(torch.from_numpy(x[None]))[0, 0])
             if v > 0:
