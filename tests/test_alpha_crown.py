@@ -23,7 +23,7 @@ from sarpdsl.certification.backend import BoundPropagationBackend, NativeCrown, 
 from sarpdsl.certification.compiler import CompiledNet, compile_constraints
 from sarpdsl.certification.examples import constraint, toy_layout, toy_spec
 from sarpdsl.certification.milp import milp_max_rows
-from sarpdsl.errors import CertificationError
+from sarpdsl.errors import CertificationError, ShapeError
 from sarpdsl.ir import Abs, Gather, Linear, Reduce
 from sarpdsl.networks.models import mlp
 
@@ -198,7 +198,7 @@ def test_options_validated_and_tanh_nets_use_the_library() -> None:
     with pytest.raises(CertificationError):
         NativeAlphaCrown().bounds(net, lo, hi)
     relu_net = _policy_net(4, [8], 2, 1)
-    with pytest.raises(CertificationError, match=r"\(2, 3\).*\(B, 4\)"):
+    with pytest.raises(ShapeError, match=r"\(2, 3\).*\(B, 4\)"):
         NativeAlphaCrown().bounds(relu_net, np.zeros((2, 3)), np.ones((2, 3)))
 
 
@@ -215,3 +215,38 @@ def test_certify_passes_alpha_options_and_records_them() -> None:
     for bad in ({"alpha_iterations": -2}, {"alpha_lr": -1.0}, {"escalation": "magic"}):
         with pytest.raises(CertificationError):
             certify(spec, policy, None, **bad)  # type: ignore[arg-type]
+
+
+CLI_SPEC = """\
+state  x[4]
+action a[2]
+
+constraint a_max: a <= 100.0
+
+certify box:
+    over x in [-1, 1]
+    ensure a_max
+"""
+
+
+def test_cli_alpha_flags(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """--alpha-* reach the certificate's provenance; bad values are one-line errors with exit status 2."""
+    import json
+
+    from sarpdsl.cli import main
+    from sarpdsl.networks.models import save_model
+
+    torch.manual_seed(0)
+    save_model(mlp(4, [8], 2), tmp_path / "p.sarpmodel")
+    (tmp_path / "s.sarp").write_text(CLI_SPEC)
+    base = ["certify", str(tmp_path / "s.sarp"), "--policy", str(tmp_path / "p.sarpmodel"), "--no-html"]
+    out = tmp_path / "c"
+    assert main([*base, "--out", str(out), "--backend", "alpha-crown", "--alpha-iterations", "4", "--alpha-lr", "0.3",
+                 "--no-alpha-intermediate"]) == 0
+    cfg = json.loads((out / "certificate.json").read_text())["provenance"]["config"]["alpha"]
+    assert cfg == {"escalation": "alpha-crown", "alpha_iterations": 4, "alpha_lr": 0.3, "alpha_intermediate": False}
+    capsys.readouterr()
+    for bad in (["--alpha-iterations", "-1"], ["--alpha-lr", "0"], ["--alpha-lr", "nan"]):
+        assert main([*base, "--out", str(tmp_path / "bad"), *bad]) == 2
+        err = capsys.readouterr().err
+        assert "alpha" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

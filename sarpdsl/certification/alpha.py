@@ -38,7 +38,7 @@ import torch
 
 from sarpdsl.certification.backend import Backend, NativeCrown, _per_box_indices, _sanitize
 from sarpdsl.certification.compiler import ACT_RELU, CompiledNet
-from sarpdsl.errors import CertificationError
+from sarpdsl.errors import CertificationError, ShapeError
 
 __all__ = ["NativeAlphaCrown", "DEFAULT_ITERATIONS", "DEFAULT_LR", "DEFAULT_INTERMEDIATE", "DEFAULT_MEMORY_BYTES"]
 
@@ -117,8 +117,8 @@ class NativeAlphaCrown(Backend):
 
     iterations: projected Adam steps (0 gives CROWN); lr: Adam step size on α (decayed by
     ``lr_decay`` per step); intermediate: also optimise every hidden layer's bounds (about
-    2-3x the cost, and most of the gain); memory_bytes: budget for one chunk of boxes (the chunk size is derived
-    from it; at least one box is always processed); search_dtype: precision of the search
+    2-3x the cost, and most of the gain); memory_bytes: budget for one chunk of boxes (the
+    chunk size is derived from it; at least one box is always processed); search_dtype: precision of the search
     for α (float32 halves its cost; the reported bound is always re-evaluated in float64 at
     the slopes found, and any slopes in [0, 1] give a sound bound); intersect_crown: take the
     elementwise best with CROWN ∩ IBP (off only to test the engine on its own).
@@ -196,7 +196,7 @@ class NativeAlphaCrown(Backend):
         lower = np.ascontiguousarray(lower, dtype=np.float64)
         upper = np.ascontiguousarray(upper, dtype=np.float64)
         if lower.ndim != 2 or lower.shape[1] != net.in_dim or upper.shape != lower.shape:
-            raise CertificationError(
+            raise ShapeError(
                 f"box bounds have shapes {lower.shape} and {upper.shape}, the network expects (B, {net.in_dim}) for both"
             )
         lbs, ubs, sls = [], [], []
