@@ -16,7 +16,13 @@ Budget 0 = root bound + one falsification round (no splitting): the verdicts the
 bound engines only. Budget 15 s = the demo's setting (with splitting and MILP: wall-clock
 dependent on a shared machine, so the load is recorded).
 
+``--parts roots`` instead records, per case and policy, the root bound (worst row, force or
+degree units) of every box that CROWN ∩ IBP leaves open, from CROWN, the library's α-CROWN and
+the native α-CROWN, next to the best value PGD finds (a lower estimate of the true maximum).
+
     .venv/bin/python benchmarks/bench_alpha_holds.py --demo-dir runs/demo_before_s0 [--budgets 0 15]
+    .venv/bin/python benchmarks/bench_alpha_holds.py --demo-dir runs/demo_before_s0 --parts roots \
+        --out benchmarks/results/bench_alpha_roots.json
 """
 
 from __future__ import annotations
@@ -46,6 +52,9 @@ from sarpdsl.casestudies.prosthesis import (  # noqa: E402
     window_walk,
 )
 from sarpdsl.certification import certify  # noqa: E402
+from sarpdsl.certification.backend import make_backend  # noqa: E402
+from sarpdsl.certification.compiler import compile_constraints  # noqa: E402
+from sarpdsl.certification.falsify import pgd_maximize  # noqa: E402
 from sarpdsl.language.spec import load_spec  # noqa: E402
 from sarpdsl.networks.models import load_model, model_hash  # noqa: E402
 from sarpdsl.reports.provenance import provenance  # noqa: E402
@@ -58,6 +67,33 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
+def root_bounds(spec: Any, domains: list[Any], policy: Any, predictor: Any, states: np.ndarray, seed: int) -> dict[str, Any]:
+    """Worst-row root bounds (oriented units) of the boxes CROWN ∩ IBP leaves open, per engine, and PGD's best value."""
+    net = compile_constraints(spec.layout, policy, predictor, domains[0].constraints)
+    lo, hi = domains[0].boxes(states)
+    thr = net.thresholds[0]
+
+    def worst(raw: np.ndarray) -> np.ndarray:
+        return np.max(net.post_numpy(raw), axis=1) + thr
+
+    crown = worst(make_backend("crown-ibp").upper(net, lo, hi))
+    open_ = np.flatnonzero(crown > thr - 1e-6)
+    out: dict[str, Any] = {"threshold": thr, "open_boxes": open_.tolist(), "crown_ibp": crown[open_].tolist()}
+    if open_.size == 0:
+        return out
+    lo, hi = lo[open_], hi[open_]
+    for name, be in (("alpha_crown_bp", "alpha-crown-bp"), ("alpha_crown_native", "alpha-crown")):
+        w, c = time.perf_counter(), time.process_time()
+        out[name] = worst(make_backend(be).upper(net, lo, hi)).tolist()
+        out[f"{name}_wall_s"], out[f"{name}_cpu_s"] = time.perf_counter() - w, time.process_time() - c
+    rows = [np.arange(net.out_dim)] * open_.size
+    xs, _ = pgd_maximize(net, rows, lo, hi, [seed + int(b) for b in open_], restarts=64, steps=50, samples=512)
+    out["pgd_best"] = worst(net.raw(torch.from_numpy(xs)).detach().numpy()).tolist()
+    print(f"  roots: open {open_.tolist()} crown {np.round(out['crown_ibp'], 2).tolist()} "
+          f"native {np.round(out['alpha_crown_native'], 2).tolist()} pgd {np.round(out['pgd_best'], 2).tolist()}", flush=True)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--demo-dir", type=Path, required=True)
@@ -66,6 +102,7 @@ def main() -> int:
     ap.add_argument("--samples", type=int, default=50)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--parts", nargs="+", choices=["counts", "roots"], default=["counts"])
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -93,7 +130,9 @@ def main() -> int:
                 "repaired": load_model(args.demo_dir / f"repaired_{case}.sarpmodel")}
         entry: dict[str, Any] = {"observation": obs, "boxes": int(idx.size), "eps_per_channel": eps8.tolist(),
                                  "predictor_sha256": model_hash(predictor), "runs": []}
-        for pname, pol in pols.items():
+        if "roots" in args.parts:
+            entry["roots"] = {p: root_bounds(spec, domains, pol, predictor, states[idx], args.seed) for p, pol in pols.items()}
+        for pname, pol in (pols.items() if "counts" in args.parts else []):
             for budget in args.budgets:
                 for when, esc in ENGINES.items():
                     lb = _load()
