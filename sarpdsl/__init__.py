@@ -72,8 +72,8 @@ _LAZY = {
     "Certificate": "sarpdsl.certification",
     "repair_until_certified": "sarpdsl.certification",
     "qp_repair": "sarpdsl.repairing.qp",
-    "feasibility": "sarpdsl.repairing.ceiling",
-    "FeasibilityResult": "sarpdsl.repairing.ceiling",
+    "feasibility": "sarpdsl.certification.ceiling",
+    "FeasibilityResult": "sarpdsl.certification.ceiling",
 }
 
 __all__ = [

@@ -4,7 +4,8 @@
   imports bound_propagation;
 * a package imports only the packages its row of the map allows (imports inside functions count
   too); ``certification`` reaches ``repairing`` only from ``certification/loop.py`` (the
-  repair-certify loop), and the two lowering modules (``repairing/penalty.py``,
+  repair-certify loop) and ``certification/ceiling.py`` (the feasibility ceiling: a repair-side
+  search over actions with certification-side proofs), and the two lowering modules (``repairing/penalty.py``,
   ``certification/compiler.py``) only the base, ``ir`` and ``networks``;
 * the map itself has no cycle, and the table in docs/ARCHITECTURE.md is this map.
 """
@@ -43,7 +44,7 @@ NARROW: dict[str, set[str]] = {
 }
 # (package, imported package) -> the only modules of the package allowed to make that import
 ONLY_FROM: dict[tuple[str, str], set[str]] = {
-    ("certification", "repairing"): {"sarpdsl.certification.loop"},
+    ("certification", "repairing"): {"sarpdsl.certification.loop", "sarpdsl.certification.ceiling"},
 }
 THIRD_PARTY_OWNER = {"lark": "sarpdsl.language.parser", "bound_propagation": "sarpdsl.certification.backend"}
 
@@ -146,7 +147,7 @@ def test_the_map_has_no_cycle() -> None:
         ("sarpdsl.ir.spec", "from sarpdsl.repairing.sarp import repair\n", "which the map does not allow"),
         ("sarpdsl.language.checker", "def f():\n    import sarpdsl.certification\n", "which the map does not allow"),
         ("sarpdsl.repairing.sarp", "from sarpdsl.certification import certify\n", "which the map does not allow"),
-        ("sarpdsl.certification.report", "from sarpdsl.repairing.sarp import repair\n", "only ['sarpdsl.certification.loop']"),
+        ("sarpdsl.certification.report", "from sarpdsl.repairing.sarp import repair\n", "only ['sarpdsl.certification.ceiling', 'sarpdsl.certification.loop']"),
         ("sarpdsl.repairing.penalty", "from sarpdsl.language.spec import load_spec\n", "which the map does not allow"),
         ("sarpdsl.networks.models", "import lark\n", "only sarpdsl.language.parser may"),
         ("sarpdsl.certification.procedure", "from bound_propagation import Crown\n", "only sarpdsl.certification.backend"),

@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     from sarpdsl.errors import DataError
     from sarpdsl.language.spec import load_spec
     from sarpdsl.networks.models import atomic_write_bytes
-    from sarpdsl.repairing.ceiling import feasibility
+    from sarpdsl.certification.ceiling import feasibility
     from sarpdsl.repairing.sarp import load_data
     from sarpdsl.reports.provenance import provenance
 
