@@ -46,10 +46,10 @@ import numpy as np
 import torch
 
 from sarpdsl.casestudies import prosthesis as P
+from sarpdsl.certification.ceiling import feasibility
 from sarpdsl.language.spec import load_spec
 from sarpdsl.networks.compose import joint_forward
 from sarpdsl.networks.models import atomic_write_bytes
-from sarpdsl.certification.ceiling import feasibility
 from sarpdsl.repairing.metrics import evaluate, safe_mask
 from sarpdsl.repairing.penalty import compile_penalty
 from sarpdsl.repairing.sarp import repair

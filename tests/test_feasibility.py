@@ -8,9 +8,9 @@ import torch
 from torch import nn
 
 import sarpdsl
+from sarpdsl.certification.ceiling import action_polytope, feasibility
 from sarpdsl.errors import DataError, RepairError
 from sarpdsl.language.spec import parse_spec
-from sarpdsl.certification.ceiling import action_polytope, feasibility
 
 # f(s, a) = s + a with a in [-1, 1]: a state is feasible iff s + min(a) = s - 1 <= 1, i.e. s <= 2,
 # and every state s > 2 is provably infeasible (s + a > 1 for every admissible a).

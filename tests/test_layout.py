@@ -147,7 +147,7 @@ def test_the_map_has_no_cycle() -> None:
         ("sarpdsl.ir.spec", "from sarpdsl.repairing.sarp import repair\n", "which the map does not allow"),
         ("sarpdsl.language.checker", "def f():\n    import sarpdsl.certification\n", "which the map does not allow"),
         ("sarpdsl.repairing.sarp", "from sarpdsl.certification import certify\n", "which the map does not allow"),
-        ("sarpdsl.certification.report", "from sarpdsl.repairing.sarp import repair\n", "only ['sarpdsl.certification.ceiling', 'sarpdsl.certification.loop']"),
+        ("sarpdsl.certification.report", "from sarpdsl.repairing.sarp import repair\n", "may reach repairing"),
         ("sarpdsl.repairing.penalty", "from sarpdsl.language.spec import load_spec\n", "which the map does not allow"),
         ("sarpdsl.networks.models", "import lark\n", "only sarpdsl.language.parser may"),
         ("sarpdsl.certification.procedure", "from bound_propagation import Crown\n", "only sarpdsl.certification.backend"),

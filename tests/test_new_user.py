@@ -347,23 +347,34 @@ def test_certify_progress_heartbeat_while_a_chunk_works() -> None:
 # ----------------------------------------------------------------------------- stdout carries only results
 
 
-def test_highs_banner_does_not_reach_stdout(capfd: pytest.CaptureFixture[str]) -> None:
-    from sarpdsl.certification.backend import preactivation_bounds
-    from sarpdsl.certification.compiler import compile_constraints
-    from sarpdsl.certification.milp import milp_max_rows
-    from sarpdsl.language.spec import as_spec
-    from sarpdsl.networks.tracing import as_mlp
-    spec = as_spec(SPEC_TEXT)
-    net = compile_constraints(spec.layout, as_mlp(_policy()), None, list(spec.constraints))
-    lo, hi = -0.5 * np.ones(4), 0.5 * np.ones(4)
-    pre = preactivation_bounds(net, lo[None], hi[None])
-    print("before")
-    res = milp_max_rows(net, np.arange(1), lo, hi, [(p[0][0], p[1][0]) for p in pre], time_limit=10.0)
-    print("after")
-    assert res.exact
-    captured = capfd.readouterr()
-    assert captured.out == "before\nafter\n"
-    assert "HiGHS" in captured.err  # the banner went to stderr (so this test can fail)
+_HIGHS_SCRIPT = """
+import numpy as np, torch
+from torch import nn
+from sarpdsl.certification.backend import preactivation_bounds
+from sarpdsl.certification.compiler import compile_constraints
+from sarpdsl.certification.milp import milp_max_rows
+from sarpdsl.language.spec import as_spec
+spec = as_spec(SPEC_TEXT)
+torch.manual_seed(0)
+policy = nn.Sequential(nn.Linear(4, 16), nn.ReLU(), nn.Linear(16, 2))
+net = compile_constraints(spec.layout, policy, None, list(spec.constraints))
+lo, hi = -0.5 * np.ones(4), 0.5 * np.ones(4)
+pre = preactivation_bounds(net, lo[None], hi[None])
+print("before")
+res = milp_max_rows(net, np.arange(1), lo, hi, [(p[0][0], p[1][0]) for p in pre], time_limit=10.0)
+print("after")
+assert res.exact
+"""
+
+
+def test_highs_banner_does_not_reach_stdout() -> None:
+    # a fresh process: HiGHS prints its banner once per process, so an earlier MILP would hide it
+    code = f"SPEC_TEXT = {SPEC_TEXT!r}\n" + _HIGHS_SCRIPT
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == "before\nafter\n"
+    assert "HiGHS" in proc.stderr  # the banner went to stderr (so this test can fail)
 
 
 # ----------------------------------------------------------------------------- real processes

@@ -80,10 +80,10 @@ def report_html(result: Any, inputs: dict[str, Any], prov: dict[str, Any]) -> st
 
 
 def run(args: argparse.Namespace) -> int:
+    from sarpdsl.certification.ceiling import feasibility
     from sarpdsl.errors import DataError
     from sarpdsl.language.spec import load_spec
     from sarpdsl.networks.models import atomic_write_bytes
-    from sarpdsl.certification.ceiling import feasibility
     from sarpdsl.repairing.sarp import load_data
     from sarpdsl.reports.provenance import provenance
 
