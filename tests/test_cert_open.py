@@ -30,8 +30,9 @@ def test_unknown_reports_the_refined_proven_bound_and_best_found() -> None:
     spec, policy, lo, hi = _hard_case()
     root = certify(spec, policy, None, time_budget=0.0, backend="crown-ibp").constraints[0]
     assert root.verdict == "UNKNOWN"
-    # a node budget (not wall time) stops the splitting: deterministic
-    e = certify(spec, policy, None, time_budget=60, max_nodes=400, milp="never", backend="crown-ibp").constraints[0]
+    # a node budget (not wall time) stops the input splitting: deterministic, with open and proved leaves
+    e = certify(spec, policy, None, time_budget=60, max_nodes=400, milp="never", backend="crown-ibp",
+                 split="input").constraints[0]
     assert e.verdict == "UNKNOWN"
     assert e.upper_bound < root.upper_bound - 0.1  # the max over the open leaves, not the root bound
     s = torch.from_numpy(lo + (hi - lo) * np.random.default_rng(0).random((50_000, 5)))
