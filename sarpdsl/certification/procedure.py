@@ -322,7 +322,8 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
     open_idx = [i for i in open_idx if items[i].verdict is None]
     mode = split_mode(opts, net)
     if mode == "relu":
-        _relu_bab_items(task, bounder, items, open_idx, deadline, root_rows)
+        if time.perf_counter() < deadline:  # its first pass bounds every target: no time, no pass
+            _relu_bab_items(task, bounder, items, open_idx, deadline, root_rows)
     else:
         _branch_and_bound(task, bounder, items, open_idx, root_scores, deadline, root_rows, per_box_bound,
                           root_cutoff=mode == "input")
