@@ -7,7 +7,11 @@
     .venv/bin/python benchmarks/bench_demo.py --seeds 0 1 2 --no-warm --variant guarded
 
 Runs exactly what ``sarp demo prosthesis --out DIR`` runs (`sarpdsl.casestudies.prosthesis.run_demo`):
-training, repair, certification, closed-loop replay, report. "Cold" deletes DIR first (no trained
+training, feasibility search, the repair-certify loop, certification, closed-loop replay, report.
+Per case and seed it records the held-out / tuning / whole-validation E, E_witnessed and
+witnessed share, the plans' guard and jaggedness shares, the loop rounds, and the share of
+validation boxes that HOLD next to the same share in ``--baseline`` (the run before issue 10).
+The JSON is rewritten after every seed; ``--append`` keeps earlier seeds' runs. "Cold" deletes DIR first (no trained
 models, no repair checkpoints); "warm" reruns into the same DIR (training and repair come from the
 cache, certification, replay and report are redone). Writes ``benchmarks/results/bench_demo.json``
 with wall and CPU seconds per stage, the Table II analogue per case and seed, certification
