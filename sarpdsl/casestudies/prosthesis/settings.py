@@ -84,11 +84,14 @@ PAPER_CASE_SETTINGS: dict[str, CaseSettings] = {
 # witnesses as repair targets where the original plan is unsafe, and no repair states where no
 # witness was found. Chosen on the tuning part, seed 0 (benchmarks/bench_prosthesis_tuning.py,
 # results/bench_prosthesis_tuning.json; tune = train + first half of validation):
-# * pressure_partial: the plain guarded recipe (per-constraint margins 3 / 1 / 0.5, PGD 6 x noise)
-#   reached tune E_witnessed ... ; with targets, drop_unwitnessed, margins 3 / 2 / 3 and smooth 1:
-#   E_witnessed 99.5%, plans inside the guards 100%, |Δankle| > 5 in 3.4% of windows (original 13.6%);
-# * pressure_full: plain guarded recipe E_witnessed 57.8%, inside guards 81.3%, |Δankle| > 5 in
-#   40.4% (original 5.6%); targets + drop_unwitnessed + margins 5 / 2 / 3: 79.4%, 87.3%, 31.1%.
+# * pressure_partial (one candidate run): targets, drop_unwitnessed, margins 3 / 2 / 3 deg and
+#   smooth 1: tune E_witnessed 99.5%, plans inside the guards 100%, |Δankle| > 5 in 3.4% of
+#   windows (original 13.6%);
+# * pressure_full: the plain guarded recipe (margins 5 / 1 / 0.5, no targets): tune E_witnessed
+#   57.8%, inside guards 81.3%, |Δankle| > 5 in 40.4% (original 5.6%); targets + drop_unwitnessed +
+#   margins 5 / 2 / 3: 79.4%, 87.3%, 31.1%. Adding smooth 1 (as for pressure_partial) was chosen
+#   by analogy: its own tuning run did not finish on the loaded machine before the recipe had to
+#   be fixed for the final benchmark.
 _GUARD_MARGINS = {"ankle_range": 2.0, "ankle_rate": 3.0}
 GUARDED_CASE_SETTINGS: dict[str, CaseSettings] = {
     "pressure_full": CaseSettings(
