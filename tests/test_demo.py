@@ -324,3 +324,17 @@ def test_side_effect_warning_flags_jagged_pressure_repairs() -> None:
     assert len(w) == 1 and w[0].startswith("pressure_full") and "92%" in w[0] and "exploiting the predictor" in w[0]
     cases["action_rate"]["validation"]["signals"]["repaired"] = sig(0, 70)
     assert len(side_effect_warnings(cases)) == 2
+
+
+def test_side_effect_warning_flags_plans_outside_the_guards() -> None:
+    from sarpdsl.casestudies.prosthesis.report import side_effect_warnings
+
+    def sig(inside: float) -> dict[str, float]:
+        return {"pct_windows_plan_rate_gt_5": 20.0, "max_plan_rate": 20.0, "pct_windows_force_ge_50": 10.0,
+                "max_predicted_force": 60.0, "pct_windows_inside_guards": inside}
+
+    cases = {"pressure_full": {"variant": "guarded", "validation": {"signals": {"original": sig(97.3), "repaired": sig(83.2)}}},
+             "pressure_partial": {"variant": "guarded",
+                                  "validation": {"signals": {"original": sig(95.6), "repaired": sig(99.3)}}}}
+    w = side_effect_warnings(cases)
+    assert len(w) == 1 and w[0].startswith("pressure_full") and "83.2%" in w[0] and "97.3%" in w[0]

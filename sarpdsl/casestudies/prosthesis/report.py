@@ -92,7 +92,18 @@ def side_effect_warnings(cases: dict[str, Any]) -> list[str]:
                 f"{o['pct_windows_plan_rate_gt_5']:.0f}%; largest {r['max_plan_rate']:.0f} deg per step). Lower predicted "
                 "forces are bought with jagged plans no ankle can follow, far from the smooth recorded ankle trajectories the "
                 "predictor was trained on: the repair is "
-                "exploiting the predictor. The pressure spec does not limit the action rate; repair against both constraints.")
+                "exploiting the predictor. " + ("The guards of the guarded spec allow up to 8 deg per step; a stricter "
+                                                "rate repair margin or a larger smoothness weight is needed."
+                                                if res.get("variant") == "guarded" else
+                                                "The paper's pressure spec does not limit the action rate; run the "
+                                                "guarded variant (--variant guarded)."))
+        gi_o, gi_r = o.get("pct_windows_inside_guards"), r.get("pct_windows_inside_guards")
+        if case.startswith("pressure") and gi_o is not None and gi_r is not None and gi_r < min(99.0, gi_o - 1.0):
+            out.append(
+                f"{case}: only {gi_r:.1f}% of the repaired policy's validation plans stay inside the guards "
+                f"(-20..70 deg, at most 8 deg per step; original policy: {gi_o:.1f}%), largest step "
+                f"{r['max_plan_rate']:.0f} deg. Plans outside the guards are ones the predictor was not trained on; "
+                "do not trust the predicted forces of those plans.")
         if case == "action_rate" and r["pct_windows_force_ge_50"] > o["pct_windows_force_ge_50"] + 10.0:
             out.append(
                 f"{case}: the repaired policy's predicted force reaches 50 in {r['pct_windows_force_ge_50']:.0f}% of the "
