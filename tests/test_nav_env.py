@@ -28,6 +28,7 @@ from sarpdsl.casestudies.navigation.env import (  # noqa: E402
     NavVecEnv,
     RayCaster,
     observation,
+    unicycle_step,
 )
 from sarpdsl.casestudies.navigation.expert import (  # noqa: E402
     PLAN_STRIDE,
@@ -36,7 +37,7 @@ from sarpdsl.casestudies.navigation.expert import (  # noqa: E402
     rollout,
     route_noise_field,
 )
-from sarpdsl.casestudies.navigation.wander import _within_k, collect_wander  # noqa: E402
+from sarpdsl.casestudies.navigation.wander import _within_k, collect_wander, hold_collision  # noqa: E402
 from sarpdsl.casestudies.navigation.world import Box, World, build_world, world_connected  # noqa: E402
 from sarpdsl.errors import SarpError, ShapeError  # noqa: E402
 
@@ -388,8 +389,9 @@ def test_naive_policy_collides_in_the_canonical_world(world: World) -> None:
 
 
 def test_wander_labels_are_consistent(world: World) -> None:
-    data = collect_wander(world, seed=0, hours=0.1, n_envs=16)
+    data = collect_wander(world, seed=0, hours=0.1, n_envs=16, hold_label=True)
     x = data.extra
+    assert (x["collision_hold_k"] >= x["collision_next"]).all()  # step t+1 of the hold is the real next step
     assert data.sim_hours == pytest.approx(0.1, rel=0.01)
     np.testing.assert_array_equal(x["collision_next"], x["min_range_next"] < COLLISION_RANGE)
     assert (x["collision_within_k"] >= x["collision_next"]).all()
@@ -400,6 +402,29 @@ def test_wander_labels_are_consistent(world: World) -> None:
     np.testing.assert_array_equal(x["next_states"][:-1][same], data.states[1:][same])
     assert data.actions[:, 0].min() < 0.1 and data.actions[:, 0].max() > 0.9  # (v, w) spans the box
     assert data.actions[:, 1].min() < -1.5 and data.actions[:, 1].max() > 1.5
+
+
+def test_hold_collision_by_hand_and_against_a_full_rollout(world: World) -> None:
+    w = World([Box("wall", 1.6, 0.0, 0.5, 2.0)], np.zeros((1, 3)), np.zeros((1, 2)))  # face at x = 1.1
+    caster = RayCaster(w, "numpy")
+    poses = np.zeros((4, 3))
+    poses[:, 0] = 0.5  # 0.6 m from the face
+    acts = np.array([[1.0, 0.0], [0.2, 0.0], [0.0, 0.0], [1.0, 2.0]])
+    # 5 steps: 0.5 m -> range 0.1 (hit); 0.1 m -> 0.5 (clear); standing still at 0.6 (clear)
+    assert hold_collision(caster, poses, acts, k=5).tolist()[:3] == [True, False, False]
+    # the pruning by clearance must not change the answer: compare with an unpruned rollout
+    caster = RayCaster(world, "numpy")
+    rng = np.random.default_rng(0)
+    poses = world.random_free_poses(300, rng, min_clearance=0.12)
+    acts = rng.uniform([0.0, -2.0], [1.0, 2.0], size=(300, 2))
+    ref = np.zeros(300, bool)
+    p = poses
+    for _ in range(4):
+        p = unicycle_step(p, acts, 0.1)
+        ref |= (caster.cast(p).min(axis=1) < COLLISION_RANGE) | (world.clearance(p[:, :2]) < ROBOT_RADIUS)
+    got = hold_collision(caster, poses, acts, k=4)
+    np.testing.assert_array_equal(got, ref)
+    assert 0 < got.sum() < 300
 
 
 def test_within_k_by_hand() -> None:

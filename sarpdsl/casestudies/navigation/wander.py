@@ -15,7 +15,11 @@ after ``EPISODE_STEPS`` steps. Labels per sample t (state s_t, commanded a_t, ne
 ``collision_next`` (any true range at t+1 below 0.3 m), ``contact_next``, and
 ``collision_within_k`` (a collision at any of t+1 .. t+k in the same episode; ``k_known`` is
 False where a negative label is uncertain: the episode ended before t+k without a contact (time
-limit, goal reached by chance) or the data ended).
+limit, goal reached by chance) or the data ended), and ``collision_hold_k`` (counterfactual: would
+HOLDING a_t for k steps from s_t bring a ray below 0.3 m or contact at any of t+1 .. t+k?
+`hold_collision`, kinematic, exact geometry). ``collision_within_k`` also depends on the wander
+actions after a_t; ``collision_hold_k`` depends on a_t alone, so a predictor trained on it reads
+the action more sharply (what repair needs for a gradient). It is always known.
 """
 
 from __future__ import annotations
@@ -26,11 +30,20 @@ from typing import Any
 import numpy as np
 
 from sarpdsl.casestudies.navigation.dataset import Dataset
-from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, DT, V_MAX, W_MAX, BatchNav
-from sarpdsl.casestudies.navigation.world import World
+from sarpdsl.casestudies.navigation.env import (
+    COLLISION_RANGE,
+    DT,
+    ROBOT_RADIUS,
+    V_MAX,
+    W_MAX,
+    BatchNav,
+    RayCaster,
+    unicycle_step,
+)
+from sarpdsl.casestudies.navigation.world import World, box_distances
 from sarpdsl.errors import DataError
 
-__all__ = ["collect_wander", "WANDER_K"]
+__all__ = ["collect_wander", "hold_collision", "WANDER_K"]
 
 WANDER_RADIUS = 0.5  # m
 WANDER_DISTANCE = 1.0  # m
@@ -50,13 +63,15 @@ def collect_wander(
     k: int = WANDER_K,
     noise_std: float = 0.0,
     dt: float = DT,
+    hold_label: bool = False,
     progress: bool = False,
 ) -> Dataset:
     """About ``hours`` simulated hours of wander data (rounded up to whole batch steps of ``n_envs`` robots).
 
     All randomness from ``numpy.random.default_rng(seed)``. -> Dataset with per-sample extra arrays
-    ``next_states`` (N, 14), ``collision_next``, ``contact_next``, ``collision_within_k``, ``k_known``
-    (N,) bool and ``min_range_next`` (N,). ``progress`` prints a line per simulated quarter hour to stderr.
+    ``next_states`` (N, 14), ``collision_next``, ``contact_next``, ``collision_within_k``, ``k_known``,
+    ``collision_hold_k`` (only with ``hold_label=True``; N,) bool and ``min_range_next`` (N,).
+    ``progress`` prints a line per simulated quarter hour to stderr.
     """
     if hours <= 0 or n_envs < 1 or k < 1:
         raise DataError(f"need hours > 0, n_envs >= 1, k >= 1; got {hours}, {n_envs}, {k}")
@@ -65,7 +80,7 @@ def collect_wander(
     env = BatchNav(world, n_envs, noise_std=noise_std, dt=dt, max_steps=EPISODE_STEPS, seed=int(rng.integers(2**31)))
     n = n_envs
     cols: dict[str, list[np.ndarray]] = {
-        k_: [] for k_ in ("states", "actions", "next", "coll", "contact", "minr", "done", "episode", "poses")
+        k_: [] for k_ in ("states", "actions", "next", "coll", "contact", "minr", "done", "episode", "poses", "hold")
     }
     try:
         starts = world.random_free_poses(n, rng)
@@ -97,6 +112,8 @@ def collect_wander(
             cols["actions"].append(act.astype(np.float32))
             cols["episode"].append(episode.copy())
             cols["poses"].append(env.poses.copy())
+            if hold_label:
+                cols["hold"].append(hold_collision(env.caster, env.poses, act, k, dt))
             obs, _, term, trunc, info = env.step(act)
             cols["next"].append(obs)
             cols["coll"].append(info["collision"])
@@ -118,7 +135,7 @@ def collect_wander(
                 print(f"wander: {(b + 1) * n * dt / 3600:.2f} of {hours:.2f} simulated hours", file=sys.stderr, flush=True)
     finally:
         env.close()
-    stack = {k_: np.stack(v) for k_, v in cols.items()}  # (T, N, ...)
+    stack = {k_: np.stack(v) for k_, v in cols.items() if v}  # (T, N, ...)
     within, known = _within_k(stack["coll"], stack["done"], stack["contact"], k)
     flat = {k_: v.swapaxes(0, 1).reshape(n * n_batches, *v.shape[2:]) for k_, v in stack.items()}  # robot-major
     within_f = within.swapaxes(0, 1).reshape(-1)
@@ -131,6 +148,8 @@ def collect_wander(
         "k_known": known_f,
         "min_range_next": flat["minr"],
     }
+    if hold_label:
+        extra["collision_hold_k"] = flat["hold"]
     n_samples = n * n_batches
     meta = {
         "collector": "wander (Reynolds-style, imperfect avoidance)",
@@ -143,7 +162,11 @@ def collect_wander(
         "noise_std": noise_std,
         "n_episodes": int(next_episode),
         "n_contacts": int(flat["contact"].sum()),
-        "positives": {"collision_next": float(flat["coll"].mean()), "collision_within_k": float(within_f.mean())},
+        "positives": {
+            "collision_next": float(flat["coll"].mean()),
+            "collision_within_k": float(within_f.mean()),
+            **({"collision_hold_k": float(flat["hold"].mean())} if hold_label else {}),
+        },
         "per_episode": [],
         "constants": {
             "wander_radius": WANDER_RADIUS,
@@ -155,6 +178,29 @@ def collect_wander(
         },
     }
     return Dataset(flat["states"], flat["actions"], flat["episode"], flat["poses"], n_samples * dt, extra, meta)
+
+
+def hold_collision(caster: RayCaster, poses: np.ndarray, actions: np.ndarray, k: int, dt: float = DT) -> np.ndarray:
+    """(N,) bool: would holding actions (N, 2) from poses (N, 3) for k control periods bring a true range
+    below COLLISION_RANGE (or the disc into contact) at any of steps 1..k? Kinematic, counterfactual."""
+    n = len(poses)
+    act = np.stack([np.clip(actions[:, 0], 0.0, V_MAX), np.clip(actions[:, 1], -W_MAX, W_MAX)], axis=1)
+    out = np.zeros(n, dtype=bool)
+    # a robot whose centre stays farther than 0.3 m from every box cannot read a range below 0.3 m:
+    # only robots within 0.3 m + the distance they can travel need the rollout
+    reach = COLLISION_RANGE + act[:, 0] * k * dt + 1e-6
+    todo = np.flatnonzero(box_distances(caster.world, poses[:, :2]).min(axis=1) <= reach)
+    if len(todo) == 0:
+        return out
+    seq = [poses[todo]]
+    for _ in range(k):
+        seq.append(unicycle_step(seq[-1], act[todo], dt))
+    ahead = np.concatenate(seq[1:])  # (k m, 3), step-major
+    clearance = box_distances(caster.world, ahead[:, :2]).min(axis=1)
+    ranges = caster.cast(ahead, inside=clearance < 0)
+    hit = (ranges.min(axis=1) < COLLISION_RANGE) | (clearance < ROBOT_RADIUS)
+    out[todo] = hit.reshape(k, len(todo)).any(axis=0)
+    return out
 
 
 def _within_k(coll: np.ndarray, done: np.ndarray, contact: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
