@@ -148,11 +148,12 @@ def test_split_option_is_checked_and_auto_picks_by_input_dim() -> None:
     spec = toy_spec(layout, [constraint("a0", a0, "<=", 10.0)], lower=-np.ones(3), upper=np.ones(3))
     with pytest.raises(CertificationError, match="split must be"):
         certify(spec, policy, None, split="sideways")
-    assert split_mode(Options(), net) == "input-nocut"  # 3 input dims
+    assert split_mode(Options(), net) == "relu"  # a small ReLU net
     assert split_mode(Options(split="relu"), net) == "relu"
     assert split_mode(Options(split="input"), net) == "input"
+    assert split_mode(Options(relu_bab_max_relus=5), net) == "input-nocut"  # too many ReLUs, 3 input dims
     _, _, _, net8 = _case(0, ds=8)
-    assert split_mode(Options(), net8) == "relu"
+    assert split_mode(Options(relu_bab_max_relus=5), net8) == "input"
 
 
 def test_unknown_after_a_tiny_budget_keeps_a_sound_bound() -> None:

@@ -154,9 +154,9 @@ def certify(
     (more restarts, a branch-and-bound batch, a MILP) starts only if its measured cost estimate fits
     in the time left, so runs end close to the budget. Running out of time gives UNKNOWN, never a
     different HOLDS/VIOLATED verdict.
-    split: how boxes the root bounds leave open are decided: ``auto`` (input splitting for inputs of
-    <= 4 dims, ReLU-split branch and bound with beta-CROWN bounds on other ReLU networks, see
-    `certification.bab`), ``input`` (the earlier cutoff MILP + input splitting) or ``relu``.
+    split: how boxes the root bounds leave open are decided: ``auto`` (ReLU-split branch and bound
+    with beta-CROWN bounds on ReLU networks, see `certification.bab`; input splitting on others),
+    ``input`` (the earlier cutoff MILP + input splitting) or ``relu``.
     executor: ``.map(fn, items)``; None runs chunks in-process. Chunks are ``chunk_size`` root boxes.
     -> `Certificate`. Overall verdict: VIOLATED if any entry is, else UNKNOWN if any, else HOLDS.
     """

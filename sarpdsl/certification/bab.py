@@ -68,7 +68,7 @@ class BabOptions:
 
     batch: int = 256
     alpha_iters: int = 30
-    beta_iters: int = 12
+    beta_iters: int = 20
     lr_alpha: float = 0.1
     lr_beta: float = 0.05
     max_domains: int = 200_000
@@ -256,12 +256,20 @@ def _intermediate(
             mid = hc @ nn_.ws[k].T + nn_.bs[k]
             rad = hr @ nn_.ws[k].abs().T
             lb, ub = mid - rad, mid + rad
-            eye = torch.eye(nn_.widths[k], dtype=torch.float64)
-            lam = torch.cat([eye, -eye], 0).expand(n, -1, -1)
-            up, _, _ = _backward(nn_, k, lam, relax, centre, radius)
-            m = nn_.widths[k]
-            ub = torch.minimum(ub, up[:, :m])
-            lb = torch.maximum(lb, -up[:, m:])
+            if plb is not None and pub is not None:
+                lb = torch.maximum(lb, plb[k])
+                ub = torch.minimum(ub, pub[k])
+            # CROWN only where it can matter: unsplit ReLUs that are still unstable (a stable neuron's
+            # relaxation is exact whatever its bounds)
+            idx = _indices(nn_.relu[k] & (lb < 0) & (ub > 0) & (split[k] == 0))
+            q = idx.shape[1]
+            if q:
+                lam_u = torch.zeros((n, q, nn_.widths[k]), dtype=torch.float64).scatter_(2, idx.unsqueeze(2), 1.0)
+                lam = torch.cat([lam_u, -lam_u], 1)
+                up, _, _ = _backward(nn_, k, lam, relax, centre, radius)
+                # padding repeats a real neuron of the same subdomain: every written value is a sound bound of its neuron
+                ub = ub.scatter(1, idx, torch.minimum(ub.gather(1, idx), up[:, :q]))
+                lb = lb.scatter(1, idx, torch.maximum(lb.gather(1, idx), -up[:, q:]))
         if plb is not None and pub is not None:
             lb = torch.maximum(lb, plb[k])
             ub = torch.minimum(ub, pub[k])
@@ -274,6 +282,20 @@ def _intermediate(
         su, cu, sl, _ = _relax(lb, ub, nn_.relu[k])
         relax.append((su, cu, sl))
     return lbs, ubs, empty
+
+
+def _indices(mask: torch.Tensor) -> torch.Tensor:
+    """mask (N, n) bool -> (N, Q) indices of each row's True columns, Q = the largest count.
+
+    Rows with fewer than Q repeat their first True column (column 0 if none).
+    """
+    counts = mask.sum(1)
+    q = int(counts.max()) if mask.numel() else 0
+    if q == 0:
+        return torch.zeros((mask.shape[0], 0), dtype=torch.long)
+    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :q]
+    valid = torch.arange(q).unsqueeze(0) < counts.unsqueeze(1)
+    return torch.where(valid, order, order[:, :1])
 
 
 def _optimise(

@@ -43,8 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--milp", choices=("auto", "never", "always"), default=None,
                    help="exact MILP at small ReLU leaves (default auto)")  # fmt: skip
     p.add_argument("--split", choices=("auto", "input", "relu"), default=None,
-                   help="how open boxes are split: auto (default: input splitting for <= 4 input dims, else ReLU-split "
-                        "branch and bound on ReLU nets), input (cutoff MILP + input splitting) or relu")
+                   help="how open boxes are split: auto (default: ReLU-split branch and bound on ReLU nets, input "
+                        "splitting on others), input (cutoff MILP + input splitting) or relu")
     p.add_argument("--seed", type=int, default=0, help="seed for falsification and sampling (default 0)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:8786) to farm boxes out to")
     p.add_argument("--no-html", action="store_true", help="write only certificate.json")
