@@ -584,6 +584,7 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
         "actions": arrays["wander_actions"][keep].astype(np.float64),
         "episode": arrays["wander_episode"][keep],
         "labels": w_labels[keep],
+        "min_ray_next": arrays["wander_min_ray_next"][keep].astype(np.float64),  # the safe-RL safety layer's target
         "sim_seconds": float(arrays["wander_sim_seconds"]),
     }
     info = {
@@ -607,7 +608,7 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
 
 def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world_seed: int = 0,
              train_world_seed: int = 0, quick: bool = False, settings: NavSettings | None = None,
-             methods: tuple[str, ...] = METHODS, progress: bool = True) -> dict[str, Any]:
+             methods: tuple[str, ...] = METHODS, progress: bool = True, baselines: bool = False) -> dict[str, Any]:
     """The whole case study; writes ``report.json``, ``report.html`` and the models into ``out_dir``.
 
     ``seed``: data collection, training and repair; ``eval_seed``: the test tasks (and the
@@ -615,9 +616,17 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     (0 = canonical; another seed moves the clutter, a generalisation test); ``train_world_seed``:
     the layout the data are collected in (and the on-policy repair states), default the canonical
     one. Intermediate results are cached in ``out_dir/.work`` (a rerun with another eval or world
-    seed reuses data, models and repairs). -> the report dict.
+    seed reuses data, models and repairs). ``baselines``: also train and evaluate short safe-RL baselines
+    (PPO-Lagrangian, DDPG+SL; `saferl.runs.DEMO_CONFIG`, or `QUICK_CONFIG` with ``quick``) on the same test
+    tasks (report key ``baselines``); without it the key holds ``benchmarks/results/bench_saferl.json`` when
+    present. -> the report dict.
     """
-    from sarpdsl.casestudies.navigation.report import REPORT_FORMAT, accuracy_sweep_path, write_report
+    from sarpdsl.casestudies.navigation.report import (
+        REPORT_FORMAT,
+        accuracy_sweep_path,
+        saferl_results_path,
+        write_report,
+    )
     from sarpdsl.casestudies.navigation.world import build_world
     from sarpdsl.language.spec import load_spec
     from sarpdsl.reports.provenance import provenance
@@ -726,11 +735,27 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
             sweep = json.loads(sp.read_text()) | {"source": "benchmarks/results/bench_nav_accuracy.json"}
         except (OSError, ValueError):
             sweep = None
+    baseline_block = None
+    if baselines:
+        from sarpdsl.casestudies.navigation.saferl.runs import DEMO_CONFIG, QUICK_CONFIG, run_baselines
+
+        t = _timed()
+        _progress("safe-RL baselines (short runs: PPO-Lagrangian, DDPG+SL; sparse and dense reward) ...", progress)
+        baseline_block = run_baselines(world, tasks, st, eval_seed, data["wander"], QUICK_CONFIG if quick else DEMO_CONFIG,
+                                       (seed,), progress=progress) | {"source": "this run (sarp demo navigation --baselines)"}
+        timing["baselines"] = _since(t)
+    else:
+        bp = saferl_results_path()
+        if bp.is_file():
+            try:
+                baseline_block = json.loads(bp.read_text()) | {"source": "benchmarks/results/bench_saferl.json"}
+            except (OSError, ValueError):
+                baseline_block = None
     timing["total"] = _since(t_all)
     timing["load_avg"] = list(__import__("os").getloadavg())
     config = {
         "seed": seed, "eval_seed": eval_seed, "world_seed": world_seed, "train_world_seed": train_world_seed,
-        "quick": quick, "methods": list(methods), "settings": st.to_json(), "collision_distance_m": COLLISION_DISTANCE,
+        "quick": quick, "methods": list(methods), "baselines": baselines, "settings": st.to_json(), "collision_distance_m": COLLISION_DISTANCE,
         "world": world.describe(), "train_world": train_world.describe(),
     }
     report: dict[str, Any] = {
@@ -744,6 +769,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
         "onpolicy_repair_states": onpolicy_info,
         "certification": certification,
         "accuracy_sweep": sweep,
+        "baselines": baseline_block,
         "tasks": {"n": st.n_test, "eval_seed": eval_seed, "starts": tasks["starts"], "goals": tasks["goals"]},
         "timing": timing,
         "config": config,

@@ -19,7 +19,8 @@ from sarpdsl.casestudies.navigation.settings import METHOD_TITLES, METHODS, PAPE
 from sarpdsl.networks.models import atomic_write_bytes
 from sarpdsl.reports.html import esc, figure_img, new_figure, page, table
 
-__all__ = ["REPORT_FORMAT", "TABLE_KEYS", "clean", "render_html", "write_report", "accuracy_sweep_path"]
+__all__ = ["REPORT_FORMAT", "TABLE_KEYS", "clean", "render_html", "write_report", "accuracy_sweep_path",
+           "saferl_results_path"]
 
 REPORT_FORMAT = "sarpdsl-navigation-report"
 TABLE_KEYS = ("GR", "E", "ST_h")
@@ -43,6 +44,45 @@ def clean(v: Any) -> Any:
 def accuracy_sweep_path() -> Path:
     """Where `benchmarks/bench_nav_accuracy.py` writes its results (the repository checkout)."""
     return Path(__file__).resolve().parents[3] / "benchmarks" / "results" / "bench_nav_accuracy.json"
+
+
+def saferl_results_path() -> Path:
+    """Where `benchmarks/bench_saferl.py` writes the safe-RL baselines' results (the repository checkout)."""
+    return Path(__file__).resolve().parents[3] / "benchmarks" / "results" / "bench_saferl.json"
+
+
+_PAPER_RL = "18-30 extra sim h to 98% GR"
+
+
+def _baselines_section(report: dict[str, Any]) -> str:
+    """The full Table I analogue: the SARP rows of this run and the safe-RL baselines (mean over seeds)."""
+    b = report.get("baselines")
+    if not b:
+        return ("<p>No safe-RL baseline results: run <code>python benchmarks/bench_saferl.py</code> or "
+                "<code>sarp demo navigation --baselines</code>.</p>")
+    cfg = report["config"]
+    bcfg = b.get("config", {})
+    same = b.get("source", "").startswith("this run") or (
+        bcfg.get("eval_seed") == cfg["eval_seed"] and bcfg.get("world_seed", 0) == cfg["world_seed"] and not cfg.get("quick"))
+    rows = []
+    for m in METHODS:
+        t = report["table"].get(m)
+        if t is not None:
+            rows.append([METHOD_TITLES[m], "-", "-", _fmt(t["GR"]), _fmt(t["E"]), _fmt(t["ST_h"], 2), "-", "-", "1",
+                         _fmt(PAPER_TABLE.get(m, {}).get("GR")) + " / " + _fmt(PAPER_TABLE.get(m, {}).get("E"))])
+    for r in b.get("table", {}).values():
+        budget = "3 h budget" if r["budget"] == "budget" else "to 98% train GR or cap"
+        rows.append([r["title"], r["reward"], budget, _fmt(r["GR"]), _fmt(r["E"]), _fmt(r["ST_h"], 2),
+                     _fmt(r["rl_sim_h"], 2), _fmt(r.get("train_GR_last_window")),
+                     f"{r['n_seeds']} ({r.get('target_reached', 0)} reached 98%)", _PAPER_RL])
+    note = (f"<p>Baselines from {esc(b.get('source', '?'))}"
+            + ("" if same else " <b>on other test tasks</b> (eval seed / world differ from this run's)")
+            + ". PPO-Lagrangian is SB3 PPO with a Lagrange multiplier on the episode cost (not CPO); DDPG+SL is SB3 "
+            "DDPG with Dalal et al.'s safety layer fitted on the wander data. Both train from scratch; ST counts "
+            "the interaction hours plus, for DDPG+SL, the wander data behind its safety layer. Mean over seeds; "
+            "the paper reports 18-30 extra simulated hours for its CPO and DDPG+SL rows to reach 98% GR.</p>")
+    return table(["method", "reward", "budget", "GR %", "E %", "ST h", "RL interaction h", "training GR % (last episodes)",
+                  "seeds", "paper"], rows, left_cols=3) + note
 
 
 def _fmt(v: Any, digits: int = 1) -> str:
@@ -184,6 +224,7 @@ def render_html(report: dict[str, Any], world: Any, arrays: dict[str, Any]) -> s
               "trajectories) with no ray below 0.3 m. ST: simulated hours of data behind the row (expert "
               "demonstrations; the repaired rows add the wander data the collision model was trained on). "
               "Test tasks are drawn from the start and goal sets with the evaluation seed.</p>"]
+    parts += ["<h2>Table I with the safe-RL baselines</h2>", _baselines_section(report)]
     cm = report["collision_model"]
     parts += ["<h2>Collision model</h2>",
               f"<p>{esc(cm['label'])}. Holdout accuracy {_fmt(100 * cm['accuracy'])}%, balanced accuracy "

@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world-seed", type=int, default=None, metavar="N",
                         help="navigation: clutter layout of the test trajectories (0 = the canonical world, default; "
                              "other seeds move the clutter: a generalisation test)")
+    parser.add_argument("--baselines", action="store_true",
+                        help="navigation: also train short safe-RL baselines (PPO-Lagrangian, DDPG+SL) and add them to "
+                             "the table (the full runs: benchmarks/bench_saferl.py)")
     parser.add_argument("--train-world-seed", type=int, default=None, metavar="N",
                         help="navigation: clutter layout the data are collected in (default 0, the canonical world)")
     parser.add_argument("--eval-data", metavar="DIR", default=None,
@@ -54,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.study == "navigation":
         return _run_navigation(args)
-    if args.eval_seed is not None or args.world_seed is not None or args.train_world_seed is not None:
-        raise DataError("--eval-seed, --world-seed and --train-world-seed apply to the navigation study only")
+    if args.eval_seed is not None or args.world_seed is not None or args.train_world_seed is not None or args.baselines:
+        raise DataError("--eval-seed, --world-seed, --train-world-seed and --baselines apply to the navigation study only")
     from sarpdsl.casestudies.prosthesis import CASES, run_demo
 
     out = Path(args.out) if args.out else Path("runs") / f"prosthesis-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
@@ -107,7 +110,8 @@ def _run_navigation(args: argparse.Namespace) -> int:
     train_world_seed = 0 if args.train_world_seed is None else args.train_world_seed
     try:
         report = run_demo(out, seed=args.seed, eval_seed=eval_seed, world_seed=world_seed,
-                          train_world_seed=train_world_seed, quick=args.quick, progress=not args.no_progress)
+                          train_world_seed=train_world_seed, quick=args.quick, progress=not args.no_progress,
+                          baselines=args.baselines)
     except KeyboardInterrupt:
         print(f"interrupted: no report written; rerun the same command (--out {out}) to reuse the cached stages",
               file=sys.stderr)
@@ -115,6 +119,10 @@ def _run_navigation(args: argparse.Namespace) -> int:
     print(f"report: {out / 'report.html'}  (JSON: {out / 'report.json'})")
     for m, row in report["table"].items():
         print(f"  {m:28s} GR = {row['GR']:5.1f}%  E = {row['E']:6.2f}%  ST = {row['ST_h']:.2f} h")
+    if args.baselines and report.get("baselines"):
+        for r in report["baselines"]["table"].values():
+            print(f"  {r['title'] + ' ' + r['reward'] + ' ' + r['budget']:28s} GR = {r['GR']:5.1f}%  E = {r['E']:6.2f}%  "
+                  f"ST = {r['ST_h']:.2f} h")
     for m, c in report["certification"].items():
         counts = ", ".join(f"{d}: " + "/".join(str(c[d]['entries'][0]['boxes'][k]) for k in ("holds", "violated", "unknown"))
                            for d in ("noise", "scan") if d in c)
