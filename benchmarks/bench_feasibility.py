@@ -61,7 +61,8 @@ REPAIR = {"lr": 1e-4, "augment": "none", "margins": {"pressure_limit": 1.0, "ank
 CONFIGS = ("margins", "targets", "targets_witnessed_only")
 EXTRA_CONFIGS = ("targets_witnessed_only_w10", "targets_witnessed_only_pgd", "witnessed_only_pgd")  # with --configs
 PGD = {"margins": {"pressure_limit": 2.0, "ankle_range": 1.0, "ankle_rate": 0.5}, "augment": "pgd", "eps_scale": 2.0}
-SEARCH = {"restarts": 4, "steps": 300}
+SEARCH = {"restarts": 4, "steps": 300, "proof_boxes": 1}  # proofs over the whole box hull only: no bisection of
+# the 30-dim [-20, 70] deg box (the earlier runs had no bisection either; it proved nothing there)
 KEYS = ("E", "safe_pct_before", "safe_pct_after", "n_unsafe_before", "n_unsafe_after", "newly_unsafe", "RC_action",
         "SE_action", "SE_state")
 

@@ -329,6 +329,7 @@ def feasibility(
     binding_tol: float = 1e-3,
     prove: bool = True,
     proof_boxes: int = 64,
+    proof_time: float = 30.0,
     weights: Mapping[str, float] | None = None,
 ) -> FeasibilityResult:
     """Search, for each state, an admissible action satisfying the spec through ``predictor``.
@@ -346,7 +347,8 @@ def feasibility(
     stops at its first witness. ``time_budget`` (s): stop starting new restarts after it.
     ``prove``: try to prove the remaining states infeasible (needs the certify extra): CROWN
     bounds over the box hull of the admissible actions, bisected into at most ``proof_boxes``
-    boxes per state; a state is proven when some residual is > tolerance on each box.
+    boxes per state; a state is proven when some residual is > tolerance on each box. The
+    bisection stops after ``proof_time`` seconds (the states still open are then not proven).
     Returns a `FeasibilityResult`; its ``witness`` rows are verified with the real models.
     """
     t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
@@ -493,7 +495,8 @@ def feasibility(
         binding.append(bind)
     proof_info: dict[str, Any] = {"attempted": False}
     if prove and not bool(witnessed.all()):
-        proof_info = _prove(spec, predictor, s, ~witnessed, poly, tolerance, status, max(1, int(proof_boxes)))
+        proof_info = _prove(spec, predictor, s, ~witnessed, poly, tolerance, status, max(1, int(proof_boxes)),
+                            float(proof_time))
     witness = best_a.double().numpy().copy()
     witness[~witnessed.numpy()] = np.nan
     info = {
@@ -538,7 +541,7 @@ def _remap(e: Expr, shift_from: int, by: int) -> Expr:
 
 
 def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: torch.Tensor, poly: ActionPolytope,
-           tolerance: float, status: np.ndarray, max_boxes: int = 64) -> dict[str, Any]:
+           tolerance: float, status: np.ndarray, max_boxes: int = 64, max_time: float = 30.0) -> dict[str, Any]:
     """Mark states "proven_infeasible" where a sound bound shows some residual > tolerance on the whole box.
 
     The action becomes an input: state' = concat(s, a) (Ds + Da), the "policy" copies a out of it,
@@ -581,6 +584,7 @@ def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: tor
         hi = np.broadcast_to(poly.upper, (idx.size, da)).copy()
         used = np.ones(idx.size, dtype=np.int64)
         failed = np.zeros(idx.size, dtype=bool)
+        timed_out = False
         while owner.size:
             ub = backend.upper(net, np.concatenate([sn[owner], lo], 1), np.concatenate([sn[owner], hi], 1))
             refuted = (ub < -(tolerance + _PROOF_SLACK * (1.0 + np.abs(ub)))).any(axis=1)
@@ -590,6 +594,10 @@ def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: tor
             keep = ~over & ~failed[owner]
             owner, lo, hi = owner[keep], lo[keep], hi[keep]
             if not owner.size:
+                break
+            if time.perf_counter() - t0 > max_time:  # out of time: what is still open stays unproven
+                failed[owner] = True
+                timed_out = True
                 break
             dim = np.argmax(hi - lo, axis=1)  # bisect the widest action coordinate
             mid = 0.5 * (lo[np.arange(owner.size), dim] + hi[np.arange(owner.size), dim])
@@ -604,4 +612,4 @@ def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: tor
     for i in idx[proven]:
         status[i] = "proven_infeasible"
     return {"attempted": True, "method": method, "states": int(idx.size), "proven": int(proven.sum()),
-            "time_s": time.perf_counter() - t0}
+            "stopped_by_proof_time": timed_out, "time_s": time.perf_counter() - t0}
