@@ -26,6 +26,17 @@ For each seed: the case-study models (`prosthesis.train_models("full")`, cached)
 
 Writes ``benchmarks/results/bench_feasibility.json`` (wall and CPU seconds, load average).
 
+Measured (4 restarts x 300 steps; the committed JSON merges several runs, see its ``commands``):
+* ceiling, validation: 84.7 / 83.2 / 90.6% of the windows have a witness (seeds 0 / 1 / 2), but
+  only 74.0 / 73.0 / 84.6% of the windows the original policy leaves unsafe; train 85.8 / 83.2 /
+  91.4%. None is proven infeasible: CROWN over the box hull [-20, 70]^30 deg is far too loose;
+  the rest is "no witness found", an upper bound on any repair through this predictor;
+* repair, validation second half, E_witnessed: ``margins`` 32.8 / 46.1 / 36.6%, ``targets``
+  29.7 / 34.6 / 56.9%, ``targets_witnessed_only`` 35.9 / 54.8 / 42.1%; every one fails the train
+  SafetyCheck and leaves more plans outside the guards than the original policy;
+  seed 0 ``targets_witnessed_only_w10`` 47.5%, ``targets_witnessed_only_pgd`` 88.0% with 0 newly
+  unsafe windows, plans inside the guards 66.1 -> 75.9%, |Δankle| > 5 deg 33.9 -> 20.4%.
+
     .venv/bin/python benchmarks/bench_feasibility.py                 # seeds 0-2
     .venv/bin/python benchmarks/bench_feasibility.py --seeds 0 --configs targets
 """
