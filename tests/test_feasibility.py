@@ -208,3 +208,16 @@ def test_proofs_are_sound_against_dense_sampling_on_a_relu_predictor() -> None:
     assert proven.any() and res.witnessed.any()  # the toy has both kinds
     # the search finds (almost) every state the dense grid says is feasible
     assert int((feasible_somewhere & ~res.witnessed).sum()) <= 2
+
+
+def test_checkpoint_resume_repeats_nothing_and_refuses_another_search(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    spec = parse_spec(LINEAR, "lin.sarp")
+    pred = _sum_predictor(2, [1.0, 1.0])
+    s = np.array([[0.0], [1.9], [3.0]])
+    ckpt = tmp_path / "f.sarpckpt"
+    first = feasibility(spec, pred, s, restarts=2, steps=50, seed=0, checkpoint=ckpt, prove=False)
+    assert ckpt.is_file() and first.info["restarts_run"] == 2
+    again = feasibility(spec, pred, s, restarts=2, steps=50, seed=0, checkpoint=ckpt, resume=True, prove=False)
+    assert np.array_equal(again.best_action, first.best_action) and list(again.status) == list(first.status)
+    with pytest.raises(RepairError, match="different feasibility search"):
+        feasibility(spec, pred, s[:2], restarts=2, steps=50, seed=0, checkpoint=ckpt, resume=True)

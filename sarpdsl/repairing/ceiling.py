@@ -22,7 +22,9 @@ into at most ``proof_boxes`` boxes (a residual may differ from box to box).
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import sys
 import time
 from collections.abc import Mapping
@@ -331,6 +333,8 @@ def feasibility(
     proof_boxes: int = 64,
     proof_time: float = 30.0,
     weights: Mapping[str, float] | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    resume: bool = False,
 ) -> FeasibilityResult:
     """Search, for each state, an admissible action satisfying the spec through ``predictor``.
 
@@ -349,6 +353,8 @@ def feasibility(
     bounds over the box hull of the admissible actions, bisected into at most ``proof_boxes``
     boxes per state; a state is proven when some residual is > tolerance on each box. The
     bisection stops after ``proof_time`` seconds (the states still open are then not proven).
+    ``checkpoint``: a file written atomically after every restart; ``resume=True`` continues
+    after the last completed restart (a checkpoint of another search is refused).
     Returns a `FeasibilityResult`; its ``witness`` rows are verified with the real models.
     """
     t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
@@ -420,8 +426,36 @@ def feasibility(
         best_r[idx[better]] = r[better]
         best_a[idx[better]] = a[better].float()
 
+    key = _search_key(spec, predictor, s, starts_fixed, [restarts, steps, step_lr, aim, sorted((aims or {}).items()),
+                                                       seed, tolerance, sorted((weights or {}).items())])
+    k0 = 0
+    if resume and checkpoint is None:
+        raise RepairError("resume=True needs a checkpoint path")
+    if resume and checkpoint is not None and os.path.isfile(checkpoint):
+        from sarpdsl.repairing.checkpoint import load_checkpoint
+
+        body = load_checkpoint(checkpoint)
+        if body.get("search_key") != key:
+            raise RepairError(f"{checkpoint}: the checkpoint belongs to a different feasibility search "
+                              "(spec, predictor, states or options changed); delete it or run without resume")
+        k0, conv_fail = int(body["restart"]), int(body["final_not_converged"])
+        best_r, best_a = body["best_r"], body["best_a"]
+        g.set_state(body["rng"])
+        done = best_r <= tolerance
+        restarts_run = k0
+        if bar is not None:
+            bar.update(k0)
+
+    def save(k_done: int) -> None:
+        if checkpoint is None:
+            return
+        from sarpdsl.repairing.checkpoint import save_checkpoint
+
+        save_checkpoint(checkpoint, {"search_key": key, "restart": k_done, "best_r": best_r.clone(),
+                                     "best_a": best_a.clone(), "rng": g.get_state(), "final_not_converged": conv_fail})
+
     try:
-        for k in range(restarts):
+        for k in range(k0, restarts):
             if time_budget is not None and time.perf_counter() - t_wall0 > time_budget:
                 out_of_time = True
                 break
@@ -448,6 +482,7 @@ def feasibility(
             if idx.numel() == 0:
                 done = best_r <= tolerance
                 restarts_run = k + 1
+                save(k + 1)
                 if bar is not None:
                     bar.update(1)
                 continue
@@ -471,6 +506,7 @@ def feasibility(
                 evaluate(idx, final.float())
             done = best_r <= tolerance
             restarts_run = k + 1
+            save(k + 1)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(witnessed=f"{100.0 * float(done.double().mean()):.1f}%")
@@ -515,6 +551,19 @@ def feasibility(
         witness=witness, violated=violated, binding=binding, projected=poly.names,
         penalised=tuple(c.name for c in rest), tolerance=float(tolerance), info=info,
     )
+
+
+def _search_key(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, starts: list[torch.Tensor],
+                options: list[Any]) -> str:
+    """A hash of everything a feasibility search depends on (the checkpoint's identity)."""
+    from sarpdsl.networks.models import model_hash
+
+    h = hashlib.sha256(spec.source.encode())
+    h.update((model_hash(predictor) if predictor is not None else "none").encode())  # type: ignore[arg-type]
+    for t in (s, *starts):
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    h.update(repr(options).encode())
+    return h.hexdigest()
 
 
 def _finite_list(v: np.ndarray) -> list[float | None]:

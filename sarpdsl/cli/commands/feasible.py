@@ -2,7 +2,8 @@
 
 Searches, for every sample state, an admissible action that satisfies the spec according to
 the predictor (`sarpdsl.feasibility`). Writes ``DIR/report.html`` and then ``DIR/feasibility.json``
-atomically; prints the summary on stdout. Exit status 0 (also when some states have no witness:
+atomically; prints the summary on stdout. ``DIR/feasibility.sarpckpt`` is written after every
+restart and ``--resume`` continues after the last completed one. Exit status 0 (also when some states have no witness:
 that is a finding, not an error), 2 on bad input.
 """
 
@@ -17,6 +18,7 @@ from typing import Any
 import numpy as np
 
 NAME = "feasible"
+CHECKPOINT_NAME = "feasibility.sarpckpt"
 HELP = "the feasibility ceiling: per state, is there an admissible action that satisfies the spec?"
 
 
@@ -36,6 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-budget", type=float, help="seconds; no new restarts after it")
     p.add_argument("--no-proof", action="store_true", help="do not try to prove the states without a witness infeasible")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--resume", action="store_true", help=f"continue after the last completed restart (DIR/{CHECKPOINT_NAME})")
 
 
 def _load(path: str) -> Any:
@@ -102,10 +105,13 @@ def run(args: argparse.Namespace) -> int:
             raise DataError(f"{p}: cannot read expert actions ({exc})") from exc
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / CHECKPOINT_NAME
+    if not args.resume and ckpt.exists():
+        ckpt.unlink()  # a fresh run must not mix with an old checkpoint
     result = feasibility(
         spec, predictor, data["states"], policy=policy, expert_actions=expert, restarts=args.restarts,
         steps=args.steps, lr=args.lr, seed=args.seed, time_budget=args.time_budget, progress=not args.no_progress,
-        tolerance=args.tolerance, prove=not args.no_proof,
+        tolerance=args.tolerance, prove=not args.no_proof, checkpoint=ckpt, resume=args.resume,
     )
     inputs = {"spec": args.spec, "predictor": args.predictor, "samples": args.samples, "policy": args.policy,
               "expert": args.expert or ("samples:actions" if expert is not None else None)}
