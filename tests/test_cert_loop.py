@@ -220,3 +220,20 @@ def test_feedback_states_join_the_repair_set() -> None:
     assert h[1]["repair_set"] == 256 + h[0]["added_states"] == 256 + h[0]["added_counterexamples"] + 2
     assert out.repair_states is not None
     np.testing.assert_array_equal(out.repair_states[-2:], extra)
+
+
+def test_targets_are_padded_for_the_states_the_loop_adds() -> None:
+    spec, policy, states = _toy()
+    seen: list[np.ndarray] = []
+
+    def recording(spec: Any, p: nn.Module, f: Any, data: Any, seed: int = 0, targets: Any = None, **kw: Any) -> Any:
+        seen.append(np.asarray(targets))
+        return repair(spec, p, f, data, seed=seed, targets=targets, **kw)
+
+    targets = np.full((states.shape[0], 1), np.nan)
+    targets[:10] = 0.5
+    out = repair_until_certified(spec, policy, None, states, rounds=2, certify_options=CERTIFY_OPTIONS,
+                                 repair_fn=recording, targets=targets, **REPAIR_OPTIONS)
+    assert len(seen) == out.rounds == 2
+    assert seen[0].shape == (256, 1) and seen[1].shape == (256 + out.history[0]["added_states"], 1)
+    assert np.isnan(seen[1][256:]).all() and np.array_equal(seen[1][:10], targets[:10])

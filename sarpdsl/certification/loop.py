@@ -117,7 +117,8 @@ def repair_until_certified(
     certify_options: keyword arguments for `certify` (backend, margin, time_budget, ...).
     repair_fn: the repair engine (default `sarpdsl.repairing.sarp.repair`), called as
     ``repair_fn(spec, policy, predictor, data, seed=..., **repair_options)`` and returning an
-    object with ``.policy`` and ``.safe``.
+    object with ``.policy`` and ``.safe``. A ``targets`` repair option (one row per initial
+    repair state) is padded with NaN rows (no target) for the states the loop adds.
     time_budget: seconds for the whole loop; no new round starts after it (a round is not cut).
     feedback: ``feedback(repaired_policy) -> states (M, Ds)`` after each round's certification,
     e.g. the closed-loop replay states where the repaired policy violates the spec; they join
@@ -150,7 +151,7 @@ def repair_until_certified(
     if resume and ckpt is None:
         raise DataError("resume=True needs a checkpoint path")
     key = _loop_key(spec, policy, predictor, states, actions, samples, rounds, sample_unknown, unknown_per_region, seed,
-                    sorted(copt.items()), sorted((k, v) for k, v in repair_options.items() if k != "progress"))
+                    sorted(copt.items()), sorted((k, _digest(v)) for k, v in repair_options.items() if k != "progress"))
     start_round, finished, r = 1, False, 0
     last_policy: nn.Module | None = None
     if resume and ckpt is not None and os.path.isfile(ckpt):
@@ -198,8 +199,13 @@ def repair_until_certified(
         t0 = time.perf_counter()
         round_data: Any = states if actions is None else {"states": states, "actions": actions}
         try:
-            bar_kw = {"progress": progress} if own_repair else {}  # the default repair's own bar
-            new_result = run_repair(spec, policy, predictor, round_data, seed=seed + r - 1, **bar_kw, **repair_options)
+            round_kw: dict[str, Any] = {"progress": progress} if own_repair else {}  # the default repair's own bar
+            if repair_options.get("targets") is not None:  # added states have no target: NaN rows keep π_orig
+                t = np.asarray(repair_options["targets"], dtype=np.float64)
+                pad = np.full((states.shape[0] - t.shape[0], *t.shape[1:]), np.nan)
+                round_kw["targets"] = np.concatenate([t, pad], 0)
+            opts = {k: v for k, v in repair_options.items() if k not in round_kw}
+            new_result = run_repair(spec, policy, predictor, round_data, seed=seed + r - 1, **round_kw, **opts)
             if getattr(new_result, "interrupted", False):
                 raise KeyboardInterrupt
             t1 = time.perf_counter()
@@ -308,3 +314,11 @@ def _loop_key(spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, stat
         h.update(b"none" if arr is None else np.ascontiguousarray(np.asarray(arr, dtype=np.float64)).tobytes())
     h.update(json.dumps([repr(x) for x in rest], sort_keys=True).encode())
     return h.hexdigest()
+
+
+def _digest(v: Any) -> Any:
+    """Arrays by content hash (their repr elides entries), everything else as is."""
+    if isinstance(v, np.ndarray | torch.Tensor):
+        arr = np.ascontiguousarray(np.asarray(v, dtype=np.float64))
+        return "sha256:" + hashlib.sha256(arr.tobytes()).hexdigest() + str(arr.shape)
+    return v

@@ -135,9 +135,6 @@ def run(args: argparse.Namespace) -> int:
     if args.constraint_weight:
         per_constraint["weights"] = _pairs(args.constraint_weight, "--constraint-weight")
     if args.targets:
-        if args.until_certified:
-            from sarpdsl.errors import RepairError
-            raise RepairError("--targets cannot be combined with --until-certified (the repair set grows each round)")
         per_constraint["targets"] = load_data(args.targets)["states"]  # a plain (N, Da) .npy array
     loop = None
     if args.until_certified:
