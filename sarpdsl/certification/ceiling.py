@@ -22,7 +22,9 @@ into at most ``proof_boxes`` boxes (a residual may differ from box to box).
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import sys
 import time
 from collections.abc import Mapping
@@ -329,7 +331,10 @@ def feasibility(
     binding_tol: float = 1e-3,
     prove: bool = True,
     proof_boxes: int = 64,
+    proof_time: float = 30.0,
     weights: Mapping[str, float] | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    resume: bool = False,
 ) -> FeasibilityResult:
     """Search, for each state, an admissible action satisfying the spec through ``predictor``.
 
@@ -346,7 +351,10 @@ def feasibility(
     stops at its first witness. ``time_budget`` (s): stop starting new restarts after it.
     ``prove``: try to prove the remaining states infeasible (needs the certify extra): CROWN
     bounds over the box hull of the admissible actions, bisected into at most ``proof_boxes``
-    boxes per state; a state is proven when some residual is > tolerance on each box.
+    boxes per state; a state is proven when some residual is > tolerance on each box. The
+    bisection stops after ``proof_time`` seconds (the states still open are then not proven).
+    ``checkpoint``: a file written atomically after every restart; ``resume=True`` continues
+    after the last completed restart (a checkpoint of another search is refused).
     Returns a `FeasibilityResult`; its ``witness`` rows are verified with the real models.
     """
     t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
@@ -418,8 +426,36 @@ def feasibility(
         best_r[idx[better]] = r[better]
         best_a[idx[better]] = a[better].float()
 
+    key = _search_key(spec, predictor, s, starts_fixed, [restarts, steps, step_lr, aim, sorted((aims or {}).items()),
+                                                       seed, tolerance, sorted((weights or {}).items())])
+    k0 = 0
+    if resume and checkpoint is None:
+        raise RepairError("resume=True needs a checkpoint path")
+    if resume and checkpoint is not None and os.path.isfile(checkpoint):
+        from sarpdsl.repairing.checkpoint import load_checkpoint
+
+        body = load_checkpoint(checkpoint)
+        if body.get("search_key") != key:
+            raise RepairError(f"{checkpoint}: the checkpoint belongs to a different feasibility search "
+                              "(spec, predictor, states or options changed); delete it or run without resume")
+        k0, conv_fail = int(body["restart"]), int(body["final_not_converged"])
+        best_r, best_a = body["best_r"], body["best_a"]
+        g.set_state(body["rng"])
+        done = best_r <= tolerance
+        restarts_run = k0
+        if bar is not None:
+            bar.update(k0)
+
+    def save(k_done: int) -> None:
+        if checkpoint is None:
+            return
+        from sarpdsl.repairing.checkpoint import save_checkpoint
+
+        save_checkpoint(checkpoint, {"search_key": key, "restart": k_done, "best_r": best_r.clone(),
+                                     "best_a": best_a.clone(), "rng": g.get_state(), "final_not_converged": conv_fail})
+
     try:
-        for k in range(restarts):
+        for k in range(k0, restarts):
             if time_budget is not None and time.perf_counter() - t_wall0 > time_budget:
                 out_of_time = True
                 break
@@ -446,6 +482,7 @@ def feasibility(
             if idx.numel() == 0:
                 done = best_r <= tolerance
                 restarts_run = k + 1
+                save(k + 1)
                 if bar is not None:
                     bar.update(1)
                 continue
@@ -469,6 +506,7 @@ def feasibility(
                 evaluate(idx, final.float())
             done = best_r <= tolerance
             restarts_run = k + 1
+            save(k + 1)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(witnessed=f"{100.0 * float(done.double().mean()):.1f}%")
@@ -493,7 +531,8 @@ def feasibility(
         binding.append(bind)
     proof_info: dict[str, Any] = {"attempted": False}
     if prove and not bool(witnessed.all()):
-        proof_info = _prove(spec, predictor, s, ~witnessed, poly, tolerance, status, max(1, int(proof_boxes)))
+        proof_info = _prove(spec, predictor, s, ~witnessed, poly, tolerance, status, max(1, int(proof_boxes)),
+                            float(proof_time))
     witness = best_a.double().numpy().copy()
     witness[~witnessed.numpy()] = np.nan
     info = {
@@ -512,6 +551,19 @@ def feasibility(
         witness=witness, violated=violated, binding=binding, projected=poly.names,
         penalised=tuple(c.name for c in rest), tolerance=float(tolerance), info=info,
     )
+
+
+def _search_key(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, starts: list[torch.Tensor],
+                options: list[Any]) -> str:
+    """A hash of everything a feasibility search depends on (the checkpoint's identity)."""
+    from sarpdsl.networks.models import model_hash
+
+    h = hashlib.sha256(spec.source.encode())
+    h.update((model_hash(predictor) if predictor is not None else "none").encode())  # type: ignore[arg-type]
+    for t in (s, *starts):
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    h.update(repr(options).encode())
+    return h.hexdigest()
 
 
 def _finite_list(v: np.ndarray) -> list[float | None]:
@@ -538,7 +590,7 @@ def _remap(e: Expr, shift_from: int, by: int) -> Expr:
 
 
 def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: torch.Tensor, poly: ActionPolytope,
-           tolerance: float, status: np.ndarray, max_boxes: int = 64) -> dict[str, Any]:
+           tolerance: float, status: np.ndarray, max_boxes: int = 64, max_time: float = 30.0) -> dict[str, Any]:
     """Mark states "proven_infeasible" where a sound bound shows some residual > tolerance on the whole box.
 
     The action becomes an input: state' = concat(s, a) (Ds + Da), the "policy" copies a out of it,
@@ -581,6 +633,7 @@ def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: tor
         hi = np.broadcast_to(poly.upper, (idx.size, da)).copy()
         used = np.ones(idx.size, dtype=np.int64)
         failed = np.zeros(idx.size, dtype=bool)
+        timed_out = False
         while owner.size:
             ub = backend.upper(net, np.concatenate([sn[owner], lo], 1), np.concatenate([sn[owner], hi], 1))
             refuted = (ub < -(tolerance + _PROOF_SLACK * (1.0 + np.abs(ub)))).any(axis=1)
@@ -590,6 +643,10 @@ def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: tor
             keep = ~over & ~failed[owner]
             owner, lo, hi = owner[keep], lo[keep], hi[keep]
             if not owner.size:
+                break
+            if time.perf_counter() - t0 > max_time:  # out of time: what is still open stays unproven
+                failed[owner] = True
+                timed_out = True
                 break
             dim = np.argmax(hi - lo, axis=1)  # bisect the widest action coordinate
             mid = 0.5 * (lo[np.arange(owner.size), dim] + hi[np.arange(owner.size), dim])
@@ -604,4 +661,4 @@ def _prove(spec: SpecIR, predictor: nn.Module | None, s: torch.Tensor, todo: tor
     for i in idx[proven]:
         status[i] = "proven_infeasible"
     return {"attempted": True, "method": method, "states": int(idx.size), "proven": int(proven.sum()),
-            "time_s": time.perf_counter() - t0}
+            "stopped_by_proof_time": timed_out, "time_s": time.perf_counter() - t0}
