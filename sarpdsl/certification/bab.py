@@ -214,9 +214,9 @@ def _backward(
         if keep_h:
             hs.append(a)
         su, cu, sl = relax[j]
-        pos, neg = a.clamp(min=0.0), a.clamp(max=0.0)
-        const = const + (pos * cu.unsqueeze(1)).sum(-1)
-        lam = pos * su.unsqueeze(1) + neg * sl.unsqueeze(1)
+        pos = a.clamp(min=0.0)
+        const = const + torch.bmm(pos, cu.unsqueeze(-1)).squeeze(-1)
+        lam = a * sl.unsqueeze(1) + pos * (su - sl).unsqueeze(1)  # = pos * su + neg * sl
         if beta_terms is not None:
             lam = lam + beta_terms[j].unsqueeze(1)
         const = const + lam @ nn_.bs[j]
@@ -375,15 +375,22 @@ class _Adam:
     def step(self, grads: tuple[torch.Tensor | None, ...]) -> None:
         self.t += 1
         b1, b2 = self.betas
+        keep = [k for k, g in enumerate(grads) if g is not None]
+        if not keep:
+            return
+        ps = [self.params[k] for k in keep]
+        ms = [self.m[k] for k in keep]
+        vs = [self.v[k] for k in keep]
+        gs = [torch.nan_to_num(grads[k], nan=0.0, posinf=0.0, neginf=0.0) for k in keep]  # type: ignore[arg-type]
         with torch.no_grad():
-            for p, g, m, v, lr in zip(self.params, grads, self.m, self.v, self.lrs):
-                if g is None:
-                    continue
-                g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
-                m.mul_(b1).add_(g, alpha=1 - b1)
-                v.mul_(b2).addcmul_(g, g, value=1 - b2)
-                step = lr * (m / (1 - b1**self.t)) / ((v / (1 - b2**self.t)).sqrt() + 1e-8)
-                p.sub_(step)
+            # multi-tensor ops (as torch.optim uses): one call per step for all layers
+            torch._foreach_mul_(ms, b1)
+            torch._foreach_add_(ms, gs, alpha=1 - b1)
+            torch._foreach_mul_(vs, b2)
+            torch._foreach_addcmul_(vs, gs, gs, value=1 - b2)
+            denom = torch._foreach_sqrt(torch._foreach_div(vs, 1 - b2**self.t))
+            torch._foreach_add_(denom, 1e-8)
+            torch._foreach_addcdiv_(ps, ms, denom, [-self.lrs[k] / (1 - b1**self.t) for k in keep])
 
 
 def _candidates(nn_: _Net, d: _Domains, hs: list[torch.Tensor], k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
