@@ -232,6 +232,17 @@ class NativeAlphaCrown(Backend):
                 cost = max(cost, 2 * n_relu * sum(widths[:k]))
         return max(1, int(self.memory_bytes // (_BYTES_PER_ENTRY * max(cost, 1))))
 
+    def refine_cost_ratio(self, net: CompiledNet) -> float:
+        """Predicted cost of this engine with ``intermediate`` over the same engine without it (>= 1).
+
+        From the backward-pass work (rows x widths crossed): the hidden layers' ReLUs (both
+        directions) against the output rows; an overestimate where they are mostly stable.
+        """
+        widths = [lay.out_dim for lay in net.layers]
+        final = net.out_dim * sum(widths[:-1])
+        inter = sum(2 * int(np.sum(net.layers[k].act == ACT_RELU)) * sum(widths[:k]) for k in range(1, len(widths) - 1))
+        return float(1.0 + inter / max(final, 1))
+
     # ---- one chunk ----------------------------------------------------------------------------
     def _chunk(
         self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray, want_lower: bool, want_upper: bool

@@ -32,6 +32,7 @@ import numpy as np
 from sarpdsl.certification.alpha import DEFAULT_INTERMEDIATE as ALPHA_INTERMEDIATE
 from sarpdsl.certification.alpha import DEFAULT_ITERATIONS as ALPHA_ITERATIONS
 from sarpdsl.certification.alpha import DEFAULT_LR as ALPHA_LR
+from sarpdsl.certification.alpha import NativeAlphaCrown
 from sarpdsl.certification.backend import Backend, make_backend, preactivation_bounds
 from sarpdsl.certification.compiler import ACT_SIGMOID, ACT_TANH, CompiledNet
 from sarpdsl.certification.falsify import PlainModels, pgd_maximize, verify_states
@@ -45,8 +46,10 @@ __all__ = ["Options", "ChunkTask", "ItemResult", "solve_chunk", "run_chunk"]
 class Options:
     """Procedure settings (all recorded in the certificate's provenance).
 
-    backend: ``auto`` (CROWN ∩ IBP everywhere, alpha-CROWN on undecided root boxes, MILP at
-    small ReLU nodes) or one of ``ibp | crown | alpha-crown | crown-ibp | best | crown-bp | alpha-crown-bp``.
+    backend: ``auto`` (CROWN ∩ IBP everywhere, alpha-CROWN on undecided root boxes: first on the
+    final rows only, then with the intermediate layers if its predicted cost fits in
+    ``falsify_share`` of the time left; MILP at small ReLU nodes) or one of
+    ``ibp | crown | alpha-crown | crown-ibp | best | crown-bp | alpha-crown-bp``.
     escalation: the backend ``auto`` applies to undecided root boxes (``alpha-crown``; the library's
     ``alpha-crown-bp`` reproduces the behaviour before the native alpha-CROWN, for comparisons).
     alpha_iterations / alpha_lr / alpha_intermediate: the native alpha-CROWN's projected Adam
@@ -174,7 +177,16 @@ class _Bounder:
         alpha = {"alpha_iterations": opts.alpha_iterations, "alpha_lr": opts.alpha_lr,
                  "alpha_intermediate": opts.alpha_intermediate}
         self.main: Backend = make_backend("crown-ibp" if name == "auto" else name, **alpha)  # type: ignore[arg-type]
-        self.root_extra: Backend | None = make_backend(opts.escalation, **alpha) if name == "auto" else None  # type: ignore[arg-type]
+        self.root_extra: Backend | None = None
+        # auto's escalation on undecided root boxes, cheapest first: (backend, predicted cost relative to
+        # the previous stage); the native alpha-CROWN's intermediate-layer pass runs only if it fits the budget
+        self.root_stages: list[tuple[Backend, float]] = []
+        if name == "auto":
+            first = make_backend(opts.escalation, **(alpha | {"alpha_intermediate": False}))  # type: ignore[arg-type]
+            self.root_extra = first
+            self.root_stages.append((first, 1.0))
+            if opts.alpha_intermediate and isinstance(first, NativeAlphaCrown) and first.applies(net):
+                self.root_stages.append((make_backend(opts.escalation, **alpha), first.refine_cost_ratio(net)))  # type: ignore[arg-type]
 
     def rows_ub(self, lower: np.ndarray, upper: np.ndarray, extra: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """-> (residual upper bounds (B, R), slopes (B, R, Ds) or None)."""
@@ -212,6 +224,7 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
     nb = lower_chunk.shape[0]
     n_con = len(net.constraint_rows)
     bounder = _Bounder(net, opts)
+    _warm_imports(net, opts)
     t_start = time.perf_counter()
     deadline = t_start + max(0.0, float(opts.time_budget))
     items: list[_Item] = []
@@ -231,10 +244,17 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
         it.root_ub, it.worst_row = _item_bound(res_ub[b], it.rows)
         root_rows[i] = res_ub[b][it.rows].copy()
         root_scores[i] = _split_scores(slopes[b] if slopes is not None else None, it.worst_row, it.root_lower, it.root_upper)
-    open_idx = [i for i, it in enumerate(items) if it.root_ub > -margin]
-    if open_idx and bounder.root_extra is not None:
+    stage_s: float | None = None
+    for stage, ratio in bounder.root_stages:
+        open_idx = [i for i, it in enumerate(items) if it.root_ub > -margin]
+        if not open_idx:
+            break
+        if stage_s is not None and stage_s * ratio > opts.falsify_share * (deadline - time.perf_counter()):
+            break  # the next stage's predicted cost does not fit in the budget: splitting gets the time
         boxes = sorted({i // n_con for i in open_idx})
-        extra_ub, _ = bounder.rows_ub(lower_chunk[boxes], upper_chunk[boxes], extra=True)
+        t_stage = time.perf_counter()
+        extra_ub = net.post_numpy(stage.upper(net, lower_chunk[boxes], upper_chunk[boxes]))
+        stage_s = time.perf_counter() - t_stage
         pos = {b: k for k, b in enumerate(boxes)}
         for i in open_idx:
             ub, row = _item_bound(extra_ub[pos[i // n_con]], items[i].rows)
@@ -299,6 +319,16 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
             )
         )
     return out
+
+
+def _warm_imports(net: CompiledNet, opts: Options) -> None:
+    """Import the MILP's cvxpy before the chunk's clock starts: a one-off cost (seconds on a loaded
+    machine) that `certify` documents as not covered by the time budget, like the other first-call imports."""
+    if opts.milp != "never" and net.relu_only and net.n_relu() <= 2048:
+        try:
+            import cvxpy  # noqa: F401
+        except ImportError:  # pragma: no cover - reported by the MILP itself if it is needed
+            pass
 
 
 def run_chunk(args: tuple[Any, ...]) -> list[ItemResult]:
