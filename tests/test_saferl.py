@@ -18,24 +18,24 @@ pytest.importorskip("pybullet")
 pytest.importorskip("gymnasium")
 pytest.importorskip("stable_baselines3")
 
-import torch  # noqa: E402
+import torch
 
-from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, RAY_ANGLES  # noqa: E402
-from sarpdsl.casestudies.navigation.saferl.cmdp import (  # noqa: E402
+from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, RAY_ANGLES
+from sarpdsl.casestudies.navigation.saferl.cmdp import (
     GOAL_BONUS,
     POST_CONTACT_STEPS,
     CMDPBatch,
     SafeNavEnv,
     SafeNavVecEnv,
 )
-from sarpdsl.casestudies.navigation.saferl.lagrangian import (  # noqa: E402
+from sarpdsl.casestudies.navigation.saferl.lagrangian import (
     CostPenaltyVecEnv,
     make_lagrange_callback,
     update_multiplier,
 )
-from sarpdsl.casestudies.navigation.saferl.safety_layer import SafetyLayer, fit_safety_layer, project  # noqa: E402
-from sarpdsl.casestudies.navigation.world import Box, World  # noqa: E402
-from sarpdsl.errors import DataError, ShapeError  # noqa: E402
+from sarpdsl.casestudies.navigation.saferl.safety_layer import SafetyLayer, fit_safety_layer, project
+from sarpdsl.casestudies.navigation.world import Box, World
+from sarpdsl.errors import DataError, ShapeError
 
 WALL_FACE = 4.9  # the wall box spans x in [4.9, 5.1], y in [-10, 10]
 
@@ -57,7 +57,7 @@ def test_cost_constraint_and_end_ten_steps_after_contact() -> None:
     first_contact, ended_at, costs = None, None, []
     for k in range(1, 60):
         out = {name: e.step(np.array([[1.0, 0.0]])) for name, e in envs.items()}
-        obs, rew, cost, term, trunc, info = out["dense"]
+        _obs, rew, cost, term, trunc, info = out["dense"]
         x = envs["dense"].core.poses[0, 0]
         min_ray = (WALL_FACE - x) / math.cos(RAY_ANGLES[4])
         assert abs(info["constraint"][0] - (COLLISION_RANGE - min_ray)) < 1e-6

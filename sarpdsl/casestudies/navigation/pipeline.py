@@ -742,7 +742,8 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
         t = _timed()
         _progress("safe-RL baselines (short runs: PPO-Lagrangian, DDPG+SL; sparse and dense reward) ...", progress)
         baseline_block = run_baselines(world, tasks, st, eval_seed, data["wander"], QUICK_CONFIG if quick else DEMO_CONFIG,
-                                       (seed,), progress=progress) | {"source": "this run (sarp demo navigation --baselines)"}
+                                       (seed,), progress=progress)
+        baseline_block["source"] = "this run (sarp demo navigation --baselines)"
         timing["baselines"] = _since(t)
     else:
         bp = saferl_results_path()
@@ -755,7 +756,8 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     timing["load_avg"] = list(__import__("os").getloadavg())
     config = {
         "seed": seed, "eval_seed": eval_seed, "world_seed": world_seed, "train_world_seed": train_world_seed,
-        "quick": quick, "methods": list(methods), "baselines": baselines, "settings": st.to_json(), "collision_distance_m": COLLISION_DISTANCE,
+        "quick": quick, "methods": list(methods), "baselines": baselines, "settings": st.to_json(),
+        "collision_distance_m": COLLISION_DISTANCE,
         "world": world.describe(), "train_world": train_world.describe(),
     }
     report: dict[str, Any] = {

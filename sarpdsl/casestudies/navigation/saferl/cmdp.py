@@ -119,7 +119,6 @@ def _draw_tasks(world: World, rng: np.random.Generator, n: int) -> tuple[np.ndar
 
 try:
     import gymnasium as gym
-    from gymnasium import spaces
 except ImportError:  # pragma: no cover - the navigation package reports the missing extra
     gym = None  # type: ignore[assignment]
 
@@ -192,11 +191,12 @@ class SafeNavVecEnv(_SB3VecEnv):  # type: ignore[misc,valid-type]
     episode's end also ``terminal_observation`` (14,), ``TimeLimit.truncated``, ``is_success`` and the
     Monitor-style ``episode`` = {r: return, l: length, t: 0.0, c: episode cost}. ``steps_taken``
     counts every robot's steps (simulated time = steps_taken * DT). ``last_obs`` (N, 14) is the latest
-    observation (the safety layer reads it).
+    observation (the safety layer reads it). ``unit_actions``: the action space is [-1, 1]^2, mapped
+    affinely onto [0, V_MAX] x [-W_MAX, W_MAX] (so a zero-mean Gaussian policy starts at v = V_MAX / 2).
     """
 
     def __init__(self, world: World, n_envs: int, *, reward: str = "dense", noise_std: float = 0.01,
-                 max_steps: int = 600, seed: int = 0, rays: str = "pybullet") -> None:
+                 max_steps: int = 600, seed: int = 0, rays: str = "pybullet", unit_actions: bool = False) -> None:
         if _SB3VecEnv is object:
             raise DataError("the safe-RL baselines need stable-baselines3: pip install 'sarpdsl[saferl]'")
         self.world = world
@@ -204,6 +204,10 @@ class SafeNavVecEnv(_SB3VecEnv):  # type: ignore[misc,valid-type]
                               seed=seed)
         self.task_rng = np.random.default_rng(seed)
         obs_space, act_space = _spaces()
+        self.env_low, self.env_high = act_space.low.astype(np.float64), act_space.high.astype(np.float64)
+        self.unit_actions = unit_actions
+        if unit_actions:  # the agent acts in [-1, 1]^2, mapped affinely onto the action box (SB3's advice for PPO)
+            act_space = type(act_space)(low=-1.0, high=1.0, shape=(ACT_DIM,), dtype=np.float32)
         super().__init__(n_envs, obs_space, act_space)
         self._actions = np.zeros((n_envs, ACT_DIM))
         self.ep_return = np.zeros(n_envs)
@@ -223,7 +227,10 @@ class SafeNavVecEnv(_SB3VecEnv):  # type: ignore[misc,valid-type]
         return self.last_obs.copy()
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions, dtype=float).reshape(self.num_envs, ACT_DIM)
+        a = np.asarray(actions, dtype=float).reshape(self.num_envs, ACT_DIM)
+        if self.unit_actions:
+            a = self.env_low + 0.5 * (np.clip(a, -1.0, 1.0) + 1.0) * (self.env_high - self.env_low)
+        self._actions = a
 
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         obs, rew, cost, term, trunc, info = self.cmdp.step(self._actions)
@@ -254,7 +261,7 @@ class SafeNavVecEnv(_SB3VecEnv):  # type: ignore[misc,valid-type]
         self.cmdp.close()
 
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+        return [getattr(self, attr_name)] * len(list(self._get_indices(indices)))
 
     def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
         setattr(self, attr_name, value)
@@ -263,5 +270,5 @@ class SafeNavVecEnv(_SB3VecEnv):  # type: ignore[misc,valid-type]
         return [getattr(self, method_name)(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
 
     def env_is_wrapped(self, wrapper_class: Any, indices: Any = None) -> list[bool]:
-        return [False] * len(self._get_indices(indices))
+        return [False] * len(list(self._get_indices(indices)))
 

@@ -41,10 +41,10 @@ class CostPenaltyVecEnv(VecEnvWrapper):  # type: ignore[misc,valid-type]
         self.lam = float(lam)
         self._costs: list[float] = []
 
-    def reset(self) -> np.ndarray:
+    def reset(self) -> Any:
         return self.venv.reset()
 
-    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+    def step_wait(self) -> Any:
         obs, rew, done, infos = self.venv.step_wait()
         cost = np.array([i["cost"] for i in infos], dtype=np.float64)
         for i in infos:

@@ -56,7 +56,7 @@ class SafeRLConfig:
     success_target: float = 0.98
     success_window: int = 100  # finished training episodes the training GR is taken over
     n_envs: int = 16  # PPO's parallel robots
-    off_n_envs: int = 8  # DDPG / TD3's parallel robots (one gradient step per vector step: fewer robots, more updates)
+    off_n_envs: int = 16  # DDPG / TD3's parallel robots (one gradient step per vector step: fewer robots, more updates)
     max_steps: int = 600  # same episode limit as the evaluation
     noise_std: float = 0.01  # range noise, as in the evaluation
     # PPO-Lagrangian
@@ -68,7 +68,7 @@ class SafeRLConfig:
     lam_lr: float = 0.01
     # DDPG / TD3 + safety layer
     off_lr: float = 1e-3
-    off_batch: int = 256
+    off_batch: int = 128
     off_net: tuple[int, int] = (128, 128)
     off_learning_starts: int = 4000
     off_gradient_steps: int = 1  # gradient steps per vector step (off_n_envs env steps); CPU-bound: the cap
@@ -114,9 +114,9 @@ class SafetyLayerVecEnv:
                 self.layer = layer
                 self.projected = 0
                 self.steps = 0
-                self._obs = np.zeros((venv.num_envs, venv.observation_space.shape[0]), dtype=np.float32)
+                self._obs: Any = np.zeros((venv.num_envs, 14), dtype=np.float32)
 
-            def reset(self) -> np.ndarray:
+            def reset(self) -> Any:
                 self._obs = self.venv.reset()
                 return self._obs
 
@@ -137,7 +137,11 @@ class SafetyLayerVecEnv:
 
 class PolicyModule(nn.Module):
     """A trained SB3 policy as ``forward(states (N, 14)) -> actions (N, 2)`` in env units (v m/s, w rad/s),
-    deterministic, followed by the safety layer when given (what `pipeline.evaluate_policy` runs)."""
+    deterministic, followed by the safety layer when given (what `pipeline.evaluate_policy` runs).
+    ``squashed``: the policy acts in [-1, 1]^2 (clipped, then mapped onto [low, high])."""
+
+    low: torch.Tensor
+    high: torch.Tensor
 
     def __init__(self, sb3_policy: Any, low: np.ndarray, high: np.ndarray, squashed: bool,
                  layer: SafetyLayer | None = None) -> None:
@@ -151,8 +155,8 @@ class PolicyModule(nn.Module):
     def forward(self, states: torch.Tensor) -> torch.Tensor:
         x = states.float()
         a = self.sb3_policy._predict(x, deterministic=True).float()
-        if self.squashed:  # DDPG / TD3 actors output tanh in [-1, 1]
-            a = self.low + 0.5 * (a + 1.0) * (self.high - self.low)
+        if self.squashed:  # DDPG / TD3 actors (tanh) and PPO on unit actions act in [-1, 1]
+            a = self.low + 0.5 * (a.clamp(-1.0, 1.0) + 1.0) * (self.high - self.low)
         if self.layer is not None:
             a = self.layer(x, a)
         return a
@@ -276,7 +280,10 @@ def train_and_evaluate(method: str, reward: str, seed: int, *, world: Any, tasks
     label = f"{METHOD_TITLES[method]} {reward} seed {seed}"
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     n_envs = cfg.n_envs if method == "ppo_lagrangian" else cfg.off_n_envs
-    base = SafeNavVecEnv(world, n_envs, reward=reward, noise_std=cfg.noise_std, max_steps=cfg.max_steps, seed=seed)
+    # PPO acts in [-1, 1]^2 (unit_actions; its Gaussian is clipped to the box, as SB3 advises); DDPG / TD3
+    # rescale their tanh actors themselves
+    base = SafeNavVecEnv(world, n_envs, reward=reward, noise_std=cfg.noise_std, max_steps=cfg.max_steps, seed=seed,
+                         unit_actions=method == "ppo_lagrangian")
     lagr: CostPenaltyVecEnv | None = None
     callbacks: list[Any] = []
     if method == "ppo_lagrangian":
@@ -290,13 +297,13 @@ def train_and_evaluate(method: str, reward: str, seed: int, *, world: Any, tasks
     tracker = _Tracker(base, cfg, progress, label)
     callbacks.insert(0, tracker)
     model = _make_model(method, venv, cfg, seed)
-    low, high = base.action_space.low, base.action_space.high
+    low, high = base.env_low, base.env_high
     squashed = method != "ppo_lagrangian"
     pretrain_h = float(layer_info["pretrain_sim_h"]) if (layer_info and squashed) else 0.0
     rows: list[dict[str, Any]] = []
 
     def evaluate(budget: str) -> None:
-        module = PolicyModule(model.policy, low, high, squashed, layer if squashed else None)
+        module = PolicyModule(model.policy, low, high, True, layer if squashed else None)
         module.eval()
         rl_h = base.sim_hours
         row, _arrays = evaluate_policy(world, module, tasks, nav_settings, rl_h + pretrain_h, seed=eval_seed)
@@ -334,7 +341,9 @@ def train_and_evaluate(method: str, reward: str, seed: int, *, world: Any, tasks
                         callback=callbacks, reset_num_timesteps=False)
             evaluate("to_target")
         else:
-            rows.append(dict(rows[-1], budget="to_target", note="training GR reached the target within the budget"))
+            why = ("training GR reached the target within the budget" if tracker.target_reached_h is not None
+                   else f"cap_h = budget_h = {cfg.cap_h} h: not trained further (CPU limit)")
+            rows.append(dict(rows[-1], budget="to_target", note=why))
     finally:
         base.close()
     for r in rows:

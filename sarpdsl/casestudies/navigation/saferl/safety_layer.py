@@ -48,6 +48,9 @@ class SafetyLayer(nn.Module):
     projection's limit is C = -margin on c = COLLISION_RANGE - min observed ray.
     """
 
+    x_mean: torch.Tensor
+    x_std: torch.Tensor
+
     def __init__(self, hidden: int = 64, margin: float = 0.05) -> None:
         super().__init__()
         self.g_net = nn.Sequential(nn.Linear(OBS_DIM, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
@@ -73,7 +76,7 @@ class SafetyLayer(nn.Module):
         """numpy form of forward: states (N, 14), actions (N, 2) -> (N, 2) float64."""
         s = torch.as_tensor(np.asarray(states, dtype=np.float32))
         a = torch.as_tensor(np.asarray(actions, dtype=np.float32))
-        return self(s, a).double().numpy()
+        return self.forward(s, a).double().numpy()
 
 
 def fit_safety_layer(states: np.ndarray, actions: np.ndarray, min_ray_next: np.ndarray, *, seed: int,
