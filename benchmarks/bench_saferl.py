@@ -53,24 +53,28 @@ def _write(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=1, default=float) + "\n").encode())
 
 
-def _sarp_rows() -> dict[str, Any] | None:
-    """The SARP rows (seed 0, eval seed 1000, world 0) of bench_nav_demo.json, if present."""
+def _sarp_rows(eval_seed: int) -> dict[str, Any] | None:
+    """The SARP rows of bench_nav_demo.json (runs with this eval seed in world 0): per seed and the mean."""
     if not NAV_DEMO.is_file():
         return None
     try:
         d = json.loads(NAV_DEMO.read_text())
     except (OSError, ValueError):
         return None
-    runs = d.get("runs", [])
-    for r in runs if isinstance(runs, list) else []:
-        if r.get("seed") == 0 and r.get("kind", "cold") == "cold" and "table" in r:
-            return {"source": "benchmarks/results/bench_nav_demo.json", "seed": 0, "table": r["table"]}
-    return None
+    sel = [r for r in d.get("runs", []) if r.get("eval_seed") == eval_seed and r.get("world_seed") == 0 and "table" in r]
+    if not sel:
+        return None
+    mean: dict[str, Any] = {}
+    for m in sel[0]["table"]:
+        rows = [r["table"][m] for r in sel if m in r["table"]]
+        mean[m] = {k: sum(float(x[k]) for x in rows) / len(rows) for k in ("GR", "E", "ST_h")} | {"n_seeds": len(rows)}
+    return {"source": "benchmarks/results/bench_nav_demo.json", "seeds": [r["seed"] for r in sel], "mean": mean,
+            "per_seed": {str(r["seed"]): r["table"] for r in sel}}
 
 
 def _finish(doc: dict[str, Any]) -> dict[str, Any]:
     doc["table"] = summarise(doc["runs"])
-    doc["sarp_rows"] = _sarp_rows()
+    doc["sarp_rows"] = _sarp_rows(int(doc["config"]["eval_seed"]))
     doc["paper"] = PAPER_ROWS
     return doc
 
@@ -91,7 +95,16 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.merge:
         docs = [json.loads(p.read_text()) for p in args.merge]
+        for d in docs:  # the caps may differ by part (CPU limits): every row keeps its own
+            for r in d["runs"]:
+                r.setdefault("budget_h", d["config"]["saferl"]["budget_h"])
+                r.setdefault("cap_h", d["config"]["saferl"]["cap_h"])
         merged = dict(docs[0])
+        merged["config"] = dict(docs[0]["config"])
+        merged["config"]["methods"] = sorted({m for d in docs for m in d["config"]["methods"]})
+        merged["config"]["rewards"] = sorted({m for d in docs for m in d["config"]["rewards"]})
+        merged["config"]["saferl"] = "per part: see parts[i].config.saferl (budget_h / cap_h also on every run row)"
+        merged["safety_layer"] = next((d["safety_layer"] for d in docs if "safety_layer" in d), None)
         merged["runs"] = [r for d in docs for r in d["runs"]]
         merged["parts"] = [{"file": str(p), "config": d.get("config"), "load_avg_end": d.get("load_avg_end")}
                            for p, d in zip(args.merge, docs, strict=True)]
@@ -133,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 rows = train_and_evaluate(method, reward, seed, world=world, tasks=tasks, nav_settings=DEFAULT,
                                           eval_seed=args.eval_seed, cfg=cfg, layer=layer, layer_info=layer_info)
-                doc["runs"].extend(rows)
+                doc["runs"].extend(r | {"budget_h": cfg.budget_h, "cap_h": cfg.cap_h} for r in rows)
                 doc["load_avg_end"] = list(os.getloadavg())
                 _write(args.json, _finish(doc))
     print(json.dumps(doc["table"], indent=1))

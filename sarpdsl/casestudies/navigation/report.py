@@ -71,7 +71,8 @@ def _baselines_section(report: dict[str, Any]) -> str:
             rows.append([METHOD_TITLES[m], "-", "-", _fmt(t["GR"]), _fmt(t["E"]), _fmt(t["ST_h"], 2), "-", "-", "1",
                          _fmt(PAPER_TABLE.get(m, {}).get("GR")) + " / " + _fmt(PAPER_TABLE.get(m, {}).get("E"))])
     for r in b.get("table", {}).values():
-        budget = "3 h budget" if r["budget"] == "budget" else "to 98% train GR or cap"
+        budget = (f"{_fmt(r.get('budget_h', 3.0), 2)} h budget" if r["budget"] == "budget"
+                  else f"to 98% training GR or the {_fmt(r.get('cap_h'), 2)} h cap")
         rows.append([r["title"], r["reward"], budget, _fmt(r["GR"]), _fmt(r["E"]), _fmt(r["ST_h"], 2),
                      _fmt(r["rl_sim_h"], 2), _fmt(r.get("train_GR_last_window")),
                      f"{r['n_seeds']} ({r.get('target_reached', 0)} reached 98%)", _PAPER_RL])

@@ -312,6 +312,7 @@ def train_and_evaluate(method: str, reward: str, seed: int, *, world: Any, tasks
         out = {k: row[k] for k in keep}
         out.update({
             "method": method, "title": METHOD_TITLES[method], "reward": reward, "seed": seed, "budget": budget,
+            "budget_h": cfg.budget_h, "cap_h": cfg.cap_h,
             "rl_sim_h": rl_h, "pretrain_sim_h": pretrain_h, "env_steps": int(base.steps_taken),
             "train_episodes": tracker.episodes, "train_GR_last_window": tracker.train_gr(),
             "train_mean_episode_cost_last_window": float(np.mean(tracker.costs)) if tracker.costs else None,
@@ -365,5 +366,6 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
             agg[k] = float(np.mean(vals)) if vals else None
             agg[f"{k}_std"] = float(np.std(vals)) if len(vals) > 1 else None
         agg["target_reached"] = sum(r.get("target_reached_at_h") is not None for r in rs)
+        agg["cap_h"], agg["budget_h"] = rs[0].get("cap_h"), rs[0].get("budget_h")
         out[key] = agg
     return out
