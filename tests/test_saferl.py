@@ -215,3 +215,25 @@ def test_demo_quick_baselines_end_to_end(tmp_path: Path) -> None:
     assert set(b["table"]) == keys
     assert all(row["n_trajectories"] == rep["table"]["original"]["n_trajectories"] for row in b["runs"])
     assert "PPO-Lagrangian" in (out / "report.html").read_text() and "PPO-Lagrangian" in proc.stdout
+
+
+def test_report_section_lists_sarp_and_baseline_rows_and_flags_other_tasks() -> None:
+    from sarpdsl.casestudies.navigation.report import _baselines_section
+    from sarpdsl.casestudies.navigation.saferl.runs import summarise
+
+    row = {"method": "ppo_lagrangian", "title": "PPO-Lagrangian", "reward": "dense", "budget": "budget", "seed": 0,
+           "GR": 12.5, "E": 99.0, "ST_h": 3.0, "rl_sim_h": 3.0, "train_GR_last_window": 20.0, "wall_s": 1.0, "cpu_s": 1.0,
+           "target_reached_at_h": None, "budget_h": 3.0, "cap_h": 5.0}
+    rows = [row, row | {"seed": 1, "GR": 17.5}]
+    table = summarise(rows)
+    assert table["ppo_lagrangian/dense/budget"]["GR"] == pytest.approx(15.0)
+    assert table["ppo_lagrangian/dense/budget"]["seeds"] == [0, 1]
+    report = {"config": {"eval_seed": 1000, "world_seed": 0, "quick": False},
+              "table": {"original": {"GR": 70.0, "E": 97.0, "ST_h": 0.33}},
+              "baselines": {"source": "benchmarks/results/bench_saferl.json", "config": {"eval_seed": 1000, "world_seed": 0},
+                            "table": table}}
+    html = _baselines_section(report)
+    assert "PPO-Lagrangian" in html and "Original (BC)" in html and "15.0" in html and "other test tasks" not in html
+    report["config"]["eval_seed"] = 4242
+    assert "other test tasks" in _baselines_section(report)
+    assert "No safe-RL baseline results" in _baselines_section(report | {"baselines": None})
