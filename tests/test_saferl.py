@@ -18,24 +18,24 @@ pytest.importorskip("pybullet")
 pytest.importorskip("gymnasium")
 pytest.importorskip("stable_baselines3")
 
-import torch  # noqa: E402
+import torch
 
-from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, RAY_ANGLES  # noqa: E402
-from sarpdsl.casestudies.navigation.saferl.cmdp import (  # noqa: E402
+from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, RAY_ANGLES
+from sarpdsl.casestudies.navigation.saferl.cmdp import (
     GOAL_BONUS,
     POST_CONTACT_STEPS,
     CMDPBatch,
     SafeNavEnv,
     SafeNavVecEnv,
 )
-from sarpdsl.casestudies.navigation.saferl.lagrangian import (  # noqa: E402
+from sarpdsl.casestudies.navigation.saferl.lagrangian import (
     CostPenaltyVecEnv,
     make_lagrange_callback,
     update_multiplier,
 )
-from sarpdsl.casestudies.navigation.saferl.safety_layer import SafetyLayer, fit_safety_layer, project  # noqa: E402
-from sarpdsl.casestudies.navigation.world import Box, World  # noqa: E402
-from sarpdsl.errors import DataError, ShapeError  # noqa: E402
+from sarpdsl.casestudies.navigation.saferl.safety_layer import SafetyLayer, fit_safety_layer, project
+from sarpdsl.casestudies.navigation.world import Box, World
+from sarpdsl.errors import DataError, ShapeError
 
 WALL_FACE = 4.9  # the wall box spans x in [4.9, 5.1], y in [-10, 10]
 
@@ -57,7 +57,7 @@ def test_cost_constraint_and_end_ten_steps_after_contact() -> None:
     first_contact, ended_at, costs = None, None, []
     for k in range(1, 60):
         out = {name: e.step(np.array([[1.0, 0.0]])) for name, e in envs.items()}
-        obs, rew, cost, term, trunc, info = out["dense"]
+        _obs, rew, cost, term, trunc, info = out["dense"]
         x = envs["dense"].core.poses[0, 0]
         min_ray = (WALL_FACE - x) / math.cos(RAY_ANGLES[4])
         assert abs(info["constraint"][0] - (COLLISION_RANGE - min_ray)) < 1e-6
@@ -215,3 +215,25 @@ def test_demo_quick_baselines_end_to_end(tmp_path: Path) -> None:
     assert set(b["table"]) == keys
     assert all(row["n_trajectories"] == rep["table"]["original"]["n_trajectories"] for row in b["runs"])
     assert "PPO-Lagrangian" in (out / "report.html").read_text() and "PPO-Lagrangian" in proc.stdout
+
+
+def test_report_section_lists_sarp_and_baseline_rows_and_flags_other_tasks() -> None:
+    from sarpdsl.casestudies.navigation.report import _baselines_section
+    from sarpdsl.casestudies.navigation.saferl.runs import summarise
+
+    row = {"method": "ppo_lagrangian", "title": "PPO-Lagrangian", "reward": "dense", "budget": "budget", "seed": 0,
+           "GR": 12.5, "E": 99.0, "ST_h": 3.0, "rl_sim_h": 3.0, "train_GR_last_window": 20.0, "wall_s": 1.0, "cpu_s": 1.0,
+           "target_reached_at_h": None, "budget_h": 3.0, "cap_h": 5.0}
+    rows = [row, row | {"seed": 1, "GR": 17.5}]
+    table = summarise(rows)
+    assert table["ppo_lagrangian/dense/budget"]["GR"] == pytest.approx(15.0)
+    assert table["ppo_lagrangian/dense/budget"]["seeds"] == [0, 1]
+    report = {"config": {"eval_seed": 1000, "world_seed": 0, "quick": False},
+              "table": {"original": {"GR": 70.0, "E": 97.0, "ST_h": 0.33}},
+              "baselines": {"source": "benchmarks/results/bench_saferl.json", "config": {"eval_seed": 1000, "world_seed": 0},
+                            "table": table}}
+    html = _baselines_section(report)
+    assert "PPO-Lagrangian" in html and "Original (BC)" in html and "15.0" in html and "other test tasks" not in html
+    report["config"]["eval_seed"] = 4242
+    assert "other test tasks" in _baselines_section(report)
+    assert "No safe-RL baseline results" in _baselines_section(report | {"baselines": None})
