@@ -38,8 +38,8 @@ import numpy as np
 from sarpdsl.certification.alpha import DEFAULT_INTERMEDIATE as ALPHA_INTERMEDIATE
 from sarpdsl.certification.alpha import DEFAULT_ITERATIONS as ALPHA_ITERATIONS
 from sarpdsl.certification.alpha import DEFAULT_LR as ALPHA_LR
-from sarpdsl.certification.bab import BabResult, BabTarget, relu_bab
 from sarpdsl.certification.alpha import NativeAlphaCrown
+from sarpdsl.certification.bab import BabResult, BabTarget, relu_bab
 from sarpdsl.certification.backend import Backend, make_backend, preactivation_bounds
 from sarpdsl.certification.compiler import ACT_SIGMOID, ACT_TANH, CompiledNet
 from sarpdsl.certification.falsify import PlainModels, pgd_maximize, verify_states
