@@ -52,6 +52,8 @@ from sarpdsl.errors import CertificationError
 
 __all__ = ["BabOptions", "BabTarget", "BabResult", "relu_bab", "bab_bounds"]
 
+_PASS_ELEMENTS = 16_000_000  # largest (subdomains x 2 width x width) coefficient tensor of one pass (128 MB)
+_STORE_BYTES = 1_000_000_000  # open subdomains kept at most (their split, bounds, alpha, beta)
 _EMPTY_TOL = 1e-9  # l > u + tol (relative) proves a subdomain empty; a smaller overlap is kept (conservative)
 
 
@@ -61,7 +63,8 @@ class BabOptions:
 
     batch: most subdomains split per round (each gives two children);
     alpha_iters / beta_iters: Adam steps on alpha at the root / on alpha and beta per round;
-    lr_alpha / lr_beta: Adam step sizes; max_domains: cap on stored open subdomains (memory);
+    lr_alpha / lr_beta: Adam step sizes; max_domains: cap on stored open subdomains (also capped to
+    about 1 GB of subdomain state, and each pass to about 128 MB of coefficients, on wide nets);
     falsify_top: subdomains per round that get a PGD search around their bound's maximiser;
     branch_candidates: neurons per subdomain whose children are estimated before choosing (1: plain intercept score).
     """
@@ -608,8 +611,24 @@ def relu_bab(
                 stopped[groups == groups[t]] = True
 
     t_round = time.perf_counter()
-    root = _root_domains(nn_, nt)
-    raw, empty, xs = _bound_domains(nn_, root, lo_t, hi_t, rows_t, o.alpha_iters, o, 0, False)
+    # memory caps: the intermediate-bound pass holds (subdomains, 2 x width, width) float64 coefficients,
+    # and every stored subdomain ~5 float64 values per hidden neuron
+    width = max(nn_.widths)
+    per_pass = max(1, int(_PASS_ELEMENTS // (2 * width * width)))
+    max_domains = int(min(o.max_domains, max(1000, _STORE_BYTES // (41 * sum(nn_.widths)))))
+    parts = []
+    for i in range(0, nt, per_pass):
+        part = _root_domains(nn_, min(nt, i + per_pass) - i)
+        part.tgt = part.tgt + i
+        parts.append(part)
+    raws, empties, xss = [], [], []
+    for part in parts:
+        r_, e_, x_ = _bound_domains(nn_, part, lo_t, hi_t, rows_t, o.alpha_iters, o, 0, False)
+        raws.append(r_)
+        empties.append(e_)
+        xss.append(x_)
+    root = _Domains.cat(parts)
+    raw, empty, xs = torch.cat(raws), torch.cat(empties), torch.cat(xss)
     n_domains += 1
     res = np.minimum(residual(rows_np, raw.numpy()), root_res)
     check_points(np.arange(nt), xs.numpy())
@@ -656,7 +675,7 @@ def relu_bab(
             if not len(open_d):
                 break
         left = deadline - time.perf_counter()
-        n_pick = int(min(o.batch, len(open_d), left / max(2.0 * cost_per_child, 1e-9)))
+        n_pick = int(min(o.batch, per_pass // 2 or 1, len(open_d), left / max(2.0 * cost_per_child, 1e-9)))
         if n_pick < 1:
             break
         t_round = time.perf_counter()
@@ -703,7 +722,7 @@ def relu_bab(
         seq += 1
         open_d = _Domains.cat([open_d, kids.take(torch.from_numpy(np.flatnonzero(still)))])
         cost_per_child = (time.perf_counter() - t_round) / len(kids)
-        if len(open_d) > o.max_domains:
+        if len(open_d) > max_domains:
             break
     # summarise: open leaves (never proved) keep their bounds; a target with none left HOLDS
     open_tg = open_d.tgt.numpy()

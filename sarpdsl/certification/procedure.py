@@ -7,10 +7,13 @@ For every (root box, constraint) *item*:
 2. **falsify** the rest: PGD + random/vertex search on the compiled network, each candidate
    re-verified through the plain torch models; a residual > 0 there is a real violation:
    VIOLATED with that concrete input;
-3. **split**: best-first branch and bound over the input dimensions (bisect the dimension
-   with the largest |CROWN slope| x width), bounding all open nodes of the chunk in one batch,
-   falsifying the children cheaply, and running the exact MILP (ReLU networks) on nodes whose
-   number of unstable ReLUs is small or that reach the depth limit;
+3. **split** (``Options.split``, see `split_mode`): on ReLU networks, branch and bound over
+   ReLU splits with beta-CROWN bounds (`bab.relu_bab`; the root box becomes one HOLDS leaf when
+   every subdomain closes); otherwise (or with ``split="input"``) best-first branch and bound over
+   the input dimensions (bisect the dimension with the largest |CROWN slope| x width), bounding
+   all open nodes of the chunk in one batch, falsifying the children cheaply, and running the
+   exact MILP (ReLU networks) on nodes whose number of unstable ReLUs is small or that reach the
+   depth limit;
 4. what is left when the node/depth/time budget is spent is UNKNOWN, with the fraction of
    the root box's volume it covers (bisection halves volume, so a node at depth d covers 2^-d).
 
