@@ -42,6 +42,7 @@ Measured (4 restarts x 300 steps; the committed JSON merges several runs, see it
 
     .venv/bin/python benchmarks/bench_feasibility.py                 # seeds 0-2
     .venv/bin/python benchmarks/bench_feasibility.py --seeds 0 --configs targets
+    .venv/bin/python benchmarks/bench_feasibility.py --merge A.json B.json ...   # one JSON from several runs
 """
 
 from __future__ import annotations
@@ -181,6 +182,41 @@ def run_seed(seed: int, configs: list[str], cache_dir: str) -> dict[str, Any]:
     return out
 
 
+def merge(paths: list[str], out: str) -> int:
+    """Combine the JSON outputs of several runs (the first one's default configs + the others as extra runs)."""
+    parts = [json.loads(Path(p).read_text()) for p in paths]
+    base = dict(parts[0])
+    main_runs = [p for p in parts if set(p["configs"]) == set(CONFIGS)]
+    extra = [p for p in parts if set(p["configs"]) != set(CONFIGS)]
+    base["runs"] = [r for p in main_runs for r in p["runs"]]
+    base["extra_runs"] = [{"configs": p["configs"], "runs": p["runs"], "wall_s": p["wall_s"], "cpu_s": p["cpu_s"],
+                           "machine": p["machine"]} for p in extra]
+    base["wall_s"] = sum(p["wall_s"] for p in parts)
+    base["cpu_s"] = sum(p["cpu_s"] for p in parts)
+    base["machine"] = [p["machine"] for p in parts]
+    base["merged_from"] = [{"configs": p["configs"], "seeds": [r["seed"] for r in p["runs"]]} for p in parts]
+    summ: dict[str, Any] = {}
+    for r in [*base["runs"], *(x for e in base["extra_runs"] for x in e["runs"])]:
+        for split in ("train", "validation"):
+            c = r["ceiling"][split]
+            summ.setdefault("ceiling", {}).setdefault(split, {})[f"seed{r['seed']}"] = {
+                k: c[k] for k in ("witnessed_pct", "witnessed_pct_of_unsafe_original", "proven_infeasible")}
+        for cfg, e in r["repairs"].items():
+            v = e["validation_second_half"]
+            summ.setdefault("repairs_validation_second_half", {}).setdefault(cfg, {})[f"seed{r['seed']}"] = {
+                "E": v["E"], "E_witnessed": v["E_witnessed"], "witnessed_pct": v["witnessed_pct"],
+                "newly_unsafe": v["newly_unsafe"], "SE_action": v["SE_action"],
+                "pct_inside_guards_original": v["plans_original"]["pct_windows_inside_guards"],
+                "pct_inside_guards_repaired": v["plans_repaired"]["pct_windows_inside_guards"],
+                "pct_plan_rate_gt_5_original": v["plans_original"]["pct_windows_plan_rate_gt_5"],
+                "pct_plan_rate_gt_5_repaired": v["plans_repaired"]["pct_windows_plan_rate_gt_5"],
+                "train_safety_check": e["train_safety_check"],
+                "train_violations_before_after": [e["repair_violations_before"], e["repair_violations_after"]]}
+    base["summary"] = summ
+    atomic_write_bytes(out, (json.dumps(base, indent=1, default=float) + "\n").encode())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
@@ -188,7 +224,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: the box is shared)")
     ap.add_argument("--cache-dir", default=str(ROOT / "runs" / "model-cache"))
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_feasibility.json"))
+    ap.add_argument("--merge", nargs="+", metavar="JSON", help="only combine these result files into --out")
     args = ap.parse_args(argv)
+    if args.merge:
+        return merge(args.merge, args.out)
     torch.set_num_threads(args.threads)
     w0, c0 = time.perf_counter(), time.process_time()
     load0 = list(os.getloadavg())
