@@ -36,9 +36,11 @@ Measured (4 restarts x 300 steps; the committed JSON merges several runs, see it
   SafetyCheck and leaves more plans outside the guards than the original policy;
   seed 0 ``targets_witnessed_only_w10`` 47.5%, ``targets_witnessed_only_pgd`` 88.0% with 0 newly
   unsafe windows, plans inside the guards 66.1 -> 75.9%, |Δankle| > 5 deg 33.9 -> 20.4%
-  (seed 1: 68.2%, 25 newly unsafe); ``witnessed_only_pgd`` (no targets) seed 0: 90.7%, 0 newly
-  unsafe, inside the guards 78.2%: the witness targets do not help here; what helps is PGD, the
-  per-constraint margins and leaving the no-witness windows out of the repair set.
+  (seeds 1 / 2: 68.2 / 86.6%, 25 / 0 newly unsafe); ``witnessed_only_pgd`` (no targets):
+  90.7 / 72.8 / 85.9%, 0 / 16 / 0 newly unsafe, plans inside the guards 66.1 -> 78.2,
+  70.3 -> 58.9, 65.0 -> 79.1%: the witness targets do not help here; what helps is PGD, the
+  per-constraint margins and leaving the no-witness windows out of the repair set. No config
+  passes the train SafetyCheck (11-45 windows left) and none reaches E_witnessed >= 99%.
 
     .venv/bin/python benchmarks/bench_feasibility.py                 # seeds 0-2
     .venv/bin/python benchmarks/bench_feasibility.py --seeds 0 --configs targets
