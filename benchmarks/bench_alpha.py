@@ -19,9 +19,11 @@ Parts (all in one run, one JSON):
   slow on the shared machine) and the library's CROWN (64 boxes);
 * ``sweep``: iterations x learning rate of the native α-CROWN on the first 16 of the 64 boxes
   (the measurement behind the defaults; in-sample on those boxes);
-* ``load``: native CROWN with its old chunking (5 boxes per call, what a 4M-element cap gave on
-  this graph) against the byte-budget chunking, and native α-CROWN, each with and without a
-  competing busy-loop process spawned for the duration of that measurement.
+* ``load``: native CROWN with its default chunking (5 boxes per call on this graph) against a
+  1.5 GB chunk (53 boxes), and native α-CROWN, each with and without a competing busy-loop
+  process spawned for the duration of that measurement;
+* ``chunks``: native CROWN on the 64 boxes at 1, 5, 16, 32 and 64 boxes per chunk, two
+  interleaved rounds (what the default chunk size rests on).
 
     .venv/bin/python benchmarks/bench_alpha.py [--threads 2] [--parts engines sweep load] [--skip-1024]
 
@@ -232,11 +234,9 @@ def part_sweep(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[st
 
 def part_load(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
     lo, hi, how = boxes(spec, 64)
-    width = max(lay.out_dim for lay in net.layers)
-    old_bytes = 5 * 80 * width * width  # what the old 4M-element cap gave: 5 boxes per chunk on this graph
     engines: list[tuple[str, Backend]] = [
-        ("crown, 5 boxes per chunk (old)", NativeCrown(max_bytes=old_bytes)),
-        ("crown, byte budget (new)", NativeCrown()),
+        ("crown, default chunk", NativeCrown()),
+        ("crown, 1.5 GB chunk", NativeCrown(max_bytes=1_500_000_000)),
         ("alpha-crown (native, defaults)", NativeAlphaCrown()),
     ]
     out: dict[str, Any] = {"boxes": 64, "centres": how, "busy_loop": "one spawned process spinning in Python for the "
@@ -256,6 +256,21 @@ def part_load(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str
             out["runs"].append({"engine": name, "chunk_boxes": chunk, "busy_loop": busy} | t.record())
             print(f"[load] {name} busy={busy}: wall {t.wall:.1f}s cpu {t.cpu:.1f}s load {t.load_after}", flush=True)
     return out
+
+
+def part_chunks(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
+    lo, hi, how = boxes(spec, 64)
+    width = max(lay.out_dim for lay in net.layers)
+    NativeCrown().upper(net, lo[:2], hi[:2])
+    rows = []
+    for _round in range(2):
+        for k in (1, 5, 16, 32, 64):
+            be = NativeCrown(max_bytes=k * 80 * width * width)
+            with Timer() as t:
+                be.upper(net, lo, hi)
+            rows.append({"chunk_boxes": be.chunk_boxes(net)} | t.record())
+            print(f"[chunks] {be.chunk_boxes(net)} boxes per chunk: wall {t.wall:.1f}s cpu {t.cpu:.1f}s", flush=True)
+    return {"boxes": 64, "centres": how, "engine": "native CROWN", "rows": rows}
 
 
 def jsonable(v: Any) -> Any:
@@ -294,7 +309,7 @@ def main() -> int:
                       "were measured on other models and are not comparable to these",
     }
     t0, c0 = time.perf_counter(), time.process_time()
-    for part, fn in (("engines", part_engines), ("sweep", part_sweep), ("load", part_load)):
+    for part, fn in (("engines", part_engines), ("sweep", part_sweep), ("load", part_load), ("chunks", part_chunks)):
         if part in args.parts:
             report[part] = fn(spec, net, args)
     report["total_wall_s"] = time.perf_counter() - t0

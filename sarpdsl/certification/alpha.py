@@ -24,8 +24,7 @@ bound is minimised jointly with Adam, batched as large GEMMs over boxes x rows.
 
 Every value computed is a valid bound for any α in [0, 1], so soundness does not depend on
 the optimiser converging. Boxes are processed in chunks sized from a byte budget
-(``memory_bytes``), so the work is a few large tensor operations rather than many small ones
-(which stall when another process holds a core).
+(``memory_bytes``, which caps the memory of the α tensors, their Adam moments and autograd).
 """
 
 from __future__ import annotations
@@ -36,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from sarpdsl.certification.backend import Backend, NativeCrown, _per_box_indices, _sanitize
+from sarpdsl.certification.backend import CHUNK_BYTES, Backend, NativeCrown, _per_box_indices, _sanitize
 from sarpdsl.certification.compiler import ACT_RELU, CompiledNet
 from sarpdsl.errors import CertificationError, ShapeError
 
@@ -156,7 +155,7 @@ class NativeAlphaCrown(Backend):
         self.search_dtype = search_dtype
         self.intersect_crown = bool(intersect_crown)
         self.fallback = fallback
-        self.crown = NativeCrown(max_bytes=memory_bytes)
+        self.crown = NativeCrown(max_bytes=min(memory_bytes, CHUNK_BYTES))
 
     @staticmethod
     def applies(net: CompiledNet) -> bool:

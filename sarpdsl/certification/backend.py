@@ -52,7 +52,10 @@ __all__ = [
 ]
 
 BACKENDS = ("ibp", "crown", "alpha-crown", "crown-ibp", "best", "crown-bp", "alpha-crown-bp")
-CHUNK_BYTES = 1_500_000_000  # memory budget of one chunk of boxes in the native engines
+# memory budget of one chunk of boxes in NativeCrown: 2e6 / width^2 boxes (5 on the 592-wide prosthesis
+# graph), as before. Measured under load ~17 on 2 cores (benchmarks/bench_alpha.py, part load): larger
+# chunks cost more CPU and wall time, not less (the per-box unstable sets are padded to the chunk's largest)
+CHUNK_BYTES = 160_000_000
 
 
 def _import_bp():  # type: ignore[no-untyped-def]
@@ -311,9 +314,7 @@ class NativeCrown(Backend):
 
     def __init__(self, fallback: Backend | None = None, *, max_bytes: int = CHUNK_BYTES) -> None:
         self.fallback = fallback
-        # byte budget of one chunk of boxes: few large tensor operations degrade far less than many
-        # small ones when another process holds a core (see benchmarks/bench_alpha.py)
-        self.max_bytes = max_bytes
+        self.max_bytes = max_bytes  # memory budget of one chunk of boxes (see CHUNK_BYTES)
 
     @staticmethod
     def applies(net: CompiledNet) -> bool:
