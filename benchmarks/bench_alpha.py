@@ -23,7 +23,8 @@ Parts (all in one run, one JSON):
   1.5 GB chunk (53 boxes), and native α-CROWN, each with and without a competing busy-loop
   process spawned for the duration of that measurement;
 * ``chunks``: native CROWN on the 64 boxes at 1, 5, 16, 32 and 64 boxes per chunk, two
-  interleaved rounds (what the default chunk size rests on).
+  interleaved rounds, and native α-CROWN on 16 of them at 16, 4 and 1 boxes per chunk (what the
+  default chunk sizes rest on).
 
     .venv/bin/python benchmarks/bench_alpha.py [--threads 2] [--parts engines sweep load] [--skip-1024]
 
@@ -270,7 +271,20 @@ def part_chunks(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[s
                 be.upper(net, lo, hi)
             rows.append({"chunk_boxes": be.chunk_boxes(net)} | t.record())
             print(f"[chunks] {be.chunk_boxes(net)} boxes per chunk: wall {t.wall:.1f}s cpu {t.cpu:.1f}s", flush=True)
-    return {"boxes": 64, "centres": how, "engine": "native CROWN", "rows": rows}
+    alpha_rows = []
+    per_box = NativeAlphaCrown(memory_bytes=1_500_000_000)
+    per_box_bytes = per_box.memory_bytes // per_box.chunk_boxes(net) + 1
+    NativeAlphaCrown().upper(net, lo[:1], hi[:1])
+    for k in (16, 4, 1):
+        be_a = NativeAlphaCrown(memory_bytes=k * per_box_bytes)
+        with Timer() as t:
+            ub = be_a.upper(net, lo[:16], hi[:16])
+        alpha_rows.append({"chunk_boxes": be_a.chunk_boxes(net), "mean_upper": float(np.mean(ub) + net.thresholds[0])}
+                          | t.record())
+        print(f"[chunks] alpha-crown {be_a.chunk_boxes(net)} boxes per chunk: wall {t.wall:.1f}s cpu {t.cpu:.1f}s", flush=True)
+    return {"boxes": 64, "centres": how, "engine": "native CROWN", "rows": rows,
+            "alpha": {"boxes": 16, "engine": "native alpha-CROWN, defaults", "default_chunk_boxes":
+                      NativeAlphaCrown().chunk_boxes(net), "rows": alpha_rows}}
 
 
 def jsonable(v: Any) -> Any:

@@ -48,7 +48,10 @@ DEFAULT_ITERATIONS = 10
 DEFAULT_LR = 0.5
 DEFAULT_LR_DECAY = 0.98
 DEFAULT_INTERMEDIATE = True
-DEFAULT_MEMORY_BYTES = 1_500_000_000
+# ~4 boxes per chunk on the prosthesis graph (many on small nets): measured under load, chunks of 16
+# boxes cost 1.6x the CPU of single boxes (padding to the chunk's largest unstable sets), 4 boxes 1.3x
+# (benchmarks/results/bench_alpha_chunks.json)
+DEFAULT_MEMORY_BYTES = 256_000_000
 # bytes per (box, row, neuron) entry of one backward pass: α, its gradient and two Adam moments,
 # and the tensors autograd keeps per layer (coefficients, clamped parts, relaxed products)
 _BYTES_PER_ENTRY = 8 * 11
