@@ -50,7 +50,7 @@ DEFAULT_LR_DECAY = 0.98
 DEFAULT_INTERMEDIATE = True
 # ~4 boxes per chunk on the prosthesis graph (many on small nets): measured under load, chunks of 16
 # boxes cost 1.6x the CPU of single boxes (padding to the chunk's largest unstable sets), 4 boxes 1.3x
-# (benchmarks/results/bench_alpha_chunks.json)
+# (benchmarks/results/bench_alpha_64.json, "chunks" -> "alpha")
 DEFAULT_MEMORY_BYTES = 256_000_000
 # bytes per (box, row, neuron) entry of one backward pass: α, its gradient and two Adam moments,
 # and the tensors autograd keeps per layer (coefficients, clamped parts, relaxed products)
