@@ -24,8 +24,7 @@ bound is minimised jointly with Adam, batched as large GEMMs over boxes x rows.
 
 Every value computed is a valid bound for any α in [0, 1], so soundness does not depend on
 the optimiser converging. Boxes are processed in chunks sized from a byte budget
-(``memory_bytes``), so the work is a few large tensor operations rather than many small ones
-(which stall when another process holds a core).
+(``memory_bytes``, which caps the memory of the α tensors, their Adam moments and autograd).
 """
 
 from __future__ import annotations
@@ -36,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from sarpdsl.certification.backend import Backend, NativeCrown, _per_box_indices, _sanitize
+from sarpdsl.certification.backend import CHUNK_BYTES, Backend, NativeCrown, _per_box_indices, _sanitize
 from sarpdsl.certification.compiler import ACT_RELU, CompiledNet
 from sarpdsl.errors import CertificationError, ShapeError
 
@@ -49,7 +48,10 @@ DEFAULT_ITERATIONS = 10
 DEFAULT_LR = 0.5
 DEFAULT_LR_DECAY = 0.98
 DEFAULT_INTERMEDIATE = True
-DEFAULT_MEMORY_BYTES = 1_500_000_000
+# ~4 boxes per chunk on the prosthesis graph (many on small nets): measured under load, chunks of 16
+# boxes cost 1.6x the CPU of single boxes (padding to the chunk's largest unstable sets), 4 boxes 1.3x
+# (benchmarks/results/bench_alpha_64.json, "chunks" -> "alpha")
+DEFAULT_MEMORY_BYTES = 256_000_000
 # bytes per (box, row, neuron) entry of one backward pass: α, its gradient and two Adam moments,
 # and the tensors autograd keeps per layer (coefficients, clamped parts, relaxed products)
 _BYTES_PER_ENTRY = 8 * 11
@@ -156,7 +158,7 @@ class NativeAlphaCrown(Backend):
         self.search_dtype = search_dtype
         self.intersect_crown = bool(intersect_crown)
         self.fallback = fallback
-        self.crown = NativeCrown(max_bytes=memory_bytes)
+        self.crown = NativeCrown(max_bytes=min(memory_bytes, CHUNK_BYTES))
 
     @staticmethod
     def applies(net: CompiledNet) -> bool:
