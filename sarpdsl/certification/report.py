@@ -207,9 +207,12 @@ def _bound_plot(cert: dict[str, Any]) -> str:
     # own strip below the panels so that it never covers the threshold line
     ncols = min(3, len(shown))
     nrows = math.ceil(len(shown) / ncols)
-    fig, _ = new_figure(4.0 * ncols, 3.3 * nrows + 0.45)
+    # up to 4 legend entries: one row of them under 3 panels, two rows under 2, one per row under 1
+    legend_cols = {1: 1, 2: 2}.get(ncols, 4)
+    strip = 0.28 * math.ceil(4 / legend_cols) + 0.2
+    fig, _ = new_figure(max(4.0 * ncols, 5.0), 3.3 * nrows + strip)
     fig.clf()
-    grid = fig.add_gridspec(nrows + 1, ncols, height_ratios=[3.3] * nrows + [0.45])
+    grid = fig.add_gridspec(nrows + 1, ncols, height_ratios=[3.3] * nrows + [strip])
     legend: dict[str, Any] = {}
     margin = _finite(cert.get("margin")) or 0.0
     for i, c in enumerate(shown):
@@ -260,9 +263,10 @@ def _bound_plot(cert: dict[str, Any]) -> str:
         bound_label = "certified bound (lower for ≥, upper otherwise)"
         if bound_label in legend:  # its colour varies by verdict: show a neutral marker, say what the colour means
             del legend[bound_label]
-            legend[bound_label + "; colour = verdict"] = Line2D([], [], marker="o", color="gray", markersize=8,
+            legend["certified bound; colour = verdict"] = Line2D([], [], marker="o", color="gray", markersize=8,
                                                                  linestyle="none")
-        key.legend(list(legend.values()), list(legend), loc="center", ncol=len(legend), fontsize=9, frameon=False)
+        key.legend(list(legend.values()), list(legend), loc="center", ncol=min(len(legend), legend_cols), fontsize=9,
+                   frameon=False)
     note = (
         f"<p class=\"note\">Showing the first {len(shown)} of {len(cons)} constraint/domain pairs.</p>"
         if len(cons) > len(shown)
@@ -460,8 +464,9 @@ def render_certificate_html(cert_json: dict[str, Any]) -> str:
     has_predictor = isinstance((cert.get("models") or {}).get("predictor"), dict)
     meaning = (
         "<ul>"
-        "<li><span class=\"HOLDS\">HOLDS</span>: proved for every state in the domain: a sound float64 upper bound of the "
-        "constraint quantity is at most threshold − margin.</li>"
+        f"<li><span class=\"HOLDS\">HOLDS</span>: proved for every state in the domain: an upper bound of the "
+        f"constraint quantity, sound for {esc(str(cert.get('dtype', 'float64')))} inference of the models, is at most "
+        "threshold − margin.</li>"
         "<li><span class=\"VIOLATED\">VIOLATED</span>: a concrete state was found at which the plain models break the "
         "constraint (listed under Counterexamples).</li>"
         "<li><span class=\"UNKNOWN\">UNKNOWN</span>: neither proved nor refuted within the time and depth budget; "
