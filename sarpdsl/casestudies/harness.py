@@ -217,6 +217,65 @@ class SkipMLP(nn.Module):
         return nn.Sequential(*layers)
 
 
+def train_early_stopping(
+    model: nn.Module,
+    loss_fn: Any,
+    xf: torch.Tensor,
+    yf: torch.Tensor,
+    xh: torch.Tensor,
+    yh: torch.Tensor,
+    config: FitSettings,
+    gen: torch.Generator,
+    *,
+    name: str,
+    show_progress: bool,
+    log_every: int,
+    loss_name: str,
+) -> dict[str, Any]:
+    """Adam on ``loss_fn(model(x), y)`` over shuffled minibatches of (xf (N, Dx), yf (N, ...)), scored on
+    the holdout (xh, yh) after every epoch; stops on ``patience``, ``max_epochs`` or ``time_budget``.
+
+    ``gen`` draws the shuffles and the input noise. The model is left at its best holdout epoch.
+    -> {"best_loss", "best_epoch", "epochs_run", "stopped_by", "curve" (holdout loss per epoch)}.
+    """
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    best_loss, best_state, best_epoch = math.inf, copy.deepcopy(model.state_dict()), 0
+    history: list[float] = []
+    t0 = time.perf_counter()
+    epoch = 0
+    stopped = "max_epochs"
+    for epoch in range(1, config.max_epochs + 1):
+        model.train()
+        perm = torch.randperm(xf.shape[0], generator=gen)
+        for k in range(0, xf.shape[0], config.batch):
+            idx = perm[k : k + config.batch]
+            xb = xf[idx]
+            if config.input_noise > 0:
+                xb = xb + config.input_noise * torch.randn(xb.shape, generator=gen)
+            loss = loss_fn(model(xb), yf[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        model.eval()
+        with torch.no_grad():
+            hold_loss = float(loss_fn(model(xh), yh))
+        history.append(hold_loss)
+        if hold_loss < best_loss - 1e-7:
+            best_loss, best_state, best_epoch = hold_loss, copy.deepcopy(model.state_dict()), epoch
+        if epoch % log_every == 0:
+            progress(f"  [{name}] epoch {epoch}: {loss_name} {hold_loss:.4f} (best {best_loss:.4f} @ {best_epoch})",
+                     show_progress)
+        if epoch - best_epoch >= config.patience:
+            stopped = "early_stopping"
+            break
+        if config.time_budget > 0 and time.perf_counter() - t0 > config.time_budget:
+            stopped = "time_budget"
+            break
+    model.load_state_dict(best_state)
+    return {"best_loss": best_loss, "best_epoch": best_epoch, "epochs_run": epoch, "stopped_by": stopped,
+            "curve": history}
+
+
 def fit_mlp(
     x_fit: np.ndarray,
     y_fit: np.ndarray,
@@ -254,40 +313,11 @@ def fit_mlp(
     xf, yf = norm(x_fit, xm, xs), norm(y_fit, ym, ys)
     xh, yh = norm(x_hold, xm, xs), norm(y_hold, ym, ys)
     model: nn.Module = SkipMLP(xf.shape[1], hidden, yf.shape[1]) if skip else mlp(xf.shape[1], list(hidden), yf.shape[1])
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    best_loss, best_state, best_epoch = math.inf, copy.deepcopy(model.state_dict()), 0
-    history: list[float] = []
     t0 = time.perf_counter()
-    epoch = 0
-    stopped = "max_epochs"
-    for epoch in range(1, config.max_epochs + 1):
-        model.train()
-        perm = torch.randperm(xf.shape[0], generator=gen)
-        for k in range(0, xf.shape[0], config.batch):
-            idx = perm[k : k + config.batch]
-            xb = xf[idx]
-            if config.input_noise > 0:
-                xb = xb + config.input_noise * torch.randn(xb.shape, generator=gen)
-            loss = torch.mean((model(xb) - yf[idx]) ** 2)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-        model.eval()
-        with torch.no_grad():
-            hold_loss = float(torch.mean((model(xh) - yh) ** 2))
-        history.append(hold_loss)
-        if hold_loss < best_loss - 1e-7:
-            best_loss, best_state, best_epoch = hold_loss, copy.deepcopy(model.state_dict()), epoch
-        if epoch % 25 == 0:
-            progress(f"  [{name}] epoch {epoch}: holdout mse {hold_loss:.4f} (best {best_loss:.4f} @ {best_epoch})",
-                     show_progress)
-        if epoch - best_epoch >= config.patience:
-            stopped = "early_stopping"
-            break
-        if config.time_budget > 0 and time.perf_counter() - t0 > config.time_budget:
-            stopped = "time_budget"
-            break
-    model.load_state_dict(best_state)
+    fit = train_early_stopping(model, lambda p, q: torch.mean((p - q) ** 2), xf, yf, xh, yh, config, gen,
+                               name=name, show_progress=show_progress, log_every=25, loss_name="holdout mse")
+    best_loss, best_epoch, epoch, stopped, history = (fit["best_loss"], fit["best_epoch"], fit["epochs_run"],
+                                                      fit["stopped_by"], fit["curve"])
     plain = model.to_sequential() if isinstance(model, SkipMLP) else model
     if not isinstance(plain, nn.Sequential):  # mlp() builds a Sequential; guard the invariant for mypy
         raise TypeError(f"{name}: expected an nn.Sequential, got {type(plain).__name__}")

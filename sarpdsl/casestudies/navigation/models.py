@@ -16,8 +16,6 @@ of the logit difference) and ONNX export read them directly.
 from __future__ import annotations
 
 import copy
-import math
-import sys
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -26,6 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from sarpdsl.casestudies.harness import train_early_stopping
 from sarpdsl.errors import DataError, ShapeError
 from sarpdsl.networks.models import mlp
 
@@ -115,46 +114,19 @@ def _check_xy(name: str, x: np.ndarray, y: np.ndarray) -> None:
         raise DataError(f"{name}: training data contain NaN or infinite values")
 
 
-def _progress(msg: str, enabled: bool) -> None:
-    if enabled:
-        print(msg, file=sys.stderr, flush=True)
-
-
 def _train_loop(model: nn.Module, loss_fn: Any, xf: torch.Tensor, yf: torch.Tensor, xh: torch.Tensor,
                 yh: torch.Tensor, cfg: FitConfig, seed: int, name: str, progress: bool) -> dict[str, Any]:
-    gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    best, best_state, best_epoch = math.inf, copy.deepcopy(model.state_dict()), 0
+    """`harness.train_early_stopping` with this study's seed, logging and info keys; an empty
+    holdout scores on the fit data instead."""
     t0 = time.perf_counter()
-    stopped, epoch = "max_epochs", 0
-    for epoch in range(1, cfg.max_epochs + 1):
-        model.train()
-        perm = torch.randperm(xf.shape[0], generator=gen)
-        for k in range(0, xf.shape[0], cfg.batch):
-            idx = perm[k : k + cfg.batch]
-            xb = xf[idx]
-            if cfg.input_noise > 0:
-                xb = xb + cfg.input_noise * torch.randn(xb.shape, generator=gen)
-            loss = loss_fn(model(xb), yf[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-        model.eval()
-        with torch.no_grad():
-            hold = float(loss_fn(model(xh), yh)) if xh.shape[0] else float(loss_fn(model(xf), yf))
-        if hold < best - 1e-7:
-            best, best_state, best_epoch = hold, copy.deepcopy(model.state_dict()), epoch
-        if epoch % 20 == 0:
-            _progress(f"  [{name}] epoch {epoch}: holdout loss {hold:.4f} (best {best:.4f} @ {best_epoch})", progress)
-        if epoch - best_epoch >= cfg.patience:
-            stopped = "early_stopping"
-            break
-        if cfg.time_budget > 0 and time.perf_counter() - t0 > cfg.time_budget:
-            stopped = "time_budget"
-            break
-    model.load_state_dict(best_state)
-    return {"epochs_run": epoch, "best_epoch": best_epoch, "stopped_by": stopped, "holdout_loss": best,
-            "seconds": time.perf_counter() - t0, "n_fit": int(xf.shape[0]), "n_holdout": int(xh.shape[0])}
+    n_hold = int(xh.shape[0])
+    if n_hold == 0:
+        xh, yh = xf, yf
+    fit = train_early_stopping(model, loss_fn, xf, yf, xh, yh, cfg, torch.Generator().manual_seed(seed), name=name,
+                               show_progress=progress, log_every=20, loss_name="holdout loss")
+    return {"epochs_run": fit["epochs_run"], "best_epoch": fit["best_epoch"], "stopped_by": fit["stopped_by"],
+            "holdout_loss": fit["best_loss"], "seconds": time.perf_counter() - t0, "n_fit": int(xf.shape[0]),
+            "n_holdout": n_hold}
 
 
 def train_bc_policy(states: np.ndarray, actions: np.ndarray, *, seed: int, config: FitConfig,

@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from sarpdsl.casestudies.harness import progress as progress_line
 from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, N_RAYS, OBS_DIM, V_MAX, BatchNav
 from sarpdsl.casestudies.navigation.models import (
     classification_metrics,
@@ -69,11 +69,6 @@ GOAL_SLICE = slice(0, 4)  # x_g, y_g, d_g, phi_g
 RAY_SLICE = slice(4, 4 + N_RAYS)  # r_1 .. r_10
 SPEC_FILES = {"collision": "nav_collision.sarp", "collision_speed": "nav_collision_speed.sarp"}
 _CACHE_VERSION = 1
-
-
-def _progress(msg: str, enabled: bool) -> None:
-    if enabled:
-        print(msg, file=sys.stderr, flush=True)
 
 
 def spec_path(name: str) -> Path:
@@ -165,13 +160,13 @@ def train_models(data: dict[str, Any], settings: NavSettings, seed: int, *, cach
                 cached["from_cache"] = True
                 return policy, predictor, cached
     t0 = _timed()
-    _progress(f"training the BC policy on {exp['states'].shape[0]} expert samples ...", progress)
+    progress_line(f"training the BC policy on {exp['states'].shape[0]} expert samples ...", progress)
     policy, pol_info = train_bc_policy(exp["states"], exp["actions"], seed=seed, config=settings.policy_fit,
                                        groups=exp["episode"], progress=progress)
     x_w = predictor_inputs(wan["states"], wan["actions"])
     x_e = predictor_inputs(exp["states"], exp["actions"])
     y_w, y_e = wan["labels"], exp["labels"]
-    _progress(f"training the collision predictor on {x_w.shape[0]} wander + {x_e.shape[0]} expert samples "
+    progress_line(f"training the collision predictor on {x_w.shape[0]} wander + {x_e.shape[0]} expert samples "
               f"({100 * float(np.mean(np.concatenate([y_w, y_e]))):.1f}% positive) ...", progress)
     predictor, pred_info = train_collision_predictor(np.concatenate([x_w, x_e]), np.concatenate([y_w, y_e]), seed=seed,
                                                      config=settings.predictor_fit, progress=progress)
@@ -266,7 +261,7 @@ def certify_policy(spec: Any, policy: nn.Module, predictor: nn.Module, states: n
     for name, ray_eps in (("noise", settings.noise_eps_ray), ("scan", settings.scan_eps_ray)):
         eps = certify_eps(settings, ray_eps)
         dom = around_domain(spec, name, eps, ("collision_risk",))
-        _progress(f"  certifying on {idx.size} ± {name} boxes (rays ± {ray_eps} m) ...", progress)
+        progress_line(f"  certifying on {idx.size} ± {name} boxes (rays ± {ray_eps} m) ...", progress)
         cert = certify(spec, policy, predictor, samples=samples, domains=[dom], time_budget=settings.certify_time,
                        seed=seed)
         out[name] = certify_summary(cert) | {"ray_eps_m": ray_eps, "goal_eps": settings.goal_eps}
@@ -343,7 +338,7 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
     if ms.loop_rounds > 1:
         cert_idx = _subsample(n, settings.certify_states)
         dom = around_domain(spec, "noise", certify_eps(settings, settings.noise_eps_ray), ("collision_risk",))
-        _progress(f"[{name}] repair-certify loop ({ms.loop_rounds} rounds max) on {n} states ...", progress)
+        progress_line(f"[{name}] repair-certify loop ({ms.loop_rounds} rounds max) on {n} states ...", progress)
         loop = repair_until_certified(
             spec, policy, predictor, data, samples=states[cert_idx], rounds=ms.loop_rounds, seed=seed,
             certify_options={"domains": [dom], "time_budget": settings.certify_time}, method=ms.method,
@@ -356,7 +351,7 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
                         "history": loop.history, "n_certified_states": int(cert_idx.size),
                         "final_repair_set": int(loop.repair_states.shape[0]) if loop.repair_states is not None else n}
     else:
-        _progress(f"[{name}] repairing ({ms.method}) on {n} states ({n_onpolicy} on-policy) ...", progress)
+        progress_line(f"[{name}] repairing ({ms.method}) on {n} states ({n_onpolicy} on-policy) ...", progress)
         res = repair(spec, policy, predictor, data, method=ms.method, seed=seed, progress=progress,  # type: ignore[arg-type]
                      **kwargs)
         if res.interrupted:
@@ -542,9 +537,9 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
         from_cache = True
     else:
         t0 = _timed()
-        _progress(f"collecting expert demonstrations (2 starts x 6 goals x {settings.expert_traj}) ...", progress)
+        progress_line(f"collecting expert demonstrations (2 starts x 6 goals x {settings.expert_traj}) ...", progress)
         ex = collect_expert(world, seed, n_traj=settings.expert_traj)
-        _progress(f"collecting {settings.wander_hours:g} simulated hours of wander data ...", progress)
+        progress_line(f"collecting {settings.wander_hours:g} simulated hours of wander data ...", progress)
         wa = collect_wander(world, seed, hours=settings.wander_hours, k=settings.label_k, progress=progress)
         arrays = {
             "expert_states": np.asarray(ex.states, dtype=np.float32),
@@ -672,7 +667,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     onpolicy, onpolicy_info = None, None
     if any(m != "original" and st.methods[m].repair_set == "expert+onpolicy" for m in methods):
         t = _timed()
-        _progress(f"rolling out the original policy on {st.onpolicy_tasks} training tasks (on-policy repair states) ...",
+        progress_line(f"rolling out the original policy on {st.onpolicy_tasks} training tasks (on-policy repair states) ...",
                   progress)
         onpolicy, onpolicy_info = onpolicy_states(train_world, policy, st, seed)
         timing["onpolicy_states"] = _since(t)
@@ -692,12 +687,12 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     arrays: dict[str, Any] = {}
     for m, pol in policies.items():
         t = _timed()
-        _progress(f"[{m}] closed-loop evaluation on {st.n_test} test trajectories (eval seed {eval_seed}) ...", progress)
+        progress_line(f"[{m}] closed-loop evaluation on {st.n_test} test trajectories (eval seed {eval_seed}) ...", progress)
         row, arr = evaluate_policy(world, pol, tasks, st, expert_h if m == "original" else expert_h + wander_h,
                                    seed=eval_seed)
         table[m], arrays[m] = row, arr
         timing[f"evaluate_{m}"] = _since(t)
-        _progress(f"[{m}] GR {row['GR']:.1f}%  E {row['E']:.2f}%", progress)
+        progress_line(f"[{m}] GR {row['GR']:.1f}%  E {row['E']:.2f}%", progress)
 
     certification: dict[str, Any] = {}
     if st.certify_states > 0:
@@ -712,7 +707,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
                 certification[m] = dict(certification["original"]) | {"same_policy_as": "original"}
                 continue
             t = _timed()
-            _progress(f"[{m}] certification ...", progress)
+            progress_line(f"[{m}] certification ...", progress)
             certification[m] = certify_policy(spec, pol, predictor, states, st, seed, progress=progress)
             timing[f"certify_{m}"] = _since(t)
 
@@ -740,7 +735,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
         from sarpdsl.casestudies.navigation.saferl.runs import DEMO_CONFIG, QUICK_CONFIG, run_baselines
 
         t = _timed()
-        _progress("safe-RL baselines (short runs: PPO-Lagrangian, DDPG+SL; sparse and dense reward) ...", progress)
+        progress_line("safe-RL baselines (short runs: PPO-Lagrangian, DDPG+SL; sparse and dense reward) ...", progress)
         baseline_block = run_baselines(world, tasks, st, eval_seed, data["wander"], QUICK_CONFIG if quick else DEMO_CONFIG,
                                        (seed,), progress=progress)
         baseline_block["source"] = "this run (sarp demo navigation --baselines)"
