@@ -45,7 +45,6 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
-from difflib import get_close_matches
 from pathlib import Path
 from typing import Any, Literal
 
@@ -53,12 +52,21 @@ import numpy as np
 import torch
 from torch import nn
 
-from sarpdsl.errors import DataError, RepairError
+from sarpdsl.errors import RepairError
 from sarpdsl.ir import RepairOptions, SpecIR, TensorDecl
 from sarpdsl.networks.compose import check_models, joint_forward
 from sarpdsl.networks.models import model_dtype, model_hash
 from sarpdsl.networks.tracing import as_mlp
 from sarpdsl.repairing.checkpoint import load_checkpoint, save_checkpoint
+from sarpdsl.repairing.inputs import (
+    eps_vector,
+    linear_layers,
+    load_data,
+    merged_options,
+    repair_tensors,
+    select_layers,
+    target_tensor,
+)
 from sarpdsl.repairing.metrics import as_tensor, evaluate, safe_mask
 from sarpdsl.repairing.penalty import CompiledPenalty, compile_penalty
 
@@ -154,90 +162,6 @@ def _as_spec(spec: SpecIR | str | os.PathLike[str]) -> SpecIR:
     return as_spec(spec)
 
 
-def load_data(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
-    """A repair data file -> {"states": (N, Ds), optionally "actions": (N, Da), "features": (N, Dz)}.
-
-    ``.npy``: the states array. ``.npz``: arrays named ``states`` (required), ``actions`` (expert
-    labels) and ``features`` (true future features). Loaded with ``allow_pickle=False``.
-    """
-    from sarpdsl.files import load_array
-
-    p = Path(path)
-    loaded = load_array(p, "data file")
-    out: dict[str, np.ndarray]
-    if isinstance(loaded, np.lib.npyio.NpzFile):
-        with loaded as z:
-            if "states" not in z.files:
-                raise DataError(f"{p}: an .npz data file needs an array named `states`; it has {sorted(z.files)}")
-            try:
-                out = {k: np.asarray(z[k]) for k in ("states", "actions", "features") if k in z.files}
-            except ValueError as exc:  # an object array inside the archive
-                raise DataError(f"{p}: cannot read data ({exc})") from None
-    else:
-        out = {"states": np.asarray(loaded)}
-    return out
-
-
-def _data(spec: SpecIR, data: Any, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
-    if isinstance(data, Mapping):
-        if "states" not in data:
-            raise DataError(f"repair data needs a `states` entry; got keys {sorted(map(str, data))}")
-        states, actions = data["states"], data.get("actions")
-    else:
-        states, actions = data, None
-    s = as_tensor("repair states", states, dtype)
-    spec.layout.check_batch("repair states", s, spec.layout.state)
-    a = None
-    if actions is not None:
-        a = as_tensor("expert actions", actions, dtype)
-        if a.shape[0] != s.shape[0]:
-            raise DataError(f"expert actions have {a.shape[0]} rows, but the repair states have {s.shape[0]}")
-        spec.layout.check_batch("expert actions", a, spec.layout.action)
-    return s, a
-
-
-def _options(base: RepairOptions, overrides: Mapping[str, Any]) -> RepairOptions:
-    names = RepairOptions.field_names()
-    unknown = [k for k in overrides if k not in names]
-    if unknown:
-        k = unknown[0]
-        close = get_close_matches(k, [*names, *_EXTRA_KEYS], n=1)
-        hint = f"; did you mean `{close[0]}`?" if close else ""
-        raise RepairError(f"unknown repair option `{k}`{hint} (spec options: {', '.join(names)})")
-    kw: dict[str, Any] = {}
-    for f in fields(RepairOptions):
-        if f.name in overrides and overrides[f.name] is not None:
-            default = getattr(base, f.name)
-            try:
-                kw[f.name] = int(overrides[f.name]) if isinstance(default, int) else float(overrides[f.name])
-            except (TypeError, ValueError) as exc:
-                raise RepairError(f"repair option `{f.name}` must be a number, got {overrides[f.name]!r}") from exc
-    opts = replace(base, **kw)
-    checks = [
-        ("epochs", opts.epochs >= 1, ">= 1"),
-        ("outer_iterations", opts.outer_iterations >= 1, ">= 1"),
-        ("batch", opts.batch >= 1, ">= 1"),
-        ("lr", opts.lr > 0, "> 0"),
-        ("mu0", opts.mu0 >= 0, ">= 0"),
-        ("beta", opts.beta >= 1, ">= 1"),
-        ("eta", opts.eta >= 0, ">= 0"),
-        ("mu_max", opts.mu_max >= opts.mu0, ">= mu0"),
-        ("tolerance", opts.tolerance >= 0, ">= 0"),
-        ("margin", opts.margin >= 0, ">= 0"),
-        ("time_budget", opts.time_budget >= 0, ">= 0"),
-    ]
-    for name, ok, need in checks:
-        value = getattr(opts, name)
-        if not ok or not math.isfinite(float(value)):
-            raise RepairError(f"repair option `{name}` = {value!r} is invalid: it must be finite and {need}")
-    return opts
-
-
-_EXTRA_KEYS = ("method", "seed", "layers", "bc_weight", "smooth_weight", "augment", "eps", "augment_copies", "pgd_steps",
-               "stop_fraction", "reset_optimizer", "cap_lr_decay", "progress", "checkpoint", "resume", "callback",
-               "margins", "weights", "targets")
-
-
 def _time_diff_axis(decl: TensorDecl) -> int:
     """The position (0-based, without the batch dim) of ``decl``'s time axis, for Δ_t."""
     if decl.time_axis is None:
@@ -253,42 +177,6 @@ def _time_diff(a: torch.Tensor, decl: TensorDecl) -> torch.Tensor:
     """(N, Da) flat actions -> (N, Da - Da / T) step-to-step differences along the time axis (T steps)."""
     ax = _time_diff_axis(decl) + 1
     return torch.diff(a.reshape(a.shape[0], *decl.sizes), dim=ax).reshape(a.shape[0], -1)
-
-
-def _linear_layers(policy: nn.Module) -> list[nn.Linear]:
-    return [m for m in policy.modules() if isinstance(m, nn.Linear)]
-
-
-def _select_layers(policy: nn.Module, layers: Any) -> list[int]:
-    lin = _linear_layers(policy)
-    if not lin:
-        raise RepairError("the policy has no Linear layers to repair")
-    if layers is None:
-        return list(range(len(lin)))
-    out: list[int] = []
-    for i in layers:
-        if not isinstance(i, int | np.integer) or not -len(lin) <= int(i) < len(lin):
-            raise RepairError(f"layer index {i!r} out of range: the policy has {len(lin)} Linear layers (0..{len(lin) - 1})")
-        out.append(int(i) % len(lin))
-    if not out:
-        raise RepairError("`layers` is empty: choose at least one Linear layer to repair")
-    return sorted(set(out))
-
-
-def _eps_vector(spec: SpecIR, eps: Any, ds: int) -> torch.Tensor:
-    if eps is None:
-        dom = next((d for d in spec.domains if d.kind == "around_samples" and d.eps is not None), None)
-        if dom is None or dom.eps is None:
-            raise RepairError("augmentation needs `eps`: give eps=... or declare an `around samples` certify domain")
-        eps = dom.eps
-    e = np.asarray(eps, dtype=np.float64)
-    if e.ndim == 0:
-        e = np.full(ds, float(e))
-    if e.shape != (ds,):
-        raise RepairError(f"eps has shape {e.shape}, but the state has shape ({ds},)")
-    if not np.all(np.isfinite(e)) or np.any(e < 0):
-        raise RepairError("eps must be finite and >= 0")
-    return torch.as_tensor(e, dtype=torch.float32)
 
 
 # ----------------------------------------------------------------------------- core pieces
@@ -411,7 +299,7 @@ def repair(
         raise RepairError(f"unknown augmentation {augment!r}; expected one of {', '.join(_AUGMENT)}")
     if not spec.constraints:
         raise RepairError(f"{spec.path}: the spec has no repair constraints (only monitors?), nothing to repair")
-    opts = _options(spec.options, options)
+    opts = merged_options(spec.options, options)
     policy = as_mlp(policy, "policy")  # a plain nn.Module chain of layers is traced into nn.Sequential
     predictor = None if predictor is None else as_mlp(predictor, "predictor")
     check_models(spec.layout, policy, predictor)
@@ -419,7 +307,7 @@ def repair(
     dtype = params0[0].dtype if params0 else torch.float32
     if predictor is not None and model_dtype(predictor) != dtype:
         predictor = copy.deepcopy(predictor).to(dtype)  # a float32/float64 mix: run both in the policy's dtype
-    s, a_star = _data(spec, data, dtype)
+    s, a_star = repair_tensors(spec, data, dtype)
     if bc_weight < 0 or not math.isfinite(bc_weight):
         raise RepairError(f"bc_weight must be finite and >= 0, got {bc_weight!r}")
     if bc_weight > 0 and a_star is None:
@@ -439,7 +327,7 @@ def repair(
     if not isinstance(policy, nn.Sequential):
         raise RepairError(f"the policy must be an nn.Sequential MLP, got {type(policy).__name__}")
     pen = compile_penalty(spec, default_margin=opts.margin, margins=margins, weights=weights)
-    target_t = _targets(spec, targets, s)
+    target_t = target_tensor(spec, targets, s)
 
     config: dict[str, Any] = {
         "method": method,
@@ -479,8 +367,8 @@ def repair(
             opts = replace(opts, margin=next(iter(per_margin.values())))
         return _repair_qp(spec, policy, predictor, s, a_star, opts, config, seed, qp_options, t_wall0, t_cpu0)
     work = copy.deepcopy(policy)
-    lin = _linear_layers(work)
-    chosen = _select_layers(work, layers)
+    lin = linear_layers(work)
+    chosen = select_layers(work, layers)
     config["layers"] = chosen
     for p in work.parameters():
         p.requires_grad_(False)
@@ -489,7 +377,7 @@ def repair(
         for p in lin[i].parameters():
             p.requires_grad_(True)
             trainable.append(p)
-    eps_vec = _eps_vector(spec, eps, spec.layout.state.size).to(dtype) if augment != "none" else None
+    eps_vec = eps_vector(spec, eps, spec.layout.state.size).to(dtype) if augment != "none" else None
     if eps_vec is not None:
         config["eps"] = eps_vec.tolist()
 
@@ -506,21 +394,6 @@ def repair(
         if predictor is not None:
             for p, flag in zip(predictor.parameters(), pred_flags):
                 p.requires_grad_(flag)
-
-
-def _targets(spec: SpecIR, targets: Any, s: torch.Tensor) -> torch.Tensor | None:
-    """targets (N, Da) with finite or all-NaN rows -> a tensor, or None."""
-    if targets is None:
-        return None
-    t = torch.as_tensor(np.asarray(targets, dtype=np.float64), dtype=s.dtype)
-    if t.dim() != 2 or t.shape[0] != s.shape[0]:
-        raise DataError(f"targets have shape {tuple(t.shape)}, but the repair states have shape {tuple(s.shape)}: "
-                        f"expected ({s.shape[0]}, {spec.layout.action.size})")
-    spec.layout.check_batch("targets", t, spec.layout.action)
-    nan_rows = torch.isnan(t).all(dim=1)
-    if not bool((torch.isfinite(t).all(dim=1) | nan_rows).all()):
-        raise DataError("every target row must be all finite (a target) or all NaN (keep the original action)")
-    return t
 
 
 def _config_key(config: Mapping[str, Any], policy: nn.Module, predictor: nn.Module | None,
