@@ -25,8 +25,22 @@ from sarpdsl.ir.layout import Layout, Role, SignalInfo, TensorDecl
 from sarpdsl.ir.span import Span
 from sarpdsl.ir.spec import RepairOptions
 from sarpdsl.language import ast as A
+from sarpdsl.language.checked import (
+    AbsAtom,
+    Atom,
+    Axis,
+    CheckedAtom,
+    CheckedConstraint,
+    CheckedDomain,
+    CheckedSpec,
+    Leaf,
+    Lin,
+    RedAtom,
+    Val,
+)
 from sarpdsl.language.diagnostics import did_you_mean, spec_error
 from sarpdsl.language.parser import KEYWORDS, UNITS
+from sarpdsl.language.units import Unit, is_known_unit, show_unit, unit_mul, unit_name, unit_of
 
 __all__ = [
     "check",
@@ -53,182 +67,6 @@ MAX_ELEMENTS = 10**7  # gathered entries per constraint (K times reduction sizes
 MAX_ABS_NUMBER = 1e15  # larger literals are almost surely typos
 PER_CONSTRAINT_OPTIONS = ("margin", "weight")  # repair options a `repair { }` block may set for one constraint
 DEFAULT_STRICT_MARGIN = 1e-6  # margin of a strict < or > when neither the comparison nor the spec states one
-
-# ---- units -------------------------------------------------------------------------------
-
-Unit = tuple[tuple[str, int], ...]  # sorted (base, exponent) pairs; () is dimensionless
-
-_UNIT_DEFS: dict[str, dict[str, int]] = {
-    "m/s^2": {"m": 1, "s": -2},
-    "m/s": {"m": 1, "s": -1},
-    "rad/s": {"rad": 1, "s": -1},
-    "deg/s": {"deg": 1, "s": -1},
-    "kPa": {"kPa": 1},
-    "Pa": {"Pa": 1},
-    "Nm": {"N": 1, "m": 1},
-    "N": {"N": 1},
-    "deg": {"deg": 1},
-    "rad": {"rad": 1},
-    "ms": {"ms": 1},
-    "s": {"s": 1},
-    "cm": {"cm": 1},
-    "mm": {"mm": 1},
-    "m": {"m": 1},
-    "%": {"%": 1},
-}
-assert set(_UNIT_DEFS) == set(UNITS)
-
-
-def _unit(name: str | None) -> Unit:
-    if name is None:
-        return ()
-    return tuple(sorted(_UNIT_DEFS[name].items()))
-
-
-_UNIT_NAMES = {_unit(n): n for n in UNITS}
-
-
-def unit_name(u: Unit) -> str | None:
-    """The closed-list name of a unit (None for dimensionless)."""
-    if not u:
-        return None
-    return _UNIT_NAMES.get(u, "*".join(f"{b}^{e}" if e != 1 else b for b, e in u))
-
-
-def _unit_mul(a: Unit, b: Unit, sign: int) -> Unit:
-    d: dict[str, int] = dict(a)
-    for base, e in b:
-        d[base] = d.get(base, 0) + sign * e
-    return tuple(sorted((k, v) for k, v in d.items() if v != 0))
-
-
-def _show_unit(u: Unit) -> str:
-    n = unit_name(u)
-    return "no unit" if n is None else f"`{n}`"
-
-
-# ---- values --------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Axis:
-    """An axis of a value: ``name`` with user-facing indices ``base .. base+size-1``."""
-
-    name: str
-    size: int
-    base: int
-
-    def __str__(self) -> str:
-        return f"{self.name}={self.base}..{self.base + self.size - 1}"
-
-
-@dataclass(frozen=True, eq=False)
-class Leaf:
-    """Gathered joint-vector positions; ``index`` has shape (*scope var sizes, *free sizes)."""
-
-    index: np.ndarray
-    label: str
-    nfree: int
-
-
-@dataclass(frozen=True, eq=False)
-class AbsAtom:
-    arg: Lin
-    nfree: int
-
-
-@dataclass(frozen=True, eq=False)
-class RedAtom:
-    """Reduction over the last free axis of ``arg`` (``arg`` has nfree + 1 free axes)."""
-
-    op: Literal["min", "max", "sum"]
-    arg: Lin
-    nfree: int
-
-
-Atom = Leaf | AbsAtom | RedAtom
-
-
-@dataclass(frozen=True, eq=False)
-class Lin:
-    """``offset + sum coef * atom``; every atom has free axes equal to ``free`` or none."""
-
-    terms: tuple[tuple[float, Atom], ...]
-    offset: float
-    free: tuple[Axis, ...]
-
-
-@dataclass(frozen=True, eq=False)
-class Val:
-    """A checked expression value: a constant (``lin is None``) or a linear form, with a unit."""
-
-    lin: Lin | None
-    const: float
-    unit: Unit
-    span: Span
-
-    @property
-    def free(self) -> tuple[Axis, ...]:
-        return () if self.lin is None else self.lin.free
-
-    @property
-    def is_const(self) -> bool:
-        return self.lin is None
-
-
-# ---- checked spec ----------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class CheckedAtom:
-    """One link ``left op right`` of a comparison chain, under the quantified variables ``scope``."""
-
-    left: Val
-    op: str
-    right: Val
-    margin: float | None
-    tolerance: float | None
-    span: Span
-    scope: tuple[Axis, ...]
-    unit: Unit
-
-
-@dataclass(frozen=True, eq=False)
-class CheckedConstraint:
-    name: str
-    role: Literal["repair", "monitor"]
-    weight: float
-    atoms: tuple[CheckedAtom, ...]
-    span: Span
-    source: str
-    repair_margin: float | None = None  # from `margin NAME = ...` in the repair block
-
-
-@dataclass(frozen=True, eq=False)
-class CheckedDomain:
-    name: str
-    kind: Literal["box", "around_samples"]
-    span: Span
-    ensure_names: tuple[str, ...]
-    inline: tuple[CheckedConstraint, ...]
-    lower: np.ndarray | None = None
-    upper: np.ndarray | None = None
-    eps: np.ndarray | None = None
-
-
-@dataclass(frozen=True, eq=False)
-class CheckedSpec:
-    path: str
-    source: str
-    ast: A.Spec
-    layout: Layout
-    signals: dict[str, SignalInfo]
-    constants: dict[str, float]
-    constraints: tuple[CheckedConstraint, ...]
-    domains: tuple[CheckedDomain, ...]
-    options: RepairOptions
-    strict_margin: float
-
 
 # ---- the checker ---------------------------------------------------------------------------
 
@@ -322,7 +160,7 @@ class _Checker:
         if name in self.syms:
             prev = self.syms[name]
             raise self.err(f"`{name}` is already declared (as a {prev.kind} at {prev.span})", sym.span)
-        if name in _UNIT_DEFS:
+        if name in UNITS:
             raise self.err(f"`{name}` is a unit and cannot name a {sym.kind}", sym.span, hint=f"rename it, e.g. `{name}_`")
         if name in KEYWORDS:
             raise self.err(f"`{name}` is a keyword and cannot name a {sym.kind}", sym.span)
@@ -476,7 +314,7 @@ class _Checker:
             span=s.span,
         )
         self.tensors[s.role] = decl
-        self.declare(s.name, _Sym("tensor", s.span, unit=_unit(s.unit)))
+        self.declare(s.name, _Sym("tensor", s.span, unit=unit_of(s.unit)))
         self.tensor_units[s.name] = s.unit
 
     def _tensor_infos(self) -> None:
@@ -560,7 +398,7 @@ class _Checker:
             time_axis=new_axes[time_pos].name if time_pos is not None else None,
             span=s.span,
         )
-        self.declare(s.name, _Sym("signal", s.span, info=sig, unit=_unit(unit)))
+        self.declare(s.name, _Sym("signal", s.span, info=sig, unit=unit_of(unit)))
 
     def predictor(self, s: A.PredictorDecl) -> np.ndarray:
         self._tensor_infos()
@@ -678,8 +516,8 @@ class _Checker:
                     raise self.err(f"`margin {o.target}` must be >= 0, got {v!r}", o.span)
                 if o.unit is not None:
                     units = {a.unit for a in c.atoms}
-                    if units != {_unit(o.unit)}:
-                        shown = ", ".join(sorted(_show_unit(u) for u in units))
+                    if units != {unit_of(o.unit)}:
+                        shown = ", ".join(sorted(show_unit(u) for u in units))
                         raise self.err(
                             f"`margin {o.target}` is in `{o.unit}`, but `{o.target}` is in {shown}",
                             o.span,
@@ -879,7 +717,7 @@ class _Checker:
     # -- expressions
     def expr(self, e: A.Expr) -> Val:
         if isinstance(e, A.Num):
-            return Val(None, self.number(e.value, e.span), _unit(e.unit), e.span)
+            return Val(None, self.number(e.value, e.span), unit_of(e.unit), e.span)
         if isinstance(e, A.Ref):
             sym = self.lookup(e.name, e.span)
             if sym.kind == "const":
@@ -890,7 +728,7 @@ class _Checker:
             assert sym.info is not None
             pos, free, _t = self.select(sym.info, e, allow_vars=True)
             leaf = Leaf(pos, self.text(e.span) or e.name, len(free))  # the label prints in residual forms
-            return Val(Lin(((1.0, leaf),), 0.0, free), 0.0, _unit(sym.info.unit), e.span)
+            return Val(Lin(((1.0, leaf),), 0.0, free), 0.0, unit_of(sym.info.unit), e.span)
         if isinstance(e, A.Neg):
             return self.scale(self.expr(e.arg), -1.0, (), e.span)
         if isinstance(e, A.BinOp) and e.op in "+-":
@@ -905,7 +743,7 @@ class _Checker:
             a, b = self.expr(e.left), self.expr(e.right)
             if e.op == "*":
                 if a.is_const and b.is_const:
-                    return Val(None, self.number(a.const * b.const, e.span), _unit_mul(a.unit, b.unit, 1), e.span)
+                    return Val(None, self.number(a.const * b.const, e.span), unit_mul(a.unit, b.unit, 1), e.span)
                 if not a.is_const and not b.is_const:
                     raise self.err(
                         "cannot multiply two signals",
@@ -919,7 +757,7 @@ class _Checker:
             if b.const == 0:
                 raise self.err("division by zero", b.span)
             if a.is_const:
-                return Val(None, self.number(a.const / b.const, e.span), _unit_mul(a.unit, b.unit, -1), e.span)
+                return Val(None, self.number(a.const / b.const, e.span), unit_mul(a.unit, b.unit, -1), e.span)
             return self.scale(a, 1.0 / b.const, tuple((k, -x) for k, x in b.unit), e.span)
         if isinstance(e, A.AbsE):
             v = self.expr(e.arg)
@@ -952,7 +790,7 @@ class _Checker:
                 e.span,
                 hint="Δx@t = x@(t+1) - x@t needs an axis named `t`",
             )
-        unit = _unit(info.unit)
+        unit = unit_of(info.unit)
         pos, free, tpos = self.select(info, r, allow_vars=True)
         if tpos is not None:  # time axis free: difference of neighbours along it
             ax = free[tpos]
@@ -979,7 +817,7 @@ class _Checker:
 
     def scale(self, v: Val, c: float, cunit: Unit, span: Span) -> Val:
         self.number(c, span, "coefficient")
-        unit = _unit_mul(v.unit, cunit, 1)
+        unit = unit_mul(v.unit, cunit, 1)
         self._known_unit(unit, span)
         if v.lin is None:
             return Val(None, self.number(v.const * c, span), unit, span)
@@ -987,7 +825,7 @@ class _Checker:
         return Val(lin, 0.0, unit, span)
 
     def _known_unit(self, u: Unit, span: Span) -> None:
-        if u and u not in _UNIT_NAMES:
+        if u and not is_known_unit(u):
             raise self.err(f"the unit {unit_name(u)} is not one of the known units", span, hint=f"units are {', '.join(UNITS)}")
 
     def unify_units(self, a: Val, b: Val, span: Span, what: str) -> Unit:
@@ -999,8 +837,8 @@ class _Checker:
         if b.is_const and not b.unit:
             return a.unit
         raise self.err(
-            f"unit mismatch in {what}: `{self.text(a.span)}` has {_show_unit(a.unit)} but `{self.text(b.span)}` has "
-            f"{_show_unit(b.unit)}",
+            f"unit mismatch in {what}: `{self.text(a.span)}` has {show_unit(a.unit)} but `{self.text(b.span)}` has "
+            f"{show_unit(b.unit)}",
             span,
             hint="sarp does not convert units; write both sides in the same unit",
         )
@@ -1170,8 +1008,8 @@ class _Checker:
         v = self.number(n.value, n.span, what)
         if v < 0:
             raise self.err(f"{what} must be >= 0", n.span)
-        if n.unit is not None and _unit(n.unit) != unit:
-            raise self.err(f"{what} is in `{n.unit}`, but the comparison is in {_show_unit(unit)}", n.span)
+        if n.unit is not None and unit_of(n.unit) != unit:
+            raise self.err(f"{what} is in `{n.unit}`, but the comparison is in {show_unit(unit)}", n.span)
         return v
 
     # -- certification domains
@@ -1249,7 +1087,7 @@ class _Checker:
                     units = {self.tensor_units.get(st.name)}
                     if units != {eps_item.unit}:
                         raise self.err(
-                            f"eps is in `{eps_item.unit}`, but `{st.name}` has {_show_unit(_unit(units.pop()))}",
+                            f"eps is in `{eps_item.unit}`, but `{st.name}` has {show_unit(unit_of(units.pop()))}",
                             eps_item.span,
                             hint="give per-signal eps values, e.g. `eps force 2 kPa, limbs 0.05`",
                         )

@@ -25,19 +25,9 @@ import math
 import numpy as np
 
 from sarpdsl.ir import Abs, CertifyDomain, Constraint, Expr, Gather, Linear, Reduce, Sense, SpecIR
-from sarpdsl.language.checker import (
-    DEFAULT_STRICT_MARGIN,
-    AbsAtom,
-    Atom,
-    Axis,
-    CheckedAtom,
-    CheckedConstraint,
-    CheckedSpec,
-    Leaf,
-    Lin,
-    RedAtom,
-    unit_name,
-)
+from sarpdsl.language.checked import AbsAtom, Atom, Axis, CheckedAtom, CheckedConstraint, CheckedSpec, Leaf, Lin, RedAtom
+from sarpdsl.language.checker import DEFAULT_STRICT_MARGIN
+from sarpdsl.language.units import unit_name
 
 __all__ = ["lower", "DEFAULT_STRICT_MARGIN", "MAX_LABELS"]
 
