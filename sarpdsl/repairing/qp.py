@@ -42,7 +42,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.sparse as sp
 import torch
 from torch import nn
 
@@ -51,11 +50,18 @@ from sarpdsl.ir import SpecIR
 from sarpdsl.networks.compose import check_models, joint_forward
 from sarpdsl.networks.models import architecture
 from sarpdsl.repairing.qp_encode import EncodedRows, encode_constraints
-from sarpdsl.stdout import stdout_to_stderr
+from sarpdsl.repairing.qp_solve import (
+    DEFAULT_SOLVERS,
+    Working,
+    build_working,
+    elastic,
+    row_basis,
+    solve_working,
+    solver_chain,
+)
 
 __all__ = ["qp_repair", "QPRepairResult", "ConflictReport", "DEFAULT_SOLVERS"]
 
-DEFAULT_SOLVERS = ("CLARABEL", "OSQP", "SCS")
 _EPS32 = float(np.finfo(np.float32).eps)
 _MAX_ACTIVE_SET_ROUNDS = 200
 _JAC_CHUNK = 128  # samples per predictor-Jacobian chunk (bounds memory: chunk x width x Da)
@@ -230,175 +236,6 @@ def _predictor_linearisation(
 
 
 # ----------------------------------------------------------------------------------------------
-# solving
-
-
-def _solver_chain(solver: str | Sequence[str] | None) -> list[str]:
-    import cvxpy as cp
-
-    installed = set(cp.installed_solvers())
-    if solver is None:
-        first: list[str] = []
-    elif isinstance(solver, str):
-        first = [solver.upper()]
-    else:
-        first = [str(x).upper() for x in solver]
-    for name in first:
-        if name not in installed:
-            raise RepairError(f"QP solver {name!r} is not installed; installed solvers: {sorted(installed)}")
-    chain = first + [x for x in DEFAULT_SOLVERS if x not in first and x in installed]
-    if not chain:
-        raise RepairError(f"no QP solver available (need one of {DEFAULT_SOLVERS}); install clarabel")
-    return chain
-
-
-def _solver_kwargs(name: str, time_left: float | None) -> dict[str, Any]:
-    if name == "CLARABEL":
-        # qdldl: on these KKT systems (diagonal P, rows dense in y) it beats the "auto" choice (faer) by 3-4x.
-        kw: dict[str, Any] = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "max_iter": 300,
-                              "direct_solve_method": "qdldl"}
-        if time_left is not None:
-            kw["time_limit"] = max(time_left, 1.0)
-        return kw
-    if name == "OSQP":
-        kw = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, "polishing": True}
-        if time_left is not None:
-            kw["time_limit"] = max(time_left, 1.0)
-        return kw
-    if name == "SCS":
-        kw = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000}
-        if time_left is not None:
-            kw["time_limit_secs"] = max(time_left, 1.0)
-        return kw
-    return {}
-
-
-@dataclass
-class _Solve:
-    y: np.ndarray | None
-    status: str  # "optimal" | "infeasible"
-    solver: str
-    attempts: list[dict[str, Any]]
-    seconds: float
-
-
-def _run_chain(build: Any, chain: list[str], time_left: float | None) -> _Solve:
-    """Solve the cvxpy problem ``build()`` (-> (problem, variable)) with each solver in turn."""
-    import cvxpy as cp
-
-    attempts: list[dict[str, Any]] = []
-    t0 = time.perf_counter()
-    infeasible_by: str | None = None
-    for name in chain:
-        prob, var = build()
-        t1 = time.perf_counter()
-        try:
-            with stdout_to_stderr():  # solver banners (HiGHS) must not reach stdout
-                prob.solve(solver=name, **_solver_kwargs(name, time_left))
-            status = str(prob.status)
-            err = None
-        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
-            status, err = "error", f"{type(exc).__name__}: {exc}"
-        stats = getattr(prob, "solver_stats", None)
-        attempts.append({
-            "solver": name, "status": status, "seconds": time.perf_counter() - t1, "error": err,
-            "solver_seconds": getattr(stats, "solve_time", None) if stats is not None else None,
-            "solver_iterations": getattr(stats, "num_iters", None) if stats is not None else None,
-        })
-        if status in ("optimal", "optimal_inaccurate") and var.value is not None and np.all(np.isfinite(var.value)):
-            return _Solve(np.asarray(var.value, dtype=np.float64), "optimal", name, attempts, time.perf_counter() - t0)
-        if status == "infeasible":
-            infeasible_by = name
-            break  # a certificate of infeasibility; no other solver can do better
-    if infeasible_by is not None:
-        return _Solve(None, "infeasible", infeasible_by, attempts, time.perf_counter() - t0)
-    if any(a["status"] == "infeasible_inaccurate" for a in attempts):
-        return _Solve(None, "infeasible", attempts[-1]["solver"], attempts, time.perf_counter() - t0)
-    detail = "; ".join(f"{a['solver']}: {a['status']}" + (f" ({a['error']})" if a["error"] else "") for a in attempts)
-    raise RepairError(f"every QP solver failed on the repair problem: {detail}")
-
-
-@dataclass
-class _Working:
-    """The QP over the working rows, in the coordinates of the working samples' feature span."""
-
-    matrix: sp.csr_matrix  # (A, Da * w)
-    rhs: np.ndarray  # (A,)
-    basis: np.ndarray  # (r, w): Z = Y basisᵀ
-    da: int
-    w: int
-
-
-def _row_basis(mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """An orthonormal basis of the row space of ``mat`` (n, c): -> (basis (c, w), mat @ basis (n, w)).
-
-    Via the eigendecomposition of the smaller Gram matrix (much faster than an SVD here);
-    directions with singular value below 1e-6 of the largest are dropped (they cannot move
-    any sample's action appreciably). The columns of ``mat @ basis`` are orthogonal.
-    """
-    n, c = mat.shape
-    if n == 0 or not np.any(mat):
-        return np.zeros((c, 0)), np.zeros((n, 0))
-    if n >= c:
-        lam, vec = np.linalg.eigh(mat.T @ mat)
-        keep = lam > lam[-1] * 1e-12
-        basis = vec[:, keep]
-    else:
-        lam, vec = np.linalg.eigh(mat @ mat.T)
-        keep = lam > lam[-1] * 1e-12
-        basis = (mat.T @ vec[:, keep]) / np.sqrt(lam[keep])[None, :]
-    return basis, mat @ basis
-
-
-def _build_working(
-    rows_i: np.ndarray, rows_r: np.ndarray, g: np.ndarray, rhs: np.ndarray, phi: np.ndarray
-) -> _Working:
-    """Rows (i, r): ``g[i, r] · (Y ψ_i) <= rhs``, with ψ_i the coordinates of φ_i in the working span."""
-    samples, inv = np.unique(rows_i, return_inverse=True)
-    basis, psi = _row_basis(phi[samples])  # (r, w), (n_w, w)
-    w = int(basis.shape[1])
-    da = int(g.shape[-1])
-    gw = g[rows_i, rows_r]  # (A, Da)
-    nz_a, nz_j = np.nonzero(gw)
-    if w == 0 or nz_a.size == 0:
-        matrix = sp.csr_matrix((rows_i.size, max(da * w, 1)))
-        return _Working(matrix, rhs, basis, da, w)
-    rows = np.repeat(nz_a, w)
-    cols = (nz_j[:, None] * w + np.arange(w)[None, :]).reshape(-1)
-    vals = (gw[nz_a, nz_j][:, None] * psi[inv[nz_a]]).reshape(-1)
-    matrix = sp.csr_matrix((vals, (rows, cols)), shape=(rows_i.size, da * w))
-    return _Working(matrix, rhs, basis, da, w)
-
-
-def _solve_working(work: _Working, chain: list[str], time_left: float | None) -> _Solve:
-    import cvxpy as cp
-
-    def build() -> tuple[Any, Any]:
-        y = cp.Variable(work.matrix.shape[1])
-        return cp.Problem(cp.Minimize(cp.sum_squares(y)), [work.matrix @ y <= work.rhs]), y
-
-    return _run_chain(build, chain, time_left)
-
-
-def _elastic(work: _Working, chain: list[str], time_left: float | None) -> np.ndarray:
-    """Minimum total slack t >= 0 with ``M y <= rhs + t``; -> t (A,)."""
-    import cvxpy as cp
-
-    holder: dict[str, Any] = {}
-
-    def build() -> tuple[Any, Any]:
-        y = cp.Variable(work.matrix.shape[1])
-        t = cp.Variable(work.rhs.size, nonneg=True)
-        holder["t"] = t
-        return cp.Problem(cp.Minimize(cp.sum(t)), [work.matrix @ y - t <= work.rhs]), y
-
-    out = _run_chain(build, chain, time_left)
-    if out.status != "optimal" or holder["t"].value is None:
-        raise RepairError("the elastic (slack) problem for the infeasibility report could not be solved")
-    return np.maximum(np.asarray(holder["t"].value, dtype=np.float64), 0.0)
-
-
-# ----------------------------------------------------------------------------------------------
 # the repair
 
 
@@ -534,7 +371,7 @@ def _qp_repair(
     check_models(spec.layout, policy, predictor)
     if predictor is not None:
         architecture(predictor)
-    chain = _solver_chain(solver)
+    chain = solver_chain(solver)
     dtype = last.weight.dtype
     s = _states(spec, states, dtype)
     n = int(s.shape[0])
@@ -565,7 +402,7 @@ def _qp_repair(
     theta0 = np.concatenate([w0, b0[:, None]], axis=1) if has_bias else w0  # (Da, m+1)
     a0 = ht @ theta0.T  # (N, Da)
     # Row space of H̃ and the fidelity weighting: δa_i = Θ h̃_i = Z φ_i, objective = ||Z||².
-    v_h, hv = _row_basis(ht)  # (m+1, r), (N, r) = H̃ V with orthogonal columns
+    v_h, hv = row_basis(ht)  # (m+1, r), (N, r) = H̃ V with orthogonal columns
     s_h = np.linalg.norm(hv, axis=0)  # singular values of H̃
     scale = np.sqrt(1.0 + fidelity * s_h**2)  # objective weight per direction
     phi = hv / scale[None, :]  # (N, r)
@@ -662,13 +499,13 @@ def _qp_repair(
             impossible = fixed[rows_i, rows_r] & (res_lin[rows_i, rows_r] > -margin)
             t0 = time.perf_counter()
             rhs = -margin - guard[rows_i, rows_r] - d[rows_i, rows_r] - g_a0[rows_i, rows_r]
-            work = _build_working(rows_i, rows_r, g, rhs, phi)
+            work = build_working(rows_i, rows_r, g, rhs, phi)
             timings["build"] += time.perf_counter() - t0
             info_sizes.append(int(rows_i.size))
             info_samples.append(int(np.unique(rows_i).size))
             info_basis.append(work.w)
             t0 = time.perf_counter()
-            out = _solve_working(work, chain, time_left()) if not impossible.any() else None
+            out = solve_working(work, chain, time_left()) if not impossible.any() else None
             if out is not None:
                 attempts.extend(out.attempts)
                 solver_used = out.solver
@@ -753,7 +590,7 @@ def _qp_repair(
 
 def _infeasible(
     enc: EncodedRows,
-    work: _Working,
+    work: Working,
     rows_i: np.ndarray,
     rows_r: np.ndarray,
     res_lin: np.ndarray,
@@ -769,7 +606,7 @@ def _infeasible(
         # Violated rows the last layer cannot change: their slack is just their violation.
         slack = np.where(impossible, res_lin[rows_i, rows_r] + margin, 0.0)
     else:
-        slack = _elastic(work, chain, time_left)
+        slack = elastic(work, chain, time_left)
     tol = 1e-7 * max(1.0, float(np.abs(work.rhs).max()) if work.rhs.size else 1.0)
     pos = np.nonzero(slack > tol)[0]
     pos = pos[np.argsort(-slack[pos], kind="stable")]
