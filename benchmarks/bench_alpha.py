@@ -15,8 +15,9 @@ Parts (all in one run, one JSON):
   upper bound in force units (raw output + the 49.9 threshold), rows and boxes proved
   (bound <= 49.9 - 1e-6), the largest excess over CROWN per output, and soundness against
   sampled maxima (2,000 points per box, a third box vertices) for: native CROWN, native
-  α-CROWN (defaults, and with ``intermediate``), the library's α-CROWN (64 boxes only: it is
-  slow on the shared machine) and the library's CROWN (64 boxes);
+  α-CROWN (final layer only, defaults with ``intermediate``, and 20 steps at 64 boxes), the
+  library's α-CROWN (64 boxes; at 1024 too with ``--library-1024``) and the library's CROWN
+  (64 boxes); box counts from ``--sizes`` (default 64 and 1024);
 * ``sweep``: iterations x learning rate of the native α-CROWN on the first 16 of the 64 boxes
   (the measurement behind the defaults; in-sample on those boxes);
 * ``load``: native CROWN with its default chunking (5 boxes per call on this graph) against a
@@ -27,6 +28,9 @@ Parts (all in one run, one JSON):
   default chunk sizes rest on).
 
     .venv/bin/python benchmarks/bench_alpha.py [--threads 2] [--parts engines sweep load] [--skip-1024]
+        [--sizes 64 1024] [--library-1024] [--out FILE]
+
+auto_LiRPA (not a dependency) is compared on the same graph and boxes by bench_alpha_autolirpa.py.
 
 The machine is shared: every entry records os.getloadavg() before and after, and CPU seconds
 (time.process_time, all threads of this process) next to wall seconds.
@@ -176,7 +180,7 @@ def summary(ub: np.ndarray, thr: float, crown: np.ndarray | None, smax: np.ndarr
 def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
     thr = net.thresholds[0]
     res: dict[str, Any] = {}
-    sizes = [64] if args.skip_1024 else [64, 1024]
+    sizes = [n for n in args.sizes if not (args.skip_1024 and n == 1024)]
     for n in sizes:
         lo, hi, how = boxes(spec, n)
         smax = sampled_max(net, lo, hi, 2000, args.seed) if n == 64 else None
@@ -192,9 +196,10 @@ def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[
              NativeAlphaCrown()),
             ("alpha-crown (native, 20 it, lr 0.5, intermediate)", NativeAlphaCrown(iterations=20)),
         ]
+        if n == 64 or args.library_1024:
+            engines += [("alpha-crown-bp (library)", BoundPropagationBackend("alpha-crown"))]
         if n == 64:
-            engines += [("alpha-crown-bp (library)", BoundPropagationBackend("alpha-crown")),
-                        ("crown-bp (library)", BoundPropagationBackend("crown"))]
+            engines += [("crown-bp (library)", BoundPropagationBackend("crown"))]
         crown = None
         for name, be in engines:
             if n == 1024 and ("20 it" in name or ("intermediate" in name and args.skip_1024_intermediate)):
@@ -306,6 +311,9 @@ def main() -> int:
     ap.add_argument("--skip-1024", action="store_true", help="only the 64-box set in the engines part")
     ap.add_argument("--skip-1024-intermediate", action="store_true",
                     help="no intermediate-layer alpha-CROWN at 1024 boxes (too slow on a busy machine)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[64, 1024], help="box counts of the engines part")
+    ap.add_argument("--library-1024", action="store_true",
+                    help="also run the library's alpha-CROWN at 1024 boxes (slow: minutes of CPU)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -319,8 +327,8 @@ def main() -> int:
                                   "alpha_defaults": {"iterations": DEFAULT_ITERATIONS, "lr": DEFAULT_LR,
                                                      "intermediate": DEFAULT_INTERMEDIATE}}),
         "command": " ".join([".venv/bin/python", "benchmarks/bench_alpha.py", *sys.argv[1:]]),
-        "auto_lirpa": "not run: auto_LiRPA is not installed here (not a dependency); the issue's numbers for it "
-                      "were measured on other models and are not comparable to these",
+        "auto_lirpa": "not run here (not a dependency): see benchmarks/bench_alpha_autolirpa.py and "
+                      "results/bench_alpha_autolirpa.json for auto_LiRPA on this graph and these boxes",
     }
     t0, c0 = time.perf_counter(), time.process_time()
     for part, fn in (("engines", part_engines), ("sweep", part_sweep), ("load", part_load), ("chunks", part_chunks)):
