@@ -20,6 +20,9 @@ Parts (all in one run, one JSON):
   (64 boxes); box counts from ``--sizes`` (default 64 and 1024);
 * ``sweep``: iterations x learning rate of the native α-CROWN on the first 16 of the 64 boxes
   (the measurement behind the defaults; in-sample on those boxes);
+* ``split_sweep``: steps on the final rows x steps on the intermediate layers (lr 0.5) on 16
+  boxes held out from the 64-box set (validation states between its states): the measurement
+  behind the split defaults;
 * ``load``: native CROWN with its default chunking (5 boxes per call on this graph) against a
   1.5 GB chunk (53 boxes), and native α-CROWN, each with and without a competing busy-loop
   process spawned for the duration of that measurement;
@@ -238,6 +241,36 @@ def part_sweep(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[st
             "crown_mean_upper": float(np.mean(crown + thr)), "lr_decay": 0.98, "rows": rows}
 
 
+def heldout_boxes(spec: Any, n: int) -> tuple[np.ndarray, np.ndarray, str]:
+    """n boxes around validation states that are NOT among the 64-box set (midpoints between its indices)."""
+    val = load_windows("validation", "full").states.astype(np.float64)
+    idx64 = np.linspace(0, val.shape[0] - 1, 64).round().astype(int)
+    mids = (idx64[:-1] + idx64[1:]) // 2
+    idx = mids[np.linspace(0, mids.size - 1, n).round().astype(int)]
+    assert not np.isin(idx, idx64).any()
+    lo, hi = spec.domains[0].boxes(val[idx])
+    return lo, hi, f"{n} validation states between those of the 64-box set (held out from it)"
+
+
+def part_split_sweep(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
+    """Final-row steps x intermediate-layer steps (lr 0.5) on 16 boxes held out from the 64-box set."""
+    thr = net.thresholds[0]
+    lo, hi, how = heldout_boxes(spec, 16)
+    crown = NativeCrown().upper(net, lo, hi)
+    NativeAlphaCrown().upper(net, lo[:1], hi[:1])
+    rows = []
+    for inter_it in (5, 10, 15, 20):
+        for final_it in (10, 20, 30, 40):
+            be = NativeAlphaCrown(iterations=final_it, intermediate_iterations=inter_it)
+            with Timer() as t:
+                ub = be.upper(net, lo, hi)
+            s = summary(ub, thr, crown, None)
+            rows.append({"iterations": final_it, "intermediate_iterations": inter_it, "lr": be.lr} | t.record() | s)
+            print(f"[split_sweep] final {final_it:3d} intermediate {inter_it:3d}: mean {s['mean_upper']:.4f} "
+                  f"cpu {t.cpu:.1f}s wall {t.wall:.1f}s", flush=True)
+    return {"boxes": 16, "centres": how, "crown_mean_upper": float(np.mean(crown + thr)), "rows": rows}
+
+
 def part_load(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
     lo, hi, how = boxes(spec, 64)
     engines: list[tuple[str, Backend]] = [
@@ -331,7 +364,8 @@ def main() -> int:
                       "results/bench_alpha_autolirpa.json for auto_LiRPA on this graph and these boxes",
     }
     t0, c0 = time.perf_counter(), time.process_time()
-    for part, fn in (("engines", part_engines), ("sweep", part_sweep), ("load", part_load), ("chunks", part_chunks)):
+    for part, fn in (("engines", part_engines), ("sweep", part_sweep), ("split_sweep", part_split_sweep),
+                     ("load", part_load), ("chunks", part_chunks)):
         if part in args.parts:
             report[part] = fn(spec, net, args)
     report["total_wall_s"] = time.perf_counter() - t0

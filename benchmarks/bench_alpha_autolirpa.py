@@ -30,7 +30,6 @@ import contextlib
 import importlib
 import json
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -155,7 +154,7 @@ def main() -> int:
     args = ap.parse_args()
     try:
         lirpa = import_auto_lirpa(args.auto_lirpa)
-    except Exception as exc:  # noqa: BLE001 -- any import failure means: skip, and say why
+    except Exception as exc:  # any import failure means: skip, and say why
         print(f"bench_alpha_autolirpa: skipped, auto_LiRPA is not importable from {[str(p) for p in args.auto_lirpa]}: "
               f"{type(exc).__name__}: {exc}", file=sys.stderr)
         return 0

@@ -117,7 +117,8 @@ class _Layer:
 class NativeAlphaCrown(Backend):
     """α-CROWN with per-row, per-direction slopes for identity/ReLU nets; other nets use ``fallback``.
 
-    iterations: projected Adam steps (0 gives CROWN); lr: Adam step size on α (decayed by
+    iterations: projected Adam steps on the final rows (0 gives CROWN); intermediate_iterations:
+    the same for the hidden layers' bounds (default: ``iterations``); lr: Adam step size on α (decayed by
     ``lr_decay`` per step); intermediate: also optimise every hidden layer's bounds (about
     2-3x the cost, and most of the gain); memory_bytes: budget for one chunk of boxes (the
     chunk size is derived from it; at least one box is always processed); search_dtype: precision of the search
@@ -132,6 +133,7 @@ class NativeAlphaCrown(Backend):
         self,
         *,
         iterations: int = DEFAULT_ITERATIONS,
+        intermediate_iterations: int | None = None,
         lr: float = DEFAULT_LR,
         lr_decay: float = DEFAULT_LR_DECAY,
         intermediate: bool = DEFAULT_INTERMEDIATE,
@@ -142,6 +144,12 @@ class NativeAlphaCrown(Backend):
     ) -> None:
         if not (isinstance(iterations, int) and iterations >= 0):
             raise CertificationError(f"alpha-CROWN iterations must be an integer >= 0, got {iterations!r}")
+        if intermediate_iterations is None:
+            intermediate_iterations = iterations
+        if not (isinstance(intermediate_iterations, int) and intermediate_iterations >= 0):
+            raise CertificationError(
+                f"alpha-CROWN intermediate iterations must be an integer >= 0, got {intermediate_iterations!r}"
+            )
         if not (math.isfinite(lr) and lr > 0):
             raise CertificationError(f"alpha-CROWN learning rate must be a positive number, got {lr!r}")
         if not (math.isfinite(lr_decay) and 0 < lr_decay <= 1):
@@ -149,6 +157,7 @@ class NativeAlphaCrown(Backend):
         if not memory_bytes > 0:
             raise CertificationError(f"alpha-CROWN memory budget must be positive, got {memory_bytes!r}")
         self.iterations = iterations
+        self.intermediate_iterations = intermediate_iterations
         self.lr = float(lr)
         self.lr_decay = float(lr_decay)
         self.intermediate = bool(intermediate)
@@ -265,7 +274,8 @@ class NativeAlphaCrown(Backend):
                     continue
                 ones = torch.ones(idx.shape, dtype=torch.float64)
                 best, _ = self._optimise(ws, _Layer.build(ws, bounds, k), k, torch.cat([idx, idx], 1),
-                                         torch.cat([ones, -ones], 1), c, r, want_slopes=False)
+                                         torch.cat([ones, -ones], 1), c, r, want_slopes=False,
+                                         iterations=self.intermediate_iterations)
                 q = idx.shape[1]
                 inf = torch.full_like(best[:, :q], math.inf)
                 # padding repeats a real row (its bound is sound for that row too); masked anyway
@@ -284,7 +294,7 @@ class NativeAlphaCrown(Backend):
             parts.append(out_rows)
             signs.append(-torch.ones(nb, n_out, dtype=torch.float64))
         best, lam = self._optimise(ws, layers, n_hidden, torch.cat(parts, 1), torch.cat(signs, 1), c, r,
-                                   want_slopes=want_upper)
+                                   want_slopes=want_upper, iterations=self.iterations)
         crown_lb, crown_ub = bounds[-1]
         if not self.intersect_crown:  # tests: α-CROWN's own bound
             crown_lb, crown_ub = torch.full_like(crown_lb, -math.inf), torch.full_like(crown_ub, math.inf)
@@ -313,6 +323,7 @@ class NativeAlphaCrown(Backend):
         r: torch.Tensor,
         *,
         want_slopes: bool,
+        iterations: int,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Minimise upper bounds of ``sign * z_k[rows]`` (z_k: layer k's pre-activations) over α.
 
@@ -327,8 +338,8 @@ class NativeAlphaCrown(Backend):
         const0 = b[rows] * sign
         opt = [j for j in range(k) if layers[j].qu > 0]
         alphas = [lay.alpha0.unsqueeze(1).expand(nb, m, -1) for lay in layers]
-        if opt and self.iterations > 0:
-            found = self._search(layers, [alphas[j] for j in opt], opt, lam0, const0, c, r)
+        if opt and iterations > 0:
+            found = self._search(layers, [alphas[j] for j in opt], opt, lam0, const0, c, r, iterations)
             for j, a in zip(opt, found):
                 alphas[j] = a
         # the reported bound: float64, at the best slopes found (sound for any slopes in [0, 1])
@@ -346,6 +357,7 @@ class NativeAlphaCrown(Backend):
         const0: torch.Tensor,
         c: torch.Tensor,
         r: torch.Tensor,
+        iterations: int,
     ) -> list[torch.Tensor]:
         """Projected Adam on α of the layers ``opt`` from ``start`` (each (B, m, qu_j)), in ``search_dtype``.
 
@@ -362,8 +374,8 @@ class NativeAlphaCrown(Backend):
         best = torch.full(const0.shape, math.inf, dtype=dt)
         moments = [(torch.zeros_like(alphas[j]), torch.zeros_like(alphas[j])) for j in opt]
         beta1, beta2, eps = 0.9, 0.999, 1e-8
-        for t in range(self.iterations + 1):
-            track = t < self.iterations
+        for t in range(iterations + 1):
+            track = t < iterations
             for j in opt:
                 alphas[j].requires_grad_(track)
             with torch.set_grad_enabled(track):
