@@ -15,7 +15,8 @@ Parts (all in one run, one JSON):
   upper bound in force units (raw output + the 49.9 threshold), rows and boxes proved
   (bound <= 49.9 - 1e-6), the largest excess over CROWN per output, and soundness against
   sampled maxima (2,000 points per box, a third box vertices) for: native CROWN, native
-  α-CROWN (final layer only, defaults with ``intermediate``, and 20 steps at 64 boxes), the
+  α-CROWN (final layer only, defaults with ``intermediate``, and the former 10 / 10-step defaults
+  at 64 boxes), the
   library's α-CROWN (64 boxes; at 1024 too with ``--library-1024``) and the library's CROWN
   (64 boxes); box counts from ``--sizes`` (default 64 and 1024);
 * ``sweep``: iterations x learning rate of the native α-CROWN on the first 16 of the 64 boxes
@@ -195,9 +196,10 @@ def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[
             ("crown (native)", NativeCrown()),
             (f"alpha-crown (native, {DEFAULT_ITERATIONS} it, lr {DEFAULT_LR}, final layer only)",
              NativeAlphaCrown(intermediate=False)),
-            (f"alpha-crown (native defaults: {DEFAULT_ITERATIONS} it, lr {DEFAULT_LR}, intermediate)",
-             NativeAlphaCrown()),
-            ("alpha-crown (native, 20 it, lr 0.5, intermediate)", NativeAlphaCrown(iterations=20)),
+            (f"alpha-crown (native defaults: {DEFAULT_ITERATIONS} it final, {_default_hidden_steps()} it hidden, "
+             f"lr {DEFAULT_LR}, intermediate)", NativeAlphaCrown()),
+            ("alpha-crown (native, 10 it final, 10 it hidden: the former defaults; 64 boxes only)",
+             NativeAlphaCrown(iterations=10, intermediate_iterations=10)),
         ]
         if n == 64 or args.library_1024:
             engines += [("alpha-crown-bp (library)", BoundPropagationBackend("alpha-crown"))]
@@ -205,7 +207,7 @@ def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[
             engines += [("crown-bp (library)", BoundPropagationBackend("crown"))]
         crown = None
         for name, be in engines:
-            if n == 1024 and ("20 it" in name or ("intermediate" in name and args.skip_1024_intermediate)):
+            if n == 1024 and ("64 boxes only" in name or ("intermediate" in name and args.skip_1024_intermediate)):
                 continue
             print(f"[engines] {n} boxes: {name} (load {_load()}) ...", flush=True)
             ub, t = measure(be, net, lo, hi)
@@ -217,6 +219,10 @@ def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[
                   f"max above crown {e['max_above_crown']:.4f}", flush=True)
         res[str(n)] = entry
     return res
+
+
+def _default_hidden_steps() -> int:
+    return NativeAlphaCrown().intermediate_iterations
 
 
 def part_sweep(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
@@ -357,7 +363,8 @@ def main() -> int:
         "units": "bounds in force units: raw output + threshold (49.9 = 50 - margin 0.1); proved = bound <= 49.9 - 1e-6",
         "machine": {"nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(), "load_start": _load()},
         "provenance": provenance({"seed": args.seed, "threads": args.threads, "parts": args.parts,
-                                  "alpha_defaults": {"iterations": DEFAULT_ITERATIONS, "lr": DEFAULT_LR,
+                                  "alpha_defaults": {"iterations": DEFAULT_ITERATIONS,
+                                                     "intermediate_iterations": _default_hidden_steps(), "lr": DEFAULT_LR,
                                                      "intermediate": DEFAULT_INTERMEDIATE}}),
         "command": " ".join([".venv/bin/python", "benchmarks/bench_alpha.py", *sys.argv[1:]]),
         "auto_lirpa": "not run here (not a dependency): see benchmarks/bench_alpha_autolirpa.py and "

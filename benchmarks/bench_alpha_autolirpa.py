@@ -148,8 +148,8 @@ def main() -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[64])
     ap.add_argument("--alpha-sizes", type=int, nargs="+", default=[64],
                     help="box counts at which auto_LiRPA's alpha-CROWN runs (its cost: minutes at 64)")
-    ap.add_argument("--extra-iterations", type=int, nargs="*", default=[DEFAULT_ITERATIONS],
-                    help="auto_LiRPA alpha-CROWN also at these iteration counts (default: ours)")
+    ap.add_argument("--extra-iterations", type=int, nargs="*", default=[10],
+                    help="auto_LiRPA alpha-CROWN also at these iteration counts (default: 10, our former default)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     try:
@@ -177,7 +177,9 @@ def main() -> int:
         "module_max_abs_diff_vs_compiled": module_err,
         "machine": {"torch_threads": torch.get_num_threads(), "load_start": _load()},
         "provenance": provenance({"seed": args.seed, "threads": args.threads, "sizes": args.sizes,
-                                  "alpha_defaults": {"iterations": DEFAULT_ITERATIONS, "lr": DEFAULT_LR,
+                                  "alpha_defaults": {"iterations": DEFAULT_ITERATIONS,
+                                                     "intermediate_iterations": NativeAlphaCrown().intermediate_iterations,
+                                                     "lr": DEFAULT_LR,
                                                      "intermediate": DEFAULT_INTERMEDIATE}}),
         "command": " ".join([".venv/bin/python", "benchmarks/bench_alpha_autolirpa.py", *sys.argv[1:]]),
         "sizes": {},
@@ -188,7 +190,8 @@ def main() -> int:
         entry: dict[str, Any] = {"boxes": n, "centres": how, "engines": {}}
         engines: list[tuple[str, Any]] = [
             ("crown (native)", NativeCrown()),
-            (f"alpha-crown (native defaults: {DEFAULT_ITERATIONS} it, lr {DEFAULT_LR}, intermediate)", NativeAlphaCrown()),
+            (f"alpha-crown (native defaults: {DEFAULT_ITERATIONS} it final, {NativeAlphaCrown().intermediate_iterations} "
+             f"it hidden, lr {DEFAULT_LR}, intermediate)", NativeAlphaCrown()),
             ("auto_LiRPA CROWN", AutoLirpa(lirpa, module, net.in_dim, "CROWN", None)),
         ]
         if n in args.alpha_sizes:

@@ -184,9 +184,13 @@ def test_chunking_by_memory_budget_does_not_change_bounds() -> None:
 
 
 def test_options_validated_and_tanh_nets_use_the_library() -> None:
-    for kw in ({"iterations": -1}, {"lr": 0.0}, {"lr": float("nan")}, {"lr_decay": 1.5}, {"memory_bytes": 0}):
+    for kw in ({"iterations": -1}, {"intermediate_iterations": -1}, {"lr": 0.0}, {"lr": float("nan")},
+               {"lr_decay": 1.5}, {"memory_bytes": 0}):
         with pytest.raises(CertificationError):
             NativeAlphaCrown(**kw)  # type: ignore[arg-type]
+    # the hidden layers get half the final rows' steps (rounded up) unless set: 0 stays 0 (= CROWN)
+    assert [NativeAlphaCrown(iterations=n).intermediate_iterations for n in (0, 1, 7, 30)] == [0, 1, 4, 15]
+    assert NativeAlphaCrown(iterations=3, intermediate_iterations=9).intermediate_iterations == 9
     torch.manual_seed(3)
     layout = toy_layout(4, 2)
     a = Gather(np.arange(layout.action_offset, layout.action_offset + 2), "a")

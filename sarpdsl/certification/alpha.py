@@ -41,10 +41,12 @@ from sarpdsl.errors import CertificationError, ShapeError
 
 __all__ = ["NativeAlphaCrown", "DEFAULT_ITERATIONS", "DEFAULT_LR", "DEFAULT_INTERMEDIATE", "DEFAULT_MEMORY_BYTES"]
 
-# chosen by measurement on the prosthesis full-observation graph (benchmarks/results/bench_alpha_sweep.json):
-# lr 0.5 is best at every iteration count; the intermediate layers give most of the gain (5 steps with
-# them beat 40 without); 10 -> 20 steps gains 0.016 in the mean bound for 1.7x the time
-DEFAULT_ITERATIONS = 10
+# chosen by measurement on the prosthesis full-observation graph: lr 0.5 is best at every iteration
+# count and the intermediate layers give most of the gain (bench_alpha_sweep.json: 5 steps with them
+# beat 40 without); steps on the final rows are cheap next to the hidden layers' (bench_alpha_split_sweep.json,
+# 16 held-out boxes: 30 final / 15 hidden steps 0.015 tighter than 10 / 10 for ~1.6x the CPU; 10 / 10 was
+# 0.008 looser than auto_LiRPA's alpha-CROWN (20 steps) on the 64-box set, bench_alpha_autolirpa.json)
+DEFAULT_ITERATIONS = 30
 DEFAULT_LR = 0.5
 DEFAULT_LR_DECAY = 0.98
 DEFAULT_INTERMEDIATE = True
@@ -118,7 +120,7 @@ class NativeAlphaCrown(Backend):
     """α-CROWN with per-row, per-direction slopes for identity/ReLU nets; other nets use ``fallback``.
 
     iterations: projected Adam steps on the final rows (0 gives CROWN); intermediate_iterations:
-    the same for the hidden layers' bounds (default: ``iterations``); lr: Adam step size on α (decayed by
+    the same for the hidden layers' bounds (default: half of ``iterations``, rounded up); lr: Adam step size on α (decayed by
     ``lr_decay`` per step); intermediate: also optimise every hidden layer's bounds (about
     2-3x the cost, and most of the gain); memory_bytes: budget for one chunk of boxes (the
     chunk size is derived from it; at least one box is always processed); search_dtype: precision of the search
@@ -145,7 +147,7 @@ class NativeAlphaCrown(Backend):
         if not (isinstance(iterations, int) and iterations >= 0):
             raise CertificationError(f"alpha-CROWN iterations must be an integer >= 0, got {iterations!r}")
         if intermediate_iterations is None:
-            intermediate_iterations = iterations
+            intermediate_iterations = (iterations + 1) // 2
         if not (isinstance(intermediate_iterations, int) and intermediate_iterations >= 0):
             raise CertificationError(
                 f"alpha-CROWN intermediate iterations must be an integer >= 0, got {intermediate_iterations!r}"

@@ -39,7 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="bound backend: auto (default), ibp, crown, alpha-crown, crown-ibp, best, "
                         "crown-bp or alpha-crown-bp (the library's CROWN / alpha-CROWN)")
     p.add_argument("--alpha-iterations", type=int, default=None, metavar="N",
-                   help="projected Adam steps of the native alpha-CROWN (default 10; 0 = CROWN)")
+                   help="projected Adam steps of the native alpha-CROWN on the output rows; the hidden "
+                        "layers get half (default 30; 0 = CROWN)")
     p.add_argument("--alpha-lr", type=float, default=None, metavar="LR",
                    help="step size of the native alpha-CROWN's slopes (default 0.5)")
     p.add_argument("--alpha-intermediate", action=argparse.BooleanOptionalAction, default=None,
