@@ -67,7 +67,8 @@ class Options:
     escalation: the backend ``auto`` applies to undecided root boxes (``alpha-crown``; the library's
     ``alpha-crown-bp`` reproduces the behaviour before the native alpha-CROWN, for comparisons).
     alpha_iterations / alpha_lr / alpha_intermediate: the native alpha-CROWN's projected Adam
-    steps on the output rows (the hidden layers get half, rounded up), step size, and whether it also tightens the hidden layers' bounds (see alpha.py);
+    steps on the output rows (the hidden layers get half, rounded up), step size, and whether it
+    also tightens the hidden layers' bounds (see alpha.py);
     used by ``auto``'s root escalation, ``alpha-crown`` and ``best`` on piecewise-linear nets.
     time_budget: wall-clock seconds for the whole chunk, counted from the start of `solve_chunk`:
     root bounds, falsification and splitting (0 = bound + one falsification round, no splitting).
