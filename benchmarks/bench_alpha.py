@@ -207,7 +207,8 @@ def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[
             engines += [("crown-bp (library)", BoundPropagationBackend("crown"))]
         crown = None
         for name, be in engines:
-            if n == 1024 and ("64 boxes only" in name or ("intermediate" in name and args.skip_1024_intermediate)):
+            if n == 1024 and ("64 boxes only" in name or ("intermediate" in name and args.skip_1024_intermediate)
+                              or ("final layer only" in name and args.skip_1024_final_only)):
                 continue
             print(f"[engines] {n} boxes: {name} (load {_load()}) ...", flush=True)
             ub, t = measure(be, net, lo, hi)
@@ -353,6 +354,8 @@ def main() -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[64, 1024], help="box counts of the engines part")
     ap.add_argument("--library-1024", action="store_true",
                     help="also run the library's alpha-CROWN at 1024 boxes (slow: minutes of CPU)")
+    ap.add_argument("--skip-1024-final-only", action="store_true",
+                    help="no final-layer-only alpha-CROWN at 1024 boxes")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -371,17 +374,18 @@ def main() -> int:
                       "results/bench_alpha_autolirpa.json for auto_LiRPA on this graph and these boxes",
     }
     t0, c0 = time.perf_counter(), time.process_time()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     for part, fn in (("engines", part_engines), ("sweep", part_sweep), ("split_sweep", part_split_sweep),
                      ("load", part_load), ("chunks", part_chunks)):
         if part in args.parts:
             report[part] = fn(spec, net, args)
-    report["total_wall_s"] = time.perf_counter() - t0
-    report["total_cpu_s"] = time.process_time() - c0
-    report["machine"]["load_end"] = _load()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(jsonable(report), indent=2, allow_nan=False))
-    tmp.replace(args.out)
+            report["total_wall_s"] = time.perf_counter() - t0
+            report["total_cpu_s"] = time.process_time() - c0
+            report["machine"]["load_end"] = _load()
+            report["parts_done"] = [p for p in args.parts if p in report]
+            tmp = args.out.with_suffix(".tmp")  # after every part: a long run keeps what it measured
+            tmp.write_text(json.dumps(jsonable(report), indent=2, allow_nan=False))
+            tmp.replace(args.out)
     print(f"wrote {args.out}")
     return 0
 
