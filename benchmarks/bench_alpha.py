@@ -15,10 +15,15 @@ Parts (all in one run, one JSON):
   upper bound in force units (raw output + the 49.9 threshold), rows and boxes proved
   (bound <= 49.9 - 1e-6), the largest excess over CROWN per output, and soundness against
   sampled maxima (2,000 points per box, a third box vertices) for: native CROWN, native
-  α-CROWN (defaults, and with ``intermediate``), the library's α-CROWN (64 boxes only: it is
-  slow on the shared machine) and the library's CROWN (64 boxes);
+  α-CROWN (final layer only, defaults with ``intermediate``, and the former 10 / 10-step defaults
+  at 64 boxes), the
+  library's α-CROWN (64 boxes; at 1024 too with ``--library-1024``) and the library's CROWN
+  (64 boxes); box counts from ``--sizes`` (default 64 and 1024);
 * ``sweep``: iterations x learning rate of the native α-CROWN on the first 16 of the 64 boxes
   (the measurement behind the defaults; in-sample on those boxes);
+* ``split_sweep``: steps on the final rows x steps on the intermediate layers (lr 0.5) on 16
+  boxes held out from the 64-box set (validation states between its states): the measurement
+  behind the split defaults;
 * ``load``: native CROWN with its default chunking (5 boxes per call on this graph) against a
   1.5 GB chunk (53 boxes), and native α-CROWN, each with and without a competing busy-loop
   process spawned for the duration of that measurement;
@@ -27,6 +32,9 @@ Parts (all in one run, one JSON):
   default chunk sizes rest on).
 
     .venv/bin/python benchmarks/bench_alpha.py [--threads 2] [--parts engines sweep load] [--skip-1024]
+        [--sizes 64 1024] [--library-1024] [--out FILE]
+
+auto_LiRPA (not a dependency) is compared on the same graph and boxes by bench_alpha_autolirpa.py.
 
 The machine is shared: every entry records os.getloadavg() before and after, and CPU seconds
 (time.process_time, all threads of this process) next to wall seconds.
@@ -176,7 +184,7 @@ def summary(ub: np.ndarray, thr: float, crown: np.ndarray | None, smax: np.ndarr
 def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
     thr = net.thresholds[0]
     res: dict[str, Any] = {}
-    sizes = [64] if args.skip_1024 else [64, 1024]
+    sizes = [n for n in args.sizes if not (args.skip_1024 and n == 1024)]
     for n in sizes:
         lo, hi, how = boxes(spec, n)
         smax = sampled_max(net, lo, hi, 2000, args.seed) if n == 64 else None
@@ -188,16 +196,19 @@ def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[
             ("crown (native)", NativeCrown()),
             (f"alpha-crown (native, {DEFAULT_ITERATIONS} it, lr {DEFAULT_LR}, final layer only)",
              NativeAlphaCrown(intermediate=False)),
-            (f"alpha-crown (native defaults: {DEFAULT_ITERATIONS} it, lr {DEFAULT_LR}, intermediate)",
-             NativeAlphaCrown()),
-            ("alpha-crown (native, 20 it, lr 0.5, intermediate)", NativeAlphaCrown(iterations=20)),
+            (f"alpha-crown (native defaults: {DEFAULT_ITERATIONS} it final, {_default_hidden_steps()} it hidden, "
+             f"lr {DEFAULT_LR}, intermediate)", NativeAlphaCrown()),
+            ("alpha-crown (native, 10 it final, 10 it hidden: the former defaults; 64 boxes only)",
+             NativeAlphaCrown(iterations=10, intermediate_iterations=10)),
         ]
+        if n == 64 or args.library_1024:
+            engines += [("alpha-crown-bp (library)", BoundPropagationBackend("alpha-crown"))]
         if n == 64:
-            engines += [("alpha-crown-bp (library)", BoundPropagationBackend("alpha-crown")),
-                        ("crown-bp (library)", BoundPropagationBackend("crown"))]
+            engines += [("crown-bp (library)", BoundPropagationBackend("crown"))]
         crown = None
         for name, be in engines:
-            if n == 1024 and ("20 it" in name or ("intermediate" in name and args.skip_1024_intermediate)):
+            if n == 1024 and ("64 boxes only" in name or ("intermediate" in name and args.skip_1024_intermediate)
+                              or ("final layer only" in name and args.skip_1024_final_only)):
                 continue
             print(f"[engines] {n} boxes: {name} (load {_load()}) ...", flush=True)
             ub, t = measure(be, net, lo, hi)
@@ -209,6 +220,10 @@ def part_engines(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[
                   f"max above crown {e['max_above_crown']:.4f}", flush=True)
         res[str(n)] = entry
     return res
+
+
+def _default_hidden_steps() -> int:
+    return NativeAlphaCrown().intermediate_iterations
 
 
 def part_sweep(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
@@ -231,6 +246,36 @@ def part_sweep(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[st
                       f"cpu {t.cpu:.1f}s wall {t.wall:.1f}s", flush=True)
     return {"boxes": 16, "centres": "the first 16 of the 64-box set (in-sample for the defaults)",
             "crown_mean_upper": float(np.mean(crown + thr)), "lr_decay": 0.98, "rows": rows}
+
+
+def heldout_boxes(spec: Any, n: int) -> tuple[np.ndarray, np.ndarray, str]:
+    """n boxes around validation states that are NOT among the 64-box set (midpoints between its indices)."""
+    val = load_windows("validation", "full").states.astype(np.float64)
+    idx64 = np.linspace(0, val.shape[0] - 1, 64).round().astype(int)
+    mids = (idx64[:-1] + idx64[1:]) // 2
+    idx = mids[np.linspace(0, mids.size - 1, n).round().astype(int)]
+    assert not np.isin(idx, idx64).any()
+    lo, hi = spec.domains[0].boxes(val[idx])
+    return lo, hi, f"{n} validation states between those of the 64-box set (held out from it)"
+
+
+def part_split_sweep(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
+    """Final-row steps x intermediate-layer steps (lr 0.5) on 16 boxes held out from the 64-box set."""
+    thr = net.thresholds[0]
+    lo, hi, how = heldout_boxes(spec, 16)
+    crown = NativeCrown().upper(net, lo, hi)
+    NativeAlphaCrown().upper(net, lo[:1], hi[:1])
+    rows = []
+    for inter_it in (5, 10, 15, 20):
+        for final_it in (10, 20, 30, 40):
+            be = NativeAlphaCrown(iterations=final_it, intermediate_iterations=inter_it)
+            with Timer() as t:
+                ub = be.upper(net, lo, hi)
+            s = summary(ub, thr, crown, None)
+            rows.append({"iterations": final_it, "intermediate_iterations": inter_it, "lr": be.lr} | t.record() | s)
+            print(f"[split_sweep] final {final_it:3d} intermediate {inter_it:3d}: mean {s['mean_upper']:.4f} "
+                  f"cpu {t.cpu:.1f}s wall {t.wall:.1f}s", flush=True)
+    return {"boxes": 16, "centres": how, "crown_mean_upper": float(np.mean(crown + thr)), "rows": rows}
 
 
 def part_load(spec: Any, net: CompiledNet, args: argparse.Namespace) -> dict[str, Any]:
@@ -306,6 +351,11 @@ def main() -> int:
     ap.add_argument("--skip-1024", action="store_true", help="only the 64-box set in the engines part")
     ap.add_argument("--skip-1024-intermediate", action="store_true",
                     help="no intermediate-layer alpha-CROWN at 1024 boxes (too slow on a busy machine)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[64, 1024], help="box counts of the engines part")
+    ap.add_argument("--library-1024", action="store_true",
+                    help="also run the library's alpha-CROWN at 1024 boxes (slow: minutes of CPU)")
+    ap.add_argument("--skip-1024-final-only", action="store_true",
+                    help="no final-layer-only alpha-CROWN at 1024 boxes")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -316,23 +366,26 @@ def main() -> int:
         "units": "bounds in force units: raw output + threshold (49.9 = 50 - margin 0.1); proved = bound <= 49.9 - 1e-6",
         "machine": {"nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(), "load_start": _load()},
         "provenance": provenance({"seed": args.seed, "threads": args.threads, "parts": args.parts,
-                                  "alpha_defaults": {"iterations": DEFAULT_ITERATIONS, "lr": DEFAULT_LR,
+                                  "alpha_defaults": {"iterations": DEFAULT_ITERATIONS,
+                                                     "intermediate_iterations": _default_hidden_steps(), "lr": DEFAULT_LR,
                                                      "intermediate": DEFAULT_INTERMEDIATE}}),
         "command": " ".join([".venv/bin/python", "benchmarks/bench_alpha.py", *sys.argv[1:]]),
-        "auto_lirpa": "not run: auto_LiRPA is not installed here (not a dependency); the issue's numbers for it "
-                      "were measured on other models and are not comparable to these",
+        "auto_lirpa": "not run here (not a dependency): see benchmarks/bench_alpha_autolirpa.py and "
+                      "results/bench_alpha_autolirpa.json for auto_LiRPA on this graph and these boxes",
     }
     t0, c0 = time.perf_counter(), time.process_time()
-    for part, fn in (("engines", part_engines), ("sweep", part_sweep), ("load", part_load), ("chunks", part_chunks)):
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    for part, fn in (("engines", part_engines), ("sweep", part_sweep), ("split_sweep", part_split_sweep),
+                     ("load", part_load), ("chunks", part_chunks)):
         if part in args.parts:
             report[part] = fn(spec, net, args)
-    report["total_wall_s"] = time.perf_counter() - t0
-    report["total_cpu_s"] = time.process_time() - c0
-    report["machine"]["load_end"] = _load()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(jsonable(report), indent=2, allow_nan=False))
-    tmp.replace(args.out)
+            report["total_wall_s"] = time.perf_counter() - t0
+            report["total_cpu_s"] = time.process_time() - c0
+            report["machine"]["load_end"] = _load()
+            report["parts_done"] = [p for p in args.parts if p in report]
+            tmp = args.out.with_suffix(".tmp")  # after every part: a long run keeps what it measured
+            tmp.write_text(json.dumps(jsonable(report), indent=2, allow_nan=False))
+            tmp.replace(args.out)
     print(f"wrote {args.out}")
     return 0
 
