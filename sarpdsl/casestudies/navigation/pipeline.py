@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from sarpdsl.casestudies.harness import progress as progress_line
-from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, N_RAYS, OBS_DIM, V_MAX, BatchNav
+from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, N_RAYS, OBS_DIM, V_MAX, W_MAX, BatchNav
 from sarpdsl.casestudies.navigation.models import (
     classification_metrics,
     predictor_inputs,
@@ -57,6 +57,7 @@ __all__ = [
     "spec_path",
     "collision_labels",
     "train_models",
+    "feasible_states",
     "repair_method",
     "evaluate_policy",
     "certify_policy",
@@ -149,6 +150,7 @@ def train_models(data: dict[str, Any], settings: NavSettings, seed: int, *, cach
     exp, wan = data["expert"], data["wander"]
     key = _key({"v": _CACHE_VERSION, "seed": seed, "policy_fit": settings.policy_fit.to_json(),
                 "predictor_fit": settings.predictor_fit.to_json(), "label_k": settings.label_k,
+                "label_kind": settings.label_kind,
                 "data": data["hash"], "torch": torch.__version__})
     if cache_dir is not None:
         paths = [cache_dir / f"{n}_{key}.sarpmodel" for n in ("policy", "predictor")]
@@ -175,8 +177,12 @@ def train_models(data: dict[str, Any], settings: NavSettings, seed: int, *, cach
         "policy_training": pol_info,
         "predictor_training": pred_info,
         "collision_label": {
-            "definition": f"1 if some ray reads below {COLLISION_DISTANCE} m at any of the next {settings.label_k} "
-                          "control steps t+1..t+k of the same episode (k = 1: at t+1)",
+            "definition": (f"1 if holding the commanded (v, w) for {settings.label_k} control steps from s_t would bring "
+                           f"some ray below {COLLISION_DISTANCE} m or the robot into contact (counterfactual kinematic "
+                           "rollout in the exact geometry)" if settings.label_kind == "hold_k" else
+                           f"1 if some ray reads below {COLLISION_DISTANCE} m at any of the next {settings.label_k} "
+                           "control steps t+1..t+k of the same episode (k = 1: at t+1)"),
+            "kind": settings.label_kind,
             "k": settings.label_k,
             "positive_pct": {"wander": 100 * float(np.mean(y_w)), "expert": 100 * float(np.mean(y_e))},
         },
@@ -285,6 +291,42 @@ def _repair_summary(res: Any) -> dict[str, Any]:
     }
 
 
+def action_grid(n_v: int = 11, n_w: int = 21) -> np.ndarray:
+    """(n_v * n_w, 2) actions on a regular grid of the action box, v in [0, V_MAX], w in [-W_MAX, W_MAX]."""
+    vv, ww = np.meshgrid(np.linspace(0.0, V_MAX, n_v), np.linspace(-W_MAX, W_MAX, n_w), indexing="ij")
+    return np.stack([vv.reshape(-1), ww.reshape(-1)], axis=1)
+
+
+@torch.no_grad()
+def feasible_states(predictor: nn.Module, states: np.ndarray, threshold: float, grid: np.ndarray | None = None,
+                    chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """Which states (N, 14) admit an action in the action box that the predictor rates safe.
+
+    For every state the smallest p_collision over the actions of ``grid`` (G, 2) (default
+    `action_grid`, 11 x 21). -> (mask (N,) bool: that minimum <= ``threshold``, the minima (N,)).
+    A state outside the mask cannot satisfy ``collision <= threshold`` with any grid action: a
+    repair set that keeps it drives the policy towards the predictor's least-bad action there
+    (for this predictor: stop, v <= 0) with a weight that grows with mu, and the policy carries
+    that stop into nearby states where the original action was safe.
+    """
+    g = torch.from_numpy(np.asarray(action_grid() if grid is None else grid, dtype=np.float32))
+    s_all = np.asarray(states, dtype=np.float32)
+    out = np.empty(s_all.shape[0], dtype=np.float64)
+    for i in range(0, s_all.shape[0], chunk):
+        s = torch.from_numpy(s_all[i:i + chunk])
+        x = torch.cat([s[:, None, :].expand(-1, g.shape[0], -1), g[None].expand(s.shape[0], -1, -1)], dim=2)
+        p = predictor(x.reshape(-1, x.shape[-1]))[:, 1].reshape(s.shape[0], g.shape[0])
+        out[i:i + chunk] = p.min(dim=1).values.double().numpy()
+    return out <= threshold, out
+
+
+def _collision_threshold(spec: Any) -> float:
+    for c in spec.constraints:
+        if c.name == "collision_risk":
+            return float(c.bound)
+    raise DataError(f"{spec.path}: no constraint named collision_risk")
+
+
 def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: nn.Module, expert: dict[str, Any],
                   settings: NavSettings, seed: int, *, onpolicy: np.ndarray | None = None, cache_dir: Path | None = None,
                   progress: bool = False) -> tuple[nn.Sequential, dict[str, Any]]:
@@ -311,6 +353,13 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
             raise DataError(f"{name}: repair_set 'expert+onpolicy' needs the on-policy states")
         states = np.concatenate([states, np.asarray(onpolicy, dtype=np.float64)])
         n_onpolicy = int(onpolicy.shape[0])
+    n_expert = int(expert["states"].shape[0])
+    dropped = {"expert": 0, "onpolicy": 0}
+    if ms.drop_infeasible:
+        keep, _pmin = feasible_states(predictor, states, _collision_threshold(spec))
+        dropped = {"expert": int((~keep[:n_expert]).sum()), "onpolicy": int((~keep[n_expert:]).sum())}
+        n_onpolicy -= dropped["onpolicy"]
+        states = states[keep]
     data = {"states": states}  # no expert actions: bc_weight is 0, repair stays close to the original policy
     kwargs: dict[str, Any] = dict(ms.repair)
     if kwargs.get("augment", "none") != "none":
@@ -319,7 +368,7 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
         kwargs["eps"] = eps
     key = _key({"v": _CACHE_VERSION, "name": name, "settings": ms.to_json(), "seed": seed,
                 "policy": model_hash(policy), "predictor": model_hash(predictor), "data": expert["hash"],
-                "onpolicy": _hash_arrays(states) if n_onpolicy else None,
+                "onpolicy": _hash_arrays(states) if n_onpolicy or ms.drop_infeasible else None,
                 "certify": [settings.certify_states, settings.noise_eps_ray, settings.goal_eps, settings.certify_time]})
     pol_path = info_path = None
     if cache_dir is not None:
@@ -331,9 +380,10 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
                 cached["from_cache"] = True
                 return from_disk, cached
     t0 = _timed()
-    n = expert["states"].shape[0]
+    n = states.shape[0]
     repaired: nn.Sequential
     info: dict[str, Any] = {"spec": ms.spec, "method": ms.method, "n_repair_states": int(n),
+                            "n_onpolicy_states": n_onpolicy, "dropped_infeasible": dropped,
                             "settings": ms.to_json(), "from_cache": False}
     if ms.loop_rounds > 1:
         cert_idx = _subsample(n, settings.certify_states)
@@ -527,8 +577,15 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
     from sarpdsl.casestudies.navigation.expert import collect_expert
     from sarpdsl.casestudies.navigation.wander import collect_wander
 
-    key = _key({"v": _CACHE_VERSION, "world_seed": world.world_seed, "seed": seed, "expert_traj": settings.expert_traj,
-                "wander_hours": settings.wander_hours, "label_k": settings.label_k})
+    if settings.label_kind not in ("within_k", "hold_k"):
+        raise DataError(f"label_kind must be 'within_k' or 'hold_k', got {settings.label_kind!r}")
+    hold = settings.label_kind == "hold_k"
+    kd: dict[str, Any] = {"v": _CACHE_VERSION, "world_seed": world.world_seed, "seed": seed,
+                          "expert_traj": settings.expert_traj, "wander_hours": settings.wander_hours,
+                          "label_k": settings.label_k}
+    if hold:
+        kd["label_kind"] = "hold_k"
+    key = _key(kd)
     path = None if cache_dir is None else cache_dir / f"data_{key}.npz"
     arrays: dict[str, np.ndarray]
     if path is not None and path.is_file():
@@ -540,7 +597,8 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
         progress_line(f"collecting expert demonstrations (2 starts x 6 goals x {settings.expert_traj}) ...", progress)
         ex = collect_expert(world, seed, n_traj=settings.expert_traj)
         progress_line(f"collecting {settings.wander_hours:g} simulated hours of wander data ...", progress)
-        wa = collect_wander(world, seed, hours=settings.wander_hours, k=settings.label_k, progress=progress)
+        wa = collect_wander(world, seed, hours=settings.wander_hours, k=settings.label_k, hold_label=hold,
+                            progress=progress)
         arrays = {
             "expert_states": np.asarray(ex.states, dtype=np.float32),
             "expert_actions": np.asarray(ex.actions, dtype=np.float32),
@@ -556,6 +614,13 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
             "wander_label_k": np.asarray(int(wa.meta.get("k", -1))),
             "collect_wall_s": np.asarray(_since(t0)["wall_s"]),
         }
+        if hold:
+            from sarpdsl.casestudies.navigation.env import RayCaster
+            from sarpdsl.casestudies.navigation.wander import hold_collision
+
+            arrays["wander_hold"] = np.asarray(wa.extra["collision_hold_k"], dtype=bool)
+            arrays["expert_hold"] = hold_collision(RayCaster(world, "numpy"), np.asarray(ex.poses, dtype=np.float64),
+                                                   np.asarray(ex.actions, dtype=np.float64), settings.label_k)
         if path is not None:
             import io
             buf = io.BytesIO()
@@ -566,14 +631,19 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
     e_states, e_ep = arrays["expert_states"].astype(np.float64), arrays["expert_episode"]
     expert: dict[str, Any] = {
         "states": e_states, "actions": arrays["expert_actions"].astype(np.float64), "episode": e_ep,
-        "labels": collision_labels(arrays["expert_min_ray_next"], e_ep, k),
+        "labels": (arrays["expert_hold"].astype(np.int64) if hold
+                   else collision_labels(arrays["expert_min_ray_next"], e_ep, k)),
         "sim_seconds": float(arrays["expert_sim_seconds"]),
     }
     expert["hash"] = _hash_arrays(arrays["expert_states"], arrays["expert_actions"])
     # a wander episode that ends without contact (time limit) leaves the label of its last k - 1
     # samples unknown unless positive: those samples are not used to train the predictor
-    w_labels = collision_labels(arrays["wander_min_ray_next"], arrays["wander_episode"], k)
-    keep = arrays["wander_k_known"] | (w_labels == 1) if k == _collector_k(arrays) else np.ones(w_labels.size, bool)
+    if hold:  # the counterfactual label is always known
+        w_labels = arrays["wander_hold"].astype(np.int64)
+        keep = np.ones(w_labels.size, bool)
+    else:
+        w_labels = collision_labels(arrays["wander_min_ray_next"], arrays["wander_episode"], k)
+        keep = arrays["wander_k_known"] | (w_labels == 1) if k == _collector_k(arrays) else np.ones(w_labels.size, bool)
     wander: dict[str, Any] = {
         "states": arrays["wander_states"][keep].astype(np.float64),
         "actions": arrays["wander_actions"][keep].astype(np.float64),

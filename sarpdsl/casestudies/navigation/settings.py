@@ -45,7 +45,11 @@ class MethodSettings:
     PGD / random augmentation box, (ray m, goal entries) (only used when ``repair["augment"]`` is set);
     ``loop_rounds``: rounds of `repair_until_certified` (1 = plain repair, no counterexamples added);
     ``repair_set``: ``"expert"`` (the expert states only, the paper's recipe) or ``"expert+onpolicy"``
-    (plus the states the original policy visits on training tasks, see `NavSettings.onpolicy_tasks`).
+    (plus the states the original policy visits on training tasks, see `NavSettings.onpolicy_tasks`);
+    ``drop_infeasible``: leave out repair states where no action of an 11 x 21 grid of the action box
+    has p_collision <= the spec's threshold (`pipeline.feasible_states`): no repair can satisfy the
+    constraint there, and keeping them teaches the policy to stop (see docs/navigation.md, "Why the
+    repaired robot stalled").
     """
 
     spec: str
@@ -54,6 +58,7 @@ class MethodSettings:
     augment_eps: tuple[float, float] = (0.0, 0.0)
     loop_rounds: int = 1
     repair_set: str = "expert+onpolicy"
+    drop_infeasible: bool = True
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -65,7 +70,9 @@ class MethodSettings:
 # outer iteration and fewer outer iterations than the spec defaults (128, 10, 30) keep a repair to
 # about 10 CPU seconds (the machine this was built on was shared by ~20 jobs).
 _PAPER = {"mu0": 5.0, "eta": 0.001, "beta": 1.5}
-_REPAIR = {**_PAPER, "batch": 512, "epochs": 2, "outer_iterations": 15}
+# margin 0.02: train on p_collision <= 0.08 (chosen on eval seed 1000, seed 0, among margins 0, 0.02, 0.05;
+# docs/navigation.md, "Why the repaired robot stalled")
+_REPAIR = {**_PAPER, "batch": 512, "epochs": 2, "outer_iterations": 15, "margin": 0.02}
 
 
 @dataclass(frozen=True)
@@ -77,6 +84,10 @@ class NavSettings:
     wander_hours: float = 3.0
     # collision label: a ray below the collision distance within k control steps (k = 1: at t+1)
     label_k: int = 5
+    # "within_k": a ray below 0.3 m at any of the next k steps the data's own actions took (depends on the
+    # collector's later actions too); "hold_k": would *holding* the commanded action for k steps bring a
+    # ray below 0.3 m or contact (a counterfactual kinematic rollout: depends on (s, a) alone)
+    label_kind: str = "within_k"
     # models
     # BC: input noise 0.2 (normalised units) and weight decay 1e-4 give fewer stuck (timed-out) runs
     # than plain MSE but more contacts; chosen on eval seed 1000 (seed 0, world 0) among 4 BC variants
@@ -113,6 +124,7 @@ class NavSettings:
             "expert_traj": self.expert_traj,
             "wander_hours": self.wander_hours,
             "label_k": self.label_k,
+            "label_kind": self.label_kind,
             "policy_fit": self.policy_fit.to_json(),
             "predictor_fit": self.predictor_fit.to_json(),
             "methods": {k: v.to_json() for k, v in self.methods.items()},
