@@ -59,12 +59,15 @@ def _digest(report: dict[str, Any]) -> dict[str, Any]:
                    for d in ("noise", "scan") if d in c}
     return {
         "table": {m: {k: report["table"][m][k] for k in ("GR", "E", "ST_h", "contact_pct", "ended_in_contact_pct",
-                                                         "timeout_pct", "v_max", "pct_samples_v_gt_0.9")}
+                                                         "timeout_pct", "stall", "v_max", "pct_samples_v_gt_0.9")}
                   for m in report["table"]},
         "collision_model_accuracy": report["collision_model"]["accuracy"],
         "collision_model_balanced_accuracy": report["collision_model"]["balanced_accuracy"],
         "certification": cert,
         "repair": {m: {"stop_reason": r["repair"]["stop_reason"], "safe_on_repair_set": r["repair"]["safe_on_repair_set"],
+                       "n_repair_states": r.get("n_repair_states"), "dropped_infeasible": r.get("dropped_infeasible"),
+                       "violations_before": r["repair"]["violations_before"],
+                       "violations_after": r["repair"]["violations_after"],
                        "loop": {k: r["loop"][k] for k in ("rounds", "certified", "stop_reason")} if "loop" in r else None}
                    for m, r in report["repair"].items()},
         "data": report["data"],

@@ -503,11 +503,43 @@ def _quantiles(x: np.ndarray) -> dict[str, float | None]:
             "max": float(qs[5]), "mean": float(x.mean())}
 
 
-def table_row(roll: dict[str, Any], st_hours: float) -> dict[str, Any]:
-    """The Table I analogue of one policy: GR, E (%), ST_h, plus counts and velocity / min-scan digests."""
+STALL_WINDOW = 100  # control steps (10 s)
+STALL_DISTANCE = 0.05  # m
+
+
+def stalled_robots(roll: dict[str, Any]) -> np.ndarray:
+    """(n,) bool: the robot timed out (no goal, no contact) and moved less than `STALL_DISTANCE` m
+    over its last `STALL_WINDOW` steps (it stands still; the other timeouts keep moving, e.g. circle)."""
+    timeout = ~roll["reached"] & ~roll["contact_end"]
+    out = np.zeros(len(timeout), dtype=bool)
+    for i in np.flatnonzero(timeout):
+        path = roll["paths"][i]
+        if len(path) > STALL_WINDOW:
+            out[i] = float(np.max(np.linalg.norm(path[-STALL_WINDOW:] - path[-1], axis=1))) < STALL_DISTANCE
+    return out
+
+
+def _last_states(roll: dict[str, Any], robots: np.ndarray) -> np.ndarray:
+    return np.stack([roll["states"][np.flatnonzero(roll["robot"] == i)[-1]] for i in robots]) if robots.size else \
+        np.zeros((0, STATE_DIM))
+
+
+def table_row(roll: dict[str, Any], st_hours: float, reference: nn.Module | None = None) -> dict[str, Any]:
+    """The Table I analogue of one policy: GR, E (%), ST_h, plus counts and velocity / min-scan digests.
+
+    ``reference`` (the original policy): for the robots that stall, whether it would command
+    v >= 0.1 m/s at the stalled state (the stop is the repair's) or not (the original stops there too).
+    """
     n = len(roll["reached"])
     m = int(roll["collision"].size)
     v = np.clip(roll["actions"][:, 0], 0.0, V_MAX) if m else np.zeros(0)
+    stalled = stalled_robots(roll) if n else np.zeros(0, dtype=bool)
+    stall: dict[str, Any] = {"stalled_pct": 100.0 * float(np.mean(stalled)) if n else None,
+                             "rule": f"timed out and moved < {STALL_DISTANCE} m over the last {STALL_WINDOW} steps"}
+    if reference is not None and n:
+        last = _last_states(roll, np.flatnonzero(stalled))
+        ref_v = _act(reference, last)[:, 0] if last.shape[0] else np.zeros(0)
+        stall["stalled_where_original_moves_pct"] = 100.0 * float(np.sum(ref_v >= 0.1)) / n
     return {
         "GR": 100.0 * float(np.mean(roll["reached"])) if n else None,
         "E": 100.0 * float(np.mean(~roll["collision"])) if m else None,
@@ -519,6 +551,7 @@ def table_row(roll: dict[str, Any], st_hours: float) -> dict[str, Any]:
         "timeout_pct": 100.0 * float(np.mean(~roll["reached"] & ~roll["contact_end"])) if n else None,
         "trajectories_without_collision_pct": 100.0 * float(np.mean([
             not np.any(roll["collision"][roll["robot"] == i]) for i in range(n)])) if n else None,
+        "stall": stall,
         "mean_steps": float(np.mean(roll["steps"])) if n else None,
         "v_max": float(v.max()) if m else None,
         "v_mean": float(v.mean()) if m else None,
@@ -529,11 +562,12 @@ def table_row(roll: dict[str, Any], st_hours: float) -> dict[str, Any]:
 
 
 def evaluate_policy(world: Any, policy: nn.Module, tasks: dict[str, np.ndarray], settings: NavSettings, st_hours: float,
-                    seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Closed-loop evaluation on the test tasks. -> (table row, arrays for the report and certification)."""
+                    seed: int, reference: nn.Module | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Closed-loop evaluation on the test tasks (``reference``: see `table_row`).
+    -> (table row, arrays for the report and certification)."""
     roll = rollout(world, policy, tasks["starts"], tasks["goals"], max_steps=settings.max_steps,
                    noise_std=settings.eval_noise_std, seed=seed)
-    row = table_row(roll, st_hours)
+    row = table_row(roll, st_hours, reference)
     arrays = {
         "paths": roll["paths"],
         "reached": roll["reached"],
@@ -759,7 +793,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
         t = _timed()
         progress_line(f"[{m}] closed-loop evaluation on {st.n_test} test trajectories (eval seed {eval_seed}) ...", progress)
         row, arr = evaluate_policy(world, pol, tasks, st, expert_h if m == "original" else expert_h + wander_h,
-                                   seed=eval_seed)
+                                   seed=eval_seed, reference=policy)
         table[m], arrays[m] = row, arr
         timing[f"evaluate_{m}"] = _since(t)
         progress_line(f"[{m}] GR {row['GR']:.1f}%  E {row['E']:.2f}%", progress)
