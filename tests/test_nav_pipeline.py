@@ -93,6 +93,41 @@ def test_table_row_counts_by_hand() -> None:
     assert row["pct_samples_v_gt_0.9"] == pytest.approx(40.0)  # the raw output: 1.2 and 0.95
 
 
+def test_stalled_robots_by_hand() -> None:
+    # robot 0 stands still for its last 100+ steps, robot 1 keeps circling, robot 2 reached its goal
+    still = np.concatenate([np.linspace([0, 0], [1, 0], 50), np.tile([[1.0, 0.0]], (151, 1))])
+    t = np.linspace(0, 20, 201)
+    circle = np.stack([np.cos(t), np.sin(t)], axis=1)
+    roll = {
+        "reached": np.array([False, False, True]),
+        "contact_end": np.array([False, False, False]),
+        "paths": [still, circle, still],
+        "states": np.zeros((3, 14)), "robot": np.array([0, 1, 2]),
+    }
+    assert NP.stalled_robots(roll).tolist() == [True, False, False]
+    moved = still.copy()
+    moved[-60] += 0.2  # a move inside the last 100 steps: not a stall
+    assert NP.stalled_robots(roll | {"paths": [moved, circle, still]}).tolist() == [False, False, False]
+
+
+def test_feasible_states_against_a_hand_built_predictor() -> None:
+    # p_collision = sigmoid(20 (c(s) - 0.5 + 0.2 v - 0.5)) with c(s) = s[4] (the first ray): the safest
+    # grid action is v = 0, so a state is feasible at threshold 0.5 iff s[4] <= 1.0
+    lin = torch.nn.Linear(16, 2)
+    with torch.no_grad():
+        lin.weight.zero_()
+        lin.bias.zero_()
+        lin.weight[1, 4], lin.weight[1, 14], lin.bias[1] = 20.0, 4.0, -20.0
+    pred = torch.nn.Sequential(lin, torch.nn.Softmax(dim=-1))
+    states = np.zeros((4, 14))
+    states[:, 4] = [0.2, 0.95, 1.05, 3.0]
+    mask, pmin = NP.feasible_states(pred, states, 0.5)
+    assert mask.tolist() == [True, True, False, False]
+    assert pmin == pytest.approx(1 / (1 + np.exp(-20 * (states[:, 4] - 1.0))), rel=1e-5)
+    grid = NP.action_grid()
+    assert grid.shape == (231, 2) and grid[:, 0].min() == 0.0 and grid[:, 1].max() == 2.0
+
+
 def test_around_domain_boxes() -> None:
     from sarpdsl.language.spec import load_spec
 
