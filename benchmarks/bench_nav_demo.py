@@ -75,19 +75,22 @@ def _digest(report: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _run(out: Path, seed: int, eval_seed: int, world_seed: int, cold: bool) -> dict[str, Any]:
-    """One ``run_demo`` (training world: the canonical one); ``cold`` deletes ``out`` first."""
+def _run(out: Path, seed: int, eval_seed: int, world_seed: int, cold: bool,
+         train_worlds: tuple[int, ...] = (0,)) -> dict[str, Any]:
+    """One ``run_demo`` (training worlds ``train_worlds``, default the canonical one); ``cold`` deletes ``out`` first."""
     if cold and out.exists():
         shutil.rmtree(out)
     load0 = _loadavg()
     t0, c0 = time.perf_counter(), time.process_time()
-    report = run_demo(out, seed=seed, eval_seed=eval_seed, world_seed=world_seed, quick=False, progress=True)
+    report = run_demo(out, seed=seed, eval_seed=eval_seed, world_seed=world_seed, quick=False, progress=True,
+                      train_world_seed=train_worlds[0] if len(train_worlds) == 1 else train_worlds)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     d = _digest(report)
     print(f"   seed {seed} world {world_seed} eval {eval_seed} ({'cold' if cold else 'cached'}): {wall:.0f} s wall, "
           f"{cpu:.0f} s CPU; " + ", ".join(f"{m} GR {r['GR']:.1f} E {r['E']:.2f}" for m, r in d["table"].items()),
           file=sys.stderr, flush=True)
-    return {"seed": seed, "eval_seed": eval_seed, "world_seed": world_seed, "cold": cold, "wall_s": wall, "cpu_s": cpu,
+    return {"seed": seed, "eval_seed": eval_seed, "world_seed": world_seed, "train_world_seeds": list(train_worlds),
+            "cold": cold, "wall_s": wall, "cpu_s": cpu,
             "loadavg_before": load0, "loadavg_after": _loadavg(), **d}
 
 
@@ -124,12 +127,19 @@ def main() -> int:
     ap.add_argument("--variants", action="store_true", help="also the untuned eval seed and world seeds 1 and 2")
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench_nav_demo"), help="work directory (deleted for cold runs)")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "bench_nav_demo.json"))
+    ap.add_argument("--train-world-seeds", type=int, nargs="+", default=[0],
+                    help="collect the training data in these layouts (run_demo's train_world_seed); not 1 or 2, "
+                         "the test layouts of the variants")
     ap.add_argument("--merge", nargs="+", metavar="JSON", default=None,
                     help="only merge result files of earlier (e.g. parallel) runs into --json")
     args = ap.parse_args()
     if args.merge:
         return _merge([Path(p) for p in args.merge], Path(args.json))
     torch.set_num_threads(1)
+    train_worlds = tuple(args.train_world_seeds)
+    if args.variants and ({1, 2} & set(train_worlds)):
+        print("--train-world-seeds must not hold 1 or 2: the variants test in those layouts", file=sys.stderr)
+        return 2
     runs: list[dict[str, Any]] = []
     for seed in args.seeds:
         base = Path(args.out) / f"seed{seed}"
@@ -140,14 +150,15 @@ def main() -> int:
                      ("world2", base / "world0", UNTUNED_EVAL_SEED, 2, False)]
         for variant, out, ev, ws, cold in plan:
             print(f"== seed {seed}: {variant}", file=sys.stderr, flush=True)
-            runs.append({"variant": variant, **_run(out, seed, ev, ws, cold)})
+            runs.append({"variant": variant, **_run(out, seed, ev, ws, cold, train_worlds)})
             _write(args, runs)  # after every run: a long benchmark keeps what it finished
     return 0
 
 
 def _write(args: argparse.Namespace, runs: list[dict[str, Any]]) -> None:
     cold_walls = [r["wall_s"] for r in runs if r["cold"]]
-    config = {"seeds": args.seeds, "variants": args.variants, "tune_eval_seed": TUNE_EVAL_SEED,
+    config = {"seeds": args.seeds, "variants": args.variants, "train_world_seeds": args.train_world_seeds,
+              "tune_eval_seed": TUNE_EVAL_SEED,
               "untuned_eval_seed": UNTUNED_EVAL_SEED, "settings": DEFAULT.to_json(), "torch_threads": 1}
     result = {
         "benchmark": "bench_nav_demo",

@@ -701,12 +701,61 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
                                                                        if k != "collect_wall_s"]), "info": info}
 
 
+def merge_data(parts: list[dict[str, Any]], world_seeds: list[int]) -> dict[str, Any]:
+    """`collect_data` outputs of several training worlds as one data set: samples concatenated, episode
+    ids made distinct, simulated time summed; ``info`` holds the totals and each world's own info."""
+    if len(parts) == 1:
+        return parts[0]
+    out: dict[str, Any] = {}
+    for src in ("expert", "wander"):
+        merged: dict[str, Any] = {}
+        offset = 0
+        episodes = []
+        for d in parts:
+            ep = np.asarray(d[src]["episode"])
+            episodes.append(ep - (ep.min() if ep.size else 0) + offset)
+            offset = int(episodes[-1].max()) + 1 if ep.size else offset
+        merged["episode"] = np.concatenate(episodes)
+        for k in parts[0][src]:
+            if k in ("episode", "hash"):
+                continue
+            if k == "sim_seconds":
+                merged[k] = float(sum(d[src][k] for d in parts))
+            else:
+                merged[k] = np.concatenate([d[src][k] for d in parts])
+        out[src] = merged
+    out["expert"]["hash"] = _key([d["expert"]["hash"] for d in parts])
+    out["hash"] = _key([d["hash"] for d in parts])
+    info: dict[str, Any] = {}
+    for src in ("expert", "wander"):
+        per = [d["info"][src] for d in parts]
+        info[src] = {k: sum(x[k] for x in per) for k in per[0] if k != "collision_pct"}
+        n = max(1, info[src]["samples"])
+        info[src]["collision_pct"] = float(sum(x["collision_pct"] * x["samples"] for x in per) / n)
+    info["from_cache"] = all(d["info"]["from_cache"] for d in parts)
+    info["collect_wall_s"] = float(sum(d["info"]["collect_wall_s"] for d in parts))
+    info["train_world_seeds"] = list(world_seeds)
+    info["per_world"] = {str(w): d["info"] for w, d in zip(world_seeds, parts)}
+    out["info"] = info
+    return out
+
+
+def _onpolicy_multi(worlds: list[Any], policy: nn.Module, settings: NavSettings,
+                    seed: int) -> tuple[np.ndarray, dict[str, Any]]:
+    """`onpolicy_states` in each training world, ``settings.onpolicy_tasks`` split evenly between them."""
+    if len(worlds) == 1:
+        return onpolicy_states(worlds[0], policy, settings, seed)
+    per = dataclasses.replace(settings, onpolicy_tasks=-(-settings.onpolicy_tasks // len(worlds)))
+    got = [onpolicy_states(w, policy, per, seed) for w in worlds]
+    return np.concatenate([g[0] for g in got]), {str(w.world_seed): g[1] for w, g in zip(worlds, got)}
+
+
 # --------------------------------------------------------------------------------------------
 # the demo
 
 
 def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world_seed: int = 0,
-             train_world_seed: int = 0, quick: bool = False, settings: NavSettings | None = None,
+             train_world_seed: int | tuple[int, ...] = 0, quick: bool = False, settings: NavSettings | None = None,
              methods: tuple[str, ...] = METHODS, progress: bool = True, baselines: bool = False) -> dict[str, Any]:
     """The whole case study; writes ``report.json``, ``report.html`` and the models into ``out_dir``.
 
@@ -714,8 +763,10 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     evaluation's sensor noise); ``world_seed``: the clutter layout the test trajectories run in
     (0 = canonical; another seed moves the clutter, a generalisation test); ``train_world_seed``:
     the layout the data are collected in (and the on-policy repair states), default the canonical
-    one. Intermediate results are cached in ``out_dir/.work`` (a rerun with another eval or world
-    seed reuses data, models and repairs). ``baselines``: also train and evaluate short safe-RL baselines
+    one; a tuple of seeds collects the data in each of those layouts and trains on all of them
+    (the on-policy repair tasks are split between them). Intermediate results are cached in
+    ``out_dir/.work`` (a rerun with another eval or world seed reuses data, models and repairs).
+    ``baselines``: also train and evaluate short safe-RL baselines
     (PPO-Lagrangian, DDPG+SL; `saferl.runs.DEMO_CONFIG`, or `QUICK_CONFIG` with ``quick``) on the same test
     tasks (report key ``baselines``); without it the key holds ``benchmarks/results/bench_saferl.json`` when
     present. -> the report dict.
@@ -734,8 +785,11 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     for m in methods:
         if m not in METHODS:
             raise DataError(f"unknown navigation method {m!r}; expected one of {', '.join(METHODS)}")
+    train_seeds = [int(train_world_seed)] if isinstance(train_world_seed, int) else [int(w) for w in train_world_seed]
+    if not train_seeds or len(set(train_seeds)) != len(train_seeds):
+        raise DataError(f"train world seeds must be distinct and at least one, got {train_world_seed}")
     for name, v in (("seed", seed), ("eval_seed", eval_seed), ("world_seed", world_seed),
-                    ("train_world_seed", train_world_seed)):
+                    *(("train_world_seed", w) for w in train_seeds)):
         if int(v) < 0:
             raise DataError(f"{name} must be >= 0, got {v}")
     if eval_seed == TRAIN_TASK_SEED + seed:
@@ -752,11 +806,12 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     torch.set_num_threads(1)
     t_all = _timed()
     timing: dict[str, Any] = {}
-    train_world = build_world(train_world_seed)
-    world = train_world if world_seed == train_world_seed else build_world(world_seed)
+    train_worlds = [build_world(w) for w in train_seeds]
+    train_world = train_worlds[0]
+    world = train_worlds[train_seeds.index(world_seed)] if world_seed in train_seeds else build_world(world_seed)
 
     t = _timed()
-    data = collect_data(train_world, st, seed, cache_dir=work, progress=progress)
+    data = merge_data([collect_data(w, st, seed, cache_dir=work, progress=progress) for w in train_worlds], train_seeds)
     timing["data"] = _since(t) | {"from_cache": data["info"]["from_cache"]}
     t = _timed()
     policy, predictor, model_info = train_models(data, st, seed, cache_dir=work, progress=progress)
@@ -773,7 +828,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
         t = _timed()
         progress_line(f"rolling out the original policy on {st.onpolicy_tasks} training tasks (on-policy repair states) ...",
                   progress)
-        onpolicy, onpolicy_info = onpolicy_states(train_world, policy, st, seed)
+        onpolicy, onpolicy_info = _onpolicy_multi(train_worlds, policy, st, seed)
         timing["onpolicy_states"] = _since(t)
     for m in methods:
         if m == "original":
@@ -854,10 +909,12 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     timing["total"] = _since(t_all)
     timing["load_avg"] = list(__import__("os").getloadavg())
     config = {
-        "seed": seed, "eval_seed": eval_seed, "world_seed": world_seed, "train_world_seed": train_world_seed,
+        "seed": seed, "eval_seed": eval_seed, "world_seed": world_seed,
+        "train_world_seed": train_seeds[0] if len(train_seeds) == 1 else train_seeds,
         "quick": quick, "methods": list(methods), "baselines": baselines, "settings": st.to_json(),
         "collision_distance_m": COLLISION_DISTANCE,
-        "world": world.describe(), "train_world": train_world.describe(),
+        "world": world.describe(),
+        "train_world": train_world.describe() if len(train_worlds) == 1 else [w.describe() for w in train_worlds],
     }
     report: dict[str, Any] = {
         "format": REPORT_FORMAT,
