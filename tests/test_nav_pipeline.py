@@ -128,6 +128,23 @@ def test_feasible_states_against_a_hand_built_predictor() -> None:
     assert grid.shape == (231, 2) and grid[:, 0].min() == 0.0 and grid[:, 1].max() == 2.0
 
 
+def test_merge_data_of_two_worlds() -> None:
+    def part(n: int, ep0: int, tag: str) -> dict[str, Any]:
+        src = {"states": np.full((n, 14), float(n)), "actions": np.zeros((n, 2)), "episode": np.arange(n) // 2 + ep0,
+               "labels": np.zeros(n, dtype=np.int64), "sim_seconds": 0.1 * n}
+        info = {"samples": n, "episodes": (n + 1) // 2, "sim_hours": 0.1 * n / 3600, "collision_pct": 10.0 * n}
+        return {"expert": src | {"hash": tag}, "wander": src | {"min_ray_next": np.ones(n)}, "hash": tag,
+                "info": {"expert": info, "wander": info, "from_cache": True, "collect_wall_s": 1.0}}
+    a, b = part(4, 0, "a"), part(6, 0, "b")
+    m = NP.merge_data([a, b], [0, 3])
+    assert m["expert"]["states"].shape == (10, 14) and m["wander"]["min_ray_next"].shape == (10,)
+    assert m["expert"]["episode"].tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]  # the second world's ids follow the first's
+    assert m["expert"]["sim_seconds"] == pytest.approx(1.0)
+    assert m["info"]["expert"]["samples"] == 10 and m["info"]["expert"]["collision_pct"] == pytest.approx(52.0)
+    assert m["info"]["train_world_seeds"] == [0, 3] and m["hash"] != NP.merge_data([b, a], [3, 0])["hash"]
+    assert NP.merge_data([a], [0]) is a
+
+
 def test_around_domain_boxes() -> None:
     from sarpdsl.language.spec import load_spec
 
