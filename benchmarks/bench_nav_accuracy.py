@@ -47,7 +47,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--eval-seed", type=int, default=4242)
-    ap.add_argument("--fractions", type=float, nargs="+", default=[0.02, 1.0])
+    ap.add_argument("--fractions", type=float, nargs="+", default=[0.01, 0.03, 0.1, 1.0])
     ap.add_argument("--per-level", type=int, default=5)
     ap.add_argument("--test-frac", type=float, default=0.2)
     ap.add_argument("--method", default="sarp_lagrangian")
@@ -93,7 +93,7 @@ def main() -> int:
             runs.append({
                 "fraction": frac, "replicate": k, "n_train": int(x.shape[0]), "wander_episodes": n_sub,
                 "accuracy": acc["accuracy"], "balanced_accuracy": acc["balanced_accuracy"], "test": acc,
-                "GR": row["GR"], "E": row["E"], "contact_pct": row["contact_pct"],
+                "GR": row["GR"], "E": row["E"], "contact_pct": row["contact_pct"], "timeout_pct": row["timeout_pct"],
                 "repair_stop_reason": rinfo["repair"]["stop_reason"], "repair_safe": rinfo["repair"]["safe_on_repair_set"],
                 "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
             })
