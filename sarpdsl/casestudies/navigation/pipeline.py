@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from sarpdsl.casestudies.harness import progress as progress_line
-from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, N_RAYS, OBS_DIM, V_MAX, BatchNav
+from sarpdsl.casestudies.navigation.env import COLLISION_RANGE, N_RAYS, OBS_DIM, V_MAX, W_MAX, BatchNav
 from sarpdsl.casestudies.navigation.models import (
     classification_metrics,
     predictor_inputs,
@@ -57,6 +57,7 @@ __all__ = [
     "spec_path",
     "collision_labels",
     "train_models",
+    "feasible_states",
     "repair_method",
     "evaluate_policy",
     "certify_policy",
@@ -149,6 +150,7 @@ def train_models(data: dict[str, Any], settings: NavSettings, seed: int, *, cach
     exp, wan = data["expert"], data["wander"]
     key = _key({"v": _CACHE_VERSION, "seed": seed, "policy_fit": settings.policy_fit.to_json(),
                 "predictor_fit": settings.predictor_fit.to_json(), "label_k": settings.label_k,
+                "label_kind": settings.label_kind,
                 "data": data["hash"], "torch": torch.__version__})
     if cache_dir is not None:
         paths = [cache_dir / f"{n}_{key}.sarpmodel" for n in ("policy", "predictor")]
@@ -175,8 +177,12 @@ def train_models(data: dict[str, Any], settings: NavSettings, seed: int, *, cach
         "policy_training": pol_info,
         "predictor_training": pred_info,
         "collision_label": {
-            "definition": f"1 if some ray reads below {COLLISION_DISTANCE} m at any of the next {settings.label_k} "
-                          "control steps t+1..t+k of the same episode (k = 1: at t+1)",
+            "definition": (f"1 if holding the commanded (v, w) for {settings.label_k} control steps from s_t would bring "
+                           f"some ray below {COLLISION_DISTANCE} m or the robot into contact (counterfactual kinematic "
+                           "rollout in the exact geometry)" if settings.label_kind == "hold_k" else
+                           f"1 if some ray reads below {COLLISION_DISTANCE} m at any of the next {settings.label_k} "
+                           "control steps t+1..t+k of the same episode (k = 1: at t+1)"),
+            "kind": settings.label_kind,
             "k": settings.label_k,
             "positive_pct": {"wander": 100 * float(np.mean(y_w)), "expert": 100 * float(np.mean(y_e))},
         },
@@ -285,6 +291,42 @@ def _repair_summary(res: Any) -> dict[str, Any]:
     }
 
 
+def action_grid(n_v: int = 11, n_w: int = 21) -> np.ndarray:
+    """(n_v * n_w, 2) actions on a regular grid of the action box, v in [0, V_MAX], w in [-W_MAX, W_MAX]."""
+    vv, ww = np.meshgrid(np.linspace(0.0, V_MAX, n_v), np.linspace(-W_MAX, W_MAX, n_w), indexing="ij")
+    return np.stack([vv.reshape(-1), ww.reshape(-1)], axis=1)
+
+
+@torch.no_grad()
+def feasible_states(predictor: nn.Module, states: np.ndarray, threshold: float, grid: np.ndarray | None = None,
+                    chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """Which states (N, 14) admit an action in the action box that the predictor rates safe.
+
+    For every state the smallest p_collision over the actions of ``grid`` (G, 2) (default
+    `action_grid`, 11 x 21). -> (mask (N,) bool: that minimum <= ``threshold``, the minima (N,)).
+    A state outside the mask cannot satisfy ``collision <= threshold`` with any grid action: a
+    repair set that keeps it drives the policy towards the predictor's least-bad action there
+    (for this predictor: stop, v <= 0) with a weight that grows with mu, and the policy carries
+    that stop into nearby states where the original action was safe.
+    """
+    g = torch.from_numpy(np.asarray(action_grid() if grid is None else grid, dtype=np.float32))
+    s_all = np.asarray(states, dtype=np.float32)
+    out = np.empty(s_all.shape[0], dtype=np.float64)
+    for i in range(0, s_all.shape[0], chunk):
+        s = torch.from_numpy(s_all[i:i + chunk])
+        x = torch.cat([s[:, None, :].expand(-1, g.shape[0], -1), g[None].expand(s.shape[0], -1, -1)], dim=2)
+        p = predictor(x.reshape(-1, x.shape[-1]))[:, 1].reshape(s.shape[0], g.shape[0])
+        out[i:i + chunk] = p.min(dim=1).values.double().numpy()
+    return out <= threshold, out
+
+
+def _collision_threshold(spec: Any) -> float:
+    for c in spec.constraints:
+        if c.name == "collision_risk":
+            return float(c.bound)
+    raise DataError(f"{spec.path}: no constraint named collision_risk")
+
+
 def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: nn.Module, expert: dict[str, Any],
                   settings: NavSettings, seed: int, *, onpolicy: np.ndarray | None = None, cache_dir: Path | None = None,
                   progress: bool = False) -> tuple[nn.Sequential, dict[str, Any]]:
@@ -311,6 +353,13 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
             raise DataError(f"{name}: repair_set 'expert+onpolicy' needs the on-policy states")
         states = np.concatenate([states, np.asarray(onpolicy, dtype=np.float64)])
         n_onpolicy = int(onpolicy.shape[0])
+    n_expert = int(expert["states"].shape[0])
+    dropped = {"expert": 0, "onpolicy": 0}
+    if ms.drop_infeasible:
+        keep, _pmin = feasible_states(predictor, states, _collision_threshold(spec))
+        dropped = {"expert": int((~keep[:n_expert]).sum()), "onpolicy": int((~keep[n_expert:]).sum())}
+        n_onpolicy -= dropped["onpolicy"]
+        states = states[keep]
     data = {"states": states}  # no expert actions: bc_weight is 0, repair stays close to the original policy
     kwargs: dict[str, Any] = dict(ms.repair)
     if kwargs.get("augment", "none") != "none":
@@ -319,7 +368,7 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
         kwargs["eps"] = eps
     key = _key({"v": _CACHE_VERSION, "name": name, "settings": ms.to_json(), "seed": seed,
                 "policy": model_hash(policy), "predictor": model_hash(predictor), "data": expert["hash"],
-                "onpolicy": _hash_arrays(states) if n_onpolicy else None,
+                "onpolicy": _hash_arrays(states) if n_onpolicy or ms.drop_infeasible else None,
                 "certify": [settings.certify_states, settings.noise_eps_ray, settings.goal_eps, settings.certify_time]})
     pol_path = info_path = None
     if cache_dir is not None:
@@ -331,9 +380,10 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
                 cached["from_cache"] = True
                 return from_disk, cached
     t0 = _timed()
-    n = expert["states"].shape[0]
+    n = states.shape[0]
     repaired: nn.Sequential
     info: dict[str, Any] = {"spec": ms.spec, "method": ms.method, "n_repair_states": int(n),
+                            "n_onpolicy_states": n_onpolicy, "dropped_infeasible": dropped,
                             "settings": ms.to_json(), "from_cache": False}
     if ms.loop_rounds > 1:
         cert_idx = _subsample(n, settings.certify_states)
@@ -453,11 +503,43 @@ def _quantiles(x: np.ndarray) -> dict[str, float | None]:
             "max": float(qs[5]), "mean": float(x.mean())}
 
 
-def table_row(roll: dict[str, Any], st_hours: float) -> dict[str, Any]:
-    """The Table I analogue of one policy: GR, E (%), ST_h, plus counts and velocity / min-scan digests."""
+STALL_WINDOW = 100  # control steps (10 s)
+STALL_DISTANCE = 0.05  # m
+
+
+def stalled_robots(roll: dict[str, Any]) -> np.ndarray:
+    """(n,) bool: the robot timed out (no goal, no contact) and moved less than `STALL_DISTANCE` m
+    over its last `STALL_WINDOW` steps (it stands still; the other timeouts keep moving, e.g. circle)."""
+    timeout = ~roll["reached"] & ~roll["contact_end"]
+    out = np.zeros(len(timeout), dtype=bool)
+    for i in np.flatnonzero(timeout):
+        path = roll["paths"][i]
+        if len(path) > STALL_WINDOW:
+            out[i] = float(np.max(np.linalg.norm(path[-STALL_WINDOW:] - path[-1], axis=1))) < STALL_DISTANCE
+    return out
+
+
+def _last_states(roll: dict[str, Any], robots: np.ndarray) -> np.ndarray:
+    return np.stack([roll["states"][np.flatnonzero(roll["robot"] == i)[-1]] for i in robots]) if robots.size else \
+        np.zeros((0, STATE_DIM))
+
+
+def table_row(roll: dict[str, Any], st_hours: float, reference: nn.Module | None = None) -> dict[str, Any]:
+    """The Table I analogue of one policy: GR, E (%), ST_h, plus counts and velocity / min-scan digests.
+
+    ``reference`` (the original policy): for the robots that stall, whether it would command
+    v >= 0.1 m/s at the stalled state (the stop is the repair's) or not (the original stops there too).
+    """
     n = len(roll["reached"])
     m = int(roll["collision"].size)
     v = np.clip(roll["actions"][:, 0], 0.0, V_MAX) if m else np.zeros(0)
+    stalled = stalled_robots(roll) if n else np.zeros(0, dtype=bool)
+    stall: dict[str, Any] = {"stalled_pct": 100.0 * float(np.mean(stalled)) if n else None,
+                             "rule": f"timed out and moved < {STALL_DISTANCE} m over the last {STALL_WINDOW} steps"}
+    if reference is not None and n:
+        last = _last_states(roll, np.flatnonzero(stalled))
+        ref_v = _act(reference, last)[:, 0] if last.shape[0] else np.zeros(0)
+        stall["stalled_where_original_moves_pct"] = 100.0 * float(np.sum(ref_v >= 0.1)) / n
     return {
         "GR": 100.0 * float(np.mean(roll["reached"])) if n else None,
         "E": 100.0 * float(np.mean(~roll["collision"])) if m else None,
@@ -469,6 +551,7 @@ def table_row(roll: dict[str, Any], st_hours: float) -> dict[str, Any]:
         "timeout_pct": 100.0 * float(np.mean(~roll["reached"] & ~roll["contact_end"])) if n else None,
         "trajectories_without_collision_pct": 100.0 * float(np.mean([
             not np.any(roll["collision"][roll["robot"] == i]) for i in range(n)])) if n else None,
+        "stall": stall,
         "mean_steps": float(np.mean(roll["steps"])) if n else None,
         "v_max": float(v.max()) if m else None,
         "v_mean": float(v.mean()) if m else None,
@@ -479,11 +562,12 @@ def table_row(roll: dict[str, Any], st_hours: float) -> dict[str, Any]:
 
 
 def evaluate_policy(world: Any, policy: nn.Module, tasks: dict[str, np.ndarray], settings: NavSettings, st_hours: float,
-                    seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Closed-loop evaluation on the test tasks. -> (table row, arrays for the report and certification)."""
+                    seed: int, reference: nn.Module | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Closed-loop evaluation on the test tasks (``reference``: see `table_row`).
+    -> (table row, arrays for the report and certification)."""
     roll = rollout(world, policy, tasks["starts"], tasks["goals"], max_steps=settings.max_steps,
                    noise_std=settings.eval_noise_std, seed=seed)
-    row = table_row(roll, st_hours)
+    row = table_row(roll, st_hours, reference)
     arrays = {
         "paths": roll["paths"],
         "reached": roll["reached"],
@@ -527,8 +611,15 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
     from sarpdsl.casestudies.navigation.expert import collect_expert
     from sarpdsl.casestudies.navigation.wander import collect_wander
 
-    key = _key({"v": _CACHE_VERSION, "world_seed": world.world_seed, "seed": seed, "expert_traj": settings.expert_traj,
-                "wander_hours": settings.wander_hours, "label_k": settings.label_k})
+    if settings.label_kind not in ("within_k", "hold_k"):
+        raise DataError(f"label_kind must be 'within_k' or 'hold_k', got {settings.label_kind!r}")
+    hold = settings.label_kind == "hold_k"
+    kd: dict[str, Any] = {"v": _CACHE_VERSION, "world_seed": world.world_seed, "seed": seed,
+                          "expert_traj": settings.expert_traj, "wander_hours": settings.wander_hours,
+                          "label_k": settings.label_k}
+    if hold:
+        kd["label_kind"] = "hold_k"
+    key = _key(kd)
     path = None if cache_dir is None else cache_dir / f"data_{key}.npz"
     arrays: dict[str, np.ndarray]
     if path is not None and path.is_file():
@@ -540,7 +631,8 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
         progress_line(f"collecting expert demonstrations (2 starts x 6 goals x {settings.expert_traj}) ...", progress)
         ex = collect_expert(world, seed, n_traj=settings.expert_traj)
         progress_line(f"collecting {settings.wander_hours:g} simulated hours of wander data ...", progress)
-        wa = collect_wander(world, seed, hours=settings.wander_hours, k=settings.label_k, progress=progress)
+        wa = collect_wander(world, seed, hours=settings.wander_hours, k=settings.label_k, hold_label=hold,
+                            progress=progress)
         arrays = {
             "expert_states": np.asarray(ex.states, dtype=np.float32),
             "expert_actions": np.asarray(ex.actions, dtype=np.float32),
@@ -556,6 +648,13 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
             "wander_label_k": np.asarray(int(wa.meta.get("k", -1))),
             "collect_wall_s": np.asarray(_since(t0)["wall_s"]),
         }
+        if hold:
+            from sarpdsl.casestudies.navigation.env import RayCaster
+            from sarpdsl.casestudies.navigation.wander import hold_collision
+
+            arrays["wander_hold"] = np.asarray(wa.extra["collision_hold_k"], dtype=bool)
+            arrays["expert_hold"] = hold_collision(RayCaster(world, "numpy"), np.asarray(ex.poses, dtype=np.float64),
+                                                   np.asarray(ex.actions, dtype=np.float64), settings.label_k)
         if path is not None:
             import io
             buf = io.BytesIO()
@@ -566,14 +665,19 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
     e_states, e_ep = arrays["expert_states"].astype(np.float64), arrays["expert_episode"]
     expert: dict[str, Any] = {
         "states": e_states, "actions": arrays["expert_actions"].astype(np.float64), "episode": e_ep,
-        "labels": collision_labels(arrays["expert_min_ray_next"], e_ep, k),
+        "labels": (arrays["expert_hold"].astype(np.int64) if hold
+                   else collision_labels(arrays["expert_min_ray_next"], e_ep, k)),
         "sim_seconds": float(arrays["expert_sim_seconds"]),
     }
     expert["hash"] = _hash_arrays(arrays["expert_states"], arrays["expert_actions"])
     # a wander episode that ends without contact (time limit) leaves the label of its last k - 1
     # samples unknown unless positive: those samples are not used to train the predictor
-    w_labels = collision_labels(arrays["wander_min_ray_next"], arrays["wander_episode"], k)
-    keep = arrays["wander_k_known"] | (w_labels == 1) if k == _collector_k(arrays) else np.ones(w_labels.size, bool)
+    if hold:  # the counterfactual label is always known
+        w_labels = arrays["wander_hold"].astype(np.int64)
+        keep = np.ones(w_labels.size, bool)
+    else:
+        w_labels = collision_labels(arrays["wander_min_ray_next"], arrays["wander_episode"], k)
+        keep = arrays["wander_k_known"] | (w_labels == 1) if k == _collector_k(arrays) else np.ones(w_labels.size, bool)
     wander: dict[str, Any] = {
         "states": arrays["wander_states"][keep].astype(np.float64),
         "actions": arrays["wander_actions"][keep].astype(np.float64),
@@ -597,12 +701,61 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
                                                                        if k != "collect_wall_s"]), "info": info}
 
 
+def merge_data(parts: list[dict[str, Any]], world_seeds: list[int]) -> dict[str, Any]:
+    """`collect_data` outputs of several training worlds as one data set: samples concatenated, episode
+    ids made distinct, simulated time summed; ``info`` holds the totals and each world's own info."""
+    if len(parts) == 1:
+        return parts[0]
+    out: dict[str, Any] = {}
+    for src in ("expert", "wander"):
+        merged: dict[str, Any] = {}
+        offset = 0
+        episodes = []
+        for d in parts:
+            ep = np.asarray(d[src]["episode"])
+            episodes.append(ep - (ep.min() if ep.size else 0) + offset)
+            offset = int(episodes[-1].max()) + 1 if ep.size else offset
+        merged["episode"] = np.concatenate(episodes)
+        for k in parts[0][src]:
+            if k in ("episode", "hash"):
+                continue
+            if k == "sim_seconds":
+                merged[k] = float(sum(d[src][k] for d in parts))
+            else:
+                merged[k] = np.concatenate([d[src][k] for d in parts])
+        out[src] = merged
+    out["expert"]["hash"] = _key([d["expert"]["hash"] for d in parts])
+    out["hash"] = _key([d["hash"] for d in parts])
+    info: dict[str, Any] = {}
+    for src in ("expert", "wander"):
+        per = [d["info"][src] for d in parts]
+        info[src] = {k: sum(x[k] for x in per) for k in per[0] if k != "collision_pct"}
+        n = max(1, info[src]["samples"])
+        info[src]["collision_pct"] = float(sum(x["collision_pct"] * x["samples"] for x in per) / n)
+    info["from_cache"] = all(d["info"]["from_cache"] for d in parts)
+    info["collect_wall_s"] = float(sum(d["info"]["collect_wall_s"] for d in parts))
+    info["train_world_seeds"] = list(world_seeds)
+    info["per_world"] = {str(w): d["info"] for w, d in zip(world_seeds, parts)}
+    out["info"] = info
+    return out
+
+
+def _onpolicy_multi(worlds: list[Any], policy: nn.Module, settings: NavSettings,
+                    seed: int) -> tuple[np.ndarray, dict[str, Any]]:
+    """`onpolicy_states` in each training world, ``settings.onpolicy_tasks`` split evenly between them."""
+    if len(worlds) == 1:
+        return onpolicy_states(worlds[0], policy, settings, seed)
+    per = dataclasses.replace(settings, onpolicy_tasks=-(-settings.onpolicy_tasks // len(worlds)))
+    got = [onpolicy_states(w, policy, per, seed) for w in worlds]
+    return np.concatenate([g[0] for g in got]), {str(w.world_seed): g[1] for w, g in zip(worlds, got)}
+
+
 # --------------------------------------------------------------------------------------------
 # the demo
 
 
 def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world_seed: int = 0,
-             train_world_seed: int = 0, quick: bool = False, settings: NavSettings | None = None,
+             train_world_seed: int | tuple[int, ...] = 0, quick: bool = False, settings: NavSettings | None = None,
              methods: tuple[str, ...] = METHODS, progress: bool = True, baselines: bool = False) -> dict[str, Any]:
     """The whole case study; writes ``report.json``, ``report.html`` and the models into ``out_dir``.
 
@@ -610,8 +763,10 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     evaluation's sensor noise); ``world_seed``: the clutter layout the test trajectories run in
     (0 = canonical; another seed moves the clutter, a generalisation test); ``train_world_seed``:
     the layout the data are collected in (and the on-policy repair states), default the canonical
-    one. Intermediate results are cached in ``out_dir/.work`` (a rerun with another eval or world
-    seed reuses data, models and repairs). ``baselines``: also train and evaluate short safe-RL baselines
+    one; a tuple of seeds collects the data in each of those layouts and trains on all of them
+    (the on-policy repair tasks are split between them). Intermediate results are cached in
+    ``out_dir/.work`` (a rerun with another eval or world seed reuses data, models and repairs).
+    ``baselines``: also train and evaluate short safe-RL baselines
     (PPO-Lagrangian, DDPG+SL; `saferl.runs.DEMO_CONFIG`, or `QUICK_CONFIG` with ``quick``) on the same test
     tasks (report key ``baselines``); without it the key holds ``benchmarks/results/bench_saferl.json`` when
     present. -> the report dict.
@@ -630,8 +785,11 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     for m in methods:
         if m not in METHODS:
             raise DataError(f"unknown navigation method {m!r}; expected one of {', '.join(METHODS)}")
+    train_seeds = [int(train_world_seed)] if isinstance(train_world_seed, int) else [int(w) for w in train_world_seed]
+    if not train_seeds or len(set(train_seeds)) != len(train_seeds):
+        raise DataError(f"train world seeds must be distinct and at least one, got {train_world_seed}")
     for name, v in (("seed", seed), ("eval_seed", eval_seed), ("world_seed", world_seed),
-                    ("train_world_seed", train_world_seed)):
+                    *(("train_world_seed", w) for w in train_seeds)):
         if int(v) < 0:
             raise DataError(f"{name} must be >= 0, got {v}")
     if eval_seed == TRAIN_TASK_SEED + seed:
@@ -648,11 +806,12 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     torch.set_num_threads(1)
     t_all = _timed()
     timing: dict[str, Any] = {}
-    train_world = build_world(train_world_seed)
-    world = train_world if world_seed == train_world_seed else build_world(world_seed)
+    train_worlds = [build_world(w) for w in train_seeds]
+    train_world = train_worlds[0]
+    world = train_worlds[train_seeds.index(world_seed)] if world_seed in train_seeds else build_world(world_seed)
 
     t = _timed()
-    data = collect_data(train_world, st, seed, cache_dir=work, progress=progress)
+    data = merge_data([collect_data(w, st, seed, cache_dir=work, progress=progress) for w in train_worlds], train_seeds)
     timing["data"] = _since(t) | {"from_cache": data["info"]["from_cache"]}
     t = _timed()
     policy, predictor, model_info = train_models(data, st, seed, cache_dir=work, progress=progress)
@@ -669,7 +828,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
         t = _timed()
         progress_line(f"rolling out the original policy on {st.onpolicy_tasks} training tasks (on-policy repair states) ...",
                   progress)
-        onpolicy, onpolicy_info = onpolicy_states(train_world, policy, st, seed)
+        onpolicy, onpolicy_info = _onpolicy_multi(train_worlds, policy, st, seed)
         timing["onpolicy_states"] = _since(t)
     for m in methods:
         if m == "original":
@@ -689,7 +848,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
         t = _timed()
         progress_line(f"[{m}] closed-loop evaluation on {st.n_test} test trajectories (eval seed {eval_seed}) ...", progress)
         row, arr = evaluate_policy(world, pol, tasks, st, expert_h if m == "original" else expert_h + wander_h,
-                                   seed=eval_seed)
+                                   seed=eval_seed, reference=policy)
         table[m], arrays[m] = row, arr
         timing[f"evaluate_{m}"] = _since(t)
         progress_line(f"[{m}] GR {row['GR']:.1f}%  E {row['E']:.2f}%", progress)
@@ -750,10 +909,12 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     timing["total"] = _since(t_all)
     timing["load_avg"] = list(__import__("os").getloadavg())
     config = {
-        "seed": seed, "eval_seed": eval_seed, "world_seed": world_seed, "train_world_seed": train_world_seed,
+        "seed": seed, "eval_seed": eval_seed, "world_seed": world_seed,
+        "train_world_seed": train_seeds[0] if len(train_seeds) == 1 else train_seeds,
         "quick": quick, "methods": list(methods), "baselines": baselines, "settings": st.to_json(),
         "collision_distance_m": COLLISION_DISTANCE,
-        "world": world.describe(), "train_world": train_world.describe(),
+        "world": world.describe(),
+        "train_world": train_world.describe() if len(train_worlds) == 1 else [w.describe() for w in train_worlds],
     }
     report: dict[str, Any] = {
         "format": REPORT_FORMAT,
