@@ -38,6 +38,7 @@ from torch import nn
 
 from sarpdsl.errors import DataError, RepairError
 from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Layout, Linear, Reduce, SpecIR, TensorDecl
+from sarpdsl.repairing.guard_layer import constraint_rows
 from sarpdsl.repairing.metrics import as_tensor
 from sarpdsl.repairing.penalty import compile_penalty
 
@@ -118,62 +119,21 @@ class ActionPolytope:
         return float(torch.linalg.eigvalsh(gg).max().clamp(min=1e-12))
 
 
-def _reads(e: Expr) -> np.ndarray:
-    idx = [n.index.reshape(-1) for n in e.walk() if isinstance(n, Gather)]
-    return np.unique(np.concatenate(idx)) if idx else np.zeros(0, dtype=np.int64)
-
-
-def _affine_in_action(e: Expr, layout: Layout) -> tuple[np.ndarray, np.ndarray] | None:
-    """An action-only expression of shape (K,) -> (c0 (K,), G (K, Da)) if it is affine in a, else None."""
-    da, off = layout.action.size, layout.action_offset
-    if len(e.shape) != 1:
-        return None
-    x = torch.zeros((da + 1 + 4, layout.joint_dim), dtype=torch.float64)
-    x[1 : da + 1, off : off + da] = torch.eye(da, dtype=torch.float64)
-    g = torch.Generator().manual_seed(1234)
-    x[da + 1 :, off : off + da] = torch.randn((4, da), generator=g, dtype=torch.float64) * 10.0
-    v = e.evaluate(x).reshape(x.shape[0], -1)
-    c0 = v[0]
-    gmat = (v[1 : da + 1] - c0).T  # (K, Da)
-    pred = c0 + x[da + 1 :, off : off + da] @ gmat.T
-    if not torch.allclose(pred, v[da + 1 :], rtol=1e-9, atol=1e-9 * (1.0 + float(v.abs().max()))):
-        return None
-    return c0.numpy(), gmat.numpy()
-
-
 def action_polytope(spec: SpecIR) -> tuple[ActionPolytope, tuple[Constraint, ...]]:
     """Split the spec's repair constraints: the polyhedral action-only ones -> `ActionPolytope`;
     the rest (reading the state or the feature, or not polyhedral) are returned to be penalised."""
     lay = spec.layout
-    lo_a, hi_a = lay.action_offset, lay.action_offset + lay.action.size
     g_rows: list[np.ndarray] = []
     h_rows: list[np.ndarray] = []
     names: list[str] = []
     rest: list[Constraint] = []
     for c in spec.constraints:
-        reads = _reads(c.residual)
-        if reads.size == 0 or reads.min() < lo_a or reads.max() >= hi_a:
+        rows = constraint_rows(c, lay)
+        if rows is None:
             rest.append(c)
             continue
-        aff = _affine_in_action(c.residual, lay)
-        if aff is not None:  # r = c0 + G a <= 0
-            g_rows.append(aff[1])
-            h_rows.append(-aff[0])
-            names.append(c.name)
-            continue
-        inner = None
-        if c.sense == "<=" and isinstance(c.quantity, Abs):  # |u| <= bound - margin
-            inner, lim = _affine_in_action(c.quantity.arg, lay), c.bound - c.margin
-        elif c.sense == "==":  # |q - bound| <= tolerance
-            q = _affine_in_action(c.quantity, lay)
-            inner = None if q is None else (q[0] - c.bound, q[1])
-            lim = c.tolerance
-        if inner is None:
-            rest.append(c)
-            continue
-        u0, um = inner
-        g_rows += [um, -um]
-        h_rows += [lim - u0, lim + u0]
+        g_rows.append(rows[0])
+        h_rows.append(rows[1])
         names.append(c.name)
     da = lay.action.size
     G = np.concatenate(g_rows, 0) if g_rows else np.zeros((0, da))

@@ -176,7 +176,13 @@ def repair_until_certified(
         stop_reason = str(body["stop_reason"])
         finished = bool(body["finished"])
         rng.bit_generator.state = json.loads(body["rng"])
-        last_policy = copy.deepcopy(policy)
+        if repair_options.get("guard_layer"):  # the repaired policy carries the guard layers
+            from sarpdsl.repairing.guard_layer import DEFAULT_GUARD_SLACK, action_guard, guarded_copy
+
+            guard = action_guard(spec, float(repair_options.get("guard_slack", DEFAULT_GUARD_SLACK)))
+            last_policy = guarded_copy(policy, guard)
+        else:
+            last_policy = copy.deepcopy(policy)
         last_policy.load_state_dict(body["policy"])
         cert = Certificate.from_json(json.loads(body["certificate"]))
         result = _Resumed(last_policy, bool(history[-1]["repair_safe"]) if history else False)

@@ -58,6 +58,7 @@ from sarpdsl.networks.compose import check_models, joint_forward
 from sarpdsl.networks.models import model_dtype, model_hash
 from sarpdsl.networks.tracing import as_mlp
 from sarpdsl.repairing.checkpoint import load_checkpoint, save_checkpoint
+from sarpdsl.repairing.guard_layer import DEFAULT_GUARD_SLACK, action_guard, guarded_copy, with_guard
 from sarpdsl.repairing.inputs import (
     eps_vector,
     linear_layers,
@@ -259,6 +260,8 @@ def repair(
     margins: Mapping[str, float] | None = None,
     weights: Mapping[str, float] | None = None,
     targets: Any = None,
+    guard_layer: bool = False,
+    guard_slack: float = DEFAULT_GUARD_SLACK,
     **options: Any,
 ) -> RepairResult:
     """Repair ``policy`` so that every repair-set state satisfies the spec's repair constraints.
@@ -290,6 +293,15 @@ def repair(
     distance term (and the smoothness term) for the rows that are finite; a row of NaN keeps
     π_orig(s_i). Meant for feasibility witnesses at states where π_orig is unsafe
     (`FeasibilityResult.repair_targets`). Metrics still compare with π_orig.
+
+    ``guard_layer=True`` appends the exact guard layer (`sarpdsl.repairing.guard_layer`) for the
+    spec's action-only box and rate constraints to the repaired policy: its actions satisfy those
+    constraints by construction (bounds moved inwards by ``guard_slack · (1 + |bound|)`` against
+    float32 rounding), ``result.policy`` includes the layer (the model to save, run and certify)
+    and the layer's parameters stay fixed; only the policy's own Linear layers are trained
+    (``layers`` indexes those). The distance and smoothness terms compare with the guarded
+    original policy; E, violations_before and the metrics with the original as given.
+    ``config["guard_layer"]`` records which constraints the layer guarantees and its bounds.
     """
     t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
     spec = _as_spec(spec)
@@ -328,6 +340,11 @@ def repair(
         raise RepairError(f"the policy must be an nn.Sequential MLP, got {type(policy).__name__}")
     pen = compile_penalty(spec, default_margin=opts.margin, margins=margins, weights=weights)
     target_t = target_tensor(spec, targets, s)
+    guard = None
+    if guard_layer:
+        if method == "qp":
+            raise RepairError("guard_layer=True is not supported with method='qp' (use method='sarp' or 'penalty')")
+        guard = action_guard(spec, float(guard_slack))
 
     config: dict[str, Any] = {
         "method": method,
@@ -356,6 +373,8 @@ def repair(
         config["weights"] = per_weight
     if target_t is not None:
         config["targets"] = {"rows": int(torch.isfinite(target_t[:, 0]).sum()), "sha256": _hash_tensor(target_t)}
+    if guard is not None:  # only when used, so that existing checkpoints keep their config key
+        config["guard_layer"] = guard.to_json()
 
     if method == "qp":
         if len(set(per_margin.values())) > 1:
@@ -368,8 +387,12 @@ def repair(
         return _repair_qp(spec, policy, predictor, s, a_star, opts, config, seed, qp_options, t_wall0, t_cpu0)
     work = copy.deepcopy(policy)
     lin = linear_layers(work)
-    chosen = select_layers(work, layers)
+    chosen = select_layers(work, layers)  # the policy's own Linear layers (the guard's are appended after)
     config["layers"] = chosen
+    reference: nn.Module = policy
+    if guard is not None:
+        work = with_guard(work, guard)
+        reference = guarded_copy(policy, guard)
     for p in work.parameters():
         p.requires_grad_(False)
     trainable: list[nn.Parameter] = []
@@ -389,7 +412,7 @@ def repair(
         return _run(spec, pen, policy, work, predictor, trainable, s, a_star, opts, config, method, int(seed),
                     bc_weight, augment, eps_vec, int(augment_copies), int(pgd_steps), progress,
                     None if checkpoint is None else Path(checkpoint), resume, callback, t_wall0, t_cpu0,
-                    target_t)
+                    target_t, reference)
     finally:
         if predictor is not None:
             for p, flag in zip(predictor.parameters(), pred_flags):
@@ -445,7 +468,12 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
          a_star: torch.Tensor | None, opts: RepairOptions, config: dict[str, Any], method: str, seed: int,
          bc_weight: float, augment: str, eps: torch.Tensor | None, copies: int, pgd_steps: int,
          progress: bool, ckpt: Path | None, resume: bool, callback: Callable[[dict[str, Any]], None] | None,
-         t_wall0: float, t_cpu0: float, targets: torch.Tensor | None = None) -> RepairResult:
+         t_wall0: float, t_cpu0: float, targets: torch.Tensor | None = None,
+         reference: nn.Module | None = None) -> RepairResult:
+    """``original``: the policy as given (violations_before, metrics); ``reference``: what the
+    distance / smoothness terms and the already-safe check compare with (the guarded original
+    with a guard layer; default ``original``)."""
+    reference = original if reference is None else reference
     n = s.shape[0]
     lay = spec.layout
     weights = pen.weights.to(s.dtype)
@@ -456,7 +484,9 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
     key = _config_key(config, original, predictor, s, a_star)
     with torch.no_grad():
         r0, a0 = _full(spec, pen, original, predictor, s)
-    viol0 = int((~safe_mask(r0, tol)).sum())
+        viol0 = int((~safe_mask(r0, tol)).sum())
+        if reference is not original:  # r0 / a0: what the repair starts from and stays close to
+            r0, a0 = _full(spec, pen, reference, predictor, s)
     if targets is not None:  # witnesses replace π_orig(s) in the distance terms where given
         a0 = torch.where(torch.isfinite(targets), targets, a0)
     smooth_weight = float(config.get("smooth_weight", 0.0))
@@ -470,7 +500,8 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
     start_iter = 0
     elapsed_before = 0.0
     best_state = {k: v.clone() for k, v in work.state_dict().items()}
-    best_key: tuple[float, float, float] = (float(viol0), float((~safe_mask(r0 + stop_margin, tol)).sum()), 0.0)
+    best_key: tuple[float, float, float] = (float((~safe_mask(r0, tol)).sum()),
+                                            float((~safe_mask(r0 + stop_margin, tol)).sum()), 0.0)
     best_iter = 0
     stop_reason = ""
     finished = False
@@ -552,7 +583,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                         if d0 is not None:
                             # keep the plan smooth at the perturbed states too (they shape the policy there)
                             with torch.no_grad():
-                                dp0 = _time_diff(original(sp), lay.action)
+                                dp0 = _time_diff(reference(sp), lay.action)
                             ap = xp[:, lay.action_offset : lay.action_offset + lay.action.size]
                             loss = loss + smooth_weight * ((_time_diff(ap, lay.action) - dp0) ** 2).sum(dim=1).mean()
                         v = torch.cat([v, vp], dim=0)

@@ -3,7 +3,8 @@
 Writes ``DIR/policy.sarpmodel`` (the repaired policy, safe format), ``DIR/repair.html`` and,
 last, ``DIR/repair.json``; each atomically. ``--eval FILE`` also scores the repair on a held-out
 split (same file format as ``--data``). ``DIR/checkpoint.sarpckpt`` is updated after every
-outer iteration; ``--resume`` continues from it. Exit status: 0 when the SafetyCheck passed,
+outer iteration; ``--resume`` continues from it. ``--guard-layer`` appends the exact guard layer
+(`sarpdsl.repairing.guard_layer`) to the saved policy. Exit status: 0 when the SafetyCheck passed,
 1 when it did not, 130 when interrupted (the best result so far is still written), 2 on errors.
 
 ``--until-certified`` runs the repair-certify loop (`repair_until_certified`): repair, certify
@@ -62,6 +63,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--targets", metavar="T.npy",
                    help="(N, Da) actions replacing pi_orig(s) in the distance term; NaN rows keep pi_orig(s) "
                         "(e.g. the witnesses of `sarp feasible`)")
+    p.add_argument("--guard-layer", action="store_true",
+                   help="append the exact guard layer: the repaired policy's actions satisfy the spec's action-only "
+                        "box and rate constraints by construction (saved with the policy)")
+    p.add_argument("--guard-slack", type=float, default=None, metavar="FLOAT",
+                   help="with --guard-layer: move each bound inwards by FLOAT x (1 + |bound|) (default 1e-3)")
     lp = p.add_argument_group("repair-certify loop")
     lp.add_argument("--until-certified", action="store_true",
                     help="repair, certify, add the counterexamples, repeat (see --rounds, --certify-time)")
@@ -137,6 +143,14 @@ def run(args: argparse.Namespace) -> int:
         per_constraint["weights"] = _pairs(args.constraint_weight, "--constraint-weight")
     if args.targets:
         per_constraint["targets"] = load_data(args.targets)["states"]  # a plain (N, Da) .npy array
+    if args.guard_layer:
+        per_constraint["guard_layer"] = True
+        if args.guard_slack is not None:
+            per_constraint["guard_slack"] = args.guard_slack
+    elif args.guard_slack is not None:
+        from sarpdsl.errors import RepairError
+
+        raise RepairError("--guard-slack needs --guard-layer")
     loop = None
     if args.until_certified:
         loop = _run_loop(args, spec, policy, predictor, repair_data, out, options, per_constraint)

@@ -1,0 +1,413 @@
+"""An exact guard layer: fixed ReLU + Linear layers that make a policy's actions satisfy the spec's
+action-only box and rate constraints *by construction*.
+
+For every time series ``a[1..T]`` of the action (its declared time axis; one series per index of
+the other axes) with box bounds ``lo <= a_t <= hi`` (the same along the series) and step limits
+``-down_t <= a_{t+1} - a_t <= up_t``, the layer computes, in real arithmetic exactly,
+
+    b_1 = clip(a_1, lo, hi),  d_t = clip(a_{t+1} - a_t, -down_t, up_t),
+    b_{t+1} = b_1 + d_1 + ... + d_t,  a'_t = clip(b_t, lo, hi).
+
+``clip`` is monotone and 1-Lipschitz, so the final box clip keeps every step inside its limits
+(b's steps are), and ``a' = a`` whenever ``a`` already satisfies the guards (every clip is then the
+identity). Each clip is two ReLU layers: ``clip(x, l, h) = h - relu((h - l) - relu(x - l))``
+(with one bound: ``l + relu(x - l)`` or ``h - relu(h - x)``; with none: ``relu(x) - relu(-x)``),
+which rounds only at the scale of the bounds, not of ``x``: a huge policy output gives exactly
+``h``. The layers are appended to the policy's ``nn.Sequential``: the guarded policy is an
+ordinary MLP, so certification (CROWN / alpha / MILP, the float32 budget), saving and ONNX export
+treat it like any other (the model that runs is the model certified). Without any box bound the
+final clip is left out, so that a rate property depends only on the step clips.
+
+Which constraints it covers: the repair constraints that read only the action and whose every
+row is a box bound on one entry or a bound on one step ``a_{t+1} - a_t`` along the time axis
+(``lo <= a <= hi``, ``|Δa| <= r``, ``Δa <= r``); a rate-limited series must have the same box
+bounds at every step (else the final clip could break the rate). Other action constraints (sums,
+non-consecutive entries, ...) stay with the repair penalty (`ActionGuard.not_covered`).
+
+``slack``: every bound is moved inwards by ``slack · (1 + |bound|)`` so that float32 rounding
+(of order 1e-7 of the bounds' scale per layer) cannot push a guarded action out of the spec.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from sarpdsl.errors import RepairError
+from sarpdsl.ir import Abs, Constraint, Expr, Gather, Layout, SpecIR
+
+__all__ = ["ActionGuard", "DEFAULT_GUARD_SLACK", "action_guard", "constraint_rows", "guard_layers", "with_guard", "guarded_copy",
+           "GUARD_LINEAR_LAYERS"]
+
+DEFAULT_GUARD_SLACK = 1e-3
+GUARD_LINEAR_LAYERS = (3, 5)  # Linear layers the guard appends: without / with a box bound
+
+
+def _reads(e: Expr) -> np.ndarray:
+    idx = [n.index.reshape(-1) for n in e.walk() if isinstance(n, Gather)]
+    return np.unique(np.concatenate(idx)) if idx else np.zeros(0, dtype=np.int64)
+
+
+def _affine_in_action(e: Expr, layout: Layout) -> tuple[np.ndarray, np.ndarray] | None:
+    """An action-only expression of shape (K,) -> (c0 (K,), G (K, Da)) if it is affine in a, else None."""
+    da, off = layout.action.size, layout.action_offset
+    if len(e.shape) != 1:
+        return None
+    x = torch.zeros((da + 1 + 4, layout.joint_dim), dtype=torch.float64)
+    x[1 : da + 1, off : off + da] = torch.eye(da, dtype=torch.float64)
+    g = torch.Generator().manual_seed(1234)
+    x[da + 1 :, off : off + da] = torch.randn((4, da), generator=g, dtype=torch.float64) * 10.0
+    v = e.evaluate(x).reshape(x.shape[0], -1)
+    c0 = v[0]
+    gmat = (v[1 : da + 1] - c0).T  # (K, Da)
+    pred = c0 + x[da + 1 :, off : off + da] @ gmat.T
+    if not torch.allclose(pred, v[da + 1 :], rtol=1e-9, atol=1e-9 * (1.0 + float(v.abs().max()))):
+        return None
+    return c0.numpy(), gmat.numpy()
+
+
+def constraint_rows(c: Constraint, layout: Layout) -> tuple[np.ndarray, np.ndarray] | None:
+    """A repair constraint as polyhedral rows on the flat action, ``G a <= h`` (G (M, Da), h (M,)),
+    if it reads only the action and is affine (``r = c0 + G a <= 0``), an absolute value of an
+    affine term (``|u| <= bound - margin``) or an equality (``|q - bound| <= tolerance``); else None."""
+    lo_a, hi_a = layout.action_offset, layout.action_offset + layout.action.size
+    reads = _reads(c.residual)
+    if reads.size == 0 or reads.min() < lo_a or reads.max() >= hi_a:
+        return None
+    aff = _affine_in_action(c.residual, layout)
+    if aff is not None:
+        return aff[1], -aff[0]
+    inner = None
+    lim = 0.0
+    if c.sense == "<=" and isinstance(c.quantity, Abs):
+        inner, lim = _affine_in_action(c.quantity.arg, layout), c.bound - c.margin
+    elif c.sense == "==":
+        q = _affine_in_action(c.quantity, layout)
+        inner = None if q is None else (q[0] - c.bound, q[1])
+        lim = c.tolerance
+    if inner is None:
+        return None
+    u0, um = inner
+    return np.concatenate([um, -um], 0), np.concatenate([lim - u0, lim + u0], 0)
+
+
+@dataclass(frozen=True, eq=False)
+class ActionGuard:
+    """What the guard layer enforces on the flat action (Da,), bounds already moved inwards by the slack.
+
+    ``lower``/``upper`` (Da,): box bounds (±inf where none); ``chains`` (S, T): flat action indices
+    of each time series, oldest first (empty (0, 0) without a time axis); ``step_down``/``step_up``
+    (S, T-1): ``-step_down <= a_{t+1} - a_t <= step_up`` (inf where none); ``names``: the constraints
+    it guarantees; ``not_covered``: the action-only constraints it cannot enforce exactly (left to
+    the repair penalty); ``slack``: the inward slack factor; ``spec_bounds``: (lower, upper,
+    step_down, step_up) as the spec states them (before the slack).
+    """
+
+    lower: np.ndarray
+    upper: np.ndarray
+    chains: np.ndarray
+    step_down: np.ndarray
+    step_up: np.ndarray
+    names: tuple[str, ...]
+    not_covered: tuple[str, ...]
+    slack: float
+    spec_bounds: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+    @property
+    def size(self) -> int:
+        return int(self.lower.shape[0])
+
+    @property
+    def has_box(self) -> bool:
+        return bool(np.any(np.isfinite(self.lower)) or np.any(np.isfinite(self.upper)))
+
+    @property
+    def has_rate(self) -> bool:
+        return bool(np.any(np.isfinite(self.step_down)) or np.any(np.isfinite(self.step_up)))
+
+    @property
+    def empty(self) -> bool:
+        return not (self.has_box or self.has_rate)
+
+    def inside(self, a: np.ndarray | torch.Tensor, tol: float = 0.0, *, spec: bool = True) -> np.ndarray:
+        """a (N, Da) -> (N,) bool: every box bound and step limit holds within ``tol``, as the spec
+        states them (``spec=False``: the layer's bounds, moved inwards by the slack)."""
+        lo, hi, dn, up = self.spec_bounds if spec else (self.lower, self.upper, self.step_down, self.step_up)
+        x = np.asarray(a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else a, dtype=np.float64)
+        ok = np.all((x >= lo - tol) & (x <= hi + tol), axis=1)
+        if self.chains.size:
+            d = np.diff(x[:, self.chains], axis=2)  # (N, S, T-1)
+            ok &= np.all((d >= -dn - tol) & (d <= up + tol), axis=(1, 2))
+        return ok
+
+    def to_json(self) -> dict[str, Any]:
+        def fin(v: np.ndarray) -> list[float | None]:
+            return [float(x) if math.isfinite(x) else None for x in np.asarray(v, dtype=np.float64).reshape(-1)]
+
+        return {"constraints": list(self.names), "not_covered": list(self.not_covered), "slack": self.slack,
+                "lower": fin(self.lower), "upper": fin(self.upper), "step_down": fin(self.step_down),
+                "step_up": fin(self.step_up), "linear_layers_added": GUARD_LINEAR_LAYERS[int(self.has_box)]}
+
+
+def _chains(layout: Layout) -> np.ndarray:
+    decl = layout.action
+    if decl.time_axis is None:
+        return np.zeros((0, 0), dtype=np.int64)
+    ax = decl.axes.index(decl.time_axis)
+    idx = np.moveaxis(np.arange(decl.size).reshape(decl.sizes), ax, -1)
+    return idx.reshape(-1, decl.sizes[ax])
+
+
+def _inward(v: np.ndarray, slack: float, sign: float) -> np.ndarray:
+    """Move finite bounds inwards: sign +1 raises (a lower bound), -1 lowers (an upper bound)."""
+    out = v.astype(np.float64).copy()
+    fin = np.isfinite(out)
+    out[fin] = out[fin] + sign * slack * (1.0 + np.abs(out[fin]))
+    return out
+
+
+def action_guard(spec: SpecIR, slack: float = DEFAULT_GUARD_SLACK, *, names: Any = None) -> ActionGuard:
+    """The `ActionGuard` of ``spec``'s exactly projectable action constraints (see the module docstring).
+
+    ``names``: only these constraints (declaration or full names; default: every projectable one).
+    Raises `RepairError` if a named constraint is not projectable, or no constraint is.
+    """
+    if not (math.isfinite(slack) and 0.0 <= slack < 0.1):
+        raise RepairError(f"guard slack must be in [0, 0.1), got {slack!r}")
+    lay = spec.layout
+    da = lay.action.size
+    chains = _chains(lay)
+    nxt = np.full(da, -1, dtype=np.int64)
+    step_of: dict[int, tuple[int, int]] = {}
+    for s_i, ch in enumerate(chains):
+        for t in range(ch.size - 1):
+            nxt[ch[t]] = ch[t + 1]
+            step_of[int(ch[t])] = (s_i, t)
+    lower, upper = np.full(da, -np.inf), np.full(da, np.inf)
+    n_steps = max(chains.shape[1] - 1, 0)
+    down, up = np.full((chains.shape[0], n_steps), np.inf), np.full((chains.shape[0], n_steps), np.inf)
+    wanted = None if names is None else {str(n) for n in ([names] if isinstance(names, str) else names)}
+    covered: list[str] = []
+    not_covered: list[str] = []
+    for c in spec.constraints:
+        base = c.name.split(".", 1)[0]
+        if wanted is not None and c.name not in wanted and base not in wanted:
+            continue
+        rows = constraint_rows(c, lay)
+        if rows is None:
+            if wanted is not None:
+                raise RepairError(f"guard layer: constraint {c.name!r} does not read only the action, or is not "
+                                  "polyhedral; it cannot be projected exactly")
+            continue
+        plan: list[tuple[str, int, float]] = []  # (kind, index, limit)
+        ok = True
+        for gi, hi in zip(*rows):
+            nz = np.flatnonzero(np.abs(gi) > 1e-12)
+            if nz.size == 0:
+                if hi < 0:
+                    raise RepairError(f"constraint {c.name!r} can never hold (a row 0 <= {hi:g})")
+                continue
+            if nz.size == 1:
+                j = int(nz[0])
+                plan.append(("upper" if gi[j] > 0 else "lower", j, hi / gi[j]))
+                continue
+            if nz.size == 2 and math.isclose(gi[nz[0]], -gi[nz[1]], rel_tol=1e-9):
+                p, q = int(nz[0]), int(nz[1])
+                if nxt[q] == p:
+                    p, q = q, p
+                if nxt[p] == q:  # g_q (a_q - a_p) <= h
+                    g = gi[q]
+                    plan.append(("up" if g > 0 else "down", p, hi / abs(g)))
+                    continue
+            ok = False
+            break
+        if not ok:
+            if wanted is not None:
+                raise RepairError(f"guard layer: constraint {c.name!r} is not a box bound or a limit on consecutive "
+                                  "steps along the action's time axis; it cannot be projected exactly")
+            not_covered.append(c.name)
+            continue
+        for kind, j, lim in plan:
+            if kind == "upper":
+                upper[j] = min(upper[j], lim)
+            elif kind == "lower":
+                lower[j] = max(lower[j], lim)
+            else:
+                s_i, t = step_of[j]
+                arr = up if kind == "up" else down
+                arr[s_i, t] = min(arr[s_i, t], lim)
+        covered.append(c.name)
+    if not covered:
+        raise RepairError("guard layer: the spec has no action-only box or rate constraint to enforce exactly")
+    if np.any(lower > upper):
+        raise RepairError("guard layer: the spec's action box is empty (a lower bound above an upper bound)")
+    if np.any(-down > up):
+        raise RepairError("guard layer: the spec's step limits are contradictory (-down > up)")
+    for s_i, ch in enumerate(chains):
+        rated = bool(np.any(np.isfinite(down[s_i])) or np.any(np.isfinite(up[s_i])))
+        if rated and (np.unique(lower[ch]).size > 1 or np.unique(upper[ch]).size > 1):
+            raise RepairError("guard layer: a rate-limited action series has box bounds that change along the time "
+                              "axis; the guard layer needs the same bounds at every step")
+    lo_s, hi_s = _shrink(lower, upper, slack)
+    dn_s, up_s = _shrink(-down, up, slack)  # steps: -down <= d <= up
+    return ActionGuard(lower=lo_s, upper=hi_s, chains=chains, step_down=-dn_s, step_up=up_s, names=tuple(covered),
+                       not_covered=tuple(not_covered), slack=float(slack), spec_bounds=(lower, upper, down, up))
+
+
+def _shrink(lo: np.ndarray, hi: np.ndarray, slack: float) -> tuple[np.ndarray, np.ndarray]:
+    """Both bounds moved inwards by the slack; an interval narrower than that becomes its midpoint."""
+    lo_s, hi_s = _inward(lo, slack, 1.0), _inward(hi, slack, -1.0)
+    narrow = lo_s > hi_s  # only where both are finite
+    if np.any(narrow):
+        m = 0.5 * (lo[narrow] + hi[narrow])
+        lo_s[narrow], hi_s[narrow] = m, m
+    return lo_s, hi_s
+
+
+# ----------------------------------------------------------------------------- the layers
+
+
+class _Clips:
+    """Builds a clip gadget per scalar: two ReLU layers and a linear read-out (float64 matrices).
+
+    Stage-1 units are rows of ``W1 x + b1``; stage-2 units are ``W2 s1 + b2`` (after ReLU); the
+    clipped value of gadget k is ``c_k + R_k · s2``.
+    """
+
+    def __init__(self, n_in: int) -> None:
+        self.n_in = n_in
+        self.w1: list[np.ndarray] = []
+        self.b1: list[float] = []
+        self.s2: list[tuple[dict[int, float], float]] = []  # stage-2 unit: ({stage-1 unit: coeff}, bias)
+        self.out: list[tuple[float, dict[int, float]]] = []  # read-out: (constant, {stage-2 unit: coeff})
+
+    def add(self, w: np.ndarray, lo: float, hi: float) -> int:
+        """A gadget clip(w · x, lo, hi); -> its index."""
+        def s1(row: np.ndarray, bias: float) -> int:
+            self.w1.append(row)
+            self.b1.append(bias)
+            return len(self.w1) - 1
+
+        def s2(coef: dict[int, float], bias: float) -> int:
+            self.s2.append((coef, bias))
+            return len(self.s2) - 1
+
+        if math.isfinite(lo) and math.isfinite(hi):
+            u = s1(w, -lo)  # relu(x - lo)
+            v = s2({u: -1.0}, hi - lo)  # relu(hi - lo - u)
+            self.out.append((hi, {v: -1.0}))
+        elif math.isfinite(lo):
+            u = s1(w, -lo)
+            self.out.append((lo, {s2({u: 1.0}, 0.0): 1.0}))
+        elif math.isfinite(hi):
+            u = s1(-w, hi)
+            self.out.append((hi, {s2({u: 1.0}, 0.0): -1.0}))
+        else:
+            p, n = s1(w, 0.0), s1(-w, 0.0)
+            self.out.append((0.0, {s2({p: 1.0}, 0.0): 1.0, s2({n: 1.0}, 0.0): -1.0}))
+        return len(self.out) - 1
+
+    def layers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """-> (W1, b1, W2, b2, R, c): x -> relu(W1 x + b1) -> relu(W2 . + b2) -> R . + c."""
+        w1 = np.stack(self.w1) if self.w1 else np.zeros((0, self.n_in))
+        b1 = np.asarray(self.b1, dtype=np.float64)
+        w2 = np.zeros((len(self.s2), len(self.w1)))
+        b2 = np.zeros(len(self.s2))
+        for k, (coef, bias) in enumerate(self.s2):
+            for j, v in coef.items():
+                w2[k, j] = v
+            b2[k] = bias
+        r = np.zeros((len(self.out), len(self.s2)))
+        c = np.zeros(len(self.out))
+        for k, (const, coef) in enumerate(self.out):
+            c[k] = const
+            for j, v in coef.items():
+                r[k, j] = v
+        return w1, b1, w2, b2, r, c
+
+
+def _linear(w: np.ndarray, b: np.ndarray, dtype: torch.dtype) -> nn.Linear:
+    lin = nn.Linear(w.shape[1], w.shape[0], dtype=dtype)
+    with torch.no_grad():
+        lin.weight.copy_(torch.from_numpy(w))
+        lin.bias.copy_(torch.from_numpy(b))
+    for p in lin.parameters():
+        p.requires_grad_(False)
+    return lin
+
+
+def guard_layers(guard: ActionGuard, dtype: torch.dtype = torch.float32) -> list[nn.Module]:
+    """The guard as layers ``[Linear, ReLU, Linear, ReLU, Linear(, ReLU, Linear, ReLU, Linear)]``
+    mapping actions (N, Da) -> guarded actions (N, Da); parameters frozen (requires_grad False)."""
+    da = guard.size
+    eye = np.eye(da)
+    stage_a = _Clips(da)
+    value_of: dict[int, tuple[str, int]] = {}  # action index -> ("base", gadget) for non-step entries
+    step_gadget: dict[tuple[int, int], int] = {}
+    rated_chain = np.array([bool(np.any(np.isfinite(guard.step_down[s_i])) or np.any(np.isfinite(guard.step_up[s_i])))
+                            for s_i in range(guard.chains.shape[0])], dtype=bool)
+    in_rated = {int(j): (s_i, t) for s_i, ch in enumerate(guard.chains) if rated_chain[s_i] for t, j in enumerate(ch)}
+    for j in range(da):
+        pos = in_rated.get(j)
+        if pos is None or pos[1] == 0:  # a chain head or an entry outside any rate-limited series
+            value_of[j] = ("base", stage_a.add(eye[j], float(guard.lower[j]), float(guard.upper[j])))
+    for s_i, ch in enumerate(guard.chains):
+        if not rated_chain[s_i]:
+            continue
+        for t in range(ch.size - 1):
+            w = eye[ch[t + 1]] - eye[ch[t]]
+            step_gadget[(s_i, t)] = stage_a.add(w, -float(guard.step_down[s_i, t]), float(guard.step_up[s_i, t]))
+    w1, b1, w2, b2, r, c = stage_a.layers()
+    # b (Da) = B r-values + const: heads/plain entries take their own clip, later steps add the clipped steps
+    n_val = r.shape[0]
+    pick = np.zeros((da, n_val))
+    for j in range(da):
+        pos = in_rated.get(j)
+        if pos is None or pos[1] == 0:
+            pick[j, value_of[j][1]] = 1.0
+        else:
+            s_i, t = pos
+            head = int(guard.chains[s_i, 0])
+            pick[j, value_of[head][1]] = 1.0
+            for tau in range(t):
+                pick[j, step_gadget[(s_i, tau)]] = 1.0
+    w3, b3 = pick @ r, pick @ c  # b = w3 s2 + b3
+    layers: list[nn.Module] = [_linear(w1, b1, dtype), nn.ReLU(), _linear(w2, b2, dtype), nn.ReLU()]
+    if not guard.has_box:
+        layers.append(_linear(w3, b3, dtype))
+        return layers
+    stage_b = _Clips(da)
+    for j in range(da):
+        stage_b.add(eye[j], float(guard.lower[j]), float(guard.upper[j]))
+    v1, e1, v2, e2, r2, c2 = stage_b.layers()
+    # fold b = w3 s2 + b3 into stage b's first layer
+    layers += [_linear(v1 @ w3, v1 @ b3 + e1, dtype), nn.ReLU(), _linear(v2, e2, dtype), nn.ReLU(),
+               _linear(r2, c2, dtype)]
+    return layers
+
+
+def with_guard(policy: nn.Module, guard: ActionGuard) -> nn.Sequential:
+    """``policy`` (an nn.Sequential MLP (N, Ds) -> (N, Da)) followed by the guard layers, as one
+    ``nn.Sequential`` in the policy's dtype. The policy's own layers are shared, not copied."""
+    if not isinstance(policy, nn.Sequential):
+        raise RepairError(f"the guard layer needs an nn.Sequential policy, got {type(policy).__name__}")
+    params = list(policy.parameters())
+    dtype = params[0].dtype if params else torch.float32
+    lin = [m for m in policy.modules() if isinstance(m, nn.Linear)]
+    if lin and lin[-1].out_features != guard.size:
+        raise RepairError(f"the policy returns shape (N, {lin[-1].out_features}), but the guard is for actions of "
+                          f"shape (N, {guard.size})")
+    out = nn.Sequential(*list(policy), *guard_layers(guard, dtype))
+    out.train(policy.training)
+    return out
+
+
+def guarded_copy(policy: nn.Module, guard: ActionGuard) -> nn.Sequential:
+    """A deep copy of ``policy`` with the guard layers appended."""
+    return with_guard(copy.deepcopy(policy), guard)

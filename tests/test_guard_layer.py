@@ -1,0 +1,184 @@
+"""The exact guard layer (`sarpdsl.repairing.guard_layer`, ``repair(..., guard_layer=True)``).
+
+* exactness: guarded actions satisfy the spec's box and rate constraints for any policy output
+  (random and huge inputs, float32 and float64), checked with the spec's own residuals;
+* identity on plans that already satisfy the guards;
+* soundness of certification through it: on a small guarded net, CROWN's bound >= the exact MILP
+  maximum >= every dense sample, the exact maximum satisfies the guards, and certify() never says
+  VIOLATED (HOLDS for a rate-only guard; with a box too, the rate bound after the final box clip
+  can stay a little loose, UNKNOWN);
+* repair with the layer: the repaired policy includes it, the layer stays fixed, only the
+  policy's own layers change, and it round-trips through the saved format;
+* the guard covers exactly the projectable constraints and refuses the others.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from sarpdsl.certification import certify
+from sarpdsl.certification.backend import make_backend, preactivation_bounds
+from sarpdsl.certification.compiler import compile_constraints
+from sarpdsl.certification.milp import milp_max_rows
+from sarpdsl.errors import RepairError
+from sarpdsl.language.spec import as_spec
+from sarpdsl.networks.models import load_model, mlp, save_model
+from sarpdsl.repairing.guard_layer import action_guard, guard_layers, with_guard
+from sarpdsl.repairing.penalty import compile_penalty
+from sarpdsl.repairing.sarp import repair
+
+torch.set_num_threads(1)
+
+SPEC = """
+state  x[3]
+action a[t=5]
+constraint a_box: -1 <= a <= 1.5
+constraint a_rate: |Δa| <= 0.3
+constraint a_sum: sum(a) <= 100
+certify box:
+    over x in [-1, 1]
+    ensure a_box, a_rate
+"""
+
+RATE_ONLY = """
+state  x[3]
+action a[t=6]
+constraint a_rate: |Δa| <= 0.25
+certify box:
+    over x in [-1, 1]
+    ensure a_rate
+"""
+
+
+def _residuals(spec, policy, s: torch.Tensor) -> torch.Tensor:
+    pen = compile_penalty(spec)
+    lay = spec.layout
+    with torch.no_grad():
+        x = lay.joint(s, policy(s), None)
+        return pen.residuals(x)
+
+
+def test_guard_covers_box_and_rate_not_sum() -> None:
+    spec = as_spec(SPEC)
+    g = action_guard(spec)
+    assert set(g.names) == {"a_box.1", "a_box.2", "a_rate"}
+    assert g.not_covered == ("a_sum",)
+    assert np.allclose(g.spec_bounds[0], -1.0) and np.allclose(g.spec_bounds[1], 1.5)
+    assert np.allclose(g.spec_bounds[3], 0.3) and np.allclose(g.spec_bounds[2], 0.3)
+    assert np.all(g.lower > -1.0) and np.all(g.upper < 1.5) and np.all(g.step_up < 0.3)  # the inward slack
+    with pytest.raises(RepairError, match="cannot be projected"):
+        action_guard(spec, names=["a_sum"])
+    with pytest.raises(RepairError, match="no action-only box or rate"):
+        action_guard(as_spec("state x[2]\naction a[2]\nconstraint c: x <= a + 1\n"))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("text", [SPEC, RATE_ONLY])
+def test_guarded_actions_always_satisfy_the_guards(dtype: torch.dtype, text: str) -> None:
+    spec = as_spec(text)
+    g = action_guard(spec)
+    torch.manual_seed(0)
+    policy = mlp(3, [32, 32], spec.layout.action.size).to(dtype)
+    gp = with_guard(policy, g)
+    for scale in (1.0, 30.0, 1e3):
+        s = (torch.randn(4000, 3) * scale).to(dtype)
+        raw = policy(s).detach()
+        out = gp(s).detach()
+        assert not bool(g.inside(raw).all())  # the raw policy breaks them, so the test can fail
+        assert bool(g.inside(out).all()), scale
+        r = _residuals(spec, gp, s)
+        sl = [compile_penalty(spec).slices[n] for n in g.names]
+        assert float(torch.cat([r[:, x] for x in sl], 1).max()) <= 0.0
+    if spec.layout.action.size == 5:  # with a box bound even a huge output lands exactly on it
+        huge = torch.nn.Sequential(*guard_layers(g, dtype))(torch.randn(100, 5, dtype=dtype) * 1e7)
+        assert bool(g.inside(huge).all())
+
+
+@pytest.mark.parametrize("text", [SPEC, RATE_ONLY])
+def test_identity_on_plans_inside_the_guards(text: str) -> None:
+    spec = as_spec(text)
+    g = action_guard(spec)
+    layer = torch.nn.Sequential(*guard_layers(g, torch.float64))
+    rng = np.random.default_rng(1)
+    da = spec.layout.action.size
+    lo = np.where(np.isfinite(g.lower), g.lower, -5.0)[0]
+    hi = np.where(np.isfinite(g.upper), g.upper, 5.0)[0]
+    r = float(g.step_up.min())
+    plans = []
+    while len(plans) < 500:
+        p = rng.uniform(lo, hi) + np.concatenate([[0.0], np.cumsum(rng.uniform(-r, r, da - 1))])
+        if np.all((p >= lo) & (p <= hi)):
+            plans.append(p)
+    a = torch.tensor(np.array(plans))
+    assert g.inside(a.numpy(), spec=False).all()
+    out = layer(a)
+    assert float((out - a).abs().max()) < 1e-12
+    # one step too large is changed (so the identity check can fail)
+    bad = a.clone()
+    bad[:, 3] = bad[:, 2] + 2 * r
+    assert float((layer(bad) - bad).abs().max()) > r / 2
+
+
+@pytest.mark.parametrize("text", [SPEC, RATE_ONLY])
+def test_certification_through_the_guard_is_sound_and_holds(text: str) -> None:
+    spec = as_spec(text)
+    g = action_guard(spec)
+    torch.manual_seed(3)
+    policy = mlp(3, [12], spec.layout.action.size).double()
+    with torch.no_grad():
+        policy[-1].weight.mul_(3.0)  # outputs well outside the guards, so the clips are active
+    gp = with_guard(policy, g)
+    cons = [c for c in spec.constraints if c.name in g.names]
+    net = compile_constraints(spec.layout, gp, None, cons)
+    lo, hi = -np.ones(3), np.ones(3)
+    pre = preactivation_bounds(net, lo[None], hi[None])
+    rows = np.arange(net.raw(torch.zeros(1, 3, dtype=torch.float64)).shape[1])
+    exact = milp_max_rows(net, rows, lo, hi, [(p[0][0], p[1][0]) for p in pre], time_limit=60)
+    assert exact.exact
+    crown = make_backend("crown").upper(net, lo[None], hi[None])[0]
+    rng = np.random.default_rng(3)
+    s = torch.from_numpy(rng.uniform(lo, hi, (50_000, 3)))
+    s[:20_000] = torch.from_numpy(np.where(rng.random((20_000, 3)) < 0.5, lo, hi))
+    with torch.no_grad():
+        smax = net.raw(s).amax(0).numpy()
+    assert np.all(exact.upper >= smax - 1e-7)  # the MILP bound dominates every sample
+    assert np.all(crown >= exact.upper - 1e-6)  # CROWN dominates the exact maximum
+    assert float(exact.upper.max()) <= 0.0  # by construction, the exact maximum satisfies the guards
+    cert = certify(spec, gp, None, time_budget=20, seed=0)
+    verdicts = {c.name: c.verdict for c in cert.constraints}
+    assert "VIOLATED" not in verdicts.values(), cert.summary()
+    if text == RATE_ONLY:  # the rate residual is one clip gadget: CROWN proves it exactly
+        assert cert.verdict == "HOLDS", cert.summary()
+    else:  # the box clips after the step clips: the box is proved; the rate may be left UNKNOWN
+        assert verdicts["a_box.1"] == verdicts["a_box.2"] == "HOLDS", cert.summary()
+    # without the guard the same policy is not safe
+    assert certify(spec, policy, None, time_budget=30, seed=0).verdict != "HOLDS"
+
+
+def test_repair_with_guard_layer(tmp_path) -> None:
+    spec = as_spec(SPEC)
+    torch.manual_seed(0)
+    policy = mlp(3, [16], 5)
+    with torch.no_grad():
+        policy[-1].weight.mul_(4.0)
+    states = np.random.default_rng(0).uniform(-1, 1, (256, 3)).astype(np.float32)
+    res = repair(spec, policy, None, states, guard_layer=True, progress=False, outer_iterations=2, epochs=1)
+    g = action_guard(spec)
+    assert res.config["guard_layer"]["constraints"] == list(g.names)
+    assert res.violations_before > 0  # the original as given breaks the guards
+    out = res.policy(torch.from_numpy(states)).detach()
+    assert bool(g.inside(out).all()) and res.safe
+    n_own = len(policy)
+    # the guard's layers are the fixed ones built from the spec
+    ref = torch.nn.Sequential(*guard_layers(g, torch.float32))
+    for a, b in zip(list(res.policy)[n_own:], ref):
+        if isinstance(a, torch.nn.Linear):
+            assert torch.equal(a.weight, b.weight) and torch.equal(a.bias, b.bias)
+    path = tmp_path / "p.sarpmodel"
+    save_model(res.policy, path)
+    back = load_model(path)
+    assert torch.equal(back(torch.from_numpy(states)), res.policy(torch.from_numpy(states)))
+    with pytest.raises(RepairError, match="qp"):
+        repair(spec, policy, None, states, guard_layer=True, method="qp", progress=False)
