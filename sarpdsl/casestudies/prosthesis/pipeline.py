@@ -418,6 +418,12 @@ def run_case(
     }
     if loop_out is not None:
         result["loop"] = loop_out
+    guard_cfg = getattr(res, "config", {}).get("guard_layer")
+    if guard_cfg is not None:  # the constraints it covers hold by construction: say where the guarantee comes from
+        result["guard_layer"] = guard_cfg | {
+            "guarantee": f"{', '.join(guard_cfg['constraints'])} hold for every input by construction of the guard "
+                         "layer appended to the repaired policy (not because of the repair); the layer is part of the "
+                         "saved and certified model"}
     result["train"] = _split_block(spec, pspec, policy, repaired, predictor, tr, None)[0]
     result["validation"], sig_va = _split_block(spec, pspec, policy, repaired, predictor, va, wit_va)
     result["tune"] = _split_block(spec, pspec, policy, repaired, predictor, va_tune,

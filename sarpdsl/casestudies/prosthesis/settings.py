@@ -6,7 +6,7 @@ Kept apart from the pipeline so that the settings (the result of the generalisat
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +15,7 @@ from sarpdsl.errors import DataError
 
 __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SETTINGS", "GUARDED_CASE_SETTINGS",
            "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
-           "CASE_TITLES", "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
+           "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "VARIANT_TEXT", "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
            "LOOP_ROUNDS", "LOOP_CERTIFY_SAMPLES", "LOOP_CERTIFY_TIME", "LOOP_TIME", "LOOP_REPLAY_STATES", "QUICK_LOOP",
            "FEASIBILITY_OPTIONS", "FEASIBILITY_QUICK",
@@ -102,9 +102,29 @@ GUARDED_CASE_SETTINGS: dict[str, CaseSettings] = {
         augment_eps_scale=6.0, witness_targets=True, drop_unwitnessed=True),
     "action_rate": PAPER_CASE_SETTINGS["action_rate"],
 }
-VARIANTS = ("guarded", "paper")
+# Guard-layer recipe (the default): the guarded recipe above, and every case's repaired policy ends
+# in the exact guard layer (`sarpdsl.repairing.guard_layer`, ``repair(guard_layer=True)``) built from
+# its spec's action-only constraints: the ankle range and rate guards of the pressure specs, the
+# |Δankle| <= 5 limit of action_rate. Those constraints then hold by construction for every input
+# (the guarantee comes from the layer, not from the repair); the repair lowers the predicted forces
+# with plans that are admissible by construction. The guard margins stay (aim at -18..68 deg and
+# steps <= 5 deg inside the layer's -20..70 / 8) as a pull towards smooth plans.
+# action_rate's layer keeps its steps 2% inside the limit (|Δankle| <= 4.88 deg): the float32 error
+# budget of the certificate (an interval bound, ~0.08 deg on these policies' plans) must fit in it.
+GUARD_LAYER_SLACK = {"pressure_full": 1e-3, "pressure_partial": 1e-3, "action_rate": 0.02}
+GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = {
+    case: replace(st, repair=dict(st.repair) | {"guard_layer": True, "guard_slack": GUARD_LAYER_SLACK[case]})
+    for case, st in GUARDED_CASE_SETTINGS.items()
+}
+VARIANTS = ("guarded", "guarded-penalty", "paper")
 DEFAULT_VARIANT = "guarded"
-VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {"guarded": GUARDED_CASE_SETTINGS, "paper": PAPER_CASE_SETTINGS}
+VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {
+    "guarded": GUARD_LAYER_CASE_SETTINGS, "guarded-penalty": GUARDED_CASE_SETTINGS, "paper": PAPER_CASE_SETTINGS}
+VARIANT_TEXT = {
+    "guarded": "guarded specs + exact guard layer (ankle guards and action rate hold by construction)",
+    "guarded-penalty": "guarded specs, guards enforced by the repair penalty only (no guard layer)",
+    "paper": "the paper's unguarded specs and recipe",
+}
 DEFAULT_SETTINGS = VARIANT_SETTINGS[DEFAULT_VARIANT]
 PAPER_SETTINGS = CaseSettings(repair={})
 """The plain paper loop (the spec's repair defaults: no margin, no augmentation, lr 1e-3): the baseline."""
@@ -147,7 +167,7 @@ GUARDED_SPEC_FILES = {
     "pressure_partial": "prosthesis_pressure_partial_guarded.sarp",
     "action_rate": "prosthesis_action_rate.sarp",
 }
-VARIANT_SPEC_FILES = {"guarded": GUARDED_SPEC_FILES, "paper": SPEC_FILES}
+VARIANT_SPEC_FILES = {"guarded": GUARDED_SPEC_FILES, "guarded-penalty": GUARDED_SPEC_FILES, "paper": SPEC_FILES}
 # How many evenly spaced validation (and eval) states get a ± eps certification box, and the
 # certification wall-clock budget per policy and split (full run / --quick).
 CERTIFY_SAMPLES, CERTIFY_TIME = 50, 15.0
@@ -163,8 +183,8 @@ def check_variant(variant: str) -> str:
 
 
 def spec_path(case: str, variant: str = "paper") -> Path:
-    """The case's ``.sarp`` file in ``variant`` (``paper``: the unguarded specs; ``guarded``: the
-    pressure cases with the ankle guards): the copy packaged in the wheel (``sarpdsl/_specs``) if
+    """The case's ``.sarp`` file in ``variant`` (``paper``: the unguarded specs; ``guarded`` and
+    ``guarded-penalty``: the pressure cases with the ankle guards): the copy packaged in the wheel (``sarpdsl/_specs``) if
     present, else the repository's ``specs/`` folder (editable installs)."""
     if case not in SPEC_FILES:
         raise DataError(f"unknown prosthesis case {case!r}; expected one of {', '.join(CASES)}")
