@@ -14,6 +14,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -182,3 +184,38 @@ def test_repair_with_guard_layer(tmp_path) -> None:
     assert torch.equal(back(torch.from_numpy(states)), res.policy(torch.from_numpy(states)))
     with pytest.raises(RepairError, match="qp"):
         repair(spec, policy, None, states, guard_layer=True, method="qp", progress=False)
+
+
+def test_float32_budget_through_the_guard_is_sound_and_does_not_blow_up() -> None:
+    """The float32 inference budget of a guarded policy bounds the real float32 - float64 residual
+    difference, and (fusing the rate residual with the guard's running sums) stays of the order of
+    the unguarded policy's budget instead of growing with the number of steps."""
+    from sarpdsl.certification.fperror import ErrorModel
+
+    spec = as_spec(RATE_ONLY)
+    g = action_guard(spec)
+    cons = [c for c in spec.constraints if c.name in g.names]
+    torch.manual_seed(5)
+    policy = mlp(3, [64, 64], 6)
+    with torch.no_grad():
+        for lin in policy:
+            if isinstance(lin, torch.nn.Linear):
+                lin.weight.mul_(4.0)
+    gp = with_guard(policy, g)
+    lo, hi = -np.ones(3), np.ones(3)
+    budget = ErrorModel(compile_constraints(spec.layout, gp, None, cons), spec.layout, gp, None, cons,
+                        "float32").inference_error(lo[None], hi[None])[0]
+    base = ErrorModel(compile_constraints(spec.layout, policy, None, cons), spec.layout, policy, None, cons,
+                      "float32").inference_error(lo[None], hi[None])[0]
+    rng = np.random.default_rng(5)
+    s32 = torch.from_numpy(rng.uniform(lo, hi, (20_000, 3)).astype(np.float32))
+    pen = compile_penalty(spec)
+    with torch.no_grad():
+        a32 = gp(s32).double()
+        g64 = copy.deepcopy(gp).double()
+        a64 = g64(s32.double())
+        r32 = pen.residuals(spec.layout.joint(s32.double(), a32, None)).numpy()
+        r64 = pen.residuals(spec.layout.joint(s32.double(), a64, None)).numpy()
+    diff = np.abs(r32 - r64).max(0)
+    assert np.all(diff <= budget), (diff.max(), budget.min())
+    assert float(budget.max()) <= 3.0 * float(base.max()) + 1e-4, (budget.max(), base.max())

@@ -63,6 +63,7 @@ from torch import nn
 from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, ACT_SIGMOID, ACT_TANH, POST_NONE, CompiledNet
 from sarpdsl.errors import CertificationError
 from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Layout, Linear, Reduce
+from sarpdsl.ir.affine import affine_in_action
 
 __all__ = [
     "SEMANTICS",
@@ -343,6 +344,48 @@ def residual_error(e: Expr, err_x: np.ndarray) -> np.ndarray:
 # ---- the error model ------------------------------------------------------------------------
 
 
+def _action_affine_rows(layout: Layout, constraints: tuple[Constraint, ...],
+                        policy_steps: list[_Step]) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
+    """Residuals that are an affine map of the action, u = c0 + G a, or |u| plus a constant:
+    their error is at most |G δa|, and with a = W h + b the policy's last affine map,
+    |G δa| <= |G| rnd + |G W| δh (rnd: that map's own rounding; δh: its input's error). This is
+    tighter than |G| (|W| δh + rnd) when G's rows cancel W's rows, e.g. a difference of actions
+    that both sum the same inputs (a guard layer's running sums).
+    -> [(first residual column, |G|.T (Da, K), |G W|.T (n, K))]."""
+    if not policy_steps or policy_steps[-1].affine is None:
+        return []
+    w = policy_steps[-1].affine.wt.numpy().T  # (Da, n)
+    if w.shape[0] != layout.action.size:
+        return []
+    out: list[tuple[int, torch.Tensor, torch.Tensor]] = []
+    col = 0
+    for c in constraints:
+        k = int(np.prod(c.residual.shape)) if c.residual.shape else 1
+        inner = affine_in_action(c.residual, layout)
+        if inner is None and isinstance(c.quantity, Abs):
+            arg = affine_in_action(c.quantity.arg, layout)
+            if arg is not None and arg[0].shape[0] == k and _is_abs_plus_const(c, arg, layout):
+                inner = arg
+        if inner is not None and inner[1].shape[0] == k:
+            gm = inner[1]
+            out.append((col, torch.from_numpy(np.ascontiguousarray(np.abs(gm).T)),
+                        torch.from_numpy(np.ascontiguousarray(np.abs(gm @ w).T))))
+        col += k
+    return out
+
+
+def _is_abs_plus_const(c: Constraint, arg: tuple[np.ndarray, np.ndarray], layout: Layout) -> bool:
+    """residual(x) - |c0 + G a| is the same constant at 8 random actions (so |δ residual| = |δ|u||)."""
+    off, da = layout.action_offset, layout.action.size
+    g = torch.Generator().manual_seed(99)
+    x = torch.zeros((8, layout.joint_dim), dtype=torch.float64)
+    x[:, off : off + da] = torch.randn((8, da), generator=g, dtype=torch.float64) * 10.0
+    r = c.residual.evaluate(x).reshape(8, -1).numpy()
+    u = np.abs(arg[0] + x[:, off : off + da].numpy() @ arg[1].T)
+    d = r - u
+    return bool(np.allclose(d, d[0], rtol=0.0, atol=1e-9 * (1.0 + float(np.abs(r).max()))))
+
+
 class ErrorModel:
     """Error budgets for one compiled network and its plain (covered-dtype) models.
 
@@ -373,6 +416,7 @@ class ErrorModel:
         self.crown_factor = 8.0 * 2.0 ** len(net.layers)
         post = net.post_kind != POST_NONE
         self.post_round = np.where(post, 8.0 * U64 * (np.abs(net.post_scale) + np.abs(net.post_offset)), 0.0)
+        self.action_affine = _action_affine_rows(layout, self.constraints, self.policy_steps)
 
     # -- plain models ---------------------------------------------------------------------
     def _plain(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -390,7 +434,13 @@ class ErrorModel:
         if f32:
             chans.append(_Channel(U32 * mag_s + ETA32, U32, ETA32, ACT_ULPS))
         s_errs = [ch.err.copy() for ch in chans]
-        a_lo, a_hi = _run_steps(self.policy_steps, lower, upper, chans)
+        fused = None
+        if self.action_affine:  # keep the input of the policy's last affine map for the fused rows below
+            h_lo, h_hi = _run_steps(self.policy_steps[:-1], lower, upper, chans)
+            fused = (np.maximum(np.abs(h_lo), np.abs(h_hi)), [ch.err.copy() for ch in chans])
+            a_lo, a_hi = _run_steps(self.policy_steps[-1:], h_lo, h_hi, chans)
+        else:
+            a_lo, a_hi = _run_steps(self.policy_steps, lower, upper, chans)
         parts = [[np.zeros_like(lower), ch.err] for ch in chans]
         mags = [mag_s, a_lo, a_hi]
         if self.predictor_steps is not None:
@@ -405,9 +455,21 @@ class ErrorModel:
                 part.append(ch.err)
             mags += [z_lo, z_hi]
         out = []
-        for part in parts:
+        for k, part in enumerate(parts):
             err_x = np.concatenate(part, 1)
             rows = np.concatenate([residual_error(c.residual, err_x).reshape(nb, -1) for c in self.constraints], 1)
+            if fused is not None and f32 and k == 1:  # float32 inference (the fusion channel keeps its argued bound)
+                last = self.policy_steps[-1].affine
+                assert last is not None
+                mag_h, err_h = fused
+                ch = chans[k]
+                g = gamma(last.n + 1, ch.u)
+                # rounding of the last map's outputs alone (the propagated part |W| e is fused below)
+                rnd = g * (_mm(mag_h + err_h[k], last.wabst) + last.babs) + (last.n + 1) * ch.eta
+                for col, gabs, gw_abs in self.action_affine:
+                    alt = _mm(rnd, gabs) + _mm(err_h[k], gw_abs)
+                    sl = slice(col, col + alt.shape[1])
+                    rows[:, sl] = np.minimum(rows[:, sl], alt)
             out.append(np.where(np.isfinite(rows), rows, math.inf))
         # twice the channel: the compiler's fusions, and (float64 semantics) float64 inference itself,
         # whose error is the same propagation at u = 2^-53 <= n_max 2^-53

@@ -40,36 +40,15 @@ import torch
 from torch import nn
 
 from sarpdsl.errors import RepairError
-from sarpdsl.ir import Abs, Constraint, Expr, Gather, Layout, SpecIR
+from sarpdsl.ir import Abs, Constraint, Layout, SpecIR
+from sarpdsl.ir.affine import affine_in_action as _affine_in_action
+from sarpdsl.ir.affine import reads as _reads
 
 __all__ = ["ActionGuard", "DEFAULT_GUARD_SLACK", "action_guard", "constraint_rows", "guard_layers", "with_guard", "guarded_copy",
            "GUARD_LINEAR_LAYERS"]
 
 DEFAULT_GUARD_SLACK = 1e-3
 GUARD_LINEAR_LAYERS = (3, 5)  # Linear layers the guard appends: without / with a box bound
-
-
-def _reads(e: Expr) -> np.ndarray:
-    idx = [n.index.reshape(-1) for n in e.walk() if isinstance(n, Gather)]
-    return np.unique(np.concatenate(idx)) if idx else np.zeros(0, dtype=np.int64)
-
-
-def _affine_in_action(e: Expr, layout: Layout) -> tuple[np.ndarray, np.ndarray] | None:
-    """An action-only expression of shape (K,) -> (c0 (K,), G (K, Da)) if it is affine in a, else None."""
-    da, off = layout.action.size, layout.action_offset
-    if len(e.shape) != 1:
-        return None
-    x = torch.zeros((da + 1 + 4, layout.joint_dim), dtype=torch.float64)
-    x[1 : da + 1, off : off + da] = torch.eye(da, dtype=torch.float64)
-    g = torch.Generator().manual_seed(1234)
-    x[da + 1 :, off : off + da] = torch.randn((4, da), generator=g, dtype=torch.float64) * 10.0
-    v = e.evaluate(x).reshape(x.shape[0], -1)
-    c0 = v[0]
-    gmat = (v[1 : da + 1] - c0).T  # (K, Da)
-    pred = c0 + x[da + 1 :, off : off + da] @ gmat.T
-    if not torch.allclose(pred, v[da + 1 :], rtol=1e-9, atol=1e-9 * (1.0 + float(v.abs().max()))):
-        return None
-    return c0.numpy(), gmat.numpy()
 
 
 def constraint_rows(c: Constraint, layout: Layout) -> tuple[np.ndarray, np.ndarray] | None:
