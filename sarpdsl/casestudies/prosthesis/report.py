@@ -94,7 +94,7 @@ def side_effect_warnings(cases: dict[str, Any]) -> list[str]:
                 "predictor was trained on: the repair is "
                 "exploiting the predictor. " + ("The guards of the guarded spec allow up to 8 deg per step; a stricter "
                                                 "rate repair margin or a larger smoothness weight is needed."
-                                                if res.get("variant") == "guarded" else
+                                                if str(res.get("variant", "")).startswith("guarded") else
                                                 "The paper's pressure spec does not limit the action rate; run the "
                                                 "guarded variant (--variant guarded)."))
         gi_o, gi_r = o.get("pct_windows_inside_guards"), r.get("pct_windows_inside_guards")
@@ -400,6 +400,10 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
             f"SafetyCheck on the repair set: {'passed' if r['safe_on_repair_set'] else 'NOT passed'}. "
             f"Settings: <code>{esc(json.dumps(res['settings']))}</code></p>"
         )
+        if res.get("guard_layer"):
+            gl = res["guard_layer"]
+            parts.append(f"<p><b>Guard layer.</b> {esc(gl['guarantee'])}. Bounds moved inwards by "
+                         f"{esc(_fmt(gl['slack'] * 100, 1))}% (plus 1 unit) of each bound against float32 rounding.</p>")
         parts.append("<h4>Which data: tuning part vs held out</h4>")
         parts.append(table(["split", "n", "E %", "E witnessed %", "witnessed % of unsafe", "plans inside guards % (orig → rep)",
                             "plans with |Δankle| > 5 % (orig → rep)", "max plan rate (orig → rep)",
