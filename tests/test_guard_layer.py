@@ -220,3 +220,28 @@ def test_float32_budget_through_the_guard_is_sound_and_does_not_blow_up() -> Non
     diff = np.abs(r32 - r64).max(0)
     assert np.all(diff <= budget), (diff.max(), budget.min())
     assert float(budget.max()) <= 3.0 * float(base.max()) + 1e-4, (budget.max(), base.max())
+
+
+def test_cli_repair_guard_layer(tmp_path, capsys) -> None:
+    import json
+
+    from sarpdsl.cli import main
+
+    spec_file = tmp_path / "g.sarp"
+    spec_file.write_text(SPEC)
+    torch.manual_seed(0)
+    policy = mlp(3, [16], 5)
+    with torch.no_grad():
+        policy[-1].weight.mul_(4.0)
+    save_model(policy, tmp_path / "p.sarpmodel")
+    states = np.random.default_rng(0).uniform(-1, 1, (128, 3)).astype(np.float32)
+    np.save(tmp_path / "s.npy", states)
+    args = ["repair", str(spec_file), "--policy", str(tmp_path / "p.sarpmodel"), "--data", str(tmp_path / "s.npy"),
+            "--no-progress", "--outer-iterations", "1", "--epochs", "1"]
+    assert main([*args, "--out", str(tmp_path / "o1"), "--guard-slack", "0.01"]) == 2  # needs --guard-layer
+    assert "--guard-layer" in capsys.readouterr().err
+    main([*args, "--out", str(tmp_path / "o2"), "--guard-layer", "--guard-slack", "0.01"])
+    body = json.loads((tmp_path / "o2" / "repair.json").read_text())
+    assert body["result"]["config"]["guard_layer"]["slack"] == 0.01
+    repaired = load_model(tmp_path / "o2" / "policy.sarpmodel")
+    assert bool(action_guard(as_spec(SPEC)).inside(repaired(torch.from_numpy(states)).detach()).all())
