@@ -110,6 +110,12 @@ GUARDED_CASE_SETTINGS: dict[str, CaseSettings] = {
 # (the guarantee comes from the layer, not from the repair); the repair lowers the predicted forces
 # with plans that are admissible by construction. The guard margins stay (aim at -18..68 deg and
 # steps <= 5 deg inside the layer's -20..70 / 8) as a pull towards smooth plans.
+# Not re-tuned: the recipe is the guarded one plus the layer, fixed before any run with the layer.
+# One exploratory seed-0 run (before the float32-budget fusion in certification/fperror.py) was
+# looked at on the tuning half; its progress line also printed seed 0's held-out E and
+# E_witnessed, which did not change the recipe. Its tuning half showed pressure_full's plans more
+# jagged than the original's (|Δankle| > 5 in 64% of windows vs 6%): a stronger rate pull is the
+# next thing to tune, on the tuning half.
 # action_rate's layer keeps its steps 2% inside the limit (|Δankle| <= 4.88 deg): the float32 error
 # budget of the certificate (an interval bound, ~0.08 deg on these policies' plans) must fit in it.
 GUARD_LAYER_SLACK = {"pressure_full": 1e-3, "pressure_partial": 1e-3, "action_rate": 0.02}
