@@ -114,7 +114,7 @@ GUARDED_CASE_SETTINGS: dict[str, CaseSettings] = {
 # One exploratory seed-0 run (before the float32-budget fusion in certification/fperror.py) was
 # looked at on the tuning half; its progress line also printed seed 0's held-out E and
 # E_witnessed, which did not change the recipe. Its tuning half showed pressure_full's plans more
-# jagged than the original's (|Δankle| > 5 in 64% of windows vs 6%): a stronger rate pull is the
+# jagged than the original's (|Δankle| > 5 in 38% of tuning windows vs 6%): a stronger rate pull is the
 # next thing to tune, on the tuning half.
 # action_rate's layer keeps its steps 2% inside the limit (|Δankle| <= 4.88 deg): the float32 error
 # budget of the certificate (an interval bound, ~0.08 deg on these policies' plans) must fit in it.
