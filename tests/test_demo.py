@@ -89,6 +89,16 @@ def test_report_files_and_documented_keys(demo: dict[str, Any]) -> None:
     # the keys under cases.<case>: validation, its two halves, the loop
     for case, res in rep["cases"].items():
         assert res["variant"] == "guarded"
+        # the default variant ends every repaired policy in the exact guard layer; the report says so
+        gl = res["guard_layer"]
+        assert gl["constraints"] and "by construction" in gl["guarantee"] and gl["not_covered"] == []
+        if case.startswith("pressure"):  # range and rate guards hold for every plan, by construction
+            assert set(gl["constraints"]) == {"ankle_range.1", "ankle_range.2", "ankle_rate"}
+            for split in ("validation", "heldout"):
+                assert res[split]["signals"]["repaired"]["pct_windows_inside_guards"] == 100.0
+        else:
+            assert gl["constraints"] == ["action_rate"]
+            assert res["validation"]["signals"]["repaired"]["max_plan_rate"] <= 5.0
         for split in ("validation", "tune", "heldout"):
             b = res[split]
             assert set(WITNESS_KEYS) <= set(b) and all(_num_or_none(b[k]) for k in ("E", *WITNESS_KEYS)), (case, split)
