@@ -305,8 +305,12 @@ def _indices(mask: torch.Tensor) -> torch.Tensor:
 
 def _optimise(
     nn_: _Net, d: _Domains, centre: torch.Tensor, radius: torch.Tensor, iters: int, opts: BabOptions, rows: torch.Tensor,
+    deadline: float = math.inf,
 ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
     """Optimise alpha (and beta where splits exist) for the output rows; updates d.alpha/d.beta in place.
+
+    The steps stop early at ``deadline`` (perf_counter seconds): every iterate is a sound bound, so
+    the best one so far is kept.
 
     -> (best raw upper bounds (N,), input coefficients at the best (N, Ds), coefficients on relu(z_j) (N, n_j)).
     """
@@ -338,6 +342,8 @@ def _optimise(
         lrs = [opts.lr_alpha] * len(alpha) + [opts.lr_beta] * (len(beta) if has_split else 0)
         optim = _Adam(params, lrs)
         for _ in range(iters):
+            if time.perf_counter() >= deadline:
+                break
             up, ax, _ = evaluate(alpha, beta if has_split else None, False)
             better = up.detach() < best
             if bool(better.any()):
@@ -466,7 +472,7 @@ def _choose_branch(
 
 def _bound_domains(
     nn_: _Net, d: _Domains, lo_t: torch.Tensor, hi_t: torch.Tensor, rows_t: torch.Tensor, iters: int, opts: BabOptions,
-    start: int, parent: bool,
+    start: int, parent: bool, deadline: float = math.inf,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Bound the subdomains ``d`` in place (bounds, branch choice) -> (raw bounds (N,), empty (N,), maximisers (N, Ds))."""
     lo, hi = lo_t[d.tgt], hi_t[d.tgt]
@@ -478,7 +484,7 @@ def _bound_domains(
     d.lb, d.ub = lbs, ubs
     if not parent:  # start from CROWN's adaptive lower slopes
         d.alpha = [_relax(lbs[j], ubs[j], nn_.relu[j])[2] for j in range(nn_.hidden)]
-    raw, ax, hs = _optimise(nn_, d, centre, radius, iters, opts, rows)
+    raw, ax, hs = _optimise(nn_, d, centre, radius, iters, opts, rows, deadline)
     relu_out = nn_.relu[-1][rows]
     raw = torch.where(relu_out, raw.clamp(min=0.0), raw)
     raw = torch.where(torch.isfinite(raw), raw, torch.full_like(raw, math.inf))
@@ -635,7 +641,9 @@ def relu_bab(
         parts.append(part)
     raws, empties, xss = [], [], []
     for part in parts:
-        r_, e_, x_ = _bound_domains(nn_, part, lo_t, hi_t, rows_t, o.alpha_iters, o, 0, False)
+        if time.perf_counter() >= deadline:  # the root pass alone can outlast a budget on deep nets
+            return results
+        r_, e_, x_ = _bound_domains(nn_, part, lo_t, hi_t, rows_t, o.alpha_iters, o, 0, False, deadline)
         raws.append(r_)
         empties.append(e_)
         xss.append(x_)
@@ -708,7 +716,7 @@ def relu_bab(
                 kids.split[j][ar[m], neuron[m]] = sign[m]
                 kids.beta[j][ar[m], neuron[m]] = 0.0
         start = int(layer.min()) + 1  # layers up to the split layer keep the parent's bounds (then clamped)
-        raw, empty, xs = _bound_domains(nn_, kids, lo_t, hi_t, rows_t, o.beta_iters, o, start, True)
+        raw, empty, xs = _bound_domains(nn_, kids, lo_t, hi_t, rows_t, o.beta_iters, o, start, True, deadline)
         tg = kids.tgt.numpy()
         np.add.at(n_domains, tg, 1)
         np.maximum.at(max_depth, tg, kids.depth.numpy())
