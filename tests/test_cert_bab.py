@@ -166,3 +166,35 @@ def test_unknown_after_a_tiny_budget_keeps_a_sound_bound() -> None:
     assert res.upper >= out.max() - 1e-9
     if res.status == "HOLDS":
         assert out.max() <= -1e-6
+
+
+def test_the_root_pass_and_its_alpha_steps_stop_at_the_deadline(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A clock that advances 1 s per reading: with a 6 s budget the 30 root alpha steps must be cut
+    short (they used to run to the end, and a 2 s budget took ~20 s on deep nets), and the result
+    stays a sound bound."""
+    import sarpdsl.certification.bab as bab
+
+    class Clock:
+        t = 0.0
+
+        def perf_counter(self) -> float:
+            self.t += 1.0
+            return self.t
+
+    calls = {"n": 0}
+    real_backward = bab._backward
+
+    def counting_backward(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        return real_backward(*args, **kwargs)
+
+    _, _, _, net = _case(7, ds=5, hidden=(24, 24, 24))
+    lo, hi = -np.ones(5), np.ones(5)
+    _, out = _pre_and_out(net, np.random.default_rng(0).uniform(lo, hi, (20000, 5)))
+    monkeypatch.setattr(bab, "time", Clock())
+    monkeypatch.setattr(bab, "_backward", counting_backward)
+    res = relu_bab(net, [BabTarget(lo, hi, 0, 0, math.inf)], 6.0, margin=1e-6, on_candidate=lambda t, x: False)[0]
+    assert calls["n"] < bab.BabOptions().alpha_iters // 2, calls
+    assert res.upper >= out.max() - 1e-9
+    if res.status == "HOLDS":
+        assert out.max() <= -1e-6
