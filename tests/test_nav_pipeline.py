@@ -17,6 +17,7 @@ import torch
 pytest.importorskip("pybullet")
 pytest.importorskip("gymnasium")
 
+from sarpdsl.casestudies.navigation import evaluation as NE
 from sarpdsl.casestudies.navigation import pipeline as NP
 from sarpdsl.casestudies.navigation.models import (
     FitConfig,
@@ -86,7 +87,7 @@ def test_table_row_counts_by_hand() -> None:
         "min_range": np.array([1.0, 0.5, 0.2, 1.0, 0.1]),
         "steps": np.array([3, 2]),
     }
-    row = NP.table_row(roll, 0.25)
+    row = NE.table_row(roll, 0.25)
     assert row["GR"] == 50.0 and row["E"] == pytest.approx(60.0) and row["ST_h"] == 0.25
     assert row["trajectories_without_collision_pct"] == 0.0
     assert row["v_max"] == 1.0  # commanded 1.2 is clipped to the env's V_MAX before it acts
@@ -104,10 +105,10 @@ def test_stalled_robots_by_hand() -> None:
         "paths": [still, circle, still],
         "states": np.zeros((3, 14)), "robot": np.array([0, 1, 2]),
     }
-    assert NP.stalled_robots(roll).tolist() == [True, False, False]
+    assert NE.stalled_robots(roll).tolist() == [True, False, False]
     moved = still.copy()
     moved[-60] += 0.2  # a move inside the last 100 steps: not a stall
-    assert NP.stalled_robots(roll | {"paths": [moved, circle, still]}).tolist() == [False, False, False]
+    assert NE.stalled_robots(roll | {"paths": [moved, circle, still]}).tolist() == [False, False, False]
 
 
 def test_feasible_states_against_a_hand_built_predictor() -> None:
