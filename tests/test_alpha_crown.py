@@ -21,7 +21,7 @@ from sarpdsl.certification import certify
 from sarpdsl.certification.alpha import NativeAlphaCrown
 from sarpdsl.certification.backend import BoundPropagationBackend, NativeCrown, make_backend, preactivation_bounds
 from sarpdsl.certification.compiler import CompiledNet, compile_constraints
-from sarpdsl.certification.examples import constraint, toy_layout, toy_spec
+from sarpdsl.certification.examples import box_samples, constraint, toy_layout, toy_spec
 from sarpdsl.certification.milp import milp_max_rows
 from sarpdsl.errors import CertificationError, ShapeError
 from sarpdsl.ir import Abs, Gather, Linear, Reduce
@@ -32,22 +32,11 @@ torch.set_num_threads(1)
 TOL = 1e-9
 
 
-def _samples(lo: np.ndarray, hi: np.ndarray, n: int, rng: np.random.Generator) -> torch.Tensor:
-    """n points in the box (Ds,): 1/3 vertices, 1/6 near vertices, the rest uniform."""
-    d = lo.size
-    n_v, n_near = n // 3, n // 6
-    u = rng.random((n, d))
-    u[:n_v] = rng.random((n_v, d)) < 0.5
-    near = (rng.random((n_near, d)) < 0.5).astype(float)
-    u[n_v : n_v + n_near] = np.abs(near - 0.05 * rng.random((n_near, d)))
-    return torch.from_numpy(lo + (hi - lo) * u)
-
-
 def _sampled_range(net: CompiledNet, lo: np.ndarray, hi: np.ndarray, rng: np.random.Generator,
                    n: int = 40_000) -> tuple[np.ndarray, np.ndarray]:
     """(min, max) of the raw outputs (R,) over n samples of the box."""
     with torch.no_grad():
-        v = net.raw(_samples(lo, hi, n, rng))
+        v = net.raw(box_samples(lo, hi, n, rng))
     return v.amin(0).numpy(), v.amax(0).numpy()
 
 

@@ -23,7 +23,7 @@ import torch
 from sarpdsl.certification import certify
 from sarpdsl.certification.backend import make_backend, preactivation_bounds
 from sarpdsl.certification.compiler import compile_constraints
-from sarpdsl.certification.examples import composed_example, constraint, navigation_spec, toy_layout, toy_spec
+from sarpdsl.certification.examples import box_samples, composed_example, constraint, navigation_spec, toy_layout, toy_spec
 from sarpdsl.certification.milp import count_unstable, milp_max_rows
 from sarpdsl.ir import Gather
 from sarpdsl.networks.models import mlp
@@ -32,17 +32,6 @@ torch.set_num_threads(1)
 
 N_SAMPLES = 100_000
 TOL = 1e-9
-
-
-def _samples(lo: np.ndarray, hi: np.ndarray, n: int, rng: np.random.Generator) -> torch.Tensor:
-    """n points in the box: 1/3 vertices, 1/6 near vertices, the rest uniform. lo, hi: (Ds,)."""
-    d = lo.size
-    n_v, n_near = n // 3, n // 6
-    u = rng.random((n, d))
-    u[:n_v] = rng.random((n_v, d)) < 0.5
-    near = (rng.random((n_near, d)) < 0.5).astype(float)
-    u[n_v : n_v + n_near] = np.abs(near - 0.05 * rng.random((n_near, d)))
-    return torch.from_numpy(lo + (hi - lo) * u)
 
 
 def _random_box(d: int, rng: np.random.Generator, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -55,7 +44,7 @@ def _random_box(d: int, rng: np.random.Generator, scale: float = 1.0) -> tuple[n
 def _sampled_max(net, lo: np.ndarray, hi: np.ndarray, rng: np.random.Generator, n: int = N_SAMPLES) -> np.ndarray:
     with torch.no_grad():
         best = None
-        for part in torch.split(_samples(lo, hi, n, rng), 25_000):
+        for part in torch.split(box_samples(lo, hi, n, rng), 25_000):
             m = net.raw(part).amax(0).numpy()
             best = m if best is None else np.maximum(best, m)
     assert best is not None
@@ -215,7 +204,7 @@ def test_native_preactivation_bounds_contain_samples(idx: int) -> None:
     lo, hi = np.stack([b[0] for b in boxes]), np.stack([b[1] for b in boxes])
     pre = preactivation_bounds(net, lo, hi)
     for b in range(lo.shape[0]):
-        h = _samples(lo[b], hi[b], 20_000, rng)
+        h = box_samples(lo[b], hi[b], 20_000, rng)
         for k, lay in enumerate(net.layers):
             z = h @ torch.from_numpy(lay.weight).T + torch.from_numpy(lay.bias)
             zl, zu = z.amin(0).numpy(), z.amax(0).numpy()

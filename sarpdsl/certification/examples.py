@@ -16,9 +16,24 @@ from sarpdsl.ir import Abs, CertifyDomain, Constraint, Gather, Layout, Linear, R
 from sarpdsl.ir.constraint import Sense
 from sarpdsl.networks.models import mlp
 
-__all__ = ["toy_layout", "toy_spec", "navigation_spec", "constraint", "composed_example"]
+__all__ = ["box_samples", "toy_layout", "toy_spec", "navigation_spec", "constraint", "composed_example"]
 
 _SPAN = Span.unknown("<example>")
+
+
+def box_samples(lo: np.ndarray, hi: np.ndarray, n: int, rng: np.random.Generator) -> torch.Tensor:
+    """n float64 points (n, Ds) in the box lo, hi (Ds,): 1/3 vertices, 1/6 near vertices, the rest uniform.
+
+    Vertices and their neighbourhoods are where ReLU relaxations are loosest, so soundness tests that
+    compare bounds against sampled maxima sample them on purpose.
+    """
+    d = lo.size
+    n_v, n_near = n // 3, n // 6
+    u = rng.random((n, d))
+    u[:n_v] = rng.random((n_v, d)) < 0.5
+    near = (rng.random((n_near, d)) < 0.5).astype(float)
+    u[n_v : n_v + n_near] = np.abs(near - 0.05 * rng.random((n_near, d)))
+    return torch.from_numpy(lo + (hi - lo) * u)
 
 
 def toy_layout(ds: int, da: int, dz: int = 0, predictor_input: np.ndarray | None = None) -> Layout:
