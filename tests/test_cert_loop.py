@@ -263,3 +263,28 @@ def test_targets_are_padded_for_the_states_the_loop_adds() -> None:
     assert len(seen) == out.rounds == 2
     assert seen[0].shape == (256, 1) and seen[1].shape == (256 + out.history[0]["added_states"], 1)
     assert np.isnan(seen[1][256:]).all() and np.array_equal(seen[1][:10], targets[:10])
+
+
+def test_warm_rounds_continue_from_the_previous_rounds_repair() -> None:
+    """``warm_start=True``: round 1 repairs the original; every later round gets the previous
+    round's result as ``warm_start`` and the ``warm_options`` on top of the repair options."""
+    spec, policy, states = _toy()
+    seen: list[dict[str, Any]] = []
+    results: list[Any] = []
+
+    def recording(spec: Any, p: nn.Module, f: Any, data: Any, seed: int = 0, **kw: Any) -> Any:
+        seen.append(dict(kw))
+        res = repair(spec, p, f, data, seed=seed, **kw)
+        results.append(res)
+        return res
+
+    out = repair_until_certified(spec, policy, None, states, rounds=3, certify_options=CERTIFY_OPTIONS,
+                                 repair_fn=recording, warm_start=True, warm_options={"outer_iterations": 2},
+                                 **REPAIR_OPTIONS)
+    assert out.rounds == len(seen) >= 2
+    assert "warm_start" not in seen[0] and seen[0]["outer_iterations"] == REPAIR_OPTIONS["outer_iterations"]
+    for k in range(1, len(seen)):
+        assert seen[k]["warm_start"] is results[k - 1] and seen[k]["outer_iterations"] == 2
+        assert len(results[k].history) <= 2
+    assert out.certified  # the warm rounds still fix the corner the first repair left unsafe
+    assert float(_action(out.policy, _grid()).max()) <= out.certificate.constraints[0].upper_bound + 1e-9

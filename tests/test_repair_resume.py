@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from torch import nn
 from _repair_toys import toy_models, toy_spec, toy_states
 
 from sarpdsl.errors import RepairError
@@ -175,3 +176,36 @@ def test_cli_killed_then_interrupted_then_resumed(tmp_path: Path) -> None:
     states = np.load(tmp_path / "states.npy")
     from sarpdsl.language.spec import load_spec
     assert safety_check(load_spec(str(ROOT / "specs" / "toy_box.sarp")), repaired, None, states)["passed"]
+
+
+def test_warm_start_continues_from_an_earlier_repair() -> None:
+    """A warm-started repair starts from the earlier result's policy, multipliers and μ; the
+    earlier policy is iterate 0, so the result is never worse on the repair set."""
+    from sarpdsl.certification.examples import constraint, toy_layout
+    from sarpdsl.certification.examples import toy_spec as box_spec
+    from sarpdsl.ir import Gather
+
+    layout = toy_layout(2, 1)
+    spec = box_spec(layout, [constraint("a_max", Gather(np.array([layout.action_offset]), "a"), "<=", 1.0)],
+                    lower=-np.ones(2), upper=np.ones(2))
+    torch.manual_seed(0)
+    policy = nn.Sequential(nn.Linear(2, 8), nn.ReLU(), nn.Linear(8, 1))
+    with torch.no_grad():
+        policy[2].bias.fill_(1.5)  # most states violate a <= 1
+    states = np.random.default_rng(0).uniform(-1.0, 1.0, (200, 2))
+    opts: dict[str, Any] = {"epochs": 2, "lr": 1e-2, "progress": False}
+    first = repair(spec, policy, None, states, outer_iterations=3, **opts)
+    assert first.mu > 5.0 and max(max(v) for v in first.lambdas.values()) > 0.0
+    more = np.concatenate([states, np.random.default_rng(1).uniform(-1.0, 1.0, (5, 2))])
+    warm = repair(spec, policy, None, more, outer_iterations=1, warm_start=first, **opts)
+    h = warm.history[0]
+    assert h["mu"] == first.mu  # continues the penalty schedule instead of restarting at mu0
+    assert h["lambda_max"] == pytest.approx(max(max(v) for v in first.lambdas.values()))
+    assert warm.violations_after <= safety_check(spec, first.policy, None, more)["violations"]
+    assert warm.config["warm_start"]["mu"] == first.mu
+    cold = repair(spec, policy, None, more, outer_iterations=1, **opts)
+    assert cold.history[0]["mu"] == 5.0 and cold.history[0]["lambda_max"] == 0.0
+    wide = repair(spec, nn.Sequential(nn.Linear(2, 4), nn.ReLU(), nn.Linear(4, 1)), None, states, outer_iterations=1,
+                  **opts)
+    with pytest.raises(RepairError, match="warm_start"):
+        repair(spec, policy, None, states, outer_iterations=1, warm_start=wide, **opts)

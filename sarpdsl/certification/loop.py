@@ -6,7 +6,10 @@ adds every verified counterexample (one per violated root box and constraint) an
 optionally, points sampled from UNKNOWN regions and states from a ``feedback`` callback
 (e.g. closed-loop states where the repaired policy breaks the spec). It stops when every (constraint, domain)
 HOLDS, when the round budget or the time budget is spent, or when a round finds nothing new
-to add. With ``checkpoint`` the loop state (repair set, history, the last repaired policy and
+to add. With ``warm_start=True`` every round after the first continues from the previous
+round's repair (its policy, multipliers and penalty weight; the distance terms still compare
+with the original policy) with ``warm_options`` (e.g. fewer outer iterations): the repair set
+grows by a few states per round, so a round need not start again from the original. With ``checkpoint`` the loop state (repair set, history, the last repaired policy and
 its certificate) is written atomically after every round, and ``resume=True`` continues after
 the last completed round. Ctrl-C during a round returns the last completed round's result
 with ``stop_reason="interrupted"`` (or re-raises when no round has completed).
@@ -108,6 +111,8 @@ def repair_until_certified(
     feedback: Callable[[nn.Module], Any] | None = None,
     checkpoint: str | os.PathLike[str] | None = None,
     resume: bool = False,
+    warm_start: bool = False,
+    warm_options: Mapping[str, Any] | None = None,
     **repair_options: Any,
 ) -> LoopResult:
     """Repair and certify until every domain is certified or ``rounds`` rounds are spent.
@@ -121,6 +126,11 @@ def repair_until_certified(
     object with ``.policy`` and ``.safe``. A ``targets`` repair option (one row per initial
     repair state) is padded with NaN rows (no target) for the states the loop adds.
     time_budget: seconds for the whole loop; no new round starts after it (a round is not cut).
+    A wall-clock budget makes the number of rounds depend on machine load: for reproducible
+    results give ``rounds`` and use ``time_budget`` only as a safety cap (``stop_reason`` says
+    "time budget spent" when it cut the loop).
+    warm_start / warm_options: rounds after the first pass ``warm_start=<previous round's
+    result>`` and ``warm_options`` (overriding ``repair_options``) to the repair engine.
     feedback: ``feedback(repaired_policy) -> states (M, Ds)`` after each round's certification,
     e.g. the closed-loop replay states where the repaired policy violates the spec; they join
     the repair set like counterexamples (``added_feedback_states``), and a round that is
@@ -158,7 +168,8 @@ def repair_until_certified(
     if resume and ckpt is None:
         raise DataError("resume=True needs a checkpoint path")
     key = _loop_key(spec, policy, predictor, states, actions, samples, rounds, sample_unknown, unknown_per_region, seed,
-                    sorted(copt.items()), sorted((k, _digest(v)) for k, v in repair_options.items() if k != "progress"))
+                    sorted(copt.items()), sorted((k, _digest(v)) for k, v in repair_options.items() if k != "progress"),
+                    *((("warm", sorted(dict(warm_options or {}).items())),) if warm_start else ()))
     start_round, finished, r = 1, False, 0
     last_policy: nn.Module | None = None
     if resume and ckpt is not None and os.path.isfile(ckpt):
@@ -185,7 +196,8 @@ def repair_until_certified(
             last_policy = copy.deepcopy(policy)
         last_policy.load_state_dict(body["policy"])
         cert = Certificate.from_json(json.loads(body["certificate"]))
-        result = _Resumed(last_policy, bool(history[-1]["repair_safe"]) if history else False)
+        result = _Resumed(last_policy, bool(history[-1]["repair_safe"]) if history else False,
+                          json.loads(body["lambdas"]) if body.get("lambdas") else None, body.get("mu"))
 
     def save(finished_now: bool) -> None:
         if ckpt is None or result is None or cert is None:
@@ -198,6 +210,7 @@ def repair_until_certified(
             "history": json.dumps(history), "stop_reason": stop_reason, "finished": finished_now,
             "rng": json.dumps(rng.bit_generator.state),
             "policy": {k: v.detach().clone() for k, v in result.policy.state_dict().items()},
+            "lambdas": json.dumps(getattr(result, "lambdas", None) or None), "mu": getattr(result, "mu", None),
             "certificate": json.dumps(cert.to_json()),
         })
 
@@ -218,6 +231,9 @@ def repair_until_certified(
                 pad = np.full((states.shape[0] - t.shape[0], *t.shape[1:]), np.nan)
                 round_kw["targets"] = np.concatenate([t, pad], 0)
             opts = {k: v for k, v in repair_options.items() if k not in round_kw}
+            if warm_start and result is not None:  # continue from the previous round's repair
+                opts |= dict(warm_options or {})
+                opts["warm_start"] = result
             new_result = run_repair(spec, policy, predictor, round_data, seed=seed + r - 1, **round_kw, **opts)
             if getattr(new_result, "interrupted", False):
                 raise KeyboardInterrupt
@@ -313,6 +329,8 @@ class _Resumed:
 
     policy: nn.Module
     safe: bool
+    lambdas: dict[str, list[float]] | None = None
+    mu: float | None = None
 
 
 def _loop_key(spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, states: np.ndarray,

@@ -230,6 +230,34 @@ def _hash_tensor(t: torch.Tensor | None) -> str:
     return hashlib.sha256(t.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
 
 
+def _hash_state(state: Mapping[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(state):
+        h.update(k.encode())
+        h.update(_hash_tensor(state[k]).encode())
+    return h.hexdigest()
+
+
+def _warm_state(warm_start: Any, pen: CompiledPenalty) -> tuple[dict[str, torch.Tensor], torch.Tensor | None, float | None]:
+    """A warm start (a `RepairResult`, or anything with ``.policy`` and optionally ``.lambdas``
+    {constraint: [λ per scalar]} and ``.mu``) -> (policy state dict, λ (C_total,) or None, μ or None)."""
+    pol = getattr(warm_start, "policy", None)
+    if not isinstance(pol, nn.Module):
+        raise RepairError(f"warm_start must be a RepairResult (with a .policy), got {type(warm_start).__name__}")
+    state = {k: v.detach().clone() for k, v in pol.state_dict().items()}
+    lambdas = getattr(warm_start, "lambdas", None) or None
+    lam = None
+    if lambdas is not None:
+        lam = torch.zeros(pen.total, dtype=torch.float64)
+        for name, sl in pen.slices.items():
+            vals = lambdas.get(name)
+            if vals is None or len(vals) != sl.stop - sl.start:
+                raise RepairError(f"warm_start: its multipliers do not match the spec's constraint {name!r}")
+            lam[sl] = torch.as_tensor(vals, dtype=torch.float64)
+    mu = getattr(warm_start, "mu", None)
+    return state, lam, None if mu is None or not mu else float(mu)
+
+
 def _rng_state(g: torch.Generator) -> torch.Tensor:
     return g.get_state()
 
@@ -262,6 +290,7 @@ def repair(
     targets: Any = None,
     guard_layer: bool = False,
     guard_slack: float = DEFAULT_GUARD_SLACK,
+    warm_start: Any = None,
     **options: Any,
 ) -> RepairResult:
     """Repair ``policy`` so that every repair-set state satisfies the spec's repair constraints.
@@ -302,6 +331,13 @@ def repair(
     (``layers`` indexes those). The distance and smoothness terms compare with the guarded
     original policy; E, violations_before and the metrics with the original as given.
     ``config["guard_layer"]`` records which constraints the layer guarantees and its bounds.
+
+    ``warm_start``: the `RepairResult` of an earlier repair of the same policy against the same
+    spec (and the same ``guard_layer``), e.g. the previous round of the repair-certify loop on a
+    slightly smaller repair set: training starts from its policy, multipliers λ and penalty
+    weight μ instead of the original policy with λ = 0, μ = mu0 (the objective is unchanged: the
+    distance terms still compare with the original policy). Its policy is iterate 0, so the
+    result is never worse on the repair set than the warm start by the best-iterate rule.
     """
     t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
     spec = _as_spec(spec)
@@ -375,6 +411,11 @@ def repair(
         config["targets"] = {"rows": int(torch.isfinite(target_t[:, 0]).sum()), "sha256": _hash_tensor(target_t)}
     if guard is not None:  # only when used, so that existing checkpoints keep their config key
         config["guard_layer"] = guard.to_json()
+    warm = None
+    if warm_start is not None:  # only when used, so that existing checkpoints keep their config key
+        warm = _warm_state(warm_start, pen)
+        config["warm_start"] = {"policy": _hash_state(warm[0]), "mu": warm[2],
+                                "lambdas": None if warm[1] is None else _hash_tensor(warm[1])}
 
     if method == "qp":
         if len(set(per_margin.values())) > 1:
@@ -412,7 +453,7 @@ def repair(
         return _run(spec, pen, policy, work, predictor, trainable, s, a_star, opts, config, method, int(seed),
                     bc_weight, augment, eps_vec, int(augment_copies), int(pgd_steps), progress,
                     None if checkpoint is None else Path(checkpoint), resume, callback, t_wall0, t_cpu0,
-                    target_t, reference)
+                    target_t, reference, warm)
     finally:
         if predictor is not None:
             for p, flag in zip(predictor.parameters(), pred_flags):
@@ -469,7 +510,8 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
          bc_weight: float, augment: str, eps: torch.Tensor | None, copies: int, pgd_steps: int,
          progress: bool, ckpt: Path | None, resume: bool, callback: Callable[[dict[str, Any]], None] | None,
          t_wall0: float, t_cpu0: float, targets: torch.Tensor | None = None,
-         reference: nn.Module | None = None) -> RepairResult:
+         reference: nn.Module | None = None,
+         warm: tuple[dict[str, torch.Tensor], torch.Tensor | None, float | None] | None = None) -> RepairResult:
     """``original``: the policy as given (violations_before, metrics); ``reference``: what the
     distance / smoothness terms and the already-safe check compare with (the guarded original
     with a guard layer; default ``original``)."""
@@ -505,6 +547,24 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
     best_iter = 0
     stop_reason = ""
     finished = False
+    if warm is not None and not (resume and ckpt is not None and ckpt.is_file()):
+        try:
+            work.load_state_dict(warm[0])
+        except RuntimeError as exc:
+            raise RepairError(f"warm_start: its policy does not fit the repaired network ({exc})") from exc
+        if warm[1] is not None:
+            lam = warm[1].to(s.dtype)
+        if warm[2] is not None:
+            mu = float(warm[2])
+        with torch.no_grad():  # the warm start is iterate 0: the result is never worse than it
+            rw, aw = _full(spec, pen, work, predictor, s)
+        fid_w = float(((aw - a0) ** 2).sum(dim=1).mean())
+        if bc_weight > 0 and a_star is not None:
+            fid_w += bc_weight * float(((aw - a_star) ** 2).sum(dim=1).mean())
+        if d0 is not None:
+            fid_w += smooth_weight * float(((_time_diff(aw, lay.action) - d0) ** 2).sum(dim=1).mean())
+        best_state = {k: v.clone() for k, v in work.state_dict().items()}
+        best_key = (float((~safe_mask(rw, tol)).sum()), float((~safe_mask(rw + stop_margin, tol)).sum()), fid_w)
 
     if resume and ckpt is not None and ckpt.is_file():
         body = load_checkpoint(ckpt)

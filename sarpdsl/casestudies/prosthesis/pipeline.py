@@ -47,19 +47,14 @@ from sarpdsl.casestudies.prosthesis.settings import (
     FEASIBILITY_QUICK,
     GUARD_ANKLE_RANGE,
     GUARD_ANKLE_RATE,
-    LOOP_CERTIFY_SAMPLES,
-    LOOP_CERTIFY_TIME,
-    LOOP_REPLAY_STATES,
-    LOOP_ROUNDS,
-    LOOP_TIME,
     PAPER_E,
     QUICK_CERTIFY_SAMPLES,
     QUICK_CERTIFY_TIME,
-    QUICK_LOOP,
     QUICK_REPAIR,
     VARIANT_SETTINGS,
     CaseSettings,
     check_variant,
+    loop_settings,
     spec_path,
 )
 from sarpdsl.errors import DataError
@@ -339,9 +334,7 @@ def run_case(
         round_log[-1].update({"replay_steps": int(rp["states"].shape[0]), "replay_violating_steps": int(bad.size)})
         return rp["states"][pick]
 
-    loop_cfg = QUICK_LOOP if quick else {"rounds": LOOP_ROUNDS, "certify_samples": LOOP_CERTIFY_SAMPLES,
-                                         "certify_time": LOOP_CERTIFY_TIME, "time": LOOP_TIME,
-                                         "replay_states": LOOP_REPLAY_STATES}
+    loop_cfg = loop_settings(quick)
     sw = Stopwatch()
     data = {"states": s_rep, "actions": a_rep}
     loop_out: dict[str, Any] | None = None
@@ -351,7 +344,8 @@ def run_case(
             spec, policy, predictor, data, samples=tr.states[loop_idx], rounds=int(loop_cfg["rounds"]), seed=seed,
             certify_options={"domains": cert_doms, "time_budget": float(loop_cfg["certify_time"])},
             repair_fn=repair_round, feedback=replay_violations if do_replay else None,
-            time_budget=float(loop_cfg["time"]), **kwargs)
+            time_budget=float(loop_cfg["time"]), warm_start=True,
+            warm_options={"outer_iterations": int(loop_cfg["warm_outer_iterations"])}, **kwargs)
         res = loop.repair_result
         repaired = res.policy
         history = []
@@ -364,7 +358,8 @@ def run_case(
         loop_out = {"rounds": loop.rounds, "certified": loop.certified, "stop_reason": loop.stop_reason,
                     "history": history, "certify_boxes": int(loop_idx.size), "certify_sample_rows": loop_idx.tolist(),
                     "certify_time_budget_s": float(loop_cfg["certify_time"]), "max_rounds": int(loop_cfg["rounds"]),
-                    "time_budget_s": float(loop_cfg["time"]),
+                    "time_budget_s": float(loop_cfg["time"]), "time_cap_hit": loop.stop_reason == "time budget spent",
+                    "warm_outer_iterations": int(loop_cfg["warm_outer_iterations"]),
                     "final_repair_set": int(loop.repair_states.shape[0]) if loop.repair_states is not None else None,
                     "certificate": certify_summary(loop.certificate, loop_idx)}
     else:
@@ -614,9 +609,7 @@ def run_demo(
         "certify_eval_original": not quick,
         "eval_data": None if eval_data is None else str(eval_data),
         "settings": {c: VARIANT_SETTINGS[variant][c].to_json() for c in cases},
-        "loop_settings": QUICK_LOOP if quick else {"rounds": LOOP_ROUNDS, "certify_samples": LOOP_CERTIFY_SAMPLES,
-                                                   "certify_time": LOOP_CERTIFY_TIME, "time": LOOP_TIME,
-                                                   "replay_states": LOOP_REPLAY_STATES},
+        "loop_settings": loop_settings(quick),
         "feasibility_options": FEASIBILITY_QUICK if quick else FEASIBILITY_OPTIONS,
         "guards": {"ankle_range_deg": list(GUARD_ANKLE_RANGE), "ankle_rate_deg_per_step": GUARD_ANKLE_RATE},
         "train_config": (TrainConfig.quick() if quick else TrainConfig()).to_json(),

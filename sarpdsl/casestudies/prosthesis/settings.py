@@ -19,6 +19,7 @@ __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SET
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
            "LOOP_ROUNDS", "LOOP_CERTIFY_SAMPLES", "LOOP_CERTIFY_TIME", "LOOP_TIME", "LOOP_REPLAY_STATES", "QUICK_LOOP",
+           "LOOP_WARM_OUTER", "loop_settings",
            "FEASIBILITY_OPTIONS", "FEASIBILITY_QUICK",
            "check_variant", "spec_path"]
 
@@ -145,8 +146,15 @@ GUARD_ANKLE_RATE = 8.0
 # The repair-certify loop of every case (`repair_until_certified`): certify ± sigma boxes around
 # LOOP_CERTIFY_SAMPLES evenly spaced repair (train) states, LOOP_CERTIFY_TIME seconds per round,
 # add the counterexamples and the closed-loop train-walk states that break the spec (at most
-# LOOP_REPLAY_STATES), repair again; at most LOOP_ROUNDS rounds and LOOP_TIME seconds per case.
-LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STATES = 3, 20, 8.0, 240.0, 100
+# LOOP_REPLAY_STATES), repair again; LOOP_ROUNDS rounds per case. Rounds after the first continue
+# from the previous round's repair (policy, multipliers, penalty weight) for LOOP_WARM_OUTER outer
+# iterations instead of repairing the original policy again from scratch: the repair set grows by
+# a few states per round (2-6 on seed 0), and a fresh 30-iteration repair cost ~110 s a round.
+# The budget is counted in rounds, so the result does not depend on machine load; LOOP_TIME is only a
+# safety cap (the report's loop.time_cap_hit says when it cut the loop). Before, a 240 s wall-clock
+# budget over at most 3 rounds gave the pressure cases 2 rounds on a quiet machine (bench_demo_idle_s0.json).
+LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STATES = 2, 20, 8.0, 900.0, 100
+LOOP_WARM_OUTER = 5
 # Feasibility search (`sarpdsl.feasibility`) for E_witnessed and witness repair targets.
 # 6 restarts (π(s), the expert's plan, 4 random admissible plans) of 150 projected-Adam steps:
 # on seed 0's pressure_full validation windows, 4 x 100 found witnesses at 67.0% of the unsafe
@@ -154,7 +162,17 @@ LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STA
 # proven infeasible, so the proof is skipped here (a missing witness is not a proof).
 FEASIBILITY_OPTIONS: dict[str, Any] = {"restarts": 6, "steps": 150, "prove": False}
 FEASIBILITY_QUICK: dict[str, Any] = {"restarts": 2, "steps": 30, "prove": False}
-QUICK_LOOP = {"rounds": 2, "certify_samples": 4, "certify_time": 2.0, "time": 90.0, "replay_states": 20}
+QUICK_LOOP = {"rounds": 2, "certify_samples": 4, "certify_time": 2.0, "time": 90.0, "replay_states": 20,
+              "warm_outer_iterations": 1}
+
+
+def loop_settings(quick: bool) -> dict[str, Any]:
+    """The repair-certify loop's budget (rounds, certify boxes and seconds per round, the wall-clock
+    safety cap, closed-loop states per round, outer iterations of the warm-started rounds)."""
+    if quick:
+        return dict(QUICK_LOOP)
+    return {"rounds": LOOP_ROUNDS, "certify_samples": LOOP_CERTIFY_SAMPLES, "certify_time": LOOP_CERTIFY_TIME,
+            "time": LOOP_TIME, "replay_states": LOOP_REPLAY_STATES, "warm_outer_iterations": LOOP_WARM_OUTER}
 
 
 CASES = ("pressure_full", "pressure_partial", "action_rate")
