@@ -37,6 +37,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from sarpdsl.casestudies import prosthesis as P  # noqa: E402
+from sarpdsl.casestudies.harness import cpu_seconds  # noqa: E402
 from sarpdsl.networks.models import atomic_write_bytes  # noqa: E402
 from sarpdsl.reports.provenance import provenance  # noqa: E402
 
@@ -85,8 +86,8 @@ def _digest(report: dict[str, Any]) -> dict[str, Any]:
         }
         if "loop" in res:
             lp = res["loop"]
-            d["loop"] = {k: lp[k] for k in ("rounds", "certified", "stop_reason", "certify_boxes", "final_repair_set")} | {
-                "history": lp["history"]}
+            d["loop"] = {k: lp.get(k) for k in ("rounds", "certified", "stop_reason", "certify_boxes", "final_repair_set",
+                                                "time_cap_hit", "warm_outer_iterations")} | {"history": lp["history"]}
         if "certification" in res:
             d["certification"] = {}
             for who in ("original", "repaired"):
@@ -106,18 +107,20 @@ def _digest(report: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _one(out: Path, seed: int, certify_samples: int | None, certify_time: float | None, variant: str) -> dict[str, Any]:
-    t0, c0 = time.perf_counter(), time.process_time()
+def _one(out: Path, seed: int, certify_samples: int | None, certify_time: float | None, variant: str,
+         workers: int | None = None) -> dict[str, Any]:
+    t0, c0 = time.perf_counter(), cpu_seconds()  # CPU of this process and of the demo's case workers
     load0 = _loadavg()
     report = P.run_demo(out, seed=seed, quick=False, certify_samples=certify_samples,
-                        certify_time_budget=certify_time, variant=variant, progress=True)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                        certify_time_budget=certify_time, variant=variant, progress=True, workers=workers)
+    wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
     stages = dict(report["timing"])
     for case, res in report["cases"].items():
         if "certification" in res:
             stages[f"certify_{case}_s"] = sum(res["certification"][w]["seconds"] or 0.0 for w in ("original", "repaired"))
         stages[f"repair_{case}"] = {"wall_s": res["repair"]["wall_s"], "cpu_s": res["repair"]["cpu_s"]}
-    return {"wall_s": wall, "cpu_s": cpu, "loadavg_before": load0, "loadavg_after": _loadavg(), "stages": stages,
+    return {"wall_s": wall, "cpu_s": cpu, "workers": report["timing"].get("workers", 1), "loadavg_before": load0,
+            "loadavg_after": _loadavg(), "stages": stages,
             "cases": _digest(report), "noise": report["noise"], "models": {
                 obs: {"predictor_validation": {g: m["predictor_accuracy"]["validation"][g] for g in ("limbs", "forces")},
                       "policy_validation": m["policy_accuracy"]["validation"],
@@ -189,6 +192,8 @@ def main() -> int:
     ap.add_argument("--append", action="store_true", help="keep the other seeds' runs already in --json")
     ap.add_argument("--baseline", default=str(ROOT / "benchmarks" / "results" / "bench_demo_before_issue10.json"),
                     help="an earlier bench_demo.json whose certificate box counts are shown next to the new ones")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="the demo's case worker processes (default: the demo's own, DEMO_WORKERS; 1 = serial)")
     ap.add_argument("--certify-samples", type=int, default=None)
     ap.add_argument("--certify-time", type=float, default=None)
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "bench_demo.json"))
@@ -211,11 +216,11 @@ def main() -> int:
         if out.exists():
             shutil.rmtree(out)  # cold: no cached models, no repair checkpoints
         print(f"== seed {seed}: cold run", file=sys.stderr, flush=True)
-        cold = _one(out, seed, args.certify_samples, args.certify_time, args.variant)
+        cold = _one(out, seed, args.certify_samples, args.certify_time, args.variant, args.workers)
         entry: dict[str, Any] = {"seed": seed, "cold": cold}
         if not args.no_warm and seed == args.seeds[0]:
             print(f"== seed {seed}: warm run (cached training and repair)", file=sys.stderr, flush=True)
-            warm = _one(out, seed, args.certify_samples, args.certify_time, args.variant)
+            warm = _one(out, seed, args.certify_samples, args.certify_time, args.variant, args.workers)
             entry["warm"] = {k: warm[k] for k in ("wall_s", "cpu_s", "loadavg_before", "loadavg_after", "stages")}
             # the cache must reproduce the cold run's numbers exactly
             entry["warm_reproduces_cold"] = all(
@@ -258,7 +263,8 @@ def _write(path: Path, runs: list[dict[str, Any]], baseline: list[dict[str, Any]
     config = {"seeds": [r["seed"] for r in runs], "threads": args.threads, "cases": list(P.CASES),
               "certify_samples": args.certify_samples or P.CERTIFY_SAMPLES,
               "certify_time_budget_s": args.certify_time or P.CERTIFY_TIME,
-              "variant": args.variant, "baseline": str(baseline_path.relative_to(ROOT)) if baseline else None,
+              "variant": args.variant, "workers": args.workers,
+              "baseline": str(baseline_path.relative_to(ROOT)) if baseline else None,
               "settings": {c: P.VARIANT_SETTINGS[args.variant][c].to_json() for c in P.CASES}}
     result = {
         "benchmark": "bench_demo",

@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from torch import nn
 from _repair_toys import toy_models, toy_spec, toy_states
+from torch import nn
 
 from sarpdsl.errors import RepairError
 from sarpdsl.networks.models import load_model, mlp, model_hash, save_model

@@ -11,6 +11,7 @@ import copy
 import hashlib
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Iterable, Sequence
@@ -27,6 +28,7 @@ from sarpdsl.networks.models import atomic_write_bytes, load_model, mlp, model_h
 __all__ = [
     "progress",
     "Stopwatch",
+    "cpu_seconds",
     "cache_key",
     "load_cached_models",
     "save_cached_models",
@@ -49,12 +51,20 @@ def progress(msg: str, enabled: bool) -> None:
         print(msg, file=sys.stderr, flush=True)
 
 
+def cpu_seconds() -> float:
+    """CPU seconds of this process (``time.process_time``) plus those of its finished, reaped child
+    processes (e.g. worker processes that ran part of the job)."""
+    ch = os.times()
+    return time.process_time() + ch.children_user + ch.children_system
+
+
 @dataclass
 class Stopwatch:
-    """Wall and CPU seconds since construction (``time.perf_counter`` / ``time.process_time``)."""
+    """Wall and CPU seconds since construction (``time.perf_counter`` / `cpu_seconds`: this
+    process and its reaped child processes)."""
 
     wall0: float = field(default_factory=time.perf_counter)
-    cpu0: float = field(default_factory=time.process_time)
+    cpu0: float = field(default_factory=cpu_seconds)
 
     @property
     def wall_s(self) -> float:
@@ -62,7 +72,7 @@ class Stopwatch:
 
     @property
     def cpu_s(self) -> float:
-        return time.process_time() - self.cpu0
+        return cpu_seconds() - self.cpu0
 
     def to_json(self) -> dict[str, float]:
         return {"wall_s": self.wall_s, "cpu_s": self.cpu_s}

@@ -9,7 +9,8 @@ HOLDS, when the round budget or the time budget is spent, or when a round finds 
 to add. With ``warm_start=True`` every round after the first continues from the previous
 round's repair (its policy, multipliers and penalty weight; the distance terms still compare
 with the original policy) with ``warm_options`` (e.g. fewer outer iterations): the repair set
-grows by a few states per round, so a round need not start again from the original. With ``checkpoint`` the loop state (repair set, history, the last repaired policy and
+grows by a few states per round, so a round need not start again from the original.
+With ``checkpoint`` the loop state (repair set, history, the last repaired policy and
 its certificate) is written atomically after every round, and ``resume=True`` continues after
 the last completed round. Ctrl-C during a round returns the last completed round's result
 with ``stop_reason="interrupted"`` (or re-raises when no round has completed).

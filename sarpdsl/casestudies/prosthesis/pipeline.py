@@ -6,7 +6,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from collections.abc import Sequence
+import os
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,7 @@ from sarpdsl.casestudies.prosthesis.settings import (
     CERTIFY_SAMPLES,
     CERTIFY_TIME,
     DEFAULT_VARIANT,
+    DEMO_WORKERS,
     FEASIBILITY_OPTIONS,
     FEASIBILITY_QUICK,
     GUARD_ANKLE_RANGE,
@@ -61,7 +63,8 @@ from sarpdsl.errors import DataError
 from sarpdsl.networks.models import model_hash, save_model
 
 __all__ = ["case_signals", "signal_summary", "table_row", "constraint_safe", "witness_search", "witness_scores",
-           "run_case", "run_demo", "eval_digest", "EVAL_DIGEST_KEYS"]
+           "run_case", "run_demo", "eval_digest", "EVAL_DIGEST_KEYS",
+           "demo_workers"]
 
 
 def _sig_max(x: np.ndarray) -> np.ndarray:
@@ -514,12 +517,17 @@ def run_demo(
     loop: bool = True,
     feasibility: bool = True,
     progress: bool = True,
+    workers: int | None = None,
 ) -> dict[str, Any]:
     """Train, repair, certify and replay every case; write models and the report into ``out_dir``.
 
     ``variant``: ``guarded`` (default: the pressure cases repair against the specs with ankle
     guards) or ``paper`` (the paper's unguarded specs and recipe). ``loop``: each case runs the
     repair-certify loop (`run_case`); ``feasibility``: witnessed efficacy per case.
+    ``workers``: processes that run the cases side by side (default `DEMO_WORKERS`; at most one
+    per case and per CPU core; 1 runs them one after the other in this process). The cases are
+    independent given the trained models, so the report is the same up to float rounding of the
+    torch thread count (each worker gets ``torch.get_num_threads() // workers`` threads).
 
     Writes ``report.json``, ``report.html`` (only once everything is done; both atomic), the
     trained models ``policy_<obs>.sarpmodel`` / ``predictor_<obs>.sarpmodel`` and the repaired
@@ -567,23 +575,19 @@ def run_demo(
         save_model(predictor, out / f"predictor_{obs}.sarpmodel")
     results: dict[str, Any] = {}
     arrays: dict[str, dict[str, Any]] = {}
+    jobs: dict[str, dict[str, Any]] = {}
     for case in cases:
-        obs = CASE_OBSERVATION[case]
-        policy, predictor = trained[obs]
-        sw = Stopwatch()
-        try:
-            repaired, res, arr = run_case(
-                case, policy, predictor, seed=seed, quick=quick, variant=variant, train_walk=train_walk,
-                validation_walk=val_walk, eval_walk=eval_walk, certify_samples=n_cert, certify_time_budget=t_cert,
-                certify_eps8=eps8, do_certify=n_cert > 0, certify_eval_original=not quick, do_loop=loop,
-                do_feasibility=feasibility,
-                checkpoint=work / _checkpoint_name(case, variant, seed, quick, policy, predictor),
-                progress=progress,
-            )
-        except KeyboardInterrupt:
-            _progress(f"interrupted during {case} (finished training and repair iterations are kept in {work})", True)
-            raise
-        timing[f"case_{case}"] = sw.to_json()
+        policy, predictor = trained[CASE_OBSERVATION[case]]
+        jobs[case] = dict(
+            case=case, policy=policy, predictor=predictor, seed=seed, quick=quick, variant=variant,
+            train_walk=train_walk, validation_walk=val_walk, eval_walk=eval_walk, certify_samples=n_cert,
+            certify_time_budget=t_cert, certify_eps8=eps8, do_certify=n_cert > 0, certify_eval_original=not quick,
+            do_loop=loop, do_feasibility=feasibility,
+            checkpoint=work / _checkpoint_name(case, variant, seed, quick, policy, predictor), progress=progress)
+    n_workers = demo_workers(workers, len(cases))
+    threads = max(1, torch.get_num_threads() // n_workers)
+    for case, (repaired, res, arr, case_time) in _run_cases(jobs, n_workers, threads, work, progress):
+        timing[f"case_{case}"] = case_time
         save_model(repaired, out / f"repaired_{case}.sarpmodel")
         results[case] = res
         arrays[case] = arr
@@ -593,7 +597,9 @@ def run_demo(
                   f"held-out half: E = {_pct(res['heldout']['E'])}, E_witnessed = {_pct(res['heldout']['E_witnessed'])}",
                   progress)
     timing["total_wall_s"] = total.wall_s
-    timing["total_cpu_s"] = total.cpu_s
+    timing["total_cpu_s"] = total.cpu_s  # with the case workers' CPU (reaped child processes)
+    timing["workers"] = n_workers
+    timing["torch_threads_per_case"] = threads
     config = {
         "seed": seed,
         "quick": quick,
@@ -601,6 +607,7 @@ def run_demo(
         "loop": loop,
         "feasibility": feasibility,
         "cases": list(cases),
+        "workers": n_workers,
         "H": H,
         "Q": Q,
         "certify_samples": n_cert,
@@ -629,6 +636,69 @@ def run_demo(
         report["eval"] = {c: eval_digest(results[c]["eval"]) for c in cases}
     write_report(out, report, arrays)
     return report
+
+
+def demo_workers(workers: int | None, n_cases: int) -> int:
+    """How many case worker processes `run_demo` starts: ``workers`` (default `DEMO_WORKERS`),
+    at most ``n_cases`` and the number of CPU cores, at least 1."""
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise DataError(f"workers must be an integer >= 1, got {workers!r}")
+    want = DEMO_WORKERS if workers is None else workers
+    return max(1, min(want, n_cases, os.cpu_count() or 1))
+
+
+def _case_job(job: dict[str, Any], threads: int | None = None) -> tuple[nn.Sequential, dict[str, Any], dict[str, Any],
+                                                                          dict[str, float]]:
+    """`run_case` of one demo case (in a worker process when ``threads`` is given: its torch
+    threads) -> (repaired policy, result, arrays, {wall_s, cpu_s} of the case)."""
+    if threads is not None:
+        torch.set_num_threads(threads)
+    job = dict(job)
+    case, policy, predictor = job.pop("case"), job.pop("policy"), job.pop("predictor")
+    sw = Stopwatch()
+    repaired, res, arr = run_case(case, policy, predictor, **job)
+    return repaired, res, arr, sw.to_json()
+
+
+def _run_cases(jobs: dict[str, dict[str, Any]], n_workers: int, threads: int, work: Path,
+               progress: bool) -> Iterator[tuple[str, tuple[nn.Sequential, dict[str, Any], dict[str, Any],
+                                                             dict[str, float]]]]:
+    """Run every case's `_case_job`, in this process (``n_workers`` 1) or in ``n_workers`` spawned
+    worker processes (started in the order given: put the longest cases first); yields
+    (case, job output) in the order of ``jobs``. Ctrl-C lets the workers save their repair
+    checkpoints (they get the signal too), then re-raises KeyboardInterrupt."""
+    def interrupted(case: str) -> None:
+        _progress(f"interrupted during {case} (finished training and repair iterations are kept in {work})", True)
+
+    if n_workers <= 1:
+        for case, job in jobs.items():
+            try:
+                out = _case_job(job)
+            except KeyboardInterrupt:
+                interrupted(case)
+                raise
+            yield case, out
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    _progress(f"running {len(jobs)} cases in {n_workers} worker processes ({threads} torch thread(s) each)", progress)
+    pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=multiprocessing.get_context("spawn"))
+    case = next(iter(jobs))
+    try:
+        futures = {c: pool.submit(_case_job, job, threads) for c, job in jobs.items()}
+        done = {}
+        for case in jobs:
+            done[case] = futures[case].result()
+    except KeyboardInterrupt:
+        interrupted(case)
+        pool.shutdown(wait=True, cancel_futures=True)  # the running cases save their checkpoints first
+        raise
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)  # reaps the workers: their CPU time counts in the caller's Stopwatch
+    yield from done.items()
 
 
 EVAL_DIGEST_KEYS = ("E", "RC_pressure", "RC_action", "SE_state", "SE_action", "safe_pct_before", "safe_pct_after")

@@ -19,7 +19,7 @@ __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SET
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
            "LOOP_ROUNDS", "LOOP_CERTIFY_SAMPLES", "LOOP_CERTIFY_TIME", "LOOP_TIME", "LOOP_REPLAY_STATES", "QUICK_LOOP",
-           "LOOP_WARM_OUTER", "loop_settings",
+           "LOOP_WARM_OUTER", "loop_settings", "DEMO_WORKERS",
            "FEASIBILITY_OPTIONS", "FEASIBILITY_QUICK",
            "check_variant", "spec_path"]
 
@@ -175,7 +175,10 @@ def loop_settings(quick: bool) -> dict[str, Any]:
             "time": LOOP_TIME, "replay_states": LOOP_REPLAY_STATES, "warm_outer_iterations": LOOP_WARM_OUTER}
 
 
-CASES = ("pressure_full", "pressure_partial", "action_rate")
+CASES = ("pressure_full", "pressure_partial", "action_rate")  # longest first: the demo's workers start them in this order
+# Worker processes the demo runs its cases in (at most one per case and per CPU core; 1 = one after
+# the other): the cases are independent given the trained models, so 2 cores finish them side by side.
+DEMO_WORKERS = 2
 CASE_OBSERVATION: dict[str, Observation] = {"pressure_full": "full", "pressure_partial": "partial", "action_rate": "full"}
 CASE_TITLES = {
     "pressure_full": "forces < 50, full observation",

@@ -52,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-feasibility", action="store_true",
                         help="skip the feasibility search (no E_witnessed / witnessed_pct)")
     parser.add_argument("--no-progress", action="store_true", help="do not print progress to stderr")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="prosthesis: worker processes that run the cases side by side (default 2, at most one per "
+                             "case and CPU core; 1 = one after the other)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
         return _run_navigation(args)
     if args.eval_seed is not None or args.world_seed is not None or args.train_world_seed is not None or args.baselines:
         raise DataError("--eval-seed, --world-seed, --train-world-seed and --baselines apply to the navigation study only")
+    if args.workers is not None and args.workers < 1:
+        raise DataError(f"--workers must be >= 1, got {args.workers}")
     from sarpdsl.casestudies.prosthesis import CASES, run_demo
 
     out = Path(args.out) if args.out else Path("runs") / f"prosthesis-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
@@ -74,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
             out, seed=args.seed, quick=args.quick, eval_data=args.eval_data, cases=cases,
             certify_samples=args.certify_samples, certify_time_budget=args.certify_time, variant=args.variant,
             loop=not args.no_loop, feasibility=not args.no_feasibility, progress=not args.no_progress,
+            workers=args.workers,
         )
     except KeyboardInterrupt:
         # trained models and repair checkpoints already on disk are reused by the same command
