@@ -418,12 +418,18 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
             parts.append(table(["round", "repair set", "certificate on train boxes", "constraints HOLDS / VIOLATED / UNKNOWN",
                                 "counterexamples added", "closed-loop states added", "violating replay steps",
                                 "repair s", "certify s"], loop_rows(lp), left_cols=1))
+            if lp.get("time_cap_hit"):
+                parts.append(f"<p><b>The loop's wall-clock safety cap ({esc(_fmt(lp['time_budget_s'], 0))} s) stopped it "
+                             f"after {esc(lp['rounds'])} of {esc(lp['max_rounds'])} rounds: this result depends on the "
+                             "machine's speed and load.</b></p>")
+            warm = (f" Rounds after the first continue from the previous round's repair for "
+                    f"{esc(lp['warm_outer_iterations'])} outer iterations." if lp.get("warm_outer_iterations") else "")
             parts.append(f"<p>Each round repairs the original policy on the growing repair set, then certifies it on "
                          f"± eps boxes around {esc(lp['certify_boxes'])} evenly spaced train states "
                          f"({esc(_fmt(lp['certify_time_budget_s'], 0))} s budget); the verified counterexamples and the "
                          "states of a closed-loop replay of the train walk where the repaired policy breaks the spec are "
-                         "added for the next round. The validation certificate below is computed once, after the loop; "
-                         "validation states never enter the loop.</p>")
+                         f"added for the next round.{warm} The validation certificate below is computed once, after the "
+                         "loop; validation states never enter the loop.</p>")
         arr = arrays.get(case)
         if arr:
             b, a = arr["validation_before"], arr["validation_after"]
