@@ -424,9 +424,11 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
                              "machine's speed and load.</b></p>")
             warm = (f" Rounds after the first continue from the previous round's repair for "
                     f"{esc(lp['warm_outer_iterations'])} outer iterations." if lp.get("warm_outer_iterations") else "")
+            effort = ("root bounds and one falsification round per box, no splitting" if not lp["certify_time_budget_s"]
+                      else f"{esc(_fmt(lp['certify_time_budget_s'], 0))} s budget")
             parts.append(f"<p>Each round repairs the original policy on the growing repair set, then certifies it on "
                          f"± eps boxes around {esc(lp['certify_boxes'])} evenly spaced train states "
-                         f"({esc(_fmt(lp['certify_time_budget_s'], 0))} s budget); the verified counterexamples and the "
+                         f"({effort}); the verified counterexamples and the "
                          "states of a closed-loop replay of the train walk where the repaired policy breaks the spec are "
                          f"added for the next round.{warm} The validation certificate below is computed once, after the "
                          "loop; validation states never enter the loop.</p>")

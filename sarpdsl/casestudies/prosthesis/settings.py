@@ -153,7 +153,12 @@ GUARD_ANKLE_RATE = 8.0
 # The budget is counted in rounds, so the result does not depend on machine load; LOOP_TIME is only a
 # safety cap (the report's loop.time_cap_hit says when it cut the loop). Before, a 240 s wall-clock
 # budget over at most 3 rounds gave the pressure cases 2 rounds on a quiet machine (bench_demo_idle_s0.json).
-LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STATES = 2, 20, 8.0, 900.0, 100
+# The in-loop certificate gets a fixed effort, LOOP_CERTIFY_TIME = 0: the root bounds (CROWN, alpha-CROWN
+# on the output rows) and one round of PGD restarts per box, no splitting, so the counterexamples a
+# round adds do not depend on load either. (The earlier 8 s wall-clock budget gave the same counts on
+# seed 0's rounds at load 7, where the root pass alone takes longer than 8 s.) The validation
+# certificate after the loop keeps the full engine (CERTIFY_TIME).
+LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STATES = 2, 20, 0.0, 900.0, 100
 LOOP_WARM_OUTER = 5
 # Feasibility search (`sarpdsl.feasibility`) for E_witnessed and witness repair targets.
 # 6 restarts (π(s), the expert's plan, 4 random admissible plans) of 150 projected-Adam steps:
@@ -162,7 +167,7 @@ LOOP_WARM_OUTER = 5
 # proven infeasible, so the proof is skipped here (a missing witness is not a proof).
 FEASIBILITY_OPTIONS: dict[str, Any] = {"restarts": 6, "steps": 150, "prove": False}
 FEASIBILITY_QUICK: dict[str, Any] = {"restarts": 2, "steps": 30, "prove": False}
-QUICK_LOOP = {"rounds": 2, "certify_samples": 4, "certify_time": 2.0, "time": 90.0, "replay_states": 20,
+QUICK_LOOP = {"rounds": 2, "certify_samples": 4, "certify_time": 0.0, "time": 90.0, "replay_states": 20,
               "warm_outer_iterations": 1}
 
 
