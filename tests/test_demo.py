@@ -318,6 +318,47 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path: Path) -> None:
     assert rep["models"]["partial"]["from_cache"] is True
 
 
+@pytest.mark.slow
+def test_ctrl_c_stops_the_case_workers_and_the_rerun_resumes(tmp_path: Path) -> None:
+    """With two cases in two worker processes: SIGINT to the main process stops the workers too
+    (nothing of the run's process group is left), exit 130 without a traceback; the rerun
+    finishes and its report records the workers."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    args = ["demo", "prosthesis", "--quick", "--out", str(out), "--cases", "pressure_partial,action_rate",
+            "--certify-samples", "0", "--no-feasibility", "--workers", "2"]
+    err = tmp_path / "err.txt"
+    with err.open("w") as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "sarpdsl", *args], cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                                stderr=fh, text=True, start_new_session=True)
+        t0 = time.monotonic()
+        while "outer/s" not in err.read_text() and time.monotonic() - t0 < 300 and proc.poll() is None:
+            time.sleep(0.2)
+        assert proc.poll() is None, "the demo finished before it could be interrupted"
+        assert "2 worker processes" in err.read_text()
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=120)
+    text = err.read_text()
+    assert proc.returncode == 130, text[-2000:]
+    assert "rerun the same command" in text and "Traceback" not in text
+    assert not (out / "report.json").exists()
+    t0 = time.monotonic()
+    while True:  # the workers are gone (they share the run's process group)
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        assert time.monotonic() - t0 < 30, "worker processes outlived the interrupted demo"
+        time.sleep(0.2)
+    again = _sarp(*args)
+    assert again.returncode == 0, again.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["timing"]["workers"] == 2 and rep["config"]["workers"] == 2
+    assert set(rep["cases"]) == {"pressure_partial", "action_rate"}
+
+
 def test_side_effect_warning_flags_jagged_pressure_repairs() -> None:
     from sarpdsl.casestudies.prosthesis.report import side_effect_warnings
 

@@ -660,13 +660,21 @@ def _case_job(job: dict[str, Any], threads: int | None = None) -> tuple[nn.Seque
     return repaired, res, arr, sw.to_json()
 
 
+def _ignore_sigint() -> None:
+    """Worker initialiser: Ctrl-C goes to the main process, which stops the workers."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _run_cases(jobs: dict[str, dict[str, Any]], n_workers: int, threads: int, work: Path,
                progress: bool) -> Iterator[tuple[str, tuple[nn.Sequential, dict[str, Any], dict[str, Any],
                                                              dict[str, float]]]]:
     """Run every case's `_case_job`, in this process (``n_workers`` 1) or in ``n_workers`` spawned
     worker processes (started in the order given: put the longest cases first); yields
-    (case, job output) in the order of ``jobs``. Ctrl-C lets the workers save their repair
-    checkpoints (they get the signal too), then re-raises KeyboardInterrupt."""
+    (case, job output) in the order of ``jobs``. The workers ignore Ctrl-C; on Ctrl-C this
+    process stops them (each repair checkpoint holds its last finished outer iteration; the
+    checkpoints are written atomically) and re-raises KeyboardInterrupt."""
     def interrupted(case: str) -> None:
         _progress(f"interrupted during {case} (finished training and repair iterations are kept in {work})", True)
 
@@ -683,7 +691,9 @@ def _run_cases(jobs: dict[str, dict[str, Any]], n_workers: int, threads: int, wo
     from concurrent.futures import ProcessPoolExecutor
 
     _progress(f"running {len(jobs)} cases in {n_workers} worker processes ({threads} torch thread(s) each)", progress)
-    pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=multiprocessing.get_context("spawn"))
+    others = set(multiprocessing.active_children())
+    pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_ignore_sigint)
     case = next(iter(jobs))
     try:
         futures = {c: pool.submit(_case_job, job, threads) for c, job in jobs.items()}
@@ -692,7 +702,12 @@ def _run_cases(jobs: dict[str, dict[str, Any]], n_workers: int, threads: int, wo
             done[case] = futures[case].result()
     except KeyboardInterrupt:
         interrupted(case)
-        pool.shutdown(wait=True, cancel_futures=True)  # the running cases save their checkpoints first
+        pool.shutdown(wait=False, cancel_futures=True)
+        workers = [p for p in multiprocessing.active_children() if p not in others]
+        for p in workers:
+            p.terminate()
+        for p in workers:
+            p.join()
         raise
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
