@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -229,6 +230,20 @@ def test_run_demo_rejects_bad_arguments_before_training(tmp_path: Path) -> None:
         P.run_demo(tmp_path / "o", quick=True, cases=("pressure",), progress=False)
     with pytest.raises(DataError, match="no such data file"):
         P.run_demo(tmp_path / "o", quick=True, eval_data=tmp_path, progress=False)
+    with pytest.raises(DataError, match="workers must be an integer >= 1, got 0"):
+        P.run_demo(tmp_path / "o", quick=True, workers=0, progress=False)
+
+
+def test_demo_workers_at_most_one_per_case_and_core() -> None:
+    from sarpdsl.casestudies.prosthesis.pipeline import demo_workers
+    from sarpdsl.casestudies.prosthesis.settings import DEMO_WORKERS
+
+    cores = os.cpu_count() or 1
+    assert demo_workers(None, 1) == 1 and demo_workers(1, 3) == 1
+    assert demo_workers(None, 3) == min(DEMO_WORKERS, 3, cores)
+    assert demo_workers(8, 2) == min(2, cores)
+    with pytest.raises(DataError, match="workers"):
+        demo_workers(-1, 3)
 
 
 def test_tune_heldout_split_shares_no_row() -> None:

@@ -556,6 +556,7 @@ def run_demo(
     t_cert = certify_time_budget if certify_time_budget is not None else (QUICK_CERTIFY_TIME if quick else CERTIFY_TIME)
     if n_cert < 0 or not (t_cert >= 0 and math.isfinite(t_cert)):
         raise DataError(f"certify samples must be >= 0 and the certify time budget finite and >= 0, got {n_cert}, {t_cert}")
+    n_workers = demo_workers(workers, len(cases))
     noise = sensor_noise(train_walk)
     eps8 = certify_eps(noise)
     timing: dict[str, Any] = {}
@@ -584,7 +585,6 @@ def run_demo(
             certify_time_budget=t_cert, certify_eps8=eps8, do_certify=n_cert > 0, certify_eval_original=not quick,
             do_loop=loop, do_feasibility=feasibility,
             checkpoint=work / _checkpoint_name(case, variant, seed, quick, policy, predictor), progress=progress)
-    n_workers = demo_workers(workers, len(cases))
     threads = max(1, torch.get_num_threads() // n_workers)
     for case, (repaired, res, arr, case_time) in _run_cases(jobs, n_workers, threads, work, progress):
         timing[f"case_{case}"] = case_time
