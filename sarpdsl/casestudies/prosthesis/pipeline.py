@@ -6,7 +6,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from collections.abc import Sequence
+import os
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -43,30 +44,27 @@ from sarpdsl.casestudies.prosthesis.settings import (
     CERTIFY_SAMPLES,
     CERTIFY_TIME,
     DEFAULT_VARIANT,
+    DEMO_WORKERS,
     FEASIBILITY_OPTIONS,
     FEASIBILITY_QUICK,
     GUARD_ANKLE_RANGE,
     GUARD_ANKLE_RATE,
-    LOOP_CERTIFY_SAMPLES,
-    LOOP_CERTIFY_TIME,
-    LOOP_REPLAY_STATES,
-    LOOP_ROUNDS,
-    LOOP_TIME,
     PAPER_E,
     QUICK_CERTIFY_SAMPLES,
     QUICK_CERTIFY_TIME,
-    QUICK_LOOP,
     QUICK_REPAIR,
     VARIANT_SETTINGS,
     CaseSettings,
     check_variant,
+    loop_settings,
     spec_path,
 )
 from sarpdsl.errors import DataError
 from sarpdsl.networks.models import model_hash, save_model
 
 __all__ = ["case_signals", "signal_summary", "table_row", "constraint_safe", "witness_search", "witness_scores",
-           "run_case", "run_demo", "eval_digest", "EVAL_DIGEST_KEYS"]
+           "run_case", "run_demo", "eval_digest", "EVAL_DIGEST_KEYS",
+           "demo_workers"]
 
 
 def _sig_max(x: np.ndarray) -> np.ndarray:
@@ -339,9 +337,7 @@ def run_case(
         round_log[-1].update({"replay_steps": int(rp["states"].shape[0]), "replay_violating_steps": int(bad.size)})
         return rp["states"][pick]
 
-    loop_cfg = QUICK_LOOP if quick else {"rounds": LOOP_ROUNDS, "certify_samples": LOOP_CERTIFY_SAMPLES,
-                                         "certify_time": LOOP_CERTIFY_TIME, "time": LOOP_TIME,
-                                         "replay_states": LOOP_REPLAY_STATES}
+    loop_cfg = loop_settings(quick)
     sw = Stopwatch()
     data = {"states": s_rep, "actions": a_rep}
     loop_out: dict[str, Any] | None = None
@@ -351,7 +347,8 @@ def run_case(
             spec, policy, predictor, data, samples=tr.states[loop_idx], rounds=int(loop_cfg["rounds"]), seed=seed,
             certify_options={"domains": cert_doms, "time_budget": float(loop_cfg["certify_time"])},
             repair_fn=repair_round, feedback=replay_violations if do_replay else None,
-            time_budget=float(loop_cfg["time"]), **kwargs)
+            time_budget=float(loop_cfg["time"]), warm_start=True,
+            warm_options={"outer_iterations": int(loop_cfg["warm_outer_iterations"])}, **kwargs)
         res = loop.repair_result
         repaired = res.policy
         history = []
@@ -364,7 +361,8 @@ def run_case(
         loop_out = {"rounds": loop.rounds, "certified": loop.certified, "stop_reason": loop.stop_reason,
                     "history": history, "certify_boxes": int(loop_idx.size), "certify_sample_rows": loop_idx.tolist(),
                     "certify_time_budget_s": float(loop_cfg["certify_time"]), "max_rounds": int(loop_cfg["rounds"]),
-                    "time_budget_s": float(loop_cfg["time"]),
+                    "time_budget_s": float(loop_cfg["time"]), "time_cap_hit": loop.stop_reason == "time budget spent",
+                    "warm_outer_iterations": int(loop_cfg["warm_outer_iterations"]),
                     "final_repair_set": int(loop.repair_states.shape[0]) if loop.repair_states is not None else None,
                     "certificate": certify_summary(loop.certificate, loop_idx)}
     else:
@@ -519,12 +517,17 @@ def run_demo(
     loop: bool = True,
     feasibility: bool = True,
     progress: bool = True,
+    workers: int | None = None,
 ) -> dict[str, Any]:
     """Train, repair, certify and replay every case; write models and the report into ``out_dir``.
 
     ``variant``: ``guarded`` (default: the pressure cases repair against the specs with ankle
     guards) or ``paper`` (the paper's unguarded specs and recipe). ``loop``: each case runs the
     repair-certify loop (`run_case`); ``feasibility``: witnessed efficacy per case.
+    ``workers``: processes that run the cases side by side (default `DEMO_WORKERS`; at most one
+    per case and per CPU core; 1 runs them one after the other in this process). The cases are
+    independent given the trained models, so the report is the same up to float rounding of the
+    torch thread count (each worker gets ``torch.get_num_threads() // workers`` threads).
 
     Writes ``report.json``, ``report.html`` (only once everything is done; both atomic), the
     trained models ``policy_<obs>.sarpmodel`` / ``predictor_<obs>.sarpmodel`` and the repaired
@@ -553,6 +556,7 @@ def run_demo(
     t_cert = certify_time_budget if certify_time_budget is not None else (QUICK_CERTIFY_TIME if quick else CERTIFY_TIME)
     if n_cert < 0 or not (t_cert >= 0 and math.isfinite(t_cert)):
         raise DataError(f"certify samples must be >= 0 and the certify time budget finite and >= 0, got {n_cert}, {t_cert}")
+    n_workers = demo_workers(workers, len(cases))
     noise = sensor_noise(train_walk)
     eps8 = certify_eps(noise)
     timing: dict[str, Any] = {}
@@ -572,23 +576,18 @@ def run_demo(
         save_model(predictor, out / f"predictor_{obs}.sarpmodel")
     results: dict[str, Any] = {}
     arrays: dict[str, dict[str, Any]] = {}
+    jobs: dict[str, dict[str, Any]] = {}
     for case in cases:
-        obs = CASE_OBSERVATION[case]
-        policy, predictor = trained[obs]
-        sw = Stopwatch()
-        try:
-            repaired, res, arr = run_case(
-                case, policy, predictor, seed=seed, quick=quick, variant=variant, train_walk=train_walk,
-                validation_walk=val_walk, eval_walk=eval_walk, certify_samples=n_cert, certify_time_budget=t_cert,
-                certify_eps8=eps8, do_certify=n_cert > 0, certify_eval_original=not quick, do_loop=loop,
-                do_feasibility=feasibility,
-                checkpoint=work / _checkpoint_name(case, variant, seed, quick, policy, predictor),
-                progress=progress,
-            )
-        except KeyboardInterrupt:
-            _progress(f"interrupted during {case} (finished training and repair iterations are kept in {work})", True)
-            raise
-        timing[f"case_{case}"] = sw.to_json()
+        policy, predictor = trained[CASE_OBSERVATION[case]]
+        jobs[case] = dict(
+            case=case, policy=policy, predictor=predictor, seed=seed, quick=quick, variant=variant,
+            train_walk=train_walk, validation_walk=val_walk, eval_walk=eval_walk, certify_samples=n_cert,
+            certify_time_budget=t_cert, certify_eps8=eps8, do_certify=n_cert > 0, certify_eval_original=not quick,
+            do_loop=loop, do_feasibility=feasibility,
+            checkpoint=work / _checkpoint_name(case, variant, seed, quick, policy, predictor), progress=progress)
+    threads = max(1, torch.get_num_threads() // n_workers)
+    for case, (repaired, res, arr, case_time) in _run_cases(jobs, n_workers, threads, work, progress):
+        timing[f"case_{case}"] = case_time
         save_model(repaired, out / f"repaired_{case}.sarpmodel")
         results[case] = res
         arrays[case] = arr
@@ -598,7 +597,9 @@ def run_demo(
                   f"held-out half: E = {_pct(res['heldout']['E'])}, E_witnessed = {_pct(res['heldout']['E_witnessed'])}",
                   progress)
     timing["total_wall_s"] = total.wall_s
-    timing["total_cpu_s"] = total.cpu_s
+    timing["total_cpu_s"] = total.cpu_s  # with the case workers' CPU (reaped child processes)
+    timing["workers"] = n_workers
+    timing["torch_threads_per_case"] = threads
     config = {
         "seed": seed,
         "quick": quick,
@@ -606,6 +607,7 @@ def run_demo(
         "loop": loop,
         "feasibility": feasibility,
         "cases": list(cases),
+        "workers": n_workers,
         "H": H,
         "Q": Q,
         "certify_samples": n_cert,
@@ -614,9 +616,7 @@ def run_demo(
         "certify_eval_original": not quick,
         "eval_data": None if eval_data is None else str(eval_data),
         "settings": {c: VARIANT_SETTINGS[variant][c].to_json() for c in cases},
-        "loop_settings": QUICK_LOOP if quick else {"rounds": LOOP_ROUNDS, "certify_samples": LOOP_CERTIFY_SAMPLES,
-                                                   "certify_time": LOOP_CERTIFY_TIME, "time": LOOP_TIME,
-                                                   "replay_states": LOOP_REPLAY_STATES},
+        "loop_settings": loop_settings(quick),
         "feasibility_options": FEASIBILITY_QUICK if quick else FEASIBILITY_OPTIONS,
         "guards": {"ankle_range_deg": list(GUARD_ANKLE_RANGE), "ankle_rate_deg_per_step": GUARD_ANKLE_RATE},
         "train_config": (TrainConfig.quick() if quick else TrainConfig()).to_json(),
@@ -636,6 +636,84 @@ def run_demo(
         report["eval"] = {c: eval_digest(results[c]["eval"]) for c in cases}
     write_report(out, report, arrays)
     return report
+
+
+def demo_workers(workers: int | None, n_cases: int) -> int:
+    """How many case worker processes `run_demo` starts: ``workers`` (default `DEMO_WORKERS`),
+    at most ``n_cases`` and the number of CPU cores, at least 1."""
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise DataError(f"workers must be an integer >= 1, got {workers!r}")
+    want = DEMO_WORKERS if workers is None else workers
+    return max(1, min(want, n_cases, os.cpu_count() or 1))
+
+
+def _case_job(job: dict[str, Any], threads: int | None = None) -> tuple[nn.Sequential, dict[str, Any], dict[str, Any],
+                                                                          dict[str, float]]:
+    """`run_case` of one demo case (in a worker process when ``threads`` is given: its torch
+    threads) -> (repaired policy, result, arrays, {wall_s, cpu_s} of the case)."""
+    if threads is not None:
+        torch.set_num_threads(threads)
+    job = dict(job)
+    case, policy, predictor = job.pop("case"), job.pop("policy"), job.pop("predictor")
+    sw = Stopwatch()
+    repaired, res, arr = run_case(case, policy, predictor, **job)
+    return repaired, res, arr, sw.to_json()
+
+
+def _ignore_sigint() -> None:
+    """Worker initialiser: Ctrl-C goes to the main process, which stops the workers."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _run_cases(jobs: dict[str, dict[str, Any]], n_workers: int, threads: int, work: Path,
+               progress: bool) -> Iterator[tuple[str, tuple[nn.Sequential, dict[str, Any], dict[str, Any],
+                                                             dict[str, float]]]]:
+    """Run every case's `_case_job`, in this process (``n_workers`` 1) or in ``n_workers`` spawned
+    worker processes (started in the order given: put the longest cases first); yields
+    (case, job output) in the order of ``jobs``. The workers ignore Ctrl-C; on Ctrl-C this
+    process stops them (each repair checkpoint holds its last finished outer iteration; the
+    checkpoints are written atomically) and re-raises KeyboardInterrupt."""
+    def interrupted(case: str) -> None:
+        _progress(f"interrupted during {case} (finished training and repair iterations are kept in {work})", True)
+
+    if n_workers <= 1:
+        for case, job in jobs.items():
+            try:
+                out = _case_job(job)
+            except KeyboardInterrupt:
+                interrupted(case)
+                raise
+            yield case, out
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    _progress(f"running {len(jobs)} cases in {n_workers} worker processes ({threads} torch thread(s) each)", progress)
+    others = set(multiprocessing.active_children())
+    pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_ignore_sigint)
+    case = next(iter(jobs))
+    try:
+        futures = {c: pool.submit(_case_job, job, threads) for c, job in jobs.items()}
+        done = {}
+        for case in jobs:
+            done[case] = futures[case].result()
+    except KeyboardInterrupt:
+        interrupted(case)
+        pool.shutdown(wait=False, cancel_futures=True)
+        workers = [p for p in multiprocessing.active_children() if p not in others]
+        for p in workers:
+            p.terminate()
+        for p in workers:
+            p.join()
+        raise
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)  # reaps the workers: their CPU time counts in the caller's Stopwatch
+    yield from done.items()
 
 
 EVAL_DIGEST_KEYS = ("E", "RC_pressure", "RC_action", "SE_state", "SE_action", "safe_pct_before", "safe_pct_after")
