@@ -481,6 +481,17 @@ def _zono_relu(z: _Zono) -> _Zono:
     return _Zono(c, g, rv, np.maximum(np.maximum(nlo, z.lo), 0.0), np.minimum(nhi, np.maximum(z.hi, 0.0)))
 
 
+def _relu_error(err: _SymErr, z: _Zono) -> _SymErr:
+    """The error of relu(x + e) - relu(x) given the pre-activation's exact bounds z.lo/z.hi and e = err."""
+    eb = err.bound()
+    live = ~(z.hi + eb <= 0.0)  # else exact and computed pre-activations are both <= 0: outputs 0
+    sure = z.lo >= eb  # exact and computed both >= 0: the error passes
+    half = live & ~sure  # lam e, lam in [0, 1]: e/2 kept, |e|/2 to the remainder
+    scale = np.where(sure, 1.0, np.where(half, 0.5, 0.0))
+    extra = np.where(half, 0.5 * np.abs(err.coef).sum(2) if err.coef.shape[2] else 0.0, 0.0)
+    return _SymErr(err.coef * scale[:, :, None], err.ids, _up(np.where(live, err.re + extra, 0.0)))
+
+
 def _sym_steps(steps: list[_Step], z: _Zono, err: _SymErr, ids: _Ids) -> tuple[_Zono, _SymErr]:
     """Float32 inference error through ReLU / affine steps (raises _NotSymbolic on other activations)."""
     for st in steps:
@@ -507,13 +518,7 @@ def _sym_steps(steps: list[_Step], z: _Zono, err: _SymErr, ids: _Ids) -> tuple[_
             err = _compress(err, ids)
             z = z_new
         elif st.code == ACT_RELU:
-            eb = err.bound()
-            live = ~(z.hi + eb <= 0.0)  # else exact and computed pre-activations are both <= 0: outputs 0
-            sure = z.lo >= eb  # exact and computed both >= 0: the error passes
-            half = live & ~sure
-            scale = np.where(sure, 1.0, np.where(half, 0.5, 0.0))
-            extra = np.where(half, 0.5 * np.abs(err.coef).sum(2) if err.coef.shape[2] else 0.0, 0.0)
-            err = _SymErr(err.coef * scale[:, :, None], err.ids, _up(np.where(live, err.re + extra, 0.0)))
+            err = _relu_error(err, z)
             z = _zono_relu(z)
         elif st.code == ACT_IDENTITY:
             continue
@@ -560,7 +565,7 @@ def _sym_residual_error(e: Expr, err_x: _SymErr, flat_bound: np.ndarray) -> np.n
         jm = np.broadcast_to(j.reshape((1,) * (len(e.shape) - (j.ndim - 1)) + j.shape), (*e.shape, dim)).reshape(-1, dim)
         out = _mm(err_x.re, torch.from_numpy(np.ascontiguousarray(np.abs(jm).T)))
         if err_x.coef.shape[2]:
-            out = out + np.abs(_lmul(torch.from_numpy(np.ascontiguousarray(jm.T)), err_x.coef)).sum(2)
+            out = out + np.abs(_lmul(torch.from_numpy(np.array(jm.T, order="C")), err_x.coef)).sum(2)
         rows = _up(out)
         return rows.reshape((nb, *e.shape))
     if isinstance(e, Abs):
