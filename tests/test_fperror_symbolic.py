@@ -222,12 +222,14 @@ def test_unsound_relu_rule_is_caught(monkeypatch) -> None:
 def test_symbolic_budget_is_never_looser_and_much_tighter_through_the_guard() -> None:
     spec, gp, _, predictor = _guarded(0)
     cons, _, _, em = _models(spec, gp, predictor)
-    lo, hi = np.stack([b[0] for b in _boxes(np.random.default_rng(3), 3)]), np.stack([b[1] for b in _boxes(np.random.default_rng(3), 3)])
+    boxes = _boxes(np.random.default_rng(3), 3)
+    lo, hi = np.stack([b[0] for b in boxes]), np.stack([b[1] for b in boxes])
     old = em._interval(lo, hi)[0]
     new = em.inference_error(lo, hi)
     assert np.all(new <= old)
-    rate = slice(*em.net.constraint_rows[1])
-    z = slice(*em.net.constraint_rows[2])
+    names = [c.name for c in cons]
+    rate = slice(*em.net.constraint_rows[names.index("a_rate")])
+    z = slice(*em.net.constraint_rows[names.index("z_max")])
     assert float(np.median(new[:, rate] / old[:, rate])) < 0.5, np.median(new[:, rate] / old[:, rate])
     assert float(np.median(new[:, z] / old[:, z])) < 0.5, np.median(new[:, z] / old[:, z])
 

@@ -25,6 +25,46 @@ Two error sources separate a certified bound from the model that runs:
    is compiled from the float32 weights (upcasting to float64 is exact), so the stored
    weights carry no rounding error; a float64 user model is covered *as its float32 cast*.
 
+1b. **symbolic float32 budget** (ReLU / affine models; `ErrorModel.symbolic_inference`). The
+   interval budget of 1. forgets which error is which: a guard layer's ``d_t = a_{t+1} - a_t``
+   followed by ``b = b_1 + cumsum(d)`` returns ``b = a`` exactly, yet |W| e adds the errors of all
+   earlier steps; and the float64 IBP magnitudes blow up through deep nets (a policy output 100x
+   wider than the sampled range). The symbolic budget carries every neuron's error as
+
+       e = E @ eps + r,   eps in [-1, 1]^K,  |r| <= re,
+
+   where each symbol eps_k is one fixed number per input point: a float32 rounding divided by its
+   bound (the state's rounding u|s|, a layer's rounding rho), or a concretised error. Rules, each
+   exact or an over-approximation of the set of possible errors:
+   * affine ``y = W x + b`` in float32: ``y' - y = W e + delta`` with |delta| <= rho =
+     gamma_{n+1} (|W| (mag + |e|) + |b|) + (n+1) eta (the bound of 1.). So E <- W E (computed in
+     float64: its error gamma_n(2^-53) |W| |E| 1 goes to the remainder), and delta + W r becomes one
+     fresh symbol per output neuron (radius rho + |W| re). Cancelling rows of W cancel in W E:
+     the running sum of differences of the guard gives back the error of a itself.
+   * ReLU (exact in float32): with [lo, hi] bounds of the exact pre-activation x and |e| <= eb:
+     lo >= eb: x and x + e are both >= 0, the error passes; hi + eb <= 0: both <= 0, the error
+     is 0; otherwise relu(x + e) - relu(x) = lam e with some lam in [0, 1] (each of the four sign
+     cases gives lam = 1, 0, -x/e or (x+e)/e), and lam e = e/2 + (lam - 1/2) e with
+     |(lam - 1/2) e| <= eb/2: the row keeps E/2 and the remainder grows by |E| 1 / 2 (never
+     worse than concretising the row to eb, and the half that stays keeps its cancellations).
+   * symbol budget: at most SYM_MAX_COLUMNS symbols per neuron; beyond it, each neuron's error is
+     concretised into one fresh symbol (or, for layers wider than that, into the remainder):
+     always sound, only less tight. The predictor reads the state (the same state symbols) and
+     the action (the policy's symbols); the joint error over [s, a, z] aligns the symbols.
+   * residual: where the residual (or the argument of an outer |.|) is structurally affine in the
+     joint vector (gathers, constants, linear combinations, sums: Jacobian J, exact) its error is
+     |J E| 1 + |J| re (so a rate residual a_{t+1} - a_t through the guard keeps its cancellation);
+     other atoms use the rules of 1. on the concretised bound |E| 1 + re.
+   * magnitudes: the exact values are bounded by a zonotope ``c + G zeta + r`` over the box's own
+     symbols zeta (DeepZ: an unstable ReLU becomes lam x + mu + nu with a fresh symbol, |nu| <= mu,
+     mu = max(-lam lo, (1 - lam) hi) / 2, valid for any lam in [0, 1]), intersected with the IBP of
+     the intersected bounds. Every float64 product of the zonotope adds its forward error
+     (gamma_{n+2}(2^-53) of |W| |c|, |W| |G| 1, |b|) to r; sums of nonnegative terms are rounded up
+     by a relative 1e-10 (>> K 2^-53 for the K <= 10^4 terms summed).
+   Both budgets are sound, so `ErrorModel` uses the smaller, row by row: never looser than 1.
+   Models with tanh, sigmoid or softmax keep the interval budget alone. ``SYMBOLIC = False``
+   switches the symbolic pass off (benchmarks/bench_fperror.py's "before" runs).
+
 2. **float64 bound computation** (both semantics). The compiler fuses affine maps (e.g.
    the policy's last layer into the predictor's first, the residual coefficients into the
    output layer) in float64, and CROWN / IBP run in float64 with no directed rounding. Each of
@@ -666,9 +706,10 @@ class ErrorModel:
         or None where a model has a step without a symbolic rule (tanh, sigmoid, softmax).
         Boxes go in chunks of `SYM_CHUNK` (a chunk shares its symbol columns)."""
         if lower.shape[0] > SYM_CHUNK:
-            parts = [self.symbolic_inference(lower[i : i + SYM_CHUNK], upper[i : i + SYM_CHUNK])
-                     for i in range(0, lower.shape[0], SYM_CHUNK)]
-            return None if any(p is None for p in parts) else np.concatenate(parts, 0)  # type: ignore[misc]
+            chunks = [self.symbolic_inference(lower[i : i + SYM_CHUNK], upper[i : i + SYM_CHUNK])
+                      for i in range(0, lower.shape[0], SYM_CHUNK)]
+            done = [c for c in chunks if c is not None]
+            return np.concatenate(done, 0) if len(done) == len(chunks) else None
         lay = self.layout
         nb, ds = lower.shape
         ids = _Ids()
