@@ -83,7 +83,7 @@ def _observed(spec, cons, p32, f32, states: np.ndarray) -> np.ndarray:
 
 
 def _kink_states(policy: nn.Sequential, n_own: int, lo: np.ndarray, hi: np.ndarray, rng: np.random.Generator,
-                 n: int = 400) -> np.ndarray:
+                 n: int = 1000) -> np.ndarray:
     """States (M, Ds) bisected (in float64) onto sign changes of the guard's ReLU pre-activations
     (the layers after the policy's first ``n_own`` modules): the clip kinks."""
     p64 = copy.deepcopy(policy).double()
@@ -100,23 +100,20 @@ def _kink_states(policy: nn.Sequential, n_own: int, lo: np.ndarray, hi: np.ndarr
     a = rng.uniform(lo, hi, (n, lo.size))
     b = rng.uniform(lo, hi, (n, lo.size))
     sa, sb = signs(a), signs(b)
-    out = []
-    for i in range(n):
-        diff = np.flatnonzero(sa[i] != sb[i])
-        if diff.size == 0:
-            continue
-        k = diff[rng.integers(diff.size)]
-        x0, x1 = a[i].copy(), b[i].copy()
-        for _ in range(60):
-            mid = 0.5 * (x0 + x1)
-            if signs(mid[None])[0, k] == sa[i, k]:
-                x0 = mid
-            else:
-                x1 = mid
-        out += [x0, x1]
+    rows = np.flatnonzero((sa != sb).any(1))
+    # one sign change per pair, picked at random, bisected for all pairs at once
+    ks = np.array([rng.choice(np.flatnonzero(sa[i] != sb[i])) for i in rows], dtype=np.int64)
+    x0, x1 = a[rows].copy(), b[rows].copy()
+    want = sa[rows, ks]
+    for _ in range(60):
+        mid = 0.5 * (x0 + x1)
+        same = signs(mid)[np.arange(rows.size), ks] == want
+        x0 = np.where(same[:, None], mid, x0)
+        x1 = np.where(same[:, None], x1, mid)
+    out = [x0, x1]
     for h in hooks:
         h.remove()
-    return np.array(out).reshape(-1, lo.size)
+    return np.concatenate(out, 0)
 
 
 def _guarded(seed: int):
@@ -149,7 +146,7 @@ def test_symbolic_budget_bounds_float32_error_through_the_guard(seed: int) -> No
     for lo, hi in _boxes(rng, 3):
         sym = em.symbolic_inference(lo[None], hi[None])
         assert sym is not None
-        states = np.concatenate([rng.uniform(lo, hi, (6000, 3)), _kink_states(gp, n_own, lo, hi, rng)])
+        states = np.concatenate([rng.uniform(lo, hi, (20000, 3)), _kink_states(gp, n_own, lo, hi, rng)])
         obs = _observed(spec, cons, p32, f32, states)
         assert np.all(obs <= sym[0]), (obs.max(), sym[0][obs > sym[0]])
         assert np.all(obs <= em.inference_error(lo[None], hi[None])[0])

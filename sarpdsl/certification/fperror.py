@@ -394,7 +394,7 @@ def residual_error(e: Expr, err_x: np.ndarray) -> np.ndarray:
 # values (c + G zeta + r over the box's own symbols zeta), intersected with the float64 IBP.
 
 _ZONO_MAX_COLUMNS = 1024  # value-zonotope symbols (box + one per unstable ReLU); beyond, unstable ReLUs go to the remainder
-SYM_MAX_COLUMNS = 256  # error symbols kept per neuron; wider layers concretise into the remainder
+SYM_MAX_COLUMNS = 640  # error symbols kept per neuron; wider layers concretise into the remainder
 SYM_CHUNK = 4  # boxes per symbolic pass (unstable-ReLU symbols are shared by a chunk's boxes)
 _REL = 1e-10  # relative inflation covering the float64 rounding of the budget's own sums (K u64 << 1e-10)
 
