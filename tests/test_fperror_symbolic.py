@@ -238,3 +238,25 @@ def test_interval_only_switch(monkeypatch) -> None:
     _, _, _, em = _models(spec, gp, predictor)
     lo, hi = -np.ones((1, 3)), np.ones((1, 3))
     assert np.array_equal(em.inference_error(lo, hi), em._interval(lo, hi)[0])
+
+
+def test_residual_upper_refines_only_undecided_boxes() -> None:
+    """With ``refine_above``, boxes whose interval-budget bound is already below it keep that bound;
+    the others get the symbolic one (the same as refining every box); nothing is above the interval bound."""
+    spec, gp, _, predictor = _guarded(0)
+    cons = tuple(spec.constraints)
+    p32, f32 = copy.deepcopy(gp).float(), copy.deepcopy(predictor).float()
+    net = compile_constraints(spec.layout, p32, f32, cons)
+    boxes = _boxes(np.random.default_rng(4), 3)
+    lo, hi = np.stack([b[0] for b in boxes]), np.stack([b[1] for b in boxes])
+    raw = np.zeros((lo.shape[0], net.out_dim))
+    raw[0] -= 1e3  # box 0 is decided with either budget
+    lazy = ErrorModel(net, spec.layout, p32, f32, cons, "float32", refine_above=-1e-3)
+    eager = ErrorModel(net, spec.layout, p32, f32, cons, "float32")
+    res_lazy, inf_lazy, _ = lazy.residual_upper(raw, lo, hi)
+    res_eager, inf_eager, _ = eager.residual_upper(raw, lo, hi)
+    interval = eager._interval(lo, hi)[0]
+    assert np.array_equal(inf_lazy[0], interval[0])
+    assert np.array_equal(inf_lazy[1:], inf_eager[1:])
+    assert np.all(res_lazy[0] <= -1e-3) and np.all(inf_eager <= interval)
+    assert np.all(res_eager <= res_lazy)

@@ -672,6 +672,8 @@ class ErrorModel:
     ``semantics``: "float32" (the models run in float32) or "float64" (they run in float64;
     only the bound computation's own error is added). ``policy``/``predictor`` are the covered
     models (float32 copies for float32 semantics); the compiled net must have been built from them.
+    ``refine_above`` (the procedure passes -decision margin): `residual_upper` runs the symbolic
+    budget only on boxes where a bound with the interval budget is above it (None: on every box).
     """
 
     def __init__(
@@ -682,6 +684,7 @@ class ErrorModel:
         predictor: nn.Module | None,
         constraints: tuple[Constraint, ...] | list[Constraint],
         semantics: str = "float32",
+        refine_above: float | None = None,
     ) -> None:
         covered_dtype(semantics)
         self.net = net
@@ -698,7 +701,21 @@ class ErrorModel:
         self.post_round = np.where(post, 8.0 * U64 * (np.abs(net.post_scale) + np.abs(net.post_offset)), 0.0)
         self.action_affine = _action_affine_rows(layout, self.constraints, self.policy_steps)
         self.symbolic = SYMBOLIC and semantics == "float32"
+        self.refine_above = refine_above
         self._cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+        self._sym_cache: dict[bytes, np.ndarray] = {}
+
+    def _sym_rows(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        """(B, R) symbolic budget (inf where it has no rule), cached per box."""
+        keys = [lo.tobytes() + hi.tobytes() for lo, hi in zip(lower, upper)]
+        todo = [i for i, k in enumerate(keys) if k not in self._sym_cache]
+        if todo:
+            sym = self.symbolic_inference(lower[todo], upper[todo])
+            if len(self._sym_cache) + len(todo) > 4096:
+                self._sym_cache.clear()
+            for j, i in enumerate(todo):
+                self._sym_cache[keys[i]] = np.full(self.net.out_dim, math.inf) if sym is None else sym[j]
+        return np.stack([self._sym_cache[k] for k in keys])
 
     # -- symbolic float32 inference budget -----------------------------------------------
     def symbolic_inference(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray | None:
@@ -742,20 +759,24 @@ class ErrorModel:
         return rows
 
     # -- plain models ---------------------------------------------------------------------
-    def _plain(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """-> (float32-inference budget, compile-fusion budget), each (B, R), residual space (cached per boxes)."""
+    def _plain(self, lower: np.ndarray, upper: np.ndarray,
+               refine: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """-> (float32-inference budget, compile-fusion budget), each (B, R), residual space (cached per boxes).
+
+        The inference budget is the interval one, lowered to the symbolic one on the boxes where
+        ``refine`` (B,) bool is set (default: all); both are sound, so either is."""
         key = lower.tobytes() + upper.tobytes() + str(lower.shape).encode()
         hit = self._cache.get(key)
         if hit is None:
-            inf32, fuse = self._interval(lower, upper)
-            if self.symbolic:
-                sym = self.symbolic_inference(lower, upper)
-                if sym is not None:  # both bounds are sound: keep the smaller, row by row
-                    inf32 = np.minimum(inf32, sym)
             if len(self._cache) >= 8:
                 self._cache.clear()
-            hit = self._cache[key] = (inf32, fuse)
-        return hit[0].copy(), hit[1].copy()
+            hit = self._cache[key] = self._interval(lower, upper)
+        inf32 = hit[0].copy()
+        if self.symbolic:
+            mask = np.ones(lower.shape[0], dtype=bool) if refine is None else np.asarray(refine, dtype=bool)
+            if mask.any():  # both bounds are sound: keep the smaller, row by row
+                inf32[mask] = np.minimum(inf32[mask], self._sym_rows(lower[mask], upper[mask]))
+        return inf32, hit[1].copy()
 
     def _interval(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """-> (interval float32-inference budget, compile-fusion budget), each (B, R), residual space.
@@ -855,11 +876,12 @@ class ErrorModel:
         e = self._compiled_forward(lower, upper)
         return [(lb - self.crown_factor * ek, ub + self.crown_factor * ek) for (lb, ub), ek in zip(pre, e)]
 
-    def _terms(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _terms(self, lower: np.ndarray, upper: np.ndarray,
+               refine: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """-> (raw-space bound-arithmetic term, float32-inference term, fused rounding term), each (B, R)."""
         raw_e = self.crown_factor * self._compiled_forward(lower, upper)[-1]
         raw_e = np.where(np.isfinite(raw_e), raw_e, math.inf)
-        inf32, fuse = self._plain(lower, upper)
+        inf32, fuse = self._plain(lower, upper, refine)
         return raw_e, inf32, fuse
 
     def shift_terms(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -882,8 +904,11 @@ class ErrorModel:
         float64*; lower, upper (B, Ds) the boxes. -> (residual upper bounds (B, R),
         float32-inference term (B, R), bound-arithmetic term (B, R)) where the terms are the
         amounts added (the arithmetic term in residual space: post(raw + e) - post(raw) + rest).
+        With ``refine_above`` set, the symbolic budget is computed only for the boxes where some
+        row's bound with the interval budget exceeds it (the others are decided already).
         """
-        raw_e, inf32, fuse = self._terms(lower, upper)
+        first = None if self.refine_above is None or not self.symbolic else np.zeros(lower.shape[0], dtype=bool)
+        raw_e, inf32, fuse = self._terms(lower, upper, first)
         post_plain = self.net.post_numpy(raw_ub)
         post_wide = self.net.post_numpy(raw_ub + raw_e)
         with np.errstate(invalid="ignore"):  # inf - inf where a bound is infinite: no finite term to report
@@ -891,4 +916,10 @@ class ErrorModel:
         arith = np.where(np.isnan(arith), math.inf, arith)
         res = post_wide + self.post_round[None, :] + fuse + inf32
         res = np.where(np.isnan(res), math.inf, res)
+        if first is not None and self.refine_above is not None:
+            refine = np.any(res > self.refine_above, axis=1)
+            if refine.any():
+                inf32 = self._plain(lower, upper, refine)[0]
+                res = post_wide + self.post_round[None, :] + fuse + inf32
+                res = np.where(np.isnan(res), math.inf, res)
         return res, inf32, arith

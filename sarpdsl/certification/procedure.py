@@ -232,7 +232,8 @@ class _Bounder:
             if opts.alpha_intermediate and isinstance(first, NativeAlphaCrown) and first.applies(net):
                 self.root_stages.append((make_backend(opts.escalation, **alpha), first.refine_cost_ratio(net)))  # type: ignore[arg-type]
         m = task.models
-        self.errors = ErrorModel(net, m.layout, m.policy, m.predictor, task.constraints, opts.semantics)
+        self.errors = ErrorModel(net, m.layout, m.policy, m.predictor, task.constraints, opts.semantics,
+                                 refine_above=-decision_margin(opts.margin, net.thresholds))
 
     def rows_ub(
         self, lower: np.ndarray, upper: np.ndarray, extra: bool = False
