@@ -162,6 +162,9 @@ def error_model_info(semantics: str) -> dict[str, object]:
                 "order: |fl(Wx+b) - (Wx+b)| <= gamma_{n+1} (|W||x| + |b|) + (n+1) 2^-126, u = 2^-24, propagated "
                 "through |W|, ReLU (exact, 1-Lipschitz) and the residual expression (evaluated exactly)",
                 "unit_roundoff": U32,
+                "symbolic_refinement": (f"ReLU models: errors as linear forms in rounding symbols (<= {SYM_MAX_COLUMNS} "
+                                        "per neuron), magnitudes from a float64 zonotope of the exact values; the "
+                                        "smaller of this and the interval bound is used") if SYMBOLIC else "off",
                 "activation_ulps_assumed": ACT_ULPS,
                 "activation_assumption": "tanh, sigmoid and exp in float32 within 16 ulp (not needed for ReLU models)",
                 "accumulation": "float32 (torch float32_matmul_precision 'highest', onnxruntime float32); "
