@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 import sarpdsl.certification.fperror as fp
+import sarpdsl.certification.fperror_symbolic as fps
 from sarpdsl.certification.compiler import compile_constraints
 from sarpdsl.certification.fperror import ErrorModel, float32_joint_forward
 from sarpdsl.language.spec import as_spec
@@ -207,11 +208,11 @@ def test_cancelling_net_is_bounded() -> None:
 def test_unsound_relu_rule_is_caught(monkeypatch) -> None:
     """Passing an unstable ReLU's error unchanged (no concretisation) is unsound: the check fails."""
 
-    def pass_unstable(err: fp._SymErr, z: fp._Zono) -> fp._SymErr:
+    def pass_unstable(err: fps._SymErr, z: fps._Zono) -> fps._SymErr:
         dead = z.hi + err.bound() <= 0.0
-        return fp._SymErr(err.coef * (~dead)[:, :, None], err.ids, np.where(dead, 0.0, err.re))
+        return fps._SymErr(err.coef * (~dead)[:, :, None], err.ids, np.where(dead, 0.0, err.re))
 
-    monkeypatch.setattr(fp, "_relu_error", pass_unstable)
+    monkeypatch.setattr(fps, "_relu_error", pass_unstable)
     ok, budget, obs = _cancel_case()
     assert not ok, (budget, obs)
 

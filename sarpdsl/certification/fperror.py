@@ -89,20 +89,53 @@ Two error sources separate a certified bound from the model that runs:
 outputs. `decision_margin` adds room for the one rounding of residual + threshold, so that the
 certificate's oriented bound (rounded up) still satisfies upper_bound <= threshold - margin.
 Shapes: boxes are (B, Ds) float64; bounds and budgets are (B, R) with R residual rows.
+
+The interval arithmetic and the plain-model steps (part 1) are in `fperror_interval`, the symbolic
+propagation (part 1b) in `fperror_symbolic`; this module holds the error model that combines them.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
-from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, ACT_SIGMOID, ACT_TANH, POST_NONE, CompiledNet
+from sarpdsl.certification.compiler import ACT_RELU, ACT_SIGMOID, ACT_TANH, POST_NONE, CompiledNet
+from sarpdsl.certification.fperror_interval import (
+    _F32_MAX,
+    ACT_ULPS,
+    ETA32,
+    ETA64,
+    U32,
+    U64,
+    _act_interval,
+    _Affine,
+    _affine_step,
+    _Channel,
+    _mm,
+    _plain_steps,
+    _run_steps,
+    _Step,
+    gamma,
+    residual_error,
+)
+from sarpdsl.certification.fperror_symbolic import (
+    SYM_CHUNK,
+    SYM_MAX_COLUMNS,
+    _align,
+    _diag,
+    _Ids,
+    _NotSymbolic,
+    _sym_residual_error,
+    _sym_steps,
+    _SymErr,
+    _up,
+    _Zono,
+)
 from sarpdsl.errors import CertificationError
-from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Layout, Linear, Reduce
+from sarpdsl.ir import Abs, Constraint, Layout
 from sarpdsl.ir.affine import affine_in_action
 
 __all__ = [
@@ -120,24 +153,7 @@ __all__ = [
 ]
 
 SEMANTICS = ("float32", "float64")
-U32 = 2.0**-24
-U64 = 2.0**-53
-ETA32 = 2.0**-126  # absolute error per operation from underflow (also covers flush-to-zero)
-ETA64 = 2.0**-1022
-ACT_ULPS = 16  # assumed accuracy of float32 tanh / sigmoid / exp (ulp)
-_F32_MAX = 3.0e38  # below float32's 3.4e38: magnitudes above it may overflow
 SYMBOLIC = True  # ErrorModel also runs the symbolic propagation (False: the interval budget alone, for comparisons)
-
-# activation codes of plain-model steps (beyond the compiler's codes)
-_ACT_SOFTMAX2 = 100
-
-
-def gamma(n: int, u: float) -> float:
-    """gamma_n = n u / (1 - n u): the relative error bound of an n-term sum of products."""
-    nu = n * u
-    if nu >= 0.5:
-        return math.inf
-    return nu / (1.0 - nu)
 
 
 def decision_margin(margin: float, thresholds: list[float]) -> float:
@@ -193,435 +209,6 @@ def float32_joint_forward(layout: Layout, policy: nn.Module, predictor: nn.Modul
     a32 = policy(s32)
     z32 = predictor(layout.predictor_inputs(s32, a32)) if layout.feature is not None and predictor is not None else None
     return layout.joint(s64, a32.to(torch.float64), None if z32 is None else z32.to(torch.float64))
-
-
-# ---- rigorous float64 interval arithmetic -------------------------------------------------
-
-
-def _mm(a: np.ndarray, bt: torch.Tensor) -> np.ndarray:
-    """a (B, n) @ bt (n, m) in float64 through torch (respects torch's thread setting)."""
-    return (torch.from_numpy(np.ascontiguousarray(a)) @ bt).numpy()
-
-
-@dataclass(frozen=True)
-class _Affine:
-    """An affine map ``W x + b`` (W (m, n)) with the transposed float64 tensors the products need."""
-
-    wt: torch.Tensor  # W.T (n, m)
-    wabst: torch.Tensor  # |W|.T (n, m)
-    babs: np.ndarray  # |b| (m,)
-    bias: np.ndarray
-
-    @staticmethod
-    def of(w: np.ndarray, b: np.ndarray) -> _Affine:
-        wt = torch.from_numpy(np.ascontiguousarray(w.T, dtype=np.float64))
-        return _Affine(wt, wt.abs(), np.abs(b), np.asarray(b, dtype=np.float64))
-
-    @property
-    def n(self) -> int:
-        return int(self.wt.shape[0])
-
-
-@dataclass
-class _Channel:
-    """One error bound being propagated: err (B, n) for arithmetic with unit roundoff u."""
-
-    err: np.ndarray
-    u: float
-    eta: float
-    act_ulps: float
-
-
-def _affine_step(lo: np.ndarray, hi: np.ndarray, aff: _Affine, chans: list[_Channel]) -> tuple[np.ndarray, np.ndarray]:
-    """Propagate the exact-value interval and every error channel through ``W x + b``.
-
-    Channel update: |fl(W x' + b) - (W x + b)| <= |W| e + gamma_{n+1} (|W| |x'| + |b|) + (n+1) eta
-    with |x'| <= mag + e, computed as one product (e + gamma mag') @ |W|. The interval is widened by
-    its own float64 error, bounded through the first channel's product (which dominates
-    gamma_k * mag @ |W|).
-    """
-    n = aff.n
-    mag = np.maximum(np.abs(lo), np.abs(hi))
-    slack_src = None
-    for ch in chans:
-        g = gamma(n + 1, ch.u)
-        prod = _mm(ch.err + g * (mag + ch.err), aff.wabst)
-        if slack_src is None and g > 0:
-            slack_src = prod / g  # >= mag @ |W|
-        ch.err = prod + g * aff.babs + (n + 1) * ch.eta
-    c = 0.5 * (lo + hi)
-    r = 0.5 * (hi - lo) + 4.0 * U64 * mag  # the rounded centre/radius still enclose [lo, hi]
-    yc = _mm(c, aff.wt) + aff.bias
-    yr = _mm(r, aff.wabst)
-    if slack_src is None:
-        slack_src = _mm(mag, aff.wabst)
-    slack = 2.0 * gamma(n + 3, U64) * (slack_src + yr + aff.babs) + (n + 3) * ETA64
-    return yc - yr - slack, yc + yr + slack
-
-
-def _act_interval(code: int, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    if code == ACT_IDENTITY:
-        return lo, hi
-    if code == ACT_RELU:
-        return np.maximum(lo, 0.0), np.maximum(hi, 0.0)
-    pad = 8.0 * U64  # float64 tanh/sigmoid are accurate to a few ulp; outputs are bounded by 1
-    if code == ACT_TANH:
-        return np.maximum(np.tanh(lo) - pad, -1.0), np.minimum(np.tanh(hi) + pad, 1.0)
-    if code == ACT_SIGMOID:
-        return np.maximum(_sigmoid(lo) - pad, 0.0), np.minimum(_sigmoid(hi) + pad, 1.0)
-    raise CertificationError(f"internal: unknown activation code {code}")
-
-
-def _sigmoid(v: np.ndarray) -> np.ndarray:
-    with np.errstate(over="ignore"):
-        return 1.0 / (1.0 + np.exp(-v))
-
-
-# ---- plain-model steps ------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _Step:
-    """One plain-model operation: an affine map or an activation (``affine`` None)."""
-
-    code: int
-    affine: _Affine | None = None
-
-
-def _plain_steps(model: nn.Module, what: str) -> list[_Step]:
-    """An nn.Sequential MLP as the operations it runs (consecutive Linears stay separate roundings)."""
-    if not isinstance(model, nn.Sequential):
-        raise CertificationError(f"the {what} must be an nn.Sequential MLP, got {type(model).__name__}")
-    steps: list[_Step] = []
-    for i, layer in enumerate(model):
-        if isinstance(layer, nn.Identity):
-            continue
-        if isinstance(layer, nn.Linear):
-            w = layer.weight.detach().cpu().to(torch.float64).numpy().copy()
-            b = layer.bias.detach().cpu().to(torch.float64).numpy().copy() if layer.bias is not None else np.zeros(w.shape[0])
-            steps.append(_Step(ACT_IDENTITY, _Affine.of(w, b)))
-        elif isinstance(layer, nn.ReLU):
-            steps.append(_Step(ACT_RELU))
-        elif isinstance(layer, nn.Tanh):
-            steps.append(_Step(ACT_TANH))
-        elif isinstance(layer, nn.Sigmoid):
-            steps.append(_Step(ACT_SIGMOID))
-        elif isinstance(layer, nn.Softmax):
-            steps.append(_Step(_ACT_SOFTMAX2))
-        else:
-            raise CertificationError(f"{what} layer {i}: unsupported layer type {type(layer).__name__} for certification")
-    return steps
-
-
-def _run_steps(steps: list[_Step], lo: np.ndarray, hi: np.ndarray, chans: list[_Channel]) -> tuple[np.ndarray, np.ndarray]:
-    """Propagate the exact-value interval lo, hi (B, n) and the error channels through plain-model steps.
-
-    Each channel's ``err`` bounds |computed - exact| for arithmetic with its unit roundoff ``u``,
-    underflow term ``eta`` and assumed accuracy ``act_ulps`` of tanh/sigmoid/exp; updated in place.
-    -> (lo, hi) of the output.
-    """
-    for st in steps:
-        if st.affine is not None:
-            lo, hi = _affine_step(lo, hi, st.affine, chans)
-        elif st.code == ACT_RELU:
-            # relu is exact and 1-Lipschitz: errors pass unchanged, except where both the exact and
-            # the computed pre-activation are <= 0 (hi + err <= 0): both outputs are exactly 0 there
-            for ch in chans:
-                ch.err = np.where(hi + ch.err <= 0.0, 0.0, ch.err)
-            lo, hi = _act_interval(ACT_RELU, lo, hi)
-        elif st.code in (ACT_TANH, ACT_SIGMOID):
-            lo, hi = _act_interval(st.code, lo, hi)
-            lip = 1.0 if st.code == ACT_TANH else 0.25
-            base = np.maximum(np.abs(lo), np.abs(hi))
-            for ch in chans:
-                # the library rounds the value at the *computed* input: within lip * err of the exact one
-                ch.err = lip * ch.err + 2.0 * ch.act_ulps * ch.u * (base + lip * ch.err) + ch.eta
-        elif st.code == _ACT_SOFTMAX2:
-            if lo.shape[1] != 2:
-                raise CertificationError(f"softmax over {lo.shape[1]} classes: only the 2-class softmax is supported")
-            mag = np.maximum(np.abs(lo), np.abs(hi))
-            new_lo = _sigmoid(lo - hi[:, ::-1]) - 8.0 * U64
-            new_hi = _sigmoid(hi - lo[:, ::-1]) + 8.0 * U64
-            for ch in chans:
-                # p_k = sigmoid(l_k - l_other): 1/4-Lipschitz in the difference; one rounding of l_k - max
-                diff_err = ch.err.sum(1, keepdims=True) + ch.u * (mag + ch.err).sum(1, keepdims=True)
-                ch.err = np.broadcast_to(0.25 * diff_err, lo.shape) + 4.0 * ch.act_ulps * ch.u + ch.eta
-            lo, hi = np.maximum(new_lo, 0.0), np.minimum(new_hi, 1.0)
-        else:
-            raise CertificationError(f"internal: unknown step code {st.code}")
-    return lo, hi
-
-
-# ---- error through the residual expression ----------------------------------------------------
-
-
-def _bcast(v: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    """(B, *s) -> (B, *shape), aligning trailing dims (a Const is (B,))."""
-    if v.ndim == 1 and shape:
-        v = v.reshape((v.shape[0],) + (1,) * len(shape))
-    return np.broadcast_to(v, (v.shape[0], *shape))
-
-
-def residual_error(e: Expr, err_x: np.ndarray) -> np.ndarray:
-    """Bound on |e(x') - e(x)| given |x' - x| <= err_x (B, D), elementwise: (B, *e.shape).
-
-    Every IR atom is Lipschitz: gathers pick errors, constants have none, a linear combination
-    sums |coef| * error, |.| is 1-Lipschitz, max/min take the largest error, sum adds them.
-    """
-    if isinstance(e, Gather):
-        return err_x[:, e.index.reshape(-1)].reshape((err_x.shape[0], *e.shape))
-    if isinstance(e, Const):
-        return np.zeros(err_x.shape[0])
-    if isinstance(e, Linear):
-        out = np.zeros((err_x.shape[0], *e.shape))
-        for c, t in e.terms:
-            out = out + abs(float(c)) * _bcast(residual_error(t, err_x), e.shape)
-        return out
-    if isinstance(e, Abs):
-        return residual_error(e.arg, err_x)
-    if isinstance(e, Reduce):
-        inner = residual_error(e.arg, err_x)
-        return inner.sum(-1) if e.op == "sum" else inner.max(-1)
-    raise CertificationError(f"no floating-point error rule for IR node {type(e).__name__} ({e})")
-
-
-# ---- symbolic (linear) float32 error propagation ----------------------------------------------
-#
-# The error of every neuron is carried as ``e = E @ eps + r``: eps are error symbols, each a fixed
-# (unknown) number in [-1, 1] per input point (a rounding of one float32 operation divided by its
-# bound, or a concretised error), E (B, n, K) their coefficients and |r| <= re (B, n). Affine maps
-# act on E exactly (so a difference followed by a running sum cancels), ReLUs whose exact and
-# computed pre-activations are both known to be on one side pass or zero the row, and an unstable
-# ReLU keeps half its row: relu(x + e) - relu(x) = lam e with lam in [0, 1], = e/2 + (lam - 1/2) e,
-# |(lam - 1/2) e| <= |e|/2 goes to the remainder. The magnitudes come from a zonotope of the exact
-# values (c + G zeta + r over the box's own symbols zeta), intersected with the float64 IBP.
-
-_ZONO_MAX_COLUMNS = 1024  # value-zonotope symbols (box + one per unstable ReLU); beyond, unstable ReLUs go to the remainder
-SYM_MAX_COLUMNS = 640  # error symbols kept per neuron; wider layers concretise into the remainder
-SYM_CHUNK = 4  # boxes per symbolic pass (unstable-ReLU symbols are shared by a chunk's boxes)
-_REL = 1e-10  # relative inflation covering the float64 rounding of the budget's own sums (K u64 << 1e-10)
-
-
-def _lmul(wt: torch.Tensor, x: np.ndarray) -> np.ndarray:
-    """W @ x for every box: wt = W.T (n, m), x (B, n, K) -> (B, m, K) in float64 (through torch's BLAS)."""
-    xt = torch.from_numpy(np.ascontiguousarray(x)).transpose(1, 2)  # (B, K, n)
-    return (xt @ wt).transpose(1, 2).numpy()
-
-
-def _up(v: np.ndarray) -> np.ndarray:
-    """v >= 0 rounded up past the float64 rounding of the sums that produced it."""
-    return v * (1.0 + _REL) + 1e-300
-
-
-@dataclass
-class _SymErr:
-    """e = E @ eps + r, E (B, n, K) over the symbols ``ids`` (K,), |r| <= re (B, n)."""
-
-    coef: np.ndarray
-    ids: np.ndarray
-    re: np.ndarray
-
-    def bound(self) -> np.ndarray:
-        return _up(np.abs(self.coef).sum(2) + self.re) if self.coef.shape[2] else self.re
-
-
-class _Ids:
-    def __init__(self) -> None:
-        self.next = 0
-
-    def fresh(self, k: int) -> np.ndarray:
-        out = np.arange(self.next, self.next + k)
-        self.next += k
-        return out
-
-
-def _align(parts: list[_SymErr]) -> _SymErr:
-    """Row-concatenate error vectors over the union of their symbols."""
-    ids = np.unique(np.concatenate([p.ids for p in parts])) if parts else np.zeros(0, dtype=np.int64)
-    pos = {int(i): k for k, i in enumerate(ids)}
-    nb = parts[0].re.shape[0]
-    rows = []
-    for p in parts:
-        m = np.zeros((nb, p.re.shape[1], ids.size))
-        if p.ids.size:
-            m[:, :, [pos[int(i)] for i in p.ids]] = p.coef
-        rows.append(m)
-    return _SymErr(np.concatenate(rows, 1), ids, np.concatenate([p.re for p in parts], 1))
-
-
-def _diag(v: np.ndarray) -> np.ndarray:
-    """(B, n) -> (B, n, n) with v on the diagonals."""
-    out = np.zeros((*v.shape, v.shape[1]))
-    i = np.arange(v.shape[1])
-    out[:, i, i] = v
-    return out
-
-
-def _compress(err: _SymErr, ids: _Ids) -> _SymErr:
-    """Keep at most SYM_MAX_COLUMNS symbols: one fresh symbol per neuron (or the remainder alone)."""
-    if err.coef.shape[2] <= SYM_MAX_COLUMNS:
-        return err
-    tot = err.bound()
-    n = tot.shape[1]
-    if n <= SYM_MAX_COLUMNS:
-        return _SymErr(_diag(tot), ids.fresh(n), np.zeros_like(tot))
-    return _SymErr(np.zeros((*tot.shape, 0)), ids.fresh(0), tot)
-
-
-@dataclass
-class _Zono:
-    """Exact values x = c + G zeta + r, zeta in [-1, 1]^Ds the box, |r| <= rv; lo/hi: enclosing bounds."""
-
-    c: np.ndarray
-    g: np.ndarray
-    rv: np.ndarray
-    lo: np.ndarray
-    hi: np.ndarray
-
-    def mag(self) -> np.ndarray:
-        return np.maximum(np.abs(self.lo), np.abs(self.hi))
-
-
-def _zono_bounds(c: np.ndarray, g: np.ndarray, rv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    rad = _up(np.abs(g).sum(2) + rv + 2.0 * U64 * np.abs(c))
-    return c - rad, c + rad
-
-
-def _zono_affine(z: _Zono, aff: _Affine, ibp: tuple[np.ndarray, np.ndarray]) -> _Zono:
-    """W x + b on the zonotope; the float64 products' errors (gamma_{n+2} of |W| |c|, |W| |G| 1, |b|) go to r."""
-    n = aff.n
-    g64 = gamma(n + 2, U64)
-    c = _mm(z.c, aff.wt) + aff.bias
-    g = _lmul(aff.wt, z.g)
-    rv = _up(_mm(z.rv + g64 * (np.abs(z.c) + np.abs(z.g).sum(2)), aff.wabst) + g64 * aff.babs + (n + 2) * ETA64)
-    lo, hi = _zono_bounds(c, g, rv)
-    return _Zono(c, g, rv, np.maximum(lo, ibp[0]), np.minimum(hi, ibp[1]))
-
-
-def _zono_relu(z: _Zono) -> _Zono:
-    """relu on the zonotope: relu(x) - lam x lies in [0, max(-lam lo, (1 - lam) hi)] on [lo, hi] for any lam in [0, 1]."""
-    lo, hi = z.lo, z.hi
-    act = lo >= 0.0
-    dead = hi <= 0.0
-    unst = ~(act | dead)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam = np.where(unst, hi / (hi - lo), np.where(act, 1.0, 0.0))
-    lam = np.clip(np.nan_to_num(lam, nan=0.0), 0.0, 1.0)
-    mu = np.where(unst, 0.5 * np.maximum(-lam * lo, (1.0 - lam) * hi), 0.0)
-    c = lam * z.c + mu
-    g = lam[:, :, None] * z.g
-    rv = _up(lam * z.rv + 2.0 * U64 * (np.abs(c) + np.abs(g).sum(2) + mu))
-    cols = np.flatnonzero(unst.any(0))
-    if cols.size and g.shape[2] + cols.size <= _ZONO_MAX_COLUMNS:  # DeepZ: one fresh symbol per unstable neuron
-        new = np.zeros((*g.shape[:2], cols.size))
-        new[:, cols, np.arange(cols.size)] = mu[:, cols]
-        g = np.concatenate([g, new], 2)
-    else:
-        rv = _up(rv + mu)
-    rv = np.where(act, z.rv, rv)
-    c = np.where(act, z.c, c)
-    nlo, nhi = _zono_bounds(c, g, rv)
-    return _Zono(c, g, rv, np.maximum(np.maximum(nlo, z.lo), 0.0), np.minimum(nhi, np.maximum(z.hi, 0.0)))
-
-
-def _relu_error(err: _SymErr, z: _Zono) -> _SymErr:
-    """The error of relu(x + e) - relu(x) given the pre-activation's exact bounds z.lo/z.hi and e = err."""
-    eb = err.bound()
-    live = ~(z.hi + eb <= 0.0)  # else exact and computed pre-activations are both <= 0: outputs 0
-    sure = z.lo >= eb  # exact and computed both >= 0: the error passes
-    half = live & ~sure  # lam e, lam in [0, 1]: e/2 kept, |e|/2 to the remainder
-    scale = np.where(sure, 1.0, np.where(half, 0.5, 0.0))
-    extra = np.where(half, 0.5 * np.abs(err.coef).sum(2) if err.coef.shape[2] else 0.0, 0.0)
-    return _SymErr(err.coef * scale[:, :, None], err.ids, _up(np.where(live, err.re + extra, 0.0)))
-
-
-def _sym_steps(steps: list[_Step], z: _Zono, err: _SymErr, ids: _Ids) -> tuple[_Zono, _SymErr]:
-    """Float32 inference error through ReLU / affine steps (raises _NotSymbolic on other activations)."""
-    for st in steps:
-        if st.affine is not None:
-            aff = st.affine
-            n = aff.n
-            e_in = err.bound()
-            ibp = _affine_step(z.lo, z.hi, aff, [])
-            z_new = _zono_affine(z, aff, ibp)
-            rho = gamma(n + 1, U32) * (_mm(z.mag() + e_in, aff.wabst) + aff.babs) + (n + 1) * ETA32
-            g64 = gamma(n + 1, U64)
-            if err.coef.shape[2]:
-                coef = _lmul(aff.wt, err.coef)
-                rest = _mm(err.re + g64 * np.abs(err.coef).sum(2), aff.wabst)
-            else:
-                coef, rest = np.zeros((e_in.shape[0], aff.bias.shape[0], 0)), _mm(err.re, aff.wabst)
-            fresh = _up(rest + rho)
-            m = fresh.shape[1]
-            if m <= SYM_MAX_COLUMNS:  # this layer's roundings (and the remainder) as symbols of their own
-                err = _SymErr(np.concatenate([coef, _diag(fresh)], 2), np.concatenate([err.ids, ids.fresh(m)]),
-                              np.zeros_like(fresh))
-            else:
-                err = _SymErr(coef, err.ids, fresh)
-            err = _compress(err, ids)
-            z = z_new
-        elif st.code == ACT_RELU:
-            err = _relu_error(err, z)
-            z = _zono_relu(z)
-        elif st.code == ACT_IDENTITY:
-            continue
-        else:
-            raise _NotSymbolic
-    return z, err
-
-
-class _NotSymbolic(Exception):
-    """A step the symbolic propagation has no rule for (the interval budget alone applies)."""
-
-
-def _sym_affine_expr(e: Expr, dim: int) -> np.ndarray | None:
-    """If ``e`` is structurally affine in the joint x (Gather, Const, Linear, sum): its Jacobian
-    (*e.shape, dim) (exact: entries are sums of the expression's coefficients), else None."""
-    if isinstance(e, Gather):
-        out = np.zeros((*e.shape, dim))
-        idx = e.index.reshape(-1)
-        flat = out.reshape(-1, dim)
-        flat[np.arange(idx.size), idx] = 1.0
-        return out
-    if isinstance(e, Const):
-        return np.zeros((dim,))
-    if isinstance(e, Linear):
-        acc = np.zeros((*e.shape, dim))
-        for c, t in e.terms:
-            j = _sym_affine_expr(t, dim)
-            if j is None:
-                return None
-            acc = acc + float(c) * j.reshape((1,) * (len(e.shape) - (j.ndim - 1)) + j.shape)
-        return acc
-    if isinstance(e, Reduce) and e.op == "sum":
-        j = _sym_affine_expr(e.arg, dim)
-        return None if j is None else j.sum(-2)
-    return None
-
-
-def _sym_residual_error(e: Expr, err_x: _SymErr, flat_bound: np.ndarray) -> np.ndarray:
-    """|e(x') - e(x)| bound (B, *e.shape) with the joint error x' - x = E eps + r: affine parts
-    use |J E| 1 + |J| re (cancellation kept), |.| keeps its argument's bound, the rest as `residual_error`."""
-    nb, dim = flat_bound.shape
-    j = _sym_affine_expr(e, dim)
-    if j is not None:
-        jm = np.broadcast_to(j.reshape((1,) * (len(e.shape) - (j.ndim - 1)) + j.shape), (*e.shape, dim)).reshape(-1, dim)
-        out = _mm(err_x.re, torch.from_numpy(np.ascontiguousarray(np.abs(jm).T)))
-        if err_x.coef.shape[2]:
-            out = out + np.abs(_lmul(torch.from_numpy(np.array(jm.T, order="C")), err_x.coef)).sum(2)
-        rows = _up(out)
-        return rows.reshape((nb, *e.shape))
-    if isinstance(e, Abs):
-        return _sym_residual_error(e.arg, err_x, flat_bound)
-    if isinstance(e, Linear):
-        out = np.zeros((nb, *e.shape))
-        for c, t in e.terms:
-            out = out + abs(float(c)) * _bcast(_sym_residual_error(t, err_x, flat_bound), e.shape)
-        return _up(out)
-    if isinstance(e, Reduce):
-        inner = _sym_residual_error(e.arg, err_x, flat_bound)
-        return _up(inner.sum(-1)) if e.op == "sum" else inner.max(-1)
-    return residual_error(e, flat_bound)
 
 
 # ---- the error model ------------------------------------------------------------------------
