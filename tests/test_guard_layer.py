@@ -245,3 +245,30 @@ def test_cli_repair_guard_layer(tmp_path, capsys) -> None:
     assert body["result"]["config"]["guard_layer"]["slack"] == 0.01
     repaired = load_model(tmp_path / "o2" / "policy.sarpmodel")
     assert bool(action_guard(as_spec(SPEC)).inside(repaired(torch.from_numpy(states)).detach()).all())
+
+
+def test_pre_guard_weight_pulls_the_plan_before_the_layer_inside() -> None:
+    """Where the layer's clips saturate, plain repair gets no gradient from the guards and leaves the
+    policy's own plans outside them; ``pre_guard_weight`` brings them back (both repairs are safe)."""
+    spec = as_spec(SPEC.replace("sum(a) <= 100", "sum(a) <= 2"))
+    torch.manual_seed(0)
+    policy = mlp(3, [16], 5)
+    with torch.no_grad():
+        policy[-1].weight.mul_(3.0)
+        policy[-1].bias.add_(0.8)
+    states = torch.from_numpy(np.random.default_rng(0).uniform(-1, 1, (256, 3)).astype(np.float32))
+    g = action_guard(spec)
+
+    def outside(res: object) -> float:
+        with torch.no_grad():
+            pre = res.policy[: len(policy)](states)  # type: ignore[attr-defined]
+        return float(np.mean(~g.inside(pre)))
+
+    assert float(np.mean(~g.inside(policy(states).detach()))) > 0.9
+    plain = repair(spec, policy, None, states, guard_layer=True, progress=False, seed=0)
+    pulled = repair(spec, policy, None, states, guard_layer=True, pre_guard_weight=1.0, progress=False, seed=0)
+    assert plain.safe and pulled.safe
+    assert outside(plain) > 0.5  # nothing pulls the saturated plans back
+    assert outside(pulled) < 0.1
+    assert pulled.config["pre_guard_weight"] == 1.0 and "pre_guard_weight" not in plain.config
+    assert pulled.history[-1]["pre_guard_outside"] == round(outside(pulled) * 256)

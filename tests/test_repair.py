@@ -354,3 +354,51 @@ def test_smooth_weight_errors() -> None:
         repair(toy_spec(), policy, None, s, smooth_weight=1.0, progress=False)  # a[i=2] has no time axis
     with pytest.raises(RepairError, match="smooth_weight must be"):
         repair(toy_spec(), policy, None, s, smooth_weight=-1.0, progress=False)
+
+
+_MID_SPEC = """
+state  x[3]
+action a[t=6]
+signal mid := a[t=3..4]
+constraint mid_low: mid <= -0.5
+"""
+
+
+def test_rate_excess_weight_keeps_steps_within_the_originals() -> None:
+    """Lowering only the middle of the plan makes plain repair jagged; the rate-excess term keeps
+    every step within max(|original step|, floor) while the constraint is still (all but) met."""
+    from sarpdsl.language.spec import as_spec
+
+    spec = as_spec(_MID_SPEC)
+    torch.manual_seed(0)
+    policy = mlp(3, [16], 6)
+    s = torch.from_numpy(np.random.default_rng(0).uniform(-1, 1, (256, 3)).astype(np.float32))
+    with torch.no_grad():
+        allow = torch.clamp(torch.diff(policy(s), dim=1).abs(), min=0.3)
+
+    def worst_excess(res: object) -> float:
+        with torch.no_grad():
+            a = res.policy(s)  # type: ignore[attr-defined]
+        return float(torch.relu(torch.diff(a, dim=1).abs() - allow).max())
+
+    plain = repair(spec, policy, None, s, progress=False, seed=0)
+    smooth = repair(spec, policy, None, s, rate_excess_weight=1.0, rate_excess_floor=0.3, progress=False, seed=0)
+    assert plain.violations_before == 256 and plain.safe
+    assert worst_excess(plain) > 0.1  # plain repair turns the plan jagged
+    assert worst_excess(smooth) < 0.1 * worst_excess(plain)
+    assert smooth.violations_after <= 3 and smooth.max_residual_after is not None and smooth.max_residual_after < 0.01
+    assert smooth.config["rate_excess"] == {"weight": 1.0, "floor": 0.3} and "rate_excess" not in plain.config
+    assert "rate_excess_states" in smooth.history[-1] and "rate_excess_states" not in plain.history[-1]
+
+
+def test_rate_excess_and_pre_guard_errors() -> None:
+    policy, _ = toy_models()
+    s = toy_states(50)
+    with pytest.raises(RepairError, match="rate_excess_weight > 0 needs a time axis"):
+        repair(toy_spec(), policy, None, s, rate_excess_weight=1.0, progress=False)
+    with pytest.raises(RepairError, match="rate_excess_floor must be"):
+        repair(toy_spec(), policy, None, s, rate_excess_floor=-1.0, progress=False)
+    with pytest.raises(RepairError, match="pre_guard_weight > 0 needs guard_layer=True"):
+        repair(toy_spec(), policy, None, s, pre_guard_weight=1.0, progress=False)
+    with pytest.raises(RepairError, match="pre_guard_weight must be"):
+        repair(toy_spec(), policy, None, s, pre_guard_weight=float("nan"), progress=False)

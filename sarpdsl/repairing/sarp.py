@@ -15,6 +15,14 @@ B with the loss
   Δ_t the step-to-step difference along the action's declared time axis, which keeps a repaired
   plan as smooth as the original instead of letting it turn jagged to satisfy the constraints).
 
+Two optional terms are scaled by μ like the penalty, so that they keep their weight as μ grows:
+``rate_excess_weight`` · (μ/2) · mean Σ_t relu(|Δ_t a_i| - max(|Δ_t a0_i|, rate_excess_floor))²
+(a the policy's own plan, before any guard layer; a0 the original policy's: no step may grow
+beyond the original's step or the floor, i.e. no more jagged than the original), and, with a
+guard layer, ``pre_guard_weight`` · (μ/2) · mean Σ_j (w_j relu(r_j(a_i) + margin_j))² over the
+guard's constraints j evaluated on the plan *before* the layer: where the layer's clips saturate
+the guarded plan has no gradient, and this term pulls the policy's own plan back inside.
+
 After each outer iteration (``epochs`` passes over the shuffled repair set) the SafetyCheck
 evaluates every residual on the whole repair set, then the standard dual ascent
 ``λ_j ← max(0, λ_j + η · v̄_j)`` (v̄_j now the mean over the whole set) and ``μ ← min(β μ, μ_max)``.
@@ -163,14 +171,14 @@ def _as_spec(spec: SpecIR | str | os.PathLike[str]) -> SpecIR:
     return as_spec(spec)
 
 
-def _time_diff_axis(decl: TensorDecl) -> int:
+def _time_diff_axis(decl: TensorDecl, what: str = "smooth_weight > 0") -> int:
     """The position (0-based, without the batch dim) of ``decl``'s time axis, for Δ_t."""
     if decl.time_axis is None:
-        raise RepairError(f"smooth_weight > 0 needs a time axis on {decl.role} `{decl.name}`{decl.shape_str()}, "
+        raise RepairError(f"{what} needs a time axis on {decl.role} `{decl.name}`{decl.shape_str()}, "
                           "which declares none")
     ax = decl.axes.index(decl.time_axis)
     if decl.sizes[ax] < 2:
-        raise RepairError(f"smooth_weight > 0 needs at least 2 steps on {decl.role} `{decl.name}`{decl.shape_str()}")
+        raise RepairError(f"{what} needs at least 2 steps on {decl.role} `{decl.name}`{decl.shape_str()}")
     return ax
 
 
@@ -262,6 +270,9 @@ def repair(
     targets: Any = None,
     guard_layer: bool = False,
     guard_slack: float = DEFAULT_GUARD_SLACK,
+    rate_excess_weight: float = 0.0,
+    rate_excess_floor: float = 0.0,
+    pre_guard_weight: float = 0.0,
     **options: Any,
 ) -> RepairResult:
     """Repair ``policy`` so that every repair-set state satisfies the spec's repair constraints.
@@ -302,6 +313,15 @@ def repair(
     (``layers`` indexes those). The distance and smoothness terms compare with the guarded
     original policy; E, violations_before and the metrics with the original as given.
     ``config["guard_layer"]`` records which constraints the layer guarantees and its bounds.
+
+    ``rate_excess_weight`` (>= 0; needs an action time axis) with ``rate_excess_floor`` (>= 0, in
+    the action's unit): penalise, scaled by μ, every step of the policy's own plan (before a guard
+    layer) that exceeds both the original plan's step at the same place and the floor, so the
+    repaired plan is no more jagged than the original (the guard layer never increases a step).
+    ``pre_guard_weight`` (>= 0; needs ``guard_layer=True``): penalise, scaled by μ, the plan before
+    the guard layer for leaving the guard's constraints (with their margins), so the optimiser is
+    not blind where the layer's clips saturate. The history then counts ``pre_guard_outside``
+    (repair states whose pre-layer plan leaves the layer's bounds) per outer iteration.
     """
     t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
     spec = _as_spec(spec)
@@ -328,6 +348,14 @@ def repair(
         raise RepairError(f"smooth_weight must be finite and >= 0, got {smooth_weight!r}")
     if smooth_weight > 0:
         _time_diff_axis(spec.layout.action)  # fails early when the action has no time axis
+    for name, val in (("rate_excess_weight", rate_excess_weight), ("rate_excess_floor", rate_excess_floor),
+                      ("pre_guard_weight", pre_guard_weight)):
+        if not (math.isfinite(val) and val >= 0):
+            raise RepairError(f"{name} must be finite and >= 0, got {val!r}")
+    if rate_excess_weight > 0:
+        _time_diff_axis(spec.layout.action, "rate_excess_weight > 0")
+    if pre_guard_weight > 0 and not guard_layer:
+        raise RepairError("pre_guard_weight > 0 needs guard_layer=True (it penalises the plan before the layer)")
     if not 0.0 < cap_lr_decay <= 1.0:
         raise RepairError(f"cap_lr_decay must be in (0, 1], got {cap_lr_decay!r}")
     if not 0.0 <= stop_fraction <= 1.0:
@@ -365,6 +393,10 @@ def repair(
     }
     if smooth_weight > 0:  # only when used, so that existing checkpoints keep their config key
         config["smooth_weight"] = float(smooth_weight)
+    if rate_excess_weight > 0:  # the same
+        config["rate_excess"] = {"weight": float(rate_excess_weight), "floor": float(rate_excess_floor)}
+    if pre_guard_weight > 0:
+        config["pre_guard_weight"] = float(pre_guard_weight)
     assert pen.margins is not None
     per_margin, per_weight = pen.by_constraint(pen.margins), pen.by_constraint(pen.weights)
     if margins or any(c.repair_margin is not None for c in spec.constraints):
@@ -377,6 +409,8 @@ def repair(
         config["guard_layer"] = guard.to_json()
 
     if method == "qp":
+        if rate_excess_weight > 0:
+            raise RepairError("rate_excess_weight is not supported with method='qp' (use method='sarp' or 'penalty')")
         if len(set(per_margin.values())) > 1:
             raise RepairError("method='qp' takes one margin for every constraint; per-constraint margins "
                               f"{per_margin} differ (use method='sarp' or 'penalty')")
@@ -390,9 +424,15 @@ def repair(
     chosen = select_layers(work, layers)  # the policy's own Linear layers (the guard's are appended after)
     config["layers"] = chosen
     reference: nn.Module = policy
+    n_head = len(work)  # work[:n_head] is the policy's own plan (before any guard layer)
     if guard is not None:
         work = with_guard(work, guard)
         reference = guarded_copy(policy, guard)
+    guard_cols = None
+    if guard is not None and pre_guard_weight > 0:
+        guard_cols = torch.zeros(pen.total, dtype=torch.bool)
+        for name in guard.names:
+            guard_cols[pen.slices[name]] = True
     for p in work.parameters():
         p.requires_grad_(False)
     trainable: list[nn.Parameter] = []
@@ -412,7 +452,9 @@ def repair(
         return _run(spec, pen, policy, work, predictor, trainable, s, a_star, opts, config, method, int(seed),
                     bc_weight, augment, eps_vec, int(augment_copies), int(pgd_steps), progress,
                     None if checkpoint is None else Path(checkpoint), resume, callback, t_wall0, t_cpu0,
-                    target_t, reference)
+                    target_t, reference, n_head=n_head, guard_cols=guard_cols,
+                    rate_excess=(float(rate_excess_weight), float(rate_excess_floor)),
+                    pre_guard_weight=float(pre_guard_weight), guard=guard)
     finally:
         if predictor is not None:
             for p, flag in zip(predictor.parameters(), pred_flags):
@@ -469,7 +511,9 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
          bc_weight: float, augment: str, eps: torch.Tensor | None, copies: int, pgd_steps: int,
          progress: bool, ckpt: Path | None, resume: bool, callback: Callable[[dict[str, Any]], None] | None,
          t_wall0: float, t_cpu0: float, targets: torch.Tensor | None = None,
-         reference: nn.Module | None = None) -> RepairResult:
+         reference: nn.Module | None = None, *, n_head: int = 0, guard_cols: torch.Tensor | None = None,
+         rate_excess: tuple[float, float] = (0.0, 0.0), pre_guard_weight: float = 0.0,
+         guard: Any = None) -> RepairResult:
     """``original``: the policy as given (violations_before, metrics); ``reference``: what the
     distance / smoothness terms and the already-safe check compare with (the guarded original
     with a guard layer; default ``original``)."""
@@ -491,6 +535,37 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
         a0 = torch.where(torch.isfinite(targets), targets, a0)
     smooth_weight = float(config.get("smooth_weight", 0.0))
     d0 = _time_diff(a0, lay.action) if smooth_weight > 0 else None
+    off, da = lay.action_offset, lay.action.size
+    head = work[:n_head] if 0 < n_head < len(work) else None  # the policy's own layers (before a guard layer)
+    tail = work[n_head:] if head is not None else None
+    re_weight, re_floor = rate_excess
+    if re_weight > 0:  # each step's allowance: the original plan's |step| there, at least the floor
+        with torch.no_grad():
+            _, a_orig = _full(spec, pen, original, predictor, s)
+        allow0 = torch.clamp(_time_diff(a_orig, lay.action).abs(), min=re_floor)
+    else:
+        allow0 = None
+
+    def forward(sb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, Ds) -> (joint vector (B, D), the policy's own plan (B, Da), before any guard layer)."""
+        if head is None or tail is None:
+            x_ = joint_forward(lay, work, predictor, sb)
+            return x_, x_[:, off : off + da]
+        a_pre = head(sb)
+        a_out = tail(a_pre)
+        z = predictor(lay.predictor_inputs(sb, a_out)) if lay.feature is not None and predictor is not None else None
+        return lay.joint(sb, a_out, z), a_pre
+
+    def extra_penalty(x_: torch.Tensor, a_pre: torch.Tensor, allow: torch.Tensor | None) -> torch.Tensor:
+        """(B,) the μ-scaled rate-excess and pre-layer guard terms (before the factor μ/2)."""
+        out = torch.zeros(x_.shape[0], dtype=x_.dtype)
+        if allow is not None:
+            out = out + re_weight * (torch.relu(_time_diff(a_pre, lay.action).abs() - allow) ** 2).sum(dim=1)
+        if guard_cols is not None:
+            x_pre = torch.cat([x_[:, :off], a_pre, x_[:, off + da :]], dim=1)
+            vg = torch.relu(pen.residuals(x_pre)[:, guard_cols] + margin[guard_cols]) * weights[guard_cols]
+            out = out + pre_guard_weight * (vg**2).sum(dim=1)
+        return out
 
     g = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(trainable, lr=opts.lr)
@@ -568,8 +643,9 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                 for b0 in range(0, n, opts.batch):
                     idx = perm[b0 : b0 + opts.batch]
                     sb = s[idx]
-                    x = joint_forward(lay, work, predictor, sb)
+                    x, a_pre = forward(sb)
                     a = x[:, lay.action_offset : lay.action_offset + lay.action.size]
+                    extra = extra_penalty(x, a_pre, None if allow0 is None else allow0[idx])
                     loss = ((a - a0[idx]) ** 2).sum(dim=1).mean()
                     if bc_weight > 0 and a_star is not None:
                         loss = loss + bc_weight * ((a - a_star[idx]) ** 2).sum(dim=1).mean()
@@ -578,8 +654,13 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                     v = torch.relu(pen.residuals(x) + margin) * weights
                     if eps is not None:
                         sp = _perturb(spec, pen, work, predictor, sb, eps, copies, augment, pgd_steps, margin, g)
-                        xp = joint_forward(lay, work, predictor, sp)
+                        xp, ap_pre = forward(sp)
                         vp = torch.relu(pen.residuals(xp) + margin) * weights
+                        allow_p = None
+                        if allow0 is not None:
+                            with torch.no_grad():
+                                allow_p = torch.clamp(_time_diff(original(sp), lay.action).abs(), min=re_floor)
+                        extra = torch.cat([extra, extra_penalty(xp, ap_pre, allow_p)])
                         if d0 is not None:
                             # keep the plan smooth at the perturbed states too (they shape the policy there)
                             with torch.no_grad():
@@ -587,7 +668,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                             ap = xp[:, lay.action_offset : lay.action_offset + lay.action.size]
                             loss = loss + smooth_weight * ((_time_diff(ap, lay.action) - dp0) ** 2).sum(dim=1).mean()
                         v = torch.cat([v, vp], dim=0)
-                    total = loss + 0.5 * mu * (v**2).sum(dim=1).mean()
+                    total = loss + 0.5 * mu * ((v**2).sum(dim=1).mean() + extra.mean())
                     if use_lambda:
                         total = total + (lam * v.mean(dim=0)).sum()
                     opt.zero_grad(set_to_none=True)
@@ -623,6 +704,15 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                 "margin_violations_by": {name: int((r[:, sl] + margin[sl] > tol).any(dim=1).sum())
                                          for name, sl in pen.slices.items()},
             }
+            if head is not None or allow0 is not None:
+                with torch.no_grad():
+                    a_own = torch.cat([(head if head is not None else work)(s[i : i + _CHUNK]) for i in range(0, n, _CHUNK)])
+                if guard is not None:  # where the layer clips, the guarded plan carries no gradient
+                    entry["pre_guard_outside"] = int((~torch.from_numpy(guard.inside(a_own, spec=False))).sum())
+                if allow0 is not None:
+                    excess = torch.relu(_time_diff(a_own, lay.action).abs() - allow0)
+                    entry["rate_excess_states"] = int((excess > 1e-6).any(dim=1).sum())
+                    entry["rate_excess_max"] = float(excess.max()) if excess.numel() else 0.0
             history.append(entry)
             cand = (float(entry["violations"]), float(entry["stop_violations"]), fid)
             if cand < best_key:

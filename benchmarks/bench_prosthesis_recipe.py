@@ -1,0 +1,172 @@
+"""Issue 10, recipe part: guard-layer pressure recipes scored on the *tuning part* only, with a diagnosis.
+
+Runs `prosthesis.run_case` (guard-layer variant; one repair per case, no loop, certification or
+replay, to keep each candidate cheap) for candidate recipes and writes only numbers on the tuning
+part: the train split and the first half of validation (`data.split_tune_heldout`). `run_case`
+also scores the held-out half internally; this script neither prints nor writes those numbers.
+
+Per run it records the tuning-half E, E_witnessed, witnessed share, guard and jaggedness shares
+(`signals`), and a diagnosis of the unsafe-before *witnessed* tuning windows that stay unsafe:
+how far their predicted force is above the limit, whether the repaired policy's own plan (before
+the guard layer) leaves the guards there (the layer's clips then saturate and pass no gradient),
+and the same share over all tuning windows and the repair set. Writes
+``benchmarks/results/bench_prosthesis_recipe.json`` (wall + CPU seconds and machine load per run).
+
+    python benchmarks/bench_prosthesis_recipe.py --seeds 0 --cases pressure_full --configs layer pre_guard
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np
+import torch
+
+from sarpdsl.casestudies import prosthesis as P
+from sarpdsl.casestudies.prosthesis.data import split_tune_heldout, window_walk
+from sarpdsl.casestudies.prosthesis.pipeline import constraint_safe, witness_search
+from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_CASE_SETTINGS, CaseSettings
+from sarpdsl.language.spec import load_spec
+from sarpdsl.networks.models import atomic_write_bytes
+from sarpdsl.reports.provenance import provenance
+from sarpdsl.repairing.guard_layer import action_guard
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "benchmarks" / "results" / "bench_prosthesis_recipe.json"
+
+
+def _candidates(case: str) -> dict[str, CaseSettings]:
+    base = GUARD_LAYER_CASE_SETTINGS[case]  # the guard-layer recipe measured in bench_demo.json
+    rep = dict(base.repair)
+
+    def with_(**kw: Any) -> CaseSettings:
+        return dataclasses.replace(base, repair=rep | kw)
+
+    return {
+        "layer": base,
+        "pre_guard": with_(pre_guard_weight=1.0),
+        "rate_excess": with_(rate_excess_weight=1.0, rate_excess_floor=4.5),
+        "pre_guard_rate_excess": with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
+        "pre_guard_rate_excess_m8": with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5,
+                                          margins=dict(rep["margins"]) | {"pressure_limit": 8.0}),
+        "pre_guard_rate_excess_notgt": dataclasses.replace(
+            with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5), witness_targets=False),
+        "pre_guard_rate_excess_eps18": dataclasses.replace(
+            with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
+            augment_eps_scale=1.5 * base.augment_eps_scale),
+    }
+
+
+def _diagnose(case: str, st: CaseSettings, policy: torch.nn.Sequential, predictor: torch.nn.Module,
+              repaired: torch.nn.Sequential, seed: int) -> dict[str, Any]:
+    """Why do unsafe-before witnessed tuning windows stay unsafe? (tuning half and repair set only)."""
+    spec = load_spec(str(P.spec_path(case, "guarded")))
+    obs = P.CASE_OBSERVATION[case]
+    va = window_walk(P.load_walk("validation"), obs)
+    tune, _ = split_tune_heldout(va)
+    tr = window_walk(P.load_walk("train"), obs)
+    guard = action_guard(spec, float(st.repair.get("guard_slack", 1e-3)))
+    head = repaired[: len(policy)]
+    out: dict[str, Any] = {}
+    for name, w in (("tune", tune), ("train", tr)):
+        s = torch.from_numpy(np.ascontiguousarray(w.states, dtype=np.float32))
+        with torch.no_grad():
+            pre = head(s).numpy()
+            post = repaired(s).numpy()
+        outside = ~guard.inside(pre, spec=False)
+        pre_rate = np.abs(np.diff(pre, axis=1)).max(axis=1)
+        post_rate = np.abs(np.diff(post, axis=1)).max(axis=1)
+        d: dict[str, Any] = {"n": len(w), "pre_layer_outside_guards_pct": 100.0 * float(outside.mean()),
+                             "pre_layer_max_rate_median": float(np.median(pre_rate)),
+                             "pre_layer_max_rate_p90": float(np.percentile(pre_rate, 90)),
+                             "post_rate_at_limit_pct": 100.0 * float(np.mean(post_rate > 7.9))}
+        if name == "tune":
+            before = constraint_safe(spec, policy, predictor, w.states)["all"]
+            after = constraint_safe(spec, repaired, predictor, w.states)["all"]
+            unsafe = ~before
+            wit = np.zeros(len(w), dtype=bool)
+            if unsafe.any():
+                wit[unsafe], _, _ = witness_search(spec, predictor, w.states[unsafe], w.actions[unsafe], policy, seed, False)
+            fail = unsafe & wit & ~after
+            with torch.no_grad():
+                z = predictor(torch.cat([s, torch.from_numpy(post)], dim=1)).numpy().reshape(len(w), 30, 8)[:, :, 4:]
+            fmax = z.max(axis=(1, 2))
+            d |= {"unsafe_before": int(unsafe.sum()), "witnessed": int((unsafe & wit).sum()),
+                  "witnessed_still_unsafe": int(fail.sum()),
+                  "still_unsafe_force_excess": sorted(float(x) for x in (fmax[fail] - 50.0)),
+                  "still_unsafe_pre_outside_pct": 100.0 * float(outside[fail].mean()) if fail.any() else None,
+                  "fixed_pre_outside_pct": (100.0 * float(outside[unsafe & wit & after].mean())
+                                            if (unsafe & wit & after).any() else None),
+                  "still_unsafe_post_rate_at_limit_pct": (100.0 * float(np.mean(post_rate[fail] > 7.9))
+                                                          if fail.any() else None),
+                  "newly_unsafe": int((before & ~after).sum())}
+        out[name] = d
+    return out
+
+
+def _digest(block: dict[str, Any]) -> dict[str, Any]:
+    keys = ("E", "E_witnessed", "witnessed_pct", "n_unsafe_before", "n_witnessed", "E_pressure_only")
+    return {k: block.get(k) for k in keys} | {"table": block["table"], "signals": block["signals"]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--cases", nargs="+", default=["pressure_full", "pressure_partial"])
+    ap.add_argument("--configs", nargs="+", default=None)
+    ap.add_argument("--cache", default=str(ROOT / "runs" / "model-cache"))
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--no-diagnose", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    tw, vw = P.load_walk("train"), P.load_walk("validation")
+    for seed in args.seeds:
+        for case in args.cases:
+            obs = P.CASE_OBSERVATION[case]
+            policy, predictor, _ = P.train_models(obs, seed, cache_dir=args.cache)
+            cands = _candidates(case)
+            for name in args.configs or list(cands):
+                st = cands[name]
+                t0, c0, load0 = time.perf_counter(), time.process_time(), os.getloadavg()
+                repaired, res, _ = P.run_case(case, policy, predictor, seed=seed, variant="guarded", settings=st,
+                                              train_walk=tw, validation_walk=vw, do_certify=False, do_replay=False,
+                                              do_loop=False)
+                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                row = {"seed": seed, "case": case, "config": name, "settings": st.to_json(),
+                       "train": _digest(res["train"]), "tune": _digest(res["tune"]),
+                       "repair": {k: res["repair"][k] for k in ("safe_on_repair_set", "stop_reason", "outer_iterations",
+                                                               "violations_before", "violations_after", "per_constraint")},
+                       "repair_history_last": res["repair"]["history"][-1] if res["repair"]["history"] else None,
+                       "wall_s": wall, "cpu_s": cpu, "load_before": list(load0), "load_after": list(os.getloadavg())}
+                if not args.no_diagnose:
+                    row["diagnosis"] = _diagnose(case, st, policy, predictor, repaired, seed)
+                runs = json.loads(OUT.read_text()).get("runs", []) if OUT.is_file() else []
+                runs = [r for r in runs if (r["seed"], r["case"], r["config"]) != (seed, case, name)] + [row]
+                t, g = row["tune"], row["tune"]["signals"]["repaired"]
+                dg = row.get("diagnosis", {}).get("tune", {})
+                print(f"seed {seed} {case:16s} {name:28s} tune E {t['E']:.1f} E_w {t['E_witnessed']} "
+                      f"wit {t['witnessed_pct']} inside {g['pct_windows_inside_guards']:.1f}% "
+                      f"rate>5 {g['pct_windows_plan_rate_gt_5']:.1f}% "
+                      f"(orig {row['tune']['signals']['original']['pct_windows_plan_rate_gt_5']:.1f}%) "
+                      f"pre-outside {dg.get('pre_layer_outside_guards_pct')} still-unsafe {dg.get('witnessed_still_unsafe')} "
+                      f"train viol {row['repair']['violations_after']} wall {wall:.0f}s cpu {cpu:.0f}s", flush=True)
+                out = {"benchmark": "bench_prosthesis_recipe",
+                       "what": "guard-layer prosthesis recipes scored on the tuning part only (train + first half of "
+                               "validation), with a diagnosis of the witnessed windows that stay unsafe",
+                       "runs": runs, "provenance": provenance({"seeds": args.seeds, "cases": args.cases,
+                                                               "threads": args.threads})}
+                atomic_write_bytes(OUT, json.dumps(out, indent=1, default=str).encode())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
