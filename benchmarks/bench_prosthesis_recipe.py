@@ -56,6 +56,9 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
         "pre_guard": with_(pre_guard_weight=1.0),
         "rate_excess": with_(rate_excess_weight=1.0, rate_excess_floor=4.5),
         "pre_guard_rate_excess": with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
+        # the layer enforces the guards at their repair margins (-18..68 deg, steps <= 5 deg)
+        "guard_margin": with_(guard_margin=True),
+        "guard_margin_pre_guard": with_(guard_margin=True, pre_guard_weight=1.0),
         "pre_guard_rate_excess_m8": with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5,
                                           margins=dict(rep["margins"]) | {"pressure_limit": 8.0}),
         "pre_guard_rate_excess_notgt": dataclasses.replace(

@@ -272,3 +272,35 @@ def test_pre_guard_weight_pulls_the_plan_before_the_layer_inside() -> None:
     assert outside(pulled) < 0.1
     assert pulled.config["pre_guard_weight"] == 1.0 and "pre_guard_weight" not in plain.config
     assert pulled.history[-1]["pre_guard_outside"] == round(outside(pulled) * 256)
+
+
+def test_guard_margins_move_the_layer_inside_the_spec() -> None:
+    """``action_guard(margins=)`` / ``repair(guard_margin=True)``: the layer enforces each covered
+    constraint at its margin for any input (huge ones too); the spec's bounds stay as stated."""
+    spec = as_spec(SPEC)
+    g0, g = action_guard(spec), action_guard(spec, margins={"a_rate": 0.1, "a_box.2": 0.5})
+    assert np.allclose(g.upper, 1.0 - 1e-3 * 2.0) and np.allclose(g.step_up, 0.2 - 1e-3 * 1.2)
+    assert np.allclose(g.lower, g0.lower)  # a_box.1 has no margin
+    for a, b in zip(g.spec_bounds, g0.spec_bounds):
+        assert np.array_equal(a, b)
+    layer = torch.nn.Sequential(*guard_layers(g, torch.float64))
+    x = torch.from_numpy(np.random.default_rng(1).normal(0.0, 1e4, (500, 5)))
+    out = layer(x).detach()
+    assert float(out.max()) <= 1.0 and float(torch.diff(out, dim=1).abs().max()) <= 0.2
+    assert float(out.min()) >= -1.0
+    assert g.to_json()["margins"] == {"a_box.2": 0.5, "a_rate": 0.1} and "margins" not in g0.to_json()
+    with pytest.raises(RepairError, match="does not cover: a_sum"):
+        action_guard(spec, margins={"a_sum": 1.0})
+    with pytest.raises(RepairError, match="empty"):
+        action_guard(spec, margins={"a_box.1": 1.5, "a_box.2": 1.5})
+    torch.manual_seed(0)
+    policy = mlp(3, [16], 5)
+    with torch.no_grad():
+        policy[-1].weight.mul_(4.0)
+    states = torch.from_numpy(np.random.default_rng(0).uniform(-1, 1, (64, 3)).astype(np.float32))
+    res = repair(spec, policy, None, states, guard_layer=True, guard_margin=True, margins={"a_rate": 0.1}, progress=False,
+                 outer_iterations=1, epochs=1)
+    assert res.config["guard_layer"]["margins"] == {"a_rate": 0.1}
+    assert float(torch.diff(res.policy(states).detach(), dim=1).abs().max()) <= 0.2
+    with pytest.raises(RepairError, match="guard_margin=True needs guard_layer=True"):
+        repair(spec, policy, None, states, guard_margin=True, progress=False)

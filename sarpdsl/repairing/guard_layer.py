@@ -85,7 +85,8 @@ class ActionGuard:
     (S, T-1): ``-step_down <= a_{t+1} - a_t <= step_up`` (inf where none); ``names``: the constraints
     it guarantees; ``not_covered``: the action-only constraints it cannot enforce exactly (left to
     the repair penalty); ``slack``: the inward slack factor; ``spec_bounds``: (lower, upper,
-    step_down, step_up) as the spec states them (before the slack).
+    step_down, step_up) as the spec states them (before the slack and any margins); ``margins``:
+    the per-constraint margins the layer enforces inside the spec's bounds (None: none).
     """
 
     lower: np.ndarray
@@ -97,6 +98,7 @@ class ActionGuard:
     not_covered: tuple[str, ...]
     slack: float
     spec_bounds: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    margins: dict[str, float] | None = None
 
     @property
     def size(self) -> int:
@@ -129,7 +131,8 @@ class ActionGuard:
         def fin(v: np.ndarray) -> list[float | None]:
             return [float(x) if math.isfinite(x) else None for x in np.asarray(v, dtype=np.float64).reshape(-1)]
 
-        return {"constraints": list(self.names), "not_covered": list(self.not_covered), "slack": self.slack,
+        out_margins = {"margins": dict(self.margins)} if self.margins else {}  # only when set (checkpoint keys)
+        return out_margins | {"constraints": list(self.names), "not_covered": list(self.not_covered), "slack": self.slack,
                 "lower": fin(self.lower), "upper": fin(self.upper), "step_down": fin(self.step_down),
                 "step_up": fin(self.step_up), "linear_layers_added": GUARD_LINEAR_LAYERS[int(self.has_box)]}
 
@@ -151,10 +154,14 @@ def _inward(v: np.ndarray, slack: float, sign: float) -> np.ndarray:
     return out
 
 
-def action_guard(spec: SpecIR, slack: float = DEFAULT_GUARD_SLACK, *, names: Any = None) -> ActionGuard:
+def action_guard(spec: SpecIR, slack: float = DEFAULT_GUARD_SLACK, *, names: Any = None,
+                 margins: Any = None) -> ActionGuard:
     """The `ActionGuard` of ``spec``'s exactly projectable action constraints (see the module docstring).
 
     ``names``: only these constraints (declaration or full names; default: every projectable one).
+    ``margins``: {full constraint name: margin >= 0, in the constraint's unit}: the layer enforces
+    that constraint with its residual ``<= -margin`` (e.g. ``|Δa| <= 8`` with margin 3: steps of at
+    most 5) instead of at the spec's bound; ``spec_bounds`` stay the spec's.
     Raises `RepairError` if a named constraint is not projectable, or no constraint is.
     """
     if not (math.isfinite(slack) and 0.0 <= slack < 0.1):
@@ -168,9 +175,14 @@ def action_guard(spec: SpecIR, slack: float = DEFAULT_GUARD_SLACK, *, names: Any
         for t in range(ch.size - 1):
             nxt[ch[t]] = ch[t + 1]
             step_of[int(ch[t])] = (s_i, t)
-    lower, upper = np.full(da, -np.inf), np.full(da, np.inf)
     n_steps = max(chains.shape[1] - 1, 0)
-    down, up = np.full((chains.shape[0], n_steps), np.inf), np.full((chains.shape[0], n_steps), np.inf)
+    # [0]: the spec's bounds; [1]: the bounds the layer enforces (each constraint's margin inside)
+    lowers, uppers = [np.full(da, -np.inf) for _ in range(2)], [np.full(da, np.inf) for _ in range(2)]
+    downs, ups = ([np.full((chains.shape[0], n_steps), np.inf) for _ in range(2)] for _ in range(2))
+    margin_of = {str(k): float(v) for k, v in (margins or {}).items()}
+    for k, v in margin_of.items():
+        if not (math.isfinite(v) and v >= 0):
+            raise RepairError(f"guard margin for {k!r} must be finite and >= 0, got {v!r}")
     wanted = None if names is None else {str(n) for n in ([names] if isinstance(names, str) else names)}
     covered: list[str] = []
     not_covered: list[str] = []
@@ -184,7 +196,8 @@ def action_guard(spec: SpecIR, slack: float = DEFAULT_GUARD_SLACK, *, names: Any
                 raise RepairError(f"guard layer: constraint {c.name!r} does not read only the action, or is not "
                                   "polyhedral; it cannot be projected exactly")
             continue
-        plan: list[tuple[str, int, float]] = []  # (kind, index, limit)
+        plan: list[tuple[str, int, float, float]] = []  # (kind, index, limit, limit with the margin)
+        m_c = margin_of.get(c.name, 0.0)
         ok = True
         for gi, hi in zip(*rows):
             nz = np.flatnonzero(np.abs(gi) > 1e-12)
@@ -194,7 +207,7 @@ def action_guard(spec: SpecIR, slack: float = DEFAULT_GUARD_SLACK, *, names: Any
                 continue
             if nz.size == 1:
                 j = int(nz[0])
-                plan.append(("upper" if gi[j] > 0 else "lower", j, hi / gi[j]))
+                plan.append(("upper" if gi[j] > 0 else "lower", j, hi / gi[j], (hi - m_c) / gi[j]))
                 continue
             if nz.size == 2 and math.isclose(gi[nz[0]], -gi[nz[1]], rel_tol=1e-9):
                 p, q = int(nz[0]), int(nz[1])
@@ -202,7 +215,7 @@ def action_guard(spec: SpecIR, slack: float = DEFAULT_GUARD_SLACK, *, names: Any
                     p, q = q, p
                 if nxt[p] == q:  # g_q (a_q - a_p) <= h
                     g = gi[q]
-                    plan.append(("up" if g > 0 else "down", p, hi / abs(g)))
+                    plan.append(("up" if g > 0 else "down", p, hi / abs(g), (hi - m_c) / abs(g)))
                     continue
             ok = False
             break
@@ -212,22 +225,29 @@ def action_guard(spec: SpecIR, slack: float = DEFAULT_GUARD_SLACK, *, names: Any
                                   "steps along the action's time axis; it cannot be projected exactly")
             not_covered.append(c.name)
             continue
-        for kind, j, lim in plan:
-            if kind == "upper":
-                upper[j] = min(upper[j], lim)
-            elif kind == "lower":
-                lower[j] = max(lower[j], lim)
-            else:
-                s_i, t = step_of[j]
-                arr = up if kind == "up" else down
-                arr[s_i, t] = min(arr[s_i, t], lim)
+        for kind, j, *lims in plan:
+            for v, lim in enumerate(lims):
+                if kind == "upper":
+                    uppers[v][j] = min(uppers[v][j], lim)
+                elif kind == "lower":
+                    lowers[v][j] = max(lowers[v][j], lim)
+                else:
+                    s_i, t = step_of[j]
+                    arr = ups[v] if kind == "up" else downs[v]
+                    arr[s_i, t] = min(arr[s_i, t], lim)
         covered.append(c.name)
+    unknown = sorted(set(margin_of) - set(covered))
+    if unknown:
+        raise RepairError(f"guard margins for constraints the layer does not cover: {', '.join(unknown)} "
+                          f"(it covers {', '.join(covered) or 'none'})")
+    lower, upper, down, up = lowers[1], uppers[1], downs[1], ups[1]
     if not covered:
         raise RepairError("guard layer: the spec has no action-only box or rate constraint to enforce exactly")
+    what = "the spec's" if not margin_of else "the spec's (with the guard margins)"
     if np.any(lower > upper):
-        raise RepairError("guard layer: the spec's action box is empty (a lower bound above an upper bound)")
+        raise RepairError(f"guard layer: {what} action box is empty (a lower bound above an upper bound)")
     if np.any(-down > up):
-        raise RepairError("guard layer: the spec's step limits are contradictory (-down > up)")
+        raise RepairError(f"guard layer: {what} step limits are contradictory (-down > up)")
     for s_i, ch in enumerate(chains):
         rated = bool(np.any(np.isfinite(down[s_i])) or np.any(np.isfinite(up[s_i])))
         if rated and (np.unique(lower[ch]).size > 1 or np.unique(upper[ch]).size > 1):
@@ -236,7 +256,9 @@ def action_guard(spec: SpecIR, slack: float = DEFAULT_GUARD_SLACK, *, names: Any
     lo_s, hi_s = _shrink(lower, upper, slack)
     dn_s, up_s = _shrink(-down, up, slack)  # steps: -down <= d <= up
     return ActionGuard(lower=lo_s, upper=hi_s, chains=chains, step_down=-dn_s, step_up=up_s, names=tuple(covered),
-                       not_covered=tuple(not_covered), slack=float(slack), spec_bounds=(lower, upper, down, up))
+                       not_covered=tuple(not_covered), slack=float(slack),
+                       spec_bounds=(lowers[0], uppers[0], downs[0], ups[0]),
+                       margins={k: margin_of[k] for k in covered if k in margin_of})
 
 
 def _shrink(lo: np.ndarray, hi: np.ndarray, slack: float) -> tuple[np.ndarray, np.ndarray]:

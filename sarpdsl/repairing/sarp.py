@@ -270,6 +270,7 @@ def repair(
     targets: Any = None,
     guard_layer: bool = False,
     guard_slack: float = DEFAULT_GUARD_SLACK,
+    guard_margin: bool = False,
     rate_excess_weight: float = 0.0,
     rate_excess_floor: float = 0.0,
     pre_guard_weight: float = 0.0,
@@ -314,6 +315,9 @@ def repair(
     original policy; E, violations_before and the metrics with the original as given.
     ``config["guard_layer"]`` records which constraints the layer guarantees and its bounds.
 
+    ``guard_margin=True`` (with ``guard_layer``): the layer enforces each constraint it covers at
+    that constraint's repair margin (``|Δa| <= 8`` with margin 3: steps of at most 5 deg) instead of
+    at the spec's bound, so the margin holds by construction too, for every input.
     ``rate_excess_weight`` (>= 0; needs an action time axis) with ``rate_excess_floor`` (>= 0, in
     the action's unit): penalise, scaled by μ, every step of the policy's own plan (before a guard
     layer) that exceeds both the original plan's step at the same place and the floor, so the
@@ -373,6 +377,12 @@ def repair(
         if method == "qp":
             raise RepairError("guard_layer=True is not supported with method='qp' (use method='sarp' or 'penalty')")
         guard = action_guard(spec, float(guard_slack))
+        if guard_margin:  # the layer enforces each guarded constraint at its repair margin
+            assert pen.margins is not None
+            guard = action_guard(spec, float(guard_slack), margins={
+                n: m for n, m in pen.by_constraint(pen.margins).items() if n in guard.names and m > 0})
+    elif guard_margin:
+        raise RepairError("guard_margin=True needs guard_layer=True")
 
     config: dict[str, Any] = {
         "method": method,
