@@ -56,6 +56,15 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
         "pre_guard": with_(pre_guard_weight=1.0),
         "rate_excess": with_(rate_excess_weight=1.0, rate_excess_floor=4.5),
         "pre_guard_rate_excess": with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
+        "m8": with_(margins=dict(rep["margins"]) | {"pressure_limit": 8.0}),
+        "m8_rate_excess": with_(margins=dict(rep["margins"]) | {"pressure_limit": 8.0}, rate_excess_weight=1.0,
+                                rate_excess_floor=4.5),
+        # no post-layer pull of the steps towards 5 deg (ankle_rate margin 0: the layer keeps <= 8);
+        # jaggedness controlled by the rate-excess term alone, weaker than the pressure penalty
+        "re01": with_(margins=dict(rep["margins"]) | {"ankle_rate": 0.0}, rate_excess_weight=0.1, rate_excess_floor=4.5),
+        "re03": with_(margins=dict(rep["margins"]) | {"ankle_rate": 0.0}, rate_excess_weight=0.3, rate_excess_floor=4.5),
+        "re01_m8": with_(margins=dict(rep["margins"]) | {"ankle_rate": 0.0, "pressure_limit": 8.0},
+                         rate_excess_weight=0.1, rate_excess_floor=4.5),
         # the layer enforces the guards at their repair margins (-18..68 deg, steps <= 5 deg)
         "guard_margin": with_(guard_margin=True),
         "guard_margin_pre_guard": with_(guard_margin=True, pre_guard_weight=1.0),
