@@ -37,8 +37,8 @@ from sarpdsl.casestudies.prosthesis.pipeline import constraint_safe, witness_sea
 from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_CASE_SETTINGS, CaseSettings
 from sarpdsl.language.spec import load_spec
 from sarpdsl.networks.models import atomic_write_bytes
-from sarpdsl.reports.provenance import provenance
 from sarpdsl.repairing.guard_layer import action_guard
+from sarpdsl.reports.provenance import provenance
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results" / "bench_prosthesis_recipe.json"
