@@ -63,6 +63,10 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
         # jaggedness controlled by the rate-excess term alone, weaker than the pressure penalty
         "re01": with_(margins=dict(rep["margins"]) | {"ankle_rate": 0.0}, rate_excess_weight=0.1, rate_excess_floor=4.5),
         "re03": with_(margins=dict(rep["margins"]) | {"ankle_rate": 0.0}, rate_excess_weight=0.3, rate_excess_floor=4.5),
+        "re1": with_(margins=dict(rep["margins"]) | {"ankle_rate": 0.0}, rate_excess_weight=1.0, rate_excess_floor=4.5),
+        "re01_eps18": dataclasses.replace(
+            with_(margins=dict(rep["margins"]) | {"ankle_rate": 0.0}, rate_excess_weight=0.1, rate_excess_floor=4.5),
+            augment_eps_scale=1.5 * base.augment_eps_scale),
         "re01_m8": with_(margins=dict(rep["margins"]) | {"ankle_rate": 0.0, "pressure_limit": 8.0},
                          rate_excess_weight=0.1, rate_excess_floor=4.5),
         # the layer enforces the guards at their repair margins (-18..68 deg, steps <= 5 deg)
