@@ -34,7 +34,7 @@ import torch
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis.data import split_tune_heldout, window_walk
 from sarpdsl.casestudies.prosthesis.pipeline import constraint_safe, witness_search
-from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_CASE_SETTINGS, CaseSettings
+from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_FIRST_SETTINGS, CaseSettings
 from sarpdsl.language.spec import load_spec
 from sarpdsl.networks.models import atomic_write_bytes
 from sarpdsl.repairing.guard_layer import action_guard
@@ -45,7 +45,7 @@ OUT = ROOT / "benchmarks" / "results" / "bench_prosthesis_recipe.json"
 
 
 def _candidates(case: str) -> dict[str, CaseSettings]:
-    base = GUARD_LAYER_CASE_SETTINGS[case]  # the guard-layer recipe measured in bench_demo.json
+    base = GUARD_LAYER_FIRST_SETTINGS[case]  # the first guard-layer recipe (bench_demo.json before the third pass)
     rep = dict(base.repair)
 
     def with_(**kw: Any) -> CaseSettings:

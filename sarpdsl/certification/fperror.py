@@ -25,6 +25,46 @@ Two error sources separate a certified bound from the model that runs:
    is compiled from the float32 weights (upcasting to float64 is exact), so the stored
    weights carry no rounding error; a float64 user model is covered *as its float32 cast*.
 
+1b. **symbolic float32 budget** (ReLU / affine models; `ErrorModel.symbolic_inference`). The
+   interval budget of 1. forgets which error is which: a guard layer's ``d_t = a_{t+1} - a_t``
+   followed by ``b = b_1 + cumsum(d)`` returns ``b = a`` exactly, yet |W| e adds the errors of all
+   earlier steps; and the float64 IBP magnitudes blow up through deep nets (a policy output 100x
+   wider than the sampled range). The symbolic budget carries every neuron's error as
+
+       e = E @ eps + r,   eps in [-1, 1]^K,  |r| <= re,
+
+   where each symbol eps_k is one fixed number per input point: a float32 rounding divided by its
+   bound (the state's rounding u|s|, a layer's rounding rho), or a concretised error. Rules, each
+   exact or an over-approximation of the set of possible errors:
+   * affine ``y = W x + b`` in float32: ``y' - y = W e + delta`` with |delta| <= rho =
+     gamma_{n+1} (|W| (mag + |e|) + |b|) + (n+1) eta (the bound of 1.). So E <- W E (computed in
+     float64: its error gamma_n(2^-53) |W| |E| 1 goes to the remainder), and delta + W r becomes one
+     fresh symbol per output neuron (radius rho + |W| re). Cancelling rows of W cancel in W E:
+     the running sum of differences of the guard gives back the error of a itself.
+   * ReLU (exact in float32): with [lo, hi] bounds of the exact pre-activation x and |e| <= eb:
+     lo >= eb: x and x + e are both >= 0, the error passes; hi + eb <= 0: both <= 0, the error
+     is 0; otherwise relu(x + e) - relu(x) = lam e with some lam in [0, 1] (each of the four sign
+     cases gives lam = 1, 0, -x/e or (x+e)/e), and lam e = e/2 + (lam - 1/2) e with
+     |(lam - 1/2) e| <= eb/2: the row keeps E/2 and the remainder grows by |E| 1 / 2 (never
+     worse than concretising the row to eb, and the half that stays keeps its cancellations).
+   * symbol budget: at most SYM_MAX_COLUMNS symbols per neuron; beyond it, each neuron's error is
+     concretised into one fresh symbol (or, for layers wider than that, into the remainder):
+     always sound, only less tight. The predictor reads the state (the same state symbols) and
+     the action (the policy's symbols); the joint error over [s, a, z] aligns the symbols.
+   * residual: where the residual (or the argument of an outer |.|) is structurally affine in the
+     joint vector (gathers, constants, linear combinations, sums: Jacobian J, exact) its error is
+     |J E| 1 + |J| re (so a rate residual a_{t+1} - a_t through the guard keeps its cancellation);
+     other atoms use the rules of 1. on the concretised bound |E| 1 + re.
+   * magnitudes: the exact values are bounded by a zonotope ``c + G zeta + r`` over the box's own
+     symbols zeta (DeepZ: an unstable ReLU becomes lam x + mu + nu with a fresh symbol, |nu| <= mu,
+     mu = max(-lam lo, (1 - lam) hi) / 2, valid for any lam in [0, 1]), intersected with the IBP of
+     the intersected bounds. Every float64 product of the zonotope adds its forward error
+     (gamma_{n+2}(2^-53) of |W| |c|, |W| |G| 1, |b|) to r; sums of nonnegative terms are rounded up
+     by a relative 1e-10 (>> K 2^-53 for the K <= 10^4 terms summed).
+   Both budgets are sound, so `ErrorModel` uses the smaller, row by row: never looser than 1.
+   Models with tanh, sigmoid or softmax keep the interval budget alone. ``SYMBOLIC = False``
+   switches the symbolic pass off (benchmarks/bench_fperror.py's "before" runs).
+
 2. **float64 bound computation** (both semantics). The compiler fuses affine maps (e.g.
    the policy's last layer into the predictor's first, the residual coefficients into the
    output layer) in float64, and CROWN / IBP run in float64 with no directed rounding. Each of
@@ -86,6 +126,7 @@ ETA32 = 2.0**-126  # absolute error per operation from underflow (also covers fl
 ETA64 = 2.0**-1022
 ACT_ULPS = 16  # assumed accuracy of float32 tanh / sigmoid / exp (ulp)
 _F32_MAX = 3.0e38  # below float32's 3.4e38: magnitudes above it may overflow
+SYMBOLIC = True  # ErrorModel also runs the symbolic propagation (False: the interval budget alone, for comparisons)
 
 # activation codes of plain-model steps (beyond the compiler's codes)
 _ACT_SOFTMAX2 = 100
@@ -121,6 +162,9 @@ def error_model_info(semantics: str) -> dict[str, object]:
                 "order: |fl(Wx+b) - (Wx+b)| <= gamma_{n+1} (|W||x| + |b|) + (n+1) 2^-126, u = 2^-24, propagated "
                 "through |W|, ReLU (exact, 1-Lipschitz) and the residual expression (evaluated exactly)",
                 "unit_roundoff": U32,
+                "symbolic_refinement": (f"ReLU models: errors as linear forms in rounding symbols (<= {SYM_MAX_COLUMNS} "
+                                        "per neuron), magnitudes from a float64 zonotope of the exact values; the "
+                                        "smaller of this and the interval bound is used") if SYMBOLIC else "off",
                 "activation_ulps_assumed": ACT_ULPS,
                 "activation_assumption": "tanh, sigmoid and exp in float32 within 16 ulp (not needed for ReLU models)",
                 "accumulation": "float32 (torch float32_matmul_precision 'highest', onnxruntime float32); "
@@ -341,6 +385,245 @@ def residual_error(e: Expr, err_x: np.ndarray) -> np.ndarray:
     raise CertificationError(f"no floating-point error rule for IR node {type(e).__name__} ({e})")
 
 
+# ---- symbolic (linear) float32 error propagation ----------------------------------------------
+#
+# The error of every neuron is carried as ``e = E @ eps + r``: eps are error symbols, each a fixed
+# (unknown) number in [-1, 1] per input point (a rounding of one float32 operation divided by its
+# bound, or a concretised error), E (B, n, K) their coefficients and |r| <= re (B, n). Affine maps
+# act on E exactly (so a difference followed by a running sum cancels), ReLUs whose exact and
+# computed pre-activations are both known to be on one side pass or zero the row, and an unstable
+# ReLU keeps half its row: relu(x + e) - relu(x) = lam e with lam in [0, 1], = e/2 + (lam - 1/2) e,
+# |(lam - 1/2) e| <= |e|/2 goes to the remainder. The magnitudes come from a zonotope of the exact
+# values (c + G zeta + r over the box's own symbols zeta), intersected with the float64 IBP.
+
+_ZONO_MAX_COLUMNS = 1024  # value-zonotope symbols (box + one per unstable ReLU); beyond, unstable ReLUs go to the remainder
+SYM_MAX_COLUMNS = 640  # error symbols kept per neuron; wider layers concretise into the remainder
+SYM_CHUNK = 4  # boxes per symbolic pass (unstable-ReLU symbols are shared by a chunk's boxes)
+_REL = 1e-10  # relative inflation covering the float64 rounding of the budget's own sums (K u64 << 1e-10)
+
+
+def _lmul(wt: torch.Tensor, x: np.ndarray) -> np.ndarray:
+    """W @ x for every box: wt = W.T (n, m), x (B, n, K) -> (B, m, K) in float64 (through torch's BLAS)."""
+    xt = torch.from_numpy(np.ascontiguousarray(x)).transpose(1, 2)  # (B, K, n)
+    return (xt @ wt).transpose(1, 2).numpy()
+
+
+def _up(v: np.ndarray) -> np.ndarray:
+    """v >= 0 rounded up past the float64 rounding of the sums that produced it."""
+    return v * (1.0 + _REL) + 1e-300
+
+
+@dataclass
+class _SymErr:
+    """e = E @ eps + r, E (B, n, K) over the symbols ``ids`` (K,), |r| <= re (B, n)."""
+
+    coef: np.ndarray
+    ids: np.ndarray
+    re: np.ndarray
+
+    def bound(self) -> np.ndarray:
+        return _up(np.abs(self.coef).sum(2) + self.re) if self.coef.shape[2] else self.re
+
+
+class _Ids:
+    def __init__(self) -> None:
+        self.next = 0
+
+    def fresh(self, k: int) -> np.ndarray:
+        out = np.arange(self.next, self.next + k)
+        self.next += k
+        return out
+
+
+def _align(parts: list[_SymErr]) -> _SymErr:
+    """Row-concatenate error vectors over the union of their symbols."""
+    ids = np.unique(np.concatenate([p.ids for p in parts])) if parts else np.zeros(0, dtype=np.int64)
+    pos = {int(i): k for k, i in enumerate(ids)}
+    nb = parts[0].re.shape[0]
+    rows = []
+    for p in parts:
+        m = np.zeros((nb, p.re.shape[1], ids.size))
+        if p.ids.size:
+            m[:, :, [pos[int(i)] for i in p.ids]] = p.coef
+        rows.append(m)
+    return _SymErr(np.concatenate(rows, 1), ids, np.concatenate([p.re for p in parts], 1))
+
+
+def _diag(v: np.ndarray) -> np.ndarray:
+    """(B, n) -> (B, n, n) with v on the diagonals."""
+    out = np.zeros((*v.shape, v.shape[1]))
+    i = np.arange(v.shape[1])
+    out[:, i, i] = v
+    return out
+
+
+def _compress(err: _SymErr, ids: _Ids) -> _SymErr:
+    """Keep at most SYM_MAX_COLUMNS symbols: one fresh symbol per neuron (or the remainder alone)."""
+    if err.coef.shape[2] <= SYM_MAX_COLUMNS:
+        return err
+    tot = err.bound()
+    n = tot.shape[1]
+    if n <= SYM_MAX_COLUMNS:
+        return _SymErr(_diag(tot), ids.fresh(n), np.zeros_like(tot))
+    return _SymErr(np.zeros((*tot.shape, 0)), ids.fresh(0), tot)
+
+
+@dataclass
+class _Zono:
+    """Exact values x = c + G zeta + r, zeta in [-1, 1]^Ds the box, |r| <= rv; lo/hi: enclosing bounds."""
+
+    c: np.ndarray
+    g: np.ndarray
+    rv: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def mag(self) -> np.ndarray:
+        return np.maximum(np.abs(self.lo), np.abs(self.hi))
+
+
+def _zono_bounds(c: np.ndarray, g: np.ndarray, rv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rad = _up(np.abs(g).sum(2) + rv + 2.0 * U64 * np.abs(c))
+    return c - rad, c + rad
+
+
+def _zono_affine(z: _Zono, aff: _Affine, ibp: tuple[np.ndarray, np.ndarray]) -> _Zono:
+    """W x + b on the zonotope; the float64 products' errors (gamma_{n+2} of |W| |c|, |W| |G| 1, |b|) go to r."""
+    n = aff.n
+    g64 = gamma(n + 2, U64)
+    c = _mm(z.c, aff.wt) + aff.bias
+    g = _lmul(aff.wt, z.g)
+    rv = _up(_mm(z.rv + g64 * (np.abs(z.c) + np.abs(z.g).sum(2)), aff.wabst) + g64 * aff.babs + (n + 2) * ETA64)
+    lo, hi = _zono_bounds(c, g, rv)
+    return _Zono(c, g, rv, np.maximum(lo, ibp[0]), np.minimum(hi, ibp[1]))
+
+
+def _zono_relu(z: _Zono) -> _Zono:
+    """relu on the zonotope: relu(x) - lam x lies in [0, max(-lam lo, (1 - lam) hi)] on [lo, hi] for any lam in [0, 1]."""
+    lo, hi = z.lo, z.hi
+    act = lo >= 0.0
+    dead = hi <= 0.0
+    unst = ~(act | dead)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = np.where(unst, hi / (hi - lo), np.where(act, 1.0, 0.0))
+    lam = np.clip(np.nan_to_num(lam, nan=0.0), 0.0, 1.0)
+    mu = np.where(unst, 0.5 * np.maximum(-lam * lo, (1.0 - lam) * hi), 0.0)
+    c = lam * z.c + mu
+    g = lam[:, :, None] * z.g
+    rv = _up(lam * z.rv + 2.0 * U64 * (np.abs(c) + np.abs(g).sum(2) + mu))
+    cols = np.flatnonzero(unst.any(0))
+    if cols.size and g.shape[2] + cols.size <= _ZONO_MAX_COLUMNS:  # DeepZ: one fresh symbol per unstable neuron
+        new = np.zeros((*g.shape[:2], cols.size))
+        new[:, cols, np.arange(cols.size)] = mu[:, cols]
+        g = np.concatenate([g, new], 2)
+    else:
+        rv = _up(rv + mu)
+    rv = np.where(act, z.rv, rv)
+    c = np.where(act, z.c, c)
+    nlo, nhi = _zono_bounds(c, g, rv)
+    return _Zono(c, g, rv, np.maximum(np.maximum(nlo, z.lo), 0.0), np.minimum(nhi, np.maximum(z.hi, 0.0)))
+
+
+def _relu_error(err: _SymErr, z: _Zono) -> _SymErr:
+    """The error of relu(x + e) - relu(x) given the pre-activation's exact bounds z.lo/z.hi and e = err."""
+    eb = err.bound()
+    live = ~(z.hi + eb <= 0.0)  # else exact and computed pre-activations are both <= 0: outputs 0
+    sure = z.lo >= eb  # exact and computed both >= 0: the error passes
+    half = live & ~sure  # lam e, lam in [0, 1]: e/2 kept, |e|/2 to the remainder
+    scale = np.where(sure, 1.0, np.where(half, 0.5, 0.0))
+    extra = np.where(half, 0.5 * np.abs(err.coef).sum(2) if err.coef.shape[2] else 0.0, 0.0)
+    return _SymErr(err.coef * scale[:, :, None], err.ids, _up(np.where(live, err.re + extra, 0.0)))
+
+
+def _sym_steps(steps: list[_Step], z: _Zono, err: _SymErr, ids: _Ids) -> tuple[_Zono, _SymErr]:
+    """Float32 inference error through ReLU / affine steps (raises _NotSymbolic on other activations)."""
+    for st in steps:
+        if st.affine is not None:
+            aff = st.affine
+            n = aff.n
+            e_in = err.bound()
+            ibp = _affine_step(z.lo, z.hi, aff, [])
+            z_new = _zono_affine(z, aff, ibp)
+            rho = gamma(n + 1, U32) * (_mm(z.mag() + e_in, aff.wabst) + aff.babs) + (n + 1) * ETA32
+            g64 = gamma(n + 1, U64)
+            if err.coef.shape[2]:
+                coef = _lmul(aff.wt, err.coef)
+                rest = _mm(err.re + g64 * np.abs(err.coef).sum(2), aff.wabst)
+            else:
+                coef, rest = np.zeros((e_in.shape[0], aff.bias.shape[0], 0)), _mm(err.re, aff.wabst)
+            fresh = _up(rest + rho)
+            m = fresh.shape[1]
+            if m <= SYM_MAX_COLUMNS:  # this layer's roundings (and the remainder) as symbols of their own
+                err = _SymErr(np.concatenate([coef, _diag(fresh)], 2), np.concatenate([err.ids, ids.fresh(m)]),
+                              np.zeros_like(fresh))
+            else:
+                err = _SymErr(coef, err.ids, fresh)
+            err = _compress(err, ids)
+            z = z_new
+        elif st.code == ACT_RELU:
+            err = _relu_error(err, z)
+            z = _zono_relu(z)
+        elif st.code == ACT_IDENTITY:
+            continue
+        else:
+            raise _NotSymbolic
+    return z, err
+
+
+class _NotSymbolic(Exception):
+    """A step the symbolic propagation has no rule for (the interval budget alone applies)."""
+
+
+def _sym_affine_expr(e: Expr, dim: int) -> np.ndarray | None:
+    """If ``e`` is structurally affine in the joint x (Gather, Const, Linear, sum): its Jacobian
+    (*e.shape, dim) (exact: entries are sums of the expression's coefficients), else None."""
+    if isinstance(e, Gather):
+        out = np.zeros((*e.shape, dim))
+        idx = e.index.reshape(-1)
+        flat = out.reshape(-1, dim)
+        flat[np.arange(idx.size), idx] = 1.0
+        return out
+    if isinstance(e, Const):
+        return np.zeros((dim,))
+    if isinstance(e, Linear):
+        acc = np.zeros((*e.shape, dim))
+        for c, t in e.terms:
+            j = _sym_affine_expr(t, dim)
+            if j is None:
+                return None
+            acc = acc + float(c) * j.reshape((1,) * (len(e.shape) - (j.ndim - 1)) + j.shape)
+        return acc
+    if isinstance(e, Reduce) and e.op == "sum":
+        j = _sym_affine_expr(e.arg, dim)
+        return None if j is None else j.sum(-2)
+    return None
+
+
+def _sym_residual_error(e: Expr, err_x: _SymErr, flat_bound: np.ndarray) -> np.ndarray:
+    """|e(x') - e(x)| bound (B, *e.shape) with the joint error x' - x = E eps + r: affine parts
+    use |J E| 1 + |J| re (cancellation kept), |.| keeps its argument's bound, the rest as `residual_error`."""
+    nb, dim = flat_bound.shape
+    j = _sym_affine_expr(e, dim)
+    if j is not None:
+        jm = np.broadcast_to(j.reshape((1,) * (len(e.shape) - (j.ndim - 1)) + j.shape), (*e.shape, dim)).reshape(-1, dim)
+        out = _mm(err_x.re, torch.from_numpy(np.ascontiguousarray(np.abs(jm).T)))
+        if err_x.coef.shape[2]:
+            out = out + np.abs(_lmul(torch.from_numpy(np.array(jm.T, order="C")), err_x.coef)).sum(2)
+        rows = _up(out)
+        return rows.reshape((nb, *e.shape))
+    if isinstance(e, Abs):
+        return _sym_residual_error(e.arg, err_x, flat_bound)
+    if isinstance(e, Linear):
+        out = np.zeros((nb, *e.shape))
+        for c, t in e.terms:
+            out = out + abs(float(c)) * _bcast(_sym_residual_error(t, err_x, flat_bound), e.shape)
+        return _up(out)
+    if isinstance(e, Reduce):
+        inner = _sym_residual_error(e.arg, err_x, flat_bound)
+        return _up(inner.sum(-1)) if e.op == "sum" else inner.max(-1)
+    return residual_error(e, flat_bound)
+
+
 # ---- the error model ------------------------------------------------------------------------
 
 
@@ -392,6 +675,8 @@ class ErrorModel:
     ``semantics``: "float32" (the models run in float32) or "float64" (they run in float64;
     only the bound computation's own error is added). ``policy``/``predictor`` are the covered
     models (float32 copies for float32 semantics); the compiled net must have been built from them.
+    ``refine_above`` (the procedure passes -decision margin): `residual_upper` runs the symbolic
+    budget only on boxes where a bound with the interval budget is above it (None: on every box).
     """
 
     def __init__(
@@ -402,6 +687,7 @@ class ErrorModel:
         predictor: nn.Module | None,
         constraints: tuple[Constraint, ...] | list[Constraint],
         semantics: str = "float32",
+        refine_above: float | None = None,
     ) -> None:
         covered_dtype(semantics)
         self.net = net
@@ -417,10 +703,86 @@ class ErrorModel:
         post = net.post_kind != POST_NONE
         self.post_round = np.where(post, 8.0 * U64 * (np.abs(net.post_scale) + np.abs(net.post_offset)), 0.0)
         self.action_affine = _action_affine_rows(layout, self.constraints, self.policy_steps)
+        self.symbolic = SYMBOLIC and semantics == "float32"
+        self.refine_above = refine_above
+        self._cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+        self._sym_cache: dict[bytes, np.ndarray] = {}
+
+    def _sym_rows(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        """(B, R) symbolic budget (inf where it has no rule), cached per box."""
+        keys = [lo.tobytes() + hi.tobytes() for lo, hi in zip(lower, upper)]
+        todo = [i for i, k in enumerate(keys) if k not in self._sym_cache]
+        if todo:
+            sym = self.symbolic_inference(lower[todo], upper[todo])
+            if len(self._sym_cache) + len(todo) > 4096:
+                self._sym_cache.clear()
+            for j, i in enumerate(todo):
+                self._sym_cache[keys[i]] = np.full(self.net.out_dim, math.inf) if sym is None else sym[j]
+        return np.stack([self._sym_cache[k] for k in keys])
+
+    # -- symbolic float32 inference budget -----------------------------------------------
+    def symbolic_inference(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray | None:
+        """(B, R) float32-inference budget by symbolic error propagation (module docstring, part 1b),
+        or None where a model has a step without a symbolic rule (tanh, sigmoid, softmax).
+        Boxes go in chunks of `SYM_CHUNK` (a chunk shares its symbol columns)."""
+        if lower.shape[0] > SYM_CHUNK:
+            chunks = [self.symbolic_inference(lower[i : i + SYM_CHUNK], upper[i : i + SYM_CHUNK])
+                      for i in range(0, lower.shape[0], SYM_CHUNK)]
+            done = [c for c in chunks if c is not None]
+            return np.concatenate(done, 0) if len(done) == len(chunks) else None
+        lay = self.layout
+        nb, ds = lower.shape
+        ids = _Ids()
+        mag_s = np.maximum(np.abs(lower), np.abs(upper))
+        err_s = _SymErr(_diag(U32 * mag_s + ETA32), ids.fresh(ds), np.zeros_like(lower))
+        zs = _Zono(0.5 * (lower + upper), _diag(0.5 * (upper - lower)), _up(2.0 * U64 * mag_s), lower, upper)
+        try:
+            za, err_a = _sym_steps(self.policy_steps, zs, err_s, ids)
+            over = [float((za.mag() + err_a.bound()).max(initial=0.0))]
+            parts = [_SymErr(np.zeros((nb, ds, 0)), ids.fresh(0), np.zeros_like(lower)), err_a]
+            if self.predictor_steps is not None:
+                assert lay.predictor_input is not None
+                idx = lay.predictor_input
+                both = _align([err_s, err_a])
+                err_p = _SymErr(both.coef[:, idx], both.ids, both.re[:, idx])
+                gs = np.concatenate([zs.g, np.zeros((nb, ds, za.g.shape[2] - ds))], 2)  # the state's symbols are a prefix
+                zp = _Zono(np.concatenate([zs.c, za.c], 1)[:, idx],
+                           np.concatenate([gs, za.g], 1)[:, idx], np.concatenate([zs.rv, za.rv], 1)[:, idx],
+                           np.concatenate([zs.lo, za.lo], 1)[:, idx], np.concatenate([zs.hi, za.hi], 1)[:, idx])
+                zz, err_z = _sym_steps(self.predictor_steps, zp, err_p, ids)
+                over.append(float((zz.mag() + err_z.bound()).max(initial=0.0)))
+                parts.append(err_z)
+        except _NotSymbolic:
+            return None
+        err_x = _align(parts)
+        flat = err_x.bound()
+        rows = np.concatenate([_sym_residual_error(c.residual, err_x, flat).reshape(nb, -1) for c in self.constraints], 1)
+        if not all(math.isfinite(v) and v <= _F32_MAX for v in over) or not np.all(np.isfinite(rows)):
+            return np.full_like(rows, math.inf)
+        return rows
 
     # -- plain models ---------------------------------------------------------------------
-    def _plain(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """-> (float32-inference budget, compile-fusion budget), each (B, R), residual space.
+    def _plain(self, lower: np.ndarray, upper: np.ndarray,
+               refine: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """-> (float32-inference budget, compile-fusion budget), each (B, R), residual space (cached per boxes).
+
+        The inference budget is the interval one, lowered to the symbolic one on the boxes where
+        ``refine`` (B,) bool is set (default: all); both are sound, so either is."""
+        key = lower.tobytes() + upper.tobytes() + str(lower.shape).encode()
+        hit = self._cache.get(key)
+        if hit is None:
+            if len(self._cache) >= 8:
+                self._cache.clear()
+            hit = self._cache[key] = self._interval(lower, upper)
+        inf32 = hit[0].copy()
+        if self.symbolic:
+            mask = np.ones(lower.shape[0], dtype=bool) if refine is None else np.asarray(refine, dtype=bool)
+            if mask.any():  # both bounds are sound: keep the smaller, row by row
+                inf32[mask] = np.minimum(inf32[mask], self._sym_rows(lower[mask], upper[mask]))
+        return inf32, hit[1].copy()
+
+    def _interval(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """-> (interval float32-inference budget, compile-fusion budget), each (B, R), residual space.
 
         One interval pass through the plain models carries two error channels: float32
         inference (u = 2^-24, the state rounded to float32, activations within ACT_ULPS) and the
@@ -517,11 +879,12 @@ class ErrorModel:
         e = self._compiled_forward(lower, upper)
         return [(lb - self.crown_factor * ek, ub + self.crown_factor * ek) for (lb, ub), ek in zip(pre, e)]
 
-    def _terms(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _terms(self, lower: np.ndarray, upper: np.ndarray,
+               refine: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """-> (raw-space bound-arithmetic term, float32-inference term, fused rounding term), each (B, R)."""
         raw_e = self.crown_factor * self._compiled_forward(lower, upper)[-1]
         raw_e = np.where(np.isfinite(raw_e), raw_e, math.inf)
-        inf32, fuse = self._plain(lower, upper)
+        inf32, fuse = self._plain(lower, upper, refine)
         return raw_e, inf32, fuse
 
     def shift_terms(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -544,8 +907,11 @@ class ErrorModel:
         float64*; lower, upper (B, Ds) the boxes. -> (residual upper bounds (B, R),
         float32-inference term (B, R), bound-arithmetic term (B, R)) where the terms are the
         amounts added (the arithmetic term in residual space: post(raw + e) - post(raw) + rest).
+        With ``refine_above`` set, the symbolic budget is computed only for the boxes where some
+        row's bound with the interval budget exceeds it (the others are decided already).
         """
-        raw_e, inf32, fuse = self._terms(lower, upper)
+        first = None if self.refine_above is None or not self.symbolic else np.zeros(lower.shape[0], dtype=bool)
+        raw_e, inf32, fuse = self._terms(lower, upper, first)
         post_plain = self.net.post_numpy(raw_ub)
         post_wide = self.net.post_numpy(raw_ub + raw_e)
         with np.errstate(invalid="ignore"):  # inf - inf where a bound is infinite: no finite term to report
@@ -553,4 +919,10 @@ class ErrorModel:
         arith = np.where(np.isnan(arith), math.inf, arith)
         res = post_wide + self.post_round[None, :] + fuse + inf32
         res = np.where(np.isnan(res), math.inf, res)
+        if first is not None and self.refine_above is not None:
+            refine = np.any(res > self.refine_above, axis=1)
+            if refine.any():
+                inf32 = self._plain(lower, upper, refine)[0]
+                res = post_wide + self.post_round[None, :] + fuse + inf32
+                res = np.where(np.isnan(res), math.inf, res)
         return res, inf32, arith

@@ -15,10 +15,11 @@ from sarpdsl.errors import DataError
 
 __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SETTINGS", "GUARDED_CASE_SETTINGS",
            "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
-           "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_SLACK", "VARIANT_TEXT",
+           "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_SLACK", "VARIANT_TEXT",
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
            "LOOP_ROUNDS", "LOOP_CERTIFY_SAMPLES", "LOOP_CERTIFY_TIME", "LOOP_TIME", "LOOP_REPLAY_STATES", "QUICK_LOOP",
+           "LOOP_WARM_OUTER", "loop_settings", "DEMO_WORKERS",
            "FEASIBILITY_OPTIONS", "FEASIBILITY_QUICK",
            "check_variant", "spec_path"]
 
@@ -119,9 +120,34 @@ GUARDED_CASE_SETTINGS: dict[str, CaseSettings] = {
 # action_rate's layer keeps its steps 2% inside the limit (|Δankle| <= 4.88 deg): the float32 error
 # budget of the certificate (an interval bound, ~0.08 deg on these policies' plans) must fit in it.
 GUARD_LAYER_SLACK = {"pressure_full": 1e-3, "pressure_partial": 1e-3, "action_rate": 0.02}
-GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = {
+GUARD_LAYER_FIRST_SETTINGS: dict[str, CaseSettings] = {
     case: replace(st, repair=dict(st.repair) | {"guard_layer": True, "guard_slack": GUARD_LAYER_SLACK[case]})
     for case, st in GUARDED_CASE_SETTINGS.items()
+}
+"""The first guard-layer recipe (issue 10's second pass, bench_demo.json before the third pass)."""
+# The guard-layer recipe (the default), issue 10's third pass, chosen on the tuning half only
+# (benchmarks/bench_prosthesis_recipe.py -> results/bench_prosthesis_recipe.json; tune = train +
+# first half of validation; seeds 0 and 1). The first recipe's failures on the tuning half: the
+# witnessed windows that stay unsafe all have the policy's own plan outside the guards (the layer's
+# clips saturate, steps at the 8 deg limit), and the ankle_rate margin (aim at steps <= 5 deg,
+# post-layer) left 38-64% of the tuning windows with a step above 5 deg. Pulling the plan before the
+# layer inside (pre_guard_weight) or a layer at the margins (guard_margin, steps <= 5 deg) removed
+# the jaggedness but cut pressure_full's tuning E_witnessed from 91.2 to 72.5 / 55.9%: through this
+# predictor, 20% of pressure_full's witnessed tuning windows have no witness with steps <= 5 deg
+# (bench_prosthesis_smooth_ceiling.json; pressure_partial: 0%). Chosen (`re01` there): no post-layer
+# rate margin (the layer keeps <= 8 deg) and a weak mu-scaled rate-excess term instead
+# (rate_excess_weight 0.1: no step of the policy's own plan beyond max(|original step|, 4.5 deg)):
+# tuning E_witnessed pressure_full 91.2 -> 94.1 (seed 0), 84.8 -> 92.0 (seed 1, against the
+# demo's first-recipe run); pressure_partial 99.5 -> 100.0 (seed 0), 96.3 -> 98.4 (seed 1); steps
+# above 5 deg in pressure_partial's tuning windows 4.4 -> 10.0 (orig 13.6) and 52.1 -> 10.7 (orig
+# 5.8); pressure_full's stay as jagged as before (38.0 -> 40.9, 64.0 -> 60.3; orig 5.6, 10.9).
+# Weights 0.3 and 1 (and a 1.5x wider PGD box) lowered pressure_full's tuning E_witnessed (91.2,
+# 85.3, 91.2) without making it smoother (39.2, 36.0, 37.7%).
+_RATE_EXCESS = {"rate_excess_weight": 0.1, "rate_excess_floor": 4.5}
+GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = {
+    case: (replace(st, repair=dict(st.repair) | {"margins": dict(st.repair["margins"]) | {"ankle_rate": 0.0}}
+                   | _RATE_EXCESS) if case.startswith("pressure") else st)
+    for case, st in GUARD_LAYER_FIRST_SETTINGS.items()
 }
 VARIANTS = ("guarded", "guarded-penalty", "paper")
 DEFAULT_VARIANT = "guarded"
@@ -145,8 +171,20 @@ GUARD_ANKLE_RATE = 8.0
 # The repair-certify loop of every case (`repair_until_certified`): certify ± sigma boxes around
 # LOOP_CERTIFY_SAMPLES evenly spaced repair (train) states, LOOP_CERTIFY_TIME seconds per round,
 # add the counterexamples and the closed-loop train-walk states that break the spec (at most
-# LOOP_REPLAY_STATES), repair again; at most LOOP_ROUNDS rounds and LOOP_TIME seconds per case.
-LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STATES = 3, 20, 8.0, 240.0, 100
+# LOOP_REPLAY_STATES), repair again; LOOP_ROUNDS rounds per case. Rounds after the first continue
+# from the previous round's repair (policy, multipliers, penalty weight) for LOOP_WARM_OUTER outer
+# iterations instead of repairing the original policy again from scratch: the repair set grows by
+# a few states per round (2-6 on seed 0), and a fresh 30-iteration repair cost ~110 s a round.
+# The budget is counted in rounds, so the result does not depend on machine load; LOOP_TIME is only a
+# safety cap (the report's loop.time_cap_hit says when it cut the loop). Before, a 240 s wall-clock
+# budget over at most 3 rounds gave the pressure cases 2 rounds on a quiet machine (bench_demo_idle_s0.json).
+# The in-loop certificate gets a fixed effort, LOOP_CERTIFY_TIME = 0: the root bounds (CROWN, alpha-CROWN
+# on the output rows) and one round of PGD restarts per box, no splitting, so the counterexamples a
+# round adds do not depend on load either. (The earlier 8 s wall-clock budget gave the same counts on
+# seed 0's rounds at load 7, where the root pass alone takes longer than 8 s.) The validation
+# certificate after the loop keeps the full engine (CERTIFY_TIME).
+LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STATES = 2, 20, 0.0, 900.0, 100
+LOOP_WARM_OUTER = 5
 # Feasibility search (`sarpdsl.feasibility`) for E_witnessed and witness repair targets.
 # 6 restarts (π(s), the expert's plan, 4 random admissible plans) of 150 projected-Adam steps:
 # on seed 0's pressure_full validation windows, 4 x 100 found witnesses at 67.0% of the unsafe
@@ -154,10 +192,23 @@ LOOP_ROUNDS, LOOP_CERTIFY_SAMPLES, LOOP_CERTIFY_TIME, LOOP_TIME, LOOP_REPLAY_STA
 # proven infeasible, so the proof is skipped here (a missing witness is not a proof).
 FEASIBILITY_OPTIONS: dict[str, Any] = {"restarts": 6, "steps": 150, "prove": False}
 FEASIBILITY_QUICK: dict[str, Any] = {"restarts": 2, "steps": 30, "prove": False}
-QUICK_LOOP = {"rounds": 2, "certify_samples": 4, "certify_time": 2.0, "time": 90.0, "replay_states": 20}
+QUICK_LOOP = {"rounds": 2, "certify_samples": 4, "certify_time": 0.0, "time": 90.0, "replay_states": 20,
+              "warm_outer_iterations": 1}
 
 
-CASES = ("pressure_full", "pressure_partial", "action_rate")
+def loop_settings(quick: bool) -> dict[str, Any]:
+    """The repair-certify loop's budget (rounds, certify boxes and seconds per round, the wall-clock
+    safety cap, closed-loop states per round, outer iterations of the warm-started rounds)."""
+    if quick:
+        return dict(QUICK_LOOP)
+    return {"rounds": LOOP_ROUNDS, "certify_samples": LOOP_CERTIFY_SAMPLES, "certify_time": LOOP_CERTIFY_TIME,
+            "time": LOOP_TIME, "replay_states": LOOP_REPLAY_STATES, "warm_outer_iterations": LOOP_WARM_OUTER}
+
+
+CASES = ("pressure_full", "pressure_partial", "action_rate")  # longest first: the demo's workers start them in this order
+# Worker processes the demo runs its cases in (at most one per case and per CPU core; 1 = one after
+# the other): the cases are independent given the trained models, so 2 cores finish them side by side.
+DEMO_WORKERS = 2
 CASE_OBSERVATION: dict[str, Observation] = {"pressure_full": "full", "pressure_partial": "partial", "action_rate": "full"}
 CASE_TITLES = {
     "pressure_full": "forces < 50, full observation",
