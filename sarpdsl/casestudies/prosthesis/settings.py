@@ -106,7 +106,8 @@ GUARDED_CASE_SETTINGS: dict[str, CaseSettings] = {
 }
 # First guard-layer recipe (the default of issue 10's second pass): the guarded recipe above, and
 # every case's repaired policy ends in the exact guard layer (`sarpdsl.repairing.guard_layer`,
-# ``repair(guard_layer=True)``) built from its spec's action-only constraints: the ankle range and rate guards of the pressure specs, the
+# ``repair(guard_layer=True)``) built from its spec's action-only constraints: the ankle range
+# and rate guards of the pressure specs, the
 # |Δankle| <= 5 limit of action_rate. Those constraints then hold by construction for every input
 # (the guarantee comes from the layer, not from the repair); the repair lowers the predicted forces
 # with plans that are admissible by construction. The guard margins stay (aim at -18..68 deg and
