@@ -15,7 +15,7 @@ from sarpdsl.errors import DataError
 
 __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SETTINGS", "GUARDED_CASE_SETTINGS",
            "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
-           "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_SLACK", "VARIANT_TEXT",
+           "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_SLACK", "VARIANT_TEXT",
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
            "LOOP_ROUNDS", "LOOP_CERTIFY_SAMPLES", "LOOP_CERTIFY_TIME", "LOOP_TIME", "LOOP_REPLAY_STATES", "QUICK_LOOP",
@@ -104,9 +104,10 @@ GUARDED_CASE_SETTINGS: dict[str, CaseSettings] = {
         augment_eps_scale=6.0, witness_targets=True, drop_unwitnessed=True),
     "action_rate": PAPER_CASE_SETTINGS["action_rate"],
 }
-# Guard-layer recipe (the default): the guarded recipe above, and every case's repaired policy ends
-# in the exact guard layer (`sarpdsl.repairing.guard_layer`, ``repair(guard_layer=True)``) built from
-# its spec's action-only constraints: the ankle range and rate guards of the pressure specs, the
+# First guard-layer recipe (the default of issue 10's second pass): the guarded recipe above, and
+# every case's repaired policy ends in the exact guard layer (`sarpdsl.repairing.guard_layer`,
+# ``repair(guard_layer=True)``) built from its spec's action-only constraints: the ankle range
+# and rate guards of the pressure specs, the
 # |Δankle| <= 5 limit of action_rate. Those constraints then hold by construction for every input
 # (the guarantee comes from the layer, not from the repair); the repair lowers the predicted forces
 # with plans that are admissible by construction. The guard margins stay (aim at -18..68 deg and
@@ -120,9 +121,34 @@ GUARDED_CASE_SETTINGS: dict[str, CaseSettings] = {
 # action_rate's layer keeps its steps 2% inside the limit (|Δankle| <= 4.88 deg): the float32 error
 # budget of the certificate (an interval bound, ~0.08 deg on these policies' plans) must fit in it.
 GUARD_LAYER_SLACK = {"pressure_full": 1e-3, "pressure_partial": 1e-3, "action_rate": 0.02}
-GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = {
+GUARD_LAYER_FIRST_SETTINGS: dict[str, CaseSettings] = {
     case: replace(st, repair=dict(st.repair) | {"guard_layer": True, "guard_slack": GUARD_LAYER_SLACK[case]})
     for case, st in GUARDED_CASE_SETTINGS.items()
+}
+"""The first guard-layer recipe (issue 10's second pass, bench_demo.json before the third pass)."""
+# The guard-layer recipe (the default), issue 10's third pass, chosen on the tuning half only
+# (benchmarks/bench_prosthesis_recipe.py -> results/bench_prosthesis_recipe.json; tune = train +
+# first half of validation; seeds 0 and 1). The first recipe's failures on the tuning half: the
+# witnessed windows that stay unsafe all have the policy's own plan outside the guards (the layer's
+# clips saturate, steps at the 8 deg limit), and the ankle_rate margin (aim at steps <= 5 deg,
+# post-layer) left 38-64% of the tuning windows with a step above 5 deg. Pulling the plan before the
+# layer inside (pre_guard_weight) or a layer at the margins (guard_margin, steps <= 5 deg) removed
+# the jaggedness but cut pressure_full's tuning E_witnessed from 91.2 to 72.5 / 55.9%: through this
+# predictor, 20% of pressure_full's witnessed tuning windows have no witness with steps <= 5 deg
+# (bench_prosthesis_smooth_ceiling.json; pressure_partial: 0%). Chosen (`re01` there): no post-layer
+# rate margin (the layer keeps <= 8 deg) and a weak mu-scaled rate-excess term instead
+# (rate_excess_weight 0.1: no step of the policy's own plan beyond max(|original step|, 4.5 deg)):
+# tuning E_witnessed pressure_full 91.2 -> 94.1 (seed 0), 84.8 -> 92.0 (seed 1, against the
+# demo's first-recipe run); pressure_partial 99.5 -> 100.0 (seed 0), 96.3 -> 98.4 (seed 1); steps
+# above 5 deg in pressure_partial's tuning windows 4.4 -> 10.0 (orig 13.6) and 52.1 -> 10.7 (orig
+# 5.8); pressure_full's stay as jagged as before (38.0 -> 40.9, 64.0 -> 60.3; orig 5.6, 10.9).
+# Weights 0.3 and 1 (and a 1.5x wider PGD box) lowered pressure_full's tuning E_witnessed (91.2,
+# 85.3, 91.2) without making it smoother (39.2, 36.0, 37.7%).
+_RATE_EXCESS = {"rate_excess_weight": 0.1, "rate_excess_floor": 4.5}
+GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = {
+    case: (replace(st, repair=dict(st.repair) | {"margins": dict(st.repair["margins"]) | {"ankle_rate": 0.0}}
+                   | _RATE_EXCESS) if case.startswith("pressure") else st)
+    for case, st in GUARD_LAYER_FIRST_SETTINGS.items()
 }
 VARIANTS = ("guarded", "guarded-penalty", "paper")
 DEFAULT_VARIANT = "guarded"
