@@ -193,14 +193,21 @@ def rollout(
     max_steps: int = MAX_STEPS,
     dt: float = DT,
     env_seed: int = 0,
+    record: str = "executed",
 ) -> dict[str, Any]:
     """Run one controller per task in a `BatchNav` until every episode terminates or truncates.
 
     starts (E, 3), goals (E, 2); ``controllers[e].act(pose (3,), ranges (10,)) -> (v, w)``; Gaussian
-    action noise with std ``noise`` = (v, w) drawn from ``rng``. -> {"states" (N, 14), "actions"
-    (N, 2), "episode" (N,), "poses" (N, 3), "min_range" (N,) after each step, "reached" (E,),
-    "collided" (E,) any ray < 0.3 m, "contact" (E,), "steps" (E,), "n_steps" total}.
+    action noise with std ``noise`` = (v, w) drawn from ``rng`` is added to what is executed.
+    ``record``: which action the data hold, ``"executed"`` (the noisy one) or ``"clean"`` (the
+    controller's own noise-free action at the visited state, DART-style: the noise only moves the
+    robot into states the clean controller would not visit, the labels stay the expert's).
+    -> {"states" (N, 14), "actions" (N, 2) as recorded, "executed" (N, 2), "episode" (N,), "poses"
+    (N, 3), "min_range" (N,) after each step, "reached" (E,), "collided" (E,) any ray < 0.3 m,
+    "contact" (E,), "steps" (E,), "n_steps" total}.
     """
+    if record not in ("executed", "clean"):
+        raise DataError(f"record must be 'executed' or 'clean', got {record!r}")
     n = len(starts)
     rng = rng if rng is not None else np.random.default_rng(0)
     env = BatchNav(world, n, dt=dt, max_steps=max_steps, seed=env_seed)
@@ -209,17 +216,19 @@ def rollout(
         alive = np.ones(n, dtype=bool)
         reached, collided, contact = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
         steps = np.zeros(n, dtype=np.int64)
-        rec: dict[str, list[np.ndarray]] = {k: [] for k in ("states", "actions", "episode", "poses", "min_range")}
+        rec: dict[str, list[np.ndarray]] = {k: [] for k in ("states", "actions", "executed", "episode", "poses",
+                                                            "min_range")}
+        lo, hi = np.array([0.0, -W_MAX]), np.array([V_MAX, W_MAX])
         while alive.any():
-            act = np.zeros((n, 2))
+            clean = np.zeros((n, 2))
             for e in np.flatnonzero(alive):
-                act[e] = controllers[e].act(env.poses[e], env.true_ranges[e])
-            act += rng.normal(0.0, 1.0, size=(n, 2)) * np.asarray(noise)
-            act[:, 0] = np.clip(act[:, 0], 0.0, V_MAX)
-            act[:, 1] = np.clip(act[:, 1], -W_MAX, W_MAX)
+                clean[e] = controllers[e].act(env.poses[e], env.true_ranges[e])
+            clean = np.clip(clean, lo, hi)
+            act = np.clip(clean + rng.normal(0.0, 1.0, size=(n, 2)) * np.asarray(noise), lo, hi)
             idx = np.flatnonzero(alive)
             rec["states"].append(obs[idx])
-            rec["actions"].append(act[idx].astype(np.float32))
+            rec["actions"].append((clean if record == "clean" else act)[idx].astype(np.float32))
+            rec["executed"].append(act[idx].astype(np.float32))
             rec["episode"].append(idx)
             rec["poses"].append(env.poses[idx].copy())
             obs, _, term, trunc, info = env.step(act)
@@ -248,6 +257,8 @@ def collect_expert(
     noise_v: float = 0.05,
     noise_w: float = 0.15,
     route_sigma: float = 1.5,
+    route_mode: str = "per_trajectory",
+    record: str = "executed",
     clearance_min: float | None = None,
     start_jitter: float = 0.25,
     heading_jitter: float = 0.5,
@@ -257,12 +268,19 @@ def collect_expert(
     """Expert demonstrations: every one of the first ``n_starts`` starts x ``n_goals`` goals, ``n_traj`` times.
 
     Each trajectory jitters its start (uniform, within ``start_jitter`` m and ``heading_jitter`` rad;
-    goals exact), plans with `plan_path` on its own route-noise field (``route_sigma``; 0 = one route
-    per pair) and tracks with `PurePursuit` plus Gaussian action noise, all from
+    goals exact), plans with `plan_path` on a route-noise field (``route_sigma``; 0 = one route per
+    pair) and tracks with `PurePursuit` plus Gaussian action noise (``noise_v``, ``noise_w``), all from
     ``numpy.random.default_rng(seed)``; an episode is cut after ``max_steps`` (600 = 60 s).
+    ``route_mode``: ``"per_trajectory"`` (every trajectory draws its own field: demonstrations from
+    nearly the same state pass an obstacle on different sides) or ``"shared"`` (one field for the
+    whole data set: the route still differs from the plain planner's, but it is a function of where
+    the robot is and where the goal is, so the labels are consistent). ``record``: `rollout`'s
+    ``"executed"`` (the noisy action is the label) or ``"clean"`` (DART-style: the noise moves the
+    robot, the label is the expert's noise-free action at the visited state).
     -> Dataset with extra per-episode arrays ``reached``, ``collided``, ``contact``, ``steps`` (E,),
     ``starts`` (E, 3), ``goals`` (E, 2), ``start_index``, ``goal_index`` (E,) and per-sample
-    ``min_range`` (N,) after each step.
+    ``min_range`` (N,) after each step and ``executed_actions`` (N, 2) (= ``actions`` unless
+    ``record="clean"``).
     """
     if not (1 <= n_starts <= len(world.starts) and 1 <= n_goals <= len(world.goals) and n_traj >= 1):
         raise DataError(
@@ -277,13 +295,18 @@ def collect_expert(
     starts[:, 2] += rng.uniform(-heading_jitter, heading_jitter, size=len(si))
     goals = world.goals[gi].copy()
     shape = world.clearance_grid()[::PLAN_STRIDE, ::PLAN_STRIDE].shape
+    if route_mode not in ("per_trajectory", "shared"):
+        raise DataError(f"route_mode must be 'per_trajectory' or 'shared', got {route_mode!r}")
+    shared = route_noise_field(shape, rng, route_sigma) if route_sigma > 0 and route_mode == "shared" else None
     controllers = []
     for s, g in zip(starts, goals):
-        field = route_noise_field(shape, rng, route_sigma) if route_sigma > 0 else None
+        field = shared if route_mode == "shared" else route_noise_field(shape, rng, route_sigma) if route_sigma > 0 else None
         controllers.append(PurePursuit(plan_path(world, s[:2], g, clearance_min=clearance_min, cost_field=field)))
-    run = rollout(world, starts, goals, controllers, rng=rng, noise=(noise_v, noise_w), max_steps=max_steps, dt=dt)
+    run = rollout(world, starts, goals, controllers, rng=rng, noise=(noise_v, noise_w), max_steps=max_steps, dt=dt,
+                  record=record)
     per_episode = ("reached", "collided", "contact", "steps", "starts", "goals", "start_index", "goal_index")
     extra = {k: run[k] for k in ("reached", "collided", "contact", "steps", "min_range")}
+    extra["executed_actions"] = run["executed"]
     extra.update(starts=starts, goals=goals, start_index=si, goal_index=gi)
     meta = {
         "collector": "expert (grid A* + pure pursuit)",
@@ -296,6 +319,8 @@ def collect_expert(
         "n_traj": n_traj,
         "noise": {"v": noise_v, "w": noise_w, "start_jitter": start_jitter, "heading_jitter": heading_jitter},
         "route_sigma": route_sigma,
+        "route_mode": route_mode,
+        "record": record,
         "clearance_min": PLAN_CLEARANCE if clearance_min is None else clearance_min,
         "per_episode": list(per_episode),
         "range_max": RANGE_MAX,

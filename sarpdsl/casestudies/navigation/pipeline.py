@@ -74,6 +74,8 @@ __all__ = [
 
 SPEC_FILES = {"collision": "nav_collision.sarp", "collision_speed": "nav_collision_speed.sarp"}
 _CACHE_VERSION = 1
+# collect_expert's options of the recipe before session 12 (per-trajectory route noise, noisy labels)
+_OLD_EXPERT = {"noise_v": 0.05, "noise_w": 0.15, "route_sigma": 1.5, "route_mode": "per_trajectory", "record": "executed"}
 
 
 def spec_path(name: str) -> Path:
@@ -170,7 +172,7 @@ def train_models(data: dict[str, Any], settings: NavSettings, seed: int, *, cach
     policy, pol_info = train_bc_policy(exp["states"], exp["actions"], seed=seed, config=settings.policy_fit,
                                        groups=exp["episode"], progress=progress)
     x_w = predictor_inputs(wan["states"], wan["actions"])
-    x_e = predictor_inputs(exp["states"], exp["actions"])
+    x_e = predictor_inputs(exp["states"], exp["executed_actions"])  # the action whose outcome the label is
     y_w, y_e = wan["labels"], exp["labels"]
     progress_line(f"training the collision predictor on {x_w.shape[0]} wander + {x_e.shape[0]} expert samples "
               f"({100 * float(np.mean(np.concatenate([y_w, y_e]))):.1f}% positive) ...", progress)
@@ -458,6 +460,8 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
     kd: dict[str, Any] = {"v": _CACHE_VERSION, "world_seed": world.world_seed, "seed": seed,
                           "expert_traj": settings.expert_traj, "wander_hours": settings.wander_hours,
                           "label_k": settings.label_k}
+    if settings.expert_options() != _OLD_EXPERT:  # keeps the previous recipe's cache keys
+        kd["expert"] = settings.expert_options()
     if hold:
         kd["label_kind"] = "hold_k"
     key = _key(kd)
@@ -470,13 +474,14 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
     else:
         t0 = _timed()
         progress_line(f"collecting expert demonstrations (2 starts x 6 goals x {settings.expert_traj}) ...", progress)
-        ex = collect_expert(world, seed, n_traj=settings.expert_traj)
+        ex = collect_expert(world, seed, n_traj=settings.expert_traj, **settings.expert_options())
         progress_line(f"collecting {settings.wander_hours:g} simulated hours of wander data ...", progress)
         wa = collect_wander(world, seed, hours=settings.wander_hours, k=settings.label_k, hold_label=hold,
                             progress=progress)
         arrays = {
             "expert_states": np.asarray(ex.states, dtype=np.float32),
             "expert_actions": np.asarray(ex.actions, dtype=np.float32),
+            "expert_executed": np.asarray(ex.extra["executed_actions"], dtype=np.float32),
             "expert_episode": np.asarray(ex.episode, dtype=np.int64),
             "expert_min_ray_next": _min_ray_after(ex),
             "expert_sim_seconds": np.asarray(float(ex.sim_seconds)),
@@ -495,7 +500,8 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
 
             arrays["wander_hold"] = np.asarray(wa.extra["collision_hold_k"], dtype=bool)
             arrays["expert_hold"] = hold_collision(RayCaster(world, "numpy"), np.asarray(ex.poses, dtype=np.float64),
-                                                   np.asarray(ex.actions, dtype=np.float64), settings.label_k)
+                                                   np.asarray(ex.extra["executed_actions"], dtype=np.float64),
+                                                   settings.label_k)
         if path is not None:
             import io
             buf = io.BytesIO()
@@ -506,6 +512,8 @@ def collect_data(world: Any, settings: NavSettings, seed: int, *, cache_dir: Pat
     e_states, e_ep = arrays["expert_states"].astype(np.float64), arrays["expert_episode"]
     expert: dict[str, Any] = {
         "states": e_states, "actions": arrays["expert_actions"].astype(np.float64), "episode": e_ep,
+        # the executed (noisy) actions: the collision labels are their outcomes (= actions unless DART labels)
+        "executed_actions": arrays.get("expert_executed", arrays["expert_actions"]).astype(np.float64),
         "labels": (arrays["expert_hold"].astype(np.int64) if hold
                    else collision_labels(arrays["expert_min_ray_next"], e_ep, k)),
         "sim_seconds": float(arrays["expert_sim_seconds"]),

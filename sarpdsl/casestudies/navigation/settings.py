@@ -81,6 +81,14 @@ class NavSettings:
 
     # data (item 2 of issue 11): expert 2 starts x 6 goals x n_traj; wander hours of simulated time
     expert_traj: int = 5
+    # the expert's noise (`collect_expert`): Gaussian action noise (m/s, rad/s) on what the robot executes;
+    # expert_record "clean" records the expert's noise-free action at the visited state (DART-style),
+    # "executed" the noisy one; route_mode "shared" draws one route-noise field (route_sigma) per data set
+    expert_noise_v: float = 0.05
+    expert_noise_w: float = 0.15
+    expert_record: str = "executed"
+    route_sigma: float = 1.5
+    route_mode: str = "per_trajectory"
     wander_hours: float = 3.0
     # collision label: a ray below the collision distance within k control steps (k = 1: at t+1)
     label_k: int = 5
@@ -119,9 +127,15 @@ class NavSettings:
     # the accuracy sweep lives in benchmarks/bench_nav_accuracy.py
     quick: bool = False
 
+    def expert_options(self) -> dict[str, Any]:
+        """`collect_expert` keyword options of this recipe."""
+        return {"noise_v": self.expert_noise_v, "noise_w": self.expert_noise_w, "route_sigma": self.route_sigma,
+                "route_mode": self.route_mode, "record": self.expert_record}
+
     def to_json(self) -> dict[str, Any]:
         return {
             "expert_traj": self.expert_traj,
+            "expert": self.expert_options(),
             "wander_hours": self.wander_hours,
             "label_k": self.label_k,
             "label_kind": self.label_kind,
