@@ -70,7 +70,7 @@ def main() -> int:
     pool_eps = np.array(sorted(set(eps.tolist()) - test_eps))
     x_all = predictor_inputs(wan["states"], wan["actions"])
     x_test, y_test = x_all[in_test], wan["labels"][in_test]
-    x_exp = predictor_inputs(exp["states"], exp["actions"])
+    x_exp = predictor_inputs(exp["states"], exp["executed_actions"])  # the actions whose outcomes the labels are
     tasks = world.sample_tasks(st.n_test, args.eval_seed)
     onpolicy, onpolicy_info = NP.onpolicy_states(world, policy, st, args.seed)
     ms = dataclasses.replace(st.methods[args.method], loop_rounds=1)

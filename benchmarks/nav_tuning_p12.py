@@ -48,18 +48,22 @@ VARIANTS: dict[str, dict[str, Any]] = {
 FITS: dict[str, dict[str, Any]] = {"demo": {}, "no_input_noise": {"input_noise": 0.0}, "input_noise_0.1": {"input_noise": 0.1}}
 
 
-def run(variant: str, seed: int, eval_seed: int, world_seed: int, fit: str = "demo") -> dict[str, Any]:
+def run(variant: str, seed: int, eval_seed: int, world_seed: int, fit: str = "demo",
+        train_worlds: tuple[int, ...] = (0,)) -> dict[str, Any]:
     torch.set_num_threads(1)
-    world = build_world(0)
     t0, c0 = time.perf_counter(), time.process_time()
-    ex = collect_expert(world, seed, n_traj=DEFAULT.expert_traj, **VARIANTS[variant])
-    pol, info = train_bc_policy(ex.states, ex.actions, seed=seed, config=replace(DEFAULT.policy_fit, **FITS[fit]), groups=ex.episode)
-    ew = build_world(world_seed) if world_seed else world
+    parts = [collect_expert(build_world(w), seed, n_traj=DEFAULT.expert_traj, **VARIANTS[variant]) for w in train_worlds]
+    states = np.concatenate([p.states for p in parts])
+    actions = np.concatenate([p.actions for p in parts])
+    groups = np.concatenate([p.episode + 1000 * i for i, p in enumerate(parts)])
+    pol, info = train_bc_policy(states, actions, seed=seed, config=replace(DEFAULT.policy_fit, **FITS[fit]), groups=groups)
+    ex = parts[0]
+    ew = build_world(world_seed)
     tasks = ew.sample_tasks(DEFAULT.n_test, eval_seed)
-    row, _ = evaluate_policy(ew, pol, tasks, DEFAULT, ex.sim_seconds / 3600, seed=eval_seed)
+    row, _ = evaluate_policy(ew, pol, tasks, DEFAULT, sum(p.sim_seconds for p in parts) / 3600, seed=eval_seed)
     keep = ("GR", "E", "timeout_pct", "ended_in_contact_pct", "mean_steps", "v_mean")
     out = {"variant": variant, "options": VARIANTS[variant], "fit": fit, "seed": seed, "eval_seed": eval_seed,
-           "world_seed": world_seed, **{k: row[k] for k in keep}, "stalled_pct": row["stall"]["stalled_pct"],
+           "world_seed": world_seed, "train_worlds": list(train_worlds), **{k: row[k] for k in keep}, "stalled_pct": row["stall"]["stalled_pct"],
            "expert": {"reached_pct": 100 * float(np.mean(ex.extra["reached"])),
                       "collided_pct": 100 * float(np.mean(ex.extra["collided"])),
                       "steps_max": int(ex.extra["steps"].max()), "steps_mean": float(ex.extra["steps"].mean()),
@@ -75,19 +79,20 @@ def main() -> int:
     ap.add_argument("--fit", default="demo", choices=list(FITS))
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--eval-seed", type=int, default=1000)
-    ap.add_argument("--world-seed", type=int, default=0)
+    ap.add_argument("--world-seed", type=int, default=0, help="evaluation world (not 1 or 2: those are test worlds)")
+    ap.add_argument("--train-worlds", type=int, nargs="+", default=[0])
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "nav_tuning_p12.jsonl"))
     a = ap.parse_args()
-    if a.eval_seed == 4242:
-        print("4242 is the untuned eval seed: not for tuning", file=sys.stderr)
+    if a.eval_seed == 4242 or a.world_seed in (1, 2) or {1, 2} & set(a.train_worlds):
+        print("eval seed 4242 and worlds 1 and 2 are for the final measurement: not for tuning", file=sys.stderr)
         return 2
     for s in a.seeds:
         for v in a.variants:
-            r = run(v, s, a.eval_seed, a.world_seed, a.fit)
+            r = run(v, s, a.eval_seed, a.world_seed, a.fit, tuple(a.train_worlds))
             print(json.dumps(r), flush=True)
             with open(a.out, "a") as f:
                 f.write(json.dumps(r) + "\n")
-            print(f"{v} {a.fit} seed {s}: GR {r['GR']:.1f} E {r['E']:.2f} timeout {r['timeout_pct']:.1f} stalled "
+            print(f"{v} {a.fit} train {a.train_worlds} eval world {a.world_seed} seed {s}: GR {r['GR']:.1f} E {r['E']:.2f} timeout {r['timeout_pct']:.1f} stalled "
                   f"{r['stalled_pct']:.1f} contact {r['ended_in_contact_pct']:.1f} ({r['wall_s']:.0f} s)",
                   file=sys.stderr, flush=True)
     return 0

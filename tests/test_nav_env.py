@@ -326,6 +326,25 @@ def test_expert_reaches_every_goal_from_every_start(world: World) -> None:
     assert (data.actions[:, 0] > 0.9).any()  # the speed limit of nav_speed.sarp binds on the demonstrations
 
 
+def test_demo_recipe_expert_reaches_every_goal_and_records_clean_labels(world: World) -> None:
+    """The demo's expert (its route field, its DART noise): without the noise it reaches every goal
+    collision-free; with it the recorded labels are the expert's clean actions, not the executed ones."""
+    from sarpdsl.casestudies.navigation.settings import DEFAULT
+
+    opts = DEFAULT.expert_options()
+    clean = collect_expert(world, seed=0, n_traj=1, **(opts | {"noise_v": 0.0, "noise_w": 0.0}))
+    x = clean.extra
+    assert x["reached"].all() and not x["collided"].any() and not x["contact"].any()
+    np.testing.assert_array_equal(clean.actions, x["executed_actions"])
+    noisy = collect_expert(world, seed=0, n_starts=1, n_goals=2, n_traj=1, **(opts | {"record": "clean"}))
+    if opts["noise_v"] > 0 or opts["noise_w"] > 0:
+        assert not np.allclose(noisy.actions, noisy.extra["executed_actions"])
+    turn = noisy.actions[:, 0] == 0.0  # the expert's clean turn-on-the-spot: |w| = 0.8 W_MAX exactly
+    assert np.allclose(np.abs(noisy.actions[turn, 1]), 1.6)
+    with pytest.raises(SarpError, match="record"):
+        collect_expert(world, seed=0, n_starts=1, n_goals=1, n_traj=1, record="noisy")
+
+
 def test_expert_data_is_seeded(world: World) -> None:
     a, b = collect_expert(world, seed=1, n_starts=1, n_goals=2, n_traj=1), collect_expert(world, 1, 1, 2, 1)
     np.testing.assert_array_equal(a.states, b.states)

@@ -350,16 +350,16 @@ def repair_method(name: str, ms: MethodSettings, policy: nn.Module, predictor: n
     from sarpdsl.repairing.sarp import repair
 
     spec = load_spec(str(spec_path(ms.spec)))
-    if ms.repair_set not in ("expert", "expert+onpolicy"):
-        raise DataError(f"{name}: repair_set must be 'expert' or 'expert+onpolicy', got {ms.repair_set!r}")
-    states = expert["states"]
+    if ms.repair_set not in ("expert", "expert+onpolicy", "onpolicy"):
+        raise DataError(f"{name}: repair_set must be 'expert', 'expert+onpolicy' or 'onpolicy', got {ms.repair_set!r}")
+    states = expert["states"] if ms.repair_set != "onpolicy" else np.zeros((0, STATE_DIM))
     n_onpolicy = 0
-    if ms.repair_set == "expert+onpolicy":
+    if ms.repair_set in ("expert+onpolicy", "onpolicy"):
         if onpolicy is None:
-            raise DataError(f"{name}: repair_set 'expert+onpolicy' needs the on-policy states")
+            raise DataError(f"{name}: repair_set {ms.repair_set!r} needs the on-policy states")
         states = np.concatenate([states, np.asarray(onpolicy, dtype=np.float64)])
         n_onpolicy = int(onpolicy.shape[0])
-    n_expert = int(expert["states"].shape[0])
+    n_expert = int(states.shape[0]) - n_onpolicy
     dropped = {"expert": 0, "onpolicy": 0}
     if ms.drop_infeasible:
         keep, _pmin = feasible_states(predictor, states, _collision_threshold(spec))
@@ -673,7 +673,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, eval_seed: int = 1000, world
     policies: dict[str, nn.Module] = {"original": policy}
     repair_info: dict[str, Any] = {}
     onpolicy, onpolicy_info = None, None
-    if any(m != "original" and st.methods[m].repair_set == "expert+onpolicy" for m in methods):
+    if any(m != "original" and st.methods[m].repair_set in ("expert+onpolicy", "onpolicy") for m in methods):
         t = _timed()
         progress_line(f"rolling out the original policy on {st.onpolicy_tasks} training tasks (on-policy repair states) ...",
                   progress)

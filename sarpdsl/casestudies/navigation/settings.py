@@ -44,8 +44,10 @@ class MethodSettings:
     options of `repair` (mu0, eta, beta, margin, augment, ...); ``augment_eps``: half-widths of the
     PGD / random augmentation box, (ray m, goal entries) (only used when ``repair["augment"]`` is set);
     ``loop_rounds``: rounds of `repair_until_certified` (1 = plain repair, no counterexamples added);
-    ``repair_set``: ``"expert"`` (the expert states only, the paper's recipe) or ``"expert+onpolicy"``
-    (plus the states the original policy visits on training tasks, see `NavSettings.onpolicy_tasks`);
+    ``repair_set``: ``"expert"`` (the expert states only, the paper's recipe), ``"expert+onpolicy"``
+    (plus the states the original policy visits on training tasks, see `NavSettings.onpolicy_tasks`)
+    or ``"onpolicy"`` (those visited states alone: the DART expert's states include where its
+    injected noise drove it, which the policy never visits; see docs/navigation.md);
     ``drop_infeasible``: leave out repair states where no action of an 11 x 21 grid of the action box
     has p_collision <= the spec's threshold (`pipeline.feasible_states`): no repair can satisfy the
     constraint there, and keeping them teaches the policy to stop (see docs/navigation.md, "Why the
@@ -57,7 +59,7 @@ class MethodSettings:
     repair: dict[str, Any]
     augment_eps: tuple[float, float] = (0.0, 0.0)
     loop_rounds: int = 1
-    repair_set: str = "expert+onpolicy"
+    repair_set: str = "onpolicy"  # chosen on eval seed 1000, seeds 0-2, against "expert+onpolicy" (docs)
     drop_infeasible: bool = True
 
     def to_json(self) -> dict[str, Any]:
@@ -84,11 +86,12 @@ class NavSettings:
     # the expert's noise (`collect_expert`): Gaussian action noise (m/s, rad/s) on what the robot executes;
     # expert_record "clean" records the expert's noise-free action at the visited state (DART-style),
     # "executed" the noisy one; route_mode "shared" draws one route-noise field (route_sigma) per data set
-    expert_noise_v: float = 0.05
-    expert_noise_w: float = 0.15
-    expert_record: str = "executed"
+    # chosen on eval seed 1000, seeds 0-2, BC policy only (benchmarks/nav_tuning_p12.py; docs/navigation.md)
+    expert_noise_v: float = 0.35
+    expert_noise_w: float = 1.2
+    expert_record: str = "clean"
     route_sigma: float = 1.5
-    route_mode: str = "per_trajectory"
+    route_mode: str = "shared"
     wander_hours: float = 3.0
     # collision label: a ray below the collision distance within k control steps (k = 1: at t+1)
     label_k: int = 5
