@@ -63,7 +63,8 @@ def run(variant: str, seed: int, eval_seed: int, world_seed: int, fit: str = "de
     row, _ = evaluate_policy(ew, pol, tasks, DEFAULT, sum(p.sim_seconds for p in parts) / 3600, seed=eval_seed)
     keep = ("GR", "E", "timeout_pct", "ended_in_contact_pct", "mean_steps", "v_mean")
     out = {"variant": variant, "options": VARIANTS[variant], "fit": fit, "seed": seed, "eval_seed": eval_seed,
-           "world_seed": world_seed, "train_worlds": list(train_worlds), **{k: row[k] for k in keep}, "stalled_pct": row["stall"]["stalled_pct"],
+           "world_seed": world_seed, "train_worlds": list(train_worlds), **{k: row[k] for k in keep},
+           "stalled_pct": row["stall"]["stalled_pct"],
            "expert": {"reached_pct": 100 * float(np.mean(ex.extra["reached"])),
                       "collided_pct": 100 * float(np.mean(ex.extra["collided"])),
                       "steps_max": int(ex.extra["steps"].max()), "steps_mean": float(ex.extra["steps"].mean()),
@@ -92,7 +93,8 @@ def main() -> int:
             print(json.dumps(r), flush=True)
             with open(a.out, "a") as f:
                 f.write(json.dumps(r) + "\n")
-            print(f"{v} {a.fit} train {a.train_worlds} eval world {a.world_seed} seed {s}: GR {r['GR']:.1f} E {r['E']:.2f} timeout {r['timeout_pct']:.1f} stalled "
+            print(f"{v} {a.fit} train {a.train_worlds} eval world {a.world_seed} seed {s}: GR {r['GR']:.1f} "
+                  f"E {r['E']:.2f} timeout {r['timeout_pct']:.1f} stalled "
                   f"{r['stalled_pct']:.1f} contact {r['ended_in_contact_pct']:.1f} ({r['wall_s']:.0f} s)",
                   file=sys.stderr, flush=True)
     return 0
