@@ -245,6 +245,18 @@ def test_cli_repair_guard_layer(tmp_path, capsys) -> None:
     assert body["result"]["config"]["guard_layer"]["slack"] == 0.01
     repaired = load_model(tmp_path / "o2" / "policy.sarpmodel")
     assert bool(action_guard(as_spec(SPEC)).inside(repaired(torch.from_numpy(states)).detach()).all())
+    for flags, needs in ((["--guard-margin"], "--guard-layer"), (["--pre-guard-weight", "1"], "--guard-layer"),
+                         (["--rate-excess-floor", "1"], "--rate-excess-weight")):
+        assert main([*args, "--out", str(tmp_path / "o3"), *flags]) == 2
+        assert needs in capsys.readouterr().err
+    assert main([*args, "--out", str(tmp_path / "o4"), "--guard-layer", "--pre-guard-weight", "-1"]) == 2
+    assert "pre_guard_weight must be finite and >= 0" in capsys.readouterr().err
+    main([*args, "--out", str(tmp_path / "o5"), "--guard-layer", "--guard-margin", "--pre-guard-weight", "0.5"])
+    config = json.loads((tmp_path / "o5" / "repair.json").read_text())["result"]["config"]
+    assert config["pre_guard_weight"] == 0.5, config
+    main([*args, "--out", str(tmp_path / "o6"), "--rate-excess-weight", "0.2", "--rate-excess-floor", "0.1"])
+    config = json.loads((tmp_path / "o6" / "repair.json").read_text())["result"]["config"]
+    assert config["rate_excess"] == {"weight": 0.2, "floor": 0.1}, config
 
 
 def test_pre_guard_weight_pulls_the_plan_before_the_layer_inside() -> None:

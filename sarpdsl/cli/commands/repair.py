@@ -68,6 +68,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "box and rate constraints by construction (saved with the policy)")
     p.add_argument("--guard-slack", type=float, default=None, metavar="FLOAT",
                    help="with --guard-layer: move each bound inwards by FLOAT x (1 + |bound|) (default 1e-3)")
+    p.add_argument("--guard-margin", action="store_true",
+                   help="with --guard-layer: the layer enforces each constraint it covers at its repair margin")
+    p.add_argument("--pre-guard-weight", type=float, default=None, metavar="FLOAT",
+                   help="with --guard-layer: penalise (scaled by mu) the plan before the layer leaving the guards")
+    p.add_argument("--rate-excess-weight", type=float, default=None, metavar="FLOAT",
+                   help="penalise (scaled by mu) every step of the plan beyond max(|original step|, --rate-excess-floor)")
+    p.add_argument("--rate-excess-floor", type=float, default=None, metavar="FLOAT",
+                   help="with --rate-excess-weight: steps up to FLOAT (the action's unit) are never penalised")
     lp = p.add_argument_group("repair-certify loop")
     lp.add_argument("--until-certified", action="store_true",
                     help="repair, certify, add the counterexamples, repeat (see --rounds, --certify-time)")
@@ -143,14 +151,29 @@ def run(args: argparse.Namespace) -> int:
         per_constraint["weights"] = _pairs(args.constraint_weight, "--constraint-weight")
     if args.targets:
         per_constraint["targets"] = load_data(args.targets)["states"]  # a plain (N, Da) .npy array
+    guard_only = {"--guard-slack": args.guard_slack, "--guard-margin": args.guard_margin or None,
+                  "--pre-guard-weight": args.pre_guard_weight}
     if args.guard_layer:
         per_constraint["guard_layer"] = True
         if args.guard_slack is not None:
             per_constraint["guard_slack"] = args.guard_slack
-    elif args.guard_slack is not None:
+        if args.guard_margin:
+            per_constraint["guard_margin"] = True
+        if args.pre_guard_weight is not None:
+            per_constraint["pre_guard_weight"] = args.pre_guard_weight
+    elif any(v is not None for v in guard_only.values()):
         from sarpdsl.errors import RepairError
 
-        raise RepairError("--guard-slack needs --guard-layer")
+        flag = next(f for f, v in guard_only.items() if v is not None)
+        raise RepairError(f"{flag} needs --guard-layer")
+    if args.rate_excess_floor is not None and args.rate_excess_weight is None:
+        from sarpdsl.errors import RepairError
+
+        raise RepairError("--rate-excess-floor needs --rate-excess-weight")
+    if args.rate_excess_weight is not None:
+        per_constraint["rate_excess_weight"] = args.rate_excess_weight
+        if args.rate_excess_floor is not None:
+            per_constraint["rate_excess_floor"] = args.rate_excess_floor
     loop = None
     if args.until_certified:
         loop = _run_loop(args, spec, policy, predictor, repair_data, out, options, per_constraint)
