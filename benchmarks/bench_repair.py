@@ -223,7 +223,7 @@ def _write_partial(key: str, rows: list[dict[str, Any]]) -> None:
 
 def _write(body: dict[str, Any]) -> None:
     from sarpdsl.networks.models import atomic_write_bytes
-    from sarpdsl.repairing.sarp import _jsonable
+    from sarpdsl.repairing.result import _jsonable
     _OUT[0].parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(_OUT[0], (json.dumps(_jsonable(body), indent=1, allow_nan=False) + "\n").encode())
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 from sarpdsl.ir import SpecIR
-from sarpdsl.repairing.sarp import RepairResult, _jsonable
+from sarpdsl.repairing.result import RepairResult, _jsonable
 from sarpdsl.reports import html as _html
 from sarpdsl.reports.provenance import provenance
 

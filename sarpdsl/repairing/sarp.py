@@ -42,17 +42,13 @@ gradient (PGD) steps towards the worst residual), eps per state dim, by default 
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import math
 import os
-import signal
 import sys
-import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Callable, Mapping
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -63,7 +59,7 @@ from torch import nn
 from sarpdsl.errors import RepairError
 from sarpdsl.ir import RepairOptions, SpecIR, TensorDecl
 from sarpdsl.networks.compose import check_models, joint_forward
-from sarpdsl.networks.models import model_dtype, model_hash
+from sarpdsl.networks.models import model_dtype
 from sarpdsl.networks.tracing import as_mlp
 from sarpdsl.repairing.checkpoint import load_checkpoint, save_checkpoint
 from sarpdsl.repairing.guard_layer import DEFAULT_GUARD_SLACK, action_guard, guarded_copy, with_guard
@@ -78,6 +74,8 @@ from sarpdsl.repairing.inputs import (
 )
 from sarpdsl.repairing.metrics import as_tensor, evaluate, safe_mask
 from sarpdsl.repairing.penalty import CompiledPenalty, compile_penalty
+from sarpdsl.repairing.result import RepairResult, _jsonable, _per_constraint_report
+from sarpdsl.repairing.run_state import _config_key, _deferred_sigint, _hash_state, _hash_tensor, _rng_state, _warm_state
 
 __all__ = ["RepairResult", "repair", "safety_check", "load_data"]
 
@@ -85,81 +83,6 @@ Method = Literal["sarp", "penalty", "qp"]
 _METHODS = ("sarp", "penalty", "qp")
 _AUGMENT = ("none", "random", "pgd")
 _CHUNK = 8192
-
-
-@dataclass
-class RepairResult:
-    """The outcome of `repair`.
-
-    ``policy`` is the repaired copy (the best iterate: fewest violating samples, then fewest
-    samples short of the stopping margin, then lowest loss); ``original_policy`` the untouched input.
-    ``safe`` is the SafetyCheck of ``policy`` on the whole repair set: every residual <=
-    ``tolerance``. ``margin_reached``: every residual <= tolerance - margin; ``achieved_margin`` =
-    tolerance - max residual (>= 0 iff safe). ``history`` has one dict per outer iteration (keys:
-    iteration, epochs, loss, penalty, violations, violating_scalars, margin_violations,
-    stop_violations, achieved_margin, max_residual, lambda_max, lambda_mean, mu, time, safe,
-    margin_reached, margin_violations_by); ``mu`` and ``lambda_*`` are the values used during that iteration.
-    ``margin`` is the repair-wide margin; ``per_constraint[name]`` = {margin, weight, unit,
-    violations (samples with residual > tolerance), margin_violations (samples short of this
-    constraint's margin), max_residual, achieved_margin (tolerance - max residual, in the
-    constraint's unit), margin_reached} for each repair constraint, on the returned policy.
-    ``margin_reached`` is True iff every constraint reached its own margin.
-    """
-
-    policy: nn.Sequential
-    original_policy: nn.Module
-    history: list[dict[str, Any]]
-    metrics: dict[str, Any]
-    config: dict[str, Any]
-    safe: bool
-    interrupted: bool
-    method: str
-    tolerance: float
-    margin: float
-    margin_reached: bool
-    stop_reason: str
-    best_iteration: int
-    violations_before: int
-    violations_after: int
-    max_residual_after: float | None
-    achieved_margin: float | None = None
-    lambdas: dict[str, list[float]] = field(default_factory=dict)
-    mu: float = 0.0
-    elapsed: float = 0.0
-    cpu_time: float = 0.0
-    info: dict[str, Any] = field(default_factory=dict)
-    per_constraint: dict[str, dict[str, Any]] = field(default_factory=dict)
-
-    def margins_not_reached(self) -> list[str]:
-        """Names of the constraints whose repair margin was not reached on the repair set."""
-        return [n for n, d in self.per_constraint.items() if not d["margin_reached"]]
-
-    def to_dict(self) -> dict[str, Any]:
-        """Everything but the models, JSON-able (with the models' sha256 hashes)."""
-        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("policy", "original_policy")}
-        out["policy_hash"] = model_hash(self.policy)
-        try:
-            out["original_policy_hash"] = model_hash(self.original_policy)
-        except Exception:  # a non-Sequential original cannot be hashed by architecture
-            out["original_policy_hash"] = None
-        return _jsonable(out)
-
-    def to_json(self, indent: int | None = 2) -> str:
-        return json.dumps(self.to_dict(), indent=indent, allow_nan=False)
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, Mapping):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray | torch.Tensor):
-        return _jsonable(v.tolist())
-    if isinstance(v, np.generic):
-        return _jsonable(v.item())
-    if isinstance(v, float) and not math.isfinite(v):
-        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
-    return v
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -230,44 +153,6 @@ def safety_check(
         "n": int(s.shape[0]),
         "tolerance": float(tolerance),
     }
-
-
-def _hash_tensor(t: torch.Tensor | None) -> str:
-    if t is None:
-        return "none"
-    return hashlib.sha256(t.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
-
-
-def _hash_state(state: Mapping[str, torch.Tensor]) -> str:
-    h = hashlib.sha256()
-    for k in sorted(state):
-        h.update(k.encode())
-        h.update(_hash_tensor(state[k]).encode())
-    return h.hexdigest()
-
-
-def _warm_state(warm_start: Any, pen: CompiledPenalty) -> tuple[dict[str, torch.Tensor], torch.Tensor | None, float | None]:
-    """A warm start (a `RepairResult`, or anything with ``.policy`` and optionally ``.lambdas``
-    {constraint: [λ per scalar]} and ``.mu``) -> (policy state dict, λ (C_total,) or None, μ or None)."""
-    pol = getattr(warm_start, "policy", None)
-    if not isinstance(pol, nn.Module):
-        raise RepairError(f"warm_start must be a RepairResult (with a .policy), got {type(warm_start).__name__}")
-    state = {k: v.detach().clone() for k, v in pol.state_dict().items()}
-    lambdas = getattr(warm_start, "lambdas", None) or None
-    lam = None
-    if lambdas is not None:
-        lam = torch.zeros(pen.total, dtype=torch.float64)
-        for name, sl in pen.slices.items():
-            vals = lambdas.get(name)
-            if vals is None or len(vals) != sl.stop - sl.start:
-                raise RepairError(f"warm_start: its multipliers do not match the spec's constraint {name!r}")
-            lam[sl] = torch.as_tensor(vals, dtype=torch.float64)
-    mu = getattr(warm_start, "mu", None)
-    return state, lam, None if mu is None or not mu else float(mu)
-
-
-def _rng_state(g: torch.Generator) -> torch.Tensor:
-    return g.get_state()
 
 
 def repair(
@@ -512,16 +397,6 @@ def repair(
                 p.requires_grad_(flag)
 
 
-def _config_key(config: Mapping[str, Any], policy: nn.Module, predictor: nn.Module | None,
-                s: torch.Tensor, a_star: torch.Tensor | None) -> str:
-    h = hashlib.sha256(json.dumps(_jsonable(config), sort_keys=True).encode())
-    h.update(model_hash(policy).encode())
-    h.update((model_hash(predictor) if predictor is not None else "none").encode())
-    h.update(_hash_tensor(s).encode())
-    h.update(_hash_tensor(a_star).encode())
-    return h.hexdigest()
-
-
 def _perturb(spec: SpecIR, pen: CompiledPenalty, policy: nn.Module, predictor: nn.Module | None,
              sb: torch.Tensor, eps: torch.Tensor, copies: int, mode: str, steps: int, margin: float | torch.Tensor,
              g: torch.Generator) -> torch.Tensor:
@@ -537,23 +412,6 @@ def _perturb(spec: SpecIR, pen: CompiledPenalty, policy: nn.Module, predictor: n
         (grad,) = torch.autograd.grad(r.amax(dim=1).sum(), sp)
         delta = torch.maximum(torch.minimum(delta + step * grad.sign(), eps), -eps).detach()
     return base + delta
-
-
-@contextmanager
-def _deferred_sigint() -> Iterator[list[int]]:
-    """Hold Ctrl-C while the best iterate is restored and scored; yields a list that records it.
-
-    Only the main thread can install signal handlers; elsewhere this does nothing.
-    """
-    got: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield got
-        return
-    old = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
-    try:
-        yield got
-    finally:
-        signal.signal(signal.SIGINT, old)
 
 
 def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Sequential,
@@ -840,24 +698,6 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
               "resumed_from_iteration": start_iter if resume else None},
         per_constraint=per_constraint,
     )
-
-
-def _per_constraint_report(pen: CompiledPenalty, r: torch.Tensor, tol: float) -> dict[str, dict[str, Any]]:
-    """r: (N, C_total) residuals of the returned policy -> the per-constraint SafetyCheck."""
-    assert pen.margins is not None
-    out: dict[str, dict[str, Any]] = {}
-    for c in pen.constraints:
-        sl = pen.slices[c.name]
-        rc = r[:, sl]
-        m = float(pen.margins[sl][0]) if rc.shape[1] else 0.0
-        mx = float(rc.max()) if rc.numel() else None
-        short = int((rc + m > tol).any(dim=1).sum()) if rc.numel() else 0
-        out[c.name] = {
-            "margin": m, "weight": float(pen.weights[sl][0]) if rc.shape[1] else float(c.weight), "unit": c.unit,
-            "violations": int((rc > tol).any(dim=1).sum()) if rc.numel() else 0, "margin_violations": short,
-            "max_residual": mx, "achieved_margin": None if mx is None else tol - mx, "margin_reached": short == 0,
-        }
-    return out
 
 
 def _repair_qp(spec: SpecIR, policy: nn.Module, predictor: nn.Module | None, s: torch.Tensor,
