@@ -17,7 +17,6 @@ and the same share over all tuning windows and the repair set. Writes
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -41,6 +40,10 @@ from sarpdsl.repairing.guard_layer import action_guard
 from sarpdsl.reports.provenance import provenance
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bench_prosthesis_tuning import _digest, merged_runs, tuning_parser  # noqa: E402  (the sibling script's helpers)
+
 OUT = ROOT / "benchmarks" / "results" / "bench_prosthesis_recipe.json"
 
 
@@ -129,18 +132,8 @@ def _diagnose(case: str, st: CaseSettings, policy: torch.nn.Sequential, predicto
     return out
 
 
-def _digest(block: dict[str, Any]) -> dict[str, Any]:
-    keys = ("E", "E_witnessed", "witnessed_pct", "n_unsafe_before", "n_witnessed", "E_pressure_only")
-    return {k: block.get(k) for k in keys} | {"table": block["table"], "signals": block["signals"]}
-
-
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--cases", nargs="+", default=["pressure_full", "pressure_partial"])
-    ap.add_argument("--configs", nargs="+", default=None)
-    ap.add_argument("--cache", default=str(ROOT / "runs" / "model-cache"))
-    ap.add_argument("--threads", type=int, default=1)
+    ap = tuning_parser(__doc__)
     ap.add_argument("--no-diagnose", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -165,8 +158,7 @@ def main() -> int:
                        "wall_s": wall, "cpu_s": cpu, "load_before": list(load0), "load_after": list(os.getloadavg())}
                 if not args.no_diagnose:
                     row["diagnosis"] = _diagnose(case, st, policy, predictor, repaired, seed)
-                runs = json.loads(OUT.read_text()).get("runs", []) if OUT.is_file() else []
-                runs = [r for r in runs if (r["seed"], r["case"], r["config"]) != (seed, case, name)] + [row]
+                runs = merged_runs(OUT, row)
                 t, g = row["tune"], row["tune"]["signals"]["repaired"]
                 dg = row.get("diagnosis", {}).get("tune", {})
                 print(f"seed {seed} {case:16s} {name:28s} tune E {t['E']:.1f} E_w {t['E_witnessed']} "

@@ -75,14 +75,28 @@ def _digest(block: dict[str, Any]) -> dict[str, Any]:
     return {k: block.get(k) for k in keys} | {"table": block["table"], "signals": block["signals"]}
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def tuning_parser(doc: str | None) -> argparse.ArgumentParser:
+    """The arguments every tuning-part recipe script takes (also `bench_prosthesis_recipe.py`)."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--cases", nargs="+", default=["pressure_full", "pressure_partial"])
     ap.add_argument("--configs", nargs="+", default=None)
     ap.add_argument("--cache", default=str(ROOT / "runs" / "model-cache"))
     ap.add_argument("--threads", type=int, default=1)
-    args = ap.parse_args()
+    return ap
+
+
+def merged_runs(out: Path, row: dict[str, Any]) -> list[dict[str, Any]]:
+    """The runs already in ``out`` with ``row`` replacing the one of the same (seed, case, config).
+
+    Re-read before every write: several of these scripts may run at once (different cases)."""
+    runs = json.loads(out.read_text()).get("runs", []) if out.is_file() else []
+    key = (row["seed"], row["case"], row["config"])
+    return [r for r in runs if (r["seed"], r["case"], r["config"]) != key] + [row]
+
+
+def main() -> int:
+    args = tuning_parser(__doc__).parse_args()
     torch.set_num_threads(args.threads)
     tw, vw = P.load_walk("train"), P.load_walk("validation")
     for seed in args.seeds:
@@ -101,9 +115,7 @@ def main() -> int:
                                                                "violations_after", "per_constraint")},
                        "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
                        "load_before": list(load0), "load_after": list(os.getloadavg())}
-                # re-read before writing: several of these scripts may run at once (different cases)
-                runs = json.loads(OUT.read_text()).get("runs", []) if OUT.is_file() else []
-                runs = [r for r in runs if (r["seed"], r["case"], r["config"]) != (seed, case, name)] + [row]
+                runs = merged_runs(OUT, row)
                 t, g = row["tune"], row["tune"]["signals"]["repaired"]
                 print(f"seed {seed} {case:16s} {name:16s} tune E {t['E']:.1f} E_w {t['E_witnessed']} wit {t['witnessed_pct']} "
                       f"inside guards {g['pct_windows_inside_guards']:.1f}% rate>5 {g['pct_windows_plan_rate_gt_5']:.1f}% "
