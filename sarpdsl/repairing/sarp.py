@@ -439,6 +439,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
     key = _config_key(config, original, predictor, s, a_star)
     with torch.no_grad():
         r0, a0 = _full(spec, pen, original, predictor, s)
+        a_orig = a0  # the original policy's own plans: the rate-excess allowance reads them
         viol0 = int((~safe_mask(r0, tol)).sum())
         if reference is not original:  # r0 / a0: what the repair starts from and stays close to
             r0, a0 = _full(spec, pen, reference, predictor, s)
@@ -451,8 +452,6 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
     tail = work[n_head:] if head is not None else None
     re_weight, re_floor = rate_excess
     if re_weight > 0:  # each step's allowance: the original plan's |step| there, at least the floor
-        with torch.no_grad():
-            _, a_orig = _full(spec, pen, original, predictor, s)
         allow0 = torch.clamp(_time_diff(a_orig, lay.action).abs(), min=re_floor)
     else:
         allow0 = None
