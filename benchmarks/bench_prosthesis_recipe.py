@@ -72,6 +72,28 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
             augment_eps_scale=1.5 * base.augment_eps_scale),
         "re01_m8": with_(margins=dict(rep["margins"]) | {"ankle_rate": 0.0, "pressure_limit": 8.0},
                          rate_excess_weight=0.1, rate_excess_floor=4.5),
+        # issue 10, fourth pass (base: re01, the third-pass default): witness targets searched first
+        # with steps <= 4.5 deg (ankle_rate aim 3.5 under the 8 deg guard) and / or with a pressure aim
+        # (room to spare below 50), falling back to the plain witness where none is found
+        "sw45": dataclasses.replace(P.DEFAULT_SETTINGS[case], target_aims=(("ankle_rate", 3.5),)),
+        "sw45_p3": dataclasses.replace(P.DEFAULT_SETTINGS[case], target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0))),
+        "p3": dataclasses.replace(P.DEFAULT_SETTINGS[case], target_aims=(("pressure_limit", 3.0),)),
+        # the same targets with a milder robustness box (PGD at 4 x noise instead of 12) or none, and
+        # with the rate-excess term at full weight
+        "sw45_p5_eps4": dataclasses.replace(P.DEFAULT_SETTINGS[case], target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0)),
+                                            augment_eps_scale=4.0),
+        "sw45_p5_noaug": dataclasses.replace(
+            P.DEFAULT_SETTINGS[case], repair=dict(P.DEFAULT_SETTINGS[case].repair) | {"augment": "none"},
+            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0))),
+        # smooth by construction: the layer at the guard margins (steps <= 5 deg, -18..68 deg), with the
+        # smooth witness targets (steps <= 4.5 deg) to show the repair where the smooth solutions are
+        "sw45_gm": dataclasses.replace(
+            P.DEFAULT_SETTINGS[case], repair=dict(P.DEFAULT_SETTINGS[case].repair) | {
+                "guard_margin": True, "margins": dict(P.DEFAULT_SETTINGS[case].repair["margins"]) | {"ankle_rate": 3.0}},
+            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0))),
+        "sw45_p3_re1": dataclasses.replace(
+            P.DEFAULT_SETTINGS[case], repair=dict(P.DEFAULT_SETTINGS[case].repair) | {"rate_excess_weight": 1.0},
+            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0))),
         # the layer enforces the guards at their repair margins (-18..68 deg, steps <= 5 deg)
         "guard_margin": with_(guard_margin=True),
         "guard_margin_pre_guard": with_(guard_margin=True, pre_guard_weight=1.0),

@@ -156,6 +156,18 @@ def test_cli_feasible_writes_json_and_html(tmp_path, capsys) -> None:  # type: i
     code = main(["feasible", str(spec_path), "--predictor", str(tmp_path / "f.sarpmodel"), "--samples",
                  str(tmp_path / "missing.npy"), "--out", str(out)])
     assert code == 2 and "no such data file" in capsys.readouterr().err
+    # --aim on the projected box: a in [-0.5, 0.5] leaves s = 1 (needs a <= 0) a witness, s = 3 none
+    code = main(["feasible", str(spec_path), "--predictor", str(tmp_path / "f.sarpmodel"), "--samples",
+                 str(tmp_path / "s.npy"), "--out", str(out), "--restarts", "2", "--steps", "50", "--no-progress",
+                 "--no-proof", "--aim", "a_box=0.5"])
+    assert code == 0 and "2/3 states with a witness" in capsys.readouterr().out
+    body = json.loads((out / "feasibility.json").read_text())
+    assert body["provenance"]["config"]["aims"] == {"a_box": 0.5}
+    assert all(abs(st["witness"][0]) <= 0.5 + 1e-6 for st in body["states"][:2])
+    code = main(["feasible", str(spec_path), "--predictor", str(tmp_path / "f.sarpmodel"), "--samples",
+                 str(tmp_path / "s.npy"), "--out", str(out), "--aim", "a_box"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--aim takes NAME=VALUE" in err and "Traceback" not in err
 
 
 def test_aims_ask_for_witnesses_with_room_to_spare() -> None:
@@ -221,3 +233,29 @@ def test_checkpoint_resume_repeats_nothing_and_refuses_another_search(tmp_path) 
     assert np.array_equal(again.best_action, first.best_action) and list(again.status) == list(first.status)
     with pytest.raises(RepairError, match="different feasibility search"):
         feasibility(spec, pred, s[:2], restarts=2, steps=50, seed=0, checkpoint=ckpt, resume=True)
+
+
+def test_aims_on_projected_constraints_shrink_the_admissible_set() -> None:
+    # z = s - (a_6 - a_1): safe iff the plan rises by at least s. With steps <= 0.2 over 5 steps the
+    # largest rise is 1.0, so s <= 1 is feasible; with the rate aim 0.1 (steps <= 0.1) only s <= 0.5.
+    spec = parse_spec(RATE, "rate.sarp")
+    pred = _sum_predictor(7, [1.0, 1.0, 0, 0, 0, 0, -1.0])
+    s = np.array([[0.3], [0.8], [1.5]])
+    plain = feasibility(spec, pred, s, restarts=4, steps=400, seed=0, prove=False)
+    assert list(plain.witnessed) == [True, True, False]
+    aimed = feasibility(spec, pred, s, restarts=4, steps=400, seed=0, prove=False, aims={"a_rate": 0.1})
+    assert list(aimed.witnessed) == [True, False, False]
+    w = aimed.witness[0]
+    assert np.abs(np.diff(w)).max() <= 0.1 + 1e-6 and w[-1] - w[0] >= 0.3 - 1e-6
+    assert aimed.info["aims"]["a_rate"] == 0.1
+    # a box aim shrinks the box: [-1, 1] -> [-0.6, 0.6], so the rise is at most 1.0 still, but a
+    # state that needs the plan's end at or below -0.7 (z = s + a_6 with s = 0.7) loses its witness
+    end = _sum_predictor(7, [1.0, 0, 0, 0, 0, 0, 1.0])
+    s2 = np.array([[0.5], [0.7]])
+    assert list(feasibility(spec, end, s2, restarts=3, steps=300, seed=0, prove=False).witnessed) == [True, True]
+    boxed = feasibility(spec, end, s2, restarts=3, steps=300, seed=0, prove=False, aims={"a_box": 0.4})
+    assert list(boxed.witnessed) == [True, False] and np.abs(boxed.witness[0]).max() <= 0.6 + 1e-6
+    with pytest.raises(RepairError, match="a_rate"):
+        feasibility(spec, pred, s, aims={"a_rat": 0.1})
+    with pytest.raises(RepairError, match="leave the action box empty"):
+        feasibility(spec, pred, s, aims={"a_box": 1.5})

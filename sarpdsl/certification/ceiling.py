@@ -40,7 +40,7 @@ from sarpdsl.errors import DataError, RepairError
 from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Layout, Linear, Reduce, SpecIR, TensorDecl
 from sarpdsl.repairing.guard_layer import constraint_rows
 from sarpdsl.repairing.metrics import as_tensor
-from sarpdsl.repairing.penalty import compile_penalty
+from sarpdsl.repairing.penalty import _per_constraint, compile_penalty
 
 __all__ = ["ActionPolytope", "FeasibilityResult", "action_polytope", "feasibility"]
 
@@ -119,9 +119,14 @@ class ActionPolytope:
         return float(torch.linalg.eigvalsh(gg).max().clamp(min=1e-12))
 
 
-def action_polytope(spec: SpecIR) -> tuple[ActionPolytope, tuple[Constraint, ...]]:
+def action_polytope(spec: SpecIR, aims: Mapping[str, float] | None = None) -> tuple[ActionPolytope, tuple[Constraint, ...]]:
     """Split the spec's repair constraints: the polyhedral action-only ones -> `ActionPolytope`;
-    the rest (reading the state or the feature, or not polyhedral) are returned to be penalised."""
+    the rest (reading the state or the feature, or not polyhedral) are returned to be penalised.
+
+    ``aims`` ({full constraint name: value >= 0}, in the constraint's unit): move those
+    constraints' rows inwards by the value (``G a <= h - aim``), e.g. ``{"ankle_rate": 3.5}``
+    turns ``|Δankle| <= 8 deg`` into steps of at most 4.5 deg; names of other constraints are ignored.
+    """
     lay = spec.layout
     g_rows: list[np.ndarray] = []
     h_rows: list[np.ndarray] = []
@@ -133,7 +138,7 @@ def action_polytope(spec: SpecIR) -> tuple[ActionPolytope, tuple[Constraint, ...
             rest.append(c)
             continue
         g_rows.append(rows[0])
-        h_rows.append(rows[1])
+        h_rows.append(rows[1] - float((aims or {}).get(c.name, 0.0)))
         names.append(c.name)
     da = lay.action.size
     G = np.concatenate(g_rows, 0) if g_rows else np.zeros((0, da))
@@ -152,7 +157,8 @@ def action_polytope(spec: SpecIR) -> tuple[ActionPolytope, tuple[Constraint, ...
             else:
                 lower[j] = max(lower[j], hi / gi[j])
     if np.any(lower > upper):
-        raise RepairError("the spec's action box is empty (a lower bound above an upper bound)")
+        raise RepairError("the spec's action box is empty (a lower bound above an upper bound)" if not aims else
+                          f"the aims {dict(aims)} leave the action box empty (a lower bound above an upper bound)")
     poly = ActionPolytope(torch.from_numpy(G.astype(np.float64)), torch.from_numpy(h.astype(np.float64)), tuple(names),
                           lower, upper)
     return poly, tuple(rest)
@@ -307,7 +313,9 @@ def feasibility(
     minimises ``sum_j w_j relu(r_j + aim_j)`` so that it ends slightly inside; ``aims``
     ({constraint or declaration name: value >= 0}, in the constraint's unit) sets it per
     constraint, e.g. ``aims={"pressure_limit": 1.0}`` for witnesses with room to spare (a
-    witness still only needs residual <= tolerance). A state's search
+    witness still only needs residual <= tolerance); on a projected constraint the aim shrinks
+    the admissible set itself (``{"ankle_rate": 3.5}``: steps of at most 4.5 deg under an 8 deg
+    limit), so every witness found keeps it. A state's search
     stops at its first witness. ``time_budget`` (s): stop starting new restarts after it.
     ``prove``: try to prove the remaining states infeasible (needs the certify extra): CROWN
     bounds over the box hull of the admissible actions, bisected into at most ``proof_boxes``
@@ -353,10 +361,12 @@ def feasibility(
             raise DataError(f"expert actions have {ea.shape[0]} rows, but the states have {n}")
         starts_fixed.append(ea)
 
-    poly, rest = action_polytope(spec)
+    aim_of = _per_constraint(spec.constraints, aims, "aims", positive=False)  # full names; unknown ones raise
+    poly, rest = action_polytope(spec, aim_of)
+    rest_names = {c.name for c in rest}
     pen_all = compile_penalty(spec, weights=weights)
     pen_rest = (compile_penalty(spec, names=[c.name for c in rest], weights=weights, default_margin=float(aim),
-                                margins=aims) if rest else None)
+                                margins={k: v for k, v in aim_of.items() if k in rest_names}) if rest else None)
     w_rest = None if pen_rest is None else pen_rest.weights.float()
     aim_vec = None if pen_rest is None or pen_rest.margins is None else pen_rest.margins.float()
     box_w = poly.upper - poly.lower
@@ -497,7 +507,8 @@ def feasibility(
     witness[~witnessed.numpy()] = np.nan
     info = {
         "restarts": int(restarts), "restarts_run": int(restarts_run), "steps": int(steps), "lr": step_lr, "aim": float(aim),
-        "aims": None if pen_rest is None or not aims else pen_rest.by_constraint(pen_rest.margins),  # type: ignore[arg-type]
+        "aims": None if not aims else (dict(pen_rest.by_constraint(pen_rest.margins)) if pen_rest is not None  # type: ignore[arg-type]
+                                       else {}) | {k: v for k, v in aim_of.items() if k in poly.names},
         "seed": int(seed), "time_budget": time_budget, "stopped_by_time_budget": out_of_time,
         "starts": (["policy"] if policy is not None else []) + (["expert"] if expert_actions is not None else [])
         + ["random"] * max(0, restarts - len(starts_fixed)),

@@ -152,15 +152,16 @@ def constraint_safe(spec: Any, policy: nn.Module, predictor: nn.Module, states: 
 
 
 def witness_search(spec: Any, predictor: nn.Module, states: np.ndarray, expert_actions: np.ndarray | None,
-                   policy: nn.Module, seed: int, quick: bool) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """Feasibility witnesses (`sarpdsl.feasibility`) at the (M, Ds) ``states``:
+                   policy: nn.Module, seed: int, quick: bool,
+                   aims: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Feasibility witnesses (`sarpdsl.feasibility`, with ``aims`` if given) at the (M, Ds) ``states``:
     -> (witnessed (M,) bool, witness actions (M, Da) with NaN rows where none was found, summary)."""
     from sarpdsl import feasibility
 
     da = spec.layout.action.size
     if states.shape[0] == 0:
         return np.zeros(0, dtype=bool), np.zeros((0, da)), {"n": 0}
-    res = feasibility(spec, predictor, states, policy=policy, expert_actions=expert_actions, seed=seed,
+    res = feasibility(spec, predictor, states, policy=policy, expert_actions=expert_actions, seed=seed, aims=aims,
                       **(FEASIBILITY_QUICK if quick else FEASIBILITY_OPTIONS))
     summary = res.summary() | {"wall_s": res.info.get("wall_s"), "cpu_s": res.info.get("cpu_s")}
     return np.asarray(res.witnessed, dtype=bool), np.asarray(res.witness, dtype=np.float64), summary
@@ -289,6 +290,13 @@ def run_case(
         _progress(f"[{case}] feasibility search at {int(unsafe_rep.sum())} unsafe repair states ...", progress)
         wit_rep, acts_rep, summary = witness_search(spec, predictor, s_rep[unsafe_rep], a_rep[unsafe_rep], policy, seed,
                                                     quick)
+        if st.target_aims and st.witness_targets:  # targets with room to spare where they exist, else the plain witness
+            wit_aim, acts_aim, summary_aim = witness_search(spec, predictor, s_rep[unsafe_rep], a_rep[unsafe_rep], policy,
+                                                            seed, quick, aims=dict(st.target_aims))
+            acts_rep = np.where(wit_aim[:, None], acts_aim, acts_rep)
+            wit_rep = wit_rep | wit_aim
+            summary = summary | {"target_aims": dict(st.target_aims), "targets_with_aims": int(wit_aim.sum()),
+                                 "aims_search": summary_aim}
         rows = np.flatnonzero(unsafe_rep)[wit_rep]
         if st.witness_targets:
             targets = np.full(a_rep.shape, np.nan)

@@ -36,7 +36,11 @@ class CaseSettings:
     unsafe, pull the policy towards the feasibility witness instead of the original plan;
     ``drop_unwitnessed``: leave out of the repair set the unsafe states where the feasibility
     search found no admissible safe plan (no policy is known to be safe there; repairing them only
-    drags the policy out of the guards).
+    drags the policy out of the guards); ``target_aims`` ((constraint, aim) pairs, in each
+    constraint's unit): the witness targets are searched first with these aims (`sarpdsl.feasibility`'s
+    ``aims``; ``("ankle_rate", 3.5)``: plans with steps <= 4.5 deg under the 8 deg guard), and
+    states where that search finds none fall back to a plain witness. The witnesses behind
+    ``E_witnessed`` are always the plain ones.
     """
 
     repair: dict[str, Any]
@@ -44,6 +48,7 @@ class CaseSettings:
     warps: tuple[tuple[float, float], ...] = ()
     witness_targets: bool = False
     drop_unwitnessed: bool = False
+    target_aims: tuple[tuple[str, float], ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         out = {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
@@ -51,6 +56,8 @@ class CaseSettings:
             out["witness_targets"] = True
         if self.drop_unwitnessed:
             out["drop_unwitnessed"] = True
+        if self.target_aims:
+            out["target_aims"] = dict(self.target_aims)
         return out
 
 

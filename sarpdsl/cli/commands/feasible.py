@@ -36,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tolerance", type=float, default=0.0, help="a witness has every residual <= this (default 0)")
     p.add_argument("--time-budget", type=float, help="seconds; no new restarts after it")
+    p.add_argument("--aim", action="append", default=[], metavar="NAME=VALUE",
+                   help="aim this far inside constraint NAME, in its unit (repeatable); on an action box or rate "
+                        "limit it shrinks the admissible set, e.g. --aim ankle_rate=3.5 for steps <= 4.5 under 8")
     p.add_argument("--no-proof", action="store_true", help="do not try to prove the states without a witness infeasible")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--resume", action="store_true", help=f"continue after the last completed restart (DIR/{CHECKPOINT_NAME})")
@@ -92,6 +95,9 @@ def run(args: argparse.Namespace) -> int:
 
     spec = load_spec(args.spec)
     predictor = _load(args.predictor) if args.predictor else None
+    from sarpdsl.cli.commands.repair import _pairs
+
+    aims = _pairs(args.aim, "--aim")
     policy = _load(args.policy) if args.policy else None
     data = load_data(args.samples)
     expert = data.get("actions")
@@ -111,12 +117,13 @@ def run(args: argparse.Namespace) -> int:
     result = feasibility(
         spec, predictor, data["states"], policy=policy, expert_actions=expert, restarts=args.restarts,
         steps=args.steps, lr=args.lr, seed=args.seed, time_budget=args.time_budget, progress=not args.no_progress,
-        tolerance=args.tolerance, prove=not args.no_proof, checkpoint=ckpt, resume=args.resume,
+        tolerance=args.tolerance, prove=not args.no_proof, checkpoint=ckpt, resume=args.resume, aims=aims or None,
     )
     inputs = {"spec": args.spec, "predictor": args.predictor, "samples": args.samples, "policy": args.policy,
               "expert": args.expert or ("samples:actions" if expert is not None else None)}
     prov = provenance({"restarts": args.restarts, "steps": args.steps, "lr": args.lr, "seed": args.seed,
-                       "tolerance": args.tolerance, "time_budget": args.time_budget, "proof": not args.no_proof})
+                       "tolerance": args.tolerance, "time_budget": args.time_budget, "proof": not args.no_proof,
+                       "aims": aims or None})
     body = {"inputs": inputs, **result.to_json(), "provenance": prov}
     atomic_write_bytes(out / "report.html", report_html(result, inputs, prov).encode())
     atomic_write_bytes(out / "feasibility.json", (json.dumps(body, indent=1, allow_nan=False) + "\n").encode())
