@@ -61,7 +61,8 @@ def _loadavg() -> list[float] | None:
         return None
 
 
-_SPLIT_KEYS = ("E", "E_witnessed", "witnessed_pct", "n_unsafe_before", "n_witnessed", "E_pressure_only")
+_SPLIT_KEYS = ("E", "E_witnessed", "witnessed_pct", "n_unsafe_before", "n_witnessed", "E_pressure_only",
+               "E_layer_witnessed", "layer_witnessed_pct", "n_layer_witnessed")
 
 
 def _split(block: dict[str, Any]) -> dict[str, Any]:
@@ -253,8 +254,8 @@ def _write(path: Path, runs: list[dict[str, Any]], baseline: list[dict[str, Any]
             "loop_certified_per_seed": [r["cold"]["cases"][case].get("loop", {}).get("certified") for r in runs],
         }
         for split in ("tune", "heldout", "validation"):
-            for k in ("E", "E_witnessed", "witnessed_pct"):
-                summary[case][f"{split}_{k}_per_seed"] = [r["cold"]["cases"][case]["splits"][split][k] for r in runs]
+            for k in ("E", "E_witnessed", "witnessed_pct", "E_layer_witnessed", "layer_witnessed_pct"):
+                summary[case][f"{split}_{k}_per_seed"] = [r["cold"]["cases"][case]["splits"][split].get(k) for r in runs]
             for who in ("original", "repaired"):
                 for k in ("pct_windows_inside_guards", "pct_windows_plan_rate_gt_5", "max_plan_rate"):
                     summary[case][f"{split}_{who}_{k}_per_seed"] = [

@@ -34,6 +34,7 @@ from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis.data import split_tune_heldout, window_walk
 from sarpdsl.casestudies.prosthesis.pipeline import constraint_safe, witness_search
 from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_FIRST_SETTINGS, CaseSettings
+from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_THIRD_SETTINGS as THIRD
 from sarpdsl.language.spec import load_spec
 from sarpdsl.networks.models import atomic_write_bytes
 from sarpdsl.repairing.guard_layer import action_guard
@@ -75,24 +76,51 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
         # issue 10, fourth pass (base: re01, the third-pass default): witness targets searched first
         # with steps <= 4.5 deg (ankle_rate aim 3.5 under the 8 deg guard) and / or with a pressure aim
         # (room to spare below 50), falling back to the plain witness where none is found
-        "sw45": dataclasses.replace(P.DEFAULT_SETTINGS[case], target_aims=(("ankle_rate", 3.5),)),
-        "sw45_p3": dataclasses.replace(P.DEFAULT_SETTINGS[case], target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0))),
-        "p3": dataclasses.replace(P.DEFAULT_SETTINGS[case], target_aims=(("pressure_limit", 3.0),)),
+        "sw45": dataclasses.replace(THIRD[case], target_aims=(("ankle_rate", 3.5),)),
+        "sw45_p3": dataclasses.replace(THIRD[case], target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0))),
+        "p3": dataclasses.replace(THIRD[case], target_aims=(("pressure_limit", 3.0),)),
         # the same targets with a milder robustness box (PGD at 4 x noise instead of 12) or none, and
         # with the rate-excess term at full weight
-        "sw45_p5_eps4": dataclasses.replace(P.DEFAULT_SETTINGS[case], target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0)),
+        "sw45_p5_eps4": dataclasses.replace(THIRD[case], target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0)),
                                             augment_eps_scale=4.0),
         "sw45_p5_noaug": dataclasses.replace(
-            P.DEFAULT_SETTINGS[case], repair=dict(P.DEFAULT_SETTINGS[case].repair) | {"augment": "none"},
+            THIRD[case], repair=dict(THIRD[case].repair) | {"augment": "none"},
             target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0))),
         # smooth by construction: the layer at the guard margins (steps <= 5 deg, -18..68 deg), with the
         # smooth witness targets (steps <= 4.5 deg) to show the repair where the smooth solutions are
         "sw45_gm": dataclasses.replace(
-            P.DEFAULT_SETTINGS[case], repair=dict(P.DEFAULT_SETTINGS[case].repair) | {
-                "guard_margin": True, "margins": dict(P.DEFAULT_SETTINGS[case].repair["margins"]) | {"ankle_rate": 3.0}},
+            THIRD[case], repair=dict(THIRD[case].repair) | {
+                "guard_margin": True, "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
+            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0))),
+        "sw45_gm_eps4": dataclasses.replace(
+            THIRD[case], repair=dict(THIRD[case].repair) | {
+                "guard_margin": True, "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
+            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0)), augment_eps_scale=4.0),
+        "sw45_gm_m3": dataclasses.replace(
+            THIRD[case], repair=dict(THIRD[case].repair) | {
+                "guard_margin": True,
+                "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0, "pressure_limit": 3.0}},
+            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0))),
+        "sw45_gm_req": dataclasses.replace(
+            THIRD[case], repair=dict(THIRD[case].repair) | {
+                "guard_margin": True, "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
+            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0)), aims_required=True),
+        "sw45_gm_pg": dataclasses.replace(
+            THIRD[case], repair=dict(THIRD[case].repair) | {
+                "guard_margin": True, "pre_guard_weight": 1.0,
+                "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
+            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0))),
+        "sw45_gm_p5": dataclasses.replace(
+            THIRD[case], repair=dict(THIRD[case].repair) | {
+                "guard_margin": True, "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
+            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0), ("ankle_range", 2.0))),
+        "sw45_gm_re0": dataclasses.replace(
+            THIRD[case], repair=dict(THIRD[case].repair) | {
+                "guard_margin": True, "rate_excess_weight": 0.0,
+                "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
             target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0))),
         "sw45_p3_re1": dataclasses.replace(
-            P.DEFAULT_SETTINGS[case], repair=dict(P.DEFAULT_SETTINGS[case].repair) | {"rate_excess_weight": 1.0},
+            THIRD[case], repair=dict(THIRD[case].repair) | {"rate_excess_weight": 1.0},
             target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0))),
         # the layer enforces the guards at their repair margins (-18..68 deg, steps <= 5 deg)
         "guard_margin": with_(guard_margin=True),

@@ -71,7 +71,8 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
 
 
 def _digest(block: dict[str, Any]) -> dict[str, Any]:
-    keys = ("E", "E_witnessed", "witnessed_pct", "n_unsafe_before", "n_witnessed", "E_pressure_only")
+    keys = ("E", "E_witnessed", "witnessed_pct", "n_unsafe_before", "n_witnessed", "E_pressure_only",
+            "E_layer_witnessed", "layer_witnessed_pct", "n_layer_witnessed")
     return {k: block.get(k) for k in keys} | {"table": block["table"], "signals": block["signals"]}
 
 

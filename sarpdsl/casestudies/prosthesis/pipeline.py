@@ -168,9 +168,12 @@ def witness_search(spec: Any, predictor: nn.Module, states: np.ndarray, expert_a
 
 
 def _split_block(spec: Any, pspec: Any, policy: nn.Module, repaired: nn.Module, predictor: nn.Module, w: Windows,
-                 witnessed: np.ndarray | None) -> tuple[dict[str, Any], dict[str, Any]]:
+                 witnessed: np.ndarray | None,
+                 layer_witnessed: np.ndarray | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
     """Scores of one split: (JSON block, plot arrays). ``witnessed`` (N,) bool: a feasibility
-    witness exists at the window's state (None: not searched)."""
+    witness exists at the window's state (None: not searched); ``layer_witnessed`` (N,) bool: a
+    witness inside the guard layer's bounds exists (only when the layer enforces margins inside
+    the spec's guards): adds ``E_layer_witnessed``, ``layer_witnessed_pct``, ``n_layer_witnessed``."""
     from sarpdsl.repairing.metrics import evaluate
 
     m = evaluate(spec, policy, repaired, predictor, w.states, w.actions, w.features)
@@ -185,8 +188,13 @@ def _split_block(spec: Any, pspec: Any, policy: nn.Module, repaired: nn.Module, 
     }
     if pspec is not spec:  # the pressure limit alone, for comparison with the paper's E
         block["E_pressure_only"] = pm["E"]
-    block.update(witness_scores(constraint_safe(spec, policy, predictor, w.states)["all"],
-                                constraint_safe(spec, repaired, predictor, w.states)["all"], witnessed))
+    safe_before = constraint_safe(spec, policy, predictor, w.states)["all"]
+    safe_after = constraint_safe(spec, repaired, predictor, w.states)["all"]
+    block.update(witness_scores(safe_before, safe_after, witnessed))
+    if layer_witnessed is not None:
+        lw = witness_scores(safe_before, safe_after, layer_witnessed)
+        block.update({"E_layer_witnessed": lw["E_witnessed"], "layer_witnessed_pct": lw["witnessed_pct"],
+                      "n_layer_witnessed": lw["n_witnessed"]})
     return block, {"before": before, "after": after}
 
 
@@ -293,8 +301,11 @@ def run_case(
         if st.target_aims and st.witness_targets:  # targets with room to spare where they exist, else the plain witness
             wit_aim, acts_aim, summary_aim = witness_search(spec, predictor, s_rep[unsafe_rep], a_rep[unsafe_rep], policy,
                                                             seed, quick, aims=dict(st.target_aims))
-            acts_rep = np.where(wit_aim[:, None], acts_aim, acts_rep)
-            wit_rep = wit_rep | wit_aim
+            if st.aims_required:  # only states with a witness that keeps the aims are targets (and kept)
+                acts_rep, wit_rep = acts_aim, wit_aim
+            else:
+                acts_rep = np.where(wit_aim[:, None], acts_aim, acts_rep)
+                wit_rep = wit_rep | wit_aim
             summary = summary | {"target_aims": dict(st.target_aims), "targets_with_aims": int(wit_aim.sum()),
                                  "aims_search": summary_aim}
         rows = np.flatnonzero(unsafe_rep)[wit_rep]
@@ -387,9 +398,18 @@ def run_case(
         _progress(f"[{case}] feasibility search at {int(unsafe.sum())} unsafe-before {name} windows ...", progress)
         wit = np.zeros(len(w), dtype=bool)
         wit[unsafe], _, summary = witness_search(spec, predictor, w.states[unsafe], w.actions[unsafe], policy, seed, quick)
+        if layer_aims:  # what the layer leaves reachable: witnesses inside its (tighter) bounds
+            lw = np.zeros(len(w), dtype=bool)
+            lw[unsafe], _, lsum = witness_search(spec, predictor, w.states[unsafe], w.actions[unsafe], policy, seed,
+                                                 quick, aims=layer_aims)
+            layer_wit[name] = lw
+            summary = summary | {"layer_aims": layer_aims, "layer_search": lsum}
         feas_out[name] = summary
         timing[f"feasibility_{name}"] = sw.to_json()
         return wit
+
+    layer_aims: dict[str, float] = dict((getattr(res, "config", {}).get("guard_layer") or {}).get("margins") or {})
+    layer_wit: dict[str, np.ndarray] = {}
 
     feas_out: dict[str, Any] = {} if feas_repair is None else {"repair_set": feas_repair}
     wit_va = witnessed_for(va, "validation")
@@ -431,11 +451,14 @@ def run_case(
                          "layer appended to the repaired policy (not because of the repair); the layer is part of the "
                          "saved and certified model"}
     result["train"] = _split_block(spec, pspec, policy, repaired, predictor, tr, None)[0]
-    result["validation"], sig_va = _split_block(spec, pspec, policy, repaired, predictor, va, wit_va)
+    lw_va = layer_wit.get("validation")
+    result["validation"], sig_va = _split_block(spec, pspec, policy, repaired, predictor, va, wit_va, lw_va)
     result["tune"] = _split_block(spec, pspec, policy, repaired, predictor, va_tune,
-                                  None if wit_va is None else wit_va[tune_rows])[0]
+                                  None if wit_va is None else wit_va[tune_rows],
+                                  None if lw_va is None else lw_va[tune_rows])[0]
     result["heldout"] = _split_block(spec, pspec, policy, repaired, predictor, va_held,
-                                     None if wit_va is None else wit_va[held_rows])[0]
+                                     None if wit_va is None else wit_va[held_rows],
+                                     None if lw_va is None else lw_va[held_rows])[0]
     result["protocol"] = {
         "tune": f"the train split and validation windows in rows 0..{int(va_tune.start.max()) + H + Q - 1} "
                 f"({len(va_tune)} windows): may have been looked at while choosing the recipe",
@@ -462,7 +485,8 @@ def run_case(
         arrays["replay"] = {"original": rp_orig, "repaired": rp_rep, "recorded_ankle": vw.ankle[H:]}
     if eval_walk is not None:
         ev = window_walk(eval_walk, obs)
-        ev_out, _ = _split_block(spec, pspec, policy, repaired, predictor, ev, witnessed_for(ev, "eval"))
+        wit_ev = witnessed_for(ev, "eval")
+        ev_out, _ = _split_block(spec, pspec, policy, repaired, predictor, ev, wit_ev, layer_wit.get("eval"))
         if do_certify:
             ev_out["certification"] = _certify_both(spec, cert_doms, policy, repaired, predictor, ev.states,
                                                     certify_samples, certify_time_budget, seed, progress, f"{case}/eval",
@@ -734,6 +758,9 @@ def eval_digest(block: dict[str, Any]) -> dict[str, Any]:
     for k in ("E_witnessed", "witnessed_pct", "n_witnessed", "n_unsafe_before", "safe_after_unwitnessed_pct",
               "E_pressure_only", "signals", "certification_verdict", "certification_boxes"):
         out[k] = block.get(k)
+    for k in ("E_layer_witnessed", "layer_witnessed_pct", "n_layer_witnessed"):  # only with a layer at margins
+        if k in block:
+            out[k] = block[k]
     return out
 
 

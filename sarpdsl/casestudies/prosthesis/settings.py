@@ -15,7 +15,7 @@ from sarpdsl.errors import DataError
 
 __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SETTINGS", "GUARDED_CASE_SETTINGS",
            "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
-           "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_SLACK", "VARIANT_TEXT",
+           "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_THIRD_SETTINGS", "GUARD_LAYER_SLACK", "VARIANT_TEXT",
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
            "LOOP_ROUNDS", "LOOP_CERTIFY_SAMPLES", "LOOP_CERTIFY_TIME", "LOOP_TIME", "LOOP_REPLAY_STATES", "QUICK_LOOP",
@@ -39,8 +39,9 @@ class CaseSettings:
     drags the policy out of the guards); ``target_aims`` ((constraint, aim) pairs, in each
     constraint's unit): the witness targets are searched first with these aims (`sarpdsl.feasibility`'s
     ``aims``; ``("ankle_rate", 3.5)``: plans with steps <= 4.5 deg under the 8 deg guard), and
-    states where that search finds none fall back to a plain witness. The witnesses behind
-    ``E_witnessed`` are always the plain ones.
+    states where that search finds none fall back to a plain witness (``aims_required``: no fallback,
+    those states count as unwitnessed, e.g. when the guard layer itself enforces the aims). The
+    witnesses behind ``E_witnessed`` are always the plain ones.
     """
 
     repair: dict[str, Any]
@@ -49,6 +50,7 @@ class CaseSettings:
     witness_targets: bool = False
     drop_unwitnessed: bool = False
     target_aims: tuple[tuple[str, float], ...] = ()
+    aims_required: bool = False
 
     def to_json(self) -> dict[str, Any]:
         out = {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
@@ -58,6 +60,8 @@ class CaseSettings:
             out["drop_unwitnessed"] = True
         if self.target_aims:
             out["target_aims"] = dict(self.target_aims)
+        if self.aims_required:
+            out["aims_required"] = True
         return out
 
 
@@ -152,11 +156,35 @@ GUARD_LAYER_FIRST_SETTINGS: dict[str, CaseSettings] = {
 # Weights 0.3 and 1 (and a 1.5x wider PGD box) lowered pressure_full's tuning E_witnessed (91.2,
 # 85.3, 91.2) without making it smoother (39.2, 36.0, 37.7%).
 _RATE_EXCESS = {"rate_excess_weight": 0.1, "rate_excess_floor": 4.5}
-GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = {
+GUARD_LAYER_THIRD_SETTINGS: dict[str, CaseSettings] = {
     case: (replace(st, repair=dict(st.repair) | {"margins": dict(st.repair["margins"]) | {"ankle_rate": 0.0}}
                    | _RATE_EXCESS) if case.startswith("pressure") else st)
     for case, st in GUARD_LAYER_FIRST_SETTINGS.items()
 }
+"""The third-pass recipe (`re01`; bench_demo_third_pass.json): every layer at the spec's guards (steps <= 8 deg)."""
+# Fourth pass (the default), chosen on the tuning half only (bench_prosthesis_recipe.py, seeds 0-2).
+# The third pass left pressure_full's repaired plans jagged (a step > 5 deg) at 98-100 % of the
+# unsafe-before windows, in-sample too: witness targets with steps <= 4.5 deg (`sw45`) did not change
+# that (tune jagged 44.0 / 62.0 % against 40.9 / 60.3), nor did a milder or no PGD box, or a stronger
+# rate-excess term. So pressure_full's layer now enforces the guards at their repair margins
+# (guard_margin: steps <= 5 deg, -18..68 deg): no plan is jagged, by construction, on any walk, and
+# the targets are witnesses inside those bounds where one exists (target_aims: steps <= 4.5 deg,
+# -18..68 deg, 3 force units below the limit), else the plain witness. Its price is E_witnessed: tune
+# 70.6 / 91.3 / 86.8 % (seeds 0 / 1 / 2) against re01's 94.1 / 92.0 / 91.2 %, because through this
+# predictor only 80-84 % (seed 0) and 95 % (seeds 1, 2) of the witnessed unsafe tuning windows have a
+# witness with steps <= 5 deg (bench_prosthesis_smooth_ceiling.json); the report gives that ceiling
+# as `layer_witnessed_pct` and E over it as `E_layer_witnessed`. Tried and worse on the tuning mean:
+# the pre-layer pull (pre_guard_weight 1: 52.0 / 86.2), dropping the states without a smooth witness
+# (57.8 / 87.7), pressure target aim 5 (67.6 / 86.2), no rate-excess term (60.8 / 81.2), PGD box 4 x
+# noise (75.5 / 83.3), pressure margin 3 (66.7 / 85.5). pressure_partial keeps re01: a 5 deg layer cost
+# it 7.7 / 3.7 points of tune E_witnessed (92.3 / 94.7 against 100.0 / 98.4), and its re01 plans were
+# already less jagged than the original's on the held-out half.
+_SMOOTH_FULL = replace(
+    GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
+    repair=dict(GUARD_LAYER_THIRD_SETTINGS["pressure_full"].repair) | {
+        "guard_margin": True, "margins": dict(GUARD_LAYER_THIRD_SETTINGS["pressure_full"].repair["margins"]) | {"ankle_rate": 3.0}},
+    target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0)))
+GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_THIRD_SETTINGS | {"pressure_full": _SMOOTH_FULL}
 VARIANTS = ("guarded", "guarded-penalty", "paper")
 DEFAULT_VARIANT = "guarded"
 VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {
