@@ -205,7 +205,7 @@ def main() -> int:
         return predictor_study(ROOT / "benchmarks" / "results" / "bench_predictor_study.json", args.seeds[0])
     torch.set_num_threads(args.threads)
     runs: list[dict[str, Any]] = []
-    baseline_path = Path(args.baseline)
+    baseline_path = Path(args.baseline).resolve()
     baseline = json.loads(baseline_path.read_text())["runs"] if baseline_path.is_file() else []
     path = Path(args.json)
     if args.append and path.is_file():  # keep the other seeds' runs of an earlier invocation (same variant)

@@ -73,55 +73,6 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
             augment_eps_scale=1.5 * base.augment_eps_scale),
         "re01_m8": with_(margins=dict(rep["margins"]) | {"ankle_rate": 0.0, "pressure_limit": 8.0},
                          rate_excess_weight=0.1, rate_excess_floor=4.5),
-        # issue 10, fourth pass (base: re01, the third-pass default): witness targets searched first
-        # with steps <= 4.5 deg (ankle_rate aim 3.5 under the 8 deg guard) and / or with a pressure aim
-        # (room to spare below 50), falling back to the plain witness where none is found
-        "sw45": dataclasses.replace(THIRD[case], target_aims=(("ankle_rate", 3.5),)),
-        "sw45_p3": dataclasses.replace(THIRD[case], target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0))),
-        "p3": dataclasses.replace(THIRD[case], target_aims=(("pressure_limit", 3.0),)),
-        # the same targets with a milder robustness box (PGD at 4 x noise instead of 12) or none, and
-        # with the rate-excess term at full weight
-        "sw45_p5_eps4": dataclasses.replace(THIRD[case], target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0)),
-                                            augment_eps_scale=4.0),
-        "sw45_p5_noaug": dataclasses.replace(
-            THIRD[case], repair=dict(THIRD[case].repair) | {"augment": "none"},
-            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0))),
-        # smooth by construction: the layer at the guard margins (steps <= 5 deg, -18..68 deg), with the
-        # smooth witness targets (steps <= 4.5 deg) to show the repair where the smooth solutions are
-        "sw45_gm": dataclasses.replace(
-            THIRD[case], repair=dict(THIRD[case].repair) | {
-                "guard_margin": True, "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
-            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0))),
-        "sw45_gm_eps4": dataclasses.replace(
-            THIRD[case], repair=dict(THIRD[case].repair) | {
-                "guard_margin": True, "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
-            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0)), augment_eps_scale=4.0),
-        "sw45_gm_m3": dataclasses.replace(
-            THIRD[case], repair=dict(THIRD[case].repair) | {
-                "guard_margin": True,
-                "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0, "pressure_limit": 3.0}},
-            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0))),
-        "sw45_gm_req": dataclasses.replace(
-            THIRD[case], repair=dict(THIRD[case].repair) | {
-                "guard_margin": True, "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
-            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0)), aims_required=True),
-        "sw45_gm_pg": dataclasses.replace(
-            THIRD[case], repair=dict(THIRD[case].repair) | {
-                "guard_margin": True, "pre_guard_weight": 1.0,
-                "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
-            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0))),
-        "sw45_gm_p5": dataclasses.replace(
-            THIRD[case], repair=dict(THIRD[case].repair) | {
-                "guard_margin": True, "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
-            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0), ("ankle_range", 2.0))),
-        "sw45_gm_re0": dataclasses.replace(
-            THIRD[case], repair=dict(THIRD[case].repair) | {
-                "guard_margin": True, "rate_excess_weight": 0.0,
-                "margins": dict(THIRD[case].repair["margins"]) | {"ankle_rate": 3.0}},
-            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0))),
-        "sw45_p3_re1": dataclasses.replace(
-            THIRD[case], repair=dict(THIRD[case].repair) | {"rate_excess_weight": 1.0},
-            target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0))),
         # the layer enforces the guards at their repair margins (-18..68 deg, steps <= 5 deg)
         "guard_margin": with_(guard_margin=True),
         "guard_margin_pre_guard": with_(guard_margin=True, pre_guard_weight=1.0),
@@ -132,6 +83,39 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
         "pre_guard_rate_excess_eps18": dataclasses.replace(
             with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
             augment_eps_scale=1.5 * base.augment_eps_scale),
+    } | _fourth_pass(case)
+
+
+def _fourth_pass(case: str) -> dict[str, CaseSettings]:
+    """Issue 10, fourth pass (base: ``re01``, the third-pass default): witness targets searched first
+    with steps <= 4.5 deg (ankle_rate aim 3.5 under the 8 deg guard) and / or with a pressure aim
+    (room to spare below 50), the plain witness where none is found; ``sw45_gm*``: smooth by
+    construction, the layer at the guard margins (steps <= 5 deg, -18..68 deg) with targets inside them."""
+    third = THIRD[case]
+    margins = dict(third.repair["margins"])
+    smooth, inside = (("ankle_rate", 3.5),), (("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0))
+
+    def with_(aims: tuple[tuple[str, float], ...], repair: dict[str, Any] | None = None, **kw: Any) -> CaseSettings:
+        return dataclasses.replace(third, repair=dict(third.repair) | (repair or {}), target_aims=aims, **kw)
+
+    def gm(aims: tuple[tuple[str, float], ...] = inside, repair: dict[str, Any] | None = None, **kw: Any) -> CaseSettings:
+        layer = {"guard_margin": True, "margins": margins | {"ankle_rate": 3.0} | (repair or {}).pop("margins", {})}
+        return with_(aims, layer | (repair or {}), **kw)
+
+    return {
+        "sw45": with_(smooth),
+        "sw45_p3": with_((*smooth, ("pressure_limit", 3.0))),
+        "p3": with_((("pressure_limit", 3.0),)),
+        "sw45_p5_eps4": with_((*smooth, ("pressure_limit", 5.0)), augment_eps_scale=4.0),
+        "sw45_p5_noaug": with_((*smooth, ("pressure_limit", 5.0)), {"augment": "none"}),
+        "sw45_p3_re1": with_((*smooth, ("pressure_limit", 3.0)), {"rate_excess_weight": 1.0}),
+        "sw45_gm": gm(),
+        "sw45_gm_eps4": gm(augment_eps_scale=4.0),
+        "sw45_gm_m3": gm(repair={"margins": {"pressure_limit": 3.0}}),
+        "sw45_gm_req": gm(aims_required=True),
+        "sw45_gm_pg": gm(repair={"pre_guard_weight": 1.0}),
+        "sw45_gm_p5": gm((("ankle_rate", 3.5), ("pressure_limit", 5.0), ("ankle_range", 2.0))),
+        "sw45_gm_re0": gm(repair={"rate_excess_weight": 0.0}),
     }
 
 

@@ -53,6 +53,16 @@ certify box:
     ensure a_rate
 """
 
+def _toy(n_states: int) -> tuple[object, torch.nn.Sequential, np.ndarray]:
+    """SPEC, a small policy whose plans break its guards (last layer scaled up), (n_states, 3) states."""
+    spec = as_spec(SPEC)
+    torch.manual_seed(0)
+    policy = mlp(3, [16], 5)
+    with torch.no_grad():
+        policy[-1].weight.mul_(4.0)
+    return spec, policy, np.random.default_rng(0).uniform(-1, 1, (n_states, 3)).astype(np.float32)
+
+
 
 def _residuals(spec, policy, s: torch.Tensor) -> torch.Tensor:
     pen = compile_penalty(spec)
@@ -161,12 +171,7 @@ def test_certification_through_the_guard_is_sound_and_holds(text: str) -> None:
 
 
 def test_repair_with_guard_layer(tmp_path) -> None:
-    spec = as_spec(SPEC)
-    torch.manual_seed(0)
-    policy = mlp(3, [16], 5)
-    with torch.no_grad():
-        policy[-1].weight.mul_(4.0)
-    states = np.random.default_rng(0).uniform(-1, 1, (256, 3)).astype(np.float32)
+    spec, policy, states = _toy(256)
     res = repair(spec, policy, None, states, guard_layer=True, progress=False, outer_iterations=2, epochs=1)
     g = action_guard(spec)
     assert res.config["guard_layer"]["constraints"] == list(g.names)
@@ -316,3 +321,23 @@ def test_guard_margins_move_the_layer_inside_the_spec() -> None:
     assert float(torch.diff(res.policy(states).detach(), dim=1).abs().max()) <= 0.2
     with pytest.raises(RepairError, match="guard_margin=True needs guard_layer=True"):
         repair(spec, policy, None, states, guard_margin=True, progress=False)
+
+
+def test_loop_resumes_a_layer_at_its_margins(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A repair-certify loop with ``guard_margin=True``, resumed from its checkpoint, returns the same
+    model: the resumed layer keeps the margins' bounds (steps <= 0.2 here, not the spec's 0.3)."""
+    from sarpdsl.certification.loop import repair_until_certified
+
+    spec, policy, states = _toy(64)
+    opts = {"guard_layer": True, "guard_margin": True, "margins": {"a_rate": 0.1}, "outer_iterations": 1, "epochs": 1,
+            "progress": False}
+    cert = {"time_budget": 0.0}
+    ckpt = tmp_path / "loop.sarpckpt"
+    full = repair_until_certified(spec, policy, None, {"states": states}, rounds=1, certify_options=cert,
+                                  checkpoint=ckpt, **opts)
+    again = repair_until_certified(spec, policy, None, {"states": states}, rounds=1, certify_options=cert,
+                                   checkpoint=ckpt, resume=True, **opts)
+    x = torch.from_numpy(np.random.default_rng(2).normal(0.0, 1e3, (400, 3)).astype(np.float32))
+    a_full, a_again = full.policy(x).detach(), again.policy(x).detach()
+    assert torch.equal(a_full, a_again)
+    assert float(torch.diff(a_again, dim=1).abs().max()) <= 0.2 and float(a_again.max()) <= 1.5

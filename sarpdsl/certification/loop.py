@@ -188,7 +188,9 @@ def repair_until_certified(
         stop_reason = str(body["stop_reason"])
         finished = bool(body["finished"])
         rng.bit_generator.state = json.loads(body["rng"])
-        if repair_options.get("guard_layer"):  # the repaired policy carries the guard layers
+        # the repaired policy carries the guard layers: rebuild their shape here; the checkpoint's state
+        # dict then sets every weight and bias, including the bounds a guard_margin layer moved inwards
+        if repair_options.get("guard_layer"):
             from sarpdsl.repairing.guard_layer import DEFAULT_GUARD_SLACK, action_guard, guarded_copy
 
             guard = action_guard(spec, float(repair_options.get("guard_slack", DEFAULT_GUARD_SLACK)))

@@ -15,7 +15,8 @@ from sarpdsl.errors import DataError
 
 __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SETTINGS", "GUARDED_CASE_SETTINGS",
            "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
-           "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_THIRD_SETTINGS", "GUARD_LAYER_SLACK", "VARIANT_TEXT",
+           "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_THIRD_SETTINGS",
+           "GUARD_LAYER_SLACK", "VARIANT_TEXT",
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
            "LOOP_ROUNDS", "LOOP_CERTIFY_SAMPLES", "LOOP_CERTIFY_TIME", "LOOP_TIME", "LOOP_REPLAY_STATES", "QUICK_LOOP",
@@ -179,10 +180,10 @@ GUARD_LAYER_THIRD_SETTINGS: dict[str, CaseSettings] = {
 # noise (75.5 / 83.3), pressure margin 3 (66.7 / 85.5). pressure_partial keeps re01: a 5 deg layer cost
 # it 7.7 / 3.7 points of tune E_witnessed (92.3 / 94.7 against 100.0 / 98.4), and its re01 plans were
 # already less jagged than the original's on the held-out half.
+_THIRD_FULL = GUARD_LAYER_THIRD_SETTINGS["pressure_full"]
 _SMOOTH_FULL = replace(
-    GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
-    repair=dict(GUARD_LAYER_THIRD_SETTINGS["pressure_full"].repair) | {
-        "guard_margin": True, "margins": dict(GUARD_LAYER_THIRD_SETTINGS["pressure_full"].repair["margins"]) | {"ankle_rate": 3.0}},
+    _THIRD_FULL, repair=dict(_THIRD_FULL.repair) | {
+        "guard_margin": True, "margins": dict(_THIRD_FULL.repair["margins"]) | {"ankle_rate": 3.0}},
     target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0)))
 GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_THIRD_SETTINGS | {"pressure_full": _SMOOTH_FULL}
 VARIANTS = ("guarded", "guarded-penalty", "paper")
