@@ -116,6 +116,7 @@ def _fourth_pass(case: str) -> dict[str, CaseSettings]:
         "sw45_gm_pg": gm(repair={"pre_guard_weight": 1.0}),
         "sw45_gm_p5": gm((("ankle_rate", 3.5), ("pressure_limit", 5.0), ("ankle_range", 2.0))),
         "sw45_gm_re0": gm(repair={"rate_excess_weight": 0.0}),
+        "sw45_gm_big": gm(target_search=(("restarts", 16), ("steps", 400))),
     }
 
 

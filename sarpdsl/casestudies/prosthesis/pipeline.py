@@ -152,9 +152,10 @@ def constraint_safe(spec: Any, policy: nn.Module, predictor: nn.Module, states: 
 
 
 def witness_search(spec: Any, predictor: nn.Module, states: np.ndarray, expert_actions: np.ndarray | None,
-                   policy: nn.Module, seed: int, quick: bool,
-                   aims: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """Feasibility witnesses (`sarpdsl.feasibility`, with ``aims`` if given) at the (M, Ds) ``states``:
+                   policy: nn.Module, seed: int, quick: bool, aims: dict[str, float] | None = None,
+                   options: dict[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Feasibility witnesses (`sarpdsl.feasibility`, with ``aims`` if given; ``options`` override the
+    demo's search options outside --quick) at the (M, Ds) ``states``:
     -> (witnessed (M,) bool, witness actions (M, Da) with NaN rows where none was found, summary)."""
     from sarpdsl import feasibility
 
@@ -162,7 +163,7 @@ def witness_search(spec: Any, predictor: nn.Module, states: np.ndarray, expert_a
     if states.shape[0] == 0:
         return np.zeros(0, dtype=bool), np.zeros((0, da)), {"n": 0}
     res = feasibility(spec, predictor, states, policy=policy, expert_actions=expert_actions, seed=seed, aims=aims,
-                      **(FEASIBILITY_QUICK if quick else FEASIBILITY_OPTIONS))
+                      **(FEASIBILITY_QUICK if quick else FEASIBILITY_OPTIONS | (options or {})))
     summary = res.summary() | {"wall_s": res.info.get("wall_s"), "cpu_s": res.info.get("cpu_s")}
     return np.asarray(res.witnessed, dtype=bool), np.asarray(res.witness, dtype=np.float64), summary
 
@@ -300,7 +301,8 @@ def run_case(
                                                     quick)
         if st.target_aims and st.witness_targets:  # targets with room to spare where they exist, else the plain witness
             wit_aim, acts_aim, summary_aim = witness_search(spec, predictor, s_rep[unsafe_rep], a_rep[unsafe_rep], policy,
-                                                            seed, quick, aims=dict(st.target_aims))
+                                                            seed, quick, aims=dict(st.target_aims),
+                                                            options=dict(st.target_search) or None)
             if st.aims_required:  # only states with a witness that keeps the aims are targets (and kept)
                 acts_rep, wit_rep = acts_aim, wit_aim
             else:

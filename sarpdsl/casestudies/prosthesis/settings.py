@@ -41,7 +41,8 @@ class CaseSettings:
     constraint's unit): the witness targets are searched first with these aims (`sarpdsl.feasibility`'s
     ``aims``; ``("ankle_rate", 3.5)``: plans with steps <= 4.5 deg under the 8 deg guard), and
     states where that search finds none fall back to a plain witness (``aims_required``: no fallback,
-    those states count as unwitnessed, e.g. when the guard layer itself enforces the aims). The
+    those states count as unwitnessed, e.g. when the guard layer itself enforces the aims;
+    ``target_search``: (option, value) pairs overriding `FEASIBILITY_OPTIONS` for that search). The
     witnesses behind ``E_witnessed`` are always the plain ones.
     """
 
@@ -52,6 +53,7 @@ class CaseSettings:
     drop_unwitnessed: bool = False
     target_aims: tuple[tuple[str, float], ...] = ()
     aims_required: bool = False
+    target_search: tuple[tuple[str, Any], ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         out = {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
@@ -63,6 +65,8 @@ class CaseSettings:
             out["target_aims"] = dict(self.target_aims)
         if self.aims_required:
             out["aims_required"] = True
+        if self.target_search:
+            out["target_search"] = dict(self.target_search)
         return out
 
 
@@ -178,8 +182,9 @@ GUARD_LAYER_THIRD_SETTINGS: dict[str, CaseSettings] = {
 # the pre-layer pull (pre_guard_weight 1: 52.0 / 86.2), dropping the states without a smooth witness
 # (57.8 / 87.7), pressure target aim 5 (67.6 / 86.2), no rate-excess term (60.8 / 81.2), PGD box 4 x
 # noise (75.5 / 83.3), pressure margin 3 (66.7 / 85.5). pressure_partial keeps re01: a 5 deg layer cost
-# it 7.7 / 3.7 points of tune E_witnessed (92.3 / 94.7 against 100.0 / 98.4), and its re01 plans were
-# already less jagged than the original's on the held-out half.
+# it 7.7 / 3.7 points of tune E_witnessed (92.3 / 94.7 against 100.0 / 98.4). Its re01 plans are not
+# smooth by construction (tune: more jagged than the original on seeds 1 and 2), and keeping it was
+# decided knowing the third pass's held-out result (docs/prosthesis.md says so).
 _THIRD_FULL = GUARD_LAYER_THIRD_SETTINGS["pressure_full"]
 _SMOOTH_FULL = replace(
     _THIRD_FULL, repair=dict(_THIRD_FULL.repair) | {
