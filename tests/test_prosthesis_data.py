@@ -289,3 +289,24 @@ def test_guard_constants_match_the_guarded_specs(case: str) -> None:
     assert 0 < inside.sum() < len(w)  # the test can tell the two sides apart
     got = signal_summary(case_signals(policy, predictor, w))["pct_windows_inside_guards"]
     assert got == pytest.approx(100.0 * inside.mean())
+
+
+def test_pressure_full_default_layer_is_smooth_by_construction() -> None:
+    """The default pressure_full recipe's layer sits at the guard margins: steps <= 5 deg and
+    -18..68 deg for any input, while the spec's guards stay -20..70 and 8 deg."""
+    from sarpdsl.language.spec import load_spec
+    from sarpdsl.repairing.guard_layer import action_guard, guard_layers
+
+    st = P.DEFAULT_SETTINGS["pressure_full"]
+    js = st.to_json()
+    assert js["repair"]["guard_margin"] is True and js["target_aims"]["ankle_rate"] == 3.5
+    assert "target_aims" not in P.DEFAULT_SETTINGS["pressure_partial"].to_json()  # older checkpoint names stay valid
+    spec = load_spec(str(P.spec_path("pressure_full", "guarded")))
+    margins = {"ankle_range.1": st.repair["margins"]["ankle_range"], "ankle_range.2": st.repair["margins"]["ankle_range"],
+               "ankle_rate": st.repair["margins"]["ankle_rate"]}
+    g = action_guard(spec, st.repair["guard_slack"], margins=margins)
+    layer = torch.nn.Sequential(*guard_layers(g, torch.float32))
+    x = torch.from_numpy(np.random.default_rng(0).normal(20.0, 300.0, (2000, 30)).astype(np.float32))
+    out = layer(x).detach()
+    assert float(torch.diff(out, dim=1).abs().max()) <= 5.0 and float(out.min()) >= -18.0 and float(out.max()) <= 68.0
+    assert [float(v.max()) for v in g.spec_bounds[1:2]] == [70.0]
