@@ -99,8 +99,9 @@ def _fourth_pass(case: str) -> dict[str, CaseSettings]:
         return dataclasses.replace(third, repair=dict(third.repair) | (repair or {}), target_aims=aims, **kw)
 
     def gm(aims: tuple[tuple[str, float], ...] = inside, repair: dict[str, Any] | None = None, **kw: Any) -> CaseSettings:
-        layer = {"guard_margin": True, "margins": margins | {"ankle_rate": 3.0} | (repair or {}).pop("margins", {})}
-        return with_(aims, layer | (repair or {}), **kw)
+        extra = dict(repair or {})
+        layer = {"guard_margin": True, "margins": margins | {"ankle_rate": 3.0} | extra.pop("margins", {})}
+        return with_(aims, layer | extra, **kw)
 
     return {
         "sw45": with_(smooth),

@@ -40,7 +40,7 @@ from sarpdsl.errors import DataError, RepairError
 from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Layout, Linear, Reduce, SpecIR, TensorDecl
 from sarpdsl.repairing.guard_layer import constraint_rows
 from sarpdsl.repairing.metrics import as_tensor
-from sarpdsl.repairing.penalty import _per_constraint, compile_penalty
+from sarpdsl.repairing.penalty import compile_penalty, per_constraint_values
 
 __all__ = ["ActionPolytope", "FeasibilityResult", "action_polytope", "feasibility"]
 
@@ -361,7 +361,7 @@ def feasibility(
             raise DataError(f"expert actions have {ea.shape[0]} rows, but the states have {n}")
         starts_fixed.append(ea)
 
-    aim_of = _per_constraint(spec.constraints, aims, "aims", positive=False)  # full names; unknown ones raise
+    aim_of = per_constraint_values(spec.constraints, aims, "aims", positive=False)  # full names; unknown ones raise
     poly, rest = action_polytope(spec, aim_of)
     rest_names = {c.name for c in rest}
     pen_all = compile_penalty(spec, weights=weights)
@@ -505,10 +505,11 @@ def feasibility(
                             float(proof_time))
     witness = best_a.double().numpy().copy()
     witness[~witnessed.numpy()] = np.nan
+    # the aims searched: the penalised constraints' (with the default aim), then the projected ones'
+    rest_aims = {} if pen_rest is None or not aims else pen_rest.by_constraint(pen_rest.margins)  # type: ignore[arg-type]
     info = {
         "restarts": int(restarts), "restarts_run": int(restarts_run), "steps": int(steps), "lr": step_lr, "aim": float(aim),
-        "aims": None if not aims else (dict(pen_rest.by_constraint(pen_rest.margins)) if pen_rest is not None  # type: ignore[arg-type]
-                                       else {}) | {k: v for k, v in aim_of.items() if k in poly.names},
+        "aims": None if not aims else rest_aims | {k: v for k, v in aim_of.items() if k in poly.names},
         "seed": int(seed), "time_budget": time_budget, "stopped_by_time_budget": out_of_time,
         "starts": (["policy"] if policy is not None else []) + (["expert"] if expert_actions is not None else [])
         + ["random"] * max(0, restarts - len(starts_fixed)),

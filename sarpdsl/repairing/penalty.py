@@ -80,7 +80,7 @@ class CompiledPenalty:
         return self.residuals(joint_forward(spec.layout, policy, predictor, s))
 
 
-def _per_constraint(chosen: Sequence[Constraint], values: Mapping[str, float] | None, what: str,
+def per_constraint_values(chosen: Sequence[Constraint], values: Mapping[str, float] | None, what: str,
                     positive: bool) -> dict[str, float]:
     """{declaration or constraint name: value} -> {constraint name: value}; a full name (``speed.2``)
     wins over its declaration's (``speed``). Unknown names raise one `RepairError` with a near miss."""
@@ -136,8 +136,8 @@ def compile_penalty(
         chosen = tuple(by_name[n] for n in names)
     else:
         chosen = tuple(pool)
-    weight_of = _per_constraint(chosen, weights, "weights", positive=True)
-    margin_of = _per_constraint(chosen, margins, "margins", positive=False)
+    weight_of = per_constraint_values(chosen, weights, "weights", positive=True)
+    margin_of = per_constraint_values(chosen, margins, "margins", positive=False)
     if margins and default_margin is None:
         raise RepairError("per-constraint margins need the repair-wide default margin")
     slices: dict[str, slice] = {}

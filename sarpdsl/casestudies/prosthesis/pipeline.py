@@ -199,6 +199,11 @@ def _split_block(spec: Any, pspec: Any, policy: nn.Module, repaired: nn.Module, 
     return block, {"before": before, "after": after}
 
 
+def _rows(mask: np.ndarray | None, rows: np.ndarray) -> np.ndarray | None:
+    """``mask[rows]`` of an optional per-window array (None stays None)."""
+    return None if mask is None else mask[rows]
+
+
 def witness_scores(safe_before: np.ndarray, safe_after: np.ndarray, witnessed: np.ndarray | None) -> dict[str, Any]:
     """``E_witnessed``: % of the unsafe-before windows *with a witness* that are safe after repair;
     ``witnessed_pct``: % of the unsafe-before windows that have a witness (what any repair can
@@ -455,12 +460,9 @@ def run_case(
     result["train"] = _split_block(spec, pspec, policy, repaired, predictor, tr, None)[0]
     lw_va = layer_wit.get("validation")
     result["validation"], sig_va = _split_block(spec, pspec, policy, repaired, predictor, va, wit_va, lw_va)
-    result["tune"] = _split_block(spec, pspec, policy, repaired, predictor, va_tune,
-                                  None if wit_va is None else wit_va[tune_rows],
-                                  None if lw_va is None else lw_va[tune_rows])[0]
-    result["heldout"] = _split_block(spec, pspec, policy, repaired, predictor, va_held,
-                                     None if wit_va is None else wit_va[held_rows],
-                                     None if lw_va is None else lw_va[held_rows])[0]
+    for name, w, rows in (("tune", va_tune, tune_rows), ("heldout", va_held, held_rows)):
+        result[name] = _split_block(spec, pspec, policy, repaired, predictor, w, _rows(wit_va, rows),
+                                    _rows(lw_va, rows))[0]
     result["protocol"] = {
         "tune": f"the train split and validation windows in rows 0..{int(va_tune.start.max()) + H + Q - 1} "
                 f"({len(va_tune)} windows): may have been looked at while choosing the recipe",

@@ -411,8 +411,8 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
         if res.get("feasibility", {}).get("validation"):
             parts.append(f"<p>Feasibility (validation, unsafe-before windows): "
                          f"{esc(res['feasibility']['validation'].get('statement', ''))}.</p>")
-        lw = {k: res.get(s, {}).get(k) for s in ("validation",) for k in ("layer_witnessed_pct", "E_layer_witnessed")}
-        if lw["layer_witnessed_pct"] is not None:
+        lw = res.get("validation", {})
+        if lw.get("layer_witnessed_pct") is not None:
             margins = ", ".join(f"{k} {v:g}" for k, v in (res.get("guard_layer", {}).get("margins") or {}).items())
             parts.append(f"<p><b>Ceiling inside the guard layer.</b> This case's layer enforces the guards at their "
                          f"margins ({esc(margins)}), tighter than the spec. Only {_fmt(lw['layer_witnessed_pct'])}% of "

@@ -94,8 +94,9 @@ def run(args: argparse.Namespace) -> int:
         eh = "n/a" if hv["E"] is None else f"{hv['E']:.2f}%"
         ew = "n/a" if hv.get("E_witnessed") is None else f"{hv['E_witnessed']:.2f}%"
         if hv.get("layer_witnessed_pct") is not None:  # the guard layer is tighter than the spec: its own ceiling
+            el = "n/a" if hv.get("E_layer_witnessed") is None else f"{hv['E_layer_witnessed']:.2f}%"
             ew += (f" (inside the guard layer's bounds: {hv['layer_witnessed_pct']:.1f}% of unsafe windows reachable, "
-                   f"E there {'n/a' if hv.get('E_layer_witnessed') is None else format(hv['E_layer_witnessed'], '.2f') + '%'})")
+                   f"E there {el})")
         loop = res.get("loop")
         rounds = f"  loop: {loop['rounds']} round(s), certified on train boxes: {loop['certified']}" if loop else ""
         print(f"  {case:17s} validation E = {e:8s} safe {t['safe_pct_before']:5.1f}% -> {t['safe_pct_after']:5.1f}%  "

@@ -95,9 +95,9 @@ def run(args: argparse.Namespace) -> int:
 
     spec = load_spec(args.spec)
     predictor = _load(args.predictor) if args.predictor else None
-    from sarpdsl.cli.commands.repair import _pairs
+    from sarpdsl.cli.commands.repair import name_value_pairs
 
-    aims = _pairs(args.aim, "--aim")
+    aims = name_value_pairs(args.aim, "--aim")
     policy = _load(args.policy) if args.policy else None
     data = load_data(args.samples)
     expert = data.get("actions")

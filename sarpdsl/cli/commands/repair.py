@@ -99,7 +99,7 @@ def _load(path: str) -> nn.Sequential:
     return load_any_model(path)
 
 
-def _pairs(items: list[str], flag: str) -> dict[str, float]:
+def name_value_pairs(items: list[str], flag: str) -> dict[str, float]:
     from sarpdsl.errors import RepairError
 
     out: dict[str, float] = {}
@@ -146,9 +146,9 @@ def run(args: argparse.Namespace) -> int:
         repair_data["actions"] = data["actions"]
     per_constraint: dict[str, Any] = {}
     if args.constraint_margin:
-        per_constraint["margins"] = _pairs(args.constraint_margin, "--constraint-margin")
+        per_constraint["margins"] = name_value_pairs(args.constraint_margin, "--constraint-margin")
     if args.constraint_weight:
-        per_constraint["weights"] = _pairs(args.constraint_weight, "--constraint-weight")
+        per_constraint["weights"] = name_value_pairs(args.constraint_weight, "--constraint-weight")
     if args.targets:
         per_constraint["targets"] = load_data(args.targets)["states"]  # a plain (N, Da) .npy array
     guard_only = {"--guard-slack": args.guard_slack, "--guard-margin": args.guard_margin or None,
