@@ -83,7 +83,7 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
         "pre_guard_rate_excess_eps18": dataclasses.replace(
             with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
             augment_eps_scale=1.5 * base.augment_eps_scale),
-    } | _fourth_pass(case)
+    } | _fourth_pass(case) | _fifth_pass(case)
 
 
 def _fourth_pass(case: str) -> dict[str, CaseSettings]:
@@ -118,6 +118,29 @@ def _fourth_pass(case: str) -> dict[str, CaseSettings]:
         "sw45_gm_p5": gm((("ankle_rate", 3.5), ("pressure_limit", 5.0), ("ankle_range", 2.0))),
         "sw45_gm_re0": gm(repair={"rate_excess_weight": 0.0}),
         "sw45_gm_big": gm(target_search=(("restarts", 16), ("steps", 400))),
+    }
+
+
+def _fifth_pass(case: str) -> dict[str, CaseSettings]:
+    """Issue 10, fifth pass (base: the fourth-pass default ``sw45_gm`` for pressure_full, ``re01`` for
+    pressure_partial): the repair optimiser (lr, mu_max, outer iterations; ``sw45_gm`` leaves 11-55
+    repair states violating in-sample), and repair states from time-stretched (speed 0.9 / 1.1) and
+    force-scaled (0.9 / 1.1) copies of the train walk."""
+    gm = _fourth_pass(case)["sw45_gm"]
+
+    def with_(st: CaseSettings, repair: dict[str, Any] | None = None, **kw: Any) -> CaseSettings:
+        return dataclasses.replace(st, repair=dict(st.repair) | (repair or {}), **kw)
+
+    speed, force = ((0.9, 1.0), (1.1, 1.0)), ((1.0, 0.9), (1.0, 1.1))
+    return {
+        "sw45_gm_lr3": with_(gm, {"lr": 3e-4}),
+        "sw45_gm_lr1": with_(gm, {"lr": 1e-3}),
+        "sw45_gm_mu5": with_(gm, {"mu_max": 1e5}),
+        "sw45_gm_o60": with_(gm, {"outer_iterations": 60}),
+        "sw45_gm_warp": with_(gm, warps=speed),
+        "sw45_gm_warpf": with_(gm, warps=force),
+        "sw45_gm_warp4": with_(gm, warps=speed + force),
+        "re01_warp": with_(THIRD[case], warps=speed),
     }
 
 

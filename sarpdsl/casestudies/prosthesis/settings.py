@@ -190,7 +190,24 @@ _SMOOTH_FULL = replace(
     _THIRD_FULL, repair=dict(_THIRD_FULL.repair) | {
         "guard_margin": True, "margins": dict(_THIRD_FULL.repair["margins"]) | {"ankle_rate": 3.0}},
     target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0)))
-GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_THIRD_SETTINGS | {"pressure_full": _SMOOTH_FULL}
+GUARD_LAYER_FOURTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_THIRD_SETTINGS | {"pressure_full": _SMOOTH_FULL}
+"""The fourth-pass recipe (`sw45_gm` for pressure_full; bench_demo_fourth_pass.json)."""
+# Fifth pass (the default), chosen on the tuning half only (bench_prosthesis_recipe.py, seeds 0-2; the
+# adoption rule was written before each candidate's first result). sw45_gm leaves 11-55 of its ~840
+# repair states violating in-sample, with mu at mu_max from the 5th outer iteration; the repair
+# optimiser does not help (lr 3e-4: tune E_witnessed 60.8 / 87.7, lr 1e-3: 56.9 / 84.1, mu_max 1e5:
+# 71.6 / 87.0, 60 outer iterations: 72.5 / 91.3, against 70.6 / 91.3). More repair states from
+# plausible variations of the train walk do: time-stretched copies (speed 0.9 and 1.1, `warps`, as
+# action_rate has had since the paper recipe) give 77.5 / 92.0 / 87.7 (mean 85.7 against 82.9);
+# force-scaled copies 77.5 / 91.3 / 86.0; both 78.4 / 92.0 / 86.8 at 5 x the repair set, tied within
+# 0.5 points, so the cheaper speed warps were adopted. pressure_partial with the same warps: 100.0 /
+# 98.4 (unchanged), plans more jagged (14.4 / 11.9 % against 10.0 / 10.7): it keeps re01.
+# Not pursued: a per-window rate allowance borrowed from the original plan (max(5, its largest
+# step)) has the 5 deg layer's ceiling: no original plan at an unsafe tuning window has a step
+# above 5 deg (bench_prosthesis_smooth_ceiling.json, orig_rate_gt_pct_of_unsafe = 0, seeds 0-2).
+SPEED_WARPS = ((0.9, 1.0), (1.1, 1.0))
+GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FOURTH_SETTINGS | {
+    "pressure_full": replace(_SMOOTH_FULL, warps=SPEED_WARPS)}
 VARIANTS = ("guarded", "guarded-penalty", "paper")
 DEFAULT_VARIANT = "guarded"
 VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {
