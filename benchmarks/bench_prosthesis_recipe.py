@@ -141,7 +141,24 @@ def _fifth_pass(case: str) -> dict[str, CaseSettings]:
         "sw45_gm_warpf": with_(gm, warps=force),
         "sw45_gm_warp4": with_(gm, warps=speed + force),
         "re01_warp": with_(THIRD[case], warps=speed),
+        # a wider pressure margin (generalisation room), with targets 3 or 5 force units below the limit
+        "sw45_gm_warp_m8": with_(gm, {"margins": dict(gm.repair["margins"]) | {"pressure_limit": 8.0}}, warps=speed),
+        "sw45_gm_warp_m8p5": with_(gm, {"margins": dict(gm.repair["margins"]) | {"pressure_limit": 8.0}}, warps=speed,
+                                   target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0), ("ankle_range", 2.0))),
     }
+
+
+def run_candidate(case: str, policy: torch.nn.Sequential, predictor: torch.nn.Module, seed: int, st: CaseSettings,
+                  train_walk: Any, validation_walk: Any) -> tuple[torch.nn.Sequential, dict[str, Any], dict[str, Any]]:
+    """One repair of ``case`` with recipe ``st`` (guarded variant; no loop, certification or replay):
+    -> (repaired policy, `run_case`'s result, wall / CPU seconds and machine load)."""
+    t0, c0, load0 = time.perf_counter(), time.process_time(), os.getloadavg()
+    repaired, res, _ = P.run_case(case, policy, predictor, seed=seed, variant="guarded", settings=st,
+                                  train_walk=train_walk, validation_walk=validation_walk, do_certify=False,
+                                  do_replay=False, do_loop=False)
+    cost = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "load_before": list(load0),
+            "load_after": list(os.getloadavg())}
+    return repaired, res, cost
 
 
 def _diagnose(case: str, st: CaseSettings, policy: torch.nn.Sequential, predictor: torch.nn.Module,
@@ -204,17 +221,13 @@ def main() -> int:
             cands = _candidates(case)
             for name in args.configs or list(cands):
                 st = cands[name]
-                t0, c0, load0 = time.perf_counter(), time.process_time(), os.getloadavg()
-                repaired, res, _ = P.run_case(case, policy, predictor, seed=seed, variant="guarded", settings=st,
-                                              train_walk=tw, validation_walk=vw, do_certify=False, do_replay=False,
-                                              do_loop=False)
-                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                repaired, res, cost = run_candidate(case, policy, predictor, seed, st, tw, vw)
                 row = {"seed": seed, "case": case, "config": name, "settings": st.to_json(),
                        "train": _digest(res["train"]), "tune": _digest(res["tune"]),
                        "repair": {k: res["repair"][k] for k in ("safe_on_repair_set", "stop_reason", "outer_iterations",
                                                                "violations_before", "violations_after", "per_constraint")},
-                       "repair_history_last": res["repair"]["history"][-1] if res["repair"]["history"] else None,
-                       "wall_s": wall, "cpu_s": cpu, "load_before": list(load0), "load_after": list(os.getloadavg())}
+                       "repair_history_last": res["repair"]["history"][-1] if res["repair"]["history"] else None} | cost
+                wall, cpu = cost["wall_s"], cost["cpu_s"]
                 if not args.no_diagnose:
                     row["diagnosis"] = _diagnose(case, st, policy, predictor, repaired, seed)
                 runs = merged_runs(OUT, row)
