@@ -125,7 +125,8 @@ def _fifth_pass(case: str) -> dict[str, CaseSettings]:
     """Issue 10, fifth pass (base: the fourth-pass default ``sw45_gm`` for pressure_full, ``re01`` for
     pressure_partial): the repair optimiser (lr, mu_max, outer iterations; ``sw45_gm`` leaves 11-55
     repair states violating in-sample), and repair states from time-stretched (speed 0.9 / 1.1) and
-    force-scaled (0.9 / 1.1) copies of the train walk."""
+    force-scaled (0.9 / 1.1) copies of the train walk; after the choice (``sw45_gm_warp``), a wider
+    pressure margin, no smoothness term and a narrower PGD box on top of it."""
     gm = _fourth_pass(case)["sw45_gm"]
 
     def with_(st: CaseSettings, repair: dict[str, Any] | None = None, **kw: Any) -> CaseSettings:
@@ -145,6 +146,9 @@ def _fifth_pass(case: str) -> dict[str, CaseSettings]:
         "sw45_gm_warp_m8": with_(gm, {"margins": dict(gm.repair["margins"]) | {"pressure_limit": 8.0}}, warps=speed),
         "sw45_gm_warp_m8p5": with_(gm, {"margins": dict(gm.repair["margins"]) | {"pressure_limit": 8.0}}, warps=speed,
                                    target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0), ("ankle_range", 2.0))),
+        # no smoothness term (the layer bounds the steps anyway); a PGD box half as wide
+        "sw45_gm_warp_s0": with_(gm, {"smooth_weight": 0.0}, warps=speed),
+        "sw45_gm_warp_eps6": with_(gm, warps=speed, augment_eps_scale=6.0),
     }
 
 

@@ -202,6 +202,9 @@ GUARD_LAYER_FOURTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_THIRD_SETTING
 # force-scaled copies 77.5 / 91.3 / 86.0; both 78.4 / 92.0 / 86.8 at 5 x the repair set, tied within
 # 0.5 points, so the cheaper speed warps were adopted. pressure_partial with the same warps: 100.0 /
 # 98.4 (unchanged), plans more jagged (14.4 / 11.9 % against 10.0 / 10.7): it keeps re01.
+# Tried after the choice on top of the warps, none better on seeds 0 / 1 (77.5 / 92.0): pressure
+# margin 8 (72.5 / 90.6), and with targets 5 below the limit (74.5 / 90.6), no smoothness term
+# (76.5 / 90.6), PGD box 6 x noise (77.5 / 91.3).
 # Not pursued: a per-window rate allowance borrowed from the original plan (max(5, its largest
 # step)) has the 5 deg layer's ceiling: no original plan at an unsafe tuning window has a step
 # above 5 deg (bench_prosthesis_smooth_ceiling.json, orig_rate_gt_pct_of_unsafe = 0, seeds 0-2).
