@@ -467,7 +467,7 @@ def run_case(
         "tune": f"the train split and validation windows in rows 0..{int(va_tune.start.max()) + H + Q - 1} "
                 f"({len(va_tune)} windows): may have been looked at while choosing the recipe",
         "heldout": f"validation windows starting at row {int(va_held.start.min())} or later ({len(va_held)} windows): "
-                   "not looked at while tuning",
+                   "not used to choose the guarded recipe",
     }
     arrays: dict[str, Any] = {
         "validation_before": sig_va["before"],

@@ -316,8 +316,10 @@ def _cert_section(cert: dict[str, Any], where: str = "validation") -> str:
 
 _PROTOCOL_HELP = (
     "<p><b>Which numbers are in-sample.</b> The guarded recipe was chosen on the <i>tuning part</i>: the train split "
-    "and the first half of the validation walk. The second half (<i>held out</i>) was not looked at while tuning; its "
-    "numbers are the honest estimate for a new stretch of walking. E witnessed: efficacy over the unsafe-before windows "
+    "and the first half of the validation walk. The second half (<i>held out</i>) was not used to choose it (later "
+    "passes were chosen knowing earlier passes' held-out results; docs/prosthesis.md says where); its numbers are the "
+    "honest estimate for a new stretch of walking. The <i>paper</i> variant's recipe was tuned on the whole "
+    "validation split, so its validation numbers are in-sample. E witnessed: efficacy over the unsafe-before windows "
     "at which a feasibility search found an admissible plan that satisfies the spec through the predictor (a witness); "
     "witnessed %: the share of unsafe-before windows with a witness, i.e. what any repair can reach at all.</p>"
 )
@@ -361,7 +363,8 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
         f"{'quick (CI-scale) run: numbers are NOT representative' if cfg['quick'] else 'full run'}; "
         f"total wall time {esc(_fmt(report['timing']['total_wall_s'], 1))} s, "
         f"CPU {esc(_fmt(report['timing']['total_cpu_s'], 1))} s. "
-        f"Repair on the train split, scores on the validation split (never used for training, model selection or repair).</p>"
+        "Repair on the train split, scores on the validation split (never used to train, early-stop or repair "
+        "a model; the recipe was chosen on part of it: see <i>Which numbers are in-sample</i>).</p>"
     )
     parts.append(
         "<p><b>\"Safe\" in this report means safe according to the predictive model.</b> The force constraint is "
