@@ -106,6 +106,9 @@ def test_report_files_and_documented_keys(demo: dict[str, Any]) -> None:
                     assert _num_or_none(b["E_layer_witnessed"]) and _num_or_none(b["layer_witnessed_pct"])
                 assert res["feasibility"]["repair_set"]["target_aims"] == {"ankle_rate": 3.5, "pressure_limit": 3.0,
                                                                           "ankle_range": 2.0}
+                # fifth pass: it also repairs on the train walk time-stretched (speed 0.9 and 1.1)
+                assert res["settings"]["warps"] == [[0.9, 1.0], [1.1, 1.0]]
+                assert res["repair"]["n_repair_states"] > 2 * res["train"]["n"]
             else:
                 assert "E_layer_witnessed" not in res["validation"]  # its layer is at the spec's guards
         else:
