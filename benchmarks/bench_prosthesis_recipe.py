@@ -33,7 +33,7 @@ import torch
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis.data import split_tune_heldout, window_walk
 from sarpdsl.casestudies.prosthesis.pipeline import constraint_safe, witness_search
-from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_FIRST_SETTINGS, CaseSettings
+from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_FIRST_SETTINGS, SPEED_WARPS, CaseSettings
 from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_THIRD_SETTINGS as THIRD
 from sarpdsl.language.spec import load_spec
 from sarpdsl.networks.models import atomic_write_bytes
@@ -132,7 +132,8 @@ def _fifth_pass(case: str) -> dict[str, CaseSettings]:
     def with_(st: CaseSettings, repair: dict[str, Any] | None = None, **kw: Any) -> CaseSettings:
         return dataclasses.replace(st, repair=dict(st.repair) | (repair or {}), **kw)
 
-    speed, force = ((0.9, 1.0), (1.1, 1.0)), ((1.0, 0.9), (1.0, 1.1))
+    speed, force = SPEED_WARPS, ((1.0, 0.9), (1.0, 1.1))
+    m8 = {"margins": dict(gm.repair["margins"]) | {"pressure_limit": 8.0}}
     return {
         "sw45_gm_lr3": with_(gm, {"lr": 3e-4}),
         "sw45_gm_lr1": with_(gm, {"lr": 1e-3}),
@@ -143,8 +144,8 @@ def _fifth_pass(case: str) -> dict[str, CaseSettings]:
         "sw45_gm_warp4": with_(gm, warps=speed + force),
         "re01_warp": with_(THIRD[case], warps=speed),
         # a wider pressure margin (generalisation room), with targets 3 or 5 force units below the limit
-        "sw45_gm_warp_m8": with_(gm, {"margins": dict(gm.repair["margins"]) | {"pressure_limit": 8.0}}, warps=speed),
-        "sw45_gm_warp_m8p5": with_(gm, {"margins": dict(gm.repair["margins"]) | {"pressure_limit": 8.0}}, warps=speed,
+        "sw45_gm_warp_m8": with_(gm, m8, warps=speed),
+        "sw45_gm_warp_m8p5": with_(gm, m8, warps=speed,
                                    target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0), ("ankle_range", 2.0))),
         # no smoothness term (the layer bounds the steps anyway); a PGD box half as wide
         "sw45_gm_warp_s0": with_(gm, {"smooth_weight": 0.0}, warps=speed),

@@ -396,7 +396,12 @@ def run_case(
         repaired = res.policy
     timing["repair_loop"] = sw.to_json()
 
-    # feasibility witnesses at the unsafe-before windows of every scored split
+    # feasibility witnesses at the unsafe-before windows of every scored split, and (for a layer at
+    # guard margins) the witnesses inside the layer's bounds, by split name
+    layer_aims: dict[str, float] = dict((getattr(res, "config", {}).get("guard_layer") or {}).get("margins") or {})
+    layer_wit: dict[str, np.ndarray] = {}
+    feas_out: dict[str, Any] = {} if feas_repair is None else {"repair_set": feas_repair}
+
     def witnessed_for(w: Windows, name: str) -> np.ndarray | None:
         if not do_feasibility:
             return None
@@ -415,10 +420,6 @@ def run_case(
         timing[f"feasibility_{name}"] = sw.to_json()
         return wit
 
-    layer_aims: dict[str, float] = dict((getattr(res, "config", {}).get("guard_layer") or {}).get("margins") or {})
-    layer_wit: dict[str, np.ndarray] = {}
-
-    feas_out: dict[str, Any] = {} if feas_repair is None else {"repair_set": feas_repair}
     wit_va = witnessed_for(va, "validation")
     tune_rows = np.searchsorted(va.start, va_tune.start)
     held_rows = np.searchsorted(va.start, va_held.start)

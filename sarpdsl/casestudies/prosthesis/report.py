@@ -414,15 +414,15 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
         if res.get("feasibility", {}).get("validation"):
             parts.append(f"<p>Feasibility (validation, unsafe-before windows): "
                          f"{esc(res['feasibility']['validation'].get('statement', ''))}.</p>")
-        lw = res.get("validation", {})
-        if lw.get("layer_witnessed_pct") is not None:
+        val = res.get("validation", {})
+        if val.get("layer_witnessed_pct") is not None:
             margins = ", ".join(f"{k} {v:g}" for k, v in (res.get("guard_layer", {}).get("margins") or {}).items())
             parts.append(f"<p><b>Ceiling inside the guard layer.</b> This case's layer enforces the guards at their "
-                         f"margins ({esc(margins)}), tighter than the spec. Only {_fmt(lw['layer_witnessed_pct'])}% of "
+                         f"margins ({esc(margins)}), tighter than the spec. Only {_fmt(val['layer_witnessed_pct'])}% of "
                          f"the unsafe-before validation windows have a witness inside those bounds (against "
-                         f"{_fmt(res['validation'].get('witnessed_pct'))}% inside the spec's guards): at the others no "
+                         f"{_fmt(val.get('witnessed_pct'))}% inside the spec's guards): at the others no "
                          f"policy ending in this layer is known to be safe through the predictor. E over the windows "
-                         f"with such a witness: {_fmt(lw['E_layer_witnessed'])}%.</p>")
+                         f"with such a witness: {_fmt(val['E_layer_witnessed'])}%.</p>")
         if res.get("loop"):
             lp = res["loop"]
             parts.append(f"<h4>Repair-certify loop ({esc(lp['rounds'])} of at most {esc(lp['max_rounds'])} rounds; "

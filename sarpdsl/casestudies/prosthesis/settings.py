@@ -16,6 +16,7 @@ from sarpdsl.errors import DataError
 __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SETTINGS", "GUARDED_CASE_SETTINGS",
            "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
            "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_THIRD_SETTINGS",
+           "GUARD_LAYER_FOURTH_SETTINGS", "SPEED_WARPS",
            "GUARD_LAYER_SLACK", "VARIANT_TEXT",
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
@@ -89,11 +90,13 @@ class CaseSettings:
 # * action rate also repairs time-stretched copies of the train walk (speed 0.9 and 1.1).
 # Smaller margins / boxes left some validation windows unsafe (pressure_full margin 3: E 99.1% on
 # seed 0; pressure_partial margin 2, 4 x noise: E 99.5% on seed 0); larger ones raise SE_action.
+SPEED_WARPS = ((0.9, 1.0), (1.1, 1.0))
+"""(speed, force_scale) of the extra repair walks: the train walk 10 % slower and 10 % faster."""
 PAPER_CASE_SETTINGS: dict[str, CaseSettings] = {
     "pressure_full": CaseSettings(repair={"lr": 1e-4, "margin": 5.0, "augment": "pgd"}, augment_eps_scale=12.0),
     "pressure_partial": CaseSettings(repair={"lr": 1e-4, "margin": 3.0, "augment": "pgd"}, augment_eps_scale=6.0),
     "action_rate": CaseSettings(repair={"lr": 1e-4, "margin": 2.0, "augment": "pgd"}, augment_eps_scale=2.0,
-                                warps=((0.9, 1.0), (1.1, 1.0))),
+                                warps=SPEED_WARPS),
 }
 # Guarded recipe: the pressure cases repair against the guarded specs, with a margin per
 # constraint in its own unit (force units for the pressure limit, degrees for the guards: repair
@@ -208,7 +211,6 @@ GUARD_LAYER_FOURTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_THIRD_SETTING
 # Not pursued: a per-window rate allowance borrowed from the original plan (max(5, its largest
 # step)) has the 5 deg layer's ceiling: no original plan at an unsafe tuning window has a step
 # above 5 deg (bench_prosthesis_smooth_ceiling.json, orig_rate_gt_pct_of_unsafe = 0, seeds 0-2).
-SPEED_WARPS = ((0.9, 1.0), (1.1, 1.0))
 GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FOURTH_SETTINGS | {
     "pressure_full": replace(_SMOOTH_FULL, warps=SPEED_WARPS)}
 VARIANTS = ("guarded", "guarded-penalty", "paper")
