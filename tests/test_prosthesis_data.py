@@ -13,6 +13,8 @@ import torch
 from sarpdsl.casestudies import harness
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis import replay
+from sarpdsl.casestudies.prosthesis.data import TUNE_FRAC
+from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_CASE_SETTINGS
 from sarpdsl.errors import DataError
 from sarpdsl.networks.models import load_model, save_model
 
@@ -251,6 +253,28 @@ def test_tune_heldout_split_shares_no_row() -> None:
     tune, held = P.split_tune_heldout(va)
     assert (len(tune), len(held)) == (411, 411)
     assert int(tune.start.max()) + P.H + P.Q - 1 < int(held.start.min())
+
+
+def test_head_walk_is_the_tuning_part_and_never_reaches_the_heldout_rows() -> None:
+    vw = P.load_walk("validation")
+    tune, held = P.split_tune_heldout(P.window_walk(vw, "full"))
+    head = P.window_walk(P.head_walk(vw, TUNE_FRAC), "full")
+    np.testing.assert_array_equal(head.states, tune.states)
+    np.testing.assert_array_equal(head.actions, tune.actions)
+    quarter = P.head_walk(vw, TUNE_FRAC * 0.5)
+    assert quarter.rows == 225 and quarter.rows <= int(held.start.min())
+    np.testing.assert_array_equal(quarter.forces, vw.forces[:225])
+    for bad in (0.0, 1.5, -0.1):
+        with pytest.raises(DataError, match="frac"):
+            P.head_walk(vw, bad)
+    with pytest.raises(DataError, match="fewer than one window"):
+        P.head_walk(vw, 0.01)
+
+
+def test_run_case_rejects_a_bad_tune_repair_frac() -> None:
+    st = dataclasses.replace(GUARD_LAYER_CASE_SETTINGS["action_rate"], tune_repair_frac=1.5)
+    with pytest.raises(DataError, match="tune_repair_frac"):
+        P.run_case("action_rate", torch.nn.Sequential(), torch.nn.Sequential(), settings=st)
 
 
 def test_witness_scores_count_only_witnessed_unsafe_windows() -> None:

@@ -40,7 +40,7 @@ from sarpdsl.errors import DataError, ShapeError
 __all__ = [
     "H", "Q", "CHANNELS", "LIMB_CHANNELS", "FORCE_CHANNELS", "DATA_DIR", "Observation", "Walk", "Windows",
     "load_walk", "window_walk", "load_windows", "split_holdout",
-    "split_tune_heldout", "TUNE_FRAC", "warp_walk", "sensor_noise", "state_channels",
+    "split_tune_heldout", "TUNE_FRAC", "head_walk", "warp_walk", "sensor_noise", "state_channels",
     "state_eps", "CERTIFY_EPS_SCALE", "certify_eps", "certify_domains", "predictor_inputs", "check_observation",
 ]
 
@@ -237,6 +237,21 @@ def split_tune_heldout(windows: Windows, tune_frac: float = TUNE_FRAC) -> tuple[
     """
     tune, heldout = split_holdout(windows, 1.0 - tune_frac)
     return tune, heldout
+
+
+def head_walk(walk: Walk, frac: float) -> Walk:
+    """The first ``round(frac * rows)`` rows of a walk, as a walk of its own (0 < frac <= 1).
+
+    ``head_walk(validation, TUNE_FRAC)`` is the tuning part of the validation walk: its windows are
+    exactly the ``tune`` windows of `split_tune_heldout`, and it shares no row with the held-out ones.
+    """
+    if not 0.0 < frac <= 1.0:
+        raise DataError(f"head_walk: frac must be in (0, 1], got {frac}")
+    n = round(walk.rows * frac)
+    if n < H + Q:
+        raise DataError(f"head_walk: {n} rows of {walk.split!r} are fewer than one window ({H + Q} rows)")
+    return Walk(split=f"{walk.split}[:{n}]", ankle=walk.ankle[:n], limbs=walk.limbs[:n], forces=walk.forces[:n],
+                source=walk.source)
 
 
 def warp_walk(walk: Walk, speed: float = 1.0, force_scale: float = 1.0) -> Walk:

@@ -21,12 +21,14 @@ from sarpdsl.casestudies.harness import progress as _progress
 from sarpdsl.casestudies.prosthesis.data import (
     CERTIFY_EPS_SCALE,
     CHANNELS,
+    TUNE_FRAC,
     H,
     Q,
     Walk,
     Windows,
     certify_domains,
     certify_eps,
+    head_walk,
     load_walk,
     sensor_noise,
     split_tune_heldout,
@@ -282,7 +284,14 @@ def run_case(
     vw = validation_walk if validation_walk is not None else load_walk("validation")
     tr, va = window_walk(tw, obs), window_walk(vw, obs)
     va_tune, va_held = split_tune_heldout(va)
-    repair_sets = [tr] + [window_walk(warp_walk(tw, sp, fs), obs) for sp, fs in st.warps]
+    if not 0.0 <= st.tune_repair_frac <= 1.0:
+        raise DataError(f"tune_repair_frac must be in [0, 1], got {st.tune_repair_frac}")
+    # the repair walks: train, and (tune_repair_frac) the first part of validation's tuning half;
+    # each with its speed / force warps. The held-out half never enters.
+    repair_walks = [tw] + ([head_walk(vw, TUNE_FRAC * st.tune_repair_frac)] if st.tune_repair_frac > 0 else [])
+    repair_sets = [window_walk(w, obs) for w in repair_walks]
+    repair_sets += [window_walk(warp_walk(w, sp, fs), obs) for w in repair_walks for sp, fs in st.warps]
+    tune_rows_repaired = repair_walks[1].rows if len(repair_walks) > 1 else 0
     s_rep = np.concatenate([w.states for w in repair_sets])
     a_rep = np.concatenate([w.actions for w in repair_sets])
     kwargs = dict(st.repair)
@@ -439,6 +448,7 @@ def run_case(
             "best_iteration": res.best_iteration,
             "n_repair_states": round_log[-1]["repair_set"],
             "n_base_repair_states": int(s_rep.shape[0]),
+            "validation_rows_in_repair_set": tune_rows_repaired,
             "violations_before": res.violations_before,
             "violations_after": res.violations_after,
             "max_residual_after": res.max_residual_after,
@@ -466,7 +476,9 @@ def run_case(
                                     _rows(lw_va, rows))[0]
     result["protocol"] = {
         "tune": f"the train split and validation windows in rows 0..{int(va_tune.start.max()) + H + Q - 1} "
-                f"({len(va_tune)} windows): may have been looked at while choosing the recipe",
+                f"({len(va_tune)} windows): may have been looked at while choosing the recipe"
+                + (f"; validation rows 0..{tune_rows_repaired - 1} are also repair states (in-sample for repair)"
+                   if tune_rows_repaired else ""),
         "heldout": f"validation windows starting at row {int(va_held.start.min())} or later ({len(va_held)} windows): "
                    "not used to choose the guarded recipe",
     }

@@ -44,7 +44,9 @@ class CaseSettings:
     states where that search finds none fall back to a plain witness (``aims_required``: no fallback,
     those states count as unwitnessed, e.g. when the guard layer itself enforces the aims;
     ``target_search``: (option, value) pairs overriding `FEASIBILITY_OPTIONS` for that search). The
-    witnesses behind ``E_witnessed`` are always the plain ones.
+    witnesses behind ``E_witnessed`` are always the plain ones. ``tune_repair_frac`` (0..1): this
+    share of the validation walk's tuning half (its first rows, `data.head_walk`) joins the repair set
+    as a second stretch of gait, with the same warps; the held-out half never does.
     """
 
     repair: dict[str, Any]
@@ -55,6 +57,7 @@ class CaseSettings:
     target_aims: tuple[tuple[str, float], ...] = ()
     aims_required: bool = False
     target_search: tuple[tuple[str, Any], ...] = ()
+    tune_repair_frac: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         out = {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
@@ -68,6 +71,8 @@ class CaseSettings:
             out["aims_required"] = True
         if self.target_search:
             out["target_search"] = dict(self.target_search)
+        if self.tune_repair_frac:
+            out["tune_repair_frac"] = self.tune_repair_frac
         return out
 
 
