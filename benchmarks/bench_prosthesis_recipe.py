@@ -83,7 +83,7 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
         "pre_guard_rate_excess_eps18": dataclasses.replace(
             with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
             augment_eps_scale=1.5 * base.augment_eps_scale),
-    } | _fourth_pass(case) | _fifth_pass(case)
+    } | _fourth_pass(case) | _fifth_pass(case) | _sixth_pass(case)
 
 
 def _fourth_pass(case: str) -> dict[str, CaseSettings]:
@@ -151,6 +151,25 @@ def _fifth_pass(case: str) -> dict[str, CaseSettings]:
         "sw45_gm_warp_s0": with_(gm, {"smooth_weight": 0.0}, warps=speed),
         "sw45_gm_warp_eps6": with_(gm, warps=speed, augment_eps_scale=6.0),
     }
+
+
+def _sixth_pass(case: str) -> dict[str, CaseSettings]:
+    """Issue 10, sixth pass: back to the layer at the spec's 8 deg guard (``re01``), with targets inside the
+    5 deg margins where they exist and the speed warps, and a stronger rate-excess term whose allowance
+    reads each targeted state's *target* plan (``rate_excess_target``): steps above 4.5 deg only where the
+    plan repair aims at has them, i.e. where no smooth witness was found."""
+    inside = (("ankle_rate", 3.5), ("pressure_limit", 3.0), ("ankle_range", 2.0))
+
+    def ta(weight: float) -> CaseSettings:
+        return dataclasses.replace(THIRD[case], repair=dict(THIRD[case].repair) | {
+            "rate_excess_weight": weight, "rate_excess_target": True}, target_aims=inside, warps=SPEED_WARPS)
+
+    warp = _fifth_pass(case)["sw45_gm_warp"]
+    # the layer at the spec's ankle range (range margin 0) and still steps <= 5 deg: the range margin cost
+    # 4 of the 81 smooth witnesses on seed 0's tuning half
+    r0 = dataclasses.replace(warp, repair=dict(warp.repair) | {"margins": dict(warp.repair["margins"]) | {"ankle_range": 0.0}},
+                             target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
+    return {"sw45_ta": ta(1.0), "sw45_ta03": ta(0.3), "sw45_gm_warp_r0": r0}
 
 
 def run_candidate(case: str, policy: torch.nn.Sequential, predictor: torch.nn.Module, seed: int, st: CaseSettings,

@@ -391,6 +391,35 @@ def test_rate_excess_weight_keeps_steps_within_the_originals() -> None:
     assert "rate_excess_states" in smooth.history[-1] and "rate_excess_states" not in plain.history[-1]
 
 
+def test_rate_excess_target_reads_the_target_plans_steps() -> None:
+    """With targets that step down in the middle of the plan (the jagged plan repair aims at), the
+    allowance read from the target lets repair follow them; read from the original it fights them."""
+    from sarpdsl.language.spec import as_spec
+
+    spec = as_spec(_MID_SPEC)
+    torch.manual_seed(0)
+    policy = mlp(3, [16], 6)
+    s = torch.from_numpy(np.random.default_rng(0).uniform(-1, 1, (256, 3)).astype(np.float32))
+    with torch.no_grad():
+        a0 = policy(s)
+    target = a0.clone()
+    target[:, 2:4] = -0.7  # meets mid_low with room, with steps the original never has
+    allow_t = torch.clamp(torch.diff(target, dim=1).abs(), min=0.3)
+
+    def run(on_target: bool) -> tuple[float, float]:
+        res = repair(spec, policy, None, s, targets=target.numpy(), rate_excess_weight=1.0, rate_excess_floor=0.3,
+                     rate_excess_target=on_target, progress=False, seed=0)
+        with torch.no_grad():
+            a = res.policy(s)
+        assert res.config["rate_excess"].get("reference") == ("target" if on_target else None)
+        return float(torch.relu(torch.diff(a, dim=1).abs() - allow_t).max()), float(((a - target) ** 2).sum(1).mean())
+
+    (exc_t, dist_t), (_, dist_o) = run(True), run(False)
+    assert exc_t < 0.1 and dist_t < 0.5 * dist_o, (exc_t, dist_t, dist_o)
+    with pytest.raises(RepairError, match="rate_excess_target=True needs"):
+        repair(spec, policy, None, s, rate_excess_weight=1.0, rate_excess_target=True, progress=False)
+
+
 def test_rate_excess_and_pre_guard_errors() -> None:
     policy, _ = toy_models()
     s = toy_states(50)

@@ -186,6 +186,7 @@ def repair(
     guard_margin: bool = False,
     rate_excess_weight: float = 0.0,
     rate_excess_floor: float = 0.0,
+    rate_excess_target: bool = False,
     pre_guard_weight: float = 0.0,
     warm_start: Any = None,
     **options: Any,
@@ -243,6 +244,8 @@ def repair(
     the action's unit): penalise, scaled by μ, every step of the policy's own plan (before a guard
     layer) that exceeds both the original plan's step at the same place and the floor, so the
     repaired plan is no more jagged than the original (the guard layer never increases a step).
+    ``rate_excess_target=True`` (needs ``targets``): at the states with a target, the allowance reads
+    the target's steps instead of the original plan's (no step beyond the plan repair aims at).
     ``pre_guard_weight`` (>= 0; needs ``guard_layer=True``): penalise, scaled by μ, the plan before
     the guard layer for leaving the guard's constraints (with their margins), so the optimiser is
     not blind where the layer's clips saturate. The history then counts ``pre_guard_outside``
@@ -279,6 +282,8 @@ def repair(
             raise RepairError(f"{name} must be finite and >= 0, got {val!r}")
     if rate_excess_weight > 0:
         _time_diff_axis(spec.layout.action, "rate_excess_weight > 0")
+    if rate_excess_target and (rate_excess_weight <= 0 or targets is None):
+        raise RepairError("rate_excess_target=True needs rate_excess_weight > 0 and targets")
     if pre_guard_weight > 0 and not guard_layer:
         raise RepairError("pre_guard_weight > 0 needs guard_layer=True (it penalises the plan before the layer)")
     if not 0.0 < cap_lr_decay <= 1.0:
@@ -326,6 +331,8 @@ def repair(
         config["smooth_weight"] = float(smooth_weight)
     if rate_excess_weight > 0:  # the same
         config["rate_excess"] = {"weight": float(rate_excess_weight), "floor": float(rate_excess_floor)}
+        if rate_excess_target:
+            config["rate_excess"]["reference"] = "target"
     if pre_guard_weight > 0:
         config["pre_guard_weight"] = float(pre_guard_weight)
     assert pen.margins is not None
@@ -390,7 +397,7 @@ def repair(
                     None if checkpoint is None else Path(checkpoint), resume, callback, t_wall0, t_cpu0,
                     target_t, reference, warm, n_head=n_head, guard_cols=guard_cols,
                     rate_excess=(float(rate_excess_weight), float(rate_excess_floor)),
-                    pre_guard_weight=float(pre_guard_weight), guard=guard)
+                    rate_excess_target=bool(rate_excess_target), pre_guard_weight=float(pre_guard_weight), guard=guard)
     finally:
         if predictor is not None:
             for p, flag in zip(predictor.parameters(), pred_flags):
@@ -423,8 +430,8 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
          reference: nn.Module | None = None,
          warm: tuple[dict[str, torch.Tensor], torch.Tensor | None, float | None] | None = None, *,
          n_head: int = 0, guard_cols: torch.Tensor | None = None,
-         rate_excess: tuple[float, float] = (0.0, 0.0), pre_guard_weight: float = 0.0,
-         guard: Any = None) -> RepairResult:
+         rate_excess: tuple[float, float] = (0.0, 0.0), rate_excess_target: bool = False,
+         pre_guard_weight: float = 0.0, guard: Any = None) -> RepairResult:
     """``original``: the policy as given (violations_before, metrics); ``reference``: what the
     distance / smoothness terms and the already-safe check compare with (the guarded original
     with a guard layer; default ``original``)."""
@@ -445,6 +452,8 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
             r0, a0 = _full(spec, pen, reference, predictor, s)
     if targets is not None:  # witnesses replace π_orig(s) in the distance terms where given
         a0 = torch.where(torch.isfinite(targets), targets, a0)
+        if rate_excess_target:  # and the rate-excess allowance reads the plan repair aims at
+            a_orig = torch.where(torch.isfinite(targets), targets, a_orig)
     smooth_weight = float(config.get("smooth_weight", 0.0))
     d0 = _time_diff(a0, lay.action) if smooth_weight > 0 else None
     off, da = lay.action_offset, lay.action.size
