@@ -96,16 +96,16 @@ def test_report_files_and_documented_keys(demo: dict[str, Any]) -> None:
             assert set(gl["constraints"]) == {"ankle_range.1", "ankle_range.2", "ankle_rate"}
             for split in ("validation", "heldout"):
                 assert res[split]["signals"]["repaired"]["pct_windows_inside_guards"] == 100.0
-            if case == "pressure_full":  # its layer sits at the guard margins: no step above 5 deg on any walk
-                assert gl["margins"] == {"ankle_range.1": 2.0, "ankle_range.2": 2.0, "ankle_rate": 3.0}
-                assert max(gl["step_up"]) <= 5.0 and min(gl["lower"]) >= -18.0 and max(gl["upper"]) <= 68.0
+            if case == "pressure_full":  # its layer keeps the rate margin: no step above 5 deg on any walk
+                # (sixth pass: at the spec's ankle range, the range margin 0)
+                assert gl["margins"] == {"ankle_rate": 3.0}
+                assert max(gl["step_up"]) <= 5.0 and min(gl["lower"]) >= -20.0 and max(gl["upper"]) <= 70.0
                 for b in (res["validation"], res["heldout"], rep["eval"][case]):
                     sg = b["signals"]["repaired"]
                     assert sg["max_plan_rate"] <= 5.0 and sg["pct_windows_plan_rate_gt_5"] == 0.0
                     # the ceiling inside the layer's bounds (a separate search, so not a subset by construction)
                     assert _num_or_none(b["E_layer_witnessed"]) and _num_or_none(b["layer_witnessed_pct"])
-                assert res["feasibility"]["repair_set"]["target_aims"] == {"ankle_rate": 3.5, "pressure_limit": 3.0,
-                                                                          "ankle_range": 2.0}
+                assert res["feasibility"]["repair_set"]["target_aims"] == {"ankle_rate": 3.5, "pressure_limit": 3.0}
                 # fifth pass: it also repairs on the train walk time-stretched (speed 0.9 and 1.1)
                 assert res["settings"]["warps"] == [[0.9, 1.0], [1.1, 1.0]]
                 assert res["repair"]["n_repair_states"] > 2 * res["train"]["n"]

@@ -316,8 +316,8 @@ def test_guard_constants_match_the_guarded_specs(case: str) -> None:
 
 
 def test_pressure_full_default_layer_is_smooth_by_construction() -> None:
-    """The default pressure_full recipe's layer sits at the guard margins: steps <= 5 deg and
-    -18..68 deg for any input, while the spec's guards stay -20..70 and 8 deg."""
+    """The default pressure_full recipe's layer enforces the rate guard at its margin: steps <= 5 deg
+    for any input, while the spec's rate guard stays 8 deg; the range stays the spec's -20..70 deg."""
     from sarpdsl.language.spec import load_spec
     from sarpdsl.repairing.guard_layer import action_guard, guard_layers
 
@@ -332,5 +332,7 @@ def test_pressure_full_default_layer_is_smooth_by_construction() -> None:
     layer = torch.nn.Sequential(*guard_layers(g, torch.float32))
     x = torch.from_numpy(np.random.default_rng(0).normal(20.0, 300.0, (2000, 30)).astype(np.float32))
     out = layer(x).detach()
-    assert float(torch.diff(out, dim=1).abs().max()) <= 5.0 and float(out.min()) >= -18.0 and float(out.max()) <= 68.0
+    assert st.repair["margins"]["ankle_range"] == 0.0
+    assert float(torch.diff(out, dim=1).abs().max()) <= 5.0 and float(out.min()) >= -20.0 and float(out.max()) <= 70.0
+    assert float(torch.diff(out, dim=1).abs().max()) > 4.9  # the input is wild: the rate clip is active
     assert [float(v.max()) for v in g.spec_bounds[1:2]] == [70.0]

@@ -16,7 +16,7 @@ from sarpdsl.errors import DataError
 __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SETTINGS", "GUARDED_CASE_SETTINGS",
            "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
            "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_THIRD_SETTINGS",
-           "GUARD_LAYER_FOURTH_SETTINGS", "SPEED_WARPS",
+           "GUARD_LAYER_FOURTH_SETTINGS", "GUARD_LAYER_FIFTH_SETTINGS", "SPEED_WARPS",
            "GUARD_LAYER_SLACK", "VARIANT_TEXT",
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
@@ -216,8 +216,24 @@ GUARD_LAYER_FOURTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_THIRD_SETTING
 # Not pursued: a per-window rate allowance borrowed from the original plan (max(5, its largest
 # step)) has the 5 deg layer's ceiling: no original plan at an unsafe tuning window has a step
 # above 5 deg (bench_prosthesis_smooth_ceiling.json, orig_rate_gt_pct_of_unsafe = 0, seeds 0-2).
-GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FOURTH_SETTINGS | {
-    "pressure_full": replace(_SMOOTH_FULL, warps=SPEED_WARPS)}
+_WARPED_FULL = replace(_SMOOTH_FULL, warps=SPEED_WARPS)
+GUARD_LAYER_FIFTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FOURTH_SETTINGS | {"pressure_full": _WARPED_FULL}
+"""The fifth-pass recipe (`sw45_gm_warp` for pressure_full; bench_demo_fifth_pass.json)."""
+# Sixth pass (the default), chosen on the tuning half only (bench_prosthesis_recipe.py, seeds 0-2, rule
+# written before the first result). A one-off search on seed 0's tuning half showed that the layer's
+# range margin (-18..68 deg) costs smooth witnesses: 81 of the 137 unsafe windows have a witness with
+# steps <= 5 deg inside the spec's -20..70, 77 inside -18..68 (seed 1: 130 and 129 of 171). So the layer
+# keeps steps <= 5 deg but sits at the spec's ankle range (ankle_range margin 0, `sw45_gm_warp_r0`), and
+# the targets drop the range aim: tune E_witnessed 78.4 / 94.2 / 91.2 (mean 88.0) against 77.5 / 92.0 /
+# 87.7 (85.7), no newly unsafe tuning window. Tried first and rejected this pass: repairing on
+# validation rows 0..224 too (`tune_repair_frac`; bench_prosthesis_tune_repair.json: +0.8 points on the
+# tuning windows after row 225 for pressure_full, -0.5 for pressure_partial), and the layer back at 8 deg
+# with a strong rate-excess allowance read from smooth targets (`rate_excess_target`, `sw45_ta`: tune
+# E_witnessed 89.2 / 92.0 but 29 / 44 % of tuning windows jagged, against the original's 5.6 / 10.9).
+_RANGE0_FULL = replace(
+    _WARPED_FULL, repair=dict(_WARPED_FULL.repair) | {"margins": dict(_WARPED_FULL.repair["margins"]) | {"ankle_range": 0.0}},
+    target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
+GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS | {"pressure_full": _RANGE0_FULL}
 VARIANTS = ("guarded", "guarded-penalty", "paper")
 DEFAULT_VARIANT = "guarded"
 VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {
