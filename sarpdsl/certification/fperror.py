@@ -121,6 +121,7 @@ from sarpdsl.certification.fperror_interval import (
     gamma,
     residual_error,
 )
+from sarpdsl.certification.fperror_range import action_affine_residuals, policy_value_bounds, residual_value_upper
 from sarpdsl.certification.fperror_symbolic import (
     SYM_CHUNK,
     SYM_MAX_COLUMNS,
@@ -154,6 +155,7 @@ __all__ = [
 
 SEMANTICS = ("float32", "float64")
 SYMBOLIC = True  # ErrorModel also runs the symbolic propagation (False: the interval budget alone, for comparisons)
+VALUE_BOUNDS = True  # residual_upper also bounds action-only rows by the computed plan's range (False: for comparisons)
 
 
 def decision_margin(margin: float, thresholds: list[float]) -> float:
@@ -290,6 +292,9 @@ class ErrorModel:
         post = net.post_kind != POST_NONE
         self.post_round = np.where(post, 8.0 * U64 * (np.abs(net.post_scale) + np.abs(net.post_offset)), 0.0)
         self.action_affine = _action_affine_rows(layout, self.constraints, self.policy_steps)
+        # residuals affine in the action alone also get a bound from the computed plan's own range
+        # (`fperror_range`): a guard layer's box clip bounds it whatever the error budget says
+        self.value_rows = action_affine_residuals(layout, self.constraints) if VALUE_BOUNDS else []
         self.symbolic = SYMBOLIC and semantics == "float32"
         self.refine_above = refine_above
         self._cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
@@ -506,10 +511,26 @@ class ErrorModel:
         arith = np.where(np.isnan(arith), math.inf, arith)
         res = post_wide + self.post_round[None, :] + fuse + inf32
         res = np.where(np.isnan(res), math.inf, res)
+        value_ub = self.value_upper(lower, upper)
+        if value_ub is not None:  # both are sound upper bounds: keep the smaller
+            res = np.minimum(res, value_ub)
         if first is not None and self.refine_above is not None:
             refine = np.any(res > self.refine_above, axis=1)
             if refine.any():
                 inf32 = self._plain(lower, upper, refine)[0]
                 res = post_wide + self.post_round[None, :] + fuse + inf32
                 res = np.where(np.isnan(res), math.inf, res)
+                if value_ub is not None:
+                    res = np.minimum(res, value_ub)
         return res, inf32, arith
+
+    def value_upper(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray | None:
+        """(B, R) upper bounds on the action-only residual rows from the range of the plan the covered
+        model computes on the boxes (`fperror_range`; +inf in the other rows), or None when no row is
+        action-only or the policy has a step without a value rule."""
+        if not self.value_rows:
+            return None
+        bounds = policy_value_bounds(self.policy_steps, lower, upper, float32=self.semantics == "float32")
+        if bounds is None:
+            return None
+        return residual_value_upper(self.value_rows, bounds[0], bounds[1], self.net.out_dim)
