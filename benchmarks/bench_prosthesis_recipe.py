@@ -18,7 +18,6 @@ and the same share over all tuning windows and the repair set. Writes
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -36,14 +35,12 @@ from sarpdsl.casestudies.prosthesis.pipeline import constraint_safe, witness_sea
 from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_FIRST_SETTINGS, SPEED_WARPS, CaseSettings
 from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_THIRD_SETTINGS as THIRD
 from sarpdsl.language.spec import load_spec
-from sarpdsl.networks.models import atomic_write_bytes
 from sarpdsl.repairing.guard_layer import action_guard
-from sarpdsl.reports.provenance import provenance
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_prosthesis_tuning import _digest, merged_runs, tuning_parser  # noqa: E402  (the sibling script's helpers)
+from bench_prosthesis_tuning import _digest, merged_runs, tuning_parser, write_runs  # noqa: E402  (the sibling script's helpers)
 
 OUT = ROOT / "benchmarks" / "results" / "bench_prosthesis_recipe.json"
 
@@ -263,12 +260,9 @@ def main() -> int:
                       f"(orig {row['tune']['signals']['original']['pct_windows_plan_rate_gt_5']:.1f}%) "
                       f"pre-outside {dg.get('pre_layer_outside_guards_pct')} still-unsafe {dg.get('witnessed_still_unsafe')} "
                       f"train viol {row['repair']['violations_after']} wall {wall:.0f}s cpu {cpu:.0f}s", flush=True)
-                out = {"benchmark": "bench_prosthesis_recipe",
-                       "what": "guard-layer prosthesis recipes scored on the tuning part only (train + first half of "
-                               "validation), with a diagnosis of the witnessed windows that stay unsafe",
-                       "runs": runs, "provenance": provenance({"seeds": args.seeds, "cases": args.cases,
-                                                               "threads": args.threads})}
-                atomic_write_bytes(OUT, json.dumps(out, indent=1, default=str).encode())
+                write_runs(OUT, "bench_prosthesis_recipe",
+                           "guard-layer prosthesis recipes scored on the tuning part only (train + first half of "
+                           "validation), with a diagnosis of the witnessed windows that stay unsafe", runs, args)
     return 0
 
 

@@ -15,7 +15,6 @@ neither prints nor writes those numbers. Writes ``benchmarks/results/bench_prost
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 from pathlib import Path
@@ -31,14 +30,12 @@ from sarpdsl.casestudies.prosthesis.data import split_holdout, split_tune_heldou
 from sarpdsl.casestudies.prosthesis.pipeline import _split_block, constraint_safe, witness_search
 from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_CASE_SETTINGS
 from sarpdsl.language.spec import load_spec
-from sarpdsl.networks.models import atomic_write_bytes
-from sarpdsl.reports.provenance import provenance
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_prosthesis_recipe import run_candidate  # noqa: E402  (the sibling script's helpers)
-from bench_prosthesis_tuning import _digest, merged_runs, tuning_parser  # noqa: E402
+from bench_prosthesis_tuning import _digest, merged_runs, tuning_parser, write_runs  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "bench_prosthesis_tune_repair.json"
 Q1_FRAC = 0.5  # of the tuning half: rows 0..224 of the validation walk
@@ -90,12 +87,9 @@ def main() -> int:
                       f"rate>5 {g['pct_windows_plan_rate_gt_5']:.1f}% (orig {o['pct_windows_plan_rate_gt_5']:.1f}%) "
                       f"repair set {res['repair']['n_base_repair_states']} wall {cost['wall_s']:.0f}s "
                       f"cpu {cost['cpu_s']:.0f}s", flush=True)
-                out = {"benchmark": "bench_prosthesis_tune_repair",
-                       "what": "default recipe with / without validation rows 0..224 in the repair set, scored on "
-                               "the tuning windows starting at row 225 or later (tuning data only)",
-                       "runs": runs, "provenance": provenance({"seeds": args.seeds, "cases": args.cases,
-                                                               "threads": args.threads})}
-                atomic_write_bytes(OUT, json.dumps(out, indent=1, default=str).encode())
+                write_runs(OUT, "bench_prosthesis_tune_repair",
+                           "default recipe with / without validation rows 0..224 in the repair set, scored on the "
+                           "tuning windows starting at row 225 or later (tuning data only)", runs, args)
     return 0
 
 

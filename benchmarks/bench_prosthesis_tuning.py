@@ -96,6 +96,13 @@ def merged_runs(out: Path, row: dict[str, Any]) -> list[dict[str, Any]]:
     return [r for r in runs if (r["seed"], r["case"], r["config"]) != key] + [row]
 
 
+def write_runs(out: Path, benchmark: str, what: str, runs: list[dict[str, Any]], args: argparse.Namespace) -> None:
+    """Write a recipe script's runs and provenance to ``out`` (atomically; after every run)."""
+    body = {"benchmark": benchmark, "what": what, "runs": runs,
+            "provenance": provenance({"seeds": args.seeds, "cases": args.cases, "threads": args.threads})}
+    atomic_write_bytes(out, json.dumps(body, indent=1, default=str).encode())
+
+
 def main() -> int:
     args = tuning_parser(__doc__).parse_args()
     torch.set_num_threads(args.threads)
@@ -122,11 +129,9 @@ def main() -> int:
                       f"inside guards {g['pct_windows_inside_guards']:.1f}% rate>5 {g['pct_windows_plan_rate_gt_5']:.1f}% "
                       f"(orig {row['tune']['signals']['original']['pct_windows_plan_rate_gt_5']:.1f}%) "
                       f"wall {row['wall_s']:.0f}s cpu {row['cpu_s']:.0f}s", flush=True)
-                out = {"benchmark": "bench_prosthesis_tuning",
-                       "what": "guarded prosthesis recipes scored on the tuning part only (train + first half of validation)",
-                       "runs": runs, "provenance": provenance({"seeds": args.seeds, "cases": args.cases,
-                                                               "threads": args.threads})}
-                atomic_write_bytes(OUT, json.dumps(out, indent=1, default=str).encode())
+                write_runs(OUT, "bench_prosthesis_tuning",
+                           "guarded prosthesis recipes scored on the tuning part only (train + first half of validation)",
+                           runs, args)
     return 0
 
 
