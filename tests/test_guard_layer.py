@@ -251,7 +251,8 @@ def test_cli_repair_guard_layer(tmp_path, capsys) -> None:
     repaired = load_model(tmp_path / "o2" / "policy.sarpmodel")
     assert bool(action_guard(as_spec(SPEC)).inside(repaired(torch.from_numpy(states)).detach()).all())
     for flags, needs in ((["--guard-margin"], "--guard-layer"), (["--pre-guard-weight", "1"], "--guard-layer"),
-                         (["--rate-excess-floor", "1"], "--rate-excess-weight")):
+                         (["--rate-excess-floor", "1"], "--rate-excess-weight"),
+                         (["--rate-excess-target"], "--rate-excess-weight")):
         assert main([*args, "--out", str(tmp_path / "o3"), *flags]) == 2
         assert needs in capsys.readouterr().err
     assert main([*args, "--out", str(tmp_path / "o4"), "--guard-layer", "--pre-guard-weight", "-1"]) == 2
@@ -262,6 +263,15 @@ def test_cli_repair_guard_layer(tmp_path, capsys) -> None:
     main([*args, "--out", str(tmp_path / "o6"), "--rate-excess-weight", "0.2", "--rate-excess-floor", "0.1"])
     config = json.loads((tmp_path / "o6" / "repair.json").read_text())["result"]["config"]
     assert config["rate_excess"] == {"weight": 0.2, "floor": 0.1}, config
+    targets = np.full((states.shape[0], 5), np.nan, dtype=np.float32)
+    targets[:8] = 0.5
+    np.save(tmp_path / "t.npy", targets)
+    main([*args, "--out", str(tmp_path / "o7"), "--rate-excess-weight", "0.2", "--rate-excess-target",
+          "--targets", str(tmp_path / "t.npy")])
+    config = json.loads((tmp_path / "o7" / "repair.json").read_text())["result"]["config"]
+    assert config["rate_excess"] == {"weight": 0.2, "floor": 0.0, "reference": "target"}, config
+    assert main([*args, "--out", str(tmp_path / "o8"), "--rate-excess-weight", "0.2", "--rate-excess-target"]) == 2
+    assert "rate_excess_target=True needs" in capsys.readouterr().err
 
 
 def test_pre_guard_weight_pulls_the_plan_before_the_layer_inside() -> None:

@@ -76,6 +76,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="penalise (scaled by mu) every step of the plan beyond max(|original step|, --rate-excess-floor)")
     p.add_argument("--rate-excess-floor", type=float, default=None, metavar="FLOAT",
                    help="with --rate-excess-weight: steps up to FLOAT (the action's unit) are never penalised")
+    p.add_argument("--rate-excess-target", action="store_true",
+                   help="with --rate-excess-weight and --targets: at states with a target, the allowance reads the "
+                        "target plan's steps instead of the original's")
     lp = p.add_argument_group("repair-certify loop")
     lp.add_argument("--until-certified", action="store_true",
                     help="repair, certify, add the counterexamples, repeat (see --rounds, --certify-time)")
@@ -166,14 +169,18 @@ def run(args: argparse.Namespace) -> int:
 
         flag = next(f for f, v in guard_only.items() if v is not None)
         raise RepairError(f"{flag} needs --guard-layer")
-    if args.rate_excess_floor is not None and args.rate_excess_weight is None:
-        from sarpdsl.errors import RepairError
+    for flag, given in (("--rate-excess-floor", args.rate_excess_floor is not None),
+                        ("--rate-excess-target", args.rate_excess_target)):
+        if given and args.rate_excess_weight is None:
+            from sarpdsl.errors import RepairError
 
-        raise RepairError("--rate-excess-floor needs --rate-excess-weight")
+            raise RepairError(f"{flag} needs --rate-excess-weight")
     if args.rate_excess_weight is not None:
         per_constraint["rate_excess_weight"] = args.rate_excess_weight
         if args.rate_excess_floor is not None:
             per_constraint["rate_excess_floor"] = args.rate_excess_floor
+        if args.rate_excess_target:
+            per_constraint["rate_excess_target"] = True
     loop = None
     if args.until_certified:
         loop = _run_loop(args, spec, policy, predictor, repair_data, out, options, per_constraint)
