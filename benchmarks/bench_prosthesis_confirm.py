@@ -20,8 +20,6 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import torch
-
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.networks.models import atomic_write_bytes
 from sarpdsl.reports.provenance import provenance
@@ -30,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_prosthesis_recipe import _candidates, run_candidate  # noqa: E402  (the sibling scripts' candidates and helpers)
-from bench_prosthesis_tuning import _digest, merged_runs, tuning_parser  # noqa: E402
+from bench_prosthesis_tuning import _digest, merged_runs, seed_case_models, tuning_parser  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "bench_prosthesis_confirm.json"
 
@@ -39,35 +37,32 @@ def main() -> int:
     ap = tuning_parser(__doc__)
     ap.set_defaults(seeds=[3, 4], cases=["pressure_full"])
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
     tw, vw = P.load_walk("train"), P.load_walk("validation")
-    for seed in args.seeds:
-        for case in args.cases:
-            policy, predictor, _ = P.train_models(P.CASE_OBSERVATION[case], seed, cache_dir=args.cache)
-            cands = _candidates(case)
-            for name in args.configs or ["sw45_gm"]:
-                if name not in cands:
-                    raise SystemExit(f"unknown candidate {name!r}; expected one of {', '.join(cands)}")
-                st = cands[name]
-                _, res, cost = run_candidate(case, policy, predictor, seed, st, tw, vw)
-                row = {"seed": seed, "case": case, "config": name, "settings": st.to_json(),
-                       "tune": _digest(res["tune"]), "heldout": _digest(res["heldout"]),
-                       "repair": {k: res["repair"][k] for k in ("safe_on_repair_set", "outer_iterations",
-                                                               "violations_before", "violations_after")}} | cost
-                wall, cpu = cost["wall_s"], cost["cpu_s"]
-                runs = merged_runs(OUT, row)
-                h, t = row["heldout"], row["tune"]
-                print(f"seed {seed} {case:16s} {name:16s} held-out E {h['E']:.1f} E_w {h['E_witnessed']} "
-                      f"E_layer_w {h.get('E_layer_witnessed')} newly unsafe {h['table']['newly_unsafe']} "
-                      f"rate>5 {h['signals']['repaired']['pct_windows_plan_rate_gt_5']:.1f}% | tune E_w "
-                      f"{t['E_witnessed']} newly unsafe {t['table']['newly_unsafe']} wall {wall:.0f}s cpu {cpu:.0f}s",
-                      flush=True)
-                out = {"benchmark": "bench_prosthesis_confirm",
-                       "what": "recipe candidates on seeds no guarded recipe was chosen on, tuning and held-out "
-                               "halves of validation (a check after the choice, not a selection)",
-                       "runs": runs, "provenance": provenance({"seeds": args.seeds, "cases": args.cases,
-                                                               "configs": args.configs, "threads": args.threads})}
-                atomic_write_bytes(OUT, json.dumps(out, indent=1, default=str).encode())
+    for seed, case, policy, predictor in seed_case_models(args):
+        cands = _candidates(case)
+        for name in args.configs or ["sw45_gm"]:
+            if name not in cands:
+                raise SystemExit(f"unknown candidate {name!r}; expected one of {', '.join(cands)}")
+            st = cands[name]
+            _, res, cost = run_candidate(case, policy, predictor, seed, st, tw, vw)
+            row = {"seed": seed, "case": case, "config": name, "settings": st.to_json(),
+                   "tune": _digest(res["tune"]), "heldout": _digest(res["heldout"]),
+                   "repair": {k: res["repair"][k] for k in ("safe_on_repair_set", "outer_iterations",
+                                                           "violations_before", "violations_after")}} | cost
+            wall, cpu = cost["wall_s"], cost["cpu_s"]
+            runs = merged_runs(OUT, row)
+            h, t = row["heldout"], row["tune"]
+            print(f"seed {seed} {case:16s} {name:16s} held-out E {h['E']:.1f} E_w {h['E_witnessed']} "
+                  f"E_layer_w {h.get('E_layer_witnessed')} newly unsafe {h['table']['newly_unsafe']} "
+                  f"rate>5 {h['signals']['repaired']['pct_windows_plan_rate_gt_5']:.1f}% | tune E_w "
+                  f"{t['E_witnessed']} newly unsafe {t['table']['newly_unsafe']} wall {wall:.0f}s cpu {cpu:.0f}s",
+                  flush=True)
+            out = {"benchmark": "bench_prosthesis_confirm",
+                   "what": "recipe candidates on seeds no guarded recipe was chosen on, tuning and held-out "
+                           "halves of validation (a check after the choice, not a selection)",
+                   "runs": runs, "provenance": provenance({"seeds": args.seeds, "cases": args.cases,
+                                                           "configs": args.configs, "threads": args.threads})}
+            atomic_write_bytes(OUT, json.dumps(out, indent=1, default=str).encode())
     return 0
 
 

@@ -40,7 +40,7 @@ from sarpdsl.repairing.guard_layer import action_guard
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_prosthesis_tuning import _digest, merged_runs, tuning_parser, write_runs  # noqa: E402  (the sibling script's helpers)
+from bench_prosthesis_tuning import _digest, merged_runs, seed_case_models, tuning_parser, write_runs  # noqa: E402  (the sibling script's helpers)
 
 OUT = ROOT / "benchmarks" / "results" / "bench_prosthesis_recipe.json"
 
@@ -233,36 +233,32 @@ def main() -> int:
     ap = tuning_parser(__doc__)
     ap.add_argument("--no-diagnose", action="store_true")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
     tw, vw = P.load_walk("train"), P.load_walk("validation")
-    for seed in args.seeds:
-        for case in args.cases:
-            obs = P.CASE_OBSERVATION[case]
-            policy, predictor, _ = P.train_models(obs, seed, cache_dir=args.cache)
-            cands = _candidates(case)
-            for name in args.configs or list(cands):
-                st = cands[name]
-                repaired, res, cost = run_candidate(case, policy, predictor, seed, st, tw, vw)
-                row = {"seed": seed, "case": case, "config": name, "settings": st.to_json(),
-                       "train": _digest(res["train"]), "tune": _digest(res["tune"]),
-                       "repair": {k: res["repair"][k] for k in ("safe_on_repair_set", "stop_reason", "outer_iterations",
-                                                               "violations_before", "violations_after", "per_constraint")},
-                       "repair_history_last": res["repair"]["history"][-1] if res["repair"]["history"] else None} | cost
-                wall, cpu = cost["wall_s"], cost["cpu_s"]
-                if not args.no_diagnose:
-                    row["diagnosis"] = _diagnose(case, st, policy, predictor, repaired, seed)
-                runs = merged_runs(OUT, row)
-                t, g = row["tune"], row["tune"]["signals"]["repaired"]
-                dg = row.get("diagnosis", {}).get("tune", {})
-                print(f"seed {seed} {case:16s} {name:28s} tune E {t['E']:.1f} E_w {t['E_witnessed']} "
-                      f"wit {t['witnessed_pct']} inside {g['pct_windows_inside_guards']:.1f}% "
-                      f"rate>5 {g['pct_windows_plan_rate_gt_5']:.1f}% "
-                      f"(orig {row['tune']['signals']['original']['pct_windows_plan_rate_gt_5']:.1f}%) "
-                      f"pre-outside {dg.get('pre_layer_outside_guards_pct')} still-unsafe {dg.get('witnessed_still_unsafe')} "
-                      f"train viol {row['repair']['violations_after']} wall {wall:.0f}s cpu {cpu:.0f}s", flush=True)
-                write_runs(OUT, "bench_prosthesis_recipe",
-                           "guard-layer prosthesis recipes scored on the tuning part only (train + first half of "
-                           "validation), with a diagnosis of the witnessed windows that stay unsafe", runs, args)
+    for seed, case, policy, predictor in seed_case_models(args):
+        cands = _candidates(case)
+        for name in args.configs or list(cands):
+            st = cands[name]
+            repaired, res, cost = run_candidate(case, policy, predictor, seed, st, tw, vw)
+            row = {"seed": seed, "case": case, "config": name, "settings": st.to_json(),
+                   "train": _digest(res["train"]), "tune": _digest(res["tune"]),
+                   "repair": {k: res["repair"][k] for k in ("safe_on_repair_set", "stop_reason", "outer_iterations",
+                                                           "violations_before", "violations_after", "per_constraint")},
+                   "repair_history_last": res["repair"]["history"][-1] if res["repair"]["history"] else None} | cost
+            wall, cpu = cost["wall_s"], cost["cpu_s"]
+            if not args.no_diagnose:
+                row["diagnosis"] = _diagnose(case, st, policy, predictor, repaired, seed)
+            runs = merged_runs(OUT, row)
+            t, g = row["tune"], row["tune"]["signals"]["repaired"]
+            dg = row.get("diagnosis", {}).get("tune", {})
+            print(f"seed {seed} {case:16s} {name:28s} tune E {t['E']:.1f} E_w {t['E_witnessed']} "
+                  f"wit {t['witnessed_pct']} inside {g['pct_windows_inside_guards']:.1f}% "
+                  f"rate>5 {g['pct_windows_plan_rate_gt_5']:.1f}% "
+                  f"(orig {row['tune']['signals']['original']['pct_windows_plan_rate_gt_5']:.1f}%) "
+                  f"pre-outside {dg.get('pre_layer_outside_guards_pct')} still-unsafe {dg.get('witnessed_still_unsafe')} "
+                  f"train viol {row['repair']['violations_after']} wall {wall:.0f}s cpu {cpu:.0f}s", flush=True)
+            write_runs(OUT, "bench_prosthesis_recipe",
+                       "guard-layer prosthesis recipes scored on the tuning part only (train + first half of "
+                       "validation), with a diagnosis of the witnessed windows that stay unsafe", runs, args)
     return 0
 
 

@@ -18,6 +18,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -96,6 +97,16 @@ def merged_runs(out: Path, row: dict[str, Any]) -> list[dict[str, Any]]:
     return [r for r in runs if (r["seed"], r["case"], r["config"]) != key] + [row]
 
 
+def seed_case_models(args: argparse.Namespace) -> Iterator[tuple[int, str, torch.nn.Sequential, torch.nn.Module]]:
+    """Set torch's threads, then (seed, case, policy, predictor) for every seed and case of ``args``
+    (the trained models come from the cache when there)."""
+    torch.set_num_threads(args.threads)
+    for seed in args.seeds:
+        for case in args.cases:
+            policy, predictor, _ = P.train_models(P.CASE_OBSERVATION[case], seed, cache_dir=args.cache)
+            yield seed, case, policy, predictor
+
+
 def write_runs(out: Path, benchmark: str, what: str, runs: list[dict[str, Any]], args: argparse.Namespace) -> None:
     """Write a recipe script's runs and provenance to ``out`` (atomically; after every run)."""
     body = {"benchmark": benchmark, "what": what, "runs": runs,
@@ -105,33 +116,29 @@ def write_runs(out: Path, benchmark: str, what: str, runs: list[dict[str, Any]],
 
 def main() -> int:
     args = tuning_parser(__doc__).parse_args()
-    torch.set_num_threads(args.threads)
     tw, vw = P.load_walk("train"), P.load_walk("validation")
-    for seed in args.seeds:
-        for case in args.cases:
-            obs = P.CASE_OBSERVATION[case]
-            policy, predictor, _ = P.train_models(obs, seed, cache_dir=args.cache)
-            for name, st in _candidates(case).items():
-                if args.configs and name not in args.configs:
-                    continue
-                t0, c0, load0 = time.perf_counter(), time.process_time(), os.getloadavg()
-                _, res, _ = P.run_case(case, policy, predictor, seed=seed, variant="guarded", settings=st, train_walk=tw,
-                                       validation_walk=vw, do_certify=False, do_replay=False, do_loop=False)
-                row = {"seed": seed, "case": case, "config": name, "settings": st.to_json(),
-                       "train": _digest(res["train"]), "tune": _digest(res["tune"]),
-                       "repair": {k: res["repair"][k] for k in ("safe_on_repair_set", "stop_reason", "outer_iterations",
-                                                               "violations_after", "per_constraint")},
-                       "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
-                       "load_before": list(load0), "load_after": list(os.getloadavg())}
-                runs = merged_runs(OUT, row)
-                t, g = row["tune"], row["tune"]["signals"]["repaired"]
-                print(f"seed {seed} {case:16s} {name:16s} tune E {t['E']:.1f} E_w {t['E_witnessed']} wit {t['witnessed_pct']} "
-                      f"inside guards {g['pct_windows_inside_guards']:.1f}% rate>5 {g['pct_windows_plan_rate_gt_5']:.1f}% "
-                      f"(orig {row['tune']['signals']['original']['pct_windows_plan_rate_gt_5']:.1f}%) "
-                      f"wall {row['wall_s']:.0f}s cpu {row['cpu_s']:.0f}s", flush=True)
-                write_runs(OUT, "bench_prosthesis_tuning",
-                           "guarded prosthesis recipes scored on the tuning part only (train + first half of validation)",
-                           runs, args)
+    for seed, case, policy, predictor in seed_case_models(args):
+        for name, st in _candidates(case).items():
+            if args.configs and name not in args.configs:
+                continue
+            t0, c0, load0 = time.perf_counter(), time.process_time(), os.getloadavg()
+            _, res, _ = P.run_case(case, policy, predictor, seed=seed, variant="guarded", settings=st, train_walk=tw,
+                                   validation_walk=vw, do_certify=False, do_replay=False, do_loop=False)
+            row = {"seed": seed, "case": case, "config": name, "settings": st.to_json(),
+                   "train": _digest(res["train"]), "tune": _digest(res["tune"]),
+                   "repair": {k: res["repair"][k] for k in ("safe_on_repair_set", "stop_reason", "outer_iterations",
+                                                           "violations_after", "per_constraint")},
+                   "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+                   "load_before": list(load0), "load_after": list(os.getloadavg())}
+            runs = merged_runs(OUT, row)
+            t, g = row["tune"], row["tune"]["signals"]["repaired"]
+            print(f"seed {seed} {case:16s} {name:16s} tune E {t['E']:.1f} E_w {t['E_witnessed']} wit {t['witnessed_pct']} "
+                  f"inside guards {g['pct_windows_inside_guards']:.1f}% rate>5 {g['pct_windows_plan_rate_gt_5']:.1f}% "
+                  f"(orig {row['tune']['signals']['original']['pct_windows_plan_rate_gt_5']:.1f}%) "
+                  f"wall {row['wall_s']:.0f}s cpu {row['cpu_s']:.0f}s", flush=True)
+            write_runs(OUT, "bench_prosthesis_tuning",
+                       "guarded prosthesis recipes scored on the tuning part only (train + first half of validation)",
+                       runs, args)
     return 0
 
 
