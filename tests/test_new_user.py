@@ -364,6 +364,11 @@ print("before")
 res = milp_max_rows(net, np.arange(1), lo, hi, [(p[0][0], p[1][0]) for p in pre], time_limit=10.0)
 print("after")
 assert res.exact
+import os
+from sarpdsl.stdout import stdout_to_stderr
+with stdout_to_stderr():
+    os.write(1, b"fd1 banner\\n")  # what a C++ solver does past sys.stdout
+print("end")
 """
 
 
@@ -373,8 +378,10 @@ def test_highs_banner_does_not_reach_stdout() -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout == "before\nafter\n"
-    assert "HiGHS" in proc.stderr  # the banner went to stderr (so this test can fail)
+    assert proc.stdout == "before\nafter\nend\n"  # nothing HiGHS wrote reached stdout
+    # highspy <= 1.16.0 printed its banner to fd 1 (it then showed up here, on stderr); 1.16.1 with
+    # cvxpy 1.9.4 prints none. So a raw write to fd 1 checks the redirect itself (and lets this fail).
+    assert "fd1 banner" in proc.stderr, proc.stderr
 
 
 # ----------------------------------------------------------------------------- real processes
