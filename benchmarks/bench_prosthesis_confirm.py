@@ -37,6 +37,8 @@ def main() -> int:
     ap = tuning_parser(__doc__)
     ap.set_defaults(seeds=[3, 4], cases=["pressure_full"])
     args = ap.parse_args()
+    if any(not c.startswith("pressure") for c in args.cases):  # the recipe candidates vary the pressure cases
+        ap.error(f"the recipe candidates are for the pressure cases only, got --cases {' '.join(args.cases)}")
     tw, vw = P.load_walk("train"), P.load_walk("validation")
     for seed, case, policy, predictor in seed_case_models(args):
         cands = _candidates(case)
