@@ -119,9 +119,10 @@ from sarpdsl.certification.fperror_interval import (
     _run_steps,
     _Step,
     gamma,
+    residual_columns,
     residual_error,
 )
-from sarpdsl.certification.fperror_range import action_affine_residuals, policy_value_bounds, residual_value_upper
+from sarpdsl.certification.fperror_range import ValueBounds, action_affine_residuals, residual_value_upper
 from sarpdsl.certification.fperror_symbolic import (
     SYM_CHUNK,
     SYM_MAX_COLUMNS,
@@ -216,13 +217,14 @@ def float32_joint_forward(layout: Layout, policy: nn.Module, predictor: nn.Modul
 # ---- the error model ------------------------------------------------------------------------
 
 
-def _action_affine_rows(layout: Layout, constraints: tuple[Constraint, ...],
-                        policy_steps: list[_Step]) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
+def _action_affine_rows(layout: Layout, constraints: tuple[Constraint, ...], policy_steps: list[_Step],
+                        affine_rows: list[tuple[int, np.ndarray, np.ndarray]]) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
     """Residuals that are an affine map of the action, u = c0 + G a, or |u| plus a constant:
     their error is at most |G δa|, and with a = W h + b the policy's last affine map,
     |G δa| <= |G| rnd + |G W| δh (rnd: that map's own rounding; δh: its input's error). This is
     tighter than |G| (|W| δh + rnd) when G's rows cancel W's rows, e.g. a difference of actions
     that both sum the same inputs (a guard layer's running sums).
+    ``affine_rows``: `fperror_range.action_affine_residuals` of the same constraints (the plain affine ones).
     -> [(first residual column, |G|.T (Da, K), |G W|.T (n, K))]."""
     if not policy_steps or policy_steps[-1].affine is None:
         return []
@@ -230,19 +232,16 @@ def _action_affine_rows(layout: Layout, constraints: tuple[Constraint, ...],
     if w.shape[0] != layout.action.size:
         return []
     out: list[tuple[int, torch.Tensor, torch.Tensor]] = []
-    col = 0
-    for c in constraints:
-        k = int(np.prod(c.residual.shape)) if c.residual.shape else 1
-        inner = affine_in_action(c.residual, layout)
-        if inner is None and isinstance(c.quantity, Abs):
+    fitted = {col: gm for col, _, gm in affine_rows}
+    for (col, k), c in zip(residual_columns(constraints), constraints):
+        gm = fitted.get(col)
+        if gm is None and isinstance(c.quantity, Abs):
             arg = affine_in_action(c.quantity.arg, layout)
             if arg is not None and arg[0].shape[0] == k and _is_abs_plus_const(c, arg, layout):
-                inner = arg
-        if inner is not None and inner[1].shape[0] == k:
-            gm = inner[1]
+                gm = arg[1]
+        if gm is not None and gm.shape[0] == k:
             out.append((col, torch.from_numpy(np.ascontiguousarray(np.abs(gm).T)),
                         torch.from_numpy(np.ascontiguousarray(np.abs(gm @ w).T))))
-        col += k
     return out
 
 
@@ -291,10 +290,13 @@ class ErrorModel:
         self.crown_factor = 8.0 * 2.0 ** len(net.layers)
         post = net.post_kind != POST_NONE
         self.post_round = np.where(post, 8.0 * U64 * (np.abs(net.post_scale) + np.abs(net.post_offset)), 0.0)
-        self.action_affine = _action_affine_rows(layout, self.constraints, self.policy_steps)
+        affine_rows = action_affine_residuals(layout, self.constraints)
+        self.action_affine = _action_affine_rows(layout, self.constraints, self.policy_steps, affine_rows)
         # residuals affine in the action alone also get a bound from the computed plan's own range
         # (`fperror_range`): a guard layer's box clip bounds it whatever the error budget says
-        self.value_rows = action_affine_residuals(layout, self.constraints) if VALUE_BOUNDS else []
+        self.value_rows = affine_rows if VALUE_BOUNDS else []
+        self.value_bounds = (ValueBounds.of(self.policy_steps, float32=semantics == "float32")
+                             if self.value_rows else None)
         self.symbolic = SYMBOLIC and semantics == "float32"
         self.refine_above = refine_above
         self._cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
@@ -509,28 +511,28 @@ class ErrorModel:
         with np.errstate(invalid="ignore"):  # inf - inf where a bound is infinite: no finite term to report
             arith = (post_wide - post_plain) + self.post_round[None, :] + fuse
         arith = np.where(np.isnan(arith), math.inf, arith)
-        res = post_wide + self.post_round[None, :] + fuse + inf32
-        res = np.where(np.isnan(res), math.inf, res)
         value_ub = self.value_upper(lower, upper)
-        if value_ub is not None:  # both are sound upper bounds: keep the smaller
-            res = np.minimum(res, value_ub)
+
+        def total(inf32_: np.ndarray) -> np.ndarray:
+            out = post_wide + self.post_round[None, :] + fuse + inf32_
+            out = np.where(np.isnan(out), math.inf, out)
+            return out if value_ub is None else np.minimum(out, value_ub)  # both sound: keep the smaller
+
+        res = total(inf32)
         if first is not None and self.refine_above is not None:
             refine = np.any(res > self.refine_above, axis=1)
             if refine.any():
                 inf32 = self._plain(lower, upper, refine)[0]
-                res = post_wide + self.post_round[None, :] + fuse + inf32
-                res = np.where(np.isnan(res), math.inf, res)
-                if value_ub is not None:
-                    res = np.minimum(res, value_ub)
+                res = total(inf32)
         return res, inf32, arith
 
     def value_upper(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray | None:
         """(B, R) upper bounds on the action-only residual rows from the range of the plan the covered
         model computes on the boxes (`fperror_range`; +inf in the other rows), or None when no row is
         action-only or the policy has a step without a value rule."""
-        if not self.value_rows:
+        if self.value_bounds is None:
             return None
-        bounds = policy_value_bounds(self.policy_steps, lower, upper, float32=self.semantics == "float32")
+        bounds = self.value_bounds(lower, upper)
         if bounds is None:
             return None
         return residual_value_upper(self.value_rows, bounds[0], bounds[1], self.net.out_dim)

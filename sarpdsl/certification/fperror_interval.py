@@ -8,6 +8,7 @@ map, and the error of the spec's residual expression. Shapes: intervals are (B, 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,7 +17,7 @@ from torch import nn
 
 from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, ACT_SIGMOID, ACT_TANH
 from sarpdsl.errors import CertificationError
-from sarpdsl.ir import Abs, Const, Expr, Gather, Linear, Reduce
+from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Linear, Reduce
 
 U32 = 2.0**-24
 U64 = 2.0**-53
@@ -195,6 +196,17 @@ def _run_steps(steps: list[_Step], lo: np.ndarray, hi: np.ndarray, chans: list[_
 
 
 # ---- error through the residual expression ----------------------------------------------------
+
+
+def residual_columns(constraints: Sequence[Constraint]) -> list[tuple[int, int]]:
+    """(first column, number of rows) of each constraint's residual in the stacked residual vector."""
+    out: list[tuple[int, int]] = []
+    col = 0
+    for c in constraints:
+        k = int(np.prod(c.residual.shape)) if c.residual.shape else 1
+        out.append((col, k))
+        col += k
+    return out
 
 
 def _bcast(v: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
