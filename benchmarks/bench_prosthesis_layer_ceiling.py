@@ -41,9 +41,10 @@ def main() -> int:
     ap = tuning_parser(__doc__)
     ap.set_defaults(seeds=[0, 1], cases=["pressure_full"])
     args = ap.parse_args()
+    vw = P.load_walk("validation")
     for seed, case, policy, predictor in seed_case_models(args):
         spec = load_spec(str(P.spec_path(case, "guarded")))
-        tune, _ = P.split_tune_heldout(P.window_walk(P.load_walk("validation"), P.CASE_OBSERVATION[case]))
+        tune, _ = P.split_tune_heldout(P.window_walk(vw, P.CASE_OBSERVATION[case]))
         unsafe = ~constraint_safe(spec, policy, predictor, tune.states)["all"]
         t0, c0 = time.perf_counter(), time.process_time()
         counts: dict[str, Any] = {}

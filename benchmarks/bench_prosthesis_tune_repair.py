@@ -45,9 +45,9 @@ def candidates(case: str) -> dict[str, P.CaseSettings]:
     return {"base": base, "tune_q1": dataclasses.replace(base, tune_repair_frac=Q1_FRAC)}
 
 
-def q2_windows(case: str) -> Any:
+def q2_windows(case: str, validation_walk: Any) -> Any:
     """The tuning windows that start in the tuning half's second half (rows 225..449)."""
-    va = window_walk(P.load_walk("validation"), P.CASE_OBSERVATION[case])
+    va = window_walk(validation_walk, P.CASE_OBSERVATION[case])
     tune, _ = split_tune_heldout(va)
     _, q2 = split_holdout(tune, 1.0 - Q1_FRAC)
     return q2
@@ -60,7 +60,7 @@ def main() -> int:
     for seed, case, policy, predictor in seed_case_models(args):
         spec = load_spec(str(P.spec_path(case, "guarded")))
         pspec = load_spec(str(P.spec_path(case, "paper")))
-        q2 = q2_windows(case)
+        q2 = q2_windows(case, vw)
         unsafe = ~constraint_safe(spec, policy, predictor, q2.states)["all"]
         wit = np.zeros(len(q2), dtype=bool)
         wit[unsafe], _, _ = witness_search(spec, predictor, q2.states[unsafe], q2.actions[unsafe], policy, seed, False)
