@@ -80,7 +80,7 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
         "pre_guard_rate_excess_eps18": dataclasses.replace(
             with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
             augment_eps_scale=1.5 * base.augment_eps_scale),
-    } | _fourth_pass(case) | _fifth_pass(case) | _sixth_pass(case)
+    } | _fourth_pass(case) | _fifth_pass(case) | _sixth_pass(case) | _seventh_pass(case)
 
 
 def _fourth_pass(case: str) -> dict[str, CaseSettings]:
@@ -169,6 +169,18 @@ def _sixth_pass(case: str) -> dict[str, CaseSettings]:
     return {"sw45_ta": ta(1.0), "sw45_ta03": ta(0.3), "sw45_gm_warp_r0": r0}
 
 
+def _seventh_pass(case: str) -> dict[str, CaseSettings]:
+    """Issue 10, seventh pass (base: ``sw45_gm_warp_r0``, the sixth-pass default): the layer's step limit
+    becomes state-dependent, 5 deg unless the policy's allowance output raises it, up to the spec's 8 deg
+    (``guard_rate_floor`` 5, ankle_rate margin 0): the 5 deg layer's ceiling without an 8 deg layer's
+    jaggedness everywhere. ``sw45_ar_w`` also supervises the allowance from the targets
+    (``guard_rate_weight`` 1): raised where the target plan steps beyond 5 deg, else held at the floor."""
+    r0 = _sixth_pass(case)["sw45_gm_warp_r0"]
+    ar = dataclasses.replace(r0, repair=dict(r0.repair) | {
+        "margins": dict(r0.repair["margins"]) | {"ankle_rate": 0.0}, "guard_rate_floor": 5.0})
+    return {"sw45_ar": ar, "sw45_ar_w": dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 1.0})}
+
+
 def run_candidate(case: str, policy: torch.nn.Sequential, predictor: torch.nn.Module, seed: int, st: CaseSettings,
                   train_walk: Any, validation_walk: Any) -> tuple[torch.nn.Sequential, dict[str, Any], dict[str, Any]]:
     """One repair of ``case`` with recipe ``st`` (guarded variant; no loop, certification or replay):
@@ -196,7 +208,7 @@ def _diagnose(case: str, st: CaseSettings, policy: torch.nn.Sequential, predicto
     for name, w in (("tune", tune), ("train", tr)):
         s = torch.from_numpy(np.ascontiguousarray(w.states, dtype=np.float32))
         with torch.no_grad():
-            pre = head(s).numpy()
+            pre = head(s).numpy()[:, : spec.layout.action.size]  # without any step-allowance outputs
             post = repaired(s).numpy()
         outside = ~guard.inside(pre, spec=False)
         pre_rate = np.abs(np.diff(pre, axis=1)).max(axis=1)

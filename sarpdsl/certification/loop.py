@@ -193,7 +193,8 @@ def repair_until_certified(
         if repair_options.get("guard_layer"):
             from sarpdsl.repairing.guard_layer import DEFAULT_GUARD_SLACK, action_guard, guarded_copy
 
-            guard = action_guard(spec, float(repair_options.get("guard_slack", DEFAULT_GUARD_SLACK)))
+            guard = action_guard(spec, float(repair_options.get("guard_slack", DEFAULT_GUARD_SLACK)),
+                                 rate_floor=repair_options.get("guard_rate_floor"))
             last_policy = guarded_copy(policy, guard)
         else:
             last_policy = copy.deepcopy(policy)

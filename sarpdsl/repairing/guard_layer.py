@@ -26,6 +26,16 @@ non-consecutive entries, ...) stay with the repair penalty (`ActionGuard.not_cov
 
 ``slack``: every bound is moved inwards by ``slack · (1 + |bound|)`` so that float32 rounding
 (of order 1e-7 of the bounds' scale per layer) cannot push a guarded action out of the spec.
+
+**Adaptive step limit** (``rate_floor``): every rate-limited series s whose steps share one symmetric
+limit ``|a_{t+1} - a_t| <= R`` gets a state-dependent limit ``r_s = f + clip(h_s, 0, R - f)`` instead,
+between the floor f and R, read from one extra policy output h_s per series (the policy returns
+(N, Da + S); `add_rate_heads` appends those outputs with weight 0, so a policy starts at r_s just
+below f). The steps are clipped twice: ``c_t = clip(a_{t+1} - a_t, -R, R)``, then
+``d_t = c_t - relu(c_t - r_s) + relu(-c_t - r_s)``, one more ReLU layer whose pre-activations are
+differences of stage-two units, so again it rounds at the scale of the bounds. The spec's limit R
+still holds by construction for every input; how far above f a plan steps is the policy's choice
+(repair raises h only where the constraints need it), so "no step above f" is not guaranteed.
 """
 
 from __future__ import annotations
@@ -44,11 +54,12 @@ from sarpdsl.ir import Abs, Constraint, Layout, SpecIR
 from sarpdsl.ir.affine import affine_in_action as _affine_in_action
 from sarpdsl.ir.affine import reads as _reads
 
-__all__ = ["ActionGuard", "DEFAULT_GUARD_SLACK", "action_guard", "constraint_rows", "guard_layers", "with_guard", "guarded_copy",
-           "GUARD_LINEAR_LAYERS"]
+__all__ = ["ActionGuard", "DEFAULT_GUARD_SLACK", "action_guard", "add_rate_heads", "constraint_rows", "guard_layers",
+           "with_guard", "guarded_copy", "GUARD_LINEAR_LAYERS", "RATE_HEAD_LINEAR_LAYERS"]
 
 DEFAULT_GUARD_SLACK = 1e-3
 GUARD_LINEAR_LAYERS = (3, 5)  # Linear layers the guard appends: without / with a box bound
+RATE_HEAD_LINEAR_LAYERS = (4, 6)  # the same with an adaptive step limit (``rate_floor``)
 
 
 def constraint_rows(c: Constraint, layout: Layout) -> tuple[np.ndarray, np.ndarray] | None:
@@ -86,7 +97,10 @@ class ActionGuard:
     it guarantees; ``not_covered``: the action-only constraints it cannot enforce exactly (left to
     the repair penalty); ``slack``: the inward slack factor; ``spec_bounds``: (lower, upper,
     step_down, step_up) as the spec states them (before the slack and any margins); ``margins``:
-    the per-constraint margins the layer enforces inside the spec's bounds (None: none).
+    the per-constraint margins the layer enforces inside the spec's bounds (None: none);
+    ``rate_floor``: with an adaptive step limit, the floor f (moved inwards by the slack) of every
+    rate-limited series' limit, whose own limit R is then ``step_up[s, 0]`` (None: fixed limits);
+    ``rate_floor_spec``: f as given.
     """
 
     lower: np.ndarray
@@ -99,10 +113,29 @@ class ActionGuard:
     slack: float
     spec_bounds: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     margins: dict[str, float] | None = None
+    rate_floor: float | None = None
+    rate_floor_spec: float | None = None
 
     @property
     def size(self) -> int:
         return int(self.lower.shape[0])
+
+    @property
+    def rated_chains(self) -> np.ndarray:
+        """(S,) bool: which time series have a step limit."""
+        return np.array([bool(np.any(np.isfinite(self.step_down[s])) or np.any(np.isfinite(self.step_up[s])))
+                         for s in range(self.chains.shape[0])], dtype=bool)
+
+    @property
+    def n_heads(self) -> int:
+        """Extra policy outputs the layer reads (one step allowance per rate-limited series; 0 with fixed limits)."""
+        return 0 if self.rate_floor is None else int(self.rated_chains.sum())
+
+    def head_init(self) -> float:
+        """The allowance outputs' initial bias: just above 0, so that they carry a gradient, with every
+        limit ``f + head_init() < rate_floor_spec`` (a fresh policy steps no further than the floor)."""
+        assert self.rate_floor is not None and self.rate_floor_spec is not None
+        return 0.5 * (self.rate_floor_spec - self.rate_floor)
 
     @property
     def has_box(self) -> bool:
@@ -132,9 +165,14 @@ class ActionGuard:
             return [float(x) if math.isfinite(x) else None for x in np.asarray(v, dtype=np.float64).reshape(-1)]
 
         out_margins = {"margins": dict(self.margins)} if self.margins else {}  # only when set (checkpoint keys)
+        if self.rate_floor is not None:
+            out_margins["adaptive_rate"] = {"floor": float(self.rate_floor_spec or 0.0), "floor_in_layer": self.rate_floor,
+                                            "allowance_outputs": self.n_heads}
         return out_margins | {"constraints": list(self.names), "not_covered": list(self.not_covered), "slack": self.slack,
                 "lower": fin(self.lower), "upper": fin(self.upper), "step_down": fin(self.step_down),
-                "step_up": fin(self.step_up), "linear_layers_added": GUARD_LINEAR_LAYERS[int(self.has_box)]}
+                "step_up": fin(self.step_up),
+                "linear_layers_added": (GUARD_LINEAR_LAYERS if self.rate_floor is None else RATE_HEAD_LINEAR_LAYERS)[
+                    int(self.has_box)]}
 
 
 def _chains(layout: Layout) -> np.ndarray:
@@ -155,13 +193,15 @@ def _inward(v: np.ndarray, slack: float, sign: float) -> np.ndarray:
 
 
 def action_guard(spec: SpecIR, slack: float = DEFAULT_GUARD_SLACK, *, names: Any = None,
-                 margins: Any = None) -> ActionGuard:
+                 margins: Any = None, rate_floor: float | None = None) -> ActionGuard:
     """The `ActionGuard` of ``spec``'s exactly projectable action constraints (see the module docstring).
 
     ``names``: only these constraints (declaration or full names; default: every projectable one).
     ``margins``: {full constraint name: margin >= 0, in the constraint's unit}: the layer enforces
     that constraint with its residual ``<= -margin`` (e.g. ``|Δa| <= 8`` with margin 3: steps of at
     most 5) instead of at the spec's bound; ``spec_bounds`` stay the spec's.
+    ``rate_floor`` (> 0, in the action's unit): the adaptive step limit (module docstring) with this
+    floor; every rate-limited series needs one symmetric limit R > floor at all its steps.
     Raises `RepairError` if a named constraint is not projectable, or no constraint is.
     """
     if not (math.isfinite(slack) and 0.0 <= slack < 0.1):
@@ -255,10 +295,37 @@ def action_guard(spec: SpecIR, slack: float = DEFAULT_GUARD_SLACK, *, names: Any
                               "axis; the guard layer needs the same bounds at every step")
     lo_s, hi_s = _shrink(lower, upper, slack)
     dn_s, up_s = _shrink(-down, up, slack)  # steps: -down <= d <= up
+    floor_s = None
+    if rate_floor is not None:
+        floor_s = _rate_floor(float(rate_floor), slack, chains, -dn_s, up_s)
     return ActionGuard(lower=lo_s, upper=hi_s, chains=chains, step_down=-dn_s, step_up=up_s, names=tuple(covered),
                        not_covered=tuple(not_covered), slack=float(slack),
                        spec_bounds=(lowers[0], uppers[0], downs[0], ups[0]),
-                       margins={k: margin_of[k] for k in covered if k in margin_of})
+                       margins={k: margin_of[k] for k in covered if k in margin_of},
+                       rate_floor=floor_s, rate_floor_spec=None if rate_floor is None else float(rate_floor))
+
+
+def _rate_floor(floor: float, slack: float, chains: np.ndarray, down: np.ndarray, up: np.ndarray) -> float:
+    """The adaptive limit's floor moved inwards by the slack, after checking that every rate-limited
+    series has one symmetric limit above it (down / up (S, T-1) as the layer enforces them)."""
+    if not (math.isfinite(floor) and floor > 0):
+        raise RepairError(f"rate_floor must be finite and > 0, got {floor!r}")
+    if slack <= 0:  # the allowance outputs start inside the slack, just above their ReLU's kink
+        raise RepairError("rate_floor needs a guard slack > 0")
+    rated = [s for s in range(chains.shape[0]) if np.any(np.isfinite(down[s])) or np.any(np.isfinite(up[s]))]
+    if not rated:
+        raise RepairError("rate_floor needs a step limit on the action's time axis (|Δa| <= r); the spec has none")
+    for s in rated:
+        lim = np.concatenate([down[s], up[s]])
+        if not (np.all(np.isfinite(lim)) and np.ptp(lim) <= 1e-12 * (1.0 + abs(float(lim[0])))):
+            raise RepairError("rate_floor needs one symmetric step limit |Δa| <= r at every step of a series; "
+                              f"the layer's limits range over {float(lim.min()):g} .. {float(lim.max()):g}")
+    floor_s = float(_inward(np.array([floor]), slack, -1.0)[0])
+    top = float(up[rated[0]][0])
+    if not floor_s < top:
+        raise RepairError(f"rate_floor {floor:g} must be below the layer's step limit {top:g} (the spec's limit "
+                          "less its guard margin and the slack)")
+    return floor_s
 
 
 def _shrink(lo: np.ndarray, hi: np.ndarray, slack: float) -> tuple[np.ndarray, np.ndarray]:
@@ -345,14 +412,17 @@ def _linear(w: np.ndarray, b: np.ndarray, dtype: torch.dtype) -> nn.Linear:
 
 def guard_layers(guard: ActionGuard, dtype: torch.dtype = torch.float32) -> list[nn.Module]:
     """The guard as layers ``[Linear, ReLU, Linear, ReLU, Linear(, ReLU, Linear, ReLU, Linear)]``
-    mapping actions (N, Da) -> guarded actions (N, Da); parameters frozen (requires_grad False)."""
+    mapping actions (N, Da) -> guarded actions (N, Da); parameters frozen (requires_grad False).
+    With an adaptive step limit: (N, Da + S) (actions, then one allowance per rate-limited series)
+    -> (N, Da), one ReLU layer more."""
+    if guard.rate_floor is not None:
+        return _adaptive_layers(guard, dtype)
     da = guard.size
     eye = np.eye(da)
     stage_a = _Clips(da)
     value_of: dict[int, tuple[str, int]] = {}  # action index -> ("base", gadget) for non-step entries
     step_gadget: dict[tuple[int, int], int] = {}
-    rated_chain = np.array([bool(np.any(np.isfinite(guard.step_down[s_i])) or np.any(np.isfinite(guard.step_up[s_i])))
-                            for s_i in range(guard.chains.shape[0])], dtype=bool)
+    rated_chain = guard.rated_chains
     in_rated = {int(j): (s_i, t) for s_i, ch in enumerate(guard.chains) if rated_chain[s_i] for t, j in enumerate(ch)}
     for j in range(da):
         pos = in_rated.get(j)
@@ -379,18 +449,127 @@ def guard_layers(guard: ActionGuard, dtype: torch.dtype = torch.float32) -> list
             for tau in range(t):
                 pick[j, step_gadget[(s_i, tau)]] = 1.0
     w3, b3 = pick @ r, pick @ c  # b = w3 s2 + b3
-    layers: list[nn.Module] = [_linear(w1, b1, dtype), nn.ReLU(), _linear(w2, b2, dtype), nn.ReLU()]
+    return [_linear(w1, b1, dtype), nn.ReLU(), _linear(w2, b2, dtype), nn.ReLU(), *_final_box(guard, w3, b3, dtype)]
+
+
+def _final_box(guard: ActionGuard, w: np.ndarray, b: np.ndarray, dtype: torch.dtype) -> list[nn.Module]:
+    """The last stage: ``b = w s + b`` (Da,) read from the previous ReLU layer, then each entry's box
+    clip (folded into the first Linear); without a box bound just the read-out."""
     if not guard.has_box:
-        layers.append(_linear(w3, b3, dtype))
-        return layers
+        return [_linear(w, b, dtype)]
+    da = guard.size
+    eye = np.eye(da)
     stage_b = _Clips(da)
     for j in range(da):
         stage_b.add(eye[j], float(guard.lower[j]), float(guard.upper[j]))
     v1, e1, v2, e2, r2, c2 = stage_b.layers()
-    # fold b = w3 s2 + b3 into stage b's first layer
-    layers += [_linear(v1 @ w3, v1 @ b3 + e1, dtype), nn.ReLU(), _linear(v2, e2, dtype), nn.ReLU(),
-               _linear(r2, c2, dtype)]
-    return layers
+    return [_linear(v1 @ w, v1 @ b + e1, dtype), nn.ReLU(), _linear(v2, e2, dtype), nn.ReLU(), _linear(r2, c2, dtype)]
+
+
+def _adaptive_layers(guard: ActionGuard, dtype: torch.dtype) -> list[nn.Module]:
+    """`guard_layers` with the adaptive step limit: (N, Da + S) -> (N, Da)."""
+    assert guard.rate_floor is not None
+    da, f = guard.size, float(guard.rate_floor)
+    rated = [int(s_i) for s_i in np.flatnonzero(guard.rated_chains)]
+    n_in = da + len(rated)
+    eye = np.eye(n_in)
+    stage_a = _Clips(n_in)
+    in_rated = {int(j): (s_i, t) for s_i in rated for t, j in enumerate(guard.chains[s_i])}
+    value_of: dict[int, int] = {}  # chain heads and entries outside any rated series: their clip gadget
+    for j in range(da):
+        pos = in_rated.get(j)
+        if pos is None or pos[1] == 0:
+            value_of[j] = stage_a.add(eye[j], float(guard.lower[j]), float(guard.upper[j]))
+    step_of: dict[tuple[int, int], int] = {}
+    allow_of: dict[int, int] = {}
+    for h, s_i in enumerate(rated):
+        top = float(guard.step_up[s_i, 0])
+        ch = guard.chains[s_i]
+        for t in range(ch.size - 1):  # c_t = clip(step, -R, R)
+            step_of[(s_i, t)] = stage_a.add(eye[ch[t + 1]] - eye[ch[t]], -top, top)
+        allow_of[s_i] = stage_a.add(eye[da + h], 0.0, top - f)  # rho_s = clip(h_s, 0, R - f)
+    w1, b1, w2, b2, r, c = stage_a.layers()
+    # stage three reads the stage-two units u: value k = c[k] + r[k] . u. Its units carry each value
+    # through a ReLU (shifted by a bound it cannot cross) and form relu(+-c_t - r_s) for the variable clip.
+    rows: list[np.ndarray] = []
+    bias: list[float] = []
+    out: dict[int, tuple[float, dict[int, float]]] = {}  # gadget -> (constant, {stage-3 unit: coeff}) of its value
+
+    def unit(row: np.ndarray, b: float) -> int:
+        rows.append(row)
+        bias.append(b)
+        return len(rows) - 1
+
+    def carry(k: int, lo: float, hi: float) -> None:
+        if math.isfinite(lo):
+            out[k] = (lo, {unit(r[k], c[k] - lo): 1.0})
+        elif math.isfinite(hi):
+            out[k] = (hi, {unit(-r[k], hi - c[k]): -1.0})
+        else:
+            out[k] = (0.0, {unit(r[k], c[k]): 1.0, unit(-r[k], -c[k]): -1.0})
+
+    for j, k in value_of.items():
+        carry(k, float(guard.lower[j]), float(guard.upper[j]))
+    for (s_i, _t), k in step_of.items():
+        top, a = float(guard.step_up[s_i, 0]), allow_of[s_i]
+        coef = {unit(r[k], c[k] + top): 1.0}  # c_t = relu(c_t + R) - R
+        lim_r, lim_c = r[a], c[a] + f  # r_s = f + rho_s
+        coef[unit(r[k] - lim_r, c[k] - lim_c)] = -1.0  # - relu(c_t - r_s)
+        coef[unit(-r[k] - lim_r, -c[k] - lim_c)] = 1.0  # + relu(-c_t - r_s)
+        out[k] = (-top, coef)
+    w3, b3 = np.stack(rows), np.asarray(bias, dtype=np.float64)
+    # read-out: b_j = its own value (heads / plain entries), or the chain head's plus the clipped steps before it
+    pick = np.zeros((da, len(rows)))
+    const = np.zeros(da)
+
+    def add(j: int, k: int) -> None:
+        const[j] += out[k][0]
+        for u, v in out[k][1].items():
+            pick[j, u] += v
+
+    for j in range(da):
+        pos = in_rated.get(j)
+        if pos is None or pos[1] == 0:
+            add(j, value_of[j])
+        else:
+            s_i, t = pos
+            add(j, value_of[int(guard.chains[s_i, 0])])
+            for tau in range(t):
+                add(j, step_of[(s_i, tau)])
+    layers: list[nn.Module] = [_linear(w1, b1, dtype), nn.ReLU(), _linear(w2, b2, dtype), nn.ReLU(),
+                               _linear(w3, b3, dtype), nn.ReLU()]
+    return layers + _final_box(guard, pick, const, dtype)
+
+
+def add_rate_heads(policy: nn.Sequential, guard: ActionGuard) -> nn.Sequential:
+    """``policy`` (N, Ds) -> (N, Da) with `ActionGuard.n_heads` more outputs appended to its last
+    Linear (weight 0, bias `ActionGuard.head_init`): the step allowances an adaptive guard layer
+    reads. The other layers are shared; returns ``policy`` itself when the guard reads none."""
+    if guard.n_heads == 0:
+        return policy
+    if not isinstance(policy, nn.Sequential):
+        raise RepairError(f"the guard layer needs an nn.Sequential policy, got {type(policy).__name__}")
+    idx = [i for i, m in enumerate(policy) if isinstance(m, nn.Linear)]
+    if not idx:
+        raise RepairError("the policy has no Linear layer to add the step-allowance outputs to")
+    last = policy[idx[-1]]
+    assert isinstance(last, nn.Linear)
+    if last.out_features != guard.size:
+        raise RepairError(f"the policy returns shape (N, {last.out_features}), but the guard is for actions of "
+                          f"shape (N, {guard.size})")
+    ext = nn.Linear(last.in_features, guard.size + guard.n_heads, bias=True, dtype=last.weight.dtype)
+    with torch.no_grad():
+        ext.weight.zero_()
+        ext.weight[: guard.size] = last.weight
+        ext.bias.fill_(guard.head_init())
+        ext.bias[: guard.size] = last.bias if last.bias is not None else 0.0
+    ext.weight.requires_grad_(last.weight.requires_grad)
+    ext.bias.requires_grad_(last.weight.requires_grad)
+    mods = list(policy)
+    mods[idx[-1]] = ext
+    out = nn.Sequential(*mods)
+    out.train(policy.training)
+    return out
 
 
 def with_guard(policy: nn.Module, guard: ActionGuard) -> nn.Sequential:
@@ -401,14 +580,22 @@ def with_guard(policy: nn.Module, guard: ActionGuard) -> nn.Sequential:
     params = list(policy.parameters())
     dtype = params[0].dtype if params else torch.float32
     lin = [m for m in policy.modules() if isinstance(m, nn.Linear)]
-    if lin and lin[-1].out_features != guard.size:
+    want = guard.size + guard.n_heads
+    if lin and lin[-1].out_features != want:
+        what = f"(N, {guard.size})" if not guard.n_heads else (
+            f"(N, {want}): {guard.size} actions and {guard.n_heads} step allowance(s) (see add_rate_heads)")
         raise RepairError(f"the policy returns shape (N, {lin[-1].out_features}), but the guard is for actions of "
-                          f"shape (N, {guard.size})")
+                          f"shape {what}")
     out = nn.Sequential(*list(policy), *guard_layers(guard, dtype))
     out.train(policy.training)
     return out
 
 
 def guarded_copy(policy: nn.Module, guard: ActionGuard) -> nn.Sequential:
-    """A deep copy of ``policy`` with the guard layers appended."""
-    return with_guard(copy.deepcopy(policy), guard)
+    """A deep copy of ``policy`` with the guard layers appended (and, for an adaptive layer, the
+    step-allowance outputs when ``policy`` returns only the actions)."""
+    work = copy.deepcopy(policy)
+    lin = [m for m in work.modules() if isinstance(m, nn.Linear)]
+    if guard.n_heads and isinstance(work, nn.Sequential) and lin and lin[-1].out_features == guard.size:
+        work = add_rate_heads(work, guard)
+    return with_guard(work, guard)

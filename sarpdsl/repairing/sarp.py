@@ -62,7 +62,7 @@ from sarpdsl.networks.compose import check_models, joint_forward
 from sarpdsl.networks.models import model_dtype
 from sarpdsl.networks.tracing import as_mlp
 from sarpdsl.repairing.checkpoint import load_checkpoint, save_checkpoint
-from sarpdsl.repairing.guard_layer import DEFAULT_GUARD_SLACK, action_guard, guarded_copy, with_guard
+from sarpdsl.repairing.guard_layer import DEFAULT_GUARD_SLACK, action_guard, add_rate_heads, guarded_copy, with_guard
 from sarpdsl.repairing.inputs import (
     eps_vector,
     linear_layers,
@@ -184,6 +184,8 @@ def repair(
     guard_layer: bool = False,
     guard_slack: float = DEFAULT_GUARD_SLACK,
     guard_margin: bool = False,
+    guard_rate_floor: float | None = None,
+    guard_rate_weight: float = 0.0,
     rate_excess_weight: float = 0.0,
     rate_excess_floor: float = 0.0,
     rate_excess_target: bool = False,
@@ -240,6 +242,18 @@ def repair(
     ``guard_margin=True`` (with ``guard_layer``): the layer enforces each constraint it covers at
     that constraint's repair margin (``|Δa| <= 8`` with margin 3: steps of at most 5 deg) instead of
     at the spec's bound, so the margin holds by construction too, for every input.
+    ``guard_rate_floor`` (> 0, in the action's unit; with ``guard_layer``): the layer's step limit
+    becomes state-dependent, ``floor + clip(h(s), 0, R - floor)`` with R the layer's fixed limit
+    (the spec's, less its guard margin) and h one extra output of the policy's last Linear per
+    rate-limited series (`guard_layer.add_rate_heads`; it starts just below the floor): repair
+    can raise a state's step limit where the constraints need it, and R holds by construction.
+    ``guard_rate_weight`` (>= 0; needs ``targets``): supervise the allowance outputs from the
+    targets. Where a state's target plan steps beyond the floor (by up to R) its allowance h_s is
+    pulled up to reach that step, ``relu(h*_s - h_s)²``; at every other state it is pulled just below
+    0, ``relu(h_s + κ)²`` (κ: the allowance's initial value), so the limit stays at the floor where
+    no target needs more. Both hinge on h itself, so a state's allowance does not lose its gradient
+    when it sits at the floor. The history counts ``rate_allowance_states``: repair states whose
+    limit is above the floor.
     ``rate_excess_weight`` (>= 0; needs an action time axis) with ``rate_excess_floor`` (>= 0, in
     the action's unit): penalise, scaled by μ, every step of the policy's own plan (before a guard
     layer) that exceeds both the original plan's step at the same place and the floor, so the
@@ -286,6 +300,13 @@ def repair(
         raise RepairError("rate_excess_target=True needs rate_excess_weight > 0 and targets")
     if pre_guard_weight > 0 and not guard_layer:
         raise RepairError("pre_guard_weight > 0 needs guard_layer=True (it penalises the plan before the layer)")
+    if guard_rate_floor is not None and not guard_layer:
+        raise RepairError("guard_rate_floor needs guard_layer=True (it sets the guard layer's step limit)")
+    if not (math.isfinite(guard_rate_weight) and guard_rate_weight >= 0):
+        raise RepairError(f"guard_rate_weight must be finite and >= 0, got {guard_rate_weight!r}")
+    if guard_rate_weight > 0 and (guard_rate_floor is None or targets is None):
+        raise RepairError("guard_rate_weight > 0 needs guard_rate_floor and targets (it reads the step allowance "
+                          "each target plan needs above the floor)")
     if not 0.0 < cap_lr_decay <= 1.0:
         raise RepairError(f"cap_lr_decay must be in (0, 1], got {cap_lr_decay!r}")
     if not 0.0 <= stop_fraction <= 1.0:
@@ -302,10 +323,11 @@ def repair(
     if guard_layer:
         if method == "qp":
             raise RepairError("guard_layer=True is not supported with method='qp' (use method='sarp' or 'penalty')")
-        guard = action_guard(spec, float(guard_slack))
+        floor = None if guard_rate_floor is None else float(guard_rate_floor)
+        guard = action_guard(spec, float(guard_slack), rate_floor=floor)
         if guard_margin:  # the layer enforces each guarded constraint at its repair margin
             assert pen.margins is not None
-            guard = action_guard(spec, float(guard_slack), margins={
+            guard = action_guard(spec, float(guard_slack), rate_floor=floor, margins={
                 n: m for n, m in pen.by_constraint(pen.margins).items() if n in guard.names and m > 0})
     elif guard_margin:
         raise RepairError("guard_margin=True needs guard_layer=True")
@@ -335,6 +357,8 @@ def repair(
             config["rate_excess"]["reference"] = "target"
     if pre_guard_weight > 0:
         config["pre_guard_weight"] = float(pre_guard_weight)
+    if guard_rate_weight > 0:
+        config["guard_rate_weight"] = float(guard_rate_weight)
     assert pen.margins is not None
     per_margin, per_weight = pen.by_constraint(pen.margins), pen.by_constraint(pen.weights)
     if margins or any(c.repair_margin is not None for c in spec.constraints):
@@ -363,6 +387,8 @@ def repair(
             opts = replace(opts, margin=next(iter(per_margin.values())))
         return _repair_qp(spec, policy, predictor, s, a_star, opts, config, seed, qp_options, t_wall0, t_cpu0)
     work = copy.deepcopy(policy)
+    if guard is not None:  # an adaptive layer reads step allowances from extra outputs of the last Linear
+        work = add_rate_heads(work, guard)
     lin = linear_layers(work)
     chosen = select_layers(work, layers)  # the policy's own Linear layers (the guard's are appended after)
     config["layers"] = chosen
@@ -397,7 +423,8 @@ def repair(
                     None if checkpoint is None else Path(checkpoint), resume, callback, t_wall0, t_cpu0,
                     target_t, reference, warm, n_head=n_head, guard_cols=guard_cols,
                     rate_excess=(float(rate_excess_weight), float(rate_excess_floor)),
-                    rate_excess_target=bool(rate_excess_target), pre_guard_weight=float(pre_guard_weight), guard=guard)
+                    rate_excess_target=bool(rate_excess_target), pre_guard_weight=float(pre_guard_weight), guard=guard,
+                    rate_weight=float(guard_rate_weight))
     finally:
         if predictor is not None:
             for p, flag in zip(predictor.parameters(), pred_flags):
@@ -431,7 +458,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
          warm: tuple[dict[str, torch.Tensor], torch.Tensor | None, float | None] | None = None, *,
          n_head: int = 0, guard_cols: torch.Tensor | None = None,
          rate_excess: tuple[float, float] = (0.0, 0.0), rate_excess_target: bool = False,
-         pre_guard_weight: float = 0.0, guard: Any = None) -> RepairResult:
+         pre_guard_weight: float = 0.0, guard: Any = None, rate_weight: float = 0.0) -> RepairResult:
     """``original``: the policy as given (violations_before, metrics); ``reference``: what the
     distance / smoothness terms and the already-safe check compare with (the guarded original
     with a guard layer; default ``original``)."""
@@ -465,8 +492,12 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
     else:
         allow0 = None
 
+    n_allow = 0 if guard is None else int(guard.n_heads)
+    allow_top = 0.0 if not n_allow else float(guard.step_up[guard.rated_chains][0, 0] - guard.rate_floor)
+
     def forward(sb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, Ds) -> (joint vector (B, D), the policy's own plan (B, Da), before any guard layer)."""
+        """(B, Ds) -> (joint vector (B, D), the policy's own outputs (B, Da + step allowances), before
+        any guard layer)."""
         if head is None or tail is None:
             x_ = joint_forward(lay, work, predictor, sb)
             return x_, x_[:, off : off + da]
@@ -475,9 +506,30 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
         z = predictor(lay.predictor_inputs(sb, a_out)) if lay.feature is not None and predictor is not None else None
         return lay.joint(sb, a_out, z), a_pre
 
+    def allowance(own: torch.Tensor) -> torch.Tensor:
+        """(B, Da + S) -> (B, S): each series' step allowance above the adaptive layer's floor."""
+        return torch.clamp(own[:, da:], 0.0, allow_top)
+
+    allow_need = allow_goal = None
+    if rate_weight > 0 and targets is not None and n_allow:  # what each target plan needs above the floor
+        chains = torch.from_numpy(guard.chains[guard.rated_chains])  # (S, T)
+        t_step = torch.nan_to_num(targets, nan=0.0)[:, chains].diff(dim=2).abs().amax(dim=2)  # (N, S)
+        allow_need = torch.isfinite(targets[:, :1]) & (t_step > float(guard.rate_floor_spec))
+        allow_goal = torch.clamp(t_step - float(guard.rate_floor), max=allow_top)
+        config["guard_rate_weight_states"] = int(allow_need.any(dim=1).sum())
+    kappa = 0.0 if guard is None or not n_allow else float(guard.head_init())
+
+    def allowance_loss(own: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """The allowance supervision (a scalar) on a batch: pulled up to the target's need, else below 0."""
+        assert allow_need is not None and allow_goal is not None
+        h = own[:, da:]
+        up, down = torch.relu(allow_goal[idx] - h) ** 2, torch.relu(h + kappa) ** 2
+        return torch.where(allow_need[idx], up, down).sum(dim=1).mean()
+
     def extra_penalty(x_: torch.Tensor, a_pre: torch.Tensor, allow: torch.Tensor | None) -> torch.Tensor:
         """(B,) the μ-scaled rate-excess and pre-layer guard terms (before the factor μ/2)."""
         out = torch.zeros(x_.shape[0], dtype=x_.dtype)
+        a_pre = a_pre[:, :da]
         if allow is not None:
             out = out + re_weight * (torch.relu(_time_diff(a_pre, lay.action).abs() - allow) ** 2).sum(dim=1)
         if guard_cols is not None:
@@ -584,6 +636,8 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                     a = x[:, lay.action_offset : lay.action_offset + lay.action.size]
                     extra = extra_penalty(x, a_pre, None if allow0 is None else allow0[idx])
                     loss = ((a - a0[idx]) ** 2).sum(dim=1).mean()
+                    if allow_need is not None:
+                        loss = loss + rate_weight * allowance_loss(a_pre, idx)
                     if bc_weight > 0 and a_star is not None:
                         loss = loss + bc_weight * ((a - a_star[idx]) ** 2).sum(dim=1).mean()
                     if d0 is not None:
@@ -645,9 +699,12 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                 with torch.no_grad():
                     a_own = torch.cat([(head if head is not None else work)(s[i : i + _CHUNK]) for i in range(0, n, _CHUNK)])
                 if guard is not None:  # where the layer clips, the guarded plan carries no gradient
-                    entry["pre_guard_outside"] = int((~torch.from_numpy(guard.inside(a_own, spec=False))).sum())
+                    entry["pre_guard_outside"] = int((~torch.from_numpy(guard.inside(a_own[:, :da], spec=False))).sum())
+                if n_allow:
+                    above = float(guard.rate_floor_spec - guard.rate_floor)  # a limit above the floor as given
+                    entry["rate_allowance_states"] = int((allowance(a_own) > above).any(dim=1).sum())
                 if allow0 is not None:
-                    excess = torch.relu(_time_diff(a_own, lay.action).abs() - allow0)
+                    excess = torch.relu(_time_diff(a_own[:, :da], lay.action).abs() - allow0)
                     entry["rate_excess_states"] = int((excess > 1e-6).any(dim=1).sum())
                     entry["rate_excess_max"] = float(excess.max()) if excess.numel() else 0.0
             history.append(entry)

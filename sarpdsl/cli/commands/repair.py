@@ -70,6 +70,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --guard-layer: move each bound inwards by FLOAT x (1 + |bound|) (default 1e-3)")
     p.add_argument("--guard-margin", action="store_true",
                    help="with --guard-layer: the layer enforces each constraint it covers at its repair margin")
+    p.add_argument("--guard-rate-floor", type=float, default=None, metavar="FLOAT",
+                   help="with --guard-layer: a state-dependent step limit between FLOAT (the action's unit) and the "
+                        "layer's limit, read from one extra policy output per rate-limited series")
+    p.add_argument("--guard-rate-weight", type=float, default=None, metavar="FLOAT",
+                   help="with --guard-rate-floor and --targets: pull each state's step limit to what its target "
+                        "plan needs (the floor where it needs no more)")
     p.add_argument("--pre-guard-weight", type=float, default=None, metavar="FLOAT",
                    help="with --guard-layer: penalise (scaled by mu) the plan before the layer leaving the guards")
     p.add_argument("--rate-excess-weight", type=float, default=None, metavar="FLOAT",
@@ -155,7 +161,8 @@ def run(args: argparse.Namespace) -> int:
     if args.targets:
         per_constraint["targets"] = load_data(args.targets)["states"]  # a plain (N, Da) .npy array
     guard_only = {"--guard-slack": args.guard_slack, "--guard-margin": args.guard_margin or None,
-                  "--pre-guard-weight": args.pre_guard_weight}
+                  "--pre-guard-weight": args.pre_guard_weight, "--guard-rate-floor": args.guard_rate_floor,
+                  "--guard-rate-weight": args.guard_rate_weight}
     if args.guard_layer:
         per_constraint["guard_layer"] = True
         if args.guard_slack is not None:
@@ -164,6 +171,10 @@ def run(args: argparse.Namespace) -> int:
             per_constraint["guard_margin"] = True
         if args.pre_guard_weight is not None:
             per_constraint["pre_guard_weight"] = args.pre_guard_weight
+        if args.guard_rate_floor is not None:
+            per_constraint["guard_rate_floor"] = args.guard_rate_floor
+        if args.guard_rate_weight is not None:
+            per_constraint["guard_rate_weight"] = args.guard_rate_weight
     elif any(v is not None for v in guard_only.values()):
         from sarpdsl.errors import RepairError
 
