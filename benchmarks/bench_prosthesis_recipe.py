@@ -173,12 +173,26 @@ def _seventh_pass(case: str) -> dict[str, CaseSettings]:
     """Issue 10, seventh pass (base: ``sw45_gm_warp_r0``, the sixth-pass default): the layer's step limit
     becomes state-dependent, 5 deg unless the policy's allowance output raises it, up to the spec's 8 deg
     (``guard_rate_floor`` 5, ankle_rate margin 0): the 5 deg layer's ceiling without an 8 deg layer's
-    jaggedness everywhere. ``sw45_ar_w`` also supervises the allowance from the targets
+    jaggedness everywhere. ``sw45_ar_w`` / ``sw45_ar_wm`` also supervise the allowance from the targets
     (``guard_rate_weight`` 1): raised where the target plan steps beyond 5 deg, else held at the floor."""
     r0 = _sixth_pass(case)["sw45_gm_warp_r0"]
     ar = dataclasses.replace(r0, repair=dict(r0.repair) | {
         "margins": dict(r0.repair["margins"]) | {"ankle_rate": 0.0}, "guard_rate_floor": 5.0})
-    return {"sw45_ar": ar, "sw45_ar_w": dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 1.0})}
+    # sw45_ar_w's stored run (commit 02a9ab3) had the supervision unscaled; since then guard_rate_weight is
+    # scaled by mu, so a re-run of sw45_ar_w is the same as sw45_ar_wm
+    w = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 1.0})
+    # pressure_partial's re01 (the 8 deg layer) with the supervised adaptive limit and targets inside 5 deg
+    re = dataclasses.replace(THIRD[case], repair=dict(THIRD[case].repair) | {"guard_rate_floor": 5.0, "guard_rate_weight": 1.0},
+                             target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
+    w10 = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 10.0})
+    w45 = dataclasses.replace(w, repair=dict(w.repair) | {"guard_rate_floor": 4.5})
+    # pressure_partial's re01 with a wider pressure margin or PGD box (more room on new walks)
+    third = THIRD[case]
+    m5 = dataclasses.replace(third, repair=dict(third.repair) | {"margins": dict(third.repair["margins"]) | {"pressure_limit": 5.0}})
+    eps9 = dataclasses.replace(third, augment_eps_scale=9.0)
+    m8 = dataclasses.replace(third, repair=dict(third.repair) | {"margins": dict(third.repair["margins"]) | {"pressure_limit": 8.0}})
+    return {"sw45_ar": ar, "sw45_ar_w": w, "sw45_ar_wm": w, "sw45_ar_wm10": w10, "sw45_ar45_wm": w45, "re01_ar_wm": re,
+            "re01_m5": m5, "re01_eps9": eps9, "re01_m8": m8}
 
 
 def run_candidate(case: str, policy: torch.nn.Sequential, predictor: torch.nn.Module, seed: int, st: CaseSettings,

@@ -184,18 +184,19 @@ def test_repair_raises_the_limit_where_the_spec_needs_it(tmp_path) -> None:
     path = tmp_path / "p.sarpmodel"  # the saved policy is the guarded MLP with its allowance output
     save_model(res.policy, path)
     assert torch.equal(load_model(path)(s), res.policy(s))
-    # supervising the allowance from targets that rise only where x1 > 0.75 keeps fewer slack states jagged
+    # supervising the allowance from targets that rise only where x1 > 0.6: the slack states stay at the floor
     with torch.no_grad():
         a0 = policy(s).numpy()
     tgt = np.full_like(a0, np.nan)
-    rows = states[:, 0] > 0.75
+    rows = states[:, 0] > 0.6
     tgt[rows] = a0[rows, :1] + ((4.0 * states[rows, :1] - 0.2) / 5.0) * np.arange(6)[None]
-    sup = repair(spec, policy, None, states, guard_rate_floor=0.5, guard_rate_weight=10.0, targets=tgt, **opts)
-    assert sup.safe and sup.config["guard_rate_weight"] == 10.0
-    assert sup.config["guard_rate_weight_states"] == int(rows.sum())
+    sup = repair(spec, policy, None, states, guard_rate_floor=0.5, guard_rate_weight=1.0, targets=tgt, **opts)
+    assert sup.safe and sup.config["guard_rate_weight"] == 1.0
+    assert sup.config["guard_rate_weight_states"] == int((np.abs(np.diff(tgt[rows], axis=1)).max(axis=1) > 0.5).sum())
     steps_s = max_steps(sup.policy)
     assert np.all(steps_s[need] > 0.5)
-    assert np.mean(steps_s[easy] > 0.5 + 1e-6) < 0.8 * np.mean(steps[easy] > 0.5 + 1e-6)
+    assert np.mean(steps[easy] > 0.5 + 1e-6) > 0.5  # unsupervised, the allowance spreads to the slack states
+    assert np.mean(steps_s[easy] > 0.5 + 1e-6) <= 0.1
 
 
 def test_adaptive_layer_errors() -> None:

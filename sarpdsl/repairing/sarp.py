@@ -248,7 +248,7 @@ def repair(
     rate-limited series (`guard_layer.add_rate_heads`; it starts just below the floor): repair
     can raise a state's step limit where the constraints need it, and R holds by construction.
     ``guard_rate_weight`` (>= 0; needs ``targets``): supervise the allowance outputs from the
-    targets. Where a state's target plan steps beyond the floor (by up to R) its allowance h_s is
+    targets, scaled by μ like the constraints (an unscaled weight was drowned by the penalty). Where a state's target plan steps beyond the floor (by up to R) its allowance h_s is
     pulled up to reach that step, ``relu(h*_s - h_s)²``; at every other state it is pulled just below
     0, ``relu(h_s + κ)²`` (κ: the allowance's initial value), so the limit stays at the floor where
     no target needs more. Both hinge on h itself, so a state's allowance does not lose its gradient
@@ -636,8 +636,6 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                     a = x[:, lay.action_offset : lay.action_offset + lay.action.size]
                     extra = extra_penalty(x, a_pre, None if allow0 is None else allow0[idx])
                     loss = ((a - a0[idx]) ** 2).sum(dim=1).mean()
-                    if allow_need is not None:
-                        loss = loss + rate_weight * allowance_loss(a_pre, idx)
                     if bc_weight > 0 and a_star is not None:
                         loss = loss + bc_weight * ((a - a_star[idx]) ** 2).sum(dim=1).mean()
                     if d0 is not None:
@@ -660,6 +658,8 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                             loss = loss + smooth_weight * ((_time_diff(ap, lay.action) - dp0) ** 2).sum(dim=1).mean()
                         v = torch.cat([v, vp], dim=0)
                     total = loss + 0.5 * mu * ((v**2).sum(dim=1).mean() + extra.mean())
+                    if allow_need is not None:  # scaled by μ like a constraint: the pressure penalty cannot drown it
+                        total = total + 0.5 * mu * rate_weight * allowance_loss(a_pre, idx)
                     if use_lambda:
                         total = total + (lam * v.mean(dim=0)).sum()
                     opt.zero_grad(set_to_none=True)

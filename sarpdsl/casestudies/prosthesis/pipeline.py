@@ -468,6 +468,11 @@ def run_case(
             "guarantee": f"{', '.join(guard_cfg['constraints'])} hold for every input by construction of the guard "
                          "layer appended to the repaired policy (not because of the repair); the layer is part of the "
                          "saved and certified model"}
+        if guard_cfg.get("adaptive_rate"):  # the limit a plan steps at is the policy's choice, below the guard
+            result["guard_layer"]["guarantee"] += (
+                f"; its step limit is state-dependent: {guard_cfg['adaptive_rate']['floor']:g} unless the policy's "
+                "step-allowance output raises it, never beyond the rate guard (how often a plan steps above the floor "
+                "is measured, not guaranteed)")
     result["train"] = _split_block(spec, pspec, policy, repaired, predictor, tr, None)[0]
     lw_va = layer_wit.get("validation")
     result["validation"], sig_va = _split_block(spec, pspec, policy, repaired, predictor, va, wit_va, lw_va)
