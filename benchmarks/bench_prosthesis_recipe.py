@@ -188,9 +188,12 @@ def _seventh_pass(case: str) -> dict[str, CaseSettings]:
     w45 = dataclasses.replace(w, repair=dict(w.repair) | {"guard_rate_floor": 4.5})
     # pressure_partial's re01 with a wider pressure margin or PGD box (more room on new walks)
     third = THIRD[case]
-    m5 = dataclasses.replace(third, repair=dict(third.repair) | {"margins": dict(third.repair["margins"]) | {"pressure_limit": 5.0}})
+    def margin(m: float) -> CaseSettings:
+        return dataclasses.replace(third, repair=dict(third.repair) | {
+            "margins": dict(third.repair["margins"]) | {"pressure_limit": m}})
+
+    m5, m8 = margin(5.0), margin(8.0)
     eps9 = dataclasses.replace(third, augment_eps_scale=9.0)
-    m8 = dataclasses.replace(third, repair=dict(third.repair) | {"margins": dict(third.repair["margins"]) | {"pressure_limit": 8.0}})
     return {"sw45_ar": ar, "sw45_ar_w": w, "sw45_ar_wm": w, "sw45_ar_wm10": w10, "sw45_ar45_wm": w45, "re01_ar_wm": re,
             "re01_m5": m5, "re01_eps9": eps9, "re01_m8": m8}
 

@@ -248,8 +248,9 @@ def repair(
     rate-limited series (`guard_layer.add_rate_heads`; it starts just below the floor): repair
     can raise a state's step limit where the constraints need it, and R holds by construction.
     ``guard_rate_weight`` (>= 0; needs ``targets``): supervise the allowance outputs from the
-    targets, scaled by μ like the constraints (an unscaled weight was drowned by the penalty). Where a state's target plan steps beyond the floor (by up to R) its allowance h_s is
-    pulled up to reach that step, ``relu(h*_s - h_s)²``; at every other state it is pulled just below
+    targets, scaled by μ like the constraints (an unscaled weight was drowned by the penalty).
+    Where a state's target plan steps beyond the floor (by up to R) its allowance h_s is pulled up
+    to reach that step, ``relu(h*_s - h_s)²``; at every other state it is pulled just below
     0, ``relu(h_s + κ)²`` (κ: the allowance's initial value), so the limit stays at the floor where
     no target needs more. Both hinge on h itself, so a state's allowance does not lose its gradient
     when it sits at the floor. The history counts ``rate_allowance_states``: repair states whose
