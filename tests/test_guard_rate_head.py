@@ -16,11 +16,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _soundness import check_crown_milp_samples
 
 from sarpdsl.certification import certify
-from sarpdsl.certification.backend import make_backend, preactivation_bounds
 from sarpdsl.certification.compiler import compile_constraints
-from sarpdsl.certification.milp import milp_max_rows
 from sarpdsl.errors import RepairError
 from sarpdsl.language.spec import as_spec
 from sarpdsl.networks.models import load_model, mlp, save_model
@@ -124,19 +123,7 @@ def test_certification_through_the_adaptive_layer_is_sound(text: str) -> None:
     cons = [c for c in spec.constraints if c.name in g.names]
     net = compile_constraints(spec.layout, gp, None, cons)
     lo, hi = -np.ones(2), np.ones(2)
-    pre = preactivation_bounds(net, lo[None], hi[None])
-    crown = make_backend("crown").upper(net, lo[None], hi[None])[0]
-    rows = np.sort(np.argsort(-crown)[:6])
-    exact = milp_max_rows(net, rows, lo, hi, [(p[0][0], p[1][0]) for p in pre], time_limit=120)
-    assert exact.exact
-    rng = np.random.default_rng(3)
-    s = torch.from_numpy(rng.uniform(lo, hi, (50_000, 2)))
-    s[:20_000] = torch.from_numpy(np.where(rng.random((20_000, 2)) < 0.5, lo, hi))
-    with torch.no_grad():
-        smax = net.raw(s).amax(0).numpy()
-    assert np.all(exact.upper >= smax[rows] - 1e-7)
-    assert np.all(crown[rows] >= exact.upper - 1e-6)
-    assert np.all(crown >= smax - 1e-7)
+    exact = check_crown_milp_samples(net, lo, hi)
     assert float(exact.upper.max()) <= 0.0
     cert = certify(spec, gp, None, time_budget=20, seed=0)
     assert "VIOLATED" not in {c.verdict for c in cert.constraints}, cert.summary()
