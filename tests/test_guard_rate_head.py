@@ -23,6 +23,7 @@ from sarpdsl.certification.compiler import compile_constraints
 from sarpdsl.errors import RepairError
 from sarpdsl.language.spec import as_spec
 from sarpdsl.networks.models import load_model, mlp, save_model
+from sarpdsl.networks.onnx_io import export_onnx, import_onnx
 from sarpdsl.repairing.guard_layer import action_guard, add_rate_heads, guard_layers, guarded_copy, with_guard
 from sarpdsl.repairing.sarp import repair
 
@@ -171,6 +172,8 @@ def test_repair_raises_the_limit_where_the_spec_needs_it(tmp_path) -> None:
     path = tmp_path / "p.sarpmodel"  # the saved policy is the guarded MLP with its allowance output
     save_model(res.policy, path)
     assert torch.equal(load_model(path)(s), res.policy(s))
+    export_onnx(res.policy, tmp_path / "p.onnx")  # and the ONNX model computes the same plans
+    assert torch.allclose(import_onnx(tmp_path / "p.onnx")(s), res.policy(s), atol=1e-6)
     # supervising the allowance from targets that rise only where x1 > 0.6: the slack states stay at the floor
     with torch.no_grad():
         a0 = policy(s).numpy()
