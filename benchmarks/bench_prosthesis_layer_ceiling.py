@@ -7,6 +7,7 @@ sets given as aims: steps <= 7, 6 and 5 deg, and steps <= 5 deg inside -18..68 d
 fifth passes' layer). Writes ``benchmarks/results/bench_prosthesis_layer_ceiling.json``.
 
     python benchmarks/bench_prosthesis_layer_ceiling.py --seeds 0 1
+    python benchmarks/bench_prosthesis_layer_ceiling.py --seeds 0 --restarts 24 --steps 400   # a stronger search
 """
 
 from __future__ import annotations
@@ -40,7 +41,11 @@ AIMS: dict[str, dict[str, float] | None] = {
 def main() -> int:
     ap = tuning_parser(__doc__)
     ap.set_defaults(seeds=[0, 1], cases=["pressure_full"])
+    ap.add_argument("--restarts", type=int, default=None, help="search restarts (default: the demo's)")
+    ap.add_argument("--steps", type=int, default=None, help="search steps per restart (default: the demo's)")
     args = ap.parse_args()
+    search = {k: v for k, v in (("restarts", args.restarts), ("steps", args.steps)) if v is not None}
+    config = "layer_ceiling" + "".join(f"_{k}{v}" for k, v in search.items())
     vw = P.load_walk("validation")
     for seed, case, policy, predictor in seed_case_models(args):
         spec = load_spec(str(P.spec_path(case, "guarded")))
@@ -50,10 +55,11 @@ def main() -> int:
         counts: dict[str, Any] = {}
         for name, aims in AIMS.items():
             wit, _, _ = witness_search(spec, predictor, tune.states[unsafe], tune.actions[unsafe], policy, seed, False,
-                                       aims=aims)
+                                       aims=aims, options=search or None)
             counts[name] = int(np.sum(wit))
-        row = {"seed": seed, "case": case, "config": "layer_ceiling", "tune_unsafe_windows": int(unsafe.sum()),
-               "witnessed": counts, "aims": AIMS, "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
+        row = {"seed": seed, "case": case, "config": config, "tune_unsafe_windows": int(unsafe.sum()),
+               "witnessed": counts, "aims": AIMS, "search": search or "the demo's (FEASIBILITY_OPTIONS)",
+               "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
         print(f"seed {seed} {case}: {int(unsafe.sum())} unsafe tuning windows; witnessed {counts}", flush=True)
         write_runs(OUT, "bench_prosthesis_layer_ceiling",
                    "unsafe tuning windows with a witness under the spec's guards and under tighter rate / range aims "

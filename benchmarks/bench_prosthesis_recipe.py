@@ -185,6 +185,8 @@ def _seventh_pass(case: str) -> dict[str, CaseSettings]:
     re = dataclasses.replace(THIRD[case], repair=dict(THIRD[case].repair) | {"guard_rate_floor": 5.0, "guard_rate_weight": 1.0},
                              target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
     w10 = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 10.0})
+    # targets searched first at steps <= 5 deg without a pressure aim: fewer of them step beyond the floor
+    wa5 = dataclasses.replace(w, target_aims=(("ankle_rate", 3.0),))
     w45 = dataclasses.replace(w, repair=dict(w.repair) | {"guard_rate_floor": 4.5})
     # pressure_partial's re01 with a wider pressure margin or PGD box (more room on new walks)
     third = THIRD[case]
@@ -194,7 +196,12 @@ def _seventh_pass(case: str) -> dict[str, CaseSettings]:
 
     m5, m8 = margin(5.0), margin(8.0)
     eps9 = dataclasses.replace(third, augment_eps_scale=9.0)
-    return {"sw45_ar": ar, "sw45_ar_w": w, "sw45_ar_wm": w, "sw45_ar_wm10": w10, "sw45_ar45_wm": w45, "re01_ar_wm": re,
+    # a stronger search for the repair targets (the smooth witnesses): 24 x 400 found 86 instead of 81 smooth
+    # witnesses at seed 0's unsafe tuning windows (a one-off probe)
+    ts24 = dataclasses.replace(r0, target_search=(("restarts", 24), ("steps", 400)))
+    ts12 = dataclasses.replace(r0, target_search=(("restarts", 12), ("steps", 300)))
+    return {"sw45_gm_warp_r0_ts24": ts24, "sw45_gm_warp_r0_ts12": ts12, "sw45_ar": ar, "sw45_ar_w": w,
+            "sw45_ar_wm": w, "sw45_ar_wm10": w10, "sw45_ar45_wm": w45, "sw45_ar_wm_a5": wa5, "re01_ar_wm": re,
             "re01_m5": m5, "re01_eps9": eps9, "re01_m8": m8}
 
 
