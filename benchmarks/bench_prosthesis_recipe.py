@@ -180,11 +180,18 @@ def _seventh_pass(case: str) -> dict[str, CaseSettings]:
         "margins": dict(r0.repair["margins"]) | {"ankle_rate": 0.0}, "guard_rate_floor": 5.0})
     # sw45_ar_w's stored run (commit 02a9ab3) had the supervision unscaled; since then guard_rate_weight is
     # scaled by mu, so a re-run of sw45_ar_w is the same as sw45_ar_wm
-    w = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 1.0})
+    # the runs stored for these candidates supervised the nominal states only (guard_rate_perturbed False)
+    nominal = {"guard_rate_perturbed": False}
+    w = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 1.0} | nominal)
     # pressure_partial's re01 (the 8 deg layer) with the supervised adaptive limit and targets inside 5 deg
-    re = dataclasses.replace(THIRD[case], repair=dict(THIRD[case].repair) | {"guard_rate_floor": 5.0, "guard_rate_weight": 1.0},
+    re = dataclasses.replace(THIRD[case], repair=dict(THIRD[case].repair) | {"guard_rate_floor": 5.0, "guard_rate_weight": 1.0}
+                             | nominal,
                              target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
-    w10 = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 10.0})
+    w10 = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 10.0} | nominal)
+    # the supervision at the PGD copies too: 43 % of the unsafe train states ended jagged with nominal-only
+    # supervision, though only 4-5 % of them have no <= 5 deg witness
+    wmp = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 1.0})
+    wmp10 = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 10.0})
     # targets searched first at steps <= 5 deg without a pressure aim: fewer of them step beyond the floor
     wa5 = dataclasses.replace(w, target_aims=(("ankle_rate", 3.0),))
     w45 = dataclasses.replace(w, repair=dict(w.repair) | {"guard_rate_floor": 4.5})
@@ -202,6 +209,7 @@ def _seventh_pass(case: str) -> dict[str, CaseSettings]:
     ts12 = dataclasses.replace(r0, target_search=(("restarts", 12), ("steps", 300)))
     return {"sw45_gm_warp_r0_ts24": ts24, "sw45_gm_warp_r0_ts12": ts12, "sw45_ar": ar, "sw45_ar_w": w,
             "sw45_ar_wm": w, "sw45_ar_wm10": w10, "sw45_ar45_wm": w45, "sw45_ar_wm_a5": wa5, "re01_ar_wm": re,
+            "sw45_ar_wmp": wmp, "sw45_ar_wmp10": wmp10,
             "re01_m5": m5, "re01_eps9": eps9, "re01_m8": m8}
 
 

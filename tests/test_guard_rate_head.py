@@ -187,6 +187,14 @@ def test_repair_raises_the_limit_where_the_spec_needs_it(tmp_path) -> None:
     assert np.all(steps_s[need] > 0.5)
     assert np.mean(steps[easy] > 0.5 + 1e-6) > 0.5  # unsupervised, the allowance spreads to the slack states
     assert np.mean(steps_s[easy] > 0.5 + 1e-6) <= 0.1
+    # with augmentation the PGD copies inherit their state's supervision (recorded), unless switched off
+    short = opts | {"outer_iterations": 1, "epochs": 1}
+    aug = {"augment": "pgd", "eps": 0.05, "guard_rate_floor": 0.5, "guard_rate_weight": 1.0, "targets": tgt}
+    on = repair(spec, policy, None, states, **aug, **short)
+    off = repair(spec, policy, None, states, guard_rate_perturbed=False, **aug, **short)
+    assert on.config.get("guard_rate_perturbed") is True and "guard_rate_perturbed" not in off.config
+    with torch.no_grad():
+        assert not torch.equal(on.policy(s), off.policy(s))  # the copies' supervision changes the repair
 
 
 def test_adaptive_layer_errors() -> None:

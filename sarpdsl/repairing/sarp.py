@@ -186,6 +186,7 @@ def repair(
     guard_margin: bool = False,
     guard_rate_floor: float | None = None,
     guard_rate_weight: float = 0.0,
+    guard_rate_perturbed: bool = True,
     rate_excess_weight: float = 0.0,
     rate_excess_floor: float = 0.0,
     rate_excess_target: bool = False,
@@ -253,8 +254,9 @@ def repair(
     to reach that step, ``relu(h*_s - h_s)²``; at every other state it is pulled just below
     0, ``relu(h_s + κ)²`` (κ: the allowance's initial value), so the limit stays at the floor where
     no target needs more. Both hinge on h itself, so a state's allowance does not lose its gradient
-    when it sits at the floor. The history counts ``rate_allowance_states``: repair states whose
-    limit is above the floor.
+    when it sits at the floor. ``guard_rate_perturbed`` (default True): the augmented copies of a
+    state (``augment``) get its supervision too; False: the nominal states only. The history counts
+    ``rate_allowance_states``: repair states whose limit is above the floor.
     ``rate_excess_weight`` (>= 0; needs an action time axis) with ``rate_excess_floor`` (>= 0, in
     the action's unit): penalise, scaled by μ, every step of the policy's own plan (before a guard
     layer) that exceeds both the original plan's step at the same place and the floor, so the
@@ -360,6 +362,8 @@ def repair(
         config["pre_guard_weight"] = float(pre_guard_weight)
     if guard_rate_weight > 0:
         config["guard_rate_weight"] = float(guard_rate_weight)
+        if guard_rate_perturbed and augment != "none":
+            config["guard_rate_perturbed"] = True
     assert pen.margins is not None
     per_margin, per_weight = pen.by_constraint(pen.margins), pen.by_constraint(pen.weights)
     if margins or any(c.repair_margin is not None for c in spec.constraints):
@@ -425,7 +429,7 @@ def repair(
                     target_t, reference, warm, n_head=n_head, guard_cols=guard_cols,
                     rate_excess=(float(rate_excess_weight), float(rate_excess_floor)),
                     rate_excess_target=bool(rate_excess_target), pre_guard_weight=float(pre_guard_weight), guard=guard,
-                    rate_weight=float(guard_rate_weight))
+                    rate_weight=float(guard_rate_weight), rate_perturbed=bool(guard_rate_perturbed))
     finally:
         if predictor is not None:
             for p, flag in zip(predictor.parameters(), pred_flags):
@@ -459,7 +463,8 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
          warm: tuple[dict[str, torch.Tensor], torch.Tensor | None, float | None] | None = None, *,
          n_head: int = 0, guard_cols: torch.Tensor | None = None,
          rate_excess: tuple[float, float] = (0.0, 0.0), rate_excess_target: bool = False,
-         pre_guard_weight: float = 0.0, guard: Any = None, rate_weight: float = 0.0) -> RepairResult:
+         pre_guard_weight: float = 0.0, guard: Any = None, rate_weight: float = 0.0,
+         rate_perturbed: bool = False) -> RepairResult:
     """``original``: the policy as given (violations_before, metrics); ``reference``: what the
     distance / smoothness terms and the already-safe check compare with (the guarded original
     with a guard layer; default ``original``)."""
@@ -634,6 +639,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                     idx = perm[b0 : b0 + opts.batch]
                     sb = s[idx]
                     x, a_pre = forward(sb)
+                    total_extra = torch.zeros((), dtype=s.dtype)
                     a = x[:, lay.action_offset : lay.action_offset + lay.action.size]
                     extra = extra_penalty(x, a_pre, None if allow0 is None else allow0[idx])
                     loss = ((a - a0[idx]) ** 2).sum(dim=1).mean()
@@ -658,9 +664,11 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
                             ap = xp[:, lay.action_offset : lay.action_offset + lay.action.size]
                             loss = loss + smooth_weight * ((_time_diff(ap, lay.action) - dp0) ** 2).sum(dim=1).mean()
                         v = torch.cat([v, vp], dim=0)
+                        if allow_need is not None and rate_perturbed:  # each copy inherits its source's need
+                            total_extra = total_extra + 0.5 * mu * rate_weight * allowance_loss(ap_pre, idx.repeat(copies))
                     total = loss + 0.5 * mu * ((v**2).sum(dim=1).mean() + extra.mean())
                     if allow_need is not None:  # scaled by μ like a constraint: the pressure penalty cannot drown it
-                        total = total + 0.5 * mu * rate_weight * allowance_loss(a_pre, idx)
+                        total = total + 0.5 * mu * rate_weight * allowance_loss(a_pre, idx) + total_extra
                     if use_lambda:
                         total = total + (lam * v.mean(dim=0)).sum()
                     opt.zero_grad(set_to_none=True)
