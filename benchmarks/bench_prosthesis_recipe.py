@@ -192,6 +192,9 @@ def _seventh_pass(case: str) -> dict[str, CaseSettings]:
     # supervision, though only 4-5 % of them have no <= 5 deg witness
     wmp = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 1.0})
     wmp10 = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 10.0})
+    wmp100 = dataclasses.replace(ar, repair=dict(ar.repair) | {"guard_rate_weight": 100.0})
+    # the allowance starts at -1 deg, below its ReLU's kink: only the supervision can lift it
+    dead10 = dataclasses.replace(wmp10, repair=dict(wmp10.repair) | {"guard_rate_init": -1.0})
     # targets searched first at steps <= 5 deg without a pressure aim: fewer of them step beyond the floor
     wa5 = dataclasses.replace(w, target_aims=(("ankle_rate", 3.0),))
     w45 = dataclasses.replace(w, repair=dict(w.repair) | {"guard_rate_floor": 4.5})
@@ -209,7 +212,7 @@ def _seventh_pass(case: str) -> dict[str, CaseSettings]:
     ts12 = dataclasses.replace(r0, target_search=(("restarts", 12), ("steps", 300)))
     return {"sw45_gm_warp_r0_ts24": ts24, "sw45_gm_warp_r0_ts12": ts12, "sw45_ar": ar, "sw45_ar_w": w,
             "sw45_ar_wm": w, "sw45_ar_wm10": w10, "sw45_ar45_wm": w45, "sw45_ar_wm_a5": wa5, "re01_ar_wm": re,
-            "sw45_ar_wmp": wmp, "sw45_ar_wmp10": wmp10,
+            "sw45_ar_wmp": wmp, "sw45_ar_wmp10": wmp10, "sw45_ar_wmp100": wmp100, "sw45_ar_dead10": dead10,
             "re01_m5": m5, "re01_eps9": eps9, "re01_m8": m8}
 
 

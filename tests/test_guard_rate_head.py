@@ -187,6 +187,13 @@ def test_repair_raises_the_limit_where_the_spec_needs_it(tmp_path) -> None:
     assert np.all(steps_s[need] > 0.5)
     assert np.mean(steps[easy] > 0.5 + 1e-6) > 0.5  # unsupervised, the allowance spreads to the slack states
     assert np.mean(steps_s[easy] > 0.5 + 1e-6) <= 0.1
+    # an allowance that starts below its ReLU's kink is lifted only by the supervision
+    dead = repair(spec, policy, None, states, guard_rate_floor=0.5, guard_rate_init=-1.0, **opts)
+    assert not dead.safe and float(max_steps(dead.policy).max()) <= 0.5  # no supervision: the floor layer
+    lifted = repair(spec, policy, None, states, guard_rate_floor=0.5, guard_rate_init=-1.0, guard_rate_weight=1.0,
+                    targets=tgt, **opts)
+    assert lifted.config["guard_rate_init"] == -1.0
+    assert np.all(max_steps(lifted.policy)[need] > 0.5)
     # with augmentation the PGD copies inherit their state's supervision (recorded), unless switched off
     short = opts | {"outer_iterations": 1, "epochs": 1}
     aug = {"augment": "pgd", "eps": 0.05, "guard_rate_floor": 0.5, "guard_rate_weight": 1.0, "targets": tgt}
@@ -216,6 +223,8 @@ def test_adaptive_layer_errors() -> None:
         repair(spec, policy, None, states, guard_layer=True, guard_rate_weight=1.0, progress=False)
     with pytest.raises(RepairError, match="needs guard_rate_floor and targets"):
         repair(spec, policy, None, states, guard_layer=True, guard_rate_floor=0.5, guard_rate_weight=1.0, progress=False)
+    with pytest.raises(RepairError, match="guard_rate_init"):
+        repair(spec, policy, None, states, guard_layer=True, guard_rate_floor=0.5, guard_rate_init=0.5, progress=False)
     g = action_guard(spec, rate_floor=0.5)
     assert add_rate_heads(policy, action_guard(spec)) is policy  # a fixed layer reads no allowance
     with pytest.raises(RepairError, match=r"\(N, 4\)"):

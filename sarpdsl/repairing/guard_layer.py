@@ -541,10 +541,10 @@ def _adaptive_layers(guard: ActionGuard, dtype: torch.dtype) -> list[nn.Module]:
     return layers + _final_box(guard, pick, const, dtype)
 
 
-def add_rate_heads(policy: nn.Sequential, guard: ActionGuard) -> nn.Sequential:
+def add_rate_heads(policy: nn.Sequential, guard: ActionGuard, init: float | None = None) -> nn.Sequential:
     """``policy`` (N, Ds) -> (N, Da) with `ActionGuard.n_heads` more outputs appended to its last
-    Linear (weight 0, bias `ActionGuard.head_init`): the step allowances an adaptive guard layer
-    reads. The other layers are shared; returns ``policy`` itself when the guard reads none."""
+    Linear (weight 0, bias ``init``, default `ActionGuard.head_init`): the step allowances an adaptive
+    guard layer reads. The other layers are shared; returns ``policy`` itself when the guard reads none."""
     if guard.n_heads == 0:
         return policy
     if not isinstance(policy, nn.Sequential):
@@ -561,7 +561,7 @@ def add_rate_heads(policy: nn.Sequential, guard: ActionGuard) -> nn.Sequential:
     with torch.no_grad():
         ext.weight.zero_()
         ext.weight[: guard.size] = last.weight
-        ext.bias.fill_(guard.head_init())
+        ext.bias.fill_(guard.head_init() if init is None else float(init))
         ext.bias[: guard.size] = last.bias if last.bias is not None else 0.0
     ext.weight.requires_grad_(last.weight.requires_grad)
     ext.bias.requires_grad_(last.weight.requires_grad)

@@ -187,6 +187,7 @@ def repair(
     guard_rate_floor: float | None = None,
     guard_rate_weight: float = 0.0,
     guard_rate_perturbed: bool = True,
+    guard_rate_init: float | None = None,
     rate_excess_weight: float = 0.0,
     rate_excess_floor: float = 0.0,
     rate_excess_target: bool = False,
@@ -256,7 +257,9 @@ def repair(
     no target needs more. Both hinge on h itself, so a state's allowance does not lose its gradient
     when it sits at the floor. ``guard_rate_perturbed`` (default True): the augmented copies of a
     state (``augment``) get its supervision too; False: the nominal states only. The history counts
-    ``rate_allowance_states``: repair states whose limit is above the floor.
+    ``rate_allowance_states``: repair states whose limit is above the floor. ``guard_rate_init``
+    (in the action's unit, <= 0): the allowance outputs' initial value instead of just above 0; below
+    0 no constraint gradient reaches an allowance until the supervision lifts it (``guard_rate_weight``).
     ``rate_excess_weight`` (>= 0; needs an action time axis) with ``rate_excess_floor`` (>= 0, in
     the action's unit): penalise, scaled by μ, every step of the policy's own plan (before a guard
     layer) that exceeds both the original plan's step at the same place and the floor, so the
@@ -307,6 +310,9 @@ def repair(
         raise RepairError("guard_rate_floor needs guard_layer=True (it sets the guard layer's step limit)")
     if not (math.isfinite(guard_rate_weight) and guard_rate_weight >= 0):
         raise RepairError(f"guard_rate_weight must be finite and >= 0, got {guard_rate_weight!r}")
+    if guard_rate_init is not None and (guard_rate_floor is None or not (math.isfinite(guard_rate_init)
+                                                                         and guard_rate_init <= 0)):
+        raise RepairError(f"guard_rate_init needs guard_rate_floor and must be finite and <= 0, got {guard_rate_init!r}")
     if guard_rate_weight > 0 and (guard_rate_floor is None or targets is None):
         raise RepairError("guard_rate_weight > 0 needs guard_rate_floor and targets (it reads the step allowance "
                           "each target plan needs above the floor)")
@@ -364,6 +370,8 @@ def repair(
         config["guard_rate_weight"] = float(guard_rate_weight)
         if guard_rate_perturbed and augment != "none":
             config["guard_rate_perturbed"] = True
+    if guard_rate_init is not None:
+        config["guard_rate_init"] = float(guard_rate_init)
     assert pen.margins is not None
     per_margin, per_weight = pen.by_constraint(pen.margins), pen.by_constraint(pen.weights)
     if margins or any(c.repair_margin is not None for c in spec.constraints):
@@ -393,7 +401,7 @@ def repair(
         return _repair_qp(spec, policy, predictor, s, a_star, opts, config, seed, qp_options, t_wall0, t_cpu0)
     work = copy.deepcopy(policy)
     if guard is not None:  # an adaptive layer reads step allowances from extra outputs of the last Linear
-        work = add_rate_heads(work, guard)
+        work = add_rate_heads(work, guard, guard_rate_init)
     lin = linear_layers(work)
     chosen = select_layers(work, layers)  # the policy's own Linear layers (the guard's are appended after)
     config["layers"] = chosen
