@@ -237,8 +237,9 @@ _RANGE0_FULL = replace(
 # A state-dependent step limit (repair(guard_rate_floor=5): 5 deg unless the policy's allowance output
 # raises it, up to 8) lifted pressure_full's tune E_witnessed to 91-95 / 94-98 %, but left 26-36 % of
 # the tuning windows jagged with the allowance supervised, up to 55 % without (the original: 5.6 / 10.9 %):
-# the allowance rose at 87 % of the unsafe-before tuning windows, not only at the ~5 % that need > 5 deg. pressure_partial: the adaptive layer, pressure
-# margins 5 and 8 and a 9 x noise PGD box all stayed below re01's tuning E_witnessed + 0.5.
+# the allowance rose at 87 % of the unsafe-before tuning windows, not only at the ~5 % that need > 5 deg.
+# pressure_partial: the adaptive layer, pressure margins 5 and 8 and a 9 x noise PGD box all stayed below
+# re01's tuning E_witnessed + 0.5.
 GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS | {"pressure_full": _RANGE0_FULL}
 VARIANTS = ("guarded", "guarded-penalty", "paper")
 DEFAULT_VARIANT = "guarded"
