@@ -35,7 +35,8 @@ below f). The steps are clipped twice: ``c_t = clip(a_{t+1} - a_t, -R, R)``, the
 ``d_t = c_t - relu(c_t - r_s) + relu(-c_t - r_s)``, one more ReLU layer whose pre-activations are
 differences of stage-two units, so again it rounds at the scale of the bounds. The spec's limit R
 still holds by construction for every input; how far above f a plan steps is the policy's choice
-(repair raises h only where the constraints need it), so "no step above f" is not guaranteed.
+(repair raises h wherever that lowers its penalty, which can be far more states than need it), so
+"no step above f" is not guaranteed.
 """
 
 from __future__ import annotations

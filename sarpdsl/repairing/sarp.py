@@ -248,7 +248,7 @@ def repair(
     becomes state-dependent, ``floor + clip(h(s), 0, R - floor)`` with R the layer's fixed limit
     (the spec's, less its guard margin) and h one extra output of the policy's last Linear per
     rate-limited series (`guard_layer.add_rate_heads`; it starts just below the floor): repair
-    can raise a state's step limit where the constraints need it, and R holds by construction.
+    can raise a state's step limit where that lowers its penalty, and R holds by construction.
     ``guard_rate_weight`` (>= 0; needs ``targets``): supervise the allowance outputs from the
     targets, scaled by μ like the constraints (an unscaled weight was drowned by the penalty).
     Where a state's target plan steps beyond the floor (by up to R) its allowance h_s is pulled up
