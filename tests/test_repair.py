@@ -19,8 +19,9 @@ from _repair_toys import toy_models, toy_spec, toy_states
 from sarpdsl.errors import DataError, RepairError, ShapeError
 from sarpdsl.ir import SpecIR
 from sarpdsl.networks.models import mlp, model_hash
+from sarpdsl.repairing.outer import _perturb
 from sarpdsl.repairing.penalty import compile_penalty
-from sarpdsl.repairing.sarp import _perturb, load_data, repair, safety_check
+from sarpdsl.repairing.sarp import load_data, repair, safety_check
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -315,7 +316,7 @@ def test_time_diff_follows_the_declared_time_axis() -> None:
     from _repair_toys import SPAN
 
     from sarpdsl.ir import TensorDecl
-    from sarpdsl.repairing.sarp import _time_diff
+    from sarpdsl.repairing.outer import _time_diff
     a = torch.arange(12.0).reshape(2, 6) ** 2  # (N=2, ch=2 x t=3), row-major
     decl = TensorDecl("action", "a", ("ch", "t"), (2, 3), "t", SPAN)
     want = torch.diff(a.reshape(2, 2, 3), dim=2).reshape(2, 4)
