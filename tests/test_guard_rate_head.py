@@ -212,6 +212,10 @@ def test_adaptive_layer_errors() -> None:
         action_guard(spec, rate_floor=0.0)
     with pytest.raises(RepairError, match="slack > 0"):
         action_guard(spec, 0.0, rate_floor=0.5)
+    two = as_spec("state x[1]\naction a[t=3, j=2]\nconstraint r1: |Δa[j=1]| <= 1\nconstraint r2: |Δa[j=2]| <= 0.5\n")
+    with pytest.raises(RepairError, match=r"below the layer's step limit 0\.4985"):  # every series' limit counts
+        action_guard(two, rate_floor=0.7)
+    assert np.allclose(action_guard(two, rate_floor=0.3).allowance_max, [0.998 - 0.2987, 0.4985 - 0.2987])
     with pytest.raises(RepairError, match="symmetric"):
         action_guard(as_spec("state x[1]\naction a[t=3]\nconstraint up: Δa <= 1\nconstraint dn: Δa >= -2\n"),
                      rate_floor=0.5)

@@ -128,6 +128,12 @@ class ActionGuard:
                          for s in range(self.chains.shape[0])], dtype=bool)
 
     @property
+    def allowance_max(self) -> np.ndarray:
+        """(S_rated,): each rate-limited series' largest allowance above the floor, ``R_s - f``."""
+        assert self.rate_floor is not None
+        return self.step_up[self.rated_chains, 0] - self.rate_floor
+
+    @property
     def n_heads(self) -> int:
         """Extra policy outputs the layer reads (one step allowance per rate-limited series; 0 with fixed limits)."""
         return 0 if self.rate_floor is None else int(self.rated_chains.sum())
@@ -322,7 +328,7 @@ def _rate_floor(floor: float, slack: float, chains: np.ndarray, down: np.ndarray
             raise RepairError("rate_floor needs one symmetric step limit |Δa| <= r at every step of a series; "
                               f"the layer's limits range over {float(lim.min()):g} .. {float(lim.max()):g}")
     floor_s = float(_inward(np.array([floor]), slack, -1.0)[0])
-    top = float(up[rated[0]][0])
+    top = min(float(up[s][0]) for s in rated)  # every series' own limit must lie above the floor
     if not floor_s < top:
         raise RepairError(f"rate_floor {floor:g} must be below the layer's step limit {top:g} (the spec's limit "
                           "less its guard margin and the slack)")
@@ -488,7 +494,7 @@ def _adaptive_layers(guard: ActionGuard, dtype: torch.dtype) -> list[nn.Module]:
         ch = guard.chains[s_i]
         for t in range(ch.size - 1):  # c_t = clip(step, -R, R)
             step_of[(s_i, t)] = stage_a.add(eye[ch[t + 1]] - eye[ch[t]], -top, top)
-        allow_of[s_i] = stage_a.add(eye[da + h], 0.0, top - f)  # rho_s = clip(h_s, 0, R - f)
+        allow_of[s_i] = stage_a.add(eye[da + h], 0.0, float(guard.allowance_max[h]))  # rho_s = clip(h_s, 0, R - f)
     w1, b1, w2, b2, r, c = stage_a.layers()
     # stage three reads the stage-two units u: value k = c[k] + r[k] . u. Its units carry each value
     # through a ReLU (shifted by a bound it cannot cross) and form relu(+-c_t - r_s) for the variable clip.

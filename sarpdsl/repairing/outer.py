@@ -159,7 +159,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
         allow0 = None
 
     n_allow = 0 if guard is None else int(guard.n_heads)
-    allow_top = 0.0 if not n_allow else float(guard.step_up[guard.rated_chains][0, 0] - guard.rate_floor)
+    allow_top = None if not n_allow else torch.from_numpy(guard.allowance_max).to(s.dtype)  # (S,), per series
 
     def forward(sb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, Ds) -> (joint vector (B, D), the policy's own outputs (B, Da + step allowances), before
@@ -174,14 +174,15 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
 
     def allowance(own: torch.Tensor) -> torch.Tensor:
         """(B, Da + S) -> (B, S): each series' step allowance above the adaptive layer's floor."""
-        return torch.clamp(own[:, da:], 0.0, allow_top)
+        assert allow_top is not None
+        return torch.minimum(torch.relu(own[:, da:]), allow_top)
 
     allow_need = allow_goal = None
-    if rate_weight > 0 and targets is not None and n_allow:  # what each target plan needs above the floor
+    if rate_weight > 0 and targets is not None and allow_top is not None:  # what each target plan needs above the floor
         chains = torch.from_numpy(guard.chains[guard.rated_chains])  # (S, T)
         t_step = torch.nan_to_num(targets, nan=0.0)[:, chains].diff(dim=2).abs().amax(dim=2)  # (N, S)
         allow_need = torch.isfinite(targets[:, :1]) & (t_step > float(guard.rate_floor_spec))
-        allow_goal = torch.clamp(t_step - float(guard.rate_floor), max=allow_top)
+        allow_goal = torch.minimum(t_step - float(guard.rate_floor), allow_top)
         config["guard_rate_weight_states"] = int(allow_need.any(dim=1).sum())
     kappa = 0.0 if guard is None or not n_allow else float(guard.head_init())
 
