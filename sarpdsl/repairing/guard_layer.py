@@ -427,36 +427,53 @@ def guard_layers(guard: ActionGuard, dtype: torch.dtype = torch.float32) -> list
     da = guard.size
     eye = np.eye(da)
     stage_a = _Clips(da)
-    value_of: dict[int, tuple[str, int]] = {}  # action index -> ("base", gadget) for non-step entries
+    in_rated = _rated_positions(guard)
+    value_of = _value_gadgets(guard, stage_a, eye, in_rated)
     step_gadget: dict[tuple[int, int], int] = {}
-    rated_chain = guard.rated_chains
-    in_rated = {int(j): (s_i, t) for s_i, ch in enumerate(guard.chains) if rated_chain[s_i] for t, j in enumerate(ch)}
-    for j in range(da):
-        pos = in_rated.get(j)
-        if pos is None or pos[1] == 0:  # a chain head or an entry outside any rate-limited series
-            value_of[j] = ("base", stage_a.add(eye[j], float(guard.lower[j]), float(guard.upper[j])))
-    for s_i, ch in enumerate(guard.chains):
-        if not rated_chain[s_i]:
-            continue
+    for s_i in np.flatnonzero(guard.rated_chains):
+        ch = guard.chains[s_i]
         for t in range(ch.size - 1):
             w = eye[ch[t + 1]] - eye[ch[t]]
-            step_gadget[(s_i, t)] = stage_a.add(w, -float(guard.step_down[s_i, t]), float(guard.step_up[s_i, t]))
+            step_gadget[(int(s_i), t)] = stage_a.add(w, -float(guard.step_down[s_i, t]), float(guard.step_up[s_i, t]))
     w1, b1, w2, b2, r, c = stage_a.layers()
-    # b (Da) = B r-values + const: heads/plain entries take their own clip, later steps add the clipped steps
-    n_val = r.shape[0]
-    pick = np.zeros((da, n_val))
-    for j in range(da):
-        pos = in_rated.get(j)
-        if pos is None or pos[1] == 0:
-            pick[j, value_of[j][1]] = 1.0
-        else:
-            s_i, t = pos
-            head = int(guard.chains[s_i, 0])
-            pick[j, value_of[head][1]] = 1.0
-            for tau in range(t):
-                pick[j, step_gadget[(s_i, tau)]] = 1.0
+    # b (Da) = pick · gadget values: heads/plain entries take their own clip, later steps add the clipped steps
+    pick = _readout(guard, in_rated, value_of, step_gadget, r.shape[0])
     w3, b3 = pick @ r, pick @ c  # b = w3 s2 + b3
     return [_linear(w1, b1, dtype), nn.ReLU(), _linear(w2, b2, dtype), nn.ReLU(), *_final_box(guard, w3, b3, dtype)]
+
+
+def _rated_positions(guard: ActionGuard) -> dict[int, tuple[int, int]]:
+    """Flat action index -> (series, step) for every entry of a rate-limited series."""
+    rated = guard.rated_chains
+    return {int(j): (s_i, t) for s_i, ch in enumerate(guard.chains) if rated[s_i] for t, j in enumerate(ch)}
+
+
+def _value_gadgets(guard: ActionGuard, stage: _Clips, eye: np.ndarray,
+                   in_rated: dict[int, tuple[int, int]]) -> dict[int, int]:
+    """Box-clip gadgets for the chain heads and the entries outside any rate-limited series: action index -> gadget."""
+    out: dict[int, int] = {}
+    for j in range(guard.size):
+        pos = in_rated.get(j)
+        if pos is None or pos[1] == 0:
+            out[j] = stage.add(eye[j], float(guard.lower[j]), float(guard.upper[j]))
+    return out
+
+
+def _readout(guard: ActionGuard, in_rated: dict[int, tuple[int, int]], value_of: dict[int, int],
+             step_of: dict[tuple[int, int], int], n: int) -> np.ndarray:
+    """(Da, n) 0/1: each action entry as a sum of gadget values, its own clip (heads, plain entries)
+    or its chain head's clip plus the clipped steps before it, ``b_{t+1} = b_1 + d_1 + ... + d_t``."""
+    pick = np.zeros((guard.size, n))
+    for j in range(guard.size):
+        pos = in_rated.get(j)
+        if pos is None or pos[1] == 0:
+            pick[j, value_of[j]] = 1.0
+        else:
+            s_i, t = pos
+            pick[j, value_of[int(guard.chains[s_i, 0])]] = 1.0
+            for tau in range(t):
+                pick[j, step_of[(s_i, tau)]] = 1.0
+    return pick
 
 
 def _final_box(guard: ActionGuard, w: np.ndarray, b: np.ndarray, dtype: torch.dtype) -> list[nn.Module]:
@@ -481,12 +498,8 @@ def _adaptive_layers(guard: ActionGuard, dtype: torch.dtype) -> list[nn.Module]:
     n_in = da + len(rated)
     eye = np.eye(n_in)
     stage_a = _Clips(n_in)
-    in_rated = {int(j): (s_i, t) for s_i in rated for t, j in enumerate(guard.chains[s_i])}
-    value_of: dict[int, int] = {}  # chain heads and entries outside any rated series: their clip gadget
-    for j in range(da):
-        pos = in_rated.get(j)
-        if pos is None or pos[1] == 0:
-            value_of[j] = stage_a.add(eye[j], float(guard.lower[j]), float(guard.upper[j]))
+    in_rated = _rated_positions(guard)
+    value_of = _value_gadgets(guard, stage_a, eye, in_rated)
     step_of: dict[tuple[int, int], int] = {}
     allow_of: dict[int, int] = {}
     for h, s_i in enumerate(rated):
@@ -525,27 +538,19 @@ def _adaptive_layers(guard: ActionGuard, dtype: torch.dtype) -> list[nn.Module]:
         coef[unit(-r[k] - lim_r, -c[k] - lim_c)] = 1.0  # + relu(-c_t - r_s)
         out[k] = (-top, coef)
     w3, b3 = np.stack(rows), np.asarray(bias, dtype=np.float64)
-    # read-out: b_j = its own value (heads / plain entries), or the chain head's plus the clipped steps before it
-    pick = np.zeros((da, len(rows)))
-    const = np.zeros(da)
-
-    def add(j: int, k: int) -> None:
-        const[j] += out[k][0]
-        for u, v in out[k][1].items():
-            pick[j, u] += v
-
-    for j in range(da):
-        pos = in_rated.get(j)
-        if pos is None or pos[1] == 0:
-            add(j, value_of[j])
-        else:
-            s_i, t = pos
-            add(j, value_of[int(guard.chains[s_i, 0])])
-            for tau in range(t):
-                add(j, step_of[(s_i, tau)])
+    # each gadget's value read from the stage-3 units, then the same read-out as the fixed layer
+    vals = np.zeros((r.shape[0], len(rows)))
+    consts = np.zeros(r.shape[0])
+    for k, (const_k, coef) in out.items():
+        consts[k] = const_k
+        for u, v in coef.items():
+            vals[k, u] = v
+    pick = _readout(guard, in_rated, value_of, step_of, r.shape[0])
     layers: list[nn.Module] = [_linear(w1, b1, dtype), nn.ReLU(), _linear(w2, b2, dtype), nn.ReLU(),
                                _linear(w3, b3, dtype), nn.ReLU()]
-    return layers + _final_box(guard, pick, const, dtype)
+    # the constants summed head first, then step by step (as the running sum adds them)
+    b4 = np.array([sum(float(consts[k]) for k in np.flatnonzero(row)) for row in pick])
+    return layers + _final_box(guard, pick @ vals, b4, dtype)
 
 
 def add_rate_heads(policy: nn.Sequential, guard: ActionGuard, init: float | None = None) -> nn.Sequential:
