@@ -80,7 +80,7 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
         "pre_guard_rate_excess_eps18": dataclasses.replace(
             with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
             augment_eps_scale=1.5 * base.augment_eps_scale),
-    } | _fourth_pass(case) | _fifth_pass(case) | _sixth_pass(case) | _seventh_pass(case)
+    } | _fourth_pass(case) | _fifth_pass(case) | _sixth_pass(case) | _seventh_pass(case) | _eighth_pass(case)
 
 
 def _fourth_pass(case: str) -> dict[str, CaseSettings]:
@@ -216,6 +216,18 @@ def _seventh_pass(case: str) -> dict[str, CaseSettings]:
             "re01_m5": m5, "re01_eps9": eps9, "re01_m8": m8}
 
 
+def _eighth_pass(case: str) -> dict[str, CaseSettings]:
+    """Issue 10, eighth pass: a predictor switch (`sarpdsl.repairing.switch`) between the sixth-pass default
+    (``sw45_gm_warp_r0``: the 5 deg layer) as the primary and an 8 deg repair as the fallback. The switch plays
+    the primary's plan unless the predictor says it breaks the pressure limit, then the fallback's if the
+    predictor says that one meets it: steps above 5 deg only where the smooth plan fails and the other one
+    does not. ``r0_sw_p3``: the fallback is ``sw45_p3`` (the fixed 8 deg layer with targets inside 4.5 deg);
+    ``r0_sw_wmp100``: ``sw45_ar_wmp100`` (the adaptive layer, allowance supervised at 100 x mu)."""
+    r0 = _sixth_pass(case)["sw45_gm_warp_r0"]
+    fb = {"p3": _fourth_pass(case)["sw45_p3"], "wmp100": _seventh_pass(case)["sw45_ar_wmp100"]}
+    return {f"r0_sw_{k}": dataclasses.replace(r0, fallback=v, switch_ramp=0.1) for k, v in fb.items()}
+
+
 def run_candidate(case: str, policy: torch.nn.Sequential, predictor: torch.nn.Module, seed: int, st: CaseSettings,
                   train_walk: Any, validation_walk: Any) -> tuple[torch.nn.Sequential, dict[str, Any], dict[str, Any]]:
     """One repair of ``case`` with recipe ``st`` (guarded variant; no loop, certification or replay):
@@ -294,7 +306,7 @@ def main() -> int:
                                                            "violations_before", "violations_after", "per_constraint")},
                    "repair_history_last": res["repair"]["history"][-1] if res["repair"]["history"] else None} | cost
             wall, cpu = cost["wall_s"], cost["cpu_s"]
-            if not args.no_diagnose:
+            if not args.no_diagnose and st.fallback is None:  # the diagnosis reads one guard layer's policy
                 row["diagnosis"] = _diagnose(case, st, policy, predictor, repaired, seed)
             runs = merged_runs(OUT, row)
             t, g = row["tune"], row["tune"]["signals"]["repaired"]

@@ -201,6 +201,18 @@ def _split_block(spec: Any, pspec: Any, policy: nn.Module, repaired: nn.Module, 
     return block, {"before": before, "after": after}
 
 
+def switch_usage(spec: Any, primary: nn.Module, fallback: nn.Module, predictor: nn.Module, states: np.ndarray,
+                 st: CaseSettings) -> dict[str, float]:
+    """Which plan a predictor switch plays at the (N, Ds) ``states``, % of them: the primary's (gate 0), the
+    fallback's (gate 1), or a mix on the ramp (`sarpdsl.repairing.switch.switch_gate`, float64)."""
+    from sarpdsl.repairing.switch import switch_gate
+
+    g = switch_gate(spec, primary, fallback, predictor, states, gate_margin=st.switch_margin, ramp=st.switch_ramp)
+    n = max(int(g.size), 1)
+    return {"primary_pct": 100.0 * float(np.sum(g <= 0.0)) / n, "fallback_pct": 100.0 * float(np.sum(g >= 1.0)) / n,
+            "ramp_pct": 100.0 * float(np.sum((g > 0.0) & (g < 1.0))) / n}
+
+
 def _rows(mask: np.ndarray | None, rows: np.ndarray) -> np.ndarray | None:
     """``mask[rows]`` of an optional per-window array (None stays None)."""
     return None if mask is None else mask[rows]
@@ -250,6 +262,7 @@ def run_case(
     do_feasibility: bool = True,
     checkpoint: str | Path | None = None,
     progress: bool = False,
+    repair_only: bool = False,
 ) -> tuple[nn.Sequential, dict[str, Any], dict[str, Any]]:
     """Repair one case on the train split (inside the repair-certify loop) and score it.
 
@@ -266,10 +279,15 @@ def run_case(
     split's `sensor_noise`). A Ctrl-C during repair saves the checkpoint and re-raises
     KeyboardInterrupt (rerunning with the same ``checkpoint`` resumes).
     ``certify_eval_original=False`` certifies only the repaired policy around ``eval_walk`` states.
+    With ``settings.fallback`` the case is repaired twice and its policy is the two repairs'
+    predictor switch (`sarpdsl.repairing.switch`; ``result["switch"]`` holds the fallback's repair and
+    loop, and each scored split its ``switch_usage``). ``repair_only``: return right after the repair
+    (and loop), with only ``repair``, ``loop``, ``guard_layer`` and ``timing`` in the result.
     """
     from sarpdsl.certification.loop import repair_until_certified
     from sarpdsl.language.spec import load_spec
     from sarpdsl.repairing.sarp import repair
+    from sarpdsl.repairing.switch import predictor_switch
 
     if case not in CASES:
         raise DataError(f"unknown prosthesis case {case!r}; expected one of {', '.join(CASES)}")
@@ -404,6 +422,53 @@ def run_case(
         res = repair_round(spec, policy, predictor, data, seed=seed, **kwargs)
         repaired = res.policy
     timing["repair_loop"] = sw.to_json()
+    repair_block: dict[str, Any] = {
+        "safe_on_repair_set": res.safe,
+        "stop_reason": res.stop_reason,
+        "interrupted": res.interrupted,
+        "outer_iterations": len(res.history),
+        "best_iteration": res.best_iteration,
+        "n_repair_states": round_log[-1]["repair_set"],
+        "n_base_repair_states": int(s_rep.shape[0]),
+        "validation_rows_in_repair_set": tune_rows_repaired,
+        "violations_before": res.violations_before,
+        "violations_after": res.violations_after,
+        "max_residual_after": res.max_residual_after,
+        "tolerance": res.tolerance,
+        "margin": res.margin,
+        "per_constraint": getattr(res, "per_constraint", {}),
+        "wall_s": res.elapsed,
+        "cpu_s": res.cpu_time,
+        "history": res.history,
+    }
+    guard_cfg = getattr(res, "config", {}).get("guard_layer")
+    if repair_only:
+        return repaired, {"repair": repair_block, "loop": loop_out, "guard_layer": guard_cfg, "settings": st.to_json(),
+                          "feasibility": {"repair_set": feas_repair}, "timing": timing}, {}
+    primary: nn.Module | None = None
+    fallback: nn.Module | None = None
+    switch_out: dict[str, Any] | None = None
+    if st.fallback is not None:
+        if st.fallback.fallback is not None:
+            raise DataError("a fallback recipe cannot have a fallback of its own")
+        _progress(f"[{case}] repairing the fallback policy of the predictor switch ...", progress)
+        fallback, fb_out, _ = run_case(
+            case, policy, predictor, seed=seed, quick=quick, variant=variant, settings=st.fallback, train_walk=tw,
+            validation_walk=vw, do_certify=False, do_replay=do_replay, do_loop=do_loop, do_feasibility=do_feasibility,
+            checkpoint=None if ckpt is None else ckpt.with_name(f"{ckpt.stem}_fallback{ckpt.suffix}"),
+            progress=progress, repair_only=True)
+        primary = repaired
+        sw = Stopwatch()
+        repaired, sinfo = predictor_switch(spec, primary, fallback, predictor, gate_margin=st.switch_margin,
+                                           ramp=st.switch_ramp)
+        timing["switch_build"] = sw.to_json()
+        switch_out = sinfo.to_json() | {
+            "fallback": fb_out,
+            "guarantee": f"{', '.join(sinfo.guard)} hold for every input by construction of the switch's final guard "
+                         "layer; the switch plays the primary repair's plan where the predictor says it meets "
+                         f"{', '.join(sinfo.gate_constraints)}, else the fallback repair's where the predictor says that "
+                         "one does (a ramp of width ramp in between); that the plan meets them is measured and "
+                         "certified, not guaranteed"}
 
     # feasibility witnesses at the unsafe-before windows of every scored split, and (for a layer at
     # guard margins) the witnesses inside the layer's bounds, by split name
@@ -440,29 +505,12 @@ def run_case(
         "observation": obs,
         "paper_E": PAPER_E[case],
         "settings": {**st.to_json(), "quick_overrides": QUICK_REPAIR if quick else {}},
-        "repair": {
-            "safe_on_repair_set": res.safe,
-            "stop_reason": res.stop_reason,
-            "interrupted": res.interrupted,
-            "outer_iterations": len(res.history),
-            "best_iteration": res.best_iteration,
-            "n_repair_states": round_log[-1]["repair_set"],
-            "n_base_repair_states": int(s_rep.shape[0]),
-            "validation_rows_in_repair_set": tune_rows_repaired,
-            "violations_before": res.violations_before,
-            "violations_after": res.violations_after,
-            "max_residual_after": res.max_residual_after,
-            "tolerance": res.tolerance,
-            "margin": res.margin,
-            "per_constraint": getattr(res, "per_constraint", {}),
-            "wall_s": res.elapsed,
-            "cpu_s": res.cpu_time,
-            "history": res.history,
-        },
+        "repair": repair_block,
     }
     if loop_out is not None:
         result["loop"] = loop_out
-    guard_cfg = getattr(res, "config", {}).get("guard_layer")
+    if switch_out is not None:
+        result["switch"] = switch_out
     if guard_cfg is not None:  # the constraints it covers hold by construction: say where the guarantee comes from
         result["guard_layer"] = guard_cfg | {
             "guarantee": f"{', '.join(guard_cfg['constraints'])} hold for every input by construction of the guard "
@@ -479,6 +527,9 @@ def run_case(
     for name, w, rows in (("tune", va_tune, tune_rows), ("heldout", va_held, held_rows)):
         result[name] = _split_block(spec, pspec, policy, repaired, predictor, w, _rows(wit_va, rows),
                                     _rows(lw_va, rows))[0]
+    if primary is not None and fallback is not None:
+        for name, w in (("train", tr), ("validation", va), ("tune", va_tune), ("heldout", va_held)):
+            result[name]["switch_usage"] = switch_usage(spec, primary, fallback, predictor, w.states, st)
     result["protocol"] = {
         "tune": f"the train split and validation windows in rows 0..{int(va_tune.start.max()) + H + Q - 1} "
                 f"({len(va_tune)} windows): may have been looked at while choosing the recipe"
@@ -509,6 +560,8 @@ def run_case(
         ev = window_walk(eval_walk, obs)
         wit_ev = witnessed_for(ev, "eval")
         ev_out, _ = _split_block(spec, pspec, policy, repaired, predictor, ev, wit_ev, layer_wit.get("eval"))
+        if primary is not None and fallback is not None:
+            ev_out["switch_usage"] = switch_usage(spec, primary, fallback, predictor, ev.states, st)
         if do_certify:
             ev_out["certification"] = _certify_both(spec, cert_doms, policy, repaired, predictor, ev.states,
                                                     certify_samples, certify_time_budget, seed, progress, f"{case}/eval",

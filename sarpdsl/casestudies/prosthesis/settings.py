@@ -47,6 +47,11 @@ class CaseSettings:
     witnesses behind ``E_witnessed`` are always the plain ones. ``tune_repair_frac`` (0..1): this
     share of the validation walk's tuning half (its first rows, `data.head_walk`) joins the repair set
     as a second stretch of gait, with the same warps; the held-out half never does.
+    ``fallback``: a second recipe; the case is then repaired twice (this recipe gives the *primary*,
+    ``fallback`` the fallback policy, each inside its own repair-certify loop) and the case's policy is
+    their predictor switch (`sarpdsl.repairing.switch.predictor_switch`): the primary's plan unless the
+    predictor says it breaks the spec, then the fallback's if the predictor says that one meets it;
+    ``switch_ramp`` / ``switch_margin`` are the switch's ``ramp`` and ``gate_margin``.
     """
 
     repair: dict[str, Any]
@@ -58,6 +63,9 @@ class CaseSettings:
     aims_required: bool = False
     target_search: tuple[tuple[str, Any], ...] = ()
     tune_repair_frac: float = 0.0
+    fallback: CaseSettings | None = None
+    switch_ramp: float = 0.1
+    switch_margin: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         out = {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
@@ -73,6 +81,9 @@ class CaseSettings:
             out["target_search"] = dict(self.target_search)
         if self.tune_repair_frac:
             out["tune_repair_frac"] = self.tune_repair_frac
+        if self.fallback is not None:
+            out["fallback"] = self.fallback.to_json()
+            out["switch"] = {"ramp": self.switch_ramp, "gate_margin": self.switch_margin}
         return out
 
 
