@@ -316,19 +316,24 @@ class _Builder:
 
     def __init__(self, in_dim: int) -> None:
         self.n = in_dim
+        self.kept = np.arange(in_dim)  # the entries of the previous h the last commit carried
         self.layers: list[Layer] = []
 
-    def commit(self, pre: list[tuple[np.ndarray, np.ndarray, int]]) -> list[np.ndarray]:
-        """Add a layer: identity copies of all of h (pruned later) + the given pre-activation groups.
+    def commit(self, pre: list[tuple[np.ndarray, np.ndarray, int]], keep: np.ndarray | None = None) -> list[np.ndarray]:
+        """Add a layer: identity copies of h (all of it, or the entries ``keep`` (n,) bool marks; unused
+        copies are pruned later either way) + the given pre-activation groups.
 
         pre: [(A (P, n), c (P,), act code)] -> for each group, its neuron indices (P,) in the new h.
-        Afterwards an old affine value (A, c) is expressed as (`carry(A)`, c).
+        Afterwards an old affine value (A, c) is expressed as (`carry(A)`, c); with ``keep``, A may read
+        only the kept entries. Keeping only what later layers read keeps a deep model's layers narrow
+        (without it every layer carries a copy of every earlier one until the final prune).
         """
-        ws = [np.eye(self.n)]
-        bs = [np.zeros(self.n)]
-        acts = [np.full(self.n, ACT_IDENTITY, dtype=np.int64)]
+        self.kept = np.arange(self.n) if keep is None else np.flatnonzero(keep)
+        ws = [np.eye(self.n)[self.kept]]
+        bs = [np.zeros(self.kept.size)]
+        acts = [np.full(self.kept.size, ACT_IDENTITY, dtype=np.int64)]
         idx = []
-        start = self.n
+        start = self.kept.size
         for a, c, code in pre:
             ws.append(a)
             bs.append(c)
@@ -342,8 +347,10 @@ class _Builder:
 
     def carry(self, a: np.ndarray) -> np.ndarray:
         """Re-express coefficient rows over the previous h as rows over the new h (identity copies come first)."""
+        if self.kept.size != a.shape[1] and np.any(np.delete(a, self.kept, axis=1) != 0.0):
+            raise CertificationError("internal: a value reads a neuron the last layer did not carry")
         out = np.zeros((a.shape[0], self.n))
-        out[:, : a.shape[1]] = a
+        out[:, : self.kept.size] = a[:, self.kept]
         return out
 
     def unit(self, idx: np.ndarray) -> np.ndarray:
@@ -565,7 +572,11 @@ def compile_constraints(
             last = k == len(steps) - 1
             if last and code in (ACT_SIGMOID, ACT_TANH):
                 groups.append((aa, cc, ACT_IDENTITY))
-            idx = b.commit(groups)
+            # carry only what a live value reads (the model's earlier layers are dead once read)
+            read = np.zeros(b.n, dtype=bool)
+            for v in live.values():
+                read |= np.any(v.a.reshape(-1, b.n) != 0.0, axis=0)
+            idx = b.commit(groups, keep=read)
             for key, v in list(live.items()):
                 live[key] = _Aff(b.carry(v.a), v.c, v.shape)
             cur = _Aff(b.unit(idx[0]), np.zeros(aa.shape[0]), (aa.shape[0],))
