@@ -100,9 +100,17 @@ def test_report_files_and_documented_keys(demo: dict[str, Any]) -> None:
                 # (sixth pass: at the spec's ankle range, the range margin 0)
                 assert gl["margins"] == {"ankle_rate": 3.0}
                 assert max(gl["step_up"]) <= 5.0 and min(gl["lower"]) >= -20.0 and max(gl["upper"]) <= 70.0
+                # eighth pass: the case's policy is a predictor switch between that repair (the primary) and
+                # one at the spec's 8 deg; it steps above 5 deg only where it does not play the primary's plan
+                sw = res["switch"]
+                assert sw["gate_constraints"] == ["pressure_limit"] and "by construction" in sw["guarantee"]
+                assert sw["fallback"]["guard_layer"]["step_up"] and max(sw["fallback"]["guard_layer"]["step_up"]) > 5.0
+                assert sw["fallback"]["loop"]["rounds"] >= 1
                 for b in (res["validation"], res["heldout"], rep["eval"][case]):
-                    sg = b["signals"]["repaired"]
-                    assert sg["max_plan_rate"] <= 5.0 and sg["pct_windows_plan_rate_gt_5"] == 0.0
+                    sg, use = b["signals"]["repaired"], b["switch_usage"]
+                    assert sg["max_plan_rate"] <= 8.0
+                    assert abs(use["primary_pct"] + use["fallback_pct"] + use["ramp_pct"] - 100.0) < 1e-9
+                    assert sg["pct_windows_plan_rate_gt_5"] <= 100.0 - use["primary_pct"] + 1e-9
                     # the ceiling inside the layer's bounds (a separate search, so not a subset by construction)
                     assert _num_or_none(b["E_layer_witnessed"]) and _num_or_none(b["layer_witnessed_pct"])
                 assert res["feasibility"]["repair_set"]["target_aims"] == {"ankle_rate": 3.5, "pressure_limit": 3.0}

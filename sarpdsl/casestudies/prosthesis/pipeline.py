@@ -833,7 +833,8 @@ def eval_digest(block: dict[str, Any]) -> dict[str, Any]:
     for k in ("E_witnessed", "witnessed_pct", "n_witnessed", "n_unsafe_before", "safe_after_unwitnessed_pct",
               "E_pressure_only", "signals", "certification_verdict", "certification_boxes"):
         out[k] = block.get(k)
-    for k in ("E_layer_witnessed", "layer_witnessed_pct", "n_layer_witnessed"):  # only with a layer at margins
+    for k in ("E_layer_witnessed", "layer_witnessed_pct", "n_layer_witnessed",  # only with a layer at margins
+              "switch_usage"):  # only with a predictor switch
         if k in block:
             out[k] = block[k]
     return out

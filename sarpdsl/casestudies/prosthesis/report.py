@@ -407,6 +407,17 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
             gl = res["guard_layer"]
             parts.append(f"<p><b>Guard layer.</b> {esc(gl['guarantee'])}. Bounds moved inwards by "
                          f"{esc(_fmt(gl['slack'] * 100, 1))}% (plus 1 unit) of each bound against float32 rounding.</p>")
+        if res.get("switch"):
+            sw = res["switch"]
+            use = "; ".join(f"{name}: primary {_fmt(u['primary_pct'], 1)}%, fallback {_fmt(u['fallback_pct'], 1)}%, "
+                            f"ramp {_fmt(u['ramp_pct'], 1)}%" for name in ("tune", "heldout", "eval")
+                            if (u := (res.get(name) or {}).get("switch_usage")))
+            fb_loop = (sw.get("fallback") or {}).get("loop") or {}
+            parts.append(f"<p><b>Predictor switch.</b> This case's policy is two repairs composed into one MLP: "
+                         f"{esc(sw['guarantee'])}. Ramp {esc(_fmt(sw['ramp']))}, gate margin "
+                         f"{esc(_fmt(sw['gate_margin']))}. Which plan it plays, share of windows: {esc(use)}. "
+                         f"The fallback's repair-certify loop: {esc(fb_loop.get('rounds', '-'))} rounds, stop: "
+                         f"{esc(fb_loop.get('stop_reason', '-'))}.</p>")
         parts.append("<h4>Which data: tuning part vs held out</h4>")
         parts.append(table(["split", "n", "E %", "E witnessed %", "witnessed % of unsafe", "plans inside guards % (orig → rep)",
                             "plans with |Δankle| > 5 % (orig → rep)", "max plan rate (orig → rep)",
@@ -417,11 +428,14 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
         val = res.get("validation", {})
         if val.get("layer_witnessed_pct") is not None:
             margins = ", ".join(f"{k} {v:g}" for k, v in (res.get("guard_layer", {}).get("margins") or {}).items())
-            parts.append(f"<p><b>Ceiling inside the guard layer.</b> This case's layer enforces the guards at their "
+            whose = "The primary's layer" if res.get("switch") else "This case's layer"
+            ending = ("the primary's plan cannot be made safe, and only the fallback can help" if res.get("switch")
+                      else "no policy ending in this layer is known to be safe through the predictor")
+            parts.append(f"<p><b>Ceiling inside the guard layer.</b> {whose} enforces the guards at their "
                          f"margins ({esc(margins)}), tighter than the spec. Only {_fmt(val['layer_witnessed_pct'])}% of "
                          f"the unsafe-before validation windows have a witness inside those bounds (against "
-                         f"{_fmt(val.get('witnessed_pct'))}% inside the spec's guards): at the others no "
-                         f"policy ending in this layer is known to be safe through the predictor. E over the windows "
+                         f"{_fmt(val.get('witnessed_pct'))}% inside the spec's guards): at the others "
+                         f"{ending}. E over the windows "
                          f"with such a witness: {_fmt(val['E_layer_witnessed'])}%.</p>")
         if res.get("loop"):
             lp = res["loop"]

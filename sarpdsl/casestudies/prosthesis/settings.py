@@ -16,7 +16,7 @@ from sarpdsl.errors import DataError
 __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SETTINGS", "GUARDED_CASE_SETTINGS",
            "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
            "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_THIRD_SETTINGS",
-           "GUARD_LAYER_FOURTH_SETTINGS", "GUARD_LAYER_FIFTH_SETTINGS", "SPEED_WARPS",
+           "GUARD_LAYER_FOURTH_SETTINGS", "GUARD_LAYER_FIFTH_SETTINGS", "GUARD_LAYER_SIXTH_SETTINGS", "SPEED_WARPS",
            "GUARD_LAYER_SLACK", "VARIANT_TEXT",
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
@@ -251,7 +251,22 @@ _RANGE0_FULL = replace(
 # the allowance rose at 87 % of the unsafe-before tuning windows, not only at the ~5 % that need > 5 deg.
 # pressure_partial: the adaptive layer, pressure margins 5 and 8 and a 9 x noise PGD box all stayed below
 # re01's tuning E_witnessed + 0.5.
-GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS | {"pressure_full": _RANGE0_FULL}
+GUARD_LAYER_SIXTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS | {"pressure_full": _RANGE0_FULL}
+"""The sixth-pass recipe (`sw45_gm_warp_r0` for pressure_full; bench_demo.json before the eighth pass)."""
+# Eighth pass (the default), chosen on the tuning half only (bench_prosthesis_recipe.py, seeds 0-2, rules
+# written before each result): pressure_full's policy is a predictor switch (`sarpdsl.repairing.switch`,
+# `CaseSettings.fallback`). The primary is the sixth-pass repair (the 5 deg layer); the fallback is the
+# fixed layer at the spec's 8 deg with targets inside 4.5 deg where they exist (`sw45_p3`); the switch plays
+# the fallback's plan only where the predictor says the primary's breaks the pressure limit and the
+# fallback's meets it. Tune E_witnessed 94.1 / 95.7 / 93.0 % (seeds 0 / 1 / 2) against the primary alone
+# 78.4 / 94.2 / 91.2, plans with a step above 5 deg 3.9 / 0.7 / 0.5 % (the original: 5.6 / 10.9 / 9.0), no
+# newly unsafe window. The other fallback screened, the seventh pass's adaptive layer (`sw45_ar_wmp100`),
+# had the higher two-seed mean (95.1 / 97.8 / 91.2) but failed the 600 s cold demo (its repair takes
+# ~280 s more).
+_FALLBACK_FULL = replace(GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
+                         target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
+_SWITCH_FULL = replace(_RANGE0_FULL, fallback=_FALLBACK_FULL, switch_ramp=0.1)
+GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_SIXTH_SETTINGS | {"pressure_full": _SWITCH_FULL}
 VARIANTS = ("guarded", "guarded-penalty", "paper")
 DEFAULT_VARIANT = "guarded"
 VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {
