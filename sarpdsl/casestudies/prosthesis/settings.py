@@ -267,12 +267,15 @@ _FALLBACK_FULL = replace(GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
                          target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
 _SWITCH_FULL = replace(_RANGE0_FULL, fallback=_FALLBACK_FULL, switch_ramp=0.1)
 GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_SIXTH_SETTINGS | {"pressure_full": _SWITCH_FULL}
-VARIANTS = ("guarded", "guarded-penalty", "paper")
+VARIANTS = ("guarded", "guarded-single", "guarded-penalty", "paper")
 DEFAULT_VARIANT = "guarded"
 VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {
-    "guarded": GUARD_LAYER_CASE_SETTINGS, "guarded-penalty": GUARDED_CASE_SETTINGS, "paper": PAPER_CASE_SETTINGS}
+    "guarded": GUARD_LAYER_CASE_SETTINGS, "guarded-single": GUARD_LAYER_SIXTH_SETTINGS,
+    "guarded-penalty": GUARDED_CASE_SETTINGS, "paper": PAPER_CASE_SETTINGS}
 VARIANT_TEXT = {
     "guarded": "guarded specs + exact guard layer (ankle guards and action rate hold by construction)",
+    "guarded-single": "guarded specs + exact guard layer, one repair per case (no predictor switch: pressure_full's plans "
+                      "never step above 5 deg, and its certificate is the sixth pass's)",
     "guarded-penalty": "guarded specs, guards enforced by the repair penalty only (no guard layer)",
     "paper": "the paper's unguarded specs and recipe",
 }
@@ -343,7 +346,8 @@ GUARDED_SPEC_FILES = {
     "pressure_partial": "prosthesis_pressure_partial_guarded.sarp",
     "action_rate": "prosthesis_action_rate.sarp",
 }
-VARIANT_SPEC_FILES = {"guarded": GUARDED_SPEC_FILES, "guarded-penalty": GUARDED_SPEC_FILES, "paper": SPEC_FILES}
+VARIANT_SPEC_FILES = {"guarded": GUARDED_SPEC_FILES, "guarded-single": GUARDED_SPEC_FILES, "guarded-penalty": GUARDED_SPEC_FILES,
+                      "paper": SPEC_FILES}
 # How many evenly spaced validation (and eval) states get a ± eps certification box, and the
 # certification wall-clock budget per policy and split (full run / --quick).
 CERTIFY_SAMPLES, CERTIFY_TIME = 50, 15.0
