@@ -44,6 +44,7 @@ __all__ = [
     "CompiledNet",
     "compile_spec",
     "compile_constraints",
+    "fuse_identity",
     "MixedActivation",
     "PostMap",
 ]
@@ -511,7 +512,7 @@ def _prune(in_dim: int, layers: list[Layer]) -> list[Layer]:
     return out
 
 
-def _fuse_identity(layers: list[Layer]) -> list[Layer]:
+def fuse_identity(layers: list[Layer]) -> list[Layer]:
     """Fold all-identity hidden layers into the next affine map."""
     out: list[Layer] = []
     for lay in layers:
@@ -668,7 +669,7 @@ def compile_constraints(
     b.layers.append(
         Layer(np.concatenate(final_a, 0), np.concatenate(final_c), np.full(start, ACT_IDENTITY, dtype=np.int64))
     )
-    layers = _sort_groups(_prune(ds, _fuse_identity(b.layers)))
+    layers = _sort_groups(_prune(ds, fuse_identity(b.layers)))
     layers = _prune(ds, layers)
     post_kind = np.concatenate([p[0] for p in row_post])
     post_scale = np.concatenate([p[1] for p in row_post])

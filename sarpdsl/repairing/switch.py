@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, Layer, compile_constraints
+from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, Layer, compile_constraints, fuse_identity
 from sarpdsl.errors import RepairError
 from sarpdsl.ir import Constraint, Gather, SpecIR
 from sarpdsl.ir.span import Span
@@ -177,17 +177,6 @@ def _gate_layers(n_res: int, da: int, width: np.ndarray, margin: float, ramp: fl
     return [h1, h2, h3, h4, h5, h6]
 
 
-def _fold(layers: list[Layer]) -> list[Layer]:
-    """Fold all-identity layers into the next one."""
-    out: list[Layer] = []
-    for lay in layers:
-        if out and bool(np.all(out[-1].act == ACT_IDENTITY)):
-            prev = out.pop()
-            lay = Layer(lay.weight @ prev.weight, lay.weight @ prev.bias + lay.bias, lay.act)
-        out.append(lay)
-    return out
-
-
 def _relu_modules(layers: list[Layer], head: tuple[np.ndarray, np.ndarray] | None,
                   dtype: torch.dtype) -> list[nn.Module]:
     """Generalised layers (identity / ReLU neurons, the last one all identity) -> Linear / ReLU modules:
@@ -259,7 +248,7 @@ def predictor_switch(spec: SpecIR, primary: nn.Module, fallback: nn.Module, pred
     da = spec.layout.action.size
     body = _parallel(_branch(spec, primary, predictor, cons, "primary"),
                      _branch(spec, fallback, predictor, cons, "fallback"))
-    layers = _fold(body + _gate_layers(n_res, da, hi - lo, float(gate_margin), float(ramp)))
+    layers = fuse_identity(body + _gate_layers(n_res, da, hi - lo, float(gate_margin), float(ramp)))
     g_mods = guard_layers(guard, torch.float64)
     first = g_mods[0]
     assert isinstance(first, nn.Linear)
