@@ -132,3 +132,35 @@ def test_monotone_rewrite_handles_negative_coefficients() -> None:
     ref = _reference(layout, policy, predictor, cons, s)
     with torch.no_grad():
         assert (net.residuals(s) - ref).abs().max().item() < 1e-12
+
+
+def test_relu_pairs_that_carry_a_value_compile_to_identity_neurons() -> None:
+    """A plain Sequential carries v past a ReLU layer as relu(v), relu(-v) read back as their difference
+    (the predictor switch does): the compiler makes each pair one identity neuron, the same function,
+    and CROWN then bounds the carried values exactly (a pair straddling 0 is relaxed twice otherwise).
+    Rows that only look alike (negated but read back with equal coefficients: |.|) stay ReLUs."""
+    from sarpdsl.certification.backend import make_backend
+
+    layout = toy_layout(2, 2)
+    first = nn.Linear(2, 7)
+    second = nn.Linear(7, 2)
+    with torch.no_grad():
+        # v = x1 + 2 x2 + 0.25 and u = x1 + 2 x2, each as a pair; 0.5 x1 as a pair read back as |0.5 x1|; one plain unit
+        first.weight.copy_(torch.tensor([[1.0, 2.0], [-1.0, -2.0], [1.0, 2.0], [-1.0, -2.0], [0.5, 0.0], [-0.5, 0.0],
+                                         [3.0, 1.0]]))
+        first.bias.copy_(torch.tensor([0.25, -0.25, 0.0, 0.0, 0.0, 0.0, -1.0]))
+        # row 0: 2 v - 2 u = 0.5 for every input; row 1: |0.5 x1| + relu(3 x1 + x2 - 1)
+        second.weight.copy_(torch.tensor([[2.0, -2.0, -2.0, 2.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0]]))
+        second.bias.zero_()
+    policy = nn.Sequential(first, nn.ReLU(), second).double()
+    ao = layout.action_offset
+    cons = [constraint("a", Linear(((1.0, Gather(np.arange(ao, ao + 2))),), 0.0), "<=", 0.0)]
+    net = compile_constraints(layout, policy, None, cons)
+    assert net.n_relu() == 3  # the two carry pairs are identity neurons; |0.5 x1|'s pair and the plain unit stay
+    s = torch.from_numpy(np.random.default_rng(0).uniform(-3, 3, (4000, 2)))
+    np.testing.assert_allclose(net.residuals(s).numpy(), _reference(layout, policy, None, cons, s).numpy(), atol=1e-12)
+    lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])  # v and u straddle 0
+    ub = make_backend("crown").upper(net, lo[None], hi[None])[0]
+    dense = net.residuals(torch.from_numpy(np.random.default_rng(1).uniform(lo, hi, (20000, 2)))).amax(0).numpy()
+    assert np.all(ub >= dense - 1e-9)
+    assert abs(ub[0] - 0.5) < 1e-9  # the constant 2 v - 2 u, bounded exactly

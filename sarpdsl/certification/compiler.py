@@ -306,6 +306,37 @@ def _model_steps(model: nn.Module, what: str) -> list[_Step]:
     return steps
 
 
+def _fold_relu_pairs(steps: list[_Step]) -> tuple[list[_Step], list[int]]:
+    """Find ReLU neuron pairs ``relu(v), relu(-v)`` that the next step reads back as their difference,
+    ``c relu(v) - c relu(-v) = c v`` (how a plain ``nn.Sequential`` carries a value past a ReLU layer,
+    e.g. `sarpdsl.repairing.switch`), and make each one identity neuron ``v``: the same function in real
+    arithmetic, and exact for every bound engine (a pair is relaxed twice where v's bounds straddle 0).
+    -> (steps with each folded step's identity neurons moved last, how many per step)."""
+    out = list(steps)
+    n_carried = [0] * len(out)
+    for k in range(len(out) - 1):
+        w, bias, code = out[k]
+        w2, b2, code2 = out[k + 1]
+        if code != ACT_RELU:
+            continue
+        rows = np.concatenate([w, bias[:, None]], 1) + 0.0  # + 0.0: -0.0 and 0.0 hash alike
+        where = {r.tobytes(): i for i, r in enumerate(rows)}
+        used: set[int] = set()
+        reps: list[int] = []
+        for i, r in enumerate(rows):
+            j = where.get((-r + 0.0).tobytes())
+            if i in used or j is None or j == i or j in used or not np.array_equal(w2[:, j], -w2[:, i]):
+                continue
+            used.update((i, j))
+            reps.append(i)
+        if reps:
+            order = [i for i in range(rows.shape[0]) if i not in used] + reps
+            out[k] = (w[order], bias[order], code)
+            out[k + 1] = (w2[:, order], b2, code2)
+            n_carried[k] = len(reps)
+    return out, n_carried
+
+
 # ---- the symbolic builder ---------------------------------------------------------------------
 
 
@@ -556,7 +587,7 @@ def compile_constraints(
     live: dict[str, _Aff] = {"s": s_val}
 
     def run(name: str, inp_key: list[str], inp_index: np.ndarray | None, model: nn.Module) -> None:
-        steps = _model_steps(model, name)
+        steps, n_carried = _fold_relu_pairs(_model_steps(model, name))
         parts = [live[k] for k in inp_key]
         a = np.concatenate([p.a for p in parts], 0)
         c = np.concatenate([p.c for p in parts], 0)
@@ -569,7 +600,9 @@ def compile_constraints(
             if code == ACT_IDENTITY:
                 cur = _Aff(aa, cc, (aa.shape[0],))
                 continue
-            groups = [(aa, cc, code)]
+            n_id = n_carried[k]  # the step's last n_id neurons are values carried past the ReLU layer
+            n_r = aa.shape[0] - n_id
+            groups = [(aa[:n_r], cc[:n_r], code)] + ([(aa[n_r:], cc[n_r:], ACT_IDENTITY)] if n_id else [])
             last = k == len(steps) - 1
             if last and code in (ACT_SIGMOID, ACT_TANH):
                 groups.append((aa, cc, ACT_IDENTITY))
@@ -580,6 +613,9 @@ def compile_constraints(
             idx = b.commit(groups, keep=read)
             for key, v in list(live.items()):
                 live[key] = _Aff(b.carry(v.a), v.c, v.shape)
+            if n_id:
+                cur = _Aff(b.unit(np.concatenate(idx)), np.zeros(aa.shape[0]), (aa.shape[0],))
+                continue
             cur = _Aff(b.unit(idx[0]), np.zeros(aa.shape[0]), (aa.shape[0],))
             if len(idx) > 1:  # carried like every live value from now on
                 live[f"pre:{name}"] = _Aff(b.unit(idx[1]), np.zeros(aa.shape[0]), (aa.shape[0],))
