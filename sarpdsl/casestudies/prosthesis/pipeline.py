@@ -467,7 +467,7 @@ def run_case(
             "guarantee": f"{', '.join(sinfo.guard)} hold for every input by construction of the switch's final guard "
                          "layer; the switch plays the primary repair's plan where the predictor says it meets "
                          f"{', '.join(sinfo.gate_constraints)}, else the fallback repair's where the predictor says that "
-                         "one does (a ramp of width ramp in between); that the plan meets them is measured and "
+                         "one does (a narrow ramp mixes the two in between); that the plan meets them is measured and "
                          "certified, not guaranteed"}
 
     # feasibility witnesses at the unsafe-before windows of every scored split, and (for a layer at

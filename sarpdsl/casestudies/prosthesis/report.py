@@ -417,7 +417,10 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
                          f"{esc(sw['guarantee'])}. Ramp {esc(_fmt(sw['ramp']))}, gate margin "
                          f"{esc(_fmt(sw['gate_margin']))}. Which plan it plays, share of windows: {esc(use)}. "
                          f"The fallback's repair-certify loop: {esc(fb_loop.get('rounds', '-'))} rounds, stop: "
-                         f"{esc(fb_loop.get('stop_reason', '-'))}.</p>")
+                         f"{esc(fb_loop.get('stop_reason', '-'))}. The switch is deeper than either repair (both "
+                         "policies and the predictor twice): the certificate's float error budget grows with depth, so "
+                         "the certificate below can leave UNKNOWN what holds by construction (the guards); "
+                         "<code>--variant guarded-single</code> is the same recipe without the switch.</p>")
         parts.append("<h4>Which data: tuning part vs held out</h4>")
         parts.append(table(["split", "n", "E %", "E witnessed %", "witnessed % of unsafe", "plans inside guards % (orig → rep)",
                             "plans with |Δankle| > 5 % (orig → rep)", "max plan rate (orig → rep)",
@@ -429,8 +432,8 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
         if val.get("layer_witnessed_pct") is not None:
             margins = ", ".join(f"{k} {v:g}" for k, v in (res.get("guard_layer", {}).get("margins") or {}).items())
             whose = "The primary's layer" if res.get("switch") else "This case's layer"
-            ending = ("the primary's plan cannot be made safe, and only the fallback can help" if res.get("switch")
-                      else "no policy ending in this layer is known to be safe through the predictor")
+            ending = ("no plan inside the primary's layer is known to be safe, and only the fallback can help"
+                      if res.get("switch") else "no policy ending in this layer is known to be safe through the predictor")
             parts.append(f"<p><b>Ceiling inside the guard layer.</b> {whose} enforces the guards at their "
                          f"margins ({esc(margins)}), tighter than the spec. Only {_fmt(val['layer_witnessed_pct'])}% of "
                          f"the unsafe-before validation windows have a witness inside those bounds (against "
