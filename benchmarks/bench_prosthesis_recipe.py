@@ -217,7 +217,7 @@ def _seventh_pass(case: str) -> dict[str, CaseSettings]:
 
 
 def _eighth_pass(case: str) -> dict[str, CaseSettings]:
-    """Issue 10, eighth pass: a predictor switch (`sarpdsl.repairing.switch`) between the sixth-pass default
+    """Issue 10, eighth pass: a predictor switch (`sarpdsl.certification.switch`) between the sixth-pass default
     (``sw45_gm_warp_r0``: the 5 deg layer) as the primary and an 8 deg repair as the fallback. The switch plays
     the primary's plan unless the predictor says it breaks the pressure limit, then the fallback's if the
     predictor says that one meets it: steps above 5 deg only where the smooth plan fails and the other one

@@ -73,7 +73,7 @@ _LAZY = {
     "repair_until_certified": "sarpdsl.certification",
     "qp_repair": "sarpdsl.repairing.qp",
     "feasibility": "sarpdsl.certification.ceiling",
-    "predictor_switch": "sarpdsl.repairing.switch",
+    "predictor_switch": "sarpdsl.certification.switch",
     "FeasibilityResult": "sarpdsl.certification.ceiling",
 }
 

@@ -4,8 +4,9 @@
   imports bound_propagation;
 * a package imports only the packages its row of the map allows (imports inside functions count
   too); ``certification`` reaches ``repairing`` only from ``certification/loop.py`` (the
-  repair-certify loop) and ``certification/ceiling.py`` (the feasibility ceiling: a repair-side
-  search over actions with certification-side proofs), and the two lowering modules (``repairing/penalty.py``,
+  repair-certify loop), ``certification/ceiling.py`` (the feasibility ceiling: a repair-side
+  search over actions with certification-side proofs) and ``certification/switch.py`` (the predictor
+  switch: the compiler's residuals gate two repaired policies, ending in the guard layer), and the two lowering modules (``repairing/penalty.py``,
   ``certification/compiler.py``) only the base, ``ir`` and ``networks``;
 * the map itself has no cycle, and the table in docs/ARCHITECTURE.md is this map.
 """
@@ -44,7 +45,8 @@ NARROW: dict[str, set[str]] = {
 }
 # (package, imported package) -> the only modules of the package allowed to make that import
 ONLY_FROM: dict[tuple[str, str], set[str]] = {
-    ("certification", "repairing"): {"sarpdsl.certification.loop", "sarpdsl.certification.ceiling"},
+    ("certification", "repairing"): {"sarpdsl.certification.loop", "sarpdsl.certification.ceiling",
+                                     "sarpdsl.certification.switch"},
 }
 THIRD_PARTY_OWNER = {"lark": "sarpdsl.language.parser", "bound_propagation": "sarpdsl.certification.backend"}
 

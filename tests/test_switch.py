@@ -1,4 +1,4 @@
-"""The predictor switch (`sarpdsl.repairing.switch.predictor_switch`).
+"""The predictor switch (`sarpdsl.certification.switch.predictor_switch`).
 
 * exactness: the switch MLP equals a reference computed step by step in float64 (the excesses,
   the gate, the clipped mix, then the guard clip by clip), on states where the gate is 0, 1 and on
@@ -18,12 +18,12 @@ from _soundness import check_crown_milp_samples
 
 from sarpdsl.certification import certify
 from sarpdsl.certification.compiler import compile_constraints
+from sarpdsl.certification.switch import predictor_switch, switch_gate
 from sarpdsl.errors import RepairError
 from sarpdsl.language.spec import as_spec
 from sarpdsl.networks.models import load_model, mlp, save_model
 from sarpdsl.networks.onnx_io import export_onnx, import_onnx
 from sarpdsl.repairing.guard_layer import action_guard, with_guard
-from sarpdsl.repairing.switch import predictor_switch, switch_gate
 
 torch.set_num_threads(1)
 

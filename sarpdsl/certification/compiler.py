@@ -309,7 +309,7 @@ def _model_steps(model: nn.Module, what: str) -> list[_Step]:
 def _fold_relu_pairs(steps: list[_Step]) -> tuple[list[_Step], list[int]]:
     """Find ReLU neuron pairs ``relu(v), relu(-v)`` that the next step reads back as their difference,
     ``c relu(v) - c relu(-v) = c v`` (how a plain ``nn.Sequential`` carries a value past a ReLU layer,
-    e.g. `sarpdsl.repairing.switch`), and make each one identity neuron ``v``: the same function in real
+    e.g. `sarpdsl.certification.switch`), and make each one identity neuron ``v``: the same function in real
     arithmetic, and exact for every bound engine (a pair is relaxed twice where v's bounds straddle 0).
     -> (steps with each folded step's identity neurons moved last, how many per step)."""
     out = list(steps)

@@ -204,8 +204,8 @@ def _split_block(spec: Any, pspec: Any, policy: nn.Module, repaired: nn.Module, 
 def switch_usage(spec: Any, primary: nn.Module, fallback: nn.Module, predictor: nn.Module, states: np.ndarray,
                  st: CaseSettings) -> dict[str, float]:
     """Which plan a predictor switch plays at the (N, Ds) ``states``, % of them: the primary's (gate 0), the
-    fallback's (gate 1), or a mix on the ramp (`sarpdsl.repairing.switch.switch_gate`, float64)."""
-    from sarpdsl.repairing.switch import switch_gate
+    fallback's (gate 1), or a mix on the ramp (`sarpdsl.certification.switch.switch_gate`, float64)."""
+    from sarpdsl.certification.switch import switch_gate
 
     g = switch_gate(spec, primary, fallback, predictor, states, gate_margin=st.switch_margin, ramp=st.switch_ramp)
     n = max(int(g.size), 1)
@@ -280,14 +280,14 @@ def run_case(
     KeyboardInterrupt (rerunning with the same ``checkpoint`` resumes).
     ``certify_eval_original=False`` certifies only the repaired policy around ``eval_walk`` states.
     With ``settings.fallback`` the case is repaired twice and its policy is the two repairs'
-    predictor switch (`sarpdsl.repairing.switch`; ``result["switch"]`` holds the fallback's repair and
+    predictor switch (`sarpdsl.certification.switch`; ``result["switch"]`` holds the fallback's repair and
     loop, and each scored split its ``switch_usage``). ``repair_only``: return right after the repair
     (and loop), with only ``repair``, ``loop``, ``guard_layer`` and ``timing`` in the result.
     """
     from sarpdsl.certification.loop import repair_until_certified
+    from sarpdsl.certification.switch import predictor_switch
     from sarpdsl.language.spec import load_spec
     from sarpdsl.repairing.sarp import repair
-    from sarpdsl.repairing.switch import predictor_switch
 
     if case not in CASES:
         raise DataError(f"unknown prosthesis case {case!r}; expected one of {', '.join(CASES)}")

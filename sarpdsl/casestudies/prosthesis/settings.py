@@ -49,7 +49,7 @@ class CaseSettings:
     as a second stretch of gait, with the same warps; the held-out half never does.
     ``fallback``: a second recipe; the case is then repaired twice (this recipe gives the *primary*,
     ``fallback`` the fallback policy, each inside its own repair-certify loop) and the case's policy is
-    their predictor switch (`sarpdsl.repairing.switch.predictor_switch`): the primary's plan unless the
+    their predictor switch (`sarpdsl.certification.switch.predictor_switch`): the primary's plan unless the
     predictor says it breaks the spec, then the fallback's if the predictor says that one meets it;
     ``switch_ramp`` / ``switch_margin`` are the switch's ``ramp`` and ``gate_margin``.
     """
@@ -254,7 +254,7 @@ _RANGE0_FULL = replace(
 GUARD_LAYER_SIXTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS | {"pressure_full": _RANGE0_FULL}
 """The sixth-pass recipe (`sw45_gm_warp_r0` for pressure_full; bench_demo.json before the eighth pass)."""
 # Eighth pass (the default), chosen on the tuning half only (bench_prosthesis_recipe.py, seeds 0-2, rules
-# written before each result): pressure_full's policy is a predictor switch (`sarpdsl.repairing.switch`,
+# written before each result): pressure_full's policy is a predictor switch (`sarpdsl.certification.switch`,
 # `CaseSettings.fallback`). The primary is the sixth-pass repair (the 5 deg layer); the fallback is the
 # fixed layer at the spec's 8 deg with targets inside 4.5 deg where they exist (`sw45_p3`); the switch plays
 # the fallback's plan only where the predictor says the primary's breaks the pressure limit and the
