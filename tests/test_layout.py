@@ -6,7 +6,8 @@
   too); ``certification`` reaches ``repairing`` only from ``certification/loop.py`` (the
   repair-certify loop), ``certification/ceiling.py`` (the feasibility ceiling: a repair-side
   search over actions with certification-side proofs) and ``certification/switch.py`` (the predictor
-  switch: the compiler's residuals gate two repaired policies, ending in the guard layer), and the two lowering modules (``repairing/penalty.py``,
+  switch: the compiler's residuals gate two repaired policies, ending in the guard layer), and the
+  two lowering modules (``repairing/penalty.py``,
   ``certification/compiler.py``) only the base, ``ir`` and ``networks``;
 * the map itself has no cycle, and the table in docs/ARCHITECTURE.md is this map.
 """
