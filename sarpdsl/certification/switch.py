@@ -22,10 +22,13 @@ layers as ``relu(v) - relu(-v)`` (exact in float). The predictor's residuals com
 certification compiler (`compile_constraints`), so any constraint the certifier lowers can gate.
 
 The result is an ordinary ``nn.Sequential`` MLP on the state: it is saved, exported to ONNX,
-repaired-set scored and certified (CROWN / MILP / the float32 budget) like any policy. It runs the
-predictor twice per step on the device. What it guarantees: the action guards, everywhere. What it
-does not: that the plan meets the predictor's constraints (where neither plan does, it plays the
-primary's, or a mix on the ramps); that is measured, and certified over boxes, as for any policy.
+scored and certified (CROWN / MILP / the float32 budget) like any policy; the compiler reads its
+carried pairs back as exact identity neurons. It is deep (both policies, the predictor twice, the
+gate and the guard), and the certificate's float error budget grows with depth, so boxes the primary
+alone certifies can come out UNKNOWN for the switch. It runs the predictor twice per step on the
+device. What it guarantees: the action guards, everywhere. What it does not: that the plan meets
+the predictor's constraints (where neither plan does, it plays the primary's, or a mix on the
+ramps); that is measured, and certified over boxes, as for any policy.
 """
 
 from __future__ import annotations
