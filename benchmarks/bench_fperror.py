@@ -3,7 +3,7 @@
 For each seed's demo output directory (``RUNS/seed<N>``, written by ``sarp demo prosthesis`` /
 ``benchmarks/bench_demo.py``: the original predictors and the repaired, guard-layered policies) and
 each case, on the demo's certification boxes (the ± σ̂ boxes around `CERTIFY_SAMPLES` evenly spaced
-validation states, as `pipeline._certify_both` builds them):
+validation states, as `case._certify_both` builds them):
 
 1. **budget sizes**: per constraint, the float32-inference term of the interval budget (``SYMBOLIC =
    False``, the budget before this change) and of the current one (min of interval and symbolic),

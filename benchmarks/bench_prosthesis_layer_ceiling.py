@@ -23,7 +23,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 
 from sarpdsl.casestudies import prosthesis as P
-from sarpdsl.casestudies.prosthesis.pipeline import constraint_safe, witness_search
+from sarpdsl.casestudies.prosthesis.scoring import constraint_safe, witness_search
 from sarpdsl.language.spec import load_spec
 
 ROOT = Path(__file__).resolve().parent.parent

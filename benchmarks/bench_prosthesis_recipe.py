@@ -31,7 +31,7 @@ import torch
 
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis.data import split_tune_heldout, window_walk
-from sarpdsl.casestudies.prosthesis.pipeline import constraint_safe, witness_search
+from sarpdsl.casestudies.prosthesis.scoring import constraint_safe, witness_search
 from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_FIRST_SETTINGS, SPEED_WARPS, CaseSettings
 from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_THIRD_SETTINGS as THIRD
 from sarpdsl.language.spec import load_spec

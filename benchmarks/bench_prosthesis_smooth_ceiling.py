@@ -32,7 +32,7 @@ import torch
 
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis.data import split_tune_heldout, window_walk
-from sarpdsl.casestudies.prosthesis.pipeline import constraint_safe, witness_search
+from sarpdsl.casestudies.prosthesis.scoring import constraint_safe, witness_search
 from sarpdsl.language.spec import as_spec, load_spec
 from sarpdsl.networks.models import atomic_write_bytes
 from sarpdsl.reports.provenance import provenance

@@ -26,7 +26,7 @@ import numpy as np
 
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis.data import split_holdout, split_tune_heldout, window_walk
-from sarpdsl.casestudies.prosthesis.pipeline import _split_block, constraint_safe, witness_search
+from sarpdsl.casestudies.prosthesis.scoring import constraint_safe, split_block, witness_search
 from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_CASE_SETTINGS
 from sarpdsl.language.spec import load_spec
 
@@ -68,7 +68,7 @@ def main() -> int:
             if args.configs and name not in args.configs:
                 continue
             repaired, res, cost = run_candidate(case, policy, predictor, seed, st, tw, vw)
-            block = _split_block(spec, pspec, policy, repaired, predictor, q2, wit)[0]
+            block = split_block(spec, pspec, policy, repaired, predictor, q2, wit)[0]
             row = {"seed": seed, "case": case, "config": name, "settings": st.to_json(),
                    "q2": _digest(block) | {"newly_unsafe": block["table"]["newly_unsafe"], "n": len(q2),
                                            "first_row": int(q2.start.min())},

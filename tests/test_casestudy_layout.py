@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parent.parent
 CS = ROOT / "sarpdsl" / "casestudies"
 PKG = "sarpdsl.casestudies.prosthesis"
 # pipeline order: a module may import only modules listed before it
-ORDER = ("data", "settings", "models", "replay", "report", "pipeline")
+ORDER = ("data", "settings", "models", "replay", "scoring", "report", "case", "pipeline")
 
 
 def _imports(path: Path) -> set[str]:

@@ -278,7 +278,7 @@ def test_run_case_rejects_a_bad_tune_repair_frac() -> None:
 
 
 def test_witness_scores_count_only_witnessed_unsafe_windows() -> None:
-    from sarpdsl.casestudies.prosthesis.pipeline import witness_scores
+    from sarpdsl.casestudies.prosthesis.scoring import witness_scores
 
     before = np.array([True, False, False, False, False, True])
     after = np.array([True, True, False, True, False, False])
@@ -295,7 +295,7 @@ def test_witness_scores_count_only_witnessed_unsafe_windows() -> None:
 @pytest.mark.parametrize("case", ["pressure_full", "pressure_partial"])
 def test_guard_constants_match_the_guarded_specs(case: str) -> None:
     """`signal_summary`'s inside-guards share uses the same limits as the guarded spec's constraints."""
-    from sarpdsl.casestudies.prosthesis.pipeline import case_signals, constraint_safe, signal_summary
+    from sarpdsl.casestudies.prosthesis.scoring import case_signals, constraint_safe, signal_summary
     from sarpdsl.language.spec import load_spec
 
     spec = load_spec(str(P.spec_path(case, "guarded")))

@@ -7,13 +7,18 @@ Modules, in pipeline order (each imports only the ones before it; none imports t
 * `settings`: the three cases (spec files, observation) and how each is repaired and certified;
 * `models`: training the behaviour-cloning policy and the predictive model (cached by hash);
 * `replay`: closed-loop replay of a walk with a PD-tracked ankle;
+* `scoring`: per-window signals, the Table II row, constraint checks and witnesses through the
+  predictor, E_witnessed, one split's score block and the report's digests;
 * `report`: ``report.json`` and the self-contained ``report.html``;
-* `pipeline`: `run_case` (repair, score, certify, replay one case) and `run_demo` (everything).
+* `case`: `run_case` (repair, with a predictor switch when the recipe names a fallback; score,
+  certify, replay one case);
+* `pipeline`: `run_demo` (training, every case in worker processes, the report).
 
 The names below are re-exported so that ``from sarpdsl.casestudies import prosthesis as P;
 P.run_demo(...)`` keeps working. Shared plumbing lives in `sarpdsl.casestudies.harness`.
 """
 
+from sarpdsl.casestudies.prosthesis.case import run_case
 from sarpdsl.casestudies.prosthesis.data import (
     CERTIFY_EPS_SCALE,
     CHANNELS,
@@ -47,8 +52,9 @@ from sarpdsl.casestudies.prosthesis.models import (
     train_policy,
     train_predictor,
 )
-from sarpdsl.casestudies.prosthesis.pipeline import case_signals, run_case, run_demo, signal_summary, table_row
+from sarpdsl.casestudies.prosthesis.pipeline import run_demo
 from sarpdsl.casestudies.prosthesis.replay import PDGains, closed_loop_replay
+from sarpdsl.casestudies.prosthesis.scoring import case_signals, signal_summary, table_row
 from sarpdsl.casestudies.prosthesis.settings import (
     CASE_OBSERVATION,
     CASE_TITLES,
