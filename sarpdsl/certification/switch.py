@@ -45,7 +45,7 @@ from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, Layer, compil
 from sarpdsl.errors import RepairError
 from sarpdsl.ir import Constraint, Gather, SpecIR
 from sarpdsl.ir.span import Span
-from sarpdsl.repairing.guard_layer import ActionGuard, action_guard, guard_layers
+from sarpdsl.repairing.guard_layer import ActionGuard, action_guard, frozen_linear, guard_layers
 
 __all__ = ["predictor_switch", "SwitchInfo", "switch_gate"]
 
@@ -196,7 +196,7 @@ def _relu_modules(layers: list[Layer], head: tuple[np.ndarray, np.ndarray] | Non
                 raise RepairError("internal: the switch's last layer must be affine")
             if head is not None:
                 w, b = head[0] @ w, head[0] @ b + head[1]
-            mods.append(_linear(w, b, dtype))
+            mods.append(frozen_linear(w, b, dtype))
             break
         ident = lay.act == ACT_IDENTITY
         rows = [w[~ident], w[ident], -w[ident]]
@@ -207,18 +207,8 @@ def _relu_modules(layers: list[Layer], head: tuple[np.ndarray, np.ndarray] | Non
         back[np.flatnonzero(ident), n_r + np.arange(n_i)] = 1.0
         back[np.flatnonzero(ident), n_r + n_i + np.arange(n_i)] = -1.0
         carry = back
-        mods += [_linear(np.concatenate(rows, 0), np.concatenate(bias), dtype), nn.ReLU()]
+        mods += [frozen_linear(np.concatenate(rows, 0), np.concatenate(bias), dtype), nn.ReLU()]
     return mods
-
-
-def _linear(w: np.ndarray, b: np.ndarray, dtype: torch.dtype) -> nn.Linear:
-    lin = nn.Linear(w.shape[1], w.shape[0], dtype=dtype)
-    with torch.no_grad():
-        lin.weight.copy_(torch.from_numpy(np.ascontiguousarray(w)))
-        lin.bias.copy_(torch.from_numpy(np.ascontiguousarray(b)))
-    for prm in lin.parameters():
-        prm.requires_grad_(False)
-    return lin
 
 
 def predictor_switch(spec: SpecIR, primary: nn.Module, fallback: nn.Module, predictor: nn.Module | None, *,
@@ -258,7 +248,7 @@ def predictor_switch(spec: SpecIR, primary: nn.Module, fallback: nn.Module, pred
     head = (first.weight.detach().numpy().astype(np.float64), first.bias.detach().numpy().astype(np.float64))
     mods = _relu_modules(layers, head, dtype)
     for m in g_mods[1:]:
-        mods.append(_linear(m.weight.detach().numpy(), m.bias.detach().numpy(), dtype) if isinstance(m, nn.Linear)
+        mods.append(frozen_linear(m.weight.detach().numpy(), m.bias.detach().numpy(), dtype) if isinstance(m, nn.Linear)
                     else m)
     net = nn.Sequential(*mods)
     net.eval()

@@ -56,7 +56,7 @@ from sarpdsl.ir.affine import affine_in_action as _affine_in_action
 from sarpdsl.ir.affine import reads as _reads
 
 __all__ = ["ActionGuard", "DEFAULT_GUARD_SLACK", "action_guard", "add_rate_heads", "constraint_rows", "guard_layers",
-           "with_guard", "guarded_copy", "GUARD_LINEAR_LAYERS", "RATE_HEAD_LINEAR_LAYERS"]
+           "with_guard", "guarded_copy", "frozen_linear", "GUARD_LINEAR_LAYERS", "RATE_HEAD_LINEAR_LAYERS"]
 
 DEFAULT_GUARD_SLACK = 1e-3
 GUARD_LINEAR_LAYERS = (3, 5)  # Linear layers the guard appends: without / with a box bound
@@ -407,11 +407,12 @@ class _Clips:
         return w1, b1, w2, b2, r, c
 
 
-def _linear(w: np.ndarray, b: np.ndarray, dtype: torch.dtype) -> nn.Linear:
+def frozen_linear(w: np.ndarray, b: np.ndarray, dtype: torch.dtype) -> nn.Linear:
+    """(out, in) weight and (out,) bias (float64) -> an ``nn.Linear`` of ``dtype`` with requires_grad False."""
     lin = nn.Linear(w.shape[1], w.shape[0], dtype=dtype)
     with torch.no_grad():
-        lin.weight.copy_(torch.from_numpy(w))
-        lin.bias.copy_(torch.from_numpy(b))
+        lin.weight.copy_(torch.from_numpy(np.ascontiguousarray(w)))
+        lin.bias.copy_(torch.from_numpy(np.ascontiguousarray(b)))
     for p in lin.parameters():
         p.requires_grad_(False)
     return lin
@@ -439,7 +440,7 @@ def guard_layers(guard: ActionGuard, dtype: torch.dtype = torch.float32) -> list
     # b (Da) = pick · gadget values: heads/plain entries take their own clip, later steps add the clipped steps
     pick = _readout(guard, in_rated, value_of, step_gadget, r.shape[0])
     w3, b3 = pick @ r, pick @ c  # b = w3 s2 + b3
-    return [_linear(w1, b1, dtype), nn.ReLU(), _linear(w2, b2, dtype), nn.ReLU(), *_final_box(guard, w3, b3, dtype)]
+    return [frozen_linear(w1, b1, dtype), nn.ReLU(), frozen_linear(w2, b2, dtype), nn.ReLU(), *_final_box(guard, w3, b3, dtype)]
 
 
 def _rated_positions(guard: ActionGuard) -> dict[int, tuple[int, int]]:
@@ -480,14 +481,15 @@ def _final_box(guard: ActionGuard, w: np.ndarray, b: np.ndarray, dtype: torch.dt
     """The last stage: ``b = w s + b`` (Da,) read from the previous ReLU layer, then each entry's box
     clip (folded into the first Linear); without a box bound just the read-out."""
     if not guard.has_box:
-        return [_linear(w, b, dtype)]
+        return [frozen_linear(w, b, dtype)]
     da = guard.size
     eye = np.eye(da)
     stage_b = _Clips(da)
     for j in range(da):
         stage_b.add(eye[j], float(guard.lower[j]), float(guard.upper[j]))
     v1, e1, v2, e2, r2, c2 = stage_b.layers()
-    return [_linear(v1 @ w, v1 @ b + e1, dtype), nn.ReLU(), _linear(v2, e2, dtype), nn.ReLU(), _linear(r2, c2, dtype)]
+    return [frozen_linear(v1 @ w, v1 @ b + e1, dtype), nn.ReLU(), frozen_linear(v2, e2, dtype), nn.ReLU(),
+            frozen_linear(r2, c2, dtype)]
 
 
 def _adaptive_layers(guard: ActionGuard, dtype: torch.dtype) -> list[nn.Module]:
@@ -546,8 +548,8 @@ def _adaptive_layers(guard: ActionGuard, dtype: torch.dtype) -> list[nn.Module]:
         for u, v in coef.items():
             vals[k, u] = v
     pick = _readout(guard, in_rated, value_of, step_of, r.shape[0])
-    layers: list[nn.Module] = [_linear(w1, b1, dtype), nn.ReLU(), _linear(w2, b2, dtype), nn.ReLU(),
-                               _linear(w3, b3, dtype), nn.ReLU()]
+    layers: list[nn.Module] = [frozen_linear(w1, b1, dtype), nn.ReLU(), frozen_linear(w2, b2, dtype), nn.ReLU(),
+                               frozen_linear(w3, b3, dtype), nn.ReLU()]
     # the constants summed head first, then step by step (as the running sum adds them)
     b4 = np.array([sum(float(consts[k]) for k in np.flatnonzero(row)) for row in pick])
     return layers + _final_box(guard, pick @ vals, b4, dtype)
