@@ -105,7 +105,7 @@ def run_case(
     (and loop), with only ``repair``, ``loop``, ``guard_layer`` and ``timing`` in the result.
     """
     from sarpdsl.certification.loop import repair_until_certified
-    from sarpdsl.certification.switch import predictor_switch
+    from sarpdsl.certification.switch import predictor_switch, switch_gate
     from sarpdsl.language.spec import load_spec
     from sarpdsl.repairing.sarp import repair
 
@@ -282,6 +282,11 @@ def run_case(
         repaired, sinfo = predictor_switch(spec, primary, fallback, predictor, gate_margin=st.switch_margin,
                                            ramp=st.switch_ramp)
         timing["switch_build"] = sw.to_json()
+
+        def gate(states: np.ndarray) -> np.ndarray:  # (N, Ds) -> the switch's gate (N,), 0: primary, 1: fallback
+            assert primary is not None and fallback is not None
+            return switch_gate(spec, primary, fallback, predictor, states, gate_margin=st.switch_margin,
+                               ramp=st.switch_ramp)
         switch_out = sinfo.to_json() | {
             "fallback": fb_out,
             "guarantee": f"{', '.join(sinfo.guard)} hold for every input by construction of the switch's final guard "
@@ -347,9 +352,11 @@ def run_case(
     for name, w, rows in (("tune", va_tune, tune_rows), ("heldout", va_held, held_rows)):
         result[name] = split_block(spec, pspec, policy, repaired, predictor, w, _rows(wit_va, rows),
                                     _rows(lw_va, rows))[0]
-    if primary is not None and fallback is not None:
-        for name, w in (("train", tr), ("validation", va), ("tune", va_tune), ("heldout", va_held)):
-            result[name]["switch_usage"] = switch_usage(spec, primary, fallback, predictor, w.states, st)
+    if primary is not None and fallback is not None:  # tune and held-out windows are rows of validation's
+        g_va = gate(va.states)
+        for name, g in (("train", gate(tr.states)), ("validation", g_va), ("tune", g_va[tune_rows]),
+                        ("heldout", g_va[held_rows])):
+            result[name]["switch_usage"] = switch_usage(g)
     result["protocol"] = {
         "tune": f"the train split and validation windows in rows 0..{int(va_tune.start.max()) + H + Q - 1} "
                 f"({len(va_tune)} windows): may have been looked at while choosing the recipe"
@@ -381,7 +388,7 @@ def run_case(
         wit_ev = witnessed_for(ev, "eval")
         ev_out, _ = split_block(spec, pspec, policy, repaired, predictor, ev, wit_ev, layer_wit.get("eval"))
         if primary is not None and fallback is not None:
-            ev_out["switch_usage"] = switch_usage(spec, primary, fallback, predictor, ev.states, st)
+            ev_out["switch_usage"] = switch_usage(gate(ev.states))
         if do_certify:
             ev_out["certification"] = _certify_both(spec, cert_doms, policy, repaired, predictor, ev.states,
                                                     certify_samples, certify_time_budget, seed, progress, f"{case}/eval",

@@ -19,7 +19,6 @@ from sarpdsl.casestudies.prosthesis.settings import (
     FEASIBILITY_QUICK,
     GUARD_ANKLE_RANGE,
     GUARD_ANKLE_RATE,
-    CaseSettings,
 )
 
 __all__ = ["case_signals", "signal_summary", "table_row", "constraint_safe", "witness_search", "witness_scores",
@@ -158,13 +157,10 @@ def split_block(spec: Any, pspec: Any, policy: nn.Module, repaired: nn.Module, p
     return block, {"before": before, "after": after}
 
 
-def switch_usage(spec: Any, primary: nn.Module, fallback: nn.Module, predictor: nn.Module, states: np.ndarray,
-                 st: CaseSettings) -> dict[str, float]:
-    """Which plan a predictor switch plays at the (N, Ds) ``states``, % of them: the primary's (gate 0), the
-    fallback's (gate 1), or a mix on the ramp (`sarpdsl.certification.switch.switch_gate`, float64)."""
-    from sarpdsl.certification.switch import switch_gate
-
-    g = switch_gate(spec, primary, fallback, predictor, states, gate_margin=st.switch_margin, ramp=st.switch_ramp)
+def switch_usage(g: np.ndarray) -> dict[str, float]:
+    """Which plan a predictor switch plays, from its gate (N,) at N windows
+    (`sarpdsl.certification.switch.switch_gate`), % of them: the primary's (gate 0), the fallback's
+    (gate 1), or a mix on the ramp."""
     n = max(int(g.size), 1)
     return {"primary_pct": 100.0 * float(np.sum(g <= 0.0)) / n, "fallback_pct": 100.0 * float(np.sum(g >= 1.0)) / n,
             "ramp_pct": 100.0 * float(np.sum((g > 0.0) & (g < 1.0))) / n}
