@@ -33,6 +33,7 @@ ramps); that is measured, and certified over boxes, as for any policy.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -45,7 +46,9 @@ from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, Layer, compil
 from sarpdsl.errors import RepairError
 from sarpdsl.ir import Constraint, Gather, SpecIR
 from sarpdsl.ir.span import Span
-from sarpdsl.repairing.guard_layer import ActionGuard, action_guard, frozen_linear, guard_layers
+from sarpdsl.networks.compose import joint_forward
+from sarpdsl.repairing.guard_layer import DEFAULT_GUARD_SLACK, ActionGuard, action_guard, frozen_linear, guard_layers
+from sarpdsl.repairing.penalty import compile_penalty
 
 __all__ = ["predictor_switch", "SwitchInfo", "switch_gate"]
 
@@ -223,8 +226,6 @@ def predictor_switch(spec: SpecIR, primary: nn.Module, fallback: nn.Module, pred
     total excess over which the switch moves from one plan to the other. Every action entry needs a
     finite box in the spec (the mix is clipped to the box width). Returns (switch, `SwitchInfo`).
     """
-    from sarpdsl.repairing.guard_layer import DEFAULT_GUARD_SLACK
-
     if not (math.isfinite(gate_margin) and gate_margin >= 0.0):
         raise RepairError(f"gate_margin must be finite and >= 0, got {gate_margin!r}")
     if not (math.isfinite(ramp) and ramp > 0.0):
@@ -242,15 +243,10 @@ def predictor_switch(spec: SpecIR, primary: nn.Module, fallback: nn.Module, pred
     body = _parallel(_branch(spec, primary, predictor, cons, "primary"),
                      _branch(spec, fallback, predictor, cons, "fallback"))
     layers = fuse_identity(body + _gate_layers(n_res, da, hi - lo, float(gate_margin), float(ramp)))
-    g_mods = guard_layers(guard, torch.float64)
-    first = g_mods[0]
+    first = guard_layers(guard, torch.float64)[0]  # folded into the gate's last map in float64
     assert isinstance(first, nn.Linear)
-    head = (first.weight.detach().numpy().astype(np.float64), first.bias.detach().numpy().astype(np.float64))
-    mods = _relu_modules(layers, head, dtype)
-    for m in g_mods[1:]:
-        mods.append(frozen_linear(m.weight.detach().numpy(), m.bias.detach().numpy(), dtype) if isinstance(m, nn.Linear)
-                    else m)
-    net = nn.Sequential(*mods)
+    head = (first.weight.detach().numpy(), first.bias.detach().numpy())
+    net = nn.Sequential(*_relu_modules(layers, head, dtype), *guard_layers(guard, dtype)[1:])
     net.eval()
     info = SwitchInfo(tuple(c.name for c in cons), float(gate_margin), float(ramp), guard.names)
     return net, info
@@ -261,9 +257,6 @@ def switch_gate(spec: SpecIR, primary: nn.Module, fallback: nn.Module, predictor
                 states: np.ndarray, *, gate_margin: float = 0.0, ramp: float = 0.5) -> np.ndarray:
     """The gate g (N,) in [0, 1] of the module docstring at (N, Ds) ``states``, computed directly (float64,
     without the MLP): 0 plays the primary's plan, 1 the fallback's. For reports and tests."""
-    from sarpdsl.networks.compose import joint_forward
-    from sarpdsl.repairing.penalty import compile_penalty
-
     guard = action_guard(spec)
     cons = _gate_constraints(spec, guard)
     names = {c.name for c in cons}
@@ -283,6 +276,4 @@ def switch_gate(spec: SpecIR, primary: nn.Module, fallback: nn.Module, predictor
 
 
 def _as64(m: nn.Module) -> nn.Module:
-    import copy
-
     return copy.deepcopy(m).to(torch.float64)
