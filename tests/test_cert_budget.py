@@ -126,3 +126,42 @@ def test_milp_reports_its_build_time() -> None:
     assert res.exact
     assert 0.0 < res.build_s <= res.time_s
     assert res.upper[0] >= float(_value(policy, np.zeros(14))) - 1e-9
+
+
+def _spy_escalation(monkeypatch) -> list[int]:  # type: ignore[no-untyped-def]
+    """Record how many root boxes each call of the native alpha-CROWN (auto's root escalation) bounds."""
+    from sarpdsl.certification.alpha import NativeAlphaCrown
+
+    calls: list[int] = []
+    real = NativeAlphaCrown.upper
+
+    def spy(self, net, lower, upper):  # type: ignore[no-untyped-def]
+        calls.append(int(lower.shape[0]))
+        return real(self, net, lower, upper)
+
+    monkeypatch.setattr(NativeAlphaCrown, "upper", spy)
+    return calls
+
+
+def test_root_escalation_starts_only_if_its_estimate_fits(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """Regression: auto's first alpha-CROWN stage ran on every open root box whatever the budget
+    (a 21-layer switch policy: 48 s of alpha-CROWN under a 15 s budget)."""
+    import sarpdsl.certification.procedure as procedure
+
+    policy, layout, a0 = _net(32)
+    rng = np.random.default_rng(1)
+    samples = rng.uniform(-0.05, 0.05, (6, 14))
+    spec = toy_spec(layout, [constraint("a0", a0, "<=", HARD_MAX + 1e-4)], eps=0.25)
+    calls = _spy_escalation(monkeypatch)
+    cert = certify(spec, policy, None, samples=samples, time_budget=0.0, seed=0)
+    assert calls == []  # no time left after the root bounds: the stage does not start
+    assert cert.constraints[0].verdict == "UNKNOWN"
+    # with time, it bounds every box the root pass left open: first a quarter (its estimate is unmeasured),
+    # then the rest at the measured cost (the second stage, with the hidden layers, follows the same way)
+    certify(spec, policy, None, samples=samples, time_budget=60.0, seed=0, split="input", max_nodes=1)
+    assert calls[:2] == [1, 5], calls
+    # a stage predicted to cost more than the time left does not start either
+    calls.clear()
+    monkeypatch.setattr(procedure, "_stage_cost_over_root", lambda stage, net: 1e12)
+    certify(spec, policy, None, samples=samples, time_budget=60.0, seed=0, split="input", max_nodes=1)
+    assert calls == []

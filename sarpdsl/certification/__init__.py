@@ -152,9 +152,10 @@ def certify(
     running chunks in parallel the wall time is lower). Not covered: compiling the networks, the
     one-off import cost of the first call (torch._dynamo via the library's alpha-CROWN, used on
     sigmoid/tanh nets, several seconds cold) and
-    assembling the certificate. The root bound pass and one falsification round of 8 PGD restarts
-    per box always run, even past the budget (without them no box gets a verdict); every later step
-    (more restarts, a branch-and-bound batch, a MILP) starts only if its measured cost estimate fits
+    assembling the certificate. The root bound pass (CROWN ∩ IBP and the float error budget) and one
+    falsification round of 8 PGD restarts per box always run, even past the budget (without them no
+    box gets a verdict); every later step (the root alpha-CROWN escalation, more restarts, a
+    branch-and-bound batch, a MILP) starts only if its measured or predicted cost estimate fits
     in the time left, so runs end close to the budget. Running out of time gives UNKNOWN, never a
     different HOLDS/VIOLATED verdict.
     split: how boxes the root bounds leave open are decided: ``auto`` (ReLU-split branch and bound

@@ -256,6 +256,17 @@ class NativeAlphaCrown(Backend):
         inter = sum(2 * int(np.sum(net.layers[k].act == ACT_RELU)) * sum(widths[:k]) for k in range(1, len(widths) - 1))
         return float(1.0 + inter / max(final, 1))
 
+    def cost_over_crown(self, net: CompiledNet) -> float:
+        """Predicted per-box cost of this engine over one CROWN pass (>= 1), from the backward-pass work
+        (rows x widths crossed): its own CROWN pass, then ``iterations`` forward and backward passes
+        through the output rows (and, with ``intermediate``, the hidden layers' ReLUs)."""
+        widths = [lay.out_dim for lay in net.layers]
+        final = net.out_dim * sum(widths[:-1])
+        inter = sum(2 * int(np.sum(net.layers[k].act == ACT_RELU)) * sum(widths[:k]) for k in range(1, len(widths) - 1))
+        crown = max(final + inter, 1)
+        steps = 2 * self.iterations * (final + (inter if self.intermediate else 0))
+        return float(1.0 + steps / crown)
+
     # ---- one chunk ----------------------------------------------------------------------------
     def _chunk(
         self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray, want_lower: bool, want_upper: bool

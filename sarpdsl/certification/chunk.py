@@ -36,7 +36,8 @@ class Options:
     """Procedure settings (all recorded in the certificate's provenance).
 
     backend: ``auto`` (CROWN ∩ IBP everywhere, alpha-CROWN on undecided root boxes: first on the
-    final rows only, then with the intermediate layers if its predicted cost fits in
+    final rows only, on as many boxes as its predicted cost fits in half the time left (in slices,
+    re-measured after each), then with the intermediate layers on as many as fit in
     ``falsify_share`` of the time left; MILP at small ReLU nodes) or one of
     ``ibp | crown | alpha-crown | crown-ibp | best | crown-bp | alpha-crown-bp``.
     escalation: the backend ``auto`` applies to undecided root boxes (``alpha-crown``; the library's

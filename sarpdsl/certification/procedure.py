@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from sarpdsl.certification.backend import Backend
 from sarpdsl.certification.bab import BabResult, BabTarget, relu_bab
 from sarpdsl.certification.chunk import (
     SPLIT_MODES,
@@ -100,27 +101,20 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
         it.root_by = f"root:{it.root_method}"
         root_rows[i] = res_ub[b][it.rows].copy()
         root_scores[i] = _split_scores(slopes[b] if slopes is not None else None, it.worst_row, it.root_lower, it.root_upper)
-    stage_s: float | None = None
+    stage_box_s: float | None = None  # measured wall s per box of the previous stage
     for stage, ratio in bounder.root_stages:
         open_idx = [i for i, it in enumerate(items) if it.root_ub > -margin]
         if not open_idx:
             break
-        if stage_s is not None and stage_s * ratio > opts.falsify_share * (deadline - time.perf_counter()):
-            break  # the next stage's predicted cost does not fit in the budget: splitting gets the time
         boxes = sorted({i // n_con for i in open_idx})
-        t_stage = time.perf_counter()
-        extra_raw = stage.upper(net, lower_chunk[boxes], upper_chunk[boxes])
-        extra_ub, inf32_x, arith_x = bounder.errors.residual_upper(extra_raw, lower_chunk[boxes], upper_chunk[boxes])
-        stage_s = time.perf_counter() - t_stage
-        pos = {b: k for k, b in enumerate(boxes)}
-        for i in open_idx:
-            ub, row = _item_bound(extra_ub[pos[i // n_con]], items[i].rows)
-            root_rows[i] = np.minimum(root_rows[i], extra_ub[pos[i // n_con]][items[i].rows])
-            _note_errors(items[i], inf32_x[pos[i // n_con]], arith_x[pos[i // n_con]])
-            if ub < items[i].root_ub:
-                items[i].root_ub, items[i].worst_row = ub, row
-                items[i].root_method = f"{bounder.main.name}+{opts.escalation}"
-                items[i].root_by = f"root:{items[i].root_method}"
+        if stage_box_s is None:  # no measurement yet: predicted from the root pass's own cost
+            per_box, share = per_box_bound * _stage_cost_over_root(stage, net), ESCALATION_SHARE
+        else:  # the next stage: from the previous stage's measured cost
+            per_box, share = stage_box_s * ratio, opts.falsify_share
+        done = _escalate(bounder, stage, items, open_idx, boxes, root_rows, lower_chunk, upper_chunk, per_box, share, deadline)
+        if done is None:
+            break  # not even one box fits in the budget: splitting gets the time
+        stage_box_s = done
     bound_time = time.perf_counter() - t0
     for it in items:
         it.bound_s = bound_time / max(1, len(items))
@@ -203,6 +197,55 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
             )
         )
     return out
+
+
+ESCALATION_SHARE = 0.5  # the first root escalation stage may use this share of the time left
+
+
+def _stage_cost_over_root(stage: Backend, net: CompiledNet) -> float:
+    """Predicted per-box cost of a root escalation stage over the root bound pass (the stage's own
+    estimate where it has one; 4 otherwise, about the library's alpha-CROWN on small nets)."""
+    est = getattr(stage, "cost_over_crown", None)
+    return float(est(net)) if callable(est) else 4.0
+
+
+def _escalate(bounder: _Bounder, stage: Backend, items: list[_Item], open_idx: list[int], boxes: list[int],
+              root_rows: dict[int, np.ndarray], lower_chunk: np.ndarray, upper_chunk: np.ndarray, per_box: float, share: float,
+              deadline: float) -> float | None:
+    """Tighten the open items' root bounds with ``stage`` on the root boxes ``boxes``, in slices that fit
+    ``share`` of the time left at ``per_box`` predicted wall s per box (re-measured after every slice);
+    the boxes left over keep their bounds (``root_rows``: each item's residual row bounds, tightened in place).
+    -> measured wall s per box, or None if no slice fit."""
+    n_con = len(bounder.net.constraint_rows)
+    todo = list(boxes)
+    measured: float | None = None
+    first = True
+    while todo:
+        est = per_box if measured is None else measured
+        fit = len(todo) if est <= 0 else int(share * (deadline - time.perf_counter()) // est)
+        if fit <= 0:
+            break
+        if first and measured is None:  # an unmeasured estimate may be off: start with a quarter of the boxes
+            fit = min(fit, max(1, len(todo) // 4))
+        first = False
+        part, todo = todo[:fit], todo[fit:]
+        t_stage = time.perf_counter()
+        extra_raw = stage.upper(bounder.net, lower_chunk[part], upper_chunk[part])
+        extra_ub, inf32_x, arith_x = bounder.errors.residual_upper(extra_raw, lower_chunk[part], upper_chunk[part])
+        measured = (time.perf_counter() - t_stage) / len(part)
+        pos = {b: k for k, b in enumerate(part)}
+        for i in open_idx:
+            k = pos.get(i // n_con)
+            if k is None:
+                continue
+            ub, row = _item_bound(extra_ub[k], items[i].rows)
+            root_rows[i] = np.minimum(root_rows[i], extra_ub[k][items[i].rows])
+            _note_errors(items[i], inf32_x[k], arith_x[k])
+            if ub < items[i].root_ub:
+                items[i].root_ub, items[i].worst_row = ub, row
+                items[i].root_method = f"{bounder.main.name}+{bounder.opts.escalation}"
+                items[i].root_by = f"root:{items[i].root_method}"
+    return measured
 
 
 def _warm_imports(net: CompiledNet, opts: Options) -> None:
