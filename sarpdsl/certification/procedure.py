@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from sarpdsl.certification.backend import Backend
 from sarpdsl.certification.bab import BabResult, BabTarget, relu_bab
+from sarpdsl.certification.backend import Backend
 from sarpdsl.certification.chunk import (
     SPLIT_MODES,
     ChunkTask,
