@@ -87,5 +87,7 @@ def test_box_guard_holds_with_value_bounds_and_not_without(monkeypatch: pytest.M
     cert = certify(spec, net, None, time_budget=20, seed=0)
     assert cert.verdict == "HOLDS", cert.summary()
     monkeypatch.setattr(fperror, "VALUE_BOUNDS", False)
-    plain = certify(spec, net, None, time_budget=20, seed=0)
+    plain = certify(spec, net, None, time_budget=20, seed=0, device_bounds=False)
     assert plain.verdict == "UNKNOWN", plain.summary()  # the error budget alone does not fit in the slack
+    # the device-rounding bound (no budget added afterwards) fits without the value bounds
+    assert certify(spec, net, None, time_budget=20, seed=0).verdict == "HOLDS"

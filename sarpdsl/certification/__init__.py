@@ -24,7 +24,7 @@ import numpy as np
 from torch import nn
 
 from sarpdsl.certification.certificate import Certificate, ConstraintResult, combine_verdicts
-from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_spec
+from sarpdsl.certification.compiler import POST_NONE, CompiledNet, compile_constraints, compile_spec
 from sarpdsl.certification.falsify import PlainModels, verify_states
 from sarpdsl.certification.fperror import SEMANTICS, error_model_info
 from sarpdsl.certification.procedure import SPLIT_MODES, ChunkTask, ItemResult, Options, run_chunk, solve_chunk
@@ -109,6 +109,18 @@ def _label(net: CompiledNet, row: int) -> str:
     return net.rows[row].label if 0 <= row < len(net.rows) else ""
 
 
+def _device_net(layout: Any, models: PlainModels, cons: tuple[Constraint, ...], net: CompiledNet) -> CompiledNet | None:
+    """The domain's computation compiled with device rounding (`chunk.ChunkTask.device_net`), or None where
+    it does not apply (nets with sigmoid/tanh, or post-mapped rows)."""
+    if not net.relu_only or np.any(net.post_kind != POST_NONE):
+        return None
+    try:
+        dnet = compile_constraints(layout, models.policy, models.predictor, cons, device_rounding=True)
+    except CertificationError:
+        return None
+    return dnet if dnet.relu_only and not np.any(dnet.post_kind != POST_NONE) else None
+
+
 def certify(
     spec: SpecIR | str | os.PathLike[str],
     policy: nn.Module,
@@ -135,6 +147,7 @@ def certify(
     alpha_lr: float | None = None,
     alpha_intermediate: bool | None = None,
     escalation: str | None = None,
+    device_bounds: bool = True,
 ) -> Certificate:
     """Certify every (constraint, domain) pair of ``spec`` for the given models.
 
@@ -167,6 +180,11 @@ def certify(
     alpha_iterations / alpha_lr / alpha_intermediate: the native alpha-CROWN's settings (see
     `Options`; None = the defaults chosen in benchmarks/bench_alpha.py). escalation: the backend
     ``auto`` applies to undecided root boxes (default ``alpha-crown``; ``alpha-crown-bp`` = the library's).
+    device_bounds: on ReLU networks, also bound a second compilation of the same computation, unfused, with
+    CROWN that carries the models' own rounding and its own float64 rounding as per-layer perturbations
+    (`backend._DeviceRounding`); every bound is the smaller of the two, both sound. It keeps deep
+    compositions (e.g. `predictor_switch`) certifiable, where the error budget added afterwards grows
+    with depth. Recorded per domain in the provenance (``device_bounds``).
     -> `Certificate`. Overall verdict: VIOLATED if any entry is, else UNKNOWN if any, else HOLDS.
     """
     from sarpdsl.language.spec import as_spec
@@ -208,6 +226,7 @@ def certify(
     ds = spec.layout.state.size
     models = PlainModels.of(spec.layout, policy, predictor, semantics)  # the certified net is compiled from these
     plans: list[tuple[CertifyDomain, tuple[Constraint, ...], CompiledNet, np.ndarray, np.ndarray]] = []
+    device_nets: list[CompiledNet | None] = []
     for dom in doms:
         cons = tuple(dom.constraints)
         if not cons:
@@ -215,6 +234,7 @@ def certify(
         net = compile_constraints(spec.layout, models.policy, models.predictor, cons)
         lo, hi = _boxes(dom, samples_arr, ds)
         plans.append((dom, cons, net, lo, hi))
+        device_nets.append(_device_net(spec.layout, models, cons, net) if device_bounds else None)
     total_boxes = sum(p[3].shape[0] for p in plans)
     if total_boxes == 0:
         raise CertificationError("no boxes to certify (an `around samples` domain got 0 samples)")
@@ -236,7 +256,8 @@ def certify(
                 **alpha,
                 split=split,
             )
-            task = ChunkTask(net=net, models=models, constraints=cons, options=opts, n_boxes_total=n)
+            task = ChunkTask(net=net, models=models, constraints=cons, options=opts, n_boxes_total=n,
+                             device_net=device_nets[k])
             jobs.append((task, lo[start:stop], hi[start:stop], start))
             owners.append(k)
     runner: Executor = executor if executor is not None else InProcessExecutor()
@@ -386,6 +407,7 @@ def certify(
         "seed": seed,
         "milp": milp,
         "semantics": semantics,
+        "device_bounds": [net is not None for net in device_nets],
         "alpha": {k: getattr(Options, k) for k in ("escalation", "alpha_iterations", "alpha_lr", "alpha_intermediate")}
         | alpha,
         "split": split,

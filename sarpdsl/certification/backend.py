@@ -312,9 +312,13 @@ class NativeCrown(Backend):
 
     name = "crown"
 
-    def __init__(self, fallback: Backend | None = None, *, max_bytes: int = CHUNK_BYTES) -> None:
+    def __init__(self, fallback: Backend | None = None, *, max_bytes: int = CHUNK_BYTES,
+                 device_rounding: float | None = None) -> None:
         self.fallback = fallback
         self.max_bytes = max_bytes  # memory budget of one chunk of boxes (see CHUNK_BYTES)
+        # unit roundoff of the models' arithmetic (2^-24: float32): bounds are then rigorous for the models as
+        # they run in it, on a net compiled with device_rounding=True (see `_DeviceRounding`)
+        self.device_rounding = device_rounding
 
     @staticmethod
     def applies(net: CompiledNet) -> bool:
@@ -324,6 +328,13 @@ class NativeCrown(Backend):
         if self.fallback is None:
             self.fallback = BoundPropagationBackend("crown")
         return self.fallback
+
+    def _device(self, net: CompiledNet) -> _DeviceRounding | None:
+        if self.device_rounding is None:
+            return None
+        if any(lay.rounded is None or lay.state_copy is None or lay.folded is None for lay in net.layers):
+            raise CertificationError("device rounding needs a network compiled with device_rounding=True")
+        return _DeviceRounding(net, float(self.device_rounding))
 
     def upper(self, net: CompiledNet, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
         return self.upper_with_slopes(net, lower, upper)[0]
@@ -385,10 +396,14 @@ class NativeCrown(Backend):
     ) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
         """-> (per-layer pre-activation bounds if all_layers, raw-output upper bounds (B, R), slopes (B, R, Ds))."""
         ws = self._weights(net)
+        dev = self._device(net)
         with torch.no_grad():
             lo = torch.from_numpy(lower)
             hi = torch.from_numpy(upper)
             c, r = (lo + hi) / 2, (hi - lo) / 2
+            if dev is not None:  # the rounded centre and radius still enclose the box
+                r = r + 4.0 * _U64 * torch.maximum(lo.abs(), hi.abs())
+                dev.start(lo, hi)
             n_layers = len(ws)
             pre: list[tuple[torch.Tensor, torch.Tensor]] = []
             relax: list[_Relax] = []
@@ -403,9 +418,14 @@ class NativeCrown(Backend):
                     hl = torch.where(prelu, pl.clamp(min=0.0), pl)
                     hu = torch.where(prelu, pu.clamp(min=0.0), pu)
                 hc, hr = (hl + hu) / 2, (hu - hl) / 2
+                if dev is not None:
+                    hr = hr + 4.0 * _U64 * torch.maximum(hl.abs(), hu.abs())
+                    dev.layer(k, hl, hu)
                 lb = hc @ w.T + b
                 zr = hr @ w.abs().T
                 lb, ub = lb - zr, lb + zr
+                if dev is not None:  # the device's rounding and this sum's own (both in dev.rho[k])
+                    lb, ub = lb - dev.rho[k], ub + dev.rho[k]
                 last = k == n_layers - 1
                 if k > 0:
                     if last:
@@ -414,7 +434,7 @@ class NativeCrown(Backend):
                         rows = _per_box_indices(relu & (lb < 0) & (ub > 0))[0]
                     if rows.shape[1]:
                         both = all_layers or not last
-                        cub, clb, sl = self._backward(ws, relax, c, r, k, rows, both)
+                        cub, clb, sl = self._backward(ws, relax, c, r, k, rows, both, dev)
                         # every computed entry is a sound bound of the row it is indexed by (padding repeats real rows)
                         ub.scatter_(1, rows, torch.minimum(ub.gather(1, rows), cub))
                         if clb is not None:
@@ -424,8 +444,10 @@ class NativeCrown(Backend):
                 elif last:
                     out_sl = w.expand(lo.shape[0], -1, -1).clone()
                 pre.append((lb, ub))
+                if dev is not None:
+                    dev.bounded(k, lb, ub)
                 if not last:
-                    relax.append(_Relax.of(lb, ub, relu))
+                    relax.append(_Relax.of(lb, ub, relu, slack=dev is not None))
                 else:
                     out_ub = torch.where(relu, ub.clamp(min=0.0), ub)
             assert out_ub is not None and out_sl is not None
@@ -441,8 +463,14 @@ class NativeCrown(Backend):
         k: int,
         rows: torch.Tensor,
         both: bool,
+        dev: _DeviceRounding | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
         """CROWN bounds on the pre-activations of layer k at per-box rows ``rows`` (B, m).
+
+        With ``dev``, every layer's pre-activation j carries a perturbation |delta_j| <= dev.rho[j]
+        (the device's rounding plus this pass's own float64 rounding at step j): a coefficient e on
+        z_j adds |e| rho_j, bounded through the triangle inequality where e is a sum of parts; the
+        running constants and the final concretisation add their own rounding.
 
         -> (upper (B, m), lower (B, m) or None, input slopes of the upper bound (B, m, Ds)).
         Coefficients lam (B, m, n_j) are pushed back layer by layer: a stable or identity
@@ -456,6 +484,8 @@ class NativeCrown(Backend):
         const_l = const_u.clone() if both else None
         lam_u = lam_l = torch.empty(0)
         shared = True
+        # device mode: the perturbation terms (B, m) of the upper and lower bound, and the constants' rounding
+        noise_u = noise_l = dev.rho[k].gather(1, rows) if dev is not None else None
         for j in range(k - 1, -1, -1):
             rx = relax[j]
             wj, bj, _ = ws[j]
@@ -467,9 +497,14 @@ class NativeCrown(Backend):
                     lam0_u = lam0_l = w[rows[0]] if bool((rows == rows[:1]).all()) else w[rows]
                 else:
                     lam0_u, lam0_l = lam_u, lam_l
-                lam_u, const_u = _relaxed_step(lam0_u, rx, wj, bj, const_u, upper=True)
+                term = dev.step_terms(j) if dev is not None else None
+                lam_u, const_u, n_u = _relaxed_step(lam0_u, rx, wj, bj, const_u, upper=True, terms=term)
                 if const_l is not None:
-                    lam_l, const_l = _relaxed_step(lam0_l, rx, wj, bj, const_l, upper=False)
+                    lam_l, const_l, n_l = _relaxed_step(lam0_l, rx, wj, bj, const_l, upper=False, terms=term)
+                if noise_u is not None and noise_l is not None and n_u is not None:
+                    noise_u = noise_u + n_u + 4.0 * _U64 * const_u.abs()
+                    if const_l is not None and n_l is not None:
+                        noise_l = noise_l + n_l + 4.0 * _U64 * const_l.abs()
                 shared = False
                 continue
             if rx.idx.shape[1]:
@@ -478,6 +513,11 @@ class NativeCrown(Backend):
                 else:
                     lq_u = torch.gather(lam_u, 2, rx.idx.unsqueeze(1).expand(nb, m, -1))
                     lq_l = lq_u if (shared or not both) else torch.gather(lam_l, 2, rx.idx.unsqueeze(1).expand(nb, m, -1))
+                if dev is not None and noise_u is not None and noise_l is not None:
+                    # the rounded slope difference su - slope_lo moves the relaxed line by <= u |z_j| per unit of lam
+                    zq = torch.gather(dev.zmag[j], 1, rx.idx).unsqueeze(-1)  # (B, Q, 1)
+                    noise_u = noise_u + 8.0 * _U64 * torch.bmm(lq_u.abs(), zq).squeeze(-1)
+                    noise_l = noise_l + 8.0 * _U64 * torch.bmm(lq_l.abs(), zq).squeeze(-1)
                 pos = lq_u.clamp(min=0.0)
                 const_u = const_u + torch.bmm(pos, rx.icpt_u.unsqueeze(-1)).squeeze(-1)
                 corr_u = pos * rx.dslope_u.unsqueeze(1)
@@ -487,6 +527,22 @@ class NativeCrown(Backend):
                     corr_l = neg * rx.dslope_u.unsqueeze(1)
             sl = rx.slope_lo
             slb = sl * bj  # (B, n_j)
+            if dev is not None and noise_u is not None and noise_l is not None:
+                # coefficient on z_j: lam * slope_lo (+ corr at the unstable ReLUs); |.| by the triangle inequality
+                rho_s = (sl * dev.rho[j]).unsqueeze(-1)  # (B, n_j, 1), slope_lo >= 0
+                if first:
+                    base = (rho_s.squeeze(-1) @ w.abs().T).gather(1, rows)
+                    base_l = base
+                else:
+                    base = torch.bmm(lam_u.abs(), rho_s).squeeze(-1)
+                    base_l = base if (shared or const_l is None) else torch.bmm(lam_l.abs(), rho_s).squeeze(-1)
+                noise_u = noise_u + base
+                noise_l = noise_l + base_l
+                if corr_u is not None:
+                    rho_q = torch.gather(dev.rho[j], 1, rx.idx).unsqueeze(-1)  # (B, Q, 1)
+                    noise_u = noise_u + torch.bmm(corr_u.abs(), rho_q).squeeze(-1)
+                    if corr_l is not None:
+                        noise_l = noise_l + torch.bmm(corr_l.abs(), rho_q).squeeze(-1)
             if first:
                 if 2 * m > w.shape[0]:  # most rows: multiply the full fixed matrix, then pick rows
                     full = torch.matmul(w, sl.unsqueeze(-1) * wj)  # (B, n_k, n_{j-1})
@@ -518,23 +574,114 @@ class NativeCrown(Backend):
                 shared = False
             else:
                 lam_u, lam_l = main_u, main_l
-        upper = const_u + torch.bmm(lam_u, c.unsqueeze(-1)).squeeze(-1) + torch.bmm(lam_u.abs(), r.unsqueeze(-1)).squeeze(-1)
+            if noise_u is not None and noise_l is not None:  # the constants' additions this step
+                noise_u = noise_u + 4.0 * _U64 * const_u.abs()
+                if const_l is not None:
+                    noise_l = noise_l + 4.0 * _U64 * const_l.abs()
+        lin_u = torch.bmm(lam_u, c.unsqueeze(-1)).squeeze(-1)
+        rad_u = torch.bmm(lam_u.abs(), r.unsqueeze(-1)).squeeze(-1)
+        upper = const_u + lin_u + rad_u
+        if noise_u is not None:  # + the concretisation's rounding (inner sums of Ds + 2 terms)
+            g = _gamma64(c.shape[1] + 4)
+            mag_c = torch.bmm(lam_u.abs(), c.abs().unsqueeze(-1)).squeeze(-1)
+            upper = upper + noise_u + g * (const_u.abs() + mag_c + rad_u)
         upper = torch.where(torch.isfinite(upper), upper, torch.full_like(upper, math.inf))
         lower = None
         if const_l is not None:
-            lower = const_l + torch.bmm(lam_l, c.unsqueeze(-1)).squeeze(-1) - torch.bmm(lam_l.abs(), r.unsqueeze(-1)).squeeze(-1)
+            lin_l = torch.bmm(lam_l, c.unsqueeze(-1)).squeeze(-1)
+            rad_l = torch.bmm(lam_l.abs(), r.unsqueeze(-1)).squeeze(-1)
+            lower = const_l + lin_l - rad_l
+            if noise_l is not None:
+                g = _gamma64(c.shape[1] + 4)
+                mag_c = torch.bmm(lam_l.abs(), c.abs().unsqueeze(-1)).squeeze(-1)
+                lower = lower - noise_l - g * (const_l.abs() + mag_c + rad_l)
             lower = torch.where(torch.isfinite(lower), lower, torch.full_like(lower, -math.inf))
         return upper, lower, lam_u
 
 
+_U64 = 2.0**-53
+
+
+def _gamma64(n: int) -> float:
+    return n * _U64 / (1.0 - n * _U64)
+
+
+class _DeviceRounding:
+    """Per-layer perturbation radii for `NativeCrown` on a net compiled with ``device_rounding=True``.
+
+    The models run in floating point with unit roundoff ``u`` (2^-24 for float32; any summation order).
+    A neuron the compiler marks ``rounded`` (n = the inner dimension of the model's sum) then computes
+    ``W x' + b + delta`` with |delta| <= gamma_{n+1}(u) (|W| |x'| + |b|) + (n + 1) eta (the bound of
+    `fperror`, part 1), where x' are the *computed* inputs: their bounds are this pass's own (rigorous)
+    bounds of the previous layer; state copies are read rounded to float32 (|x' - s| <= u |s| + eta, an
+    extra |W| (u |s| + eta)); a folded relu(v), relu(-v) carry sums both ReLUs, so its magnitude there
+    is at most the carried value's plus twice its rounding. Exact neurons (carries, the residual) get
+    no delta. Every layer also gets this pass's own float64 rounding at that step, 3 gamma_{n+16}(2^-53)
+    (|W| |h| + |b| + delta): the IBP sum, the backward product through W, the coefficient, bias and
+    intercept terms, each bounded by that magnitude times the coefficient CROWN applies to the layer.
+    So ``rho[k]`` (B, n_k) bounds the perturbation of layer k's pre-activations, and every bound the
+    pass computes is sound for the models as they run, which makes the intermediate bounds (and the
+    relaxations built on them) sound too: no error term is left to add afterwards.
+    """
+
+    def __init__(self, net: CompiledNet, u: float) -> None:
+        self.u = u
+        self.eta = 2.0**-126 if u > 2.0**-40 else 2.0**-1022
+        self.layers = net.layers
+        self.rho: list[torch.Tensor] = []
+        self.rho_dev: list[torch.Tensor] = []
+        self.zmag: list[torch.Tensor] = []
+        self._abs = [torch.from_numpy(np.abs(lay.weight)) for lay in net.layers]
+        self._babs = [torch.from_numpy(np.abs(lay.bias)) for lay in net.layers]
+
+    def start(self, lo: torch.Tensor, hi: torch.Tensor) -> None:
+        self.rho, self.rho_dev, self.zmag = [], [], []
+
+    def layer(self, k: int, hl: torch.Tensor, hu: torch.Tensor) -> None:
+        """Radii of layer k from the (rigorous) bounds hl, hu (B, n_in) of its inputs."""
+        lay = self.layers[k]
+        assert lay.rounded is not None
+        n_in = lay.in_dim
+        mag = torch.maximum(hl.abs(), hu.abs())
+        if k == 0:
+            state = torch.ones(n_in, dtype=torch.bool)
+            folded = torch.zeros(n_in, dtype=torch.bool)
+            prev = torch.zeros_like(mag)
+        else:
+            before = self.layers[k - 1]
+            assert before.state_copy is not None and before.folded is not None
+            state = torch.from_numpy(before.state_copy)
+            folded = torch.from_numpy(before.folded)
+            prev = self.rho_dev[k - 1]
+        s_err = torch.where(state, self.u * mag + self.eta, torch.zeros_like(mag))
+        mag_dev = mag + s_err + torch.where(folded, 2.0 * prev, torch.zeros_like(prev))
+        n = torch.from_numpy(lay.rounded.astype(np.float64))
+        rounded = n > 0
+        g = torch.where(rounded, (n + 1) * self.u / (1.0 - (n + 1) * self.u), torch.zeros_like(n))
+        wt = self._abs[k].T
+        dev = g * (mag_dev @ wt + self._babs[k]) + torch.where(rounded, (n + 1) * self.eta, torch.zeros_like(n))
+        dev = dev + torch.where(rounded, s_err @ wt, torch.zeros_like(dev))
+        own = 3.0 * _gamma64(n_in + 16) * (mag @ wt + self._babs[k] + dev)
+        self.rho_dev.append(dev * (1.0 + 1e-10))
+        self.rho.append((dev + own) * (1.0 + 1e-10) + 1e-300)
+
+    def bounded(self, k: int, lb: torch.Tensor, ub: torch.Tensor) -> None:
+        self.zmag.append(torch.maximum(lb.abs(), ub.abs()))
+
+    def step_terms(self, j: int) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.rho[j], self.zmag[j]
+
+
 def _relaxed_step(
-    lam: torch.Tensor, rx: _Relax, w: torch.Tensor, b: torch.Tensor, const: torch.Tensor, *, upper: bool
-) -> tuple[torch.Tensor, torch.Tensor]:
+    lam: torch.Tensor, rx: _Relax, w: torch.Tensor, b: torch.Tensor, const: torch.Tensor, *, upper: bool,
+    terms: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """One backward step through a relaxed layer and its affine map, relaxing every column.
 
-    lam (B, M, n_j), or (M, n_j) when equal for every box -> (lam' (B, M, n_{j-1}), const' (B, M));
-    ``upper`` picks the upper relaxation where lam > 0 (for an upper bound) or where lam < 0
-    (for a lower bound).
+    lam (B, M, n_j), or (M, n_j) when equal for every box -> (lam' (B, M, n_{j-1}), const' (B, M),
+    perturbation term (B, M) or None); ``upper`` picks the upper relaxation where lam > 0 (for an upper
+    bound) or where lam < 0 (for a lower bound). ``terms`` (device mode): (rho_j, |z_j| bound), each
+    (B, n_j): the term is |eff| rho_j plus the rounding of eff itself (8 u |lam| |z_j|).
     """
     su, cu = rx.full_upper()
     nb = su.shape[0]
@@ -550,7 +697,12 @@ def _relaxed_step(
         # eff = lam * slope_lo + part * (slope_up - slope_lo), in place in `part` (one buffer, three passes)
         eff = part.mul_(d).addcmul_(lam, rx.slope_lo.unsqueeze(1))
     const = const + eff @ b
-    return (eff.reshape(-1, n) @ w).reshape(nb, big_m, w.shape[1]), const
+    noise = None
+    if terms is not None:
+        rho, zmag = terms
+        lam_abs = lam.abs() if lam.dim() == 3 else lam.abs().unsqueeze(0).expand(nb, -1, -1)
+        noise = (torch.bmm(eff.abs(), rho.unsqueeze(-1)) + 8.0 * _U64 * torch.bmm(lam_abs, zmag.unsqueeze(-1))).squeeze(-1)
+    return (eff.reshape(-1, n) @ w).reshape(nb, big_m, w.shape[1]), const, noise
 
 
 def _scaled_matmul(lam: torch.Tensor, scale: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -594,8 +746,11 @@ class _Relax:
     icpt_up: torch.Tensor
 
     @staticmethod
-    def of(lb: torch.Tensor, ub: torch.Tensor, relu: torch.Tensor) -> _Relax:
+    def of(lb: torch.Tensor, ub: torch.Tensor, relu: torch.Tensor, *, slack: bool = False) -> _Relax:
         su, cu, sl = _relu_relaxation(lb, ub, relu)
+        if slack:  # the rounded upper line su z + cu stays above relu on [lb, ub] (violation <= 3 u (ub - lb))
+            unstable = relu & (lb < 0) & (ub > 0)
+            cu = torch.where(unstable, cu + 5.0 * _U64 * (ub - lb), cu)
         idx, valid = _per_box_indices(relu & (lb < 0) & (ub > 0))
         zero = torch.zeros((), dtype=lb.dtype)
         d = torch.where(valid, torch.gather(su - sl, 1, idx), zero)

@@ -20,10 +20,10 @@ from sarpdsl.certification.alpha import DEFAULT_INTERMEDIATE as ALPHA_INTERMEDIA
 from sarpdsl.certification.alpha import DEFAULT_ITERATIONS as ALPHA_ITERATIONS
 from sarpdsl.certification.alpha import DEFAULT_LR as ALPHA_LR
 from sarpdsl.certification.alpha import NativeAlphaCrown
-from sarpdsl.certification.backend import Backend, make_backend
+from sarpdsl.certification.backend import Backend, NativeCrown, make_backend
 from sarpdsl.certification.compiler import CompiledNet
 from sarpdsl.certification.falsify import PlainModels, pgd_maximize, verify_states
-from sarpdsl.certification.fperror import ErrorModel, decision_margin
+from sarpdsl.certification.fperror import U32, U64, ErrorModel, decision_margin
 from sarpdsl.ir import Constraint
 
 __all__ = ["Options", "ChunkTask", "ItemResult", "SPLIT_MODES"]
@@ -106,6 +106,9 @@ class ChunkTask:
     constraints: tuple[Constraint, ...]
     options: Options
     n_boxes_total: int = 1
+    # the same computation compiled with device_rounding=True (ReLU nets): `_Bounder.rows_ub` also bounds
+    # it with `NativeCrown(device_rounding=...)`, which is sound for the models as they run with no budget added
+    device_net: CompiledNet | None = None
 
 
 @dataclass
@@ -210,6 +213,9 @@ class _Bounder:
         m = task.models
         self.errors = ErrorModel(net, m.layout, m.policy, m.predictor, task.constraints, opts.semantics,
                                  refine_above=-decision_margin(opts.margin, net.thresholds))
+        self.device_net = task.device_net
+        self.device = (NativeCrown(device_rounding=U32 if opts.semantics == "float32" else U64)
+                       if task.device_net is not None else None)
 
     def rows_ub(
         self, lower: np.ndarray, upper: np.ndarray, extra: bool = False
@@ -219,7 +225,18 @@ class _Bounder:
         if extra and self.root_extra is not None:
             raw = np.minimum(raw, self.root_extra.upper(self.net, lower, upper))
         res, inf32, arith = self.errors.residual_upper(raw, lower, upper)
+        res, inf32, arith = self.device_min(res, lower, upper, inf32, arith)
         return res, slopes, inf32, arith
+
+    def device_min(self, res: np.ndarray, lower: np.ndarray, upper: np.ndarray, inf32: np.ndarray,
+                   arith: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The smaller of two sound residual bounds (B, R): ``res`` (with its error terms inf32, arith) and the
+        device-rounding CROWN bound, which needs no terms (they read 0 where it is the smaller)."""
+        if self.device is None or self.device_net is None:
+            return res, inf32, arith
+        dev = self.device.upper(self.device_net, lower, upper)  # relu-only: raw outputs are the residuals
+        better = dev < res
+        return (np.where(better, dev, res), np.where(better, 0.0, inf32), np.where(better, 0.0, arith))
 
 
 def _note_errors(it: _Item, inf32: np.ndarray, arith: np.ndarray) -> None:

@@ -64,10 +64,23 @@ class Layer:
     weight: np.ndarray
     bias: np.ndarray
     act: np.ndarray
+    # device rounding (`compile_constraints(device_rounding=True)`), each (n_out,) or None:
+    # rounded: inner dimension of the plain model's float32 sum that computes the neuron (0: exact);
+    # state_copy: an exact copy of a state entry (the models read it rounded to float32);
+    # folded: a value carried past a ReLU layer as a relu(v), relu(-v) pair (see `_fold_relu_pairs`)
+    rounded: np.ndarray | None = None
+    state_copy: np.ndarray | None = None
+    folded: np.ndarray | None = None
 
     @property
     def out_dim(self) -> int:
         return int(self.weight.shape[0])
+
+    def select(self, rows: np.ndarray, cols: np.ndarray | None = None) -> Layer:
+        """The layer restricted to output neurons ``rows`` (index or bool mask) and input columns ``cols``."""
+        w = self.weight[rows] if cols is None else self.weight[rows][:, cols]
+        return Layer(w, self.bias[rows], self.act[rows], *(None if v is None else v[rows] for v in
+                                                              (self.rounded, self.state_copy, self.folded)))
 
     @property
     def in_dim(self) -> int:
@@ -255,8 +268,10 @@ class PostMap(nn.Module):
 _Step = tuple[np.ndarray, np.ndarray, int]  # (W (out, in), b (out,), activation code after it)
 
 
-def _model_steps(model: nn.Module, what: str) -> list[_Step]:
-    """Parse an nn.Sequential MLP into affine steps each followed by one activation (identity if none)."""
+def _model_steps(model: nn.Module, what: str, *, fuse: bool = True) -> list[_Step]:
+    """Parse an nn.Sequential MLP into affine steps each followed by one activation (identity if none).
+
+    ``fuse``: two Linear layers in a row become one affine step (else two, the first with identity)."""
     if not isinstance(model, nn.Sequential):
         raise CertificationError(f"the {what} must be an nn.Sequential MLP, got {type(model).__name__}")
     layers = [m for m in model if not isinstance(m, nn.Identity)]
@@ -272,8 +287,11 @@ def _model_steps(model: nn.Module, what: str) -> list[_Step]:
             )
             if pending is None:
                 pending = (w, b)
-            else:  # two affine maps in a row: fuse them
+            elif fuse:  # two affine maps in a row: fuse them
                 pending = (w @ pending[0], w @ pending[1] + b)
+            else:
+                steps.append((*pending, ACT_IDENTITY))
+                pending = (w, b)
             continue
         if pending is None:
             raise CertificationError(f"{what} layer {i}: an activation must follow a Linear layer")
@@ -350,8 +368,10 @@ class _Builder:
         self.n = in_dim
         self.kept = np.arange(in_dim)  # the entries of the previous h the last commit carried
         self.layers: list[Layer] = []
+        self.state_copy = np.ones(in_dim, dtype=bool)  # which entries of h are exact copies of the state
 
-    def commit(self, pre: list[tuple[np.ndarray, np.ndarray, int]], keep: np.ndarray | None = None) -> list[np.ndarray]:
+    def commit(self, pre: list[tuple[np.ndarray, np.ndarray, int]], keep: np.ndarray | None = None,
+               rounded: list[int] | None = None, folded: list[bool] | None = None) -> list[np.ndarray]:
         """Add a layer: identity copies of h (all of it, or the entries ``keep`` (n,) bool marks; unused
         copies are pruned later either way) + the given pre-activation groups.
 
@@ -359,20 +379,28 @@ class _Builder:
         Afterwards an old affine value (A, c) is expressed as (`carry(A)`, c); with ``keep``, A may read
         only the kept entries. Keeping only what later layers read keeps a deep model's layers narrow
         (without it every layer carries a copy of every earlier one until the final prune).
+        ``rounded`` / ``folded`` (per group): the device-rounding annotations of `Layer` (default 0 / False).
         """
         self.kept = np.arange(self.n) if keep is None else np.flatnonzero(keep)
         ws = [np.eye(self.n)[self.kept]]
         bs = [np.zeros(self.kept.size)]
         acts = [np.full(self.kept.size, ACT_IDENTITY, dtype=np.int64)]
+        rnd = [np.zeros(self.kept.size, dtype=np.int64)]
+        fold = [np.zeros(self.kept.size, dtype=bool)]
         idx = []
         start = self.kept.size
-        for a, c, code in pre:
+        for g, (a, c, code) in enumerate(pre):
             ws.append(a)
             bs.append(c)
             acts.append(np.full(a.shape[0], code, dtype=np.int64))
+            rnd.append(np.full(a.shape[0], 0 if rounded is None else rounded[g], dtype=np.int64))
+            fold.append(np.full(a.shape[0], False if folded is None else folded[g], dtype=bool))
             idx.append(np.arange(start, start + a.shape[0]))
             start += a.shape[0]
-        self.layers.append(Layer(np.concatenate(ws, 0), np.concatenate(bs), np.concatenate(acts)))
+        copy = np.concatenate([self.state_copy[self.kept], np.zeros(start - self.kept.size, dtype=bool)])
+        self.layers.append(Layer(np.concatenate(ws, 0), np.concatenate(bs), np.concatenate(acts),
+                                 np.concatenate(rnd), copy, np.concatenate(fold)))
+        self.state_copy = copy
         self.old_n = self.n
         self.n = start
         return idx
@@ -535,9 +563,9 @@ def _prune(in_dim: int, layers: list[Layer]) -> list[Layer]:
     out: list[Layer] = []
     for i in range(len(layers) - 1, -1, -1):
         lay = layers[i]
-        w, bb, act = lay.weight[live], lay.bias[live], lay.act[live]
+        w = lay.weight[live]
         used = np.any(w != 0.0, axis=0) if i > 0 else np.ones(lay.in_dim, dtype=bool)
-        out.append(Layer(w[:, used], bb, act))
+        out.append(lay.select(live, used))
         live = used  # the previous layer keeps exactly the neurons this one reads
     out.reverse()
     return out
@@ -556,11 +584,11 @@ def fuse_identity(layers: list[Layer]) -> list[Layer]:
 
 def _sort_groups(layers: list[Layer]) -> list[Layer]:
     """Permute each hidden layer's neurons so equal activation codes are contiguous."""
-    out = [Layer(lay.weight.copy(), lay.bias.copy(), lay.act.copy()) for lay in layers]
+    out = [lay.select(np.arange(lay.out_dim)) for lay in layers]
     for i in range(len(out) - 1):
         perm = np.argsort(out[i].act, kind="stable")
-        out[i] = Layer(out[i].weight[perm], out[i].bias[perm], out[i].act[perm])
-        out[i + 1] = Layer(out[i + 1].weight[:, perm], out[i + 1].bias, out[i + 1].act)
+        out[i] = out[i].select(perm)
+        out[i + 1] = out[i + 1].select(np.arange(out[i + 1].out_dim), perm)
     return out
 
 
@@ -571,11 +599,17 @@ def compile_constraints(
     constraints: list[Constraint] | tuple[Constraint, ...],
     *,
     monotone_rewrite: bool = True,
+    device_rounding: bool = False,
 ) -> CompiledNet:
     """Compile ``constraints`` (their residuals) over ``layout`` with the given models.
 
     -> `CompiledNet` mapping s (B, Ds) to the residuals of all constraints, rows in constraint
     order, instances in each constraint's own order.
+
+    ``device_rounding`` (ReLU / affine models only): every Linear layer of the models becomes its own
+    layer, with its weights unchanged (no fusion of consecutive Linears, of a model's output into the next
+    map, or of identity layers), and the layers carry the `Layer` annotations that let
+    `backend.NativeCrown(device_rounding=...)` bound the models *as they run in floating point*.
     """
     check_models(layout, policy, predictor)
     if not constraints:
@@ -587,7 +621,12 @@ def compile_constraints(
     live: dict[str, _Aff] = {"s": s_val}
 
     def run(name: str, inp_key: list[str], inp_index: np.ndarray | None, model: nn.Module) -> None:
-        steps, n_carried = _fold_relu_pairs(_model_steps(model, name))
+        steps, n_carried = _fold_relu_pairs(_model_steps(model, name, fuse=not device_rounding))
+        # the float32 sum behind each step: the Linear's own inner dimension (steps and Linears pair up unfused)
+        inner = [int(m.in_features) for m in model.modules() if isinstance(m, nn.Linear)]
+        if device_rounding and (len(inner) != len(steps) or any(code not in (ACT_RELU, ACT_IDENTITY)
+                                                                for _, _, code in steps)):
+            raise CertificationError(f"device rounding: the {name} must be an MLP of Linear and ReLU layers")
         parts = [live[k] for k in inp_key]
         a = np.concatenate([p.a for p in parts], 0)
         c = np.concatenate([p.c for p in parts], 0)
@@ -597,12 +636,14 @@ def compile_constraints(
         for k, (w, bias, code) in enumerate(steps):
             aa = w @ cur.a
             cc = w @ cur.c + bias
-            if code == ACT_IDENTITY:
+            if code == ACT_IDENTITY and not device_rounding:
                 cur = _Aff(aa, cc, (aa.shape[0],))
                 continue
             n_id = n_carried[k]  # the step's last n_id neurons are values carried past the ReLU layer
             n_r = aa.shape[0] - n_id
             groups = [(aa[:n_r], cc[:n_r], code)] + ([(aa[n_r:], cc[n_r:], ACT_IDENTITY)] if n_id else [])
+            rounded = [inner[k]] * len(groups) if device_rounding else None
+            folded = [False, True][: len(groups)] if device_rounding else None
             last = k == len(steps) - 1
             if last and code in (ACT_SIGMOID, ACT_TANH):
                 groups.append((aa, cc, ACT_IDENTITY))
@@ -610,7 +651,7 @@ def compile_constraints(
             read = np.zeros(b.n, dtype=bool)
             for v in live.values():
                 read |= np.any(v.a.reshape(-1, b.n) != 0.0, axis=0)
-            idx = b.commit(groups, keep=read)
+            idx = b.commit(groups, keep=read, rounded=rounded, folded=folded)
             for key, v in list(live.items()):
                 live[key] = _Aff(b.carry(v.a), v.c, v.shape)
             if n_id:
@@ -703,9 +744,10 @@ def compile_constraints(
         start += con.count
         thresholds.append(oriented_threshold(con))
     b.layers.append(
-        Layer(np.concatenate(final_a, 0), np.concatenate(final_c), np.full(start, ACT_IDENTITY, dtype=np.int64))
+        Layer(np.concatenate(final_a, 0), np.concatenate(final_c), np.full(start, ACT_IDENTITY, dtype=np.int64),
+              np.zeros(start, dtype=np.int64), np.zeros(start, dtype=bool), np.zeros(start, dtype=bool))
     )
-    layers = _sort_groups(_prune(ds, fuse_identity(b.layers)))
+    layers = _sort_groups(_prune(ds, b.layers if device_rounding else fuse_identity(b.layers)))
     layers = _prune(ds, layers)
     post_kind = np.concatenate([p[0] for p in row_post])
     post_scale = np.concatenate([p[1] for p in row_post])
@@ -713,6 +755,8 @@ def compile_constraints(
     for lay in layers:
         if not (np.all(np.isfinite(lay.weight)) and np.all(np.isfinite(lay.bias))):
             raise CertificationError("the models contain non-finite weights; cannot certify")
+    if not device_rounding:  # the annotations describe the unfused layers only
+        layers = [Layer(lay.weight, lay.bias, lay.act) for lay in layers]
     return CompiledNet(
         in_dim=ds,
         layers=layers,
