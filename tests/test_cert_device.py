@@ -24,6 +24,7 @@ from sarpdsl.certification.backend import NativeCrown
 from sarpdsl.certification.compiler import compile_constraints
 from sarpdsl.certification.falsify import PlainModels
 from sarpdsl.certification.fperror import U32, ErrorModel, float32_joint_forward
+from sarpdsl.certification.recheck import recheck_certificate
 from sarpdsl.certification.switch import predictor_switch
 from sarpdsl.language.spec import as_spec
 
@@ -186,6 +187,11 @@ def test_a_deep_composition_keeps_a_tight_bound_and_its_certificate() -> None:
     assert with_dev.verdict == "HOLDS", with_dev.summary()  # a_rate holds by construction (the guard)
     assert without.verdict == "UNKNOWN"
     assert with_dev.provenance["config"]["device_bounds"] == [True]
+    leaves = [leaf for c in with_dev.constraints for p in c.proofs for leaf in p["leaves"]]
+    assert leaves and all("device" in leaf[1] for leaf in leaves)  # the proofs name the bound that closed them
+    check = recheck_certificate(with_dev, near, deep, predictor, samples=c)
+    assert check.ok, check.lines()
+    assert any("native-crown-device" in e.methods for e in check.entries)  # the independent engines could not
 
 
 SPEC_SWITCH_NEAR = copy.copy(__import__("test_switch").SPEC) + NEAR

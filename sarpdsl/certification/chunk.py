@@ -214,6 +214,7 @@ class _Bounder:
         self.errors = ErrorModel(net, m.layout, m.policy, m.predictor, task.constraints, opts.semantics,
                                  refine_above=-decision_margin(opts.margin, net.thresholds))
         self.device_net = task.device_net
+        self.device_rows: np.ndarray | None = None
         self.device = (NativeCrown(device_rounding=U32 if opts.semantics == "float32" else U64)
                        if task.device_net is not None else None)
 
@@ -236,6 +237,7 @@ class _Bounder:
             return res, inf32, arith
         dev = self.device.upper(self.device_net, lower, upper)  # relu-only: raw outputs are the residuals
         better = dev < res
+        self.device_rows = better  # (B, R): where the device bound is the one kept (for the proofs' method names)
         return (np.where(better, dev, res), np.where(better, 0.0, inf32), np.where(better, 0.0, arith))
 
 

@@ -85,6 +85,13 @@ Two error sources separate a certified bound from the model that runs:
    audited line by line. The exact MILP relies on HiGHS's tolerances (1e-9) as before; its
    big-M bounds are widened by this budget.
 
+3. **device-rounding bounds** (ReLU networks; `certify(device_bounds=True)`, the default) need neither
+   budget: `backend.NativeCrown(device_rounding=u)` on a net compiled with ``device_rounding=True``
+   carries the models' rounding (the bound of 1.) and its own float64 rounding as perturbations of
+   every layer, weighted by CROWN's own coefficients (see `backend._DeviceRounding`). `certify` keeps
+   the smaller of that bound and this module's; both are sound. The budgets here grow with depth
+   (1b's remainders, 2.'s 8 * 2^L); the device bound does not.
+
 `ErrorModel.residual_upper` adds both budgets to upper bounds on the compiled network's raw
 outputs. `decision_margin` adds room for the one rounding of residual + threshold, so that the
 certificate's oriented bound (rounded up) still satisfies upper_bound <= threshold - margin.

@@ -96,7 +96,8 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
     for i, it in enumerate(items):
         b = i // n_con
         it.root_ub, it.worst_row = _item_bound(res_ub[b], it.rows)
-        it.root_method = bounder.main.name
+        dev_rows = bounder.device_rows
+        it.root_method = bounder.main.name + ("+device" if dev_rows is not None and dev_rows[b, it.worst_row] else "")
         _note_errors(it, inf32[b], arith[b])
         it.root_by = f"root:{it.root_method}"
         root_rows[i] = res_ub[b][it.rows].copy()

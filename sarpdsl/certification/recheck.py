@@ -19,7 +19,11 @@ For every (constraint, domain) entry of the certificate:
   re-computation with the library's CROWN ∩ IBP, not an independent implementation), then
   the exact MILP (HiGHS, big-M constants from the library's CROWN ∩ IBP) on leaves
   with few unstable ReLUs, then further bisection with the independent engine, within
-  ``time_budget`` seconds. The float error budget of `fperror` is added as in `certify`;
+  ``time_budget`` seconds. The float error budget of `fperror` is added as in `certify`. On ReLU nets,
+  leaves the library's CROWN cannot close are next tried with the certifier's own device-rounding
+  bound (`NativeCrown(device_rounding=...)`; method ``native-crown-device``): a re-computation by the
+  same implementation, not an independent one, needed on deep compositions where the budget
+  added afterwards is too large;
 * **UNKNOWN**: ``best_found`` is re-evaluated and must not exceed the reported bound (nor the
   threshold, which would make it a violation).
 
@@ -38,11 +42,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from torch import nn
 
-from sarpdsl.certification.backend import Backend, BestOfBackend, BoundPropagationBackend, preactivation_bounds
+from sarpdsl.certification.backend import Backend, BestOfBackend, BoundPropagationBackend, NativeCrown, preactivation_bounds
 from sarpdsl.certification.certificate import Certificate, ConstraintResult, combine_verdicts
 from sarpdsl.certification.compiler import CompiledNet, compile_constraints, oriented_threshold
 from sarpdsl.certification.falsify import PlainModels, verify_states
-from sarpdsl.certification.fperror import SEMANTICS, ErrorModel, decision_margin
+from sarpdsl.certification.fperror import SEMANTICS, U32, U64, ErrorModel, decision_margin
 from sarpdsl.certification.milp import count_unstable, milp_max_rows
 from sarpdsl.errors import CertificationError
 from sarpdsl.ir import CertifyDomain, Constraint, SpecIR
@@ -161,6 +165,7 @@ class _Prover:
             self.engine_name = "bound_propagation-crown∩ibp"
         self.milp_max_unstable = milp_max_unstable
         self.max_extra_depth = max_extra_depth
+        self.device_net: CompiledNet | None = None
 
     def _bounds(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         raw = self.engine.upper(self.net, lo, hi)
@@ -206,6 +211,15 @@ class _Prover:
                 methods[i] = self.engine_name
             else:
                 todo.append(i)
+        if todo and self.device_net is not None:
+            # the certifier's own NativeCrown with device rounding (a re-computation, not an independent
+            # implementation): deep compositions, where the budget the independent engines add is too large
+            u = U32 if self.errors.semantics == "float32" else U64
+            dev = NativeCrown(device_rounding=u).upper(self.device_net, lo[todo], hi[todo])[:, self.rows].max(1)
+            for i, v in zip(list(todo), dev):
+                if v <= -self.margin:
+                    methods[i] = "native-crown-device"
+                    todo.remove(i)
         for i in todo:
             m = self._milp(lo[i], hi[i])
             if m is not None and m <= -self.margin:
@@ -465,6 +479,11 @@ def _check_proofs(
     errors = ErrorModel(net, models.layout, models.policy, models.predictor, cons, semantics)
     dm = decision_margin(margin, net.thresholds)
     prover = _Prover(net, errors, rows, dm, deadline)
+    if net.relu_only:  # the certifier's device-rounding bound, for the leaves the independent engines cannot close
+        try:
+            prover.device_net = compile_constraints(models.layout, models.policy, models.predictor, cons, device_rounding=True)
+        except CertificationError:
+            prover.device_net = None
     methods, fails = prover.prove(np.stack(leaves_lo), np.stack(leaves_hi))
     bad = [(o, f) for o, f in zip(origin, fails) if f]
     if bad:
