@@ -80,7 +80,7 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
         "pre_guard_rate_excess_eps18": dataclasses.replace(
             with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
             augment_eps_scale=1.5 * base.augment_eps_scale),
-    } | _fourth_pass(case) | _fifth_pass(case) | _sixth_pass(case) | _seventh_pass(case) | _eighth_pass(case)
+    } | _fourth_pass(case) | _fifth_pass(case) | _sixth_pass(case) | _seventh_pass(case) | _eighth_pass(case) | _ninth_pass(case)
 
 
 def _fourth_pass(case: str) -> dict[str, CaseSettings]:
@@ -228,14 +228,23 @@ def _eighth_pass(case: str) -> dict[str, CaseSettings]:
     return {f"r0_sw_{k}": dataclasses.replace(r0, fallback=v, switch_ramp=0.1) for k, v in fb.items()}
 
 
+def _ninth_pass(case: str) -> dict[str, CaseSettings]:
+    """Issue 10, ninth pass: the eighth-pass default (``r0_sw_p3``) with ``switch_loop``: the fallback is repaired
+    first and the primary's repair-certify loop certifies and replays the switch, so the switch's counterexamples
+    join the primary's repair set. Meaningful only with ``--loop``."""
+    return {"r0_sw_p3_loop": dataclasses.replace(_eighth_pass(case)["r0_sw_p3"], switch_loop=True)}
+
+
 def run_candidate(case: str, policy: torch.nn.Sequential, predictor: torch.nn.Module, seed: int, st: CaseSettings,
-                  train_walk: Any, validation_walk: Any) -> tuple[torch.nn.Sequential, dict[str, Any], dict[str, Any]]:
-    """One repair of ``case`` with recipe ``st`` (guarded variant; no loop, certification or replay):
+                  train_walk: Any, validation_walk: Any,
+                  loop: bool = False) -> tuple[torch.nn.Sequential, dict[str, Any], dict[str, Any]]:
+    """One repair of ``case`` with recipe ``st`` (guarded variant; no certification; the repair-certify loop with
+    closed-loop replay feedback only with ``loop``, as the demo runs it):
     -> (repaired policy, `run_case`'s result, wall / CPU seconds and machine load)."""
     t0, c0, load0 = time.perf_counter(), time.process_time(), os.getloadavg()
     repaired, res, _ = P.run_case(case, policy, predictor, seed=seed, variant="guarded", settings=st,
                                   train_walk=train_walk, validation_walk=validation_walk, do_certify=False,
-                                  do_replay=False, do_loop=False)
+                                  do_replay=loop, do_loop=loop)
     cost = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "load_before": list(load0),
             "load_after": list(os.getloadavg())}
     return repaired, res, cost
@@ -291,6 +300,7 @@ def _diagnose(case: str, st: CaseSettings, policy: torch.nn.Sequential, predicto
 def main() -> int:
     ap = tuning_parser(__doc__)
     ap.add_argument("--no-diagnose", action="store_true")
+    ap.add_argument("--loop", action="store_true", help="run the repair-certify loop with replay feedback, as the demo does")
     args = ap.parse_args()
     if any(not c.startswith("pressure") for c in args.cases):  # the candidates vary the pressure cases' margins
         ap.error(f"the recipe candidates are for the pressure cases only, got --cases {' '.join(args.cases)}")
@@ -299,8 +309,11 @@ def main() -> int:
         cands = _candidates(case)
         for name in args.configs or list(cands):
             st = cands[name]
-            repaired, res, cost = run_candidate(case, policy, predictor, seed, st, tw, vw)
-            row = {"seed": seed, "case": case, "config": name, "settings": st.to_json(),
+            repaired, res, cost = run_candidate(case, policy, predictor, seed, st, tw, vw, loop=args.loop)
+            lp = res.get("loop") or {}
+            row = {"seed": seed, "case": case, "config": name + ("+loop" if args.loop else ""), "settings": st.to_json(),
+                   "loop": {k: lp.get(k) for k in ("rounds", "certified", "stop_reason", "certifies", "final_repair_set")}
+                   if args.loop else None,
                    "train": _digest(res["train"]), "tune": _digest(res["tune"]),
                    "repair": {k: res["repair"][k] for k in ("safe_on_repair_set", "stop_reason", "outer_iterations",
                                                            "violations_before", "violations_after", "per_constraint")},
@@ -311,7 +324,7 @@ def main() -> int:
             runs = merged_runs(OUT, row)
             t, g = row["tune"], row["tune"]["signals"]["repaired"]
             dg = row.get("diagnosis", {}).get("tune", {})
-            print(f"seed {seed} {case:16s} {name:28s} tune E {t['E']:.1f} E_w {t['E_witnessed']} "
+            print(f"seed {seed} {case:16s} {row['config']:28s} tune E {t['E']:.1f} E_w {t['E_witnessed']} "
                   f"wit {t['witnessed_pct']} inside {g['pct_windows_inside_guards']:.1f}% "
                   f"rate>5 {g['pct_windows_plan_rate_gt_5']:.1f}% "
                   f"(orig {row['tune']['signals']['original']['pct_windows_plan_rate_gt_5']:.1f}%) "

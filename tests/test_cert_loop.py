@@ -288,3 +288,30 @@ def test_warm_rounds_continue_from_the_previous_rounds_repair() -> None:
         assert len(results[k].history) <= 2
     assert out.certified  # the warm rounds still fix the corner the first repair left unsafe
     assert float(_action(out.policy, _grid()).max()) <= out.certificate.constraints[0].upper_bound + 1e-9
+
+
+def test_compose_certifies_and_feeds_back_the_policy_that_runs() -> None:
+    """With ``compose``, each round certifies compose(repair) and gives it to ``feedback``: here the policy that
+    runs adds 0.3 to the repair's action, so the repair alone would be certified where what runs is not."""
+    spec, policy, states = _toy()
+    seen: list[float] = []
+
+    def shifted(p: nn.Module) -> nn.Module:
+        out = copy.deepcopy(p)
+        with torch.no_grad():
+            out[-1].bias.add_(0.3)
+        return out
+
+    def feedback(p: nn.Module) -> np.ndarray:
+        seen.append(float(_action(p, np.zeros((1, 2)))[0]))
+        return np.zeros((0, 2))
+
+    loop = repair_until_certified(spec, policy, None, states, rounds=3, seed=0, certify_options=CERTIFY_OPTIONS,
+                                  feedback=feedback, compose=shifted, compose_key="shift 0.3", **REPAIR_OPTIONS)
+    repaired = loop.repair_result.policy
+    assert np.allclose(_action(loop.policy, _grid(21)), _action(repaired, _grid(21)) + 0.3)  # result: what runs
+    assert seen and np.isclose(seen[-1], float(_action(repaired, np.zeros((1, 2)))[0]) + 0.3)
+    plain = certify(spec, repaired, None, **CERTIFY_OPTIONS)
+    assert plain.constraints[0].upper_bound < loop.certificate.constraints[0].upper_bound - 0.29  # it covers what runs
+    if loop.certified:
+        assert _action(loop.policy, _grid()).max() <= THRESHOLD + 1e-6

@@ -40,7 +40,8 @@ __all__ = ["LoopResult", "repair_until_certified"]
 
 @dataclass
 class LoopResult:
-    """``policy``: the last repaired policy; ``certificate``: its certificate; ``certified``: all HOLDS.
+    """``policy``: the last repaired policy (with ``compose``: the policy composed from it, which is what the
+    certificate covers); ``certificate``: its certificate; ``certified``: all HOLDS.
 
     ``rounds``: rounds run (repair + certify each). ``history``: one dict per round with keys
     round, repair_set (states repaired on), added_counterexamples, added_unknown_samples,
@@ -114,6 +115,8 @@ def repair_until_certified(
     resume: bool = False,
     warm_start: bool = False,
     warm_options: Mapping[str, Any] | None = None,
+    compose: Callable[[nn.Module], nn.Module] | None = None,
+    compose_key: str = "",
     **repair_options: Any,
 ) -> LoopResult:
     """Repair and certify until every domain is certified or ``rounds`` rounds are spent.
@@ -136,6 +139,11 @@ def repair_until_certified(
     e.g. the closed-loop replay states where the repaired policy violates the spec; they join
     the repair set like counterexamples (``added_feedback_states``), and a round that is
     certified but has feedback states goes on (``certified`` still reports the certificate).
+    compose: ``compose(repaired_policy) -> the policy that runs`` (e.g. a `predictor_switch` of the repair
+    and a fixed fallback): each round certifies it and passes it to ``feedback`` in place of the repair,
+    so the counterexamples of the policy that runs go back into the repair set. The result's
+    ``policy`` is then the composed policy of the last round (``repair_result.policy`` the repair).
+    ``compose_key`` names what compose builds (it enters the checkpoint's loop key).
     checkpoint / resume: see the module docstring; a checkpoint of a different loop (spec,
     models, data or options changed) is refused. progress: one line per round on stderr.
     """
@@ -170,9 +178,11 @@ def repair_until_certified(
         raise DataError("resume=True needs a checkpoint path")
     key = _loop_key(spec, policy, predictor, states, actions, samples, rounds, sample_unknown, unknown_per_region, seed,
                     sorted(copt.items()), sorted((k, _digest(v)) for k, v in repair_options.items() if k != "progress"),
-                    *((("warm", sorted(dict(warm_options or {}).items())),) if warm_start else ()))
+                    *((("warm", sorted(dict(warm_options or {}).items())),) if warm_start else ()),
+                    *((("compose", compose_key),) if compose is not None else ()))
     start_round, finished, r = 1, False, 0
     last_policy: nn.Module | None = None
+    running: nn.Module | None = None  # the policy that runs (composed) of the last round
     if resume and ckpt is not None and os.path.isfile(ckpt):
         from sarpdsl.repairing.checkpoint import load_checkpoint
 
@@ -242,14 +252,15 @@ def repair_until_certified(
             if getattr(new_result, "interrupted", False):
                 raise KeyboardInterrupt
             t1 = time.perf_counter()
-            new_cert = certify(spec, new_result.policy, predictor, samples=samples, **copt)
+            runs = new_result.policy if compose is None else compose(new_result.policy)
+            new_cert = certify(spec, runs, predictor, samples=samples, **copt)
         except KeyboardInterrupt:
             if result is None:
                 raise
             r -= 1
             stop_reason = "interrupted"
             break
-        result, cert = new_result, new_cert
+        result, cert, running = new_result, new_cert, runs
         t2 = time.perf_counter()
         counts = {v: sum(1 for c in cert.constraints if c.verdict == v) for v in ("HOLDS", "VIOLATED", "UNKNOWN")}
         boxes = {k: int(sum(int(c.boxes.get(k, 0)) for c in cert.constraints))
@@ -279,7 +290,7 @@ def repair_until_certified(
                   f"repair set {states.shape[0]}, {t2 - t0:.1f} s", file=sys.stderr)
         fed = np.zeros((0, ds))
         if feedback is not None:
-            fed = np.asarray(feedback(result.policy), dtype=np.float64).reshape(-1, ds)
+            fed = np.asarray(feedback(running), dtype=np.float64).reshape(-1, ds)
         if cert.all_hold and fed.shape[0] == 0:
             stop_reason = "certified"
             save(True)
@@ -315,8 +326,10 @@ def repair_until_certified(
             actions = np.concatenate([actions, a_new], 0)
         save(False)
     assert cert is not None and result is not None
+    if running is None:  # resumed from a finished checkpoint: rebuild what runs
+        running = result.policy if compose is None else compose(result.policy)
     return LoopResult(
-        policy=result.policy,
+        policy=running,
         certificate=cert,
         certified=cert.all_hold,
         rounds=len(history),

@@ -5,6 +5,7 @@ around validation (and eval) states and its closed-loop replay."""
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -107,6 +108,7 @@ def run_case(
     from sarpdsl.certification.loop import repair_until_certified
     from sarpdsl.certification.switch import predictor_switch, switch_gate
     from sarpdsl.language.spec import load_spec
+    from sarpdsl.networks.models import model_hash
     from sarpdsl.repairing.sarp import repair
 
     if case not in CASES:
@@ -210,6 +212,30 @@ def run_case(
         round_log[-1].update({"replay_steps": int(rp["states"].shape[0]), "replay_violating_steps": int(bad.size)})
         return rp["states"][pick]
 
+    fallback: nn.Module | None = None
+    fb_out: dict[str, Any] | None = None
+
+    def repair_fallback() -> tuple[nn.Module, dict[str, Any]]:
+        assert st.fallback is not None
+        if st.fallback.fallback is not None:
+            raise DataError("a fallback recipe cannot have a fallback of its own")
+        _progress(f"[{case}] repairing the fallback policy of the predictor switch ...", progress)
+        fb, out, _ = run_case(
+            case, policy, predictor, seed=seed, quick=quick, variant=variant, settings=st.fallback, train_walk=tw,
+            validation_walk=vw, do_certify=False, do_replay=do_replay, do_loop=do_loop, do_feasibility=do_feasibility,
+            checkpoint=None if ckpt is None else ckpt.with_name(f"{ckpt.stem}_fallback{ckpt.suffix}"),
+            progress=progress, repair_only=True)
+        return fb, out
+
+    compose: Callable[[nn.Module], nn.Module] | None = None
+    if st.fallback is not None and st.switch_loop and not repair_only:
+        fallback, fb_out = repair_fallback()  # first: the primary's loop certifies the switch built with it
+
+        def switch_of(pol: nn.Module) -> nn.Module:
+            assert fallback is not None
+            return predictor_switch(spec, pol, fallback, predictor, gate_margin=st.switch_margin, ramp=st.switch_ramp)[0]
+        compose = switch_of
+
     loop_cfg = loop_settings(quick)
     sw = Stopwatch()
     data = {"states": s_rep, "actions": a_rep}
@@ -221,7 +247,9 @@ def run_case(
             certify_options={"domains": cert_doms, "time_budget": float(loop_cfg["certify_time"])},
             repair_fn=repair_round, feedback=replay_violations if do_replay else None,
             time_budget=float(loop_cfg["time"]), warm_start=True,
-            warm_options={"outer_iterations": int(loop_cfg["warm_outer_iterations"])}, **kwargs)
+            warm_options={"outer_iterations": int(loop_cfg["warm_outer_iterations"])}, compose=compose,
+            compose_key="" if fallback is None else f"switch {st.switch_ramp} {st.switch_margin} {model_hash(fallback)}",
+            **kwargs)
         res = loop.repair_result
         repaired = res.policy
         history = []
@@ -237,6 +265,8 @@ def run_case(
                     "time_budget_s": float(loop_cfg["time"]), "time_cap_hit": loop.stop_reason == "time budget spent",
                     "warm_outer_iterations": int(loop_cfg["warm_outer_iterations"]),
                     "final_repair_set": int(loop.repair_states.shape[0]) if loop.repair_states is not None else None,
+                    "certifies": "the predictor switch (primary of each round, fixed fallback)" if compose is not None
+                    else "the repaired policy",
                     "certificate": certify_summary(loop.certificate, loop_idx)}
     else:
         res = repair_round(spec, policy, predictor, data, seed=seed, **kwargs)
@@ -266,17 +296,10 @@ def run_case(
         return repaired, {"repair": repair_block, "loop": loop_out, "guard_layer": guard_cfg, "settings": st.to_json(),
                           "feasibility": {"repair_set": feas_repair}, "timing": timing}, {}
     primary: nn.Module | None = None
-    fallback: nn.Module | None = None
     switch_out: dict[str, Any] | None = None
     if st.fallback is not None:
-        if st.fallback.fallback is not None:
-            raise DataError("a fallback recipe cannot have a fallback of its own")
-        _progress(f"[{case}] repairing the fallback policy of the predictor switch ...", progress)
-        fallback, fb_out, _ = run_case(
-            case, policy, predictor, seed=seed, quick=quick, variant=variant, settings=st.fallback, train_walk=tw,
-            validation_walk=vw, do_certify=False, do_replay=do_replay, do_loop=do_loop, do_feasibility=do_feasibility,
-            checkpoint=None if ckpt is None else ckpt.with_name(f"{ckpt.stem}_fallback{ckpt.suffix}"),
-            progress=progress, repair_only=True)
+        if fallback is None:
+            fallback, fb_out = repair_fallback()
         primary = repaired
         sw = Stopwatch()
         repaired, sinfo = predictor_switch(spec, primary, fallback, predictor, gate_margin=st.switch_margin,

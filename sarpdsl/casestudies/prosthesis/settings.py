@@ -51,7 +51,10 @@ class CaseSettings:
     ``fallback`` the fallback policy, each inside its own repair-certify loop) and the case's policy is
     their predictor switch (`sarpdsl.certification.switch.predictor_switch`): the primary's plan unless the
     predictor says it breaks the spec, then the fallback's if the predictor says that one meets it;
-    ``switch_ramp`` / ``switch_margin`` are the switch's ``ramp`` and ``gate_margin``.
+    ``switch_ramp`` / ``switch_margin`` are the switch's ``ramp`` and ``gate_margin``. ``switch_loop``: the
+    fallback is repaired first, and the primary's repair-certify loop certifies and replays the switch
+    built from each round's primary (`repair_until_certified(compose=...)`), so the counterexamples of
+    the policy that runs go back into the primary's repair set.
     """
 
     repair: dict[str, Any]
@@ -66,6 +69,7 @@ class CaseSettings:
     fallback: CaseSettings | None = None
     switch_ramp: float = 0.1
     switch_margin: float = 0.0
+    switch_loop: bool = False
 
     def to_json(self) -> dict[str, Any]:
         out = {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
@@ -83,7 +87,8 @@ class CaseSettings:
             out["tune_repair_frac"] = self.tune_repair_frac
         if self.fallback is not None:
             out["fallback"] = self.fallback.to_json()
-            out["switch"] = {"ramp": self.switch_ramp, "gate_margin": self.switch_margin}
+            out["switch"] = {"ramp": self.switch_ramp, "gate_margin": self.switch_margin,
+                             **({"loop": True} if self.switch_loop else {})}
         return out
 
 
