@@ -94,6 +94,18 @@ def test_device_bounds_dominate_float32_runs_and_the_exact_maximum(seed: int) ->
         assert np.all(dev >= crown - 1e-9) and np.all(dev - crown <= 1e-3 * (1.0 + np.abs(crown)))
 
 
+def _difference_of_relus(spec, w: list[float], b: list[float]):  # type: ignore[no-untyped-def]
+    """a = relu(w0 x + b0) - relu(w1 x + b1) -> (float64 policy, its float32 PlainModels, the device-rounding net)."""
+    policy = torch.nn.Sequential(torch.nn.Linear(1, 2), torch.nn.ReLU(), torch.nn.Linear(2, 1)).double()
+    with torch.no_grad():
+        policy[0].weight.copy_(torch.tensor([[w[0]], [w[1]]]))
+        policy[0].bias.copy_(torch.tensor(b))
+        policy[2].weight.copy_(torch.tensor([[1.0, -1.0]]))
+        policy[2].bias.zero_()
+    m = PlainModels.of(spec.layout, policy, None, "float32")
+    return policy, m, compile_constraints(spec.layout, m.policy, None, list(spec.constraints), device_rounding=True)
+
+
 CANCEL_SPEC = """
 state  x[1]
 action a[1]
@@ -108,14 +120,7 @@ def test_a_float32_cancellation_is_not_certified_in_float32() -> None:
     """a = relu(1e8 x + 1) - relu(1e8 x) is 1 exactly, but in float32 the +1 is lost in the rounding of
     1e8 x (ulp 4 to 8) and a takes values up to 8: a <= 1.5 holds in float64, not on a float32 device."""
     spec = as_spec(CANCEL_SPEC)
-    policy = torch.nn.Sequential(torch.nn.Linear(1, 2), torch.nn.ReLU(), torch.nn.Linear(2, 1)).double()
-    with torch.no_grad():
-        policy[0].weight.copy_(torch.tensor([[1e8], [1e8]]))
-        policy[0].bias.copy_(torch.tensor([1.0, 0.0]))
-        policy[2].weight.copy_(torch.tensor([[1.0, -1.0]]))
-        policy[2].bias.zero_()
-    m = PlainModels.of(spec.layout, policy, None, "float32")
-    dnet = compile_constraints(spec.layout, m.policy, None, list(spec.constraints), device_rounding=True)
+    policy, m, dnet = _difference_of_relus(spec, [1e8, 1e8], [1.0, 0.0])
     lo, hi = np.array([[0.5]]), np.array([[1.0]])
     assert float(NativeCrown(device_rounding=U32).upper(dnet, lo, hi)[0, 0]) > 0.0  # residual a - 1.5 may exceed 0
     assert float(NativeCrown(device_rounding=2.0**-53).upper(dnet, lo, hi)[0, 0]) < 0.0
@@ -140,16 +145,9 @@ def test_a_float32_sum_that_rounds_up_is_not_certified_in_float32() -> None:
     """a = relu(x + 1e8) - relu(1e8) is x <= 7.5 exactly, but float32 rounds x + 1e8 to 1e8 + 8 (ulp 8): the
     state is read almost exactly, so only the rounding of the sum itself can keep a <= 7.9 from HOLDS."""
     spec = as_spec(SUM_SPEC)
-    policy = torch.nn.Sequential(torch.nn.Linear(1, 2), torch.nn.ReLU(), torch.nn.Linear(2, 1)).double()
-    with torch.no_grad():
-        policy[0].weight.copy_(torch.tensor([[1.0], [0.0]]))
-        policy[0].bias.copy_(torch.tensor([1e8, 1e8]))
-        policy[2].weight.copy_(torch.tensor([[1.0, -1.0]]))
-        policy[2].bias.zero_()
-    m = PlainModels.of(spec.layout, policy, None, "float32")
+    policy, m, dnet = _difference_of_relus(spec, [1.0, 0.0], [1e8, 1e8])
     with torch.no_grad():
         assert float(m.policy(torch.tensor([[5.0]])).item()) == 8.0  # the device's value
-    dnet = compile_constraints(spec.layout, m.policy, None, list(spec.constraints), device_rounding=True)
     lo, hi = np.array([[4.25]]), np.array([[7.5]])
     assert float(NativeCrown(device_rounding=U32).upper(dnet, lo, hi)[0, 0]) >= 0.1  # 8 - 7.9
     assert float(NativeCrown(device_rounding=2.0**-53).upper(dnet, lo, hi)[0, 0]) < 0.0
