@@ -13,6 +13,12 @@ validation states, as `case._certify_both` builds them):
    (`CERTIFY_TIME`), once with the interval budget and once with the current one: HOLDS / VIOLATED /
    UNKNOWN per constraint, wall/CPU seconds, and os.getloadavg() around each run.
 
+3. **device-rounding bounds** (issue 10, ninth pass): per constraint, what the device-rounding CROWN bound
+   (`compile_constraints(device_rounding=True)` + `NativeCrown(device_rounding=2^-24)`) adds over plain
+   float64 CROWN on the same boxes, next to what the budget adds afterwards (float32 inference + float64
+   arithmetic + compile fusions), with its wall/CPU seconds; and the certificates with ``device_bounds``
+   off (``certify_current_no_device``) and on (``certify_current``).
+
 The repair recipe and the prosthesis settings are untouched; the models are read, never written.
 The boxes are validation boxes (the same the demo reports); nothing here was tuned on them.
 
@@ -40,6 +46,7 @@ from sarpdsl.casestudies.harness import subsample  # noqa: E402
 from sarpdsl.casestudies.prosthesis.data import certify_domains, certify_eps, load_walk, sensor_noise, window_walk  # noqa: E402
 from sarpdsl.casestudies.prosthesis.settings import CASE_OBSERVATION, CASES, CERTIFY_SAMPLES, CERTIFY_TIME, spec_path  # noqa: E402
 from sarpdsl.certification import certify  # noqa: E402
+from sarpdsl.certification.backend import NativeCrown  # noqa: E402
 from sarpdsl.certification.compiler import compile_constraints  # noqa: E402
 from sarpdsl.certification.falsify import PlainModels  # noqa: E402
 from sarpdsl.language.spec import load_spec  # noqa: E402
@@ -76,24 +83,34 @@ def _budgets(spec: Any, pol: torch.nn.Module, pred: torch.nn.Module, doms: list[
         finally:
             fp.SYMBOLIC = True
         terms[name] = inf32
+    crown = NativeCrown().upper(net, lo, hi)
+    after = em.residual_upper(crown, lo, hi)[0] - crown  # everything the budget adds (current: symbolic on)
+    dnet = compile_constraints(spec.layout, m.policy, m.predictor, cons, device_rounding=True)
+    w, c = time.perf_counter(), time.process_time()
+    dev = NativeCrown(device_rounding=fp.U32).upper(dnet, lo, hi) - crown
+    out["device_wall_s"], out["device_cpu_s"] = time.perf_counter() - w, time.process_time() - c
+    out["device_compiled_layers"] = len(dnet.layers)
     per: dict[str, Any] = {}
     for ci, con in enumerate(cons):
         a, b = net.constraint_rows[ci]
         per[con.name] = {"inference_interval": _stats(terms["interval"][:, a:b]),
                          "inference_current": _stats(terms["symbolic"][:, a:b]),
                          "float64_arith": _stats(raw_e[:, a:b]),
+                         "budget_added_total": _stats(after[:, a:b]),
+                         "device_over_crown": _stats(dev[:, a:b]),
                          "threshold": float(net.thresholds[ci])}
     out["per_constraint"] = per
     return out
 
 
 def _certify(spec: Any, pol: torch.nn.Module, pred: torch.nn.Module, doms: list[Any], samples: np.ndarray,
-             symbolic: bool, seed: int, time_budget: float) -> dict[str, Any]:
+             symbolic: bool, seed: int, time_budget: float, device: bool = True) -> dict[str, Any]:
     fp.SYMBOLIC = symbolic
     load0 = _load()
     w, c = time.perf_counter(), time.process_time()
     try:
-        cert = certify(spec, pol, pred, samples=samples, domains=doms, time_budget=time_budget, seed=seed)
+        cert = certify(spec, pol, pred, samples=samples, domains=doms, time_budget=time_budget, seed=seed,
+                       device_bounds=device)
     finally:
         fp.SYMBOLIC = True
     out: dict[str, Any] = {"wall_s": time.perf_counter() - w, "cpu_s": time.process_time() - c,
@@ -133,11 +150,13 @@ def main() -> None:
             lo, hi = doms[0].boxes(samples)
             row: dict[str, Any] = {"n_boxes": int(lo.shape[0]), "budget": _budgets(spec, pol, pred, doms, lo, hi)}
             print(f"seed {seed} {case}: " + ", ".join(
-                f"{k} {v['inference_interval']['median']:.4g} -> {v['inference_current']['median']:.4g}"
+                f"{k} {v['inference_interval']['median']:.4g} -> {v['inference_current']['median']:.4g} "
+                f"(budget adds {v['budget_added_total']['median']:.4g}, device {v['device_over_crown']['median']:.4g})"
                 for k, v in row["budget"]["per_constraint"].items()), file=sys.stderr, flush=True)
             if not args.no_certify:
-                for name, sym in (("interval", False), ("current", True)):
-                    row[f"certify_{name}"] = _certify(spec, pol, pred, doms, samples, sym, seed, CERTIFY_TIME)
+                for name, sym, dev in (("interval", False, False), ("current_no_device", True, False),
+                                       ("current", True, True)):
+                    row[f"certify_{name}"] = _certify(spec, pol, pred, doms, samples, sym, seed, CERTIFY_TIME, dev)
                     print(f"  certify ({name} budget): " + ", ".join(
                         f"{k} H/V/U {v['holds']}/{v['violated']}/{v['unknown']}"
                         for k, v in row[f"certify_{name}"]["per_constraint"].items())

@@ -193,3 +193,20 @@ def test_a_deep_composition_keeps_a_tight_bound_and_its_certificate() -> None:
 
 
 SPEC_SWITCH_NEAR = copy.copy(__import__("test_switch").SPEC) + NEAR
+
+
+def test_cli_device_bounds_flag(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from sarpdsl.cli import main
+    from sarpdsl.networks.models import save_model
+
+    (tmp_path / "s.sarp").write_text(CANCEL_SPEC)
+    save_model(_difference_of_relus(as_spec(CANCEL_SPEC), [1e8, 1e8], [1.0, 0.0])[0], tmp_path / "p.sarpmodel")
+    for flag, used in (("--device-bounds", True), ("--no-device-bounds", False)):
+        out = tmp_path / flag
+        assert main(["certify", str(tmp_path / "s.sarp"), "--policy", str(tmp_path / "p.sarpmodel"), "--no-html",
+                     "--no-progress", "--time-budget", "2", "--out", str(out), flag]) == 1  # 1: not HOLDS
+        cert = json.loads((out / "certificate.json").read_text())
+        assert cert["provenance"]["config"]["device_bounds"] == [used]
+        assert cert["verdict"] != "HOLDS"  # the float32 cancellation either way
