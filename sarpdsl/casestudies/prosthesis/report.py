@@ -418,8 +418,9 @@ def render_html(report: dict[str, Any], arrays: dict[str, dict[str, Any]]) -> st
                          f"{esc(_fmt(sw['gate_margin']))}. Which plan it plays, share of windows: {esc(use)}. "
                          f"The fallback's repair-certify loop: {esc(fb_loop.get('rounds', '-'))} rounds, stop: "
                          f"{esc(fb_loop.get('stop_reason', '-'))}. The switch is deeper than either repair (both "
-                         "policies and the predictor twice): the certificate's float error budget grows with depth, so "
-                         "the certificate below can leave UNKNOWN what holds by construction (the guards); "
+                         "policies and the predictor twice); its certificate uses bounds that carry the float32 "
+                         "rounding inside CROWN (device bounds), so depth does not inflate it, but boxes can still be "
+                         "UNKNOWN where the bound is not tight, including for the guards that hold by construction; "
                          "<code>--variant guarded-single</code> is the same recipe without the switch.</p>")
         parts.append("<h4>Which data: tuning part vs held out</h4>")
         parts.append(table(["split", "n", "E %", "E witnessed %", "witnessed % of unsafe", "plans inside guards % (orig → rep)",

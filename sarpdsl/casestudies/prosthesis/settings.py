@@ -267,9 +267,9 @@ GUARD_LAYER_SIXTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS
 # 78.4 / 94.2 / 91.2, plans with a step above 5 deg 3.9 / 0.7 / 0.5 % (the original: 5.6 / 10.9 / 9.0), no
 # newly unsafe window. The other fallback screened, the seventh pass's adaptive layer (`sw45_ar_wmp100`),
 # had the higher two-seed mean (95.1 / 97.8 / 91.2) but failed the 600 s cold demo (its repair takes
-# ~280 s more). Its price, measured after the choice: the switch certifies no pressure_full validation box
-# (the float error budget of its 21 compiled layers; docs/prosthesis.md), so `guarded-single` keeps the
-# sixth-pass recipe as a variant.
+# ~280 s more). Its price, measured after the choice: with the eighth pass's certifier the switch certified no
+# pressure_full validation box (the float error budget of its 21 compiled layers); the ninth pass's device
+# bounds certify 38 / 37 / 40 of 50 (docs/prosthesis.md). `guarded-single` keeps the sixth-pass recipe.
 _FALLBACK_FULL = replace(GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
                          target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
 _SWITCH_FULL = replace(_RANGE0_FULL, fallback=_FALLBACK_FULL, switch_ramp=0.1)
@@ -283,7 +283,7 @@ VARIANT_TEXT = {
     "guarded": "guarded specs + exact guard layer (ankle guards and action rate hold by construction); pressure_full "
                "is a predictor switch of a 5 deg and an 8 deg repair",
     "guarded-single": "guarded specs + exact guard layer, one repair per case (no predictor switch: pressure_full's plans "
-                      "never step above 5 deg, and its certificate is the sixth pass's)",
+                      "never step above 5 deg)",
     "guarded-penalty": "guarded specs, guards enforced by the repair penalty only (no guard layer)",
     "paper": "the paper's unguarded specs and recipe",
 }
