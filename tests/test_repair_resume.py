@@ -101,10 +101,16 @@ def _env() -> dict[str, str]:
     return {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}
 
 
+def _default_sigint() -> None:
+    # a shell without job control starts background jobs with SIGINT ignored, and the child would inherit it
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(cmd: list[str], log: Path) -> subprocess.Popen[bytes]:
-    """Start ``cmd`` with its output in ``log`` (a file, not a pipe: a full pipe would block the child)."""
+    """Start ``cmd`` with its output in ``log`` (a file, not a pipe: a full pipe would block the child),
+    with SIGINT at its default disposition whatever this process's is (the child is what Ctrl-C tests)."""
     with log.open("wb") as fh:
-        return subprocess.Popen(cmd, env=_env(), stdout=fh, stderr=subprocess.STDOUT)
+        return subprocess.Popen(cmd, env=_env(), stdout=fh, stderr=subprocess.STDOUT, preexec_fn=_default_sigint)
 
 
 def _wait_for_checkpoint(proc: subprocess.Popen[bytes], ckpt: Path, newer_than: int, timeout: float = 180) -> None:
