@@ -39,6 +39,7 @@ import torch
 from torch import nn
 
 from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, ACT_SIGMOID, ACT_TANH, CompiledNet, Layer
+from sarpdsl.certification.fperror_interval import ETA32, ETA64, U64, gamma
 from sarpdsl.errors import BackendError, CertificationError
 
 __all__ = [
@@ -402,8 +403,7 @@ class NativeCrown(Backend):
             hi = torch.from_numpy(upper)
             c, r = (lo + hi) / 2, (hi - lo) / 2
             if dev is not None:  # the rounded centre and radius still enclose the box
-                r = r + 4.0 * _U64 * torch.maximum(lo.abs(), hi.abs())
-                dev.start(lo, hi)
+                r = r + 4.0 * U64 * torch.maximum(lo.abs(), hi.abs())
             n_layers = len(ws)
             pre: list[tuple[torch.Tensor, torch.Tensor]] = []
             relax: list[_Relax] = []
@@ -419,7 +419,7 @@ class NativeCrown(Backend):
                     hu = torch.where(prelu, pu.clamp(min=0.0), pu)
                 hc, hr = (hl + hu) / 2, (hu - hl) / 2
                 if dev is not None:
-                    hr = hr + 4.0 * _U64 * torch.maximum(hl.abs(), hu.abs())
+                    hr = hr + 4.0 * U64 * torch.maximum(hl.abs(), hu.abs())
                     dev.layer(k, hl, hu)
                 lb = hc @ w.T + b
                 zr = hr @ w.abs().T
@@ -445,7 +445,7 @@ class NativeCrown(Backend):
                     out_sl = w.expand(lo.shape[0], -1, -1).clone()
                 pre.append((lb, ub))
                 if dev is not None:
-                    dev.bounded(k, lb, ub)
+                    dev.bounded(lb, ub)
                 if not last:
                     relax.append(_Relax.of(lb, ub, relu, slack=dev is not None))
                 else:
@@ -497,14 +497,14 @@ class NativeCrown(Backend):
                     lam0_u = lam0_l = w[rows[0]] if bool((rows == rows[:1]).all()) else w[rows]
                 else:
                     lam0_u, lam0_l = lam_u, lam_l
-                term = dev.step_terms(j) if dev is not None else None
+                term = (dev.rho[j], dev.zmag[j]) if dev is not None else None
                 lam_u, const_u, n_u = _relaxed_step(lam0_u, rx, wj, bj, const_u, upper=True, terms=term)
                 if const_l is not None:
                     lam_l, const_l, n_l = _relaxed_step(lam0_l, rx, wj, bj, const_l, upper=False, terms=term)
                 if noise_u is not None and noise_l is not None and n_u is not None:
-                    noise_u = noise_u + n_u + 4.0 * _U64 * const_u.abs()
+                    noise_u = noise_u + n_u + 4.0 * U64 * const_u.abs()
                     if const_l is not None and n_l is not None:
-                        noise_l = noise_l + n_l + 4.0 * _U64 * const_l.abs()
+                        noise_l = noise_l + n_l + 4.0 * U64 * const_l.abs()
                 shared = False
                 continue
             if rx.idx.shape[1]:
@@ -516,8 +516,8 @@ class NativeCrown(Backend):
                 if dev is not None and noise_u is not None and noise_l is not None:
                     # the rounded slope difference su - slope_lo moves the relaxed line by <= u |z_j| per unit of lam
                     zq = torch.gather(dev.zmag[j], 1, rx.idx).unsqueeze(-1)  # (B, Q, 1)
-                    noise_u = noise_u + 8.0 * _U64 * torch.bmm(lq_u.abs(), zq).squeeze(-1)
-                    noise_l = noise_l + 8.0 * _U64 * torch.bmm(lq_l.abs(), zq).squeeze(-1)
+                    noise_u = noise_u + 8.0 * U64 * torch.bmm(lq_u.abs(), zq).squeeze(-1)
+                    noise_l = noise_l + 8.0 * U64 * torch.bmm(lq_l.abs(), zq).squeeze(-1)
                 pos = lq_u.clamp(min=0.0)
                 const_u = const_u + torch.bmm(pos, rx.icpt_u.unsqueeze(-1)).squeeze(-1)
                 corr_u = pos * rx.dslope_u.unsqueeze(1)
@@ -575,14 +575,14 @@ class NativeCrown(Backend):
             else:
                 lam_u, lam_l = main_u, main_l
             if noise_u is not None and noise_l is not None:  # the constants' additions this step
-                noise_u = noise_u + 4.0 * _U64 * const_u.abs()
+                noise_u = noise_u + 4.0 * U64 * const_u.abs()
                 if const_l is not None:
-                    noise_l = noise_l + 4.0 * _U64 * const_l.abs()
+                    noise_l = noise_l + 4.0 * U64 * const_l.abs()
         lin_u = torch.bmm(lam_u, c.unsqueeze(-1)).squeeze(-1)
         rad_u = torch.bmm(lam_u.abs(), r.unsqueeze(-1)).squeeze(-1)
         upper = const_u + lin_u + rad_u
         if noise_u is not None:  # + the concretisation's rounding (inner sums of Ds + 2 terms)
-            g = _gamma64(c.shape[1] + 4)
+            g = gamma(c.shape[1] + 4, U64)
             mag_c = torch.bmm(lam_u.abs(), c.abs().unsqueeze(-1)).squeeze(-1)
             upper = upper + noise_u + g * (const_u.abs() + mag_c + rad_u)
         upper = torch.where(torch.isfinite(upper), upper, torch.full_like(upper, math.inf))
@@ -592,18 +592,11 @@ class NativeCrown(Backend):
             rad_l = torch.bmm(lam_l.abs(), r.unsqueeze(-1)).squeeze(-1)
             lower = const_l + lin_l - rad_l
             if noise_l is not None:
-                g = _gamma64(c.shape[1] + 4)
+                g = gamma(c.shape[1] + 4, U64)
                 mag_c = torch.bmm(lam_l.abs(), c.abs().unsqueeze(-1)).squeeze(-1)
                 lower = lower - noise_l - g * (const_l.abs() + mag_c + rad_l)
             lower = torch.where(torch.isfinite(lower), lower, torch.full_like(lower, -math.inf))
         return upper, lower, lam_u
-
-
-_U64 = 2.0**-53
-
-
-def _gamma64(n: int) -> float:
-    return n * _U64 / (1.0 - n * _U64)
 
 
 class _DeviceRounding:
@@ -626,50 +619,51 @@ class _DeviceRounding:
 
     def __init__(self, net: CompiledNet, u: float) -> None:
         self.u = u
-        self.eta = 2.0**-126 if u > 2.0**-40 else 2.0**-1022
+        self.eta = ETA32 if u > 2.0**-40 else ETA64
         self.layers = net.layers
         self.rho: list[torch.Tensor] = []
         self.rho_dev: list[torch.Tensor] = []
         self.zmag: list[torch.Tensor] = []
-        self._abs = [torch.from_numpy(np.abs(lay.weight)) for lay in net.layers]
-        self._babs = [torch.from_numpy(np.abs(lay.bias)) for lay in net.layers]
-
-    def start(self, lo: torch.Tensor, hi: torch.Tensor) -> None:
-        self.rho, self.rho_dev, self.zmag = [], [], []
+        key = ("device", "abs")
+        cached = net._torch_cache.get(key)  # type: ignore[call-overload]
+        if cached is None:  # |W|, |b| and each layer's input flags (state copy, folded) do not depend on the boxes
+            cached = [(torch.from_numpy(np.abs(lay.weight)), torch.from_numpy(np.abs(lay.bias)),
+                       *_input_flags(net.layers, k)) for k, lay in enumerate(net.layers)]
+            net._torch_cache[key] = cached  # type: ignore[index]
+        self._consts: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = cached  # type: ignore[assignment]
 
     def layer(self, k: int, hl: torch.Tensor, hu: torch.Tensor) -> None:
         """Radii of layer k from the (rigorous) bounds hl, hu (B, n_in) of its inputs."""
         lay = self.layers[k]
         assert lay.rounded is not None
-        n_in = lay.in_dim
+        w_abs, b_abs, state, folded = self._consts[k]
         mag = torch.maximum(hl.abs(), hu.abs())
-        if k == 0:
-            state = torch.ones(n_in, dtype=torch.bool)
-            folded = torch.zeros(n_in, dtype=torch.bool)
-            prev = torch.zeros_like(mag)
-        else:
-            before = self.layers[k - 1]
-            assert before.state_copy is not None and before.folded is not None
-            state = torch.from_numpy(before.state_copy)
-            folded = torch.from_numpy(before.folded)
-            prev = self.rho_dev[k - 1]
+        prev = self.rho_dev[k - 1] if k > 0 else torch.zeros_like(mag)
         s_err = torch.where(state, self.u * mag + self.eta, torch.zeros_like(mag))
         mag_dev = mag + s_err + torch.where(folded, 2.0 * prev, torch.zeros_like(prev))
         n = torch.from_numpy(lay.rounded.astype(np.float64))
         rounded = n > 0
         g = torch.where(rounded, (n + 1) * self.u / (1.0 - (n + 1) * self.u), torch.zeros_like(n))
-        wt = self._abs[k].T
-        dev = g * (mag_dev @ wt + self._babs[k]) + torch.where(rounded, (n + 1) * self.eta, torch.zeros_like(n))
+        wt = w_abs.T
+        dev = g * (mag_dev @ wt + b_abs) + torch.where(rounded, (n + 1) * self.eta, torch.zeros_like(n))
         dev = dev + torch.where(rounded, s_err @ wt, torch.zeros_like(dev))
-        own = 3.0 * _gamma64(n_in + 16) * (mag @ wt + self._babs[k] + dev)
+        own = 3.0 * gamma(lay.in_dim + 16, U64) * (mag @ wt + b_abs + dev)
         self.rho_dev.append(dev * (1.0 + 1e-10))
         self.rho.append((dev + own) * (1.0 + 1e-10) + 1e-300)
 
-    def bounded(self, k: int, lb: torch.Tensor, ub: torch.Tensor) -> None:
+    def bounded(self, lb: torch.Tensor, ub: torch.Tensor) -> None:
+        """Record the (rigorous) pre-activation bounds of the next layer, in order."""
         self.zmag.append(torch.maximum(lb.abs(), ub.abs()))
 
-    def step_terms(self, j: int) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.rho[j], self.zmag[j]
+
+def _input_flags(layers: list[Layer], k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Layer k's input columns (n_in,): exact state copies, folded relu-pair carries (the input itself: the state)."""
+    if k == 0:
+        n_in = layers[0].in_dim
+        return torch.ones(n_in, dtype=torch.bool), torch.zeros(n_in, dtype=torch.bool)
+    before = layers[k - 1]
+    assert before.state_copy is not None and before.folded is not None
+    return torch.from_numpy(before.state_copy), torch.from_numpy(before.folded)
 
 
 def _relaxed_step(
@@ -701,7 +695,7 @@ def _relaxed_step(
     if terms is not None:
         rho, zmag = terms
         lam_abs = lam.abs() if lam.dim() == 3 else lam.abs().unsqueeze(0).expand(nb, -1, -1)
-        noise = (torch.bmm(eff.abs(), rho.unsqueeze(-1)) + 8.0 * _U64 * torch.bmm(lam_abs, zmag.unsqueeze(-1))).squeeze(-1)
+        noise = (torch.bmm(eff.abs(), rho.unsqueeze(-1)) + 8.0 * U64 * torch.bmm(lam_abs, zmag.unsqueeze(-1))).squeeze(-1)
     return (eff.reshape(-1, n) @ w).reshape(nb, big_m, w.shape[1]), const, noise
 
 
@@ -748,10 +742,10 @@ class _Relax:
     @staticmethod
     def of(lb: torch.Tensor, ub: torch.Tensor, relu: torch.Tensor, *, slack: bool = False) -> _Relax:
         su, cu, sl = _relu_relaxation(lb, ub, relu)
+        unstable = relu & (lb < 0) & (ub > 0)
         if slack:  # the rounded upper line su z + cu stays above relu on [lb, ub] (violation <= 3 u (ub - lb))
-            unstable = relu & (lb < 0) & (ub > 0)
-            cu = torch.where(unstable, cu + 5.0 * _U64 * (ub - lb), cu)
-        idx, valid = _per_box_indices(relu & (lb < 0) & (ub > 0))
+            cu = torch.where(unstable, cu + 5.0 * U64 * (ub - lb), cu)
+        idx, valid = _per_box_indices(unstable)
         zero = torch.zeros((), dtype=lb.dtype)
         d = torch.where(valid, torch.gather(su - sl, 1, idx), zero)
         icpt = torch.where(valid, torch.gather(cu, 1, idx), zero)
