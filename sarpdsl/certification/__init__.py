@@ -24,7 +24,7 @@ import numpy as np
 from torch import nn
 
 from sarpdsl.certification.certificate import Certificate, ConstraintResult, combine_verdicts
-from sarpdsl.certification.compiler import POST_NONE, CompiledNet, compile_constraints, compile_spec
+from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_device, compile_spec
 from sarpdsl.certification.falsify import PlainModels, verify_states
 from sarpdsl.certification.fperror import SEMANTICS, error_model_info
 from sarpdsl.certification.procedure import SPLIT_MODES, ChunkTask, ItemResult, Options, run_chunk, solve_chunk
@@ -107,18 +107,6 @@ def _boxes(domain: CertifyDomain, samples: np.ndarray | None, ds: int) -> tuple[
 
 def _label(net: CompiledNet, row: int) -> str:
     return net.rows[row].label if 0 <= row < len(net.rows) else ""
-
-
-def _device_net(layout: Any, models: PlainModels, cons: tuple[Constraint, ...], net: CompiledNet) -> CompiledNet | None:
-    """The domain's computation compiled with device rounding (`chunk.ChunkTask.device_net`), or None where
-    it does not apply (nets with sigmoid/tanh, or post-mapped rows)."""
-    if not net.relu_only or np.any(net.post_kind != POST_NONE):
-        return None
-    try:
-        dnet = compile_constraints(layout, models.policy, models.predictor, cons, device_rounding=True)
-    except CertificationError:
-        return None
-    return dnet if dnet.relu_only and not np.any(dnet.post_kind != POST_NONE) else None
 
 
 def certify(
@@ -234,7 +222,7 @@ def certify(
         net = compile_constraints(spec.layout, models.policy, models.predictor, cons)
         lo, hi = _boxes(dom, samples_arr, ds)
         plans.append((dom, cons, net, lo, hi))
-        device_nets.append(_device_net(spec.layout, models, cons, net) if device_bounds else None)
+        device_nets.append(compile_device(spec.layout, models.policy, models.predictor, cons) if device_bounds else None)
     total_boxes = sum(p[3].shape[0] for p in plans)
     if total_boxes == 0:
         raise CertificationError("no boxes to certify (an `around samples` domain got 0 samples)")

@@ -23,7 +23,7 @@ from sarpdsl.certification.alpha import NativeAlphaCrown
 from sarpdsl.certification.backend import Backend, NativeCrown, make_backend
 from sarpdsl.certification.compiler import CompiledNet
 from sarpdsl.certification.falsify import PlainModels, pgd_maximize, verify_states
-from sarpdsl.certification.fperror import U32, U64, ErrorModel, decision_margin
+from sarpdsl.certification.fperror import ErrorModel, decision_margin, device_roundoff
 from sarpdsl.ir import Constraint
 
 __all__ = ["Options", "ChunkTask", "ItemResult", "SPLIT_MODES"]
@@ -215,8 +215,7 @@ class _Bounder:
                                  refine_above=-decision_margin(opts.margin, net.thresholds))
         self.device_net = task.device_net
         self.device_rows: np.ndarray | None = None
-        self.device = (NativeCrown(device_rounding=U32 if opts.semantics == "float32" else U64)
-                       if task.device_net is not None else None)
+        self.device = NativeCrown(device_rounding=device_roundoff(opts.semantics)) if task.device_net is not None else None
 
     def rows_ub(
         self, lower: np.ndarray, upper: np.ndarray, extra: bool = False

@@ -44,6 +44,7 @@ __all__ = [
     "CompiledNet",
     "compile_spec",
     "compile_constraints",
+    "compile_device",
     "fuse_identity",
     "MixedActivation",
     "PostMap",
@@ -768,6 +769,17 @@ def compile_constraints(
         constraint_rows=spans,
         thresholds=thresholds,
     )
+
+
+def compile_device(layout: Layout, policy: nn.Module, predictor: nn.Module | None,
+                   constraints: list[Constraint] | tuple[Constraint, ...]) -> CompiledNet | None:
+    """`compile_constraints(..., device_rounding=True)` where it applies (ReLU / affine models, no post-mapped
+    rows), else None: the net `backend.NativeCrown(device_rounding=...)` bounds as the models run."""
+    try:
+        net = compile_constraints(layout, policy, predictor, constraints, device_rounding=True)
+    except CertificationError:
+        return None
+    return net if net.relu_only and not np.any(net.post_kind != POST_NONE) else None
 
 
 def oriented_threshold(con: Constraint) -> float:

@@ -156,6 +156,7 @@ __all__ = [
     "ErrorModel",
     "covered_dtype",
     "decision_margin",
+    "device_roundoff",
     "error_model_info",
     "float32_joint_forward",
     "residual_error",
@@ -200,6 +201,11 @@ def error_model_info(semantics: str) -> dict[str, object]:
     else:
         info["inference"] = "float64 models on float64 inputs: only the bound arithmetic budget applies"
     return info
+
+
+def device_roundoff(semantics: str) -> float:
+    """The unit roundoff of the models' arithmetic under ``semantics`` (`backend.NativeCrown(device_rounding=...)`)."""
+    return U32 if covered_dtype(semantics) == torch.float32 else U64
 
 
 def covered_dtype(semantics: str) -> torch.dtype:

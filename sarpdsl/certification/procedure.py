@@ -220,15 +220,13 @@ def _escalate(bounder: _Bounder, stage: Backend, items: list[_Item], open_idx: l
     n_con = len(bounder.net.constraint_rows)
     todo = list(boxes)
     measured: float | None = None
-    first = True
     while todo:
         est = per_box if measured is None else measured
         fit = len(todo) if est <= 0 else int(share * (deadline - time.perf_counter()) // est)
         if fit <= 0:
             break
-        if first and measured is None:  # an unmeasured estimate may be off: start with a quarter of the boxes
+        if measured is None:  # an unmeasured estimate may be off: start with a quarter of the boxes
             fit = min(fit, max(1, len(todo) // 4))
-        first = False
         part, todo = todo[:fit], todo[fit:]
         t_stage = time.perf_counter()
         extra_raw = stage.upper(bounder.net, lower_chunk[part], upper_chunk[part])

@@ -44,9 +44,9 @@ from torch import nn
 
 from sarpdsl.certification.backend import Backend, BestOfBackend, BoundPropagationBackend, NativeCrown, preactivation_bounds
 from sarpdsl.certification.certificate import Certificate, ConstraintResult, combine_verdicts
-from sarpdsl.certification.compiler import CompiledNet, compile_constraints, oriented_threshold
+from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_device, oriented_threshold
 from sarpdsl.certification.falsify import PlainModels, verify_states
-from sarpdsl.certification.fperror import SEMANTICS, U32, U64, ErrorModel, decision_margin
+from sarpdsl.certification.fperror import SEMANTICS, ErrorModel, decision_margin, device_roundoff
 from sarpdsl.certification.milp import count_unstable, milp_max_rows
 from sarpdsl.errors import CertificationError
 from sarpdsl.ir import CertifyDomain, Constraint, SpecIR
@@ -214,12 +214,12 @@ class _Prover:
         if todo and self.device_net is not None:
             # the certifier's own NativeCrown with device rounding (a re-computation, not an independent
             # implementation): deep compositions, where the budget the independent engines add is too large
-            u = U32 if self.errors.semantics == "float32" else U64
+            u = device_roundoff(self.errors.semantics)
             dev = NativeCrown(device_rounding=u).upper(self.device_net, lo[todo], hi[todo])[:, self.rows].max(1)
-            for i, v in zip(list(todo), dev):
+            for i, v in zip(todo, dev):
                 if v <= -self.margin:
                     methods[i] = "native-crown-device"
-                    todo.remove(i)
+            todo = [i for i in todo if not methods[i]]
         for i in todo:
             m = self._milp(lo[i], hi[i])
             if m is not None and m <= -self.margin:
@@ -479,11 +479,8 @@ def _check_proofs(
     errors = ErrorModel(net, models.layout, models.policy, models.predictor, cons, semantics)
     dm = decision_margin(margin, net.thresholds)
     prover = _Prover(net, errors, rows, dm, deadline)
-    if net.relu_only:  # the certifier's device-rounding bound, for the leaves the independent engines cannot close
-        try:
-            prover.device_net = compile_constraints(models.layout, models.policy, models.predictor, cons, device_rounding=True)
-        except CertificationError:
-            prover.device_net = None
+    # the certifier's device-rounding bound, for the leaves the independent engines cannot close
+    prover.device_net = compile_device(models.layout, models.policy, models.predictor, cons) if net.relu_only else None
     methods, fails = prover.prove(np.stack(leaves_lo), np.stack(leaves_hi))
     bad = [(o, f) for o, f in zip(origin, fails) if f]
     if bad:
