@@ -93,10 +93,10 @@ def solve_chunk(task: ChunkTask, lower_chunk: np.ndarray, upper_chunk: np.ndarra
     per_box_bound = (time.perf_counter() - t0) / max(1, nb)  # wall s per box of one batched bound call
     root_scores: dict[int, np.ndarray] = {}
     root_rows: dict[int, np.ndarray] = {}
+    dev_rows = bounder.device_rows  # (B, R) where the device-rounding bound was kept, or None
     for i, it in enumerate(items):
         b = i // n_con
         it.root_ub, it.worst_row = _item_bound(res_ub[b], it.rows)
-        dev_rows = bounder.device_rows
         it.root_method = bounder.main.name + ("+device" if dev_rows is not None and dev_rows[b, it.worst_row] else "")
         _note_errors(it, inf32[b], arith[b])
         it.root_by = f"root:{it.root_method}"
