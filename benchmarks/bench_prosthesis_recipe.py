@@ -80,7 +80,8 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
         "pre_guard_rate_excess_eps18": dataclasses.replace(
             with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
             augment_eps_scale=1.5 * base.augment_eps_scale),
-    } | _fourth_pass(case) | _fifth_pass(case) | _sixth_pass(case) | _seventh_pass(case) | _eighth_pass(case) | _ninth_pass(case)
+    } | _fourth_pass(case) | _fifth_pass(case) | _sixth_pass(case) | _seventh_pass(case) | _eighth_pass(case) \
+        | _ninth_pass(case) | _tenth_pass(case)
 
 
 def _fourth_pass(case: str) -> dict[str, CaseSettings]:
@@ -233,6 +234,20 @@ def _ninth_pass(case: str) -> dict[str, CaseSettings]:
     first and the primary's repair-certify loop certifies and replays the switch, so the switch's counterexamples
     join the primary's repair set. Meaningful only with ``--loop``."""
     return {"r0_sw_p3_loop": dataclasses.replace(_eighth_pass(case)["r0_sw_p3"], switch_loop=True)}
+
+
+def _tenth_pass(case: str) -> dict[str, CaseSettings]:
+    """Issue 10, tenth pass: a cascade. The eighth-pass default (``r0_sw_p3``) whose fallback has a fallback of its
+    own, ``sw45_p3`` with pressure margin 8 and witness targets 5 below the limit: where the predictor says both the
+    primary's and the first fallback's plans break the limit, the second fallback's plan is played if it meets it.
+    (At the tuning half's witnessed windows the two plans fail, most are near misses: the first fallback's
+    predicted maximum force is 50.0-50.6 at 7 of the 11 on seeds 0 and 1.)"""
+    sw = _eighth_pass(case)["r0_sw_p3"]
+    assert sw.fallback is not None
+    fb = sw.fallback
+    fb2 = dataclasses.replace(fb, repair=dict(fb.repair) | {"margins": dict(fb.repair["margins"]) | {"pressure_limit": 8.0}},
+                              target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0)))
+    return {"r0_sw_p3_m8": dataclasses.replace(sw, fallback=dataclasses.replace(fb, fallback=fb2, switch_ramp=sw.switch_ramp))}
 
 
 def run_candidate(case: str, policy: torch.nn.Sequential, predictor: torch.nn.Module, seed: int, st: CaseSettings,

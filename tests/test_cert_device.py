@@ -180,8 +180,10 @@ def test_a_deep_composition_keeps_a_tight_bound_and_its_certificate() -> None:
     s = np.random.default_rng(1).uniform(lo[0], hi[0], (20_000, 2))
     assert np.all(dev[0] >= _float32_residuals(spec, m, s).max(0))
     near = as_spec(SPEC_SWITCH_NEAR)
-    with_dev = certify(near, deep, predictor, samples=c, domains=["near"], time_budget=5, seed=0)
-    without = certify(near, deep, predictor, samples=c, domains=["near"], time_budget=5, seed=0, device_bounds=False)
+    # the engine alone (guard_tail=False: the switch's final guard layer would prove a_rate from its own weights)
+    with_dev = certify(near, deep, predictor, samples=c, domains=["near"], time_budget=5, seed=0, guard_tail=False)
+    without = certify(near, deep, predictor, samples=c, domains=["near"], time_budget=5, seed=0, device_bounds=False,
+                      guard_tail=False)
     assert with_dev.verdict == "HOLDS", with_dev.summary()  # a_rate holds by construction (the guard)
     assert without.verdict == "UNKNOWN"
     assert with_dev.provenance["config"]["device_bounds"] == [True]

@@ -84,10 +84,15 @@ def test_value_bounds_behind_the_clip_are_tight() -> None:
 def test_box_guard_holds_with_value_bounds_and_not_without(monkeypatch: pytest.MonkeyPatch) -> None:
     spec = as_spec(SPEC)
     net = with_guard(_policy(4, 500.0), action_guard(spec, 1e-4))  # the layer 2.1e-3 .. 7.1e-3 inside the box
-    cert = certify(spec, net, None, time_budget=20, seed=0)
+    # the bound engine's error model (guard_tail=False: the layer alone proves the box from its own weights)
+    cert = certify(spec, net, None, time_budget=20, seed=0, guard_tail=False)
     assert cert.verdict == "HOLDS", cert.summary()
     monkeypatch.setattr(fperror, "VALUE_BOUNDS", False)
-    plain = certify(spec, net, None, time_budget=20, seed=0, device_bounds=False)
+    plain = certify(spec, net, None, time_budget=20, seed=0, device_bounds=False, guard_tail=False)
     assert plain.verdict == "UNKNOWN", plain.summary()  # the error budget alone does not fit in the slack
     # the device-rounding bound (no budget added afterwards) fits without the value bounds
-    assert certify(spec, net, None, time_budget=20, seed=0).verdict == "HOLDS"
+    assert certify(spec, net, None, time_budget=20, seed=0, guard_tail=False).verdict == "HOLDS"
+    # and the guard tail proves it from the layer alone, whatever the engine's error model
+    tail = certify(spec, net, None, time_budget=20, seed=0, device_bounds=False)
+    assert tail.verdict == "HOLDS" and all(leaf[1] == "guard-tail" for c in tail.constraints for p in c.proofs
+                                           for leaf in p["leaves"])

@@ -24,9 +24,10 @@ import numpy as np
 from torch import nn
 
 from sarpdsl.certification.certificate import Certificate, ConstraintResult, combine_verdicts
-from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_device, compile_spec
+from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_device, compile_spec, oriented_threshold
 from sarpdsl.certification.falsify import PlainModels, verify_states
-from sarpdsl.certification.fperror import SEMANTICS, error_model_info
+from sarpdsl.certification.fperror import SEMANTICS, device_roundoff, error_model_info
+from sarpdsl.certification.guard_proof import GUARD_TAIL_METHOD, TailProof, finite_boxes, guard_tail_proof
 from sarpdsl.certification.procedure import SPLIT_MODES, ChunkTask, ItemResult, Options, run_chunk, solve_chunk
 from sarpdsl.certification.progress import ChunkProgress, accepts_on_result, start_line
 from sarpdsl.certification.queue import InProcessExecutor
@@ -136,6 +137,7 @@ def certify(
     alpha_intermediate: bool | None = None,
     escalation: str | None = None,
     device_bounds: bool = True,
+    guard_tail: bool = True,
 ) -> Certificate:
     """Certify every (constraint, domain) pair of ``spec`` for the given models.
 
@@ -173,6 +175,10 @@ def certify(
     (`backend._DeviceRounding`); every bound is the smaller of the two, both sound. It keeps deep
     compositions (e.g. `predictor_switch`) certifiable, where the error budget added afterwards grows
     with depth. Recorded per domain in the provenance (``device_bounds``).
+    guard_tail: action-only constraints that the policy's final clip layers (the exact guard layer) enforce
+    for every finite input are proved from those layers' own weights (`certification.guard_proof`, method
+    ``guard-tail``) instead of by the bound engine; False leaves every constraint to the engine.
+    Recorded per domain in the provenance (``guard_tail``: the constraints proved so, with their bounds).
     -> `Certificate`. Overall verdict: VIOLATED if any entry is, else UNKNOWN if any, else HOLDS.
     """
     from sarpdsl.language.spec import as_spec
@@ -213,29 +219,42 @@ def certify(
     doms = _select_domains(spec, domains)
     ds = spec.layout.state.size
     models = PlainModels.of(spec.layout, policy, predictor, semantics)  # the certified net is compiled from these
-    plans: list[tuple[CertifyDomain, tuple[Constraint, ...], CompiledNet, np.ndarray, np.ndarray]] = []
+    # the bound engine's part of each domain: the constraints a guard-tail proof does not settle
+    plans: list[tuple[CertifyDomain, tuple[Constraint, ...], CompiledNet | None, np.ndarray, np.ndarray]] = []
     device_nets: list[CompiledNet | None] = []
+    tail_proved: list[dict[str, TailProof]] = []
+    unit = device_roundoff(semantics)
     for dom in doms:
         cons = tuple(dom.constraints)
         if not cons:
             raise CertificationError(f"domain `{dom.name}` lists no constraints to ensure")
-        net = compile_constraints(spec.layout, models.policy, models.predictor, cons)
         lo, hi = _boxes(dom, samples_arr, ds)
-        plans.append((dom, cons, net, lo, hi))
-        device_nets.append(compile_device(spec.layout, models.policy, models.predictor, cons) if device_bounds else None)
+        proved = {n: tp for n, tp in guard_tail_proof(spec.layout, models.policy, cons, unit).items()
+                  if tp.bound <= -margin} if guard_tail else {}
+        if proved and not finite_boxes(models.policy, lo, hi, unit).all():
+            proved = {}  # the tail argument needs finite inputs on every box
+        tail_proved.append(proved)
+        rest = tuple(c for c in cons if c.name not in proved)
+        net = compile_constraints(spec.layout, models.policy, models.predictor, rest) if rest else None
+        plans.append((dom, rest, net, lo, hi))
+        device_nets.append(compile_device(spec.layout, models.policy, models.predictor, rest)
+                           if device_bounds and rest else None)
     total_boxes = sum(p[3].shape[0] for p in plans)
     if total_boxes == 0:
         raise CertificationError("no boxes to certify (an `around samples` domain got 0 samples)")
     jobs: list[tuple[Any, ...]] = []
     owners: list[int] = []
+    engine_boxes = sum(p[3].shape[0] for p in plans if p[2] is not None)
     for k, (_dom, cons, net, lo, hi) in enumerate(plans):
+        if net is None:
+            continue
         n = lo.shape[0]
         for start in range(0, n, chunk_size):
             stop = min(n, start + chunk_size)
             opts = Options(
                 backend=backend,
                 margin=float(margin),
-                time_budget=float(time_budget) * (stop - start) / total_boxes,
+                time_budget=float(time_budget) * (stop - start) / engine_boxes,
                 max_depth=int(max_depth),
                 max_nodes=int(max_nodes),
                 seed=int(seed),
@@ -249,11 +268,13 @@ def certify(
             jobs.append((task, lo[start:stop], hi[start:stop], start))
             owners.append(k)
     runner: Executor = executor if executor is not None else InProcessExecutor()
-    if progress:
-        names = list(dict.fromkeys(p[0].name for p in plans))
+    if progress and jobs:
+        names = list(dict.fromkeys(p[0].name for p in plans if p[2] is not None))
         n_cons = sum(len(p[1]) for p in plans)
-        print(start_line(total_boxes, len(jobs), names, n_cons, float(time_budget)), file=sys.stderr, flush=True)
-    if progress and accepts_on_result(runner):
+        print(start_line(engine_boxes, len(jobs), names, n_cons, float(time_budget)), file=sys.stderr, flush=True)
+    if not jobs:
+        results = []
+    elif progress and accepts_on_result(runner):
         tracker = ChunkProgress([j[1].shape[0] for j in jobs])
         with tracker.heartbeat():
             results = runner.map(run_chunk, jobs, on_result=tracker)  # type: ignore[call-arg]
@@ -271,9 +292,14 @@ def certify(
     regions: list[dict[str, Any]] = []
     all_cex: list[np.ndarray] = []
     timings = {"bound_s": 0.0, "falsify_s": 0.0, "split_s": 0.0}
-    for (dom, cons, net, lo, _hi), items in zip(plans, per_plan):
+    for (dom, cons, net, lo, _hi), items, proved in zip(plans, per_plan, tail_proved):
         n_boxes = lo.shape[0]
-        for ci, con in enumerate(cons):
+        for con in dom.constraints:
+            if con.name in proved:
+                entries.append(_tail_entry(con, dom.name, proved[con.name], models, lo, _hi, float(margin)))
+                continue
+            ci = cons.index(con)
+            assert net is not None
             mine = sorted((r for r in items if r.constraint == ci), key=lambda r: r.box)
             if len(mine) != n_boxes:
                 raise CertificationError(f"internal: {len(mine)} results for {n_boxes} boxes of `{con.name}`")
@@ -396,14 +422,17 @@ def certify(
         "milp": milp,
         "semantics": semantics,
         "device_bounds": [net is not None for net in device_nets],
+        "guard_tail": bool(guard_tail),
         "alpha": {k: getattr(Options, k) for k in ("escalation", "alpha_iterations", "alpha_lr", "alpha_intermediate")}
         | alpha,
         "split": split,
         "chunk_size": chunk_size,
         "executor": type(runner).__name__,
         "domains": [
-            {"name": d.name, "kind": d.kind, "boxes": int(lo.shape[0]), "network": net.describe()}
-            for d, _c, net, lo, _h in plans
+            {"name": d.name, "kind": d.kind, "boxes": int(lo.shape[0]),
+             "network": net.describe() if net is not None else "none (every constraint proved from the guard tail)",
+             "guard_tail": {n: tp.to_json() for n, tp in proved.items()}}
+            for (d, _c, net, lo, _h), proved in zip(plans, tail_proved)
         ],
         "volume_weighting": "root boxes weighted equally; a bisection leaf at depth d covers 2^-d of its root box",
     }
@@ -424,6 +453,32 @@ def certify(
         error_model=error_model_info(semantics),
         box_counterexamples=np.stack(all_cex) if all_cex else np.zeros((0, ds)),
     )
+
+
+def _tail_entry(con: Constraint, domain: str, tp: TailProof, models: PlainModels, lo: np.ndarray, hi: np.ndarray,
+                margin: float) -> ConstraintResult:
+    """The HOLDS entry of a constraint the policy's guard tail proves for every finite input (`guard_proof`),
+    cross-checked at the (N, Ds) boxes' centres."""
+    thr = oriented_threshold(con)
+    upper = _round_up(tp.bound + thr, tp.bound, thr)
+    centres = (lo + hi) / 2.0
+    real = verify_states(models, con, centres)  # (N, K) residuals through the models as they run
+    k = int(np.argmax(real.max(axis=1)))
+    if not float(real.max()) <= tp.bound:
+        raise CertificationError(f"internal inconsistency: `{con.name}` @ {domain}: a verified residual "
+                                 f"{float(real.max())!r} exceeds the guard tail's proven bound {tp.bound!r}")
+    n = lo.shape[0]
+    return ConstraintResult(
+        name=con.name, domain=domain, sense=con.sense, unit=con.unit, source=con.source, verdict="HOLDS",
+        upper_bound=float(upper), threshold=float(thr), margin=margin,
+        worst_instance="every instance (proved from the policy's guard tail for any finite input)",
+        counterexample=None, boxes={"total": n, "holds": n, "violated": 0, "unknown": 0},
+        volume_fraction={"holds": 1.0, "refuted_at_point": 0.0, "open": 0.0}, time_s=0.0,
+        best_found={"value": float(real[k].max()) + thr, "state": centres[k].tolist(), "box": k,
+                    "instance": f"row {int(np.argmax(real[k]))}"},
+        error_budget={"max_inference": 0.0, "max_arithmetic": 0.0, "per_box": [0.0] * n},
+        proofs=[{"box": b, "lower": lo[b].tolist(), "upper": hi[b].tolist(), "leaves": [("", GUARD_TAIL_METHOD, upper)]}
+                for b in range(n)])
 
 
 def _round_up(value: float, a: float, b: float) -> float:

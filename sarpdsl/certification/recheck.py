@@ -23,7 +23,10 @@ For every (constraint, domain) entry of the certificate:
   leaves the library's CROWN cannot close are next tried with the certifier's own device-rounding
   bound (`NativeCrown(device_rounding=...)`; method ``native-crown-device``): a re-computation by the
   same implementation, not an independent one, needed on deep compositions where the budget
-  added afterwards is too large;
+  added afterwards is too large. Entries proved from the policy's guard tail (method ``guard-tail``,
+  `guard_proof`: action constraints that the final clip layers enforce for every finite input) are
+  re-derived by the same code (a re-computation, not an independent proof) and checked at 32 random
+  states per box;
 * **UNKNOWN**: ``best_found`` is re-evaluated and must not exceed the reported bound (nor the
   threshold, which would make it a violation).
 
@@ -38,6 +41,7 @@ import sys
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from torch import nn
@@ -47,6 +51,7 @@ from sarpdsl.certification.certificate import Certificate, ConstraintResult, com
 from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_device, oriented_threshold
 from sarpdsl.certification.falsify import PlainModels, verify_states
 from sarpdsl.certification.fperror import SEMANTICS, ErrorModel, decision_margin, device_roundoff
+from sarpdsl.certification.guard_proof import GUARD_TAIL_METHOD, finite_boxes, guard_tail_proof
 from sarpdsl.certification.milp import count_unstable, milp_max_rows
 from sarpdsl.errors import CertificationError
 from sarpdsl.ir import CertifyDomain, Constraint, SpecIR
@@ -435,6 +440,38 @@ def _check_best_found(
         chk.checked.append(f"gap: best found {value:.6g} <= max <= bound {entry.upper_bound:.6g}")
 
 
+def _check_tail_proof(chk: EntryCheck, entry: ConstraintResult, models: PlainModels, con: Constraint,
+                      by_box: dict[int, dict[str, Any]], lo_all: np.ndarray, hi_all: np.ndarray, semantics: str) -> None:
+    """A guard-tail entry (`guard_proof`): the proof is re-derived from the policy's tail (a re-computation by the
+    same code, not an independent one), and the models are evaluated at 32 random points of every box."""
+    for b, p in by_box.items():
+        if [str(leaf[0]) for leaf in p["leaves"]] != [""] or not (
+                np.array_equal(np.asarray(p["lower"]), lo_all[b]) and np.array_equal(np.asarray(p["upper"]), hi_all[b])):
+            chk.fail(f"the guard-tail proof of box {b} is not one root leaf of the domain's box")
+            return
+    unit = device_roundoff(semantics)
+    tp = guard_tail_proof(models.layout, models.policy, [con], unit).get(con.name)
+    thr = oriented_threshold(con)
+    if tp is None:
+        chk.fail("the certificate cites a guard-tail proof, but the policy's tail does not prove this constraint")
+        return
+    if not finite_boxes(models.policy, lo_all, hi_all, unit).all():
+        chk.fail("the guard-tail proof needs finite values on every box; the magnitude bound does not give them")
+        return
+    if not entry.upper_bound >= tp.bound + thr:
+        chk.fail(f"upper_bound {entry.upper_bound!r} is below the guard tail's bound {tp.bound + thr!r}")
+        return
+    rng = np.random.default_rng(0)
+    pts = lo_all[:, None, :] + (hi_all - lo_all)[:, None, :] * rng.random((lo_all.shape[0], 32, lo_all.shape[1]))
+    worst = float(np.max(verify_states(models, con, pts.reshape(-1, lo_all.shape[1]))))
+    if not worst <= tp.bound:
+        chk.fail(f"a sampled residual {worst!r} exceeds the guard tail's bound {tp.bound!r}")
+        return
+    chk.methods = {"guard-tail (re-computation)": lo_all.shape[0]}
+    chk.checked.append(f"{lo_all.shape[0]} box(es): the guard-tail proof re-derived (bound {tp.bound:.3g}), "
+                       f"{pts.shape[0] * pts.shape[1]} sampled states below it")
+
+
 def _check_proofs(
     chk: EntryCheck,
     entry: ConstraintResult,
@@ -456,6 +493,10 @@ def _check_proofs(
     missing = [b for b in range(lo_all.shape[0]) if b not in by_box]
     if missing:
         chk.fail(f"no proof recorded for box(es) {missing[:5]}{'...' if len(missing) > 5 else ''}")
+        return
+    if all(leaf[1] == GUARD_TAIL_METHOD for p in by_box.values() for leaf in p["leaves"]):
+        _check_tail_proof(chk, entry, models, cons[[c.name for c in cons].index(entry.name)], by_box, lo_all, hi_all,
+                          semantics)
         return
     leaves_lo, leaves_hi, origin = [], [], []
     for b in range(lo_all.shape[0]):

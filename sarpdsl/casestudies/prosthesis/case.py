@@ -102,8 +102,11 @@ def run_case(
     ``certify_eval_original=False`` certifies only the repaired policy around ``eval_walk`` states.
     With ``settings.fallback`` the case is repaired twice and its policy is the two repairs'
     predictor switch (`sarpdsl.certification.switch`; ``result["switch"]`` holds the fallback's repair and
-    loop, and each scored split its ``switch_usage``). ``repair_only``: return right after the repair
-    (and loop), with only ``repair``, ``loop``, ``guard_layer`` and ``timing`` in the result.
+    loop, and each scored split its ``switch_usage``). A fallback recipe may name a fallback of its own:
+    the fallback policy is then that recipe's switch, so the case plays a cascade (the primary's plan,
+    else the first fallback's, else the second's, each where the predictor says it meets the spec).
+    ``repair_only``: return right after the repair (and loop, and the switch with a fallback), with only
+    ``repair``, ``loop``, ``guard_layer``, ``timing`` (and ``switch``) in the result.
     """
     from sarpdsl.certification.loop import repair_until_certified
     from sarpdsl.certification.switch import predictor_switch, switch_gate
@@ -217,8 +220,6 @@ def run_case(
 
     def repair_fallback() -> tuple[nn.Module, dict[str, Any]]:
         assert st.fallback is not None
-        if st.fallback.fallback is not None:
-            raise DataError("a fallback recipe cannot have a fallback of its own")
         _progress(f"[{case}] repairing the fallback policy of the predictor switch ...", progress)
         fb, out, _ = run_case(
             case, policy, predictor, seed=seed, quick=quick, variant=variant, settings=st.fallback, train_walk=tw,
@@ -292,9 +293,6 @@ def run_case(
         "history": res.history,
     }
     guard_cfg = getattr(res, "config", {}).get("guard_layer")
-    if repair_only:
-        return repaired, {"repair": repair_block, "loop": loop_out, "guard_layer": guard_cfg, "settings": st.to_json(),
-                          "feasibility": {"repair_set": feas_repair}, "timing": timing}, {}
     primary: nn.Module | None = None
     switch_out: dict[str, Any] | None = None
     if st.fallback is not None:
@@ -317,6 +315,10 @@ def run_case(
                          f"{', '.join(sinfo.gate_constraints)}, else the fallback repair's where the predictor says that "
                          "one does (a narrow ramp mixes the two in between); that the plan meets them is measured and "
                          "certified, not guaranteed"}
+    if repair_only:
+        return repaired, {"repair": repair_block, "loop": loop_out, "guard_layer": guard_cfg, "settings": st.to_json(),
+                          "feasibility": {"repair_set": feas_repair}, "timing": timing,
+                          **({"switch": switch_out} if switch_out is not None else {})}, {}
 
     # feasibility witnesses at the unsafe-before windows of every scored split, and (for a layer at
     # guard margins) the witnesses inside the layer's bounds, by split name

@@ -51,7 +51,8 @@ class CaseSettings:
     ``fallback`` the fallback policy, each inside its own repair-certify loop) and the case's policy is
     their predictor switch (`sarpdsl.certification.switch.predictor_switch`): the primary's plan unless the
     predictor says it breaks the spec, then the fallback's if the predictor says that one meets it;
-    ``switch_ramp`` / ``switch_margin`` are the switch's ``ramp`` and ``gate_margin``. ``switch_loop``: the
+    ``switch_ramp`` / ``switch_margin`` are the switch's ``ramp`` and ``gate_margin``; a fallback recipe with a
+    fallback of its own makes a cascade (the fallback policy is that recipe's switch). ``switch_loop``: the
     fallback is repaired first, and the primary's repair-certify loop certifies and replays the switch
     built from each round's primary (`repair_until_certified(compose=...)`), so the counterexamples of
     the policy that runs go back into the primary's repair set.

@@ -63,6 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device-bounds", action=argparse.BooleanOptionalAction, default=True,
                    help="on ReLU nets, also bound the models with their own float rounding inside CROWN "
                         "(default on; --no-device-bounds: the error budget added afterwards only)")
+    p.add_argument("--guard-tail", action=argparse.BooleanOptionalAction, default=True,
+                   help="prove the action constraints a policy's final guard layer enforces from that layer's own "
+                        "weights, for every finite input (default on; --no-guard-tail: the bound engine decides them)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:8786) to farm boxes out to")
     p.add_argument("--no-html", action="store_true", help="write only certificate.json")
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
@@ -186,7 +189,8 @@ def run(args: argparse.Namespace) -> int:
     warn_unused_samples(spec, args.samples)
     from sarpdsl.certification import certify
     options: dict[str, Any] = {"backend": args.backend, "margin": args.margin, "seed": args.seed,
-                               "semantics": args.semantics, "device_bounds": args.device_bounds}
+                               "semantics": args.semantics, "device_bounds": args.device_bounds,
+                               "guard_tail": args.guard_tail}
     if args.time_budget is not None:
         options["time_budget"] = args.time_budget
     if args.max_depth is not None:

@@ -1,0 +1,257 @@
+"""Guard-tail proofs: action constraints that hold for *every* input because the policy ends in a
+clip network (the exact guard layer of `sarpdsl.repairing.guard_layer`, or any tail of that shape),
+proved from the tail's own weights in the models' float arithmetic.
+
+A bound engine sees the guard layer as more ReLUs; where the clips are unstable its relaxation, and
+the rounding it must carry through the whole network, can leave ``|Δa| <= r`` UNKNOWN although the
+layer enforces it by construction. This module proves such constraints from the tail alone, for any
+finite values entering it. Only the weights that run are read (the float32 copies under float32
+semantics), nothing is assumed about how they were built, and a tail of another shape gets no proof
+(the constraint then goes to the bound engine as before).
+
+**The tail.** The policy's last modules are ``ReLU, A, ReLU, B`` (*no box stage*) or
+``ReLU, A, ReLU, B, ReLU, C, ReLU, D`` (*box stage*), preceded by any Linear, with:
+
+* stage two ``s = relu(A u + α)`` on ``u = relu(.) >= 0``: a row of ``A`` with no positive entry gives
+  ``s_k`` in ``[0, max(0, α_k)]`` *in float arithmetic*: the products are <= 0 and rounding is monotone,
+  so no partial sum exceeds ``α_k``. Other rows give no bound (and no proof through them);
+* ``p = B s + β`` (Dp,): for rows j, j' the exact range of ``p_j - p_j'`` over the box of ``s`` is an
+  interval sum, and the float result differs from the exact one by at most
+  ``D_j = γ_{n_j+1} (Σ_k |B_jk| s̄_k + |β_j|) + n_j η`` (``n_j`` non-zeros, ``η`` the underflow unit);
+* box stage: ``w = relu(C relu(p) + γ)`` and ``a = D w + δ`` where each row of ``D`` is ``-1`` at one unit
+  ``w_i`` whose row of ``C`` is ``-1`` at one ``p_j``: ``a_t = f_t(p_j) = (δ_t - γ_i) + clip(p_j, 0, γ_i)``,
+  monotone and 1-Lipschitz, computed with at most ``E_t = γ_2 (γ_i + |δ_t| + γ_i)`` of rounding;
+  without it, ``a_t = p_t``.
+
+Then every entry lies in ``[δ_t - γ_i - E_t, δ_t + E_t]`` whatever ``p`` is, and for two entries
+``f_t(p) - f_t'(p')`` lies in ``(δ_t - γ_i) - (δ_t' - γ_i') + [min(0, L) - |γ_i - γ_i'|, max(0, U) + |γ_i - γ_i'|]``
+with ``[L, U]`` the range of ``p_j - p_j'`` widened by ``D_j + D_j'`` (the clip cannot widen a difference).
+The interval sums are exact (rationals). A constraint is covered when every row of its polyhedral
+form ``G a <= h`` (`guard_layer.constraint_rows`) reads one entry or the difference of two.
+
+**Finite inputs.** The argument needs the tail's inputs finite (``0 · inf`` is NaN): on each root box
+a magnitude bound ``|x| <= (|W| |x| + |b|)(1 + γ_{n+1}) + n η`` per Linear must stay below 1e30 (float32
+overflows at 3.4e38). Boxes where it does not are left to the bound engine.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from sarpdsl.certification.fperror_interval import ETA32, ETA64, U32, gamma
+from sarpdsl.ir import Constraint, Layout
+from sarpdsl.repairing.guard_layer import constraint_rows
+
+__all__ = ["TailProof", "guard_tail_proof", "finite_boxes", "GUARD_TAIL_METHOD"]
+
+GUARD_TAIL_METHOD = "guard-tail"
+FINITE_LIMIT = 1e30  # magnitude bound below which float32 (max 3.4e38) cannot overflow in the next layer
+
+
+@dataclass(frozen=True)
+class TailProof:
+    """Proven bounds of one constraint from the policy's tail: ``bound`` >= max over its rows of
+    ``G a - h`` (the oriented residual) for every finite input; ``rows`` the number of rows."""
+
+    constraint: str
+    bound: float
+    rows: int
+    box_stage: bool
+
+    def to_json(self) -> dict[str, Any]:
+        return {"constraint": self.constraint, "bound": self.bound, "rows": self.rows, "box_stage": self.box_stage}
+
+
+def _linear(m: nn.Module) -> tuple[np.ndarray, np.ndarray] | None:
+    if not isinstance(m, nn.Linear):
+        return None
+    w = m.weight.detach().to(torch.float64).numpy()
+    b = m.bias.detach().to(torch.float64).numpy() if m.bias is not None else np.zeros(w.shape[0])
+    return w, b
+
+
+def _tail(mods: list[nn.Module]) -> tuple[list[tuple[np.ndarray, np.ndarray]], bool] | None:
+    """The tail's Linears after the first ReLU ([A, B] or [A, B, C, D]) and whether it has the box stage."""
+    for n_lin, box in ((4, True), (2, False)):
+        k = 2 * n_lin + 1  # Linear, then (ReLU, Linear) n_lin times
+        if len(mods) < k:
+            continue
+        seg = mods[-k:]
+        if not all(isinstance(m, nn.ReLU) for m in seg[1::2]):
+            continue
+        lins = [_linear(m) for m in seg[0::2]]
+        if any(x is None for x in lins):
+            continue
+        return [x for x in lins[1:] if x is not None], box
+    return None
+
+
+def _frac_sum(values: np.ndarray) -> Fraction:
+    return sum((Fraction(float(v)) for v in values), Fraction(0))
+
+
+def _up(x: Fraction) -> float:
+    """The smallest float >= x."""
+    f = float(x)
+    return f if Fraction(f) >= x else float(np.nextafter(f, np.inf))
+
+
+class _Tail:
+    """The tail's exact ranges (rationals) and float error radii, in the models' unit roundoff."""
+
+    def __init__(self, lins: list[tuple[np.ndarray, np.ndarray]], box: bool, u: float, eta: float) -> None:
+        (a_w, a_b), (b_w, b_b) = lins[0], lins[1]
+        self.s_hi = np.where(np.all(a_w <= 0.0, axis=1), np.maximum(a_b, 0.0), np.inf)  # (Ds2,) s in [0, s_hi]
+        self.b_w, self.b_b = b_w, b_b
+        nnz = (b_w != 0.0).sum(axis=1)
+        with np.errstate(invalid="ignore"):
+            mag = np.where(b_w != 0.0, np.abs(b_w) * self.s_hi[None, :], 0.0).sum(axis=1) + np.abs(b_b)
+        self.d = np.array([gamma(int(n) + 1, u) * m * (1 + 1e-12) + int(n) * eta for n, m in zip(nnz, mag)])
+        self.box = box
+        self.u = u
+        da = b_w.shape[0] if not box else lins[3][0].shape[0]
+        self.j = np.arange(da)  # the p row each output reads
+        self.lo_c = np.zeros(da)  # a_t = lo_c + clip(p_j, 0, width); without the box stage a_t = p_t
+        self.width = np.zeros(da)
+        self.err = np.zeros(da)
+        self.ok = np.ones(da, dtype=bool)
+        if box:
+            (c_w, c_b), (d_w, d_b) = lins[2], lins[3]
+            for t in range(da):
+                i = self._single_minus_one(d_w[t])
+                j = None if i is None else self._single_minus_one(c_w[i])
+                if i is None or j is None or not c_b[i] >= 0.0:
+                    self.ok[t] = False
+                    continue
+                self.j[t] = j
+                self.width[t] = c_b[i]
+                self.lo_c[t] = d_b[t] - c_b[i]  # exact in float64 for float32 operands (and sound below otherwise)
+                self.err[t] = gamma(2, u) * (2.0 * c_b[i] + abs(d_b[t])) * (1 + 1e-12)
+            self._lo_c_exact = [Fraction(float(d_b[t])) - Fraction(float(c_b[self._i(d_w[t])])) if self.ok[t] else None
+                                for t in range(da)]
+        else:
+            self._lo_c_exact = [None] * da
+
+    @staticmethod
+    def _single_minus_one(row: np.ndarray) -> int | None:
+        nz = np.flatnonzero(row)
+        return int(nz[0]) if nz.size == 1 and row[nz[0]] == -1.0 else None
+
+    @staticmethod
+    def _i(row: np.ndarray) -> int:
+        return int(np.flatnonzero(row)[0])
+
+    def _p_range(self, coef: np.ndarray, const: float | Fraction) -> tuple[Fraction, Fraction] | None:
+        """Exact [min, max] of coef · s + const over s in [0, s_hi] (None if unbounded)."""
+        nz = np.flatnonzero(coef)
+        if nz.size and not np.all(np.isfinite(self.s_hi[nz])):
+            return None
+        lo = hi = Fraction(const)
+        for k in nz:
+            v = Fraction(float(coef[k])) * Fraction(float(self.s_hi[k]))
+            lo += min(v, Fraction(0))
+            hi += max(v, Fraction(0))
+        return lo, hi
+
+    def entry(self, t: int) -> tuple[Fraction, Fraction] | None:
+        """[lo, hi] of output t (float result included)."""
+        if not self.ok[t]:
+            return None
+        if not self.box:
+            r = self._p_range(self.b_w[t], Fraction(float(self.b_b[t])))
+            return None if r is None or not np.isfinite(self.d[t]) else (r[0] - Fraction(self.d[t]), r[1] + Fraction(self.d[t]))
+        lo_c = self._lo_c_exact[t]
+        assert lo_c is not None
+        e = Fraction(float(self.err[t]))
+        return lo_c - e, lo_c + Fraction(float(self.width[t])) + e
+
+    def pair(self, t: int, s: int) -> tuple[Fraction, Fraction] | None:
+        """[lo, hi] of output t minus output s (float results included)."""
+        if not (self.ok[t] and self.ok[s]):
+            return None
+        j, k = int(self.j[t]), int(self.j[s])
+        dp = self._p_range(self.b_w[j] - self.b_w[k], Fraction(float(self.b_b[j])) - Fraction(float(self.b_b[k])))
+        if dp is None or not (np.isfinite(self.d[j]) and np.isfinite(self.d[k])):
+            return None
+        dd = Fraction(float(self.d[j])) + Fraction(float(self.d[k]))
+        lo, hi = dp[0] - dd, dp[1] + dd
+        if not self.box:
+            return lo, hi
+        lo_t, lo_s = self._lo_c_exact[t], self._lo_c_exact[s]
+        assert lo_t is not None and lo_s is not None
+        wt, ws = Fraction(float(self.width[t])), Fraction(float(self.width[s]))
+        base, dw = lo_t - lo_s, abs(wt - ws)
+        lip = (base + min(lo, Fraction(0)) - dw, base + max(hi, Fraction(0)) + dw)  # the clips cannot widen it
+        rng = (lo_t - lo_s - ws, lo_t + wt - lo_s)  # each entry inside its own clip range
+        e = Fraction(float(self.err[t])) + Fraction(float(self.err[s]))
+        return max(lip[0], rng[0]) - e, min(lip[1], rng[1]) + e
+
+
+def guard_tail_proof(layout: Layout, policy: nn.Module, constraints: list[Constraint] | tuple[Constraint, ...],
+                     unit_roundoff: float) -> dict[str, TailProof]:
+    """Constraint name -> `TailProof` for the ``constraints`` the policy's tail proves for every finite
+    input (module docstring). ``policy``: the ``nn.Sequential`` as it runs (its dtype's weights);
+    ``unit_roundoff``: the models' unit roundoff (2^-24 for float32). Constraints the tail cannot prove
+    are left out."""
+    if not isinstance(policy, nn.Sequential):
+        return {}
+    mods = list(policy)
+    if not all(isinstance(m, (nn.Linear, nn.ReLU)) for m in mods):
+        return {}
+    found = _tail(mods)
+    if found is None:
+        return {}
+    lins, box = found
+    eta = ETA32 if unit_roundoff >= U32 else ETA64
+    tail = _Tail(lins, box, unit_roundoff, eta)
+    da = layout.action.size
+    if tail.j.size != da:
+        return {}
+    out: dict[str, TailProof] = {}
+    for c in constraints:
+        rows = constraint_rows(c, layout)
+        if rows is None:
+            continue
+        g, h = rows
+        worst: Fraction | None = None
+        for gm, hm in zip(g, h):
+            nz = np.flatnonzero(gm)
+            if nz.size == 1:
+                r = tail.entry(int(nz[0]))
+                coef = Fraction(float(gm[nz[0]]))
+            elif nz.size == 2 and gm[nz[0]] == -gm[nz[1]]:
+                r = tail.pair(int(nz[0]), int(nz[1]))
+                coef = Fraction(float(gm[nz[0]]))
+            else:
+                r = None
+                coef = Fraction(0)
+            if r is None or not np.isfinite(hm):
+                worst = None
+                break
+            val = (coef * r[1] if coef > 0 else coef * r[0]) - Fraction(float(hm))
+            worst = val if worst is None else max(worst, val)
+        if worst is not None:
+            out[c.name] = TailProof(c.name, _up(worst), int(g.shape[0]), box)
+    return out
+
+
+def finite_boxes(policy: nn.Module, lo: np.ndarray, hi: np.ndarray, unit_roundoff: float) -> np.ndarray:
+    """(N,) bool: the policy's float values stay below `FINITE_LIMIT` in magnitude on every box
+    ``[lo, hi]`` (N, Ds) (so none is inf or NaN)."""
+    eta = ETA32 if unit_roundoff >= U32 else ETA64
+    mag = np.maximum(np.abs(lo), np.abs(hi)) * (1 + unit_roundoff)  # the input's rounding to the model dtype
+    ok = np.all(np.isfinite(mag), axis=1) & np.all(mag < FINITE_LIMIT, axis=1)
+    for m in policy.modules():
+        if isinstance(m, nn.Linear):
+            w, b = _linear(m)  # type: ignore[misc]
+            n = int(w.shape[1])
+            mag = (mag @ np.abs(w).T + np.abs(b)) * (1 + gamma(n + 1, unit_roundoff)) * (1 + 1e-12) + n * eta
+            ok &= np.all(mag < FINITE_LIMIT, axis=1)
+            mag = np.minimum(mag, FINITE_LIMIT)  # rows already failed keep finite arithmetic
+    return ok
