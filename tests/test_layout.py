@@ -6,7 +6,8 @@
   too); ``certification`` reaches ``repairing`` only from ``certification/loop.py`` (the
   repair-certify loop), ``certification/ceiling.py`` (the feasibility ceiling: a repair-side
   search over actions with certification-side proofs) and ``certification/switch.py`` (the predictor
-  switch: the compiler's residuals gate two repaired policies, ending in the guard layer), and the
+  switch: the compiler's residuals gate two repaired policies, ending in the guard layer) and
+  ``certification/guard_proof.py`` (guard-tail proofs: it reads the guard's polyhedral rows), and the
   two lowering modules (``repairing/penalty.py``,
   ``certification/compiler.py``) only the base, ``ir`` and ``networks``;
 * the map itself has no cycle, and the table in docs/ARCHITECTURE.md is this map.
@@ -47,7 +48,7 @@ NARROW: dict[str, set[str]] = {
 # (package, imported package) -> the only modules of the package allowed to make that import
 ONLY_FROM: dict[tuple[str, str], set[str]] = {
     ("certification", "repairing"): {"sarpdsl.certification.loop", "sarpdsl.certification.ceiling",
-                                     "sarpdsl.certification.switch"},
+                                     "sarpdsl.certification.switch", "sarpdsl.certification.guard_proof"},
 }
 THIRD_PARTY_OWNER = {"lark": "sarpdsl.language.parser", "bound_propagation": "sarpdsl.certification.backend"}
 
