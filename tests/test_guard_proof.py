@@ -118,7 +118,7 @@ def test_no_proof_from_other_tails_or_a_looser_layer() -> None:
     assert rate.verdict == "VIOLATED" and all(leaf[1] != GUARD_TAIL_METHOD for p in rate.proofs for leaf in p["leaves"])
 
 
-def test_certify_uses_the_tail_and_recheck_accepts_it() -> None:
+def test_certify_uses_the_tail_and_recheck_accepts_it(monkeypatch: pytest.MonkeyPatch) -> None:
     spec = as_spec(SPEC)
     gp = _guarded(3)
     cert = certify(spec, gp, None, time_budget=10, seed=0)
@@ -143,12 +143,18 @@ def test_certify_uses_the_tail_and_recheck_accepts_it() -> None:
     assert report.ok, report.lines()
     checks = {e.name: e for e in report.entries}
     assert checks["a_rate"].methods == {"guard-tail (re-computation)": 1}
-    # a certificate citing the tail for a policy whose tail does not prove it is rejected
-    forged = copy.deepcopy(gp)
-    with torch.no_grad():
-        forged[-5].bias[:] += 50.0  # shifts the box stage's input: still a clip, but the bound check is re-derived
-    bad = recheck_certificate(cert, spec, forged, None, time_budget=5)
-    assert not bad.ok
+    # the re-check re-derives the proof and samples: a tail that proves nothing, or a bound the samples exceed, fails it
+    import sarpdsl.certification.recheck as recheck_mod
+    from sarpdsl.certification.guard_proof import TailProof
+
+    with monkeypatch.context() as m:
+        m.setattr(recheck_mod, "guard_tail_proof", lambda *a, **k: {})
+        bad = recheck_certificate(cert, spec, gp, None, time_budget=5)
+        assert not bad.ok and any("does not prove" in p for e in bad.entries for p in e.problems)
+        m.setattr(recheck_mod, "guard_tail_proof", lambda lay, pol, cons, u: {c.name: TailProof(c.name, -50.0, 1, True)
+                                                                             for c in cons})
+        bad = recheck_certificate(cert, spec, gp, None, time_budget=5)
+        assert not bad.ok and any("sampled residual" in p for e in bad.entries for p in e.problems)
 
 
 def test_boxes_that_could_overflow_get_no_tail_proof() -> None:

@@ -229,8 +229,10 @@ def certify(
         if not cons:
             raise CertificationError(f"domain `{dom.name}` lists no constraints to ensure")
         lo, hi = _boxes(dom, samples_arr, ds)
+        thr_of = {c.name: oriented_threshold(c) for c in cons}
         proved = {n: tp for n, tp in guard_tail_proof(spec.layout, models.policy, cons, unit).items()
-                  if tp.bound <= -margin} if guard_tail else {}
+                  if tp.bound <= -margin and _round_up(tp.bound + thr_of[n], tp.bound, thr_of[n]) <= thr_of[n] - margin
+                  } if guard_tail else {}
         if proved and not finite_boxes(models.policy, lo, hi, unit).all():
             proved = {}  # the tail argument needs finite inputs on every box
         tail_proved.append(proved)

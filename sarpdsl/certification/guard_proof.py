@@ -92,10 +92,6 @@ def _tail(mods: list[nn.Module]) -> tuple[list[tuple[np.ndarray, np.ndarray]], b
     return None
 
 
-def _frac_sum(values: np.ndarray) -> Fraction:
-    return sum((Fraction(float(v)) for v in values), Fraction(0))
-
-
 def _up(x: Fraction) -> float:
     """The smallest float >= x."""
     f = float(x)
@@ -114,10 +110,10 @@ class _Tail:
             mag = np.where(b_w != 0.0, np.abs(b_w) * self.s_hi[None, :], 0.0).sum(axis=1) + np.abs(b_b)
         self.d = np.array([gamma(int(n) + 1, u) * m * (1 + 1e-12) + int(n) * eta for n, m in zip(nnz, mag)])
         self.box = box
-        self.u = u
         da = b_w.shape[0] if not box else lins[3][0].shape[0]
         self.j = np.arange(da)  # the p row each output reads
-        self.lo_c = np.zeros(da)  # a_t = lo_c + clip(p_j, 0, width); without the box stage a_t = p_t
+        # with the box stage a_t = lo_c + clip(p_j, 0, width) (lo_c exact, rational) up to err; without, a_t = p_t
+        self.lo_c: list[Fraction | None] = [None] * da
         self.width = np.zeros(da)
         self.err = np.zeros(da)
         self.ok = np.ones(da, dtype=bool)
@@ -131,21 +127,13 @@ class _Tail:
                     continue
                 self.j[t] = j
                 self.width[t] = c_b[i]
-                self.lo_c[t] = d_b[t] - c_b[i]  # exact in float64 for float32 operands (and sound below otherwise)
+                self.lo_c[t] = Fraction(float(d_b[t])) - Fraction(float(c_b[i]))
                 self.err[t] = gamma(2, u) * (2.0 * c_b[i] + abs(d_b[t])) * (1 + 1e-12)
-            self._lo_c_exact = [Fraction(float(d_b[t])) - Fraction(float(c_b[self._i(d_w[t])])) if self.ok[t] else None
-                                for t in range(da)]
-        else:
-            self._lo_c_exact = [None] * da
 
     @staticmethod
     def _single_minus_one(row: np.ndarray) -> int | None:
         nz = np.flatnonzero(row)
         return int(nz[0]) if nz.size == 1 and row[nz[0]] == -1.0 else None
-
-    @staticmethod
-    def _i(row: np.ndarray) -> int:
-        return int(np.flatnonzero(row)[0])
 
     def _p_range(self, coef: np.ndarray, const: float | Fraction) -> tuple[Fraction, Fraction] | None:
         """Exact [min, max] of coef · s + const over s in [0, s_hi] (None if unbounded)."""
@@ -166,7 +154,7 @@ class _Tail:
         if not self.box:
             r = self._p_range(self.b_w[t], Fraction(float(self.b_b[t])))
             return None if r is None or not np.isfinite(self.d[t]) else (r[0] - Fraction(self.d[t]), r[1] + Fraction(self.d[t]))
-        lo_c = self._lo_c_exact[t]
+        lo_c = self.lo_c[t]
         assert lo_c is not None
         e = Fraction(float(self.err[t]))
         return lo_c - e, lo_c + Fraction(float(self.width[t])) + e
@@ -183,7 +171,7 @@ class _Tail:
         lo, hi = dp[0] - dd, dp[1] + dd
         if not self.box:
             return lo, hi
-        lo_t, lo_s = self._lo_c_exact[t], self._lo_c_exact[s]
+        lo_t, lo_s = self.lo_c[t], self.lo_c[s]
         assert lo_t is not None and lo_s is not None
         wt, ws = Fraction(float(self.width[t])), Fraction(float(self.width[s]))
         base, dw = lo_t - lo_s, abs(wt - ws)

@@ -271,6 +271,11 @@ GUARD_LAYER_SIXTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS
 # ~280 s more). Its price, measured after the choice: with the eighth pass's certifier the switch certified no
 # pressure_full validation box (the float error budget of its 21 compiled layers); the ninth pass's device
 # bounds certify 38 / 37 / 40 of 50 (docs/prosthesis.md). `guarded-single` keeps the sixth-pass recipe.
+# Tenth pass: nothing adopted (bench_prosthesis_recipe.py --loop, tuning half, rule written first). A cascade
+# (`r0_sw_p3_m8`: the fallback gets a fallback of its own, sw45_p3 with pressure margin 8 and targets 5 below the
+# limit) reached tune E_witnessed 95.1 / 94.9 against the default's 94.1 / 94.9: a two-seed gain of 0.49 points,
+# under the 0.5 the rule asked for, so seed 2 was not run. Cascades stay available (a fallback recipe may have a
+# fallback of its own).
 _FALLBACK_FULL = replace(GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
                          target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
 _SWITCH_FULL = replace(_RANGE0_FULL, fallback=_FALLBACK_FULL, switch_ramp=0.1)
