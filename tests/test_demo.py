@@ -168,6 +168,10 @@ def test_certification_summary(demo: dict[str, Any]) -> None:
                     assert b["violated"] > 0 and e["counterexample"]["value"] > e["threshold"]
                 if e["verdict"] == "HOLDS":
                     assert b["holds"] == b["total"] and e["upper_bound"] <= e["threshold"]
+                assert (sum(e["proved_by"].values()) > 0) == (b["holds"] > 0)
+            if who == "repaired" and case.startswith("pressure"):  # the guard layer proves its guards on every box
+                guards = [e for e in d["entries"] if e["constraint"].startswith("ankle_")]
+                assert guards and all(e["verdict"] == "HOLDS" and set(e["proved_by"]) == {"guard-tail"} for e in guards)
         assert res["eval"]["certification"]["repaired"]["n_boxes"] > 0
 
 

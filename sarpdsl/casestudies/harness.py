@@ -14,6 +14,7 @@ import math
 import os
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -359,7 +360,8 @@ def subsample(n: int, k: int) -> np.ndarray:
 def certify_summary(cert: Any, samples_idx: np.ndarray) -> dict[str, Any]:
     """A JSON-able digest of a `sarpdsl.certification.Certificate` over ``samples_idx`` boxes:
     the overall verdict, box counts (HOLDS / VIOLATED / UNKNOWN) per constraint, bounds, the worst
-    counterexample, and which rows of the certified states each box was centred on."""
+    counterexample, the methods that closed the proof leaves, and which rows of the certified states
+    each box was centred on."""
     entries = []
     for e in cert.constraints:
         entries.append({
@@ -373,6 +375,8 @@ def certify_summary(cert: Any, samples_idx: np.ndarray) -> dict[str, Any]:
             # the worst counterexample: its state (Ds,), value, instance and box (index into sample_rows)
             "counterexample": None if e.counterexample is None else dict(e.counterexample),
             "time_s": e.time_s,
+            # proof leaves of the HOLDS boxes per method (e.g. "guard-tail", "root:crown+device")
+            "proved_by": dict(Counter(str(leaf[1]) for p in e.proofs for leaf in p["leaves"])),
         })
     return {
         "verdict": cert.verdict,
