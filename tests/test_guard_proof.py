@@ -107,6 +107,9 @@ def test_no_proof_from_other_tails_or_a_looser_layer() -> None:
     with torch.no_grad():
         bad2[-1].weight[3] *= 0.5
     assert "a_rate" not in guard_tail_proof(spec.layout, bad2, spec.constraints, u)
+    # a rate-only layer (no box): its chain head is unbounded, so the steps' rounding has no bound from the tail
+    rate_only = SPEC.replace("constraint a_box: -20 <= a <= 70\n", "").replace("ensure a_box, a_rate", "ensure a_rate")
+    assert guard_tail_proof(as_spec(rate_only).layout, _guarded(0, text=rate_only), as_spec(rate_only).constraints, u) == {}
     # a layer that allows steps of 9: the bound is sound (> 0), so nothing is proved, and sampling finds the violation
     loose = _guarded(0, text=SPEC.replace("|Δa| <= 8", "|Δa| <= 9"))
     tp = guard_tail_proof(spec.layout, loose, spec.constraints, u)

@@ -135,14 +135,18 @@ class _Tail:
         nz = np.flatnonzero(row)
         return int(nz[0]) if nz.size == 1 and row[nz[0]] == -1.0 else None
 
-    def _p_range(self, coef: np.ndarray, const: float | Fraction) -> tuple[Fraction, Fraction] | None:
-        """Exact [min, max] of coef · s + const over s in [0, s_hi] (None if unbounded)."""
-        nz = np.flatnonzero(coef)
-        if nz.size and not np.all(np.isfinite(self.s_hi[nz])):
-            return None
-        lo = hi = Fraction(const)
-        for k in nz:
-            v = Fraction(float(coef[k])) * Fraction(float(self.s_hi[k]))
+    def _p_range(self, rows: tuple[int, ...], signs: tuple[int, ...]) -> tuple[Fraction, Fraction] | None:
+        """Exact [min, max] of sum_r sign_r p_r (the real read-out, without its rounding) over s in [0, s_hi]
+        (None if unbounded)."""
+        cols = np.unique(np.concatenate([np.flatnonzero(self.b_w[r]) for r in rows]))
+        lo = hi = sum((sg * Fraction(float(self.b_b[r])) for r, sg in zip(rows, signs)), Fraction(0))
+        for k in cols:
+            coef = sum((sg * Fraction(float(self.b_w[r, k])) for r, sg in zip(rows, signs)), Fraction(0))
+            if coef == 0:
+                continue
+            if not np.isfinite(self.s_hi[k]):
+                return None
+            v = coef * Fraction(float(self.s_hi[k]))
             lo += min(v, Fraction(0))
             hi += max(v, Fraction(0))
         return lo, hi
@@ -152,7 +156,7 @@ class _Tail:
         if not self.ok[t]:
             return None
         if not self.box:
-            r = self._p_range(self.b_w[t], Fraction(float(self.b_b[t])))
+            r = self._p_range((t,), (1,))
             return None if r is None or not np.isfinite(self.d[t]) else (r[0] - Fraction(self.d[t]), r[1] + Fraction(self.d[t]))
         lo_c = self.lo_c[t]
         assert lo_c is not None
@@ -164,7 +168,7 @@ class _Tail:
         if not (self.ok[t] and self.ok[s]):
             return None
         j, k = int(self.j[t]), int(self.j[s])
-        dp = self._p_range(self.b_w[j] - self.b_w[k], Fraction(float(self.b_b[j])) - Fraction(float(self.b_b[k])))
+        dp = self._p_range((j, k), (1, -1))
         if dp is None or not (np.isfinite(self.d[j]) and np.isfinite(self.d[k])):
             return None
         dd = Fraction(float(self.d[j])) + Fraction(float(self.d[k]))
