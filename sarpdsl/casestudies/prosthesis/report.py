@@ -270,9 +270,14 @@ def cert_sentences(cert: dict[str, Any], where: str = "validation") -> list[str]
             b = e["boxes"]
             n = b.get("total", 0)
             text = f"The {who} policy, constraint {e['constraint']}: "
-            if e["verdict"] == "HOLDS":
+            if e["verdict"] == "HOLDS" and set(e.get("proved_by") or {}) == {"guard-tail"}:
+                text += (f"proved in all {n} boxes from the policy's final guard layer, which enforces it by "
+                         "construction: it holds wherever the model's values are finite, not only near these "
+                         "states, in the float arithmetic the model runs in.")
+            elif e["verdict"] == "HOLDS":
                 text += (f"proved in all {n} boxes: for every state within ± eps (the sensor-noise level) of these "
-                         f"{n} {where} states, the constraint holds according to the predictor.")
+                         f"{n} {where} states, the constraint holds for the models as they run (through the predictor where "
+                         "it reads the predicted forces).")
             else:
                 bits = []
                 if b.get("violated", 0):
@@ -307,9 +312,11 @@ def _cert_section(cert: dict[str, Any], where: str = "validation") -> str:
             continue
         for e in c["entries"]:
             b = e["boxes"]
+            by = e.get("proved_by") or {}
             rows.append([who, e["constraint"], e["verdict"], b.get("holds", 0), b.get("violated", 0), b.get("unknown", 0),
-                         b.get("total", 0), _fmt(e["upper_bound"]), _fmt(e["threshold"]), _fmt(c.get("seconds"), 1)])
-    return table(["policy", "constraint", "verdict", "HOLDS", "VIOLATED", "UNKNOWN", "boxes",
+                         b.get("total", 0), ", ".join(f"{m} ({k})" for m, k in sorted(by.items())) or "-",
+                         _fmt(e["upper_bound"]), _fmt(e["threshold"]), _fmt(c.get("seconds"), 1)])
+    return table(["policy", "constraint", "verdict", "HOLDS", "VIOLATED", "UNKNOWN", "boxes", "proof leaves by method",
                   "max upper bound (sound; loose on UNKNOWN boxes)", "threshold", "seconds"], rows, left_cols=3) + (
         "<ul>" + "".join(f"<li>{esc(t)}</li>" for t in cert_sentences(cert, where)) + "</ul>")
 
