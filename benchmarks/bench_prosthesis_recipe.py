@@ -247,7 +247,9 @@ def _tenth_pass(case: str) -> dict[str, CaseSettings]:
     fb = sw.fallback
     fb2 = dataclasses.replace(fb, repair=dict(fb.repair) | {"margins": dict(fb.repair["margins"]) | {"pressure_limit": 8.0}},
                               target_aims=(("ankle_rate", 3.5), ("pressure_limit", 5.0)))
-    return {"r0_sw_p3_m8": dataclasses.replace(sw, fallback=dataclasses.replace(fb, fallback=fb2, switch_ramp=sw.switch_ramp))}
+    return {"r0_sw_p3_m8": dataclasses.replace(sw, fallback=dataclasses.replace(fb, fallback=fb2, switch_ramp=sw.switch_ramp)),
+            # the fallback repaired on the speed warps too (the primary has had them since the fifth pass)
+            "r0_sw_p3w": dataclasses.replace(sw, fallback=dataclasses.replace(fb, warps=SPEED_WARPS))}
 
 
 def run_candidate(case: str, policy: torch.nn.Sequential, predictor: torch.nn.Module, seed: int, st: CaseSettings,

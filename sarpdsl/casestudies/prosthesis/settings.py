@@ -275,7 +275,7 @@ GUARD_LAYER_SIXTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS
 # (`r0_sw_p3_m8`: the fallback gets a fallback of its own, sw45_p3 with pressure margin 8 and targets 5 below the
 # limit) reached tune E_witnessed 95.1 / 94.9 against the default's 94.1 / 94.9: a two-seed gain of 0.49 points,
 # under the 0.5 the rule asked for, so seed 2 was not run. Cascades stay available (a fallback recipe may have a
-# fallback of its own).
+# fallback of its own). The fallback repaired on the speed warps too (`r0_sw_p3w`): 90.2 / 94.9, rejected.
 _FALLBACK_FULL = replace(GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
                          target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
 _SWITCH_FULL = replace(_RANGE0_FULL, fallback=_FALLBACK_FULL, switch_ramp=0.1)
