@@ -192,3 +192,12 @@ def test_cli_guard_tail_flag(tmp_path) -> None:  # type: ignore[no-untyped-def]
         assert (GUARD_TAIL_METHOD in methods) is used
         if used:
             assert cert["verdict"] == "HOLDS"
+
+
+def test_engine_and_tail_constraints_interleaved_keep_the_domains_order() -> None:
+    text = SPEC.replace("constraint a_sum: sum(a) <= 400", "constraint a_sum: sum(a) <= 400\nconstraint a_low: sum(a) >= -400")
+    spec = as_spec(text.replace("ensure a_box, a_rate, a_sum", "ensure a_sum, a_box, a_rate, a_low"))
+    cert = certify(spec, _guarded(3), None, time_budget=3, seed=0)
+    assert [c.name for c in cert.constraints] == ["a_sum", "a_box.1", "a_box.2", "a_rate", "a_low"]
+    tail = {c.name for c in cert.constraints if any(leaf[1] == GUARD_TAIL_METHOD for p in c.proofs for leaf in p["leaves"])}
+    assert tail == set(GUARDS)

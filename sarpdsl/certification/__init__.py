@@ -300,7 +300,7 @@ def certify(
             if con.name in proved:
                 entries.append(_tail_entry(con, dom.name, proved[con.name], models, lo, _hi, float(margin)))
                 continue
-            ci = cons.index(con)
+            ci = next(i for i, c in enumerate(cons) if c is con)  # by identity: constraints hold arrays
             assert net is not None
             mine = sorted((r for r in items if r.constraint == ci), key=lambda r: r.box)
             if len(mine) != n_boxes:
