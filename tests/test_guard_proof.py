@@ -134,6 +134,10 @@ def test_certify_uses_the_tail_and_recheck_accepts_it(monkeypatch: pytest.Monkey
     assert all(leaf[1] != GUARD_TAIL_METHOD for p in by["a_sum"].proofs for leaf in p["leaves"])
     dom = cert.provenance["config"]["domains"][0]
     assert set(dom["guard_tail"]) == set(GUARDS)
+    assert "proved from the policy's final guard layer (guard-tail)" in cert.summary()
+    from sarpdsl.certification.report import render_certificate_html
+
+    assert "guard-tail (1)" in render_certificate_html(cert.to_json())
     # the same function with an exact identity Linear appended: no tail of the proof's shape, so the engine decides
     ident = torch.nn.Linear(8, 8)
     with torch.no_grad():

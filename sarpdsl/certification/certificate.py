@@ -260,6 +260,9 @@ class Certificate:
                 f"{c.threshold:.6g}{unit} (margin {c.margin:g}); boxes {c.boxes.get('holds', 0)}/{c.boxes.get('total', 0)} "
                 f"proved; volume proved {frac.get('holds', 0.0):.3%}"
             )
+            methods = {str(leaf[1]) for p in c.proofs for leaf in p["leaves"]}
+            if c.verdict == "HOLDS" and methods == {"guard-tail"}:
+                line += "; proved from the policy's final guard layer (guard-tail)"
             if c.verdict == "UNKNOWN":
                 line += f", open {frac.get('open', 0.0):.3%} (budget spent)"
                 if c.best_found is not None:

@@ -149,6 +149,15 @@ def _verdict_counts(cons: Sequence[dict[str, Any]]) -> dict[str, int]:
     return counts
 
 
+def _proof_methods(c: dict[str, Any]) -> str:
+    """The methods that closed the proof leaves of the HOLDS boxes, with counts (e.g. ``guard-tail (50)``)."""
+    counts: dict[str, int] = {}
+    for p in c.get("proofs") or []:
+        for leaf in p.get("leaves") or []:
+            counts[str(leaf[1])] = counts.get(str(leaf[1]), 0) + 1
+    return ", ".join(f"{m} ({n})" for m, n in sorted(counts.items())) or "—"
+
+
 def _summary_section(cert: dict[str, Any]) -> str:
     cons = cert["constraints"]
     margin = cert.get("margin")
@@ -175,13 +184,15 @@ def _summary_section(cert: dict[str, Any]) -> str:
                 " / ".join(_pct(vf.get(k, vf.get(old))) for k, old in
                            (("holds", "holds"), ("refuted_at_point", "violated"), ("open", "unknown"))),  # v1: violated/unknown
                 c.get("worst_instance", "—"),
+                _proof_methods(c),
                 _num(c.get("time_s"), 4),
             ]
         )
     header = [
         "constraint", "domain", "verdict", "upper bound", "threshold", "slack", "best found",
         "float error budget (inference / arithmetic)", "margin", "in spec terms",
-        "boxes H/V/U", "volume proved / refuted at a point / open", "worst instance", "time (s)",
+        "boxes H/V/U", "volume proved / refuted at a point / open", "worst instance", "proof leaves by method",
+        "time (s)",
     ]  # fmt: skip
     sources = [[c["name"], c["domain"], c.get("sense", "—"), c.get("unit") or "—", c.get("source", "")] for c in cons]
     return (
@@ -190,7 +201,9 @@ def _summary_section(cert: dict[str, Any]) -> str:
         "minus the quantity for <code>&gt;=</code>, and |quantity − bound| for <code>==</code>. "
         "HOLDS requires upper bound ≤ threshold − margin. Slack = threshold − upper bound. "
         "Best found: the largest value verified at a concrete input (the true maximum lies between it and "
-        "the upper bound). The float error budget (largest terms added to a bound) makes the bound hold for "
+        "the upper bound). <code>guard-tail</code>: proved from the policy's final guard layer, for every input "
+        "whose values stay finite (docs/certification.md, \"Guard-tail proofs\"). "
+        "The float error budget (largest terms added to a bound) makes the bound hold for "
         f"the covered arithmetic: {esc(str(cert.get('dtype', 'float64')))} inference (see docs/certification.md).</p>"
         + table(header, rows, left_cols=3)
         + "<h3>Constraint sources</h3>"
