@@ -196,6 +196,9 @@ def test_cli_guard_tail_flag(tmp_path) -> None:  # type: ignore[no-untyped-def]
         assert (GUARD_TAIL_METHOD in methods) is used
         if used:
             assert cert["verdict"] == "HOLDS"
+            from sarpdsl.cli.commands.certify import summary_lines
+
+            assert sum("(guard-tail)" in line for line in summary_lines(cert)) == 3
 
 
 def test_engine_and_tail_constraints_interleaved_keep_the_domains_order() -> None:

@@ -151,6 +151,9 @@ def summary_lines(cert: dict[str, Any]) -> list[str]:
             f"threshold {_g(c['threshold'])}{unit}, margin {_g(c.get('margin', cert.get('margin')))}"
         )
         vf = c.get("volume_fraction") or {}
+        methods = {str(leaf[1]) for p in c.get("proofs") or [] for leaf in p.get("leaves") or []}
+        if c["verdict"] == "HOLDS" and methods == {"guard-tail"}:
+            line += "; proved from the policy's final guard layer (guard-tail)"
         if c["verdict"] == "UNKNOWN":
             line += f"; open volume {100 * float(vf.get('open', vf.get('unknown', float('nan')))):.3g}%"
             best = c.get("best_found")
