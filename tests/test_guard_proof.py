@@ -20,7 +20,7 @@ import torch
 from sarpdsl.certification import certify
 from sarpdsl.certification.falsify import PlainModels, verify_states
 from sarpdsl.certification.fperror import device_roundoff
-from sarpdsl.certification.guard_proof import GUARD_TAIL_METHOD, finite_boxes, guard_tail_proof
+from sarpdsl.certification.guard_proof import GUARD_TAIL_METHOD, finite_boxes, guard_tail_proof, tail_input_magnitude
 from sarpdsl.certification.recheck import recheck_certificate
 from sarpdsl.language.spec import as_spec
 from sarpdsl.networks.models import mlp
@@ -158,7 +158,7 @@ def test_certify_uses_the_tail_and_recheck_accepts_it(monkeypatch: pytest.Monkey
         m.setattr(recheck_mod, "guard_tail_proof", lambda *a, **k: {})
         bad = recheck_certificate(cert, spec, gp, None, time_budget=5)
         assert not bad.ok and any("does not prove" in p for e in bad.entries for p in e.problems)
-        m.setattr(recheck_mod, "guard_tail_proof", lambda lay, pol, cons, u: {c.name: TailProof(c.name, -50.0, 1, True)
+        m.setattr(recheck_mod, "guard_tail_proof", lambda lay, pol, cons, u, mag=None: {c.name: TailProof(c.name, -50.0, 1, True)
                                                                              for c in cons})
         bad = recheck_certificate(cert, spec, gp, None, time_budget=5)
         assert not bad.ok and any("sampled residual" in p for e in bad.entries for p in e.problems)
@@ -208,3 +208,34 @@ def test_engine_and_tail_constraints_interleaved_keep_the_domains_order() -> Non
     assert [c.name for c in cert.constraints] == ["a_sum", "a_box.1", "a_box.2", "a_rate", "a_low"]
     tail = {c.name for c in cert.constraints if any(leaf[1] == GUARD_TAIL_METHOD for p in c.proofs for leaf in p["leaves"])}
     assert tail == set(GUARDS)
+
+
+def test_a_rate_only_layer_is_proved_on_its_boxes_and_breaks_far_outside() -> None:
+    """Without a box bound the chain head is the raw plan value, so the running sums round at its scale: in float32
+    a huge input breaks the rate (the layer holds by construction in real arithmetic only). The proof therefore
+    needs the head's magnitude on the certified boxes (``guard-tail-box``)."""
+    text = SPEC.replace("constraint a_box: -20 <= a <= 70\n", "").replace("ensure a_box, a_rate, a_sum", "ensure a_rate")
+    spec = as_spec(text)
+    gp = _guarded(0, text=text)
+    models = PlainModels.of(spec.layout, gp, None, "float32")
+    u = device_roundoff("float32")
+    rate = next(c for c in spec.constraints if c.name == "a_rate")
+    assert guard_tail_proof(spec.layout, models.policy, spec.constraints, u) == {}  # nothing for every input
+    lo, hi = -np.ones((1, 3)), np.ones((1, 3))
+    mag = tail_input_magnitude(models.policy, lo, hi, u)
+    assert mag is not None
+    tp = guard_tail_proof(spec.layout, models.policy, spec.constraints, u, mag)["a_rate"]
+    assert tp.box_dependent and tp.method == "guard-tail-box" and tp.bound < 0.0
+    rng = np.random.default_rng(0)
+    assert float(verify_states(models, rate, rng.uniform(-1, 1, (40000, 3))).max()) <= tp.bound
+    assert float(verify_states(models, rate, rng.normal(0, 1e4, (20000, 3))).max()) > 0.0  # far outside: broken
+    cert = certify(spec, gp, None, time_budget=3, seed=0)
+    assert cert.verdict == "HOLDS" and {leaf[1] for p in cert.constraints[0].proofs for leaf in p["leaves"]} == {
+        "guard-tail-box"}
+    assert "on these boxes (guard-tail-box)" in cert.summary()
+    check = recheck_certificate(cert, spec, gp, None, time_budget=5)
+    assert check.ok and check.entries[0].methods == {"guard-tail-box (re-computation)": 1}, check.lines()
+    wide = as_spec(text.replace("over x in [-1, 1]", "over x in [-1e5, 1e5]"))  # the bound grows with the box
+    far = certify(wide, gp, None, time_budget=3, seed=0)
+    assert all(leaf[1] != "guard-tail-box" for c in far.constraints for p in c.proofs for leaf in p["leaves"])
+    assert far.verdict != "HOLDS"

@@ -27,7 +27,7 @@ from sarpdsl.certification.certificate import Certificate, ConstraintResult, com
 from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_device, compile_spec, oriented_threshold
 from sarpdsl.certification.falsify import PlainModels, verify_states
 from sarpdsl.certification.fperror import SEMANTICS, device_roundoff, error_model_info
-from sarpdsl.certification.guard_proof import GUARD_TAIL_METHOD, TailProof, finite_boxes, guard_tail_proof
+from sarpdsl.certification.guard_proof import TailProof, finite_boxes, guard_tail_proof, tail_input_magnitude
 from sarpdsl.certification.procedure import SPLIT_MODES, ChunkTask, ItemResult, Options, run_chunk, solve_chunk
 from sarpdsl.certification.progress import ChunkProgress, accepts_on_result, start_line
 from sarpdsl.certification.queue import InProcessExecutor
@@ -177,7 +177,8 @@ def certify(
     with depth. Recorded per domain in the provenance (``device_bounds``).
     guard_tail: action-only constraints that the policy's final clip layers (the exact guard layer) enforce
     for every finite input are proved from those layers' own weights (`certification.guard_proof`, method
-    ``guard-tail``) instead of by the bound engine; False leaves every constraint to the engine.
+    ``guard-tail``; ``guard-tail-box`` where the proof needs the tail input's magnitude on the boxes, e.g. a
+    rate-only layer) instead of by the bound engine; False leaves every constraint to the engine.
     Recorded per domain in the provenance (``guard_tail``: the constraints proved so, with their bounds).
     -> `Certificate`. Overall verdict: VIOLATED if any entry is, else UNKNOWN if any, else HOLDS.
     """
@@ -230,11 +231,11 @@ def certify(
             raise CertificationError(f"domain `{dom.name}` lists no constraints to ensure")
         lo, hi = _boxes(dom, samples_arr, ds)
         thr_of = {c.name: oriented_threshold(c) for c in cons}
-        proved = {n: tp for n, tp in guard_tail_proof(spec.layout, models.policy, cons, unit).items()
-                  if tp.bound <= -margin and _round_up(tp.bound + thr_of[n], tp.bound, thr_of[n]) <= thr_of[n] - margin
-                  } if guard_tail else {}
-        if proved and not finite_boxes(models.policy, lo, hi, unit).all():
-            proved = {}  # the tail argument needs finite inputs on every box
+        proved: dict[str, TailProof] = {}
+        if guard_tail and finite_boxes(models.policy, lo, hi, unit).all():  # the argument needs finite values
+            mag = tail_input_magnitude(models.policy, lo, hi, unit)
+            proved = {n: tp for n, tp in guard_tail_proof(spec.layout, models.policy, cons, unit, mag).items()
+                      if tp.bound <= -margin and _round_up(tp.bound + thr_of[n], tp.bound, thr_of[n]) <= thr_of[n] - margin}
         tail_proved.append(proved)
         rest = tuple(c for c in cons if c.name not in proved)
         net = compile_constraints(spec.layout, models.policy, models.predictor, rest) if rest else None
@@ -473,13 +474,14 @@ def _tail_entry(con: Constraint, domain: str, tp: TailProof, models: PlainModels
     return ConstraintResult(
         name=con.name, domain=domain, sense=con.sense, unit=con.unit, source=con.source, verdict="HOLDS",
         upper_bound=float(upper), threshold=float(thr), margin=margin,
-        worst_instance="every instance (proved from the policy's guard tail for any finite input)",
+        worst_instance="every instance (proved from the policy's guard tail for "
+                       + ("every state of these boxes)" if tp.box_dependent else "any finite input)"),
         counterexample=None, boxes={"total": n, "holds": n, "violated": 0, "unknown": 0},
         volume_fraction={"holds": 1.0, "refuted_at_point": 0.0, "open": 0.0}, time_s=0.0,
         best_found={"value": float(real[k].max()) + thr, "state": centres[k].tolist(), "box": k,
                     "instance": f"row {int(np.argmax(real[k]))}"},
         error_budget={"max_inference": 0.0, "max_arithmetic": 0.0, "per_box": [0.0] * n},
-        proofs=[{"box": b, "lower": lo[b].tolist(), "upper": hi[b].tolist(), "leaves": [("", GUARD_TAIL_METHOD, upper)]}
+        proofs=[{"box": b, "lower": lo[b].tolist(), "upper": hi[b].tolist(), "leaves": [("", tp.method, upper)]}
                 for b in range(n)])
 
 

@@ -263,6 +263,8 @@ class Certificate:
             methods = {str(leaf[1]) for p in c.proofs for leaf in p["leaves"]}
             if c.verdict == "HOLDS" and methods == {"guard-tail"}:
                 line += "; proved from the policy's final guard layer (guard-tail)"
+            elif c.verdict == "HOLDS" and methods and methods <= {"guard-tail", "guard-tail-box"}:
+                line += "; proved from the policy's final guard layer on these boxes (guard-tail-box)"
             if c.verdict == "UNKNOWN":
                 line += f", open {frac.get('open', 0.0):.3%} (budget spent)"
                 if c.best_found is not None:

@@ -32,6 +32,13 @@ form ``G a <= h`` (`guard_layer.constraint_rows`) reads one entry or the differe
 **Finite inputs.** The argument needs the tail's inputs finite (``0 · inf`` is NaN): on each root box
 a magnitude bound ``|x| <= (|W| |x| + |b|)(1 + γ_{n+1}) + n η`` per Linear must stay below 1e30 (float32
 overflows at 3.4e38). Boxes where it does not are left to the bound engine.
+
+**Box-dependent proofs** (``guard-tail-box``). A stage-two unit that reads its input with a positive weight
+(the chain head of a series without a box bound) is unbounded for arbitrary inputs, and so is the rounding
+of every running sum through it: in float32 a rate-only layer can break its rate on huge inputs. Given a
+bound ``U`` on the tail's input over the certified boxes (`tail_input_magnitude`, the magnitude bound above),
+such a unit lies in ``[0, (|A| U + |α|)(1 + γ_{n+1}) + n η]``, and the constraints that need it are proved for
+those boxes only.
 """
 
 from __future__ import annotations
@@ -48,24 +55,33 @@ from sarpdsl.certification.fperror_interval import ETA32, ETA64, U32, gamma
 from sarpdsl.ir import Constraint, Layout
 from sarpdsl.repairing.guard_layer import constraint_rows
 
-__all__ = ["TailProof", "guard_tail_proof", "finite_boxes", "GUARD_TAIL_METHOD"]
+__all__ = ["TailProof", "guard_tail_proof", "finite_boxes", "tail_input_magnitude", "GUARD_TAIL_METHOD",
+           "GUARD_TAIL_BOX_METHOD"]
 
 GUARD_TAIL_METHOD = "guard-tail"
+GUARD_TAIL_BOX_METHOD = "guard-tail-box"  # the same argument, with the tail input's magnitude read from the boxes
 FINITE_LIMIT = 1e30  # magnitude bound below which float32 (max 3.4e38) cannot overflow in the next layer
 
 
 @dataclass(frozen=True)
 class TailProof:
     """Proven bounds of one constraint from the policy's tail: ``bound`` >= max over its rows of
-    ``G a - h`` (the oriented residual) for every finite input; ``rows`` the number of rows."""
+    ``G a - h`` (the oriented residual) for every finite input (``box_dependent``: for every input of the
+    boxes whose tail-input magnitude was given); ``rows`` the number of rows."""
 
     constraint: str
     bound: float
     rows: int
     box_stage: bool
+    box_dependent: bool = False  # True: needs the magnitude of the tail's input on the certified boxes
+
+    @property
+    def method(self) -> str:
+        return GUARD_TAIL_BOX_METHOD if self.box_dependent else GUARD_TAIL_METHOD
 
     def to_json(self) -> dict[str, Any]:
-        return {"constraint": self.constraint, "bound": self.bound, "rows": self.rows, "box_stage": self.box_stage}
+        return {"constraint": self.constraint, "bound": self.bound, "rows": self.rows, "box_stage": self.box_stage,
+                "box_dependent": self.box_dependent}
 
 
 def _linear(m: nn.Module) -> tuple[np.ndarray, np.ndarray] | None:
@@ -101,9 +117,17 @@ def _up(x: Fraction) -> float:
 class _Tail:
     """The tail's exact ranges (rationals) and float error radii, in the models' unit roundoff."""
 
-    def __init__(self, lins: list[tuple[np.ndarray, np.ndarray]], box: bool, u: float, eta: float) -> None:
+    def __init__(self, lins: list[tuple[np.ndarray, np.ndarray]], box: bool, u: float, eta: float,
+                 input_magnitude: np.ndarray | None = None) -> None:
         (a_w, a_b), (b_w, b_b) = lins[0], lins[1]
-        self.s_hi = np.where(np.all(a_w <= 0.0, axis=1), np.maximum(a_b, 0.0), np.inf)  # (Ds2,) s in [0, s_hi]
+        if input_magnitude is None:
+            other = np.full(a_w.shape[0], np.inf)
+        else:  # |relu(fl(A u + alpha))| <= (|A| U + |alpha|)(1 + gamma_{n+1}) + n eta for 0 <= u <= U
+            n_in = int(a_w.shape[1])
+            other = ((np.abs(a_w) @ input_magnitude + np.abs(a_b)) * (1 + gamma(n_in + 1, u)) * (1 + 1e-12)
+                     + n_in * eta)
+        # (Ds2,) s in [0, s_hi]: rows with no positive entry are bounded by their bias alone
+        self.s_hi = np.where(np.all(a_w <= 0.0, axis=1), np.maximum(a_b, 0.0), other)
         self.b_w, self.b_b = b_w, b_b
         nnz = (b_w != 0.0).sum(axis=1)
         with np.errstate(invalid="ignore"):
@@ -186,11 +210,13 @@ class _Tail:
 
 
 def guard_tail_proof(layout: Layout, policy: nn.Module, constraints: list[Constraint] | tuple[Constraint, ...],
-                     unit_roundoff: float) -> dict[str, TailProof]:
+                     unit_roundoff: float, input_magnitude: np.ndarray | None = None) -> dict[str, TailProof]:
     """Constraint name -> `TailProof` for the ``constraints`` the policy's tail proves for every finite
     input (module docstring). ``policy``: the ``nn.Sequential`` as it runs (its dtype's weights);
-    ``unit_roundoff``: the models' unit roundoff (2^-24 for float32). Constraints the tail cannot prove
-    are left out."""
+    ``unit_roundoff``: the models' unit roundoff (2^-24 for float32). ``input_magnitude``: a bound on the
+    tail's input (the outputs of its first ReLU) over the certified boxes (`tail_input_magnitude`); with it,
+    constraints that need it (e.g. the steps of a rate-only layer, whose chain head is unbounded) are
+    proved for those boxes only (``box_dependent``). Constraints the tail cannot prove are left out."""
     if not isinstance(policy, nn.Sequential):
         return {}
     mods = list(policy)
@@ -201,7 +227,11 @@ def guard_tail_proof(layout: Layout, policy: nn.Module, constraints: list[Constr
         return {}
     lins, box = found
     eta = ETA32 if unit_roundoff >= U32 else ETA64
-    tail = _Tail(lins, box, unit_roundoff, eta)
+    if input_magnitude is not None:
+        free = guard_tail_proof(layout, policy, constraints, unit_roundoff)  # what needs no box
+        if not (input_magnitude.shape == (lins[0][0].shape[1],) and np.all(np.isfinite(input_magnitude))):
+            return free
+    tail = _Tail(lins, box, unit_roundoff, eta, input_magnitude)
     da = layout.action.size
     if tail.j.size != da:
         return {}
@@ -230,15 +260,19 @@ def guard_tail_proof(layout: Layout, policy: nn.Module, constraints: list[Constr
             worst = val if worst is None else max(worst, val)
         if worst is not None:
             out[c.name] = TailProof(c.name, _up(worst), int(g.shape[0]), box)
+    if input_magnitude is not None:  # a constraint proved without the boxes keeps that (stronger) proof
+        out = {n: free.get(n) or TailProof(n, tp.bound, tp.rows, tp.box_stage, box_dependent=True)
+               for n, tp in out.items()}
     return out
 
 
-def finite_boxes(policy: nn.Module, lo: np.ndarray, hi: np.ndarray, unit_roundoff: float) -> np.ndarray:
-    """(N,) bool: the policy's float values stay below `FINITE_LIMIT` in magnitude on every box
-    ``[lo, hi]`` (N, Ds) (so none is inf or NaN)."""
+def _magnitudes(policy: nn.Module, lo: np.ndarray, hi: np.ndarray, unit_roundoff: float) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Magnitude bounds of the policy's float values on the boxes ``[lo, hi]`` (N, Ds): (N,) bool (all below
+    `FINITE_LIMIT`, so none is inf or NaN) and, per Linear, (N, out) bounds on its outputs."""
     eta = ETA32 if unit_roundoff >= U32 else ETA64
     mag = np.maximum(np.abs(lo), np.abs(hi)) * (1 + unit_roundoff)  # the input's rounding to the model dtype
     ok = np.all(np.isfinite(mag), axis=1) & np.all(mag < FINITE_LIMIT, axis=1)
+    per: list[np.ndarray] = []
     for m in policy.modules():
         if isinstance(m, nn.Linear):
             w, b = _linear(m)  # type: ignore[misc]
@@ -246,4 +280,25 @@ def finite_boxes(policy: nn.Module, lo: np.ndarray, hi: np.ndarray, unit_roundof
             mag = (mag @ np.abs(w).T + np.abs(b)) * (1 + gamma(n + 1, unit_roundoff)) * (1 + 1e-12) + n * eta
             ok &= np.all(mag < FINITE_LIMIT, axis=1)
             mag = np.minimum(mag, FINITE_LIMIT)  # rows already failed keep finite arithmetic
-    return ok
+            per.append(mag)
+    return ok, per
+
+
+def finite_boxes(policy: nn.Module, lo: np.ndarray, hi: np.ndarray, unit_roundoff: float) -> np.ndarray:
+    """(N,) bool: the policy's float values stay below `FINITE_LIMIT` in magnitude on every box
+    ``[lo, hi]`` (N, Ds) (so none is inf or NaN)."""
+    return _magnitudes(policy, lo, hi, unit_roundoff)[0]
+
+
+def tail_input_magnitude(policy: nn.Module, lo: np.ndarray, hi: np.ndarray, unit_roundoff: float) -> np.ndarray | None:
+    """A bound (n_u,) on the tail's input (the outputs of its first ReLU) over all boxes ``[lo, hi]`` (N, Ds), or
+    None (no tail of the proof's shape, or a box without finite values)."""
+    if not isinstance(policy, nn.Sequential):
+        return None
+    found = _tail(list(policy))
+    if found is None:
+        return None
+    ok, per = _magnitudes(policy, lo, hi, unit_roundoff)
+    if not ok.all() or len(per) < len(found[0]) + 1:
+        return None
+    return np.asarray(per[-(len(found[0]) + 1)].max(axis=0))  # the Linear just before the tail's first ReLU

@@ -51,7 +51,13 @@ from sarpdsl.certification.certificate import Certificate, ConstraintResult, com
 from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_device, oriented_threshold
 from sarpdsl.certification.falsify import PlainModels, verify_states
 from sarpdsl.certification.fperror import SEMANTICS, ErrorModel, decision_margin, device_roundoff
-from sarpdsl.certification.guard_proof import GUARD_TAIL_METHOD, finite_boxes, guard_tail_proof
+from sarpdsl.certification.guard_proof import (
+    GUARD_TAIL_BOX_METHOD,
+    GUARD_TAIL_METHOD,
+    finite_boxes,
+    guard_tail_proof,
+    tail_input_magnitude,
+)
 from sarpdsl.certification.milp import count_unstable, milp_max_rows
 from sarpdsl.errors import CertificationError
 from sarpdsl.ir import CertifyDomain, Constraint, SpecIR
@@ -450,7 +456,9 @@ def _check_tail_proof(chk: EntryCheck, entry: ConstraintResult, models: PlainMod
             chk.fail(f"the guard-tail proof of box {b} is not one root leaf of the domain's box")
             return
     unit = device_roundoff(semantics)
-    tp = guard_tail_proof(models.layout, models.policy, [con], unit).get(con.name)
+    box_dependent = any(leaf[1] == GUARD_TAIL_BOX_METHOD for p in by_box.values() for leaf in p["leaves"])
+    mag = tail_input_magnitude(models.policy, lo_all, hi_all, unit) if box_dependent else None
+    tp = guard_tail_proof(models.layout, models.policy, [con], unit, mag).get(con.name)
     thr = oriented_threshold(con)
     if tp is None:
         chk.fail("the certificate cites a guard-tail proof, but the policy's tail does not prove this constraint")
@@ -467,7 +475,7 @@ def _check_tail_proof(chk: EntryCheck, entry: ConstraintResult, models: PlainMod
     if not worst <= tp.bound:
         chk.fail(f"a sampled residual {worst!r} exceeds the guard tail's bound {tp.bound!r}")
         return
-    chk.methods = {"guard-tail (re-computation)": lo_all.shape[0]}
+    chk.methods = {f"{tp.method} (re-computation)": lo_all.shape[0]}
     chk.checked.append(f"{lo_all.shape[0]} box(es): the guard-tail proof re-derived (bound {tp.bound:.3g}), "
                        f"{pts.shape[0] * pts.shape[1]} sampled states below it")
 
@@ -494,7 +502,7 @@ def _check_proofs(
     if missing:
         chk.fail(f"no proof recorded for box(es) {missing[:5]}{'...' if len(missing) > 5 else ''}")
         return
-    if all(leaf[1] == GUARD_TAIL_METHOD for p in by_box.values() for leaf in p["leaves"]):
+    if all(leaf[1] in (GUARD_TAIL_METHOD, GUARD_TAIL_BOX_METHOD) for p in by_box.values() for leaf in p["leaves"]):
         _check_tail_proof(chk, entry, models, cons[[c.name for c in cons].index(entry.name)], by_box, lo_all, hi_all,
                           semantics)
         return

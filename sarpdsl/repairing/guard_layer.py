@@ -25,7 +25,11 @@ bounds at every step (else the final clip could break the rate). Other action co
 non-consecutive entries, ...) stay with the repair penalty (`ActionGuard.not_covered`).
 
 ``slack``: every bound is moved inwards by ``slack · (1 + |bound|)`` so that float32 rounding
-(of order 1e-7 of the bounds' scale per layer) cannot push a guarded action out of the spec.
+(of order 1e-7 of the bounds' scale per layer) cannot push a guarded action out of the spec. That
+scale is the bounds' only where the series has a box bound: without one, the chain head is the raw
+plan value and the running sums round at *its* scale, so a huge policy output can break the rate in
+float32 (a toy in tests/test_guard_proof.py does at inputs of 1e4). `certification.guard_proof` proves
+such a layer only on boxes whose values it bounds (``guard-tail-box``).
 
 **Adaptive step limit** (``rate_floor``): every rate-limited series s whose steps share one symmetric
 limit ``|a_{t+1} - a_t| <= R`` gets a state-dependent limit ``r_s = f + clip(h_s, 0, R - f)`` instead,

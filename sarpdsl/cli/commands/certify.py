@@ -154,6 +154,8 @@ def summary_lines(cert: dict[str, Any]) -> list[str]:
         methods = {str(leaf[1]) for p in c.get("proofs") or [] for leaf in p.get("leaves") or []}
         if c["verdict"] == "HOLDS" and methods == {"guard-tail"}:
             line += "; proved from the policy's final guard layer (guard-tail)"
+        elif c["verdict"] == "HOLDS" and methods and methods <= {"guard-tail", "guard-tail-box"}:
+            line += "; proved from the policy's final guard layer on these boxes (guard-tail-box)"
         if c["verdict"] == "UNKNOWN":
             line += f"; open volume {100 * float(vf.get('open', vf.get('unknown', float('nan')))):.3g}%"
             best = c.get("best_found")
