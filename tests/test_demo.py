@@ -92,6 +92,8 @@ def test_report_files_and_documented_keys(demo: dict[str, Any]) -> None:
         # the default variant ends every repaired policy in the exact guard layer; the report says so
         gl = res["guard_layer"]
         assert gl["constraints"] and "by construction" in gl["guarantee"] and gl["not_covered"] == []
+        # a rate-only layer (action_rate) is exact in real arithmetic; in float32 it rounds at the plans' scale
+        assert ("real arithmetic" in gl["guarantee"]) == (case == "action_rate")
         if case.startswith("pressure"):  # range and rate guards hold for every plan, by construction
             assert set(gl["constraints"]) == {"ankle_range.1", "ankle_range.2", "ankle_rate"}
             for split in ("validation", "heldout"):

@@ -366,6 +366,12 @@ def run_case(
             "guarantee": f"{', '.join(guard_cfg['constraints'])} hold for every input by construction of the guard "
                          "layer appended to the repaired policy (not because of the repair); the layer is part of the "
                          "saved and certified model"}
+        bounds = [v for k in ("lower", "upper") for v in (guard_cfg.get(k) or [])]
+        if guard_cfg.get("step_up") and not any(v is not None for v in bounds):  # a rate-only layer (action_rate)
+            result["guard_layer"]["guarantee"] += (
+                "; exactly in real arithmetic: without a box bound the layer's running sums round at the scale of the "
+                "plan's values, so float32 inference keeps the rate only where those values stay moderate (a huge "
+                "input can break it); the certificate covers float32 inference over its boxes")
         if guard_cfg.get("adaptive_rate"):  # the limit a plan steps at is the policy's choice, below the guard
             result["guard_layer"]["guarantee"] += (
                 f"; its step limit is state-dependent: {guard_cfg['adaptive_rate']['floor']:g} unless the policy's "
