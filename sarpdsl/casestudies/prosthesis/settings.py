@@ -286,8 +286,8 @@ VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {
     "guarded": GUARD_LAYER_CASE_SETTINGS, "guarded-single": GUARD_LAYER_SIXTH_SETTINGS,
     "guarded-penalty": GUARDED_CASE_SETTINGS, "paper": PAPER_CASE_SETTINGS}
 VARIANT_TEXT = {
-    "guarded": "guarded specs + exact guard layer (ankle guards and action rate hold by construction); pressure_full "
-               "is a predictor switch of a 5 deg and an 8 deg repair",
+    "guarded": "guarded specs + exact guard layer (ankle guards hold by construction, and the action rate in real "
+               "arithmetic); pressure_full is a predictor switch of a 5 deg and an 8 deg repair",
     "guarded-single": "guarded specs + exact guard layer, one repair per case (no predictor switch: pressure_full's plans "
                       "never step above 5 deg)",
     "guarded-penalty": "guarded specs, guards enforced by the repair penalty only (no guard layer)",

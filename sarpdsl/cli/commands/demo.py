@@ -45,7 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variant", choices=("guarded", "guarded-single", "guarded-penalty", "paper"), default="guarded",
                         help="guarded (default): the pressure cases repair against specs with ankle guards taken from the "
                              "expert's plans, and every repaired policy ends in the exact guard layer (the ankle guards "
-                             "and the action rate hold by construction); pressure_full's policy is a predictor switch "
+                             "hold by construction, the action rate in real arithmetic); pressure_full's policy is a "
+                             "predictor switch "
                              "between a 5 deg and an 8 deg repair; guarded-single: the same with one repair per case "
                              "(no switch); guarded-penalty: the same specs, guards "
                              "enforced by the repair penalty only; paper: the paper's unguarded specs, for comparison")
