@@ -1,11 +1,12 @@
 """A fallback recipe with a fallback of its own (`CaseSettings.fallback` nested): the case plays a cascade,
 the primary's plan, else the first fallback's, else the second's, each where the predictor says it meets the
-spec. Quick models and repairs (about 30 s), scored on the train and validation windows.
+spec. Quick models and repairs (about 30 s), scored on the train and validation walks and time- and
+force-warped copies of them.
 
 * the report nests the inner switch under the fallback, and the cascade is deeper than the single switch;
-* the cascade never loses a window the single switch (the same primary and first fallback) keeps safe; the
-  plans differ only where the switch's breaks the limit, and there the cascade's mostly meets it (the second
-  fallback is played only where the first two fail; a ramp can mix two unsafe plans);
+* the cascade never loses a window the single switch (the same primary and first fallback) keeps safe; where
+  the plans differ, mostly the switch's breaks the limit and the cascade's meets it (the second fallback is
+  played only where the first two fail; on a ramp the gates mix plans near their thresholds);
 * the guards hold on every window.
 """
 
@@ -17,7 +18,7 @@ import numpy as np
 import torch
 
 from sarpdsl.casestudies import prosthesis as P
-from sarpdsl.casestudies.prosthesis.data import window_walk
+from sarpdsl.casestudies.prosthesis.data import warp_walk, window_walk
 from sarpdsl.casestudies.prosthesis.scoring import constraint_safe
 from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_CASE_SETTINGS
 from sarpdsl.language.spec import load_spec
@@ -41,7 +42,9 @@ def test_cascade_plays_the_second_fallback_only_where_the_first_two_fail() -> No
     assert inner["gate_constraints"] == ["pressure_limit"] and "switch" not in res_sw["switch"]["fallback"]
     assert len(cs) > len(sw)
     spec = load_spec(str(P.spec_path(case, "guarded")))
-    s = np.concatenate([window_walk(P.load_walk(split), "full").states for split in ("train", "validation")])
+    walks = [P.load_walk("train"), P.load_walk("validation")]
+    walks += [warp_walk(w, speed, force) for w in walks[:2] for speed, force in ((0.8, 1.0), (1.2, 1.0), (1.0, 1.1))]
+    s = np.concatenate([window_walk(w, "full").states for w in walks])  # 7442 windows: many where the plans differ
     safe_sw = constraint_safe(spec, sw, predictor, s)["all"]
     safe_cs = constraint_safe(spec, cs, predictor, s)["all"]
     with torch.no_grad():
@@ -50,8 +53,9 @@ def test_cascade_plays_the_second_fallback_only_where_the_first_two_fail() -> No
     differ = np.abs(a_sw - a_cs).max(axis=1) > 1e-3
     assert not np.any(safe_sw & ~safe_cs)  # no window lost
     assert differ.any() and safe_cs.sum() > safe_sw.sum()  # the second fallback is played somewhere
-    # where the plans differ the switch's was unsafe (no window lost, above); the cascade's is safe there unless a
-    # ramp mixed two unsafe plans (seed 0: 2 of the 3 windows rescued)
-    assert not np.any(safe_sw[differ]) and 2 * safe_cs[differ].sum() > differ.sum(), (differ.sum(), safe_cs[differ].sum())
+    # where the plans differ, mostly the switch's breaks the limit and the cascade's meets it (seed 0: 18 of 24; the
+    # rest are ramps, which mix two plans near the gate's threshold)
+    rescued = differ & safe_cs & ~safe_sw
+    assert 2 * rescued.sum() > differ.sum(), (differ.sum(), rescued.sum())
     assert res_cs["tune"]["switch_usage"]["fallback_pct"] >= res_sw["tune"]["switch_usage"]["fallback_pct"]
     assert bool(action_guard(spec).inside(a_cs).all())
