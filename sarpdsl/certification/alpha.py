@@ -116,6 +116,15 @@ class _Layer:
         return out
 
 
+def _backward_work(net: CompiledNet) -> tuple[int, int]:
+    """Backward-pass work of one bound (rows x widths crossed): (through the output rows, through the hidden
+    layers' ReLUs in both directions)."""
+    widths = [lay.out_dim for lay in net.layers]
+    final = net.out_dim * sum(widths[:-1])
+    inter = sum(2 * int(np.sum(net.layers[k].act == ACT_RELU)) * sum(widths[:k]) for k in range(1, len(widths) - 1))
+    return final, inter
+
+
 class NativeAlphaCrown(Backend):
     """α-CROWN with per-row, per-direction slopes for identity/ReLU nets; other nets use ``fallback``.
 
@@ -251,18 +260,14 @@ class NativeAlphaCrown(Backend):
         From the backward-pass work (rows x widths crossed): the hidden layers' ReLUs (both
         directions) against the output rows; an overestimate where they are mostly stable.
         """
-        widths = [lay.out_dim for lay in net.layers]
-        final = net.out_dim * sum(widths[:-1])
-        inter = sum(2 * int(np.sum(net.layers[k].act == ACT_RELU)) * sum(widths[:k]) for k in range(1, len(widths) - 1))
+        final, inter = _backward_work(net)
         return float(1.0 + inter / max(final, 1))
 
     def cost_over_crown(self, net: CompiledNet) -> float:
         """Predicted per-box cost of this engine over one CROWN pass (>= 1), from the backward-pass work
         (rows x widths crossed): its own CROWN pass, then ``iterations`` forward and backward passes
         through the output rows (and, with ``intermediate``, the hidden layers' ReLUs)."""
-        widths = [lay.out_dim for lay in net.layers]
-        final = net.out_dim * sum(widths[:-1])
-        inter = sum(2 * int(np.sum(net.layers[k].act == ACT_RELU)) * sum(widths[:k]) for k in range(1, len(widths) - 1))
+        final, inter = _backward_work(net)
         crown = max(final + inter, 1)
         steps = 2 * self.iterations * (final + (inter if self.intermediate else 0))
         return float(1.0 + steps / crown)
