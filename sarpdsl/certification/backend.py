@@ -39,7 +39,7 @@ import torch
 from torch import nn
 
 from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, ACT_SIGMOID, ACT_TANH, CompiledNet, Layer
-from sarpdsl.certification.fperror_interval import ETA32, ETA64, U64, gamma
+from sarpdsl.certification.fperror_interval import U64, gamma, underflow_eta
 from sarpdsl.errors import BackendError, CertificationError
 
 __all__ = [
@@ -619,7 +619,7 @@ class _DeviceRounding:
 
     def __init__(self, net: CompiledNet, u: float) -> None:
         self.u = u
-        self.eta = ETA32 if u > 2.0**-40 else ETA64
+        self.eta = underflow_eta(u)
         self.layers = net.layers
         self.rho: list[torch.Tensor] = []
         self.rho_dev: list[torch.Tensor] = []

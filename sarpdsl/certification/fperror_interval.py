@@ -30,6 +30,12 @@ _F32_MAX = 3.0e38  # below float32's 3.4e38: magnitudes above it may overflow
 _ACT_SOFTMAX2 = 100
 
 
+def underflow_eta(u: float) -> float:
+    """The absolute underflow error per operation for arithmetic of unit roundoff ``u``: float32's for anything
+    coarser than 2^-40 (the larger, so the safe choice in between), float64's below."""
+    return ETA32 if u > 2.0**-40 else ETA64
+
+
 def gamma(n: int, u: float) -> float:
     """gamma_n = n u / (1 - n u): the relative error bound of an n-term sum of products."""
     nu = n * u

@@ -51,7 +51,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from sarpdsl.certification.fperror_interval import ETA32, ETA64, U32, gamma
+from sarpdsl.certification.fperror_interval import gamma, underflow_eta
 from sarpdsl.ir import Constraint, Layout
 from sarpdsl.repairing.guard_layer import constraint_rows
 
@@ -226,7 +226,7 @@ def guard_tail_proof(layout: Layout, policy: nn.Module, constraints: list[Constr
     if found is None:
         return {}
     lins, box = found
-    eta = ETA32 if unit_roundoff >= U32 else ETA64
+    eta = underflow_eta(unit_roundoff)
     if input_magnitude is not None:
         free = guard_tail_proof(layout, policy, constraints, unit_roundoff)  # what needs no box
         if not (input_magnitude.shape == (lins[0][0].shape[1],) and np.all(np.isfinite(input_magnitude))):
@@ -269,7 +269,7 @@ def guard_tail_proof(layout: Layout, policy: nn.Module, constraints: list[Constr
 def _magnitudes(policy: nn.Module, lo: np.ndarray, hi: np.ndarray, unit_roundoff: float) -> tuple[np.ndarray, list[np.ndarray]]:
     """Magnitude bounds of the policy's float values on the boxes ``[lo, hi]`` (N, Ds): (N,) bool (all below
     `FINITE_LIMIT`, so none is inf or NaN) and, per Linear, (N, out) bounds on its outputs."""
-    eta = ETA32 if unit_roundoff >= U32 else ETA64
+    eta = underflow_eta(unit_roundoff)
     mag = np.maximum(np.abs(lo), np.abs(hi)) * (1 + unit_roundoff)  # the input's rounding to the model dtype
     ok = np.all(np.isfinite(mag), axis=1) & np.all(mag < FINITE_LIMIT, axis=1)
     per: list[np.ndarray] = []
