@@ -14,7 +14,6 @@ import math
 import os
 import sys
 import time
-from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -362,6 +361,8 @@ def certify_summary(cert: Any, samples_idx: np.ndarray) -> dict[str, Any]:
     the overall verdict, box counts (HOLDS / VIOLATED / UNKNOWN) per constraint, bounds, the worst
     counterexample, the methods that closed the proof leaves, and which rows of the certified states
     each box was centred on."""
+    from sarpdsl.certification.certificate import leaf_methods
+
     entries = []
     for e in cert.constraints:
         entries.append({
@@ -376,7 +377,7 @@ def certify_summary(cert: Any, samples_idx: np.ndarray) -> dict[str, Any]:
             "counterexample": None if e.counterexample is None else dict(e.counterexample),
             "time_s": e.time_s,
             # proof leaves of the HOLDS boxes per method (e.g. "guard-tail", "root:crown+device")
-            "proved_by": dict(Counter(str(leaf[1]) for p in e.proofs for leaf in p["leaves"])),
+            "proved_by": leaf_methods(e.proofs),
         })
     return {
         "verdict": cert.verdict,

@@ -26,6 +26,8 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections import Counter
+from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,13 +36,38 @@ import numpy as np
 from sarpdsl.errors import CertificationError
 from sarpdsl.networks.models import atomic_write_bytes
 
-__all__ = ["Certificate", "ConstraintResult", "FORMAT_TAG", "VERDICTS", "combine_verdicts"]
+__all__ = ["Certificate", "ConstraintResult", "FORMAT_TAG", "VERDICTS", "combine_verdicts", "GUARD_TAIL_METHOD",
+           "GUARD_TAIL_BOX_METHOD", "leaf_methods", "methods_text", "tail_proof_note"]
 
 FORMAT_TAG = "sarpdsl-certificate"
 VERSION = 2
 READABLE_VERSIONS = (1, 2)
 VERDICTS = ("HOLDS", "VIOLATED", "UNKNOWN")
 VOLUME_KEYS = ("holds", "refuted_at_point", "open")
+# proof-leaf methods of the guard-tail proofs (`guard_proof`): for every finite input / on the certified boxes
+GUARD_TAIL_METHOD = "guard-tail"
+GUARD_TAIL_BOX_METHOD = "guard-tail-box"
+
+
+def leaf_methods(proofs: Iterable[Mapping[str, Any]]) -> dict[str, int]:
+    """Method -> number of proof leaves, over an entry's ``proofs`` (`ConstraintResult.proofs` or its JSON)."""
+    return dict(Counter(str(leaf[1]) for p in proofs for leaf in p.get("leaves") or []))
+
+
+def methods_text(counts: Mapping[str, int], empty: str = "—") -> str:
+    """``leaf_methods`` counts as ``"method (n), ..."`` in method order, or ``empty``."""
+    return ", ".join(f"{m} ({n})" for m, n in sorted(counts.items())) or empty
+
+
+def tail_proof_note(verdict: str, methods: Collection[str]) -> str:
+    """The summary-line note of a HOLDS entry proved from the policy's guard tail only, else ""."""
+    if verdict != "HOLDS" or not methods:
+        return ""
+    if set(methods) == {GUARD_TAIL_METHOD}:
+        return "; proved from the policy's final guard layer (guard-tail)"
+    if set(methods) <= {GUARD_TAIL_METHOD, GUARD_TAIL_BOX_METHOD}:
+        return "; proved from the policy's final guard layer on these boxes (guard-tail-box)"
+    return ""
 
 
 def combine_verdicts(verdicts: list[str]) -> str:
@@ -260,11 +287,7 @@ class Certificate:
                 f"{c.threshold:.6g}{unit} (margin {c.margin:g}); boxes {c.boxes.get('holds', 0)}/{c.boxes.get('total', 0)} "
                 f"proved; volume proved {frac.get('holds', 0.0):.3%}"
             )
-            methods = {str(leaf[1]) for p in c.proofs for leaf in p["leaves"]}
-            if c.verdict == "HOLDS" and methods == {"guard-tail"}:
-                line += "; proved from the policy's final guard layer (guard-tail)"
-            elif c.verdict == "HOLDS" and methods and methods <= {"guard-tail", "guard-tail-box"}:
-                line += "; proved from the policy's final guard layer on these boxes (guard-tail-box)"
+            line += tail_proof_note(c.verdict, leaf_methods(c.proofs))
             if c.verdict == "UNKNOWN":
                 line += f", open {frac.get('open', 0.0):.3%} (budget spent)"
                 if c.best_found is not None:

@@ -51,6 +51,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from sarpdsl.certification.certificate import GUARD_TAIL_BOX_METHOD, GUARD_TAIL_METHOD
 from sarpdsl.certification.fperror_interval import gamma, underflow_eta
 from sarpdsl.ir import Constraint, Layout
 from sarpdsl.repairing.guard_layer import constraint_rows
@@ -58,8 +59,7 @@ from sarpdsl.repairing.guard_layer import constraint_rows
 __all__ = ["TailProof", "guard_tail_proof", "finite_boxes", "tail_input_magnitude", "GUARD_TAIL_METHOD",
            "GUARD_TAIL_BOX_METHOD"]
 
-GUARD_TAIL_METHOD = "guard-tail"
-GUARD_TAIL_BOX_METHOD = "guard-tail-box"  # the same argument, with the tail input's magnitude read from the boxes
+
 FINITE_LIMIT = 1e30  # magnitude bound below which float32 (max 3.4e38) cannot overflow in the next layer
 
 

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from sarpdsl.certification.certificate import leaf_methods, methods_text
 from sarpdsl.errors import CertificationError
 from sarpdsl.reports.html import esc, figure_img, new_figure, page, table
 
@@ -149,15 +150,6 @@ def _verdict_counts(cons: Sequence[dict[str, Any]]) -> dict[str, int]:
     return counts
 
 
-def _proof_methods(c: dict[str, Any]) -> str:
-    """The methods that closed the proof leaves of the HOLDS boxes, with counts (e.g. ``guard-tail (50)``)."""
-    counts: dict[str, int] = {}
-    for p in c.get("proofs") or []:
-        for leaf in p.get("leaves") or []:
-            counts[str(leaf[1])] = counts.get(str(leaf[1]), 0) + 1
-    return ", ".join(f"{m} ({n})" for m, n in sorted(counts.items())) or "—"
-
-
 def _summary_section(cert: dict[str, Any]) -> str:
     cons = cert["constraints"]
     margin = cert.get("margin")
@@ -184,7 +176,7 @@ def _summary_section(cert: dict[str, Any]) -> str:
                 " / ".join(_pct(vf.get(k, vf.get(old))) for k, old in
                            (("holds", "holds"), ("refuted_at_point", "violated"), ("open", "unknown"))),  # v1: violated/unknown
                 c.get("worst_instance", "—"),
-                _proof_methods(c),
+                methods_text(leaf_methods(c.get("proofs") or [])),
                 _num(c.get("time_s"), 4),
             ]
         )

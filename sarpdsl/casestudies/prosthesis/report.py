@@ -261,6 +261,8 @@ _VERDICT_HELP = (
 
 def cert_sentences(cert: dict[str, Any], where: str = "validation") -> list[str]:
     """Plain-language reading of one case's certification digest (``{original, repaired}``)."""
+    from sarpdsl.certification.certificate import GUARD_TAIL_METHOD
+
     out = []
     for who in ("repaired", "original"):
         c = cert.get(who)
@@ -270,7 +272,7 @@ def cert_sentences(cert: dict[str, Any], where: str = "validation") -> list[str]
             b = e["boxes"]
             n = b.get("total", 0)
             text = f"The {who} policy, constraint {e['constraint']}: "
-            if e["verdict"] == "HOLDS" and set(e.get("proved_by") or {}) == {"guard-tail"}:
+            if e["verdict"] == "HOLDS" and set(e.get("proved_by") or {}) == {GUARD_TAIL_METHOD}:
                 text += (f"proved in all {n} boxes from the policy's final guard layer, which enforces it by "
                          "construction: it holds wherever the model's values are finite, not only near these "
                          "states, in the float arithmetic the model runs in.")
@@ -305,6 +307,8 @@ def cert_sentences(cert: dict[str, Any], where: str = "validation") -> list[str]
 
 
 def _cert_section(cert: dict[str, Any], where: str = "validation") -> str:
+    from sarpdsl.certification.certificate import methods_text
+
     rows = []
     for who in ("original", "repaired"):
         c = cert.get(who)
@@ -312,9 +316,8 @@ def _cert_section(cert: dict[str, Any], where: str = "validation") -> str:
             continue
         for e in c["entries"]:
             b = e["boxes"]
-            by = e.get("proved_by") or {}
             rows.append([who, e["constraint"], e["verdict"], b.get("holds", 0), b.get("violated", 0), b.get("unknown", 0),
-                         b.get("total", 0), ", ".join(f"{m} ({k})" for m, k in sorted(by.items())) or "-",
+                         b.get("total", 0), methods_text(e.get("proved_by") or {}, empty="-"),
                          _fmt(e["upper_bound"]), _fmt(e["threshold"]), _fmt(c.get("seconds"), 1)])
     return table(["policy", "constraint", "verdict", "HOLDS", "VIOLATED", "UNKNOWN", "boxes", "proof leaves by method",
                   "max upper bound (sound; loose on UNKNOWN boxes)", "threshold", "seconds"], rows, left_cols=3) + (

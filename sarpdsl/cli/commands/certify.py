@@ -143,6 +143,8 @@ def _g(v: Any) -> str:
 
 def summary_lines(cert: dict[str, Any]) -> list[str]:
     """One line per (constraint, domain) from the certificate JSON, plus the overall verdict."""
+    from sarpdsl.certification.certificate import leaf_methods, tail_proof_note
+
     lines = []
     for c in cert["constraints"]:
         unit = f" {c['unit']}" if c.get("unit") else ""
@@ -151,11 +153,7 @@ def summary_lines(cert: dict[str, Any]) -> list[str]:
             f"threshold {_g(c['threshold'])}{unit}, margin {_g(c.get('margin', cert.get('margin')))}"
         )
         vf = c.get("volume_fraction") or {}
-        methods = {str(leaf[1]) for p in c.get("proofs") or [] for leaf in p.get("leaves") or []}
-        if c["verdict"] == "HOLDS" and methods == {"guard-tail"}:
-            line += "; proved from the policy's final guard layer (guard-tail)"
-        elif c["verdict"] == "HOLDS" and methods and methods <= {"guard-tail", "guard-tail-box"}:
-            line += "; proved from the policy's final guard layer on these boxes (guard-tail-box)"
+        line += tail_proof_note(c["verdict"], leaf_methods(c.get("proofs") or []))
         if c["verdict"] == "UNKNOWN":
             line += f"; open volume {100 * float(vf.get('open', vf.get('unknown', float('nan')))):.3g}%"
             best = c.get("best_found")
