@@ -27,7 +27,7 @@ from sarpdsl.certification.certificate import Certificate, ConstraintResult, com
 from sarpdsl.certification.compiler import CompiledNet, compile_constraints, compile_device, compile_spec, oriented_threshold
 from sarpdsl.certification.falsify import PlainModels, verify_states
 from sarpdsl.certification.fperror import SEMANTICS, device_roundoff, error_model_info
-from sarpdsl.certification.guard_proof import TailProof, finite_boxes, guard_tail_proof, tail_input_magnitude
+from sarpdsl.certification.guard_proof import TailProof, guard_tail_proof, tail_input_magnitude
 from sarpdsl.certification.procedure import SPLIT_MODES, ChunkTask, ItemResult, Options, run_chunk, solve_chunk
 from sarpdsl.certification.progress import ChunkProgress, accepts_on_result, start_line
 from sarpdsl.certification.queue import InProcessExecutor
@@ -232,8 +232,9 @@ def certify(
         lo, hi = _boxes(dom, samples_arr, ds)
         thr_of = {c.name: oriented_threshold(c) for c in cons}
         proved: dict[str, TailProof] = {}
-        if guard_tail and finite_boxes(models.policy, lo, hi, unit).all():  # the argument needs finite values
-            mag = tail_input_magnitude(models.policy, lo, hi, unit)
+        # None without a tail of the proof's shape, or where a box's values may not be finite (the argument needs them)
+        mag = tail_input_magnitude(models.policy, lo, hi, unit) if guard_tail else None
+        if mag is not None:
             proved = {n: tp for n, tp in guard_tail_proof(spec.layout, models.policy, cons, unit, mag).items()
                       if tp.bound <= -margin and _round_up(tp.bound + thr_of[n], tp.bound, thr_of[n]) <= thr_of[n] - margin}
         tail_proved.append(proved)

@@ -392,7 +392,7 @@ def _check_entry(
     if entry.verdict == "HOLDS":
         if not entry.upper_bound <= thr - margin:
             chk.fail(f"HOLDS but upper_bound {entry.upper_bound!r} > threshold - margin {thr - margin!r}")
-        _check_proofs(chk, entry, net, models, cons, rows, lo_all, hi_all, margin, deadline, semantics)
+        _check_proofs(chk, entry, net, models, con, cons, rows, lo_all, hi_all, margin, deadline, semantics)
 
 
 def _check_counterexample(
@@ -485,6 +485,7 @@ def _check_proofs(
     entry: ConstraintResult,
     net: CompiledNet,
     models: PlainModels,
+    con: Constraint,
     cons: tuple[Constraint, ...],
     rows: np.ndarray,
     lo_all: np.ndarray,
@@ -503,8 +504,7 @@ def _check_proofs(
         chk.fail(f"no proof recorded for box(es) {missing[:5]}{'...' if len(missing) > 5 else ''}")
         return
     if all(leaf[1] in (GUARD_TAIL_METHOD, GUARD_TAIL_BOX_METHOD) for p in by_box.values() for leaf in p["leaves"]):
-        _check_tail_proof(chk, entry, models, cons[[c.name for c in cons].index(entry.name)], by_box, lo_all, hi_all,
-                          semantics)
+        _check_tail_proof(chk, entry, models, con, by_box, lo_all, hi_all, semantics)
         return
     leaves_lo, leaves_hi, origin = [], [], []
     for b in range(lo_all.shape[0]):
