@@ -28,8 +28,8 @@ from torch import nn
 from sarpdsl.errors import ModelFormatError
 from sarpdsl.files import check_input_file, plain_message
 
-__all__ = ["mlp", "architecture", "from_architecture", "save_model", "load_model", "model_hash", "atomic_write_bytes",
-           "model_dtype", "CONVERT_HINT"]
+__all__ = ["mlp", "architecture", "forward_override", "type_name", "from_architecture", "save_model", "load_model",
+           "model_hash", "atomic_write_bytes", "model_dtype", "CONVERT_HINT"]
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
@@ -68,26 +68,63 @@ def mlp(
     return nn.Sequential(*layers)
 
 
+def forward_override(module: nn.Module) -> str | None:
+    """Why ``module`` may not compute what its type and parameters say, or None: a forward hook or
+    pre-hook (on it, or registered globally), or a ``forward`` / ``__call__`` set on the instance.
+    sarpdsl reads a layer's weights and its type; torch runs its forward, so these must agree."""
+    from torch.nn.modules import module as torch_module
+
+    if getattr(module, "_forward_hooks", None):
+        return "it has a forward hook"
+    if getattr(module, "_forward_pre_hooks", None):
+        return "it has a forward pre-hook"
+    if getattr(torch_module, "_global_forward_hooks", None) or getattr(torch_module, "_global_forward_pre_hooks", None):
+        return "a global forward hook is registered (torch.nn.modules.module.register_module_forward_hook)"
+    if "forward" in vars(module) or "__call__" in vars(module):
+        return "its forward is replaced on the instance"
+    return None
+
+
+_LAYER_TYPES: dict[type[nn.Module], str] = {nn.Linear: "linear", nn.ReLU: "relu", nn.Tanh: "tanh", nn.Sigmoid: "sigmoid",
+                                            nn.Softmax: "softmax"}
+
+
+def type_name(cls: type) -> str:
+    return cls.__name__ if cls.__module__.startswith("torch.nn.modules") else f"{cls.__module__}.{cls.__qualname__}"
+
+
 def architecture(model: nn.Module) -> list[dict[str, Any]]:
-    """Describe an ``nn.Sequential`` MLP as a JSON-able layer list. Raises ModelFormatError otherwise."""
-    if not isinstance(model, nn.Sequential):
-        raise ModelFormatError(f"expected an nn.Sequential MLP, got {type(model).__name__}")
+    """Describe an ``nn.Sequential`` MLP as a JSON-able layer list. Raises ModelFormatError otherwise.
+
+    Layers must be exactly ``nn.Linear``, ``nn.ReLU``, ``nn.Tanh``, ``nn.Sigmoid`` or ``nn.Softmax`` (not
+    subclasses: a subclass, e.g. a quantisation-aware or parametrised Linear, may compute something else than
+    its weights say), with no forward hooks."""
+    if type(model) is not nn.Sequential:
+        kind = "a subclass of nn.Sequential" if isinstance(model, nn.Sequential) else "not an nn.Sequential"
+        raise ModelFormatError(f"expected an nn.Sequential MLP, got {type_name(type(model))} ({kind})")
+    why = forward_override(model)
+    if why is not None:
+        raise ModelFormatError(f"the model's forward may differ from its layers: {why}; remove it")
     arch: list[dict[str, Any]] = []
     for i, layer in enumerate(model):
+        layer_kind = _LAYER_TYPES.get(type(layer))
+        if layer_kind is None:
+            base = next((b for b in _LAYER_TYPES if isinstance(layer, b)), None)
+            sub = f" (a subclass of {base.__name__}, whose forward may differ from its weights; use a plain " \
+                  f"nn.{base.__name__})" if base is not None else ""
+            raise ModelFormatError(f"layer {i}: unsupported layer type {type_name(type(layer))}{sub}")
+        why = forward_override(layer)
+        if why is not None:
+            raise ModelFormatError(f"layer {i} ({type(layer).__name__}): its forward may differ from its weights: {why}; "
+                                   "remove it")
         if isinstance(layer, nn.Linear):
             arch.append({"type": "linear", "in": layer.in_features, "out": layer.out_features, "bias": layer.bias is not None})
-        elif isinstance(layer, nn.ReLU):
-            arch.append({"type": "relu"})
-        elif isinstance(layer, nn.Tanh):
-            arch.append({"type": "tanh"})
-        elif isinstance(layer, nn.Sigmoid):
-            arch.append({"type": "sigmoid"})
         elif isinstance(layer, nn.Softmax):
             if layer.dim not in (-1, 1):
                 raise ModelFormatError(f"layer {i}: Softmax must act on the last dim, got dim={layer.dim}")
             arch.append({"type": "softmax"})
         else:
-            raise ModelFormatError(f"layer {i}: unsupported layer type {type(layer).__name__}")
+            arch.append({"type": layer_kind})
     return arch
 
 

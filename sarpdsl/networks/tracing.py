@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sarpdsl.errors import ModelFormatError
+from sarpdsl.networks.models import forward_override, type_name
 
 __all__ = ["as_mlp", "is_plain_mlp", "SUPPORTED_TEXT"]
 
@@ -162,11 +163,13 @@ def _layer_of(node: Any, modules: dict[str, nn.Module]) -> nn.Module | None:
     """The layer a traced node applies, `_Skip` for a no-op, None if unsupported."""
     if node.op == "call_module":
         mod = modules.get(str(node.target))
-        if isinstance(mod, nn.Linear | nn.Softmax) or type(mod) in _ACT_MODULES:
+        if mod is None or forward_override(mod) is not None:  # a hook: torch would not run what the type says
+            return None
+        if type(mod) in (nn.Linear, nn.Softmax, *_ACT_MODULES):  # exact types: a subclass may compute anything
             return mod
-        if isinstance(mod, _NOOP_MODULES):
+        if type(mod) in _NOOP_MODULES:
             return _Skip()
-        if isinstance(mod, nn.Flatten) and mod.start_dim == 1 and mod.end_dim == -1:
+        if type(mod) is nn.Flatten and mod.start_dim == 1 and mod.end_dim == -1:
             return _Skip()
         return None
     if node.op == "call_function":
@@ -188,7 +191,9 @@ def _layer_of(node: Any, modules: dict[str, nn.Module]) -> nn.Module | None:
 
 def _describe(node: Any, modules: dict[str, nn.Module]) -> str:
     if node.op == "call_module":
-        return f"`self.{node.target}` ({type(modules.get(str(node.target))).__name__})"
+        sub = modules.get(str(node.target))
+        why = None if sub is None else forward_override(sub)
+        return f"`self.{node.target}` ({type_name(type(sub))}{'' if why is None else ': ' + why})"
     if node.op == "call_function":
         target = node.target
         if target in _OPERATORS:
