@@ -207,3 +207,53 @@ def test_recheck_proves_root_boxes_when_no_proofs_are_recorded() -> None:
     d["constraints"][0]["threshold"] = 1.4  # the tamperer edits the threshold consistently (toy specs share a hash)
     d["constraints"][0]["upper_bound"] = 1.3
     assert not recheck_certificate(Certificate.from_json(d), false_spec, policy, None).ok
+
+
+_TWO_CONSTRAINTS = ("state x[1]\naction a[1]\nconstraint c_ok: a <= 5.0\nconstraint c_bad: a <= 0.5\n"
+                    "certify box:\n    over x in [0, 1]\n    ensure c_ok, c_bad\n"
+                    "certify small:\n    over x in [0, 0.1]\n    ensure c_ok\n")
+
+
+def _relu_policy() -> torch.nn.Sequential:
+    pol = torch.nn.Sequential(torch.nn.Linear(1, 1), torch.nn.ReLU())
+    with torch.no_grad():
+        pol[0].weight.fill_(1.0)
+        pol[0].bias.zero_()
+    return pol
+
+
+def test_recheck_fails_when_an_entry_is_deleted_or_repeated() -> None:
+    """Coverage: an entry deleted (overall verdict edited to match) or duplicated makes recheck fail; a certificate
+    of a subset of the domains re-checks, and names the domains it does not cover."""
+    from sarpdsl.language.spec import as_spec
+
+    spec, pol = as_spec(_TWO_CONSTRAINTS), _relu_policy()
+    cert = certify(spec, pol, None, time_budget=3, seed=0)
+    assert [(e.name, e.domain, e.verdict) for e in cert.constraints] == [
+        ("c_ok", "box", "HOLDS"), ("c_bad", "box", "VIOLATED"), ("c_ok", "small", "HOLDS")]
+    d = json.loads(cert.dumps())
+    assert recheck_certificate(Certificate.from_json(copy.deepcopy(d)), spec, pol, None).ok
+    dropped = copy.deepcopy(d)
+    dropped["constraints"] = [e for e in dropped["constraints"] if e["name"] != "c_bad"]
+    dropped["verdict"] = "HOLDS"
+    rep = recheck_certificate(Certificate.from_json(dropped), spec, pol, None)
+    assert not rep.ok and any("no entries for `c_bad`" in p for p in rep.problems), rep.lines()
+    twice = copy.deepcopy(d)
+    twice["constraints"].append(copy.deepcopy(twice["constraints"][0]))
+    rep = recheck_certificate(Certificate.from_json(twice), spec, pol, None)
+    assert not rep.ok and any("2 entries for `c_ok`" in p for p in rep.problems), rep.lines()
+    # a domain dropped whole (entries and its configuration record): re-checks, and says what is not covered
+    whole = copy.deepcopy(d)
+    whole["constraints"] = [e for e in whole["constraints"] if e["domain"] != "box"]
+    whole["verdict"] = "HOLDS"
+    whole["provenance"]["config"]["domains"] = [x for x in whole["provenance"]["config"]["domains"] if x["name"] != "box"]
+    rep = recheck_certificate(Certificate.from_json(whole), spec, pol, None)
+    assert rep.ok and rep.uncovered_domains == ["box"], rep.lines()
+    assert any(line.startswith("note") and "`box`" not in line and "box" in line for line in rep.lines())
+    # the entries dropped but the configuration still listing the domain: fails
+    listed = copy.deepcopy(whole)
+    listed["provenance"]["config"]["domains"] = d["provenance"]["config"]["domains"]
+    assert not recheck_certificate(Certificate.from_json(listed), spec, pol, None).ok
+    sub = certify(spec, pol, None, time_budget=3, seed=0, domains=["small"])
+    rep = recheck_certificate(Certificate.from_json(json.loads(sub.dumps())), spec, pol, None)
+    assert rep.ok and rep.uncovered_domains == ["box"]

@@ -27,6 +27,10 @@ For every (constraint, domain) entry of the certificate:
   `guard_proof`: action constraints that the final clip layers enforce for every finite input) are
   re-derived by the same code (a re-computation, not an independent proof) and checked at 32 random
   states per box;
+* **coverage**: every domain the certificate covers (has entries for, or lists in its configuration)
+  has exactly one entry per constraint it ensures, so a certificate with an entry removed does not
+  re-check; the spec's domains it has no entry for at all are named in the report (a certificate of a
+  subset of the domains claims nothing there);
 * **UNKNOWN**: ``best_found`` is re-evaluated and must not exceed the reported bound (nor the
   threshold, which would make it a violation).
 
@@ -62,6 +66,7 @@ from sarpdsl.certification.milp import count_unstable, milp_max_rows
 from sarpdsl.errors import CertificationError
 from sarpdsl.ir import CertifyDomain, Constraint, SpecIR
 from sarpdsl.networks.models import model_hash
+from sarpdsl.networks.tracing import as_mlp
 
 __all__ = ["EntryCheck", "RecheckReport", "recheck_certificate", "leaf_box", "parse_path"]
 
@@ -96,13 +101,17 @@ class EntryCheck:
 class RecheckReport:
     ok: bool
     entries: list[EntryCheck]
-    problems: list[str]  # certificate-level problems (hashes, overall verdict, dtype)
+    problems: list[str]  # certificate-level problems (hashes, overall verdict, dtype, missing entries)
     semantics: str
     time_s: float
+    uncovered_domains: list[str] = field(default_factory=list)  # the spec's domains the certificate has no entry for
 
     def lines(self) -> list[str]:
         out = [f"FAIL  {p}" for p in self.problems]
         out += [e.line() for e in self.entries]
+        if self.uncovered_domains:
+            out.append(f"note  the certificate does not cover the spec's domain(s) {', '.join(self.uncovered_domains)} "
+                       "(certified with a subset of domains): nothing is claimed there")
         out.append(f"recheck: {'OK' if self.ok else 'FAILED'} ({self.semantics} semantics, "
                    f"{sum(e.ok for e in self.entries)}/{len(self.entries)} entries re-checked, {self.time_s:.1f} s)")
         return out
@@ -292,6 +301,8 @@ def recheck_certificate(
     time_budget: wall seconds for re-proving HOLDS leaves (shared by the entries).
     """
     t0 = time.perf_counter()
+    policy = as_mlp(policy, "policy")  # exact layer types, no hooks: what torch runs is what is re-checked
+    predictor = None if predictor is None else as_mlp(predictor, "predictor")
     problems: list[str] = []
     semantics = cert.dtype
     if samples is not None:  # (N, Ds) or (N, *state sizes), as certify accepts them
@@ -310,8 +321,9 @@ def recheck_certificate(
     declared = cert.declared_verdict if cert.declared_verdict is not None else cert.verdict
     if combine_verdicts([c.verdict for c in cert.constraints]) != declared or not cert.constraints:
         problems.append(f"the overall verdict {declared} does not combine the entries' verdicts")
-    models = PlainModels.of(spec.layout, policy, predictor, semantics)
     domains = {d.name: d for d in spec.domains}
+    problems += _coverage_problems(cert, domains)
+    models = PlainModels.of(spec.layout, policy, predictor, semantics)
     nets: dict[str, CompiledNet] = {}
     entries: list[EntryCheck] = []
     deadline = t0 + max(0.0, float(time_budget))
@@ -338,7 +350,31 @@ def recheck_certificate(
         if progress:
             print(f"  recheck: {chk.line()}", file=sys.stderr, flush=True)
     ok = not problems and all(e.ok for e in entries)
-    return RecheckReport(ok, entries, problems, semantics, time.perf_counter() - t0)
+    covered = {e.domain for e in cert.constraints}
+    return RecheckReport(ok, entries, problems, semantics, time.perf_counter() - t0,
+                         [name for name in domains if name not in covered])
+
+
+def _coverage_problems(cert: Certificate, domains: dict[str, CertifyDomain]) -> list[str]:
+    """Every domain the certificate covers (has an entry for, or lists in its configuration) must have exactly
+    one entry per constraint it ensures: a certificate with an entry removed does not re-check."""
+    out: list[str] = []
+    listed = [d.get("name") for d in ((cert.provenance or {}).get("config") or {}).get("domains") or []
+              if isinstance(d, dict)]
+    count = Counter((e.domain, e.name) for e in cert.constraints)
+    for name in dict.fromkeys([*listed, *(e.domain for e in cert.constraints)]):
+        dom = domains.get(str(name))
+        if dom is None:
+            continue  # reported per entry (or: a listed domain the spec does not declare)
+        for c in dom.constraints:
+            n = count.get((dom.name, c.name), 0)
+            if n != 1:
+                out.append(f"domain `{dom.name}`: {'no' if n == 0 else n} entries for `{c.name}` (the certificate "
+                           "must have exactly one per constraint the domain ensures)")
+    for name in listed:
+        if name not in domains:
+            out.append(f"the certificate's configuration lists the domain `{name}`, which the spec does not declare")
+    return out
 
 
 def _check_entry(
