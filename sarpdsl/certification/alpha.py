@@ -351,8 +351,11 @@ class NativeAlphaCrown(Backend):
         """
         nb, m = rows.shape
         w, b, _ = ws[k]
-        prev = layers[k - 1]
-        lam0 = w[rows.unsqueeze(2), prev.cols.unsqueeze(1)] * (prev.valid.unsqueeze(1) * sign.unsqueeze(-1))
+        if k == 0:  # one affine map (the compiler folded every ReLU away): its range is exact, nothing to optimise
+            lam0 = w[rows] * sign.unsqueeze(-1)
+        else:
+            prev = layers[k - 1]
+            lam0 = w[rows.unsqueeze(2), prev.cols.unsqueeze(1)] * (prev.valid.unsqueeze(1) * sign.unsqueeze(-1))
         const0 = b[rows] * sign
         opt = [j for j in range(k) if layers[j].qu > 0]
         alphas = [lay.alpha0.unsqueeze(1).expand(nb, m, -1) for lay in layers]

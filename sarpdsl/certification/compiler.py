@@ -566,6 +566,8 @@ def _prune(in_dim: int, layers: list[Layer]) -> list[Layer]:
         lay = layers[i]
         w = lay.weight[live]
         used = np.any(w != 0.0, axis=0) if i > 0 else np.ones(lay.in_dim, dtype=bool)
+        if not used.any():  # nothing read (an all-zero weight): keep one neuron, the engines need width >= 1
+            used[0] = True
         out.append(lay.select(live, used))
         live = used  # the previous layer keeps exactly the neurons this one reads
     out.reverse()
