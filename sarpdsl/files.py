@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import re
 import stat
+import tempfile
 import zipfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -88,6 +89,23 @@ def _nearest_existing(p: Path) -> Path:
     return q
 
 
+def _probe_writable(directory: Path) -> str | None:
+    """None if a file can be created in ``directory`` (tried, then removed); else the OS's reason.
+
+    ``os.access`` is not enough: root passes it for /proc and for read-only mounts' permission bits.
+    """
+    try:
+        fd, name = tempfile.mkstemp(prefix=".sarp-probe-", suffix=".tmp", dir=directory)
+    except OSError as exc:
+        return exc.strerror or type(exc).__name__
+    os.close(fd)
+    try:
+        os.unlink(name)
+    except OSError:
+        pass
+    return None
+
+
 def _check_creatable(p: Path, what: str) -> None:
     """A path that does not exist yet: its nearest existing ancestor must be a writable directory."""
     anc = _nearest_existing(p)
@@ -95,19 +113,23 @@ def _check_creatable(p: Path, what: str) -> None:
         raise OutputError(f"{what} {p}: cannot be created, {anc} is a file, not a directory")
     if not os.access(anc, os.W_OK | os.X_OK):
         raise OutputError(f"{what} {p}: cannot be created, directory {anc} is not writable")
+    reason = _probe_writable(anc)
+    if reason is not None:
+        raise OutputError(f"{what} {p}: cannot be created in {anc} ({reason})")
 
 
 def check_output_dir(path: str | os.PathLike[str], files: Iterable[str] = (), what: str = "--out") -> Path:
     """``path`` is (or can become) a writable directory, and each of ``files`` inside it can be replaced.
 
-    Raises `OutputError` in one line; creates nothing.
+    Raises `OutputError` in one line; leaves nothing behind (a probe file is created and removed).
     """
     p = Path(path)
     if p.exists():
         if not p.is_dir():
             raise OutputError(f"{what} {p}: is a file, expected a directory (its outputs are written into it)")
-        if not os.access(p, os.W_OK | os.X_OK):
-            raise OutputError(f"{what} {p}: the directory is not writable")
+        reason = _probe_writable(p) if os.access(p, os.W_OK | os.X_OK) else "permission denied"
+        if reason is not None:
+            raise OutputError(f"{what} {p}: the directory is not writable ({reason})")
         for name in files:
             target = p / name
             if target.is_dir():
@@ -128,8 +150,10 @@ def check_output_file(path: str | os.PathLike[str], what: str = "--out", hint: s
     if p.exists():
         if not p.is_file():
             raise OutputError(f"{what} {p}: not a regular file")
-        if not os.access(p.parent, os.W_OK | os.X_OK):
-            raise OutputError(f"{what} {p}: directory {p.parent} is not writable")
+        parent = p.absolute().parent
+        reason = _probe_writable(parent) if os.access(parent, os.W_OK | os.X_OK) else "permission denied"
+        if reason is not None:
+            raise OutputError(f"{what} {p}: directory {parent} is not writable ({reason})")
     else:
-        _check_creatable(p.parent, what)
+        _check_creatable(p, what)
     return p

@@ -57,6 +57,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # safety net: a file the checks before the work could not foresee
+        print(f"error: {_os_error_text(exc)}", file=sys.stderr)
+        return 2
+
+
+def _os_error_text(exc: OSError) -> str:
+    """One line naming the path(s) of an OSError: ``PATH: reason``."""
+    from sarpdsl.files import plain_message
+
+    reason = exc.strerror or plain_message(exc)
+    paths = [str(f) for f in (exc.filename, exc.filename2) if f is not None]
+    return f"{' -> '.join(paths)}: {reason}" if paths else f"{type(exc).__name__}: {reason}"
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -116,8 +116,8 @@ def _run_navigation(args: argparse.Namespace) -> int:
     if args.eval_data is not None or args.cases is not None or args.certify_samples is not None or args.certify_time is not None:
         raise DataError("--eval-data, --cases, --certify-samples and --certify-time apply to the prosthesis study only")
     out = Path(args.out) if args.out else Path("runs") / f"navigation-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
-    if out.exists() and not out.is_dir():  # before the heavy imports: a typo fails fast
-        raise DataError(f"{out}: the output path exists and is not a directory")
+    from sarpdsl.files import check_output_dir
+    check_output_dir(out, ("report.html", "report.json"))  # before the heavy imports: a typo fails fast
     from sarpdsl.casestudies.navigation.pipeline import run_demo
 
     eval_seed = 1000 if args.eval_seed is None else args.eval_seed

@@ -88,11 +88,13 @@ def report_html(result: Any, inputs: dict[str, Any], prov: dict[str, Any]) -> st
 def run(args: argparse.Namespace) -> int:
     from sarpdsl.certification.ceiling import feasibility
     from sarpdsl.errors import DataError
+    from sarpdsl.files import check_output_dir
     from sarpdsl.language.spec import load_spec
     from sarpdsl.networks.models import atomic_write_bytes
     from sarpdsl.repairing.sarp import load_data
     from sarpdsl.reports.provenance import provenance
 
+    out = check_output_dir(args.out, ("report.html", "feasibility.json", CHECKPOINT_NAME))  # before any work
     spec = load_spec(args.spec)
     predictor = _load(args.predictor) if args.predictor else None
     from sarpdsl.cli.commands.repair import name_value_pairs
@@ -109,7 +111,6 @@ def run(args: argparse.Namespace) -> int:
             expert = np.load(p, allow_pickle=False)
         except Exception as exc:
             raise DataError(f"{p}: cannot read expert actions ({exc})") from exc
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / CHECKPOINT_NAME
     if not args.resume and ckpt.exists():
