@@ -18,6 +18,7 @@ __all__ = [
     "InfeasibleRepairError",
     "CertificationError",
     "BackendError",
+    "check_seed",
 ]
 
 
@@ -70,7 +71,7 @@ class DataError(SarpError):
 class OutputError(SarpError):
     """An output path cannot be written as asked (a file where a directory is needed, or the reverse).
 
-    Checked before any work starts.
+    The commands check their outputs before any work starts; a write that fails anyway raises it too.
     """
 
 
@@ -92,3 +93,12 @@ class CertificationError(SarpError):
 
 class BackendError(CertificationError):
     """A bound-propagation or solver backend failed or is not installed."""
+
+
+def check_seed(seed: object, error: type[SarpError] = SarpError, what: str = "seed") -> int:
+    """``seed`` as an int if it is an integer in [0, 2**63) (what torch and numpy both take); else ``error``."""
+    import numbers
+
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= int(seed) < 2**63:
+        raise error(f"{what} must be an integer in [0, 2**63), got {seed!r}")
+    return int(seed)

@@ -6,7 +6,13 @@ output paths are checked before the work starts. All fast: no training, no demo 
 
 from __future__ import annotations
 
+import json
 import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +31,7 @@ certify box:
     over x in [-0.5, 0.5]
     ensure a_max
 """
+ROOT = Path(__file__).resolve().parent.parent
 # a directory that exists and that os.access calls writable for root, but where nothing can be created
 UNCREATABLE = Path("/proc")
 
@@ -113,3 +120,154 @@ def test_an_os_error_during_a_command_is_one_line_naming_the_path(capsys: pytest
         raise IsADirectoryError(21, "Is a directory", "/some/where/out.json")
     monkeypatch.setattr(check, "run", fail)
     _one_line_error(main(["check", "x.sarp"]), capsys.readouterr(), "/some/where/out.json: Is a directory")
+
+
+# ----------------------------------------------------------------------------- 2. SIGTERM as Ctrl-C
+
+
+class _Unhandled(Exception):
+    pass
+
+
+def _unhandled(signum: int, frame: object) -> None:
+    raise _Unhandled("SIGTERM reached the test: the command did not handle it")
+
+
+@pytest.fixture()
+def sigterm_fallback() -> Iterator[None]:
+    """Without the fix a SIGTERM would kill pytest itself: this handler fails the test instead."""
+    old = signal.signal(signal.SIGTERM, _unhandled)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _sigterm_self() -> None:
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(1)  # the handler raises here, before this sleep ends
+
+
+def test_sigterm_during_certify_is_an_interruption_exit_143(files: dict[str, Path], capsys: pytest.CaptureFixture[str],
+                                                            monkeypatch: pytest.MonkeyPatch, sigterm_fallback: None) -> None:
+    build_parser()
+    import sarpdsl.certification
+
+    def certify(*args: object, **kwargs: object) -> None:
+        _sigterm_self()
+        raise AssertionError("SIGTERM did not interrupt")
+    monkeypatch.setattr(sarpdsl.certification, "certify", certify)
+    status = main(["certify", str(files["spec"]), "--policy", str(files["policy"]), "--out", str(files["dir"] / "c")])
+    err = capsys.readouterr().err
+    assert status == 143 and err.splitlines() == ["interrupted (SIGTERM)"], (status, err)
+    assert signal.getsignal(signal.SIGTERM) is _unhandled  # restored after the command
+
+
+def test_sigterm_during_repair_writes_the_best_result_and_resumes(
+        files: dict[str, Path], capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+        sigterm_fallback: None) -> None:
+    import sarpdsl.repairing.outer as outer
+
+    torch.manual_seed(0)
+    policy = nn.Sequential(nn.Linear(4, 16), nn.ReLU(), nn.Linear(16, 2))
+    with torch.no_grad():
+        policy[-1].bias.add_(1.0)  # every state starts out violating a <= 0
+    sarpdsl.save_model(policy, files["policy"])
+    saves: list[int] = []
+    real_save = outer.save_checkpoint
+
+    def save_then_term(path: Path, state: dict[str, object]) -> None:
+        real_save(path, state)
+        saves.append(int(state["iteration"]))  # type: ignore[call-overload]
+        if len(saves) == 2:  # after the first outer iteration's checkpoint
+            os.kill(os.getpid(), signal.SIGTERM)
+    monkeypatch.setattr(outer, "save_checkpoint", save_then_term)
+    out = files["dir"] / "r"
+    argv = ["repair", str(files["spec"]), "--policy", str(files["policy"]), "--data", str(files["states"]),
+            "--out", str(out), "--no-progress", "--epochs", "1", "--outer-iterations", "6"]
+    status = main(argv)
+    err = capsys.readouterr().err
+    assert status == 143, err
+    assert "continue with --resume" in err and "Traceback" not in err
+    report = json.loads((out / "repair.json").read_text())
+    assert report["result"]["interrupted"] is True
+    monkeypatch.setattr(outer, "save_checkpoint", real_save)
+    assert main([*argv, "--resume"]) in (0, 1)
+    capsys.readouterr()
+    report = json.loads((out / "repair.json").read_text())
+    assert report["result"]["interrupted"] is False and report["result"]["info"]["resumed_from_iteration"] >= 1
+
+
+SLEEPER = '''
+import os, time
+def job(job, threads=None):
+    (open(os.path.join(job["dir"], f"{os.getpid()}.pid"), "w")).close()
+    time.sleep(60)
+'''
+DRIVER = '''
+import sys
+sys.path.insert(0, sys.argv[1])
+from pathlib import Path
+from sleeper import job
+from sarpdsl.casestudies.prosthesis.pipeline import _run_cases
+from sarpdsl.interrupts import sigterm_as_interrupt
+with sigterm_as_interrupt():
+    try:
+        list(_run_cases({"a": {"dir": sys.argv[1]}, "b": {"dir": sys.argv[1]}}, 2, 1, Path(sys.argv[1]), False, job))
+    except KeyboardInterrupt as exc:
+        print("stopped:", type(exc).__name__, flush=True)
+        sys.exit(143)
+'''
+
+
+def test_sigterm_stops_the_demo_case_workers(tmp_path: Path) -> None:
+    (tmp_path / "sleeper.py").write_text(SLEEPER)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-c", DRIVER, str(tmp_path)], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    t0 = time.monotonic()
+    while len(list(tmp_path.glob("*.pid"))) < 2:
+        assert proc.poll() is None and time.monotonic() - t0 < 30, proc.stdout.read() if proc.stdout else ""
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 143 and "stopped: Terminated" in out and "Traceback" not in out, out
+    for pid in (int(p.stem) for p in tmp_path.glob("*.pid")):  # no orphan left running
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+# ----------------------------------------------------------------------------- 3. the Python API raises SarpError
+
+
+def test_model_writers_raise_output_error(files: dict[str, Path]) -> None:
+    from sarpdsl.errors import OutputError
+
+    with pytest.raises(OutputError, match="is a directory"):
+        sarpdsl.save_model(_policy(), files["dir"])
+    with pytest.raises(OutputError, match="cannot be written"):
+        sarpdsl.export_onnx(_policy(), files["file"] / "x.onnx")  # under a file
+    with pytest.raises(OutputError, match="cannot be written"):
+        sarpdsl.save_model(_policy(), files["file"] / "sub" / "p.sarpmodel")
+
+
+@pytest.mark.parametrize(("arg", "words"), [(None, "got NoneType"), (42, "got int"), (b"x.sarp", "got bytes"),
+                                            ("", "the spec path is empty"), ("  ", "the spec path is empty")])
+def test_load_spec_of_a_non_path(arg: object, words: str) -> None:
+    from sarpdsl.errors import SpecError
+
+    with pytest.raises(SpecError) as exc:
+        sarpdsl.load_spec(arg)  # type: ignore[arg-type]
+    assert words in str(exc.value) and "directory" not in str(exc.value)
+
+
+@pytest.mark.parametrize("seed", ["x", 1.5, True, -1, 2**64])
+def test_bad_seed_is_a_repair_error(seed: object) -> None:
+    from sarpdsl.errors import RepairError
+
+    states = np.zeros((4, 4))
+    for call in (lambda: sarpdsl.repair(SPEC_TEXT, _policy(), None, states, progress=False, seed=seed),
+                 lambda: sarpdsl.feasibility(SPEC_TEXT, None, states, seed=seed),
+                 lambda: sarpdsl.repair_until_certified(SPEC_TEXT, _policy(), None, states, seed=seed)):
+        with pytest.raises(RepairError, match="seed must be an integer"):
+            call()

@@ -24,9 +24,9 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PKG = ROOT / "sarpdsl"
 
-BASE_MODULES = ("errors", "files", "stdout")  # top-level modules: the base layer
+BASE_MODULES = ("errors", "files", "stdout", "interrupts")  # top-level modules: the base layer
 
-# package -> packages it may import (besides itself). "base" = sarpdsl.errors, .files, .stdout.
+# package -> packages it may import (besides itself). "base" = sarpdsl.errors, .files, .stdout, .interrupts.
 ALLOWED: dict[str, set[str]] = {
     "base": set(),
     "ir": {"base"},

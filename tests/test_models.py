@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch import nn
 
-from sarpdsl.errors import ModelFormatError, ShapeError
+from sarpdsl.errors import ModelFormatError, OutputError, ShapeError
 from sarpdsl.language.spec import parse_spec
 from sarpdsl.networks.compose import check_models, joint_forward
 from sarpdsl.networks.models import architecture, load_model, mlp, model_hash, save_model
@@ -118,8 +118,8 @@ def test_failed_save_keeps_the_old_file_and_leaves_no_temp(tmp_path: Path, monke
         raise OSError("disk full (simulated)")
 
     monkeypatch.setattr(os, "replace", fail)
-    with pytest.raises(OSError, match="simulated"):
-        save_model(mlp(3, [4], 2), path)
+    with pytest.raises(OutputError, match=r"m\.sarpmodel: cannot be written: disk full \(simulated\)"):
+        save_model(mlp(3, [4], 2), path)  # one line naming the file, not the OSError
     monkeypatch.undo()
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.sarpmodel"]

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from sarpdsl.errors import DataError, RepairError
+from sarpdsl.errors import DataError, RepairError, check_seed
 from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Layout, Linear, Reduce, SpecIR, TensorDecl
 from sarpdsl.repairing.guard_layer import constraint_rows
 from sarpdsl.repairing.metrics import as_tensor
@@ -326,10 +326,10 @@ def feasibility(
     Returns a `FeasibilityResult`; its ``witness`` rows are verified with the real models.
     """
     t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
-    if not isinstance(spec, SpecIR):
-        from sarpdsl.language.spec import load_spec
+    from sarpdsl.language.spec import as_spec
 
-        spec = load_spec(str(spec))
+    spec = as_spec(spec)  # a SpecIR, a path or the spec text
+    seed = check_seed(seed, RepairError)
     lay = spec.layout
     if not spec.constraints:
         raise RepairError(f"{spec.path}: the spec has no repair constraints, nothing to be feasible for")

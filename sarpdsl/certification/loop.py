@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from sarpdsl.certification.certificate import Certificate
-from sarpdsl.errors import DataError, RepairError
+from sarpdsl.errors import DataError, RepairError, check_seed
 from sarpdsl.ir import SpecIR
 
 __all__ = ["LoopResult", "repair_until_certified"]
@@ -161,6 +161,7 @@ def repair_until_certified(
         from sarpdsl.repairing.sarp import repair as default_repair
         repair_fn = default_repair
     run_repair: Callable[..., Any] = repair_fn
+    seed = check_seed(seed, RepairError)
     states, actions, _ = _split_data(data)
     ds = spec.layout.state.size
     if states.ndim != 2 or states.shape[1] != ds:

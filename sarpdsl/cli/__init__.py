@@ -2,7 +2,8 @@
 
 A command module defines ``NAME``, ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
 Any `SarpError` is printed as a clean message (no traceback) and exits with status 2,
-unless the command maps it to another status.
+unless the command maps it to another status. Ctrl-C exits 130 after the command's clean-up;
+SIGTERM takes the same path (`sarpdsl.interrupts`) and exits 143.
 """
 
 from __future__ import annotations
@@ -10,12 +11,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import pkgutil
+import signal
 import sys
 from collections.abc import Sequence
 
 from sarpdsl import __version__
 from sarpdsl.cli import commands
 from sarpdsl.errors import SarpError, SpecError
+from sarpdsl.interrupts import Terminated, sigterm_as_interrupt, terminated
 
 __all__ = ["main"]
 
@@ -48,14 +51,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        with sigterm_as_interrupt():  # SIGTERM: the same clean-up, message and resumability as Ctrl-C
+            status = _run(args)
+    except KeyboardInterrupt:  # one that arrived after the command's own handling
+        print("interrupted", file=sys.stderr)
+        status = 130
+    # 128 + the signal's number, as a shell reports a process the signal ended
+    return 128 + signal.SIGTERM if status == 130 and terminated() else status
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
         return int(args._run(args))
     except SarpError as exc:
         text = str(exc)
         # spec errors already read "path:line:col: error: ..." (see sarpdsl.language.diagnostics)
         print(text if isinstance(exc, SpecError) and ": error: " in text else f"error: {text}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        print(f"interrupted{' (SIGTERM)' if isinstance(exc, Terminated) else ''}", file=sys.stderr)
         return 130
     except OSError as exc:  # safety net: a file the checks before the work could not foresee
         print(f"error: {_os_error_text(exc)}", file=sys.stderr)

@@ -99,7 +99,12 @@ def parse_spec(text: str, path: str = "<string>") -> SpecIR:
 
 
 def load_spec(path: str | os.PathLike[str]) -> SpecIR:
-    """Read, parse, check and lower a `.sarp` file."""
+    """Read, parse, check and lower a `.sarp` file (``path``: a ``str`` or ``os.PathLike``)."""
+    if not isinstance(path, str | os.PathLike) or isinstance(os.fspath(path), bytes):
+        raise SpecError(f"load_spec takes the path of a .sarp file (a str or os.PathLike), got {type(path).__name__}; "
+                        "for spec text use parse_spec")
+    if not os.fspath(path).strip():
+        raise SpecSyntaxError("the spec path is empty: pass the path of a .sarp file")
     text = read_spec_text(path)
     return parse_spec(text, str(path))
 

@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from sarpdsl.errors import ModelFormatError
+from sarpdsl.errors import ModelFormatError, OutputError
 from sarpdsl.files import check_input_file, plain_message
 
 __all__ = ["mlp", "architecture", "forward_override", "type_name", "from_architecture", "save_model", "load_model",
@@ -157,10 +157,18 @@ _UMASK = _current_umask()  # read once at import: os.umask can only be read by s
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same dir, fsync, rename)."""
+    """Write ``data`` to ``path`` atomically (temp file in the same dir, fsync, rename).
+
+    A path that cannot be written (a directory, a missing or read-only place) is an `OutputError` naming it.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    if path.is_dir():
+        raise OutputError(f"{path}: is a directory, expected a file name")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot be written: {exc.strerror or exc}") from None
     try:
         # mkstemp creates the file 0600; give the result the mode a plain open() would (0666 & ~umask)
         os.fchmod(fd, 0o666 & ~_UMASK)
@@ -169,11 +177,13 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(exc, OSError):  # a full disk, a directory appearing at path
+            raise OutputError(f"{path}: cannot be written: {exc.strerror or exc}") from None
         raise
 
 

@@ -1,12 +1,10 @@
 """The identity and state of one repair run: hashes that key its checkpoint, the warm start taken
-from an earlier result, and Ctrl-C held while the best iterate is restored."""
+from an earlier result, and Ctrl-C (or SIGTERM) held while the best iterate is restored."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-import signal
-import threading
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from typing import Any
@@ -15,6 +13,7 @@ import torch
 from torch import nn
 
 from sarpdsl.errors import RepairError
+from sarpdsl.interrupts import held_interrupts
 from sarpdsl.networks.models import model_hash
 from sarpdsl.repairing.penalty import CompiledPenalty
 from sarpdsl.repairing.result import _jsonable
@@ -70,16 +69,7 @@ def _config_key(config: Mapping[str, Any], policy: nn.Module, predictor: nn.Modu
 
 @contextmanager
 def _deferred_sigint() -> Iterator[list[int]]:
-    """Hold Ctrl-C while the best iterate is restored and scored; yields a list that records it.
-
-    Only the main thread can install signal handlers; elsewhere this does nothing.
-    """
-    got: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
+    """Hold Ctrl-C (and a SIGTERM the CLI turns into one) while the best iterate is restored and scored;
+    yields a list that records them (`sarpdsl.interrupts.held_interrupts`)."""
+    with held_interrupts() as got:
         yield got
-        return
-    old = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
-    try:
-        yield got
-    finally:
-        signal.signal(signal.SIGINT, old)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from sarpdsl.errors import RepairError
+from sarpdsl.errors import RepairError, check_seed
 from sarpdsl.ir import RepairOptions, SpecIR
 from sarpdsl.networks.compose import check_models
 from sarpdsl.networks.models import model_dtype
@@ -253,6 +253,7 @@ def repair(
         raise RepairError("augment_copies and pgd_steps must be >= 1")
     if resume and checkpoint is None:
         raise RepairError("resume=True needs a checkpoint path")
+    seed = check_seed(seed, RepairError)
     if not isinstance(policy, nn.Sequential):
         raise RepairError(f"the policy must be an nn.Sequential MLP, got {type(policy).__name__}")
     pen = compile_penalty(spec, default_margin=opts.margin, margins=margins, weights=weights)

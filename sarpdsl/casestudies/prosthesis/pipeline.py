@@ -7,7 +7,7 @@ import hashlib
 import json
 import math
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -226,28 +226,24 @@ def _case_job(job: dict[str, Any], threads: int | None = None) -> tuple[nn.Seque
     return repaired, res, arr, sw.to_json()
 
 
-def _ignore_sigint() -> None:
-    """Worker initialiser: Ctrl-C goes to the main process, which stops the workers."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def _run_cases(jobs: dict[str, dict[str, Any]], n_workers: int, threads: int, work: Path,
-               progress: bool) -> Iterator[tuple[str, tuple[nn.Sequential, dict[str, Any], dict[str, Any],
-                                                             dict[str, float]]]]:
-    """Run every case's `_case_job`, in this process (``n_workers`` 1) or in ``n_workers`` spawned
-    worker processes (started in the order given: put the longest cases first); yields
-    (case, job output) in the order of ``jobs``. The workers ignore Ctrl-C; on Ctrl-C this
-    process stops them (each repair checkpoint holds its last finished outer iteration; the
-    checkpoints are written atomically) and re-raises KeyboardInterrupt."""
+               progress: bool, job_fn: Callable[..., Any] = _case_job,
+               ) -> Iterator[tuple[str, tuple[nn.Sequential, dict[str, Any], dict[str, Any], dict[str, float]]]]:
+    """Run every case's `_case_job` (``job_fn``, a module-level function a spawned worker can import), in
+    this process (``n_workers`` 1) or in ``n_workers`` spawned worker processes (started in the order
+    given: put the longest cases first); yields (case, job output) in the order of ``jobs``. The workers
+    ignore Ctrl-C; on Ctrl-C, or SIGTERM under `sarpdsl.interrupts.sigterm_as_interrupt`, this process
+    stops them (each repair checkpoint holds its last finished outer iteration; the checkpoints are
+    written atomically) and re-raises KeyboardInterrupt."""
+    from sarpdsl.interrupts import Terminated, ignore_sigint, terminated
+
     def interrupted(case: str) -> None:
         _progress(f"interrupted during {case} (finished training and repair iterations are kept in {work})", True)
 
     if n_workers <= 1:
         for case, job in jobs.items():
             try:
-                out = _case_job(job)
+                out = job_fn(job)
             except KeyboardInterrupt:
                 interrupted(case)
                 raise
@@ -259,23 +255,31 @@ def _run_cases(jobs: dict[str, dict[str, Any]], n_workers: int, threads: int, wo
     _progress(f"running {len(jobs)} cases in {n_workers} worker processes ({threads} torch thread(s) each)", progress)
     others = set(multiprocessing.active_children())
     pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_ignore_sigint)
-    case = next(iter(jobs))
-    try:
-        futures = {c: pool.submit(_case_job, job, threads) for c, job in jobs.items()}
-        done = {}
-        for case in jobs:
-            done[case] = futures[case].result()
-    except KeyboardInterrupt:
-        interrupted(case)
+                               initializer=ignore_sigint)
+
+    def stop_workers() -> None:
         pool.shutdown(wait=False, cancel_futures=True)
         workers = [p for p in multiprocessing.active_children() if p not in others]
         for p in workers:
             p.terminate()
         for p in workers:
             p.join()
+
+    case = next(iter(jobs))
+    try:
+        futures = {c: pool.submit(job_fn, job, threads) for c, job in jobs.items()}
+        done = {}
+        for case in jobs:
+            done[case] = futures[case].result()
+    except KeyboardInterrupt:
+        interrupted(case)
+        stop_workers()
         raise
     except BaseException:
+        if terminated():  # a SIGTERM to the whole process group: a worker died of it before ours was raised
+            interrupted(case)
+            stop_workers()
+            raise Terminated("terminated (SIGTERM)") from None
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown(wait=True)  # reaps the workers: their CPU time counts in the caller's Stopwatch
