@@ -2,8 +2,9 @@
 
 Input files: `check_input_file` tells "no such file" from "is a directory" from "not a regular
 file"; `load_array` reads ``.npy`` / ``.npz`` without pickle and says "not a NumPy .npy file"
-for anything else. Output paths: `check_output_dir` and `check_output_file` run *before* any
-work starts (a finished certification must not be lost to a typo in ``--out``).
+for anything else; `real_array` is the one rule for the numbers in them. Output paths:
+`check_output_dir` and `check_output_file` run *before* any work starts (a finished
+certification must not be lost to a typo in ``--out``).
 Base layer: imports only the standard library, numpy and `sarpdsl.errors`.
 """
 
@@ -21,7 +22,7 @@ import numpy as np
 
 from sarpdsl.errors import DataError, OutputError
 
-__all__ = ["plain_message", "check_input_file", "load_array", "check_output_dir", "check_output_file"]
+__all__ = ["plain_message", "check_input_file", "load_array", "real_array", "check_output_dir", "check_output_file"]
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 _NPY_MAGIC = b"\x93NUMPY"
@@ -80,6 +81,36 @@ def load_array(path: str | os.PathLike[str], what: str = "data file") -> np.ndar
         raise DataError(f"{p}: cannot read the {what}: {plain_message(exc)}") from None
     except (OSError, EOFError, zipfile.BadZipFile) as exc:
         raise DataError(f"{p}: cannot read the {what}: {plain_message(exc)}") from None
+
+
+def _first_row(bad: np.ndarray) -> int:
+    return int(np.argmax(bad.reshape(bad.shape[0], -1).any(axis=1))) if bad.ndim else 0
+
+
+def real_array(value: object, what: str, fits: type[np.floating] = np.float32) -> np.ndarray:
+    """Array-like of real numbers (any shape) -> float64 ndarray (native byte order), or a one-line `DataError`.
+
+    The one rule for states, samples and labels: integers or floats of any byte order; not bool,
+    complex, strings or objects; every value finite and within the range of ``fits``, the dtype
+    the models run in (float32 unless told otherwise: 1e300 is finite in float64 but inf there).
+    """
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{what}: cannot convert to a numeric array: {plain_message(exc)}") from None
+    if arr.dtype.kind not in "iuf":
+        raise DataError(f"{what} have dtype {arr.dtype}, expected real numbers (integers or floats)")
+    out = arr.astype(np.float64)
+    finite = np.isfinite(out)
+    if not finite.all():
+        raise DataError(f"{what} contain non-finite values: NaN or infinite (first at row {_first_row(~finite)})")
+    limit = float(np.finfo(fits).max)
+    big = np.abs(out) > limit
+    if big.any():
+        name = np.dtype(fits).name
+        raise DataError(f"{what} hold values beyond {name}'s range (|value| <= {limit:.4g}; first at row {_first_row(big)}, "
+                        f"{float(out[np.unravel_index(int(np.argmax(big)), big.shape)]):.4g}): the models run in {name}")
+    return out
 
 
 def _nearest_existing(p: Path) -> Path:

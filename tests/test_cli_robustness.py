@@ -271,3 +271,54 @@ def test_bad_seed_is_a_repair_error(seed: object) -> None:
                  lambda: sarpdsl.repair_until_certified(SPEC_TEXT, _policy(), None, states, seed=seed)):
         with pytest.raises(RepairError, match="seed must be an integer"):
             call()
+
+
+# ----------------------------------------------------------------------------- 4. one rule for array dtypes
+
+
+def _arrays(rng: np.random.Generator, n: int, d: int) -> dict[str, np.ndarray]:
+    ok = rng.uniform(-0.5, 0.5, (n, d))
+    huge = ok.copy()
+    huge[3, 1] = 1e300
+    return {"ok": ok, "be": ok.astype(">f8"), "complex": ok + 0.5j, "bool": ok > 0, "huge": huge}
+
+
+@pytest.mark.parametrize(("kind", "words"), [("complex", "dtype complex128, expected real numbers"),
+                                             ("bool", "dtype bool, expected real numbers"),
+                                             ("huge", "beyond float32's range")])
+def test_repair_and_certify_refuse_the_same_arrays(kind: str, words: str, files: dict[str, Path],
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from sarpdsl.cli.commands.certify import load_samples
+    from sarpdsl.errors import DataError
+
+    arr = _arrays(np.random.default_rng(0), 32, 4)[kind]
+    np.save(files["dir"] / "a.npy", arr)
+    status = main(["repair", str(files["spec"]), "--policy", str(files["policy"]), "--data", str(files["dir"] / "a.npy"),
+                   "--out", str(files["dir"] / "r"), "--no-progress"])
+    line = _one_line_error(status, capsys.readouterr(), words)
+    assert "non-finite" not in line
+    if kind == "huge":
+        assert "first at row 3" in line
+    with pytest.raises(DataError, match=words):
+        load_samples(files["dir"] / "a.npy", 4)
+    with pytest.raises(DataError, match=words):
+        sarpdsl.repair(SPEC_TEXT, _policy(), None, torch.as_tensor(arr) if kind != "huge" else arr, progress=False)
+    with pytest.raises(DataError, match=words):
+        sarpdsl.feasibility(SPEC_TEXT, None, arr)
+    with pytest.raises(DataError, match=words):
+        sarpdsl.repair(SPEC_TEXT, _policy(), None, arr, method="qp", progress=False)
+
+
+def test_big_endian_arrays_are_accepted_everywhere(files: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    from sarpdsl.cli.commands.certify import load_samples
+    from sarpdsl.repairing.metrics import as_tensor
+
+    arrays = _arrays(np.random.default_rng(0), 32, 4)
+    be = arrays["be"]
+    assert be.dtype.byteorder == ">"
+    np.save(files["dir"] / "be.npy", be)
+    assert np.array_equal(load_samples(files["dir"] / "be.npy", 4), arrays["ok"])
+    assert torch.equal(as_tensor("states", be, torch.float64), torch.as_tensor(arrays["ok"]))
+    status = main(["repair", str(files["spec"]), "--policy", str(files["policy"]), "--data", str(files["dir"] / "be.npy"),
+                   "--out", str(files["dir"] / "r"), "--no-progress", "--outer-iterations", "1", "--epochs", "1"])
+    assert status in (0, 1), capsys.readouterr().err

@@ -44,19 +44,24 @@ __all__ = ["evaluate", "as_tensor", "safe_mask"]
 
 
 def as_tensor(what: str, value: Any, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Array-like (N, D) -> finite float tensor, or DataError naming ``what``."""
-    try:
-        t = value.detach().to(dtype) if isinstance(value, torch.Tensor) else torch.as_tensor(np.asarray(value), dtype=dtype)
-    except (TypeError, ValueError, RuntimeError) as exc:
-        raise DataError(f"{what}: cannot convert to a float tensor: {exc}") from exc
-    if t.dim() != 2:
-        raise DataError(f"{what} must be a 2-D array (N, D), got shape {tuple(t.shape)}")
-    if t.shape[0] == 0:
-        raise DataError(f"{what} is empty (shape {tuple(t.shape)})")
-    if not bool(torch.isfinite(t).all()):
-        bad = int((~torch.isfinite(t)).any(dim=1).nonzero()[0, 0])
-        raise DataError(f"{what} contains non-finite values (first at row {bad})")
-    return t
+    """Array-like (N, D) -> finite float tensor (N, D) of ``dtype``, or DataError naming ``what``.
+
+    The numbers follow `sarpdsl.files.real_array`: real, finite and within ``dtype``'s range.
+    """
+    from sarpdsl.files import real_array
+
+    if isinstance(value, torch.Tensor):
+        if value.is_complex() or value.dtype == torch.bool:
+            name = str(value.dtype).removeprefix("torch.")
+            raise DataError(f"{what} have dtype {name}, expected real numbers (integers or floats)")
+        value = value.detach().cpu().double().numpy()
+    fits: type[np.floating] = np.float32 if dtype == torch.float32 else np.float16 if dtype == torch.float16 else np.float64
+    arr = real_array(value, what, fits)
+    if arr.ndim != 2:
+        raise DataError(f"{what} must be a 2-D array (N, D), got shape {tuple(arr.shape)}")
+    if arr.shape[0] == 0:
+        raise DataError(f"{what} is empty (shape {tuple(arr.shape)})")
+    return torch.from_numpy(arr).to(dtype)
 
 
 @torch.no_grad()

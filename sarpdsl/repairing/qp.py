@@ -45,10 +45,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from sarpdsl.errors import DataError, InfeasibleRepairError, RepairError, ShapeError
+from sarpdsl.errors import InfeasibleRepairError, RepairError, ShapeError
 from sarpdsl.ir import SpecIR
 from sarpdsl.networks.compose import check_models, joint_forward
 from sarpdsl.networks.models import architecture
+from sarpdsl.repairing.metrics import as_tensor
 from sarpdsl.repairing.qp_encode import EncodedRows, encode_constraints
 from sarpdsl.repairing.qp_solve import (
     DEFAULT_SOLVERS,
@@ -158,22 +159,8 @@ def _split_policy(policy: nn.Module) -> tuple[nn.Sequential, nn.Sequential, nn.L
 
 
 def _states(spec: SpecIR, states: Any, dtype: torch.dtype) -> torch.Tensor:
-    if isinstance(states, torch.Tensor):
-        s = states.detach().to("cpu")
-    else:
-        try:
-            s = torch.as_tensor(np.asarray(states))
-        except (TypeError, ValueError) as exc:
-            raise DataError(f"repair states are not a numeric array: {exc}") from exc
-    if not (s.is_floating_point() or s.dtype in (torch.int32, torch.int64)):
-        raise DataError(f"repair states must be numeric, got dtype {s.dtype}")
-    s = s.to(dtype)
+    s = as_tensor("repair states", states, dtype)  # the one rule for the numbers (files.real_array)
     spec.layout.check_batch("repair states", s, spec.layout.state)
-    if s.shape[0] == 0:
-        raise DataError("repair states are empty: QP repair needs at least one sample")
-    if not torch.isfinite(s).all():
-        bad = int((~torch.isfinite(s)).any(dim=1).nonzero()[0, 0])
-        raise DataError(f"repair states contain non-finite values (first at sample {bad})")
     return s
 
 

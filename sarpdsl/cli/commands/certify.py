@@ -71,9 +71,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
 
 
-def load_samples(path: str | os.PathLike[str], state_size: int, state_name: str = "state") -> np.ndarray:
-    """Read states (M, Ds) float64 from .npy (never unpickling) or .npz; validate shape and finiteness."""
-    from sarpdsl.files import load_array
+def load_samples(path: str | os.PathLike[str], state_size: int, state_name: str = "state",
+                 fits: type[np.floating] = np.float32) -> np.ndarray:
+    """Read states (M, Ds) float64 from .npy (never unpickling) or .npz; validate shape and the numbers
+    (`sarpdsl.files.real_array`: real, finite, within the range of ``fits``, the dtype the models run in)."""
+    from sarpdsl.files import load_array, real_array
 
     p = Path(path)
     loaded = load_array(p, "samples file")
@@ -88,16 +90,13 @@ def load_samples(path: str | os.PathLike[str], state_size: int, state_name: str 
                 raise DataError(f"{p}: cannot read samples ({exc})") from None
     else:
         arr = loaded
-    if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
-        raise DataError(f"{p}: samples have dtype {arr.dtype}, expected real numbers")
+    if arr.dtype.kind not in "iuf":
+        raise DataError(f"{p}: samples have dtype {arr.dtype}, expected real numbers (integers or floats)")
     if arr.ndim < 1 or arr.ndim == 1 or int(np.prod(arr.shape[1:])) != state_size:
         raise DataError(f"{p}: samples have shape {arr.shape}, but the spec's {state_name} needs shape (M, {state_size})")
-    arr = arr.reshape(arr.shape[0], state_size).astype(np.float64)
     if arr.shape[0] == 0:
         raise DataError(f"{p}: the samples file holds no states")
-    if not np.all(np.isfinite(arr)):
-        raise DataError(f"{p}: samples contain NaN or infinite values")
-    return arr
+    return real_array(arr.reshape(arr.shape[0], state_size), f"{p}: samples", fits)
 
 
 def warn_unused_samples(spec: Any, samples_arg: str | None) -> None:
@@ -188,7 +187,9 @@ def run(args: argparse.Namespace) -> int:
         raise CertificationError(f"{args.spec}: the spec declares no `certify` domain; nothing to certify")
     policy, predictor = load_models(args.policy, args.predictor)
     check_models(spec.layout, policy, predictor)  # shape errors before any work, naming both shapes
-    samples = load_samples(args.samples, spec.layout.state.size, f"state `{spec.layout.state.name}`") if args.samples else None
+    fits = np.float64 if args.semantics == "float64" else np.float32
+    samples = (load_samples(args.samples, spec.layout.state.size, f"state `{spec.layout.state.name}`", fits)
+               if args.samples else None)
     warn_unused_samples(spec, args.samples)
     from sarpdsl.certification import certify
     options: dict[str, Any] = {"backend": args.backend, "margin": args.margin, "seed": args.seed,
