@@ -39,7 +39,7 @@ import torch
 from torch import nn
 
 from sarpdsl.certification.compiler import ACT_IDENTITY, ACT_RELU, ACT_SIGMOID, ACT_TANH, CompiledNet, Layer
-from sarpdsl.certification.fperror_interval import U64, gamma, underflow_eta
+from sarpdsl.certification.fperror_interval import FLOAT32_SAFE_MAX, U64, gamma, underflow_eta
 from sarpdsl.errors import BackendError, CertificationError
 
 __all__ = [
@@ -451,6 +451,12 @@ class NativeCrown(Backend):
                 else:
                     out_ub = torch.where(relu, ub.clamp(min=0.0), ub)
             assert out_ub is not None and out_sl is not None
+            if dev is not None:  # where a computed value may overflow, the rounding model (and any bound) fails
+                over = dev.may_overflow(lo, hi)
+                if bool(over.any()):
+                    out_ub = torch.where(over.unsqueeze(1), torch.full_like(out_ub, math.inf), out_ub)
+                    pre = [(torch.where(over.unsqueeze(1), torch.full_like(lb_, -math.inf), lb_),
+                            torch.where(over.unsqueeze(1), torch.full_like(ub_, math.inf), ub_)) for lb_, ub_ in pre]
             pre_np = [(_sanitize(-lb_) * -1.0, _sanitize(ub_)) for lb_, ub_ in pre] if all_layers else []
             return pre_np, _sanitize(out_ub), out_sl.numpy().copy()
 
@@ -654,6 +660,17 @@ class _DeviceRounding:
     def bounded(self, lb: torch.Tensor, ub: torch.Tensor) -> None:
         """Record the (rigorous) pre-activation bounds of the next layer, in order."""
         self.zmag.append(torch.maximum(lb.abs(), ub.abs()))
+
+    def may_overflow(self, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: boxes [lo, hi] (B, Ds) where a value the device computes (the state read in, any layer's
+        pre-activation: ``zmag`` bounds the computed ones) may pass float32's range. Always False for roundoffs
+        finer than float32's: float64 does not overflow at magnitudes the float64 bounds represent."""
+        if self.u < 2.0**-40:
+            return torch.zeros(lo.shape[0], dtype=torch.bool)
+        top = torch.maximum(lo.abs(), hi.abs()).amax(1)
+        for z in self.zmag:
+            top = torch.maximum(top, z.amax(1))
+        return ~(top <= FLOAT32_SAFE_MAX)  # NaN counts as overflow
 
 
 def _input_flags(layers: list[Layer], k: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -67,7 +67,10 @@ def verify_states(models: PlainModels, constraint: Constraint, states: np.ndarra
     # magnitude of the terms summed (sum |coef| |x|, as residual_error computes it) + the constants
     consts = 1.0 + abs(float(constraint.bound)) + abs(float(constraint.tolerance)) + abs(float(constraint.margin))
     scale = residual_error(constraint.residual, np.abs(xs)).reshape(res.shape) + consts
-    close = np.flatnonzero(np.any(np.abs(res) <= 1e-9 * scale, axis=1))
+    finite = np.all(np.isfinite(xs), axis=1)
+    close = np.flatnonzero(np.any(np.abs(res) <= 1e-9 * scale, axis=1) & finite)
+    # an overflow (inf / NaN inside the models): a NaN residual compares false, so the constraint does not hold
+    res = np.where(np.isnan(res), math.inf, res)
     for m in close.tolist():
         exact = _exact(constraint.residual, xs[m]).reshape(-1)
         res[m] = [_sign_safe_float(v) for v in exact]

@@ -312,7 +312,7 @@ class ErrorModel:
                              if self.value_rows else None)
         self.symbolic = SYMBOLIC and semantics == "float32"
         self.refine_above = refine_above
-        self._cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+        self._cache: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._sym_cache: dict[bytes, np.ndarray] = {}
 
     def _sym_rows(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
@@ -386,10 +386,13 @@ class ErrorModel:
             mask = np.ones(lower.shape[0], dtype=bool) if refine is None else np.asarray(refine, dtype=bool)
             if mask.any():  # both bounds are sound: keep the smaller, row by row
                 inf32[mask] = np.minimum(inf32[mask], self._sym_rows(lower[mask], upper[mask]))
+        inf32[hit[2]] = math.inf  # float32 may overflow in the models on these boxes: no bound is sound there
         return inf32, hit[1].copy()
 
-    def _interval(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """-> (interval float32-inference budget, compile-fusion budget), each (B, R), residual space.
+    def _interval(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """-> (interval float32-inference budget, compile-fusion budget), each (B, R), residual space, and
+        (B,) bool: boxes where a computed float32 value (the state, any hidden layer, any output) may pass
+        float32's range (their inference budget is inf: an overflow turns values into inf or NaN).
 
         One interval pass through the plain models carries two error channels: float32
         inference (u = 2^-24, the state rounded to float32, activations within ACT_ULPS) and the
@@ -403,15 +406,15 @@ class ErrorModel:
         if f32:
             chans.append(_Channel(U32 * mag_s + ETA32, U32, ETA32, ACT_ULPS))
         s_errs = [ch.err.copy() for ch in chans]
+        peak = (mag_s + U32 * mag_s).max(axis=1, initial=0.0)  # (B,): every computed value's magnitude so far
         fused = None
         if self.action_affine:  # keep the input of the policy's last affine map for the fused rows below
-            h_lo, h_hi = _run_steps(self.policy_steps[:-1], lower, upper, chans)
+            h_lo, h_hi = _run_steps(self.policy_steps[:-1], lower, upper, chans, peak)
             fused = (np.maximum(np.abs(h_lo), np.abs(h_hi)), [ch.err.copy() for ch in chans])
-            a_lo, a_hi = _run_steps(self.policy_steps[-1:], h_lo, h_hi, chans)
+            a_lo, a_hi = _run_steps(self.policy_steps[-1:], h_lo, h_hi, chans, peak)
         else:
-            a_lo, a_hi = _run_steps(self.policy_steps, lower, upper, chans)
+            a_lo, a_hi = _run_steps(self.policy_steps, lower, upper, chans, peak)
         parts = [[np.zeros_like(lower), ch.err] for ch in chans]
-        mags = [mag_s, a_lo, a_hi]
         if self.predictor_steps is not None:
             assert lay.predictor_input is not None
             idx = lay.predictor_input
@@ -419,10 +422,9 @@ class ErrorModel:
             p_hi = np.concatenate([upper, a_hi], 1)[:, idx]
             for ch, e_s in zip(chans, s_errs):
                 ch.err = np.concatenate([e_s, ch.err], 1)[:, idx]
-            z_lo, z_hi = _run_steps(self.predictor_steps, p_lo, p_hi, chans)
+            _run_steps(self.predictor_steps, p_lo, p_hi, chans, peak)
             for part, ch in zip(parts, chans):
                 part.append(ch.err)
-            mags += [z_lo, z_hi]
         out = []
         for k, part in enumerate(parts):
             err_x = np.concatenate(part, 1)
@@ -444,10 +446,11 @@ class ErrorModel:
         # whose error is the same propagation at u = 2^-53 <= n_max 2^-53
         fuse = 2.0 * out[0]
         if not f32:
-            return np.zeros_like(fuse), fuse
-        if max(float(np.abs(m).max(initial=0.0)) for m in mags) > _F32_MAX:  # float32 may overflow
-            return np.full_like(fuse, math.inf), fuse
-        return out[1], fuse
+            return np.zeros_like(fuse), fuse, np.zeros(nb, dtype=bool)
+        over = ~(peak <= _F32_MAX)  # float32 may overflow (NaN counts as overflow)
+        inf32 = out[1]
+        inf32[over] = math.inf
+        return inf32, fuse, over
 
     def inference_error(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
         """(B, R) bound on |residual of float32 inference - exact residual| (zeros for float64 semantics)."""

@@ -25,6 +25,7 @@ ETA32 = 2.0**-126  # absolute error per operation from underflow (also covers fl
 ETA64 = 2.0**-1022
 ACT_ULPS = 16  # assumed accuracy of float32 tanh / sigmoid / exp (ulp)
 _F32_MAX = 3.0e38  # below float32's 3.4e38: magnitudes above it may overflow
+FLOAT32_SAFE_MAX = _F32_MAX  # the same bound, for the other engines: a computed float32 value above it may overflow
 
 # activation codes of plain-model steps (beyond the compiler's codes)
 _ACT_SOFTMAX2 = 100
@@ -162,11 +163,15 @@ def _plain_steps(model: nn.Module, what: str) -> list[_Step]:
     return steps
 
 
-def _run_steps(steps: list[_Step], lo: np.ndarray, hi: np.ndarray, chans: list[_Channel]) -> tuple[np.ndarray, np.ndarray]:
+def _run_steps(steps: list[_Step], lo: np.ndarray, hi: np.ndarray, chans: list[_Channel],
+               peak: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Propagate the exact-value interval lo, hi (B, n) and the error channels through plain-model steps.
 
     Each channel's ``err`` bounds |computed - exact| for arithmetic with its unit roundoff ``u``,
     underflow term ``eta`` and assumed accuracy ``act_ulps`` of tanh/sigmoid/exp; updated in place.
+    ``peak`` (B,), updated in place: the largest magnitude any *computed* value (every step's output, hidden
+    layers included) can reach, ``max |exact| + err``, per box: where it passes float32's range, float32
+    inference may overflow inside the model although its outputs look moderate.
     -> (lo, hi) of the output.
     """
     for st in steps:
@@ -198,6 +203,11 @@ def _run_steps(steps: list[_Step], lo: np.ndarray, hi: np.ndarray, chans: list[_
             lo, hi = np.maximum(new_lo, 0.0), np.minimum(new_hi, 1.0)
         else:
             raise CertificationError(f"internal: unknown step code {st.code}")
+        if peak is not None:
+            top = np.maximum(np.abs(lo), np.abs(hi))
+            for ch in chans:
+                top = np.maximum(top, np.maximum(np.abs(lo), np.abs(hi)) + ch.err)
+            np.maximum(peak, np.where(np.isnan(top), math.inf, top).max(axis=1, initial=0.0), out=peak)
     return lo, hi
 
 
