@@ -79,15 +79,7 @@ def _select_domains(spec: SpecIR, domains: Sequence[str | CertifyDomain] | None)
 def _check_samples(spec: SpecIR, samples: np.ndarray | None) -> np.ndarray | None:
     if samples is None:
         return None
-    arr = np.asarray(samples, dtype=np.float64)
-    ds = spec.layout.state.size
-    if arr.ndim >= 2 and arr.shape[1:] == tuple(spec.layout.state.sizes):
-        arr = arr.reshape(arr.shape[0], -1)
-    if arr.ndim != 2 or arr.shape[1] != ds:
-        raise DataError(
-            f"samples have shape {tuple(np.shape(samples))}, but state `{spec.layout.state.name}`"
-            f"{spec.layout.state.shape_str()} needs (N, {ds}) or (N, {', '.join(map(str, spec.layout.state.sizes))})"
-        )
+    arr = spec.layout.state.flat_rows(np.asarray(samples, dtype=np.float64), "samples")
     if not np.all(np.isfinite(arr)):
         raise DataError("samples contain NaN or infinite values")
     return arr

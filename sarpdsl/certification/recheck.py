@@ -306,8 +306,7 @@ def recheck_certificate(
     problems: list[str] = []
     semantics = cert.dtype
     if samples is not None:  # (N, Ds) or (N, *state sizes), as certify accepts them
-        samples = np.asarray(samples, dtype=np.float64)
-        samples = samples.reshape(samples.shape[0], -1)
+        samples = spec.layout.state.flat_rows(np.asarray(samples, dtype=np.float64), "samples")
     if semantics not in SEMANTICS:
         raise CertificationError(f"the certificate covers dtype {semantics!r}; recheck knows {', '.join(SEMANTICS)}")
     if hashlib.sha256(spec.source.encode()).hexdigest() != cert.spec.get("sha256"):
