@@ -335,3 +335,19 @@ def test_lowering_memo_survives_recycled_ids() -> None:
             assert name != seen[id(e)], "a recycled id returned another expression's value"
         seen[id(e)] = name
         del e
+
+
+def test_self_check_refuses_non_finite_outputs(tmp_path: Path) -> None:
+    """States past float32's range make the float32 outputs inf / NaN, and NaN compared false against the
+    tolerance: the self-check passed with max |error| nan and wrote the export. It now refuses, writing nothing."""
+    spec = make_spec()
+    policy, predictor = make_models(6)
+    cons = certified_constraints(spec)
+    proto, _ = composed_onnx(spec, policy, predictor, constraints=cons, dtype=torch.float32)
+    box = [(np.full(DS, 1e300), np.full(DS, 1e300))]
+    with pytest.raises(CertificationError, match="non-finite outputs"):
+        _self_check(spec, policy, predictor, cons, proto.SerializeToString(), box, 4, 0, torch.float32)
+    out = tmp_path / "out"
+    with pytest.raises(CertificationError, match="non-finite outputs"):
+        export_queries(spec, policy, predictor, out, samples=np.full((2, DS), 1e300), dtype=torch.float32)
+    assert not (out / "manifest.json").exists()

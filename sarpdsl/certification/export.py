@@ -625,11 +625,17 @@ def _self_check(
         return 0.0
     sess = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
     np_dtype = np.float32 if dtype == torch.float32 else np.float64
-    got = sess.run(None, {"s": s.astype(np_dtype)})[0].astype(np.float64)
-    ref = reference_outputs(spec, policy, predictor, constraints, s.astype(np_dtype).astype(np.float64))
+    with np.errstate(over="ignore", invalid="ignore"):  # states past float32's range: reported below
+        s_run = s.astype(np_dtype)
+        got = sess.run(None, {"s": s_run})[0].astype(np.float64)
+        ref = reference_outputs(spec, policy, predictor, constraints, s_run.astype(np.float64))
+    if not (np.all(np.isfinite(got)) and np.all(np.isfinite(ref))):
+        raise CertificationError(
+            f"the export self-check computed non-finite outputs (inf or NaN: {np_dtype.__name__} overflows on the boxes, "
+            f"whose states reach |x| = {float(np.abs(s).max()):.3g}); nothing was written")
     err = np.abs(got - ref)
     rtol, atol = (1e-4, 1e-4) if dtype == torch.float32 else (1e-9, 1e-9)
-    bad = err > atol + rtol * np.abs(ref)
+    bad = ~(err <= atol + rtol * np.abs(ref))  # NaN counts as a disagreement
     if np.any(bad):
         j = int(np.argmax(err))
         raise CertificationError(
