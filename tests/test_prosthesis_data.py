@@ -85,6 +85,21 @@ def test_bad_data_gives_data_errors(tmp_path: Path) -> None:
         P.load_walk("test", d)
     with pytest.raises(DataError, match="observation"):
         P.window_walk(va, "half")  # type: ignore[arg-type]
+    # values past float32's range are finite in float64 but inf once read: refused before any training
+    huge = li.astype(np.float64)
+    huge[3, 1] = 1e39
+    _write_split(tmp_path / "huge", "test", a, huge, f)
+    with pytest.raises(DataError, match=r"beyond float32's range .*first at row 3"):
+        P.load_walk("test", tmp_path / "huge")
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(DataError, match="is a file, expected a data directory"):
+        P.load_walk("test", tmp_path / "afile")
+    dird = tmp_path / "dirfile"
+    _write_split(dird, "test", a, li, f)
+    (dird / "force_test.npy").unlink()
+    (dird / "force_test.npy").mkdir()
+    with pytest.raises(DataError, match="is a directory, expected a .npy data file"):
+        P.load_walk("test", dird)
 
 
 def test_holdout_is_disjoint_tail() -> None:

@@ -79,6 +79,8 @@ class Walk:
 
 
 def _load_array(path: Path) -> np.ndarray:
+    if path.is_dir():
+        raise DataError(f"{path}: is a directory, expected a .npy data file")
     if not path.is_file():
         raise DataError(f"{path}: no such data file")
     try:
@@ -101,7 +103,7 @@ def load_walk(split: str = "train", data_dir: str | Path | None = None) -> Walk:
     """
     d = Path(data_dir) if data_dir is not None else DATA_DIR
     if not d.is_dir():
-        raise DataError(f"{d}: no such data directory")
+        raise DataError(f"{d}: {'is a file, expected a' if d.exists() else 'no such'} data directory")
     ankle = _load_array(d / f"dankle_{split}.npy")
     limbs = _load_array(d / f"dfemur_dtibia_{split}.npy")
     forces = _load_array(d / f"force_{split}.npy")
@@ -123,6 +125,11 @@ def load_walk(split: str = "train", data_dir: str | Path | None = None) -> Walk:
         if bad.any():
             row = int(np.argwhere(bad)[0][0])
             raise DataError(f"{d / name}: {int(bad.sum())} non-finite values (first at row {row})")
+        big = np.abs(arr) > np.finfo(np.float32).max  # the walk is read as float32: these would become inf
+        if big.any():
+            row = int(np.argwhere(big)[0][0])
+            raise DataError(f"{d / name}: {int(big.sum())} values beyond float32's range (|x| up to "
+                            f"{float(np.abs(arr).max()):.3g}, first at row {row}); the models run in float32")
     if t < H + Q:
         raise DataError(f"{d}: split `{split}` has {t} rows, but one window needs H + Q = {H + Q} rows")
     return Walk(
