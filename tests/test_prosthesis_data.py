@@ -98,7 +98,7 @@ def test_bad_data_gives_data_errors(tmp_path: Path) -> None:
     _write_split(dird, "test", a, li, f)
     (dird / "force_test.npy").unlink()
     (dird / "force_test.npy").mkdir()
-    with pytest.raises(DataError, match="is a directory, expected a .npy data file"):
+    with pytest.raises(DataError, match=r"is a directory, expected a \.npy data file"):
         P.load_walk("test", dird)
 
 
