@@ -322,3 +322,67 @@ def test_big_endian_arrays_are_accepted_everywhere(files: dict[str, Path], capsy
     status = main(["repair", str(files["spec"]), "--policy", str(files["policy"]), "--data", str(files["dir"] / "be.npy"),
                    "--out", str(files["dir"] / "r"), "--no-progress", "--outer-iterations", "1", "--epochs", "1"])
     assert status in (0, 1), capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- 5. messages
+
+
+class _Evil:
+    def __reduce__(self) -> tuple[object, tuple[str]]:
+        return (print, ("pickled code ran",))
+
+
+def test_a_raw_pickle_as_policy_is_one_line_without_torch_warnings(files: dict[str, Path],
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    import pickle
+    import warnings
+
+    raw = files["dir"] / "raw.sarpmodel"
+    raw.write_bytes(pickle.dumps(_Evil(), protocol=4))
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        status = main(["certify", str(files["spec"]), "--policy", str(raw), "--out", str(files["dir"] / "c")])
+    _one_line_error(status, capsys.readouterr(), str(raw))
+    assert [str(w.message) for w in seen] == []
+
+
+def test_a_pickled_checkpoint_is_refused_naming_its_kind_without_torch_advice(files: dict[str, Path]) -> None:
+    from sarpdsl.errors import RepairError
+
+    ckpt = files["dir"] / "feasibility.sarpckpt"
+    torch.save({"obj": _Evil()}, ckpt)
+    with pytest.raises(RepairError) as exc:
+        sarpdsl.feasibility(SPEC_TEXT, None, np.zeros((4, 4)), checkpoint=ckpt, resume=True, progress=False)
+    text = str(exc.value)
+    assert "feasibility checkpoint" in text and "repair checkpoint" not in text
+    assert "pickled Python objects" in text and "weights_only" not in text and "will likely succeed" not in text
+    assert len(text.splitlines()) == 1
+
+
+def test_certify_samples_errors_name_the_file(files: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    bad = files["dir"] / "nan.npy"
+    arr = np.zeros((4, 4))
+    arr[2, 1] = np.nan
+    np.save(bad, arr)
+    status = main(["repair", str(files["spec"]), "--policy", str(files["policy"]), "--data", str(files["states"]),
+                   "--out", str(files["dir"] / "r"), "--no-progress", "--until-certified", "--certify-samples", str(bad)])
+    _one_line_error(status, capsys.readouterr(), f"{bad}: states contain non-finite values", "first at row 2")
+
+
+def test_report_refuses_a_certificate_whose_numbers_are_not_numbers(files: dict[str, Path],
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    from sarpdsl.certification.report import FORMAT_TAG
+
+    entry = {"name": "a_max", "domain": "box", "verdict": "HOLDS", "upper_bound": -0.5, "threshold": 0.0}
+    cert = {"format": FORMAT_TAG, "version": 2, "verdict": "HOLDS", "constraints": [entry]}
+    path = files["dir"] / "certificate.json"
+    path.write_text(json.dumps(cert))
+    assert main(["report", str(path), "--out", str(files["dir"] / "ok.html")]) == 0
+    capsys.readouterr()
+    for key, value in (("upper_bound", "hello"), ("threshold", None), ("upper_bound", True)):
+        path.write_text(json.dumps({**cert, "constraints": [{**entry, key: value}]}))
+        _one_line_error(main(["report", str(path), "--out", str(files["dir"] / "bad.html")]), capsys.readouterr(),
+                        f"constraints[0].{key} is {value!r}, not a number")
+        assert not (files["dir"] / "bad.html").exists()
+    path.write_text(json.dumps({**cert, "constraints": [{**entry, "upper_bound": "-inf"}]}))  # non-finite: a string
+    assert main(["report", str(path), "--out", str(files["dir"] / "ok.html")]) == 0

@@ -404,7 +404,7 @@ def feasibility(
     if resume and checkpoint is not None and os.path.isfile(checkpoint):
         from sarpdsl.repairing.checkpoint import load_checkpoint
 
-        body = load_checkpoint(checkpoint)
+        body = load_checkpoint(checkpoint, "feasibility checkpoint")
         if body.get("search_key") != key:
             raise RepairError(f"{checkpoint}: the checkpoint belongs to a different feasibility search "
                               "(spec, predictor, states or options changed); delete it or run without resume")

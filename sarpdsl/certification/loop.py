@@ -187,7 +187,7 @@ def repair_until_certified(
     if resume and ckpt is not None and os.path.isfile(ckpt):
         from sarpdsl.repairing.checkpoint import load_checkpoint
 
-        body = load_checkpoint(ckpt)
+        body = load_checkpoint(ckpt, "repair-certify loop checkpoint")
         if body.get("loop_key") != key:
             raise RepairError(f"{ckpt}: the checkpoint belongs to a different repair-certify loop "
                               "(spec, models, data or options changed); delete it or run without resume")

@@ -44,6 +44,16 @@ _MAX_CEX_ROWS = 200
 _CONSTRAINT_KEYS = ("name", "domain", "verdict", "upper_bound", "threshold")
 
 
+def _is_number(v: Any) -> bool:
+    if isinstance(v, bool) or not isinstance(v, int | float | str):
+        return False
+    try:
+        float(v)
+    except ValueError:
+        return False
+    return True
+
+
 def validate_certificate(cert: Any, *, source: str = "certificate") -> dict[str, Any]:
     """Check that ``cert`` is a sarpdsl certificate dict (version 1 or 2); return it. Raises CertificationError."""
     if not isinstance(cert, dict):
@@ -69,6 +79,14 @@ def validate_certificate(cert: Any, *, source: str = "certificate") -> dict[str,
             raise CertificationError(f"{source}: constraints[{i}] lacks key(s) {', '.join(missing)}")
         if c["verdict"] not in VERDICTS:
             raise CertificationError(f"{source}: constraints[{i}] verdict {c['verdict']!r} is not one of {', '.join(VERDICTS)}")
+        cex = c.get("counterexample")
+        numbers = [(k, c.get(k)) for k in ("upper_bound", "threshold", "margin") if k in c]
+        if isinstance(cex, dict):
+            numbers += [("counterexample.value", cex.get("value"))]
+            numbers += [(f"counterexample.state[{j}]", v) for j, v in enumerate(cex.get("state") or [])]
+        for key, v in numbers:  # what Certificate.from_json (recheck) parses: numbers, or "inf" / "nan" strings
+            if not _is_number(v):
+                raise CertificationError(f"{source}: constraints[{i}].{key} is {v!r}, not a number")
     regions = cert.get("regions", [])
     if not isinstance(regions, list):
         raise CertificationError(f"{source}: `regions` must be a list")
@@ -356,8 +374,9 @@ def _region_section(cert: dict[str, Any]) -> str:
         d0, d1 = pick_projection_dims(lo, hi, verdicts)
         n_drawn = min(len(rs), _MAX_REGIONS_DRAWN)
         fig, ax = new_figure(5.5, 4.2)
-        span0 = max(hi[:, d0].max() - lo[:, d0].min(), 1e-12)
-        span1 = max(hi[:, d1].max() - lo[:, d1].min(), 1e-12)
+        # a floor relative to the coordinates' size: at 1e300 an absolute 1e-12 pad leaves the limits identical
+        span0 = max(hi[:, d0].max() - lo[:, d0].min(), 1e-9 * max(1.0, float(np.abs(lo[:, d0]).max())))
+        span1 = max(hi[:, d1].max() - lo[:, d1].min(), 1e-9 * max(1.0, float(np.abs(lo[:, d1]).max())))
         for j in range(n_drawn):
             w = hi[j, d0] - lo[j, d0]
             h = hi[j, d1] - lo[j, d1]

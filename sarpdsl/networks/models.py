@@ -17,6 +17,7 @@ import json
 import os
 import pickle
 import tempfile
+import warnings
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -237,7 +238,9 @@ def load_model(path: str | os.PathLike[str]) -> nn.Sequential:
     path = check_input_file(path, "model file", ModelFormatError)
     is_archive = zipfile.is_zipfile(path)  # torch.save writes a zip archive
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about odd pickle protocols before refusing them
+            warnings.simplefilter("ignore")
+            payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         pickled = is_archive or _what_file(path) == _PICKLE_STREAM  # a zip archive or a legacy torch pickle stream
         if pickled and "weights only load failed" in str(exc).lower():  # it needs pickled code to load

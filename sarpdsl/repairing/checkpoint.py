@@ -30,16 +30,30 @@ def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> No
     atomic_write_bytes(path, buf.getvalue())
 
 
-def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Load a checkpoint written by `save_checkpoint`, without executing pickled code."""
+def load_checkpoint(path: str | os.PathLike[str], what: str = "repair checkpoint") -> dict[str, Any]:
+    """Load a checkpoint written by `save_checkpoint`, without executing pickled code.
+
+    ``what`` names the kind of checkpoint in errors ("repair checkpoint", "feasibility checkpoint", ...).
+    """
+    import pickle
+    import warnings
+
+    from sarpdsl.files import plain_message
+
     path = Path(path)
     if not path.is_file():
-        raise RepairError(f"{path}: no such checkpoint file")
+        raise RepairError(f"{path}: no such {what} file")
     try:
-        body = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # UnpicklingError, RuntimeError, EOFError, ...
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise RepairError(f"{path}: not a readable sarpdsl repair checkpoint: {msg}") from exc
+        with warnings.catch_warnings():  # torch warns about odd pickle protocols before refusing them
+            warnings.simplefilter("ignore")
+            body = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights only load failed" in str(exc).lower():  # torch's advice to load it unsafely is not passed on
+            raise RepairError(f"{path}: not a readable sarpdsl {what}: it holds pickled Python objects; "
+                              "refusing to execute pickled code") from None
+        raise RepairError(f"{path}: not a readable sarpdsl {what}: {plain_message(exc)}") from None
+    except Exception as exc:  # RuntimeError, EOFError, ...
+        raise RepairError(f"{path}: not a readable sarpdsl {what}: {plain_message(exc)}") from None
     if not isinstance(body, dict) or body.get("format") != CHECKPOINT_TAG:
-        raise RepairError(f"{path}: not a sarpdsl repair checkpoint (missing format tag {CHECKPOINT_TAG!r})")
+        raise RepairError(f"{path}: not a sarpdsl {what} (missing format tag {CHECKPOINT_TAG!r})")
     return body

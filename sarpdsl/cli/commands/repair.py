@@ -123,6 +123,17 @@ def name_value_pairs(items: list[str], flag: str) -> dict[str, float]:
     return out
 
 
+def checked_states(path: str, data: dict[str, np.ndarray], policy: nn.Module) -> np.ndarray:
+    """The ``states`` (N, Ds) of a loaded data file, checked by `sarpdsl.files.real_array` in the policy's
+    dtype with the file named (the repair would check them again, without the name)."""
+    import torch
+
+    from sarpdsl.files import real_array
+    from sarpdsl.networks.models import model_dtype
+
+    return real_array(data["states"], f"{path}: states", np.float64 if model_dtype(policy) == torch.float64 else np.float32)
+
+
 def run(args: argparse.Namespace) -> int:
     from sarpdsl.files import check_output_dir
     from sarpdsl.language.spec import load_spec
@@ -135,7 +146,10 @@ def run(args: argparse.Namespace) -> int:
     policy = _load(args.policy)
     predictor = _load(args.predictor) if args.predictor else None
     data = load_data(args.data)
+    data["states"] = checked_states(args.data, data, policy)
     held_out = load_data(args.eval_data) if args.eval_data else None
+    if held_out is not None:
+        held_out["states"] = checked_states(args.eval_data, held_out, policy)
     if held_out is not None:  # fail before the repair, not after it
         from sarpdsl.repairing.metrics import as_tensor
         spec.layout.check_batch(f"{args.eval_data}: states", as_tensor("evaluation states", held_out["states"]),
@@ -268,7 +282,8 @@ def _run_loop(args: argparse.Namespace, spec: Any, policy: nn.Module, predictor:
         raise RepairError(f"--rounds must be >= 1, got {args.rounds}")
     if not args.certify_time > 0:
         raise RepairError(f"--certify-time must be > 0 seconds, got {args.certify_time}")
-    samples = load_data(args.certify_samples)["states"] if args.certify_samples else repair_data["states"]
+    samples = (checked_states(args.certify_samples, load_data(args.certify_samples), policy) if args.certify_samples
+               else repair_data["states"])
     ckpt = out / LOOP_CHECKPOINT_NAME
     if not args.resume and ckpt.exists():
         ckpt.unlink()
