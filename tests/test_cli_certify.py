@@ -135,7 +135,7 @@ def test_export_cli_samples_errors(tmp_path: Path, capsys: pytest.CaptureFixture
     assert "--samples" in capsys.readouterr().err
     np.save(tmp_path / "bad.npy", np.zeros((5, 4)))
     assert main([*args, "--out", str(out), "--samples", str(tmp_path / "bad.npy")]) == 2
-    assert "(M, 3)" in capsys.readouterr().err
+    assert "(N, 3)" in capsys.readouterr().err
     np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
     assert main([*args, "--out", str(out), "--samples", str(tmp_path / "obj.npy")]) == 2
     assert "pickle" in capsys.readouterr().err

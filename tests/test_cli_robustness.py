@@ -22,6 +22,7 @@ from torch import nn
 
 import sarpdsl
 from sarpdsl.cli import build_parser, main
+from sarpdsl.language.spec import as_spec
 
 SPEC_TEXT = """\
 state  x[4]
@@ -271,6 +272,10 @@ def test_bad_seed_is_a_repair_error(seed: object) -> None:
                  lambda: sarpdsl.repair_until_certified(SPEC_TEXT, _policy(), None, states, seed=seed)):
         with pytest.raises(RepairError, match="seed must be an integer"):
             call()
+    from sarpdsl.errors import CertificationError
+
+    with pytest.raises(CertificationError, match="seed must be an integer"):
+        sarpdsl.certify(SPEC_TEXT, _policy(), None, seed=seed, time_budget=1)
 
 
 # ----------------------------------------------------------------------------- 4. one rule for array dtypes
@@ -300,7 +305,7 @@ def test_repair_and_certify_refuse_the_same_arrays(kind: str, words: str, files:
     if kind == "huge":
         assert "first at row 3" in line
     with pytest.raises(DataError, match=words):
-        load_samples(files["dir"] / "a.npy", 4)
+        load_samples(files["dir"] / "a.npy", as_spec(SPEC_TEXT).layout.state)
     with pytest.raises(DataError, match=words):
         sarpdsl.repair(SPEC_TEXT, _policy(), None, torch.as_tensor(arr) if kind != "huge" else arr, progress=False)
     with pytest.raises(DataError, match=words):
@@ -317,7 +322,7 @@ def test_big_endian_arrays_are_accepted_everywhere(files: dict[str, Path], capsy
     be = arrays["be"]
     assert be.dtype.byteorder == ">"
     np.save(files["dir"] / "be.npy", be)
-    assert np.array_equal(load_samples(files["dir"] / "be.npy", 4), arrays["ok"])
+    assert np.array_equal(load_samples(files["dir"] / "be.npy", as_spec(SPEC_TEXT).layout.state), arrays["ok"])
     assert torch.equal(as_tensor("states", be, torch.float64), torch.as_tensor(arrays["ok"]))
     status = main(["repair", str(files["spec"]), "--policy", str(files["policy"]), "--data", str(files["dir"] / "be.npy"),
                    "--out", str(files["dir"] / "r"), "--no-progress", "--outer-iterations", "1", "--epochs", "1"])
@@ -386,3 +391,22 @@ def test_report_refuses_a_certificate_whose_numbers_are_not_numbers(files: dict[
         assert not (files["dir"] / "bad.html").exists()
     path.write_text(json.dumps({**cert, "constraints": [{**entry, "upper_bound": "-inf"}]}))  # non-finite: a string
     assert main(["report", str(path), "--out", str(files["dir"] / "ok.html")]) == 0
+
+
+def test_samples_with_swapped_axes_are_refused_by_the_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """(M, 8, 10) samples for obs[t=10, ch=8] have the right entry count but not the layout: the loader flattened
+    them into scrambled states and certified those. Now a one-line error naming both shapes."""
+    spec = tmp_path / "obs.sarp"
+    spec.write_text("state obs[t=10, ch=8]\naction a[1]\nconstraint c: a <= 5.0\n"
+                    "certify near:\n    around samples eps 0.1\n    ensure c\n")
+    pol = tmp_path / "p.sarpmodel"
+    sarpdsl.save_model(nn.Sequential(nn.Linear(80, 1)), pol)
+    good = np.random.default_rng(0).random((3, 10, 8))
+    np.save(tmp_path / "good.npy", good)
+    np.save(tmp_path / "swapped.npy", good.transpose(0, 2, 1))
+    base = ["certify", str(spec), "--policy", str(pol), "--no-progress", "--time-budget", "1", "--no-html"]
+    assert main([*base, "--samples", str(tmp_path / "good.npy"), "--out", str(tmp_path / "c1")]) in (0, 1)
+    capsys.readouterr()
+    line = _one_line_error(main([*base, "--samples", str(tmp_path / "swapped.npy"), "--out", str(tmp_path / "c2")]),
+                           capsys.readouterr(), "(3, 8, 10)")
+    assert "(N, 80) or (N, 10, 8)" in line

@@ -31,7 +31,7 @@ from sarpdsl.certification.guard_proof import TailProof, guard_tail_proof, tail_
 from sarpdsl.certification.procedure import SPLIT_MODES, ChunkTask, ItemResult, Options, run_chunk, solve_chunk
 from sarpdsl.certification.progress import ChunkProgress, accepts_on_result, start_line
 from sarpdsl.certification.queue import InProcessExecutor
-from sarpdsl.errors import CertificationError, DataError
+from sarpdsl.errors import CertificationError, DataError, check_seed
 from sarpdsl.ir import CertifyDomain, Constraint, SpecIR
 from sarpdsl.networks.models import model_hash
 from sarpdsl.reports.provenance import provenance
@@ -188,6 +188,7 @@ def certify(
         raise CertificationError(f"milp must be auto, never or always, got {milp!r}")
     if semantics not in SEMANTICS:
         raise CertificationError(f"semantics must be float32 or float64, got {semantics!r}")
+    seed = check_seed(seed, CertificationError)
     alpha: dict[str, Any] = {}
     if alpha_iterations is not None:
         if not (isinstance(alpha_iterations, int) and alpha_iterations >= 0):

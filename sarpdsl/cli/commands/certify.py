@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from sarpdsl.errors import CertificationError, DataError
+from sarpdsl.ir import TensorDecl
 
 NAME = "certify"
 OUTPUT_NAMES = ("certificate.json", "certificate.html")
@@ -71,9 +72,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
 
 
-def load_samples(path: str | os.PathLike[str], state_size: int, state_name: str = "state",
-                 fits: type[np.floating] = np.float32) -> np.ndarray:
-    """Read states (M, Ds) float64 from .npy (never unpickling) or .npz; validate shape and the numbers
+def load_samples(path: str | os.PathLike[str], state: TensorDecl, fits: type[np.floating] = np.float32) -> np.ndarray:
+    """Read states (M, Ds) float64 from .npy (never unpickling) or .npz; validate the shape against ``state`` (the
+    spec's state `TensorDecl`: (M, Ds) or (M, *its sizes), not any shape with as many entries) and the numbers
     (`sarpdsl.files.real_array`: real, finite, within the range of ``fits``, the dtype the models run in)."""
     from sarpdsl.files import load_array, real_array
 
@@ -92,11 +93,10 @@ def load_samples(path: str | os.PathLike[str], state_size: int, state_name: str 
         arr = loaded
     if arr.dtype.kind not in "iuf":
         raise DataError(f"{p}: samples have dtype {arr.dtype}, expected real numbers (integers or floats)")
-    if arr.ndim < 1 or arr.ndim == 1 or int(np.prod(arr.shape[1:])) != state_size:
-        raise DataError(f"{p}: samples have shape {arr.shape}, but the spec's {state_name} needs shape (M, {state_size})")
-    if arr.shape[0] == 0:
+    flat = state.flat_rows(arr, f"{p}: samples")
+    if flat.shape[0] == 0:
         raise DataError(f"{p}: the samples file holds no states")
-    return real_array(arr.reshape(arr.shape[0], state_size), f"{p}: samples", fits)
+    return real_array(flat, f"{p}: samples", fits)
 
 
 def warn_unused_samples(spec: Any, samples_arg: str | None) -> None:
@@ -188,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
     policy, predictor = load_models(args.policy, args.predictor)
     check_models(spec.layout, policy, predictor)  # shape errors before any work, naming both shapes
     fits = np.float64 if args.semantics == "float64" else np.float32
-    samples = (load_samples(args.samples, spec.layout.state.size, f"state `{spec.layout.state.name}`", fits)
+    samples = (load_samples(args.samples, spec.layout.state, fits)
                if args.samples else None)
     warn_unused_samples(spec, args.samples)
     from sarpdsl.certification import certify

@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     if not spec.domains:
         raise CertificationError(f"{args.spec}: the spec declares no `certify` domain, so there is nothing to export")
     policy, predictor = load_models(args.policy, args.predictor)
-    samples = load_samples(args.samples, spec.layout.state.size, f"state `{spec.layout.state.name}`") if args.samples else None
+    samples = load_samples(args.samples, spec.layout.state) if args.samples else None
     warn_unused_samples(spec, args.samples)
     res = export_queries(
         spec,

@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         raise DataError(f"the certified spec {spec_path!r} is not readable; pass it with --spec")
     spec = load_spec(spec_path)
     policy, predictor = load_models(args.policy, args.predictor)
-    samples = load_samples(args.samples, spec.layout.state.size, f"state `{spec.layout.state.name}`") if args.samples else None
+    samples = load_samples(args.samples, spec.layout.state) if args.samples else None
     report = recheck_certificate(
         cert, spec, policy, predictor, samples=samples, time_budget=args.time_budget, progress=sys.stderr.isatty()
     )
