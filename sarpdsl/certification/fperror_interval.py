@@ -21,8 +21,12 @@ from sarpdsl.ir import Abs, Const, Constraint, Expr, Gather, Linear, Reduce
 
 U32 = 2.0**-24
 U64 = 2.0**-53
-ETA32 = 2.0**-126  # absolute error per operation from underflow (also covers flush-to-zero)
-ETA64 = 2.0**-1022
+# Absolute underflow error, counted once per term of a sum ((n + 1) eta for an n-term dot product). Twice the
+# smallest normal number: with gradual underflow an operation errs by at most half a subnormal ulp, but under
+# flush-to-zero both a product and the addition after it can flush a result below the smallest normal (2^-126,
+# 2^-1022) to zero, so an n-term sum may lose up to 2n of those: (n + 1) 2^-125 covers that.
+ETA32 = 2.0**-125
+ETA64 = 2.0**-1021
 ACT_ULPS = 16  # assumed accuracy of float32 tanh / sigmoid / exp (ulp)
 _F32_MAX = 3.0e38  # below float32's 3.4e38: magnitudes above it may overflow
 FLOAT32_SAFE_MAX = _F32_MAX  # the same bound, for the other engines: a computed float32 value above it may overflow
