@@ -18,6 +18,8 @@ PRO = (
     "signal pressure[sensor=1..4] := pred[ch=5..8]\n"
 )
 
+TOY = "state x[4]\naction a[2]\n"
+
 # (id, spec text, error class, line, column, exact message)
 CASES = [
     (
@@ -185,7 +187,8 @@ CASES = [
         (
             "bad.sarp:5:20: error: range 1..11 is out of bounds: axis `ray` of `scan` has indices 1..10\n"
             "    constraint c: scan[1..11] <= 1 m\n"
-            "                       ^^^^^"
+            "                       ^^^^^\n"
+            "hint: indices are 1-based and ranges inclusive; write e.g. `scan[1..10]`"
         ),
     ),
     (
@@ -236,7 +239,8 @@ CASES = [
         (
             "bad.sarp:5:20: error: range 1..10000000000 is out of bounds: axis `ray` of `scan` has indices 1..10\n"
             "    constraint c: scan[1..10000000000] <= 1 m\n"
-            "                       ^^^^^^^^^^^^^^"
+            "                       ^^^^^^^^^^^^^^\n"
+            "hint: indices are 1-based and ranges inclusive; write e.g. `scan[1..10]`"
         ),
     ),
     (
@@ -339,7 +343,8 @@ CASES = [
         (
             "bad.sarp:5:1: error: `v` is already declared (as a signal at bad.sarp:4:1)\n"
             "    signal v := act[2] rad/s\n"
-            "    ^^^^^^^^^^^^^^^^^^^^^^^^"
+            "    ^^^^^^^^^^^^^^^^^^^^^^^^\n"
+            "hint: names are unique across tensors, signals and constants; rename this one, e.g. `v_2`"
         ),
     ),
     (
@@ -416,7 +421,8 @@ CASES = [
         (
             "bad.sarp:6:10: error: `epochs` must be a whole number, got 2.5\n"
             "    repair { epochs = 2.5 }\n"
-            "             ^^^^^^^^^^^^"
+            "             ^^^^^^^^^^^^\n"
+            "hint: write a whole number, e.g. `epochs = 10` (the default)"
         ),
     ),
     (
@@ -428,7 +434,8 @@ CASES = [
         (
             "bad.sarp:5:28: error: a strict `<` needs a margin > 0\n"
             "    constraint c: v < 1 margin 0\n"
-            "                               ^"
+            "                               ^\n"
+            "hint: `<` is enforced with a margin: give one > 0, e.g. `margin 0.01`, or write `<=`"
         ),
     ),
     (
@@ -466,7 +473,8 @@ CASES = [
         (
             "bad.sarp:6:13: error: signal `both` names 2 axes, but `obs[ch=1..4]` has 1 non-time axes (ch=1..4)\n"
             "    signal both[a=1..10, b=1..4] := obs[ch=1..4]\n"
-            "                ^^^^^^^"
+            "                ^^^^^^^\n"
+            "hint: give one head entry per non-time axis, e.g. `both[ch=1..4]`"
         ),
     ),
     (
@@ -521,6 +529,268 @@ CASES = [
             "hint: quantify over fewer variables; a signal's free axes need none"
         ),
     ),
+    # found by the red-team pass: these had a position, line and caret but no hint
+    (
+        "misspelt_keyword",
+        TOY + "constrant a_max: a <= 1\n",
+        SpecSyntaxError,
+        3,
+        11,
+        (
+            "bad.sarp:3:11: error: unexpected name `a_max`; expected `=`\n"
+            "    constrant a_max: a <= 1\n"
+            "              ^^^^^\n"
+            "hint: `constrant` is not a keyword; did you mean `constraint`?"
+        ),
+    ),
+    (
+        "keyword_with_extra_letters",
+        TOY + "constraints c: a <= 1\n",
+        SpecSyntaxError,
+        3,
+        13,
+        (
+            "bad.sarp:3:13: error: unexpected name `c`; expected `:`\n"
+            "    constraints c: a <= 1\n"
+            "                ^\n"
+            "hint: `constraints` is not a keyword; did you mean `constraint`?"
+        ),
+    ),
+    (
+        "misspelt_keyword_alone",
+        TOY + "stat y[3]\n",
+        SpecSyntaxError,
+        3,
+        1,
+        (
+            "bad.sarp:3:1: error: unexpected name `stat`; expected a line break, the end of the file, `action`, `certify`, `const`, `constraint`, `feature`, `monitor`, `predictor`, `repair`, `signal`, `state` or ...\n"
+            "    stat y[3]\n"
+            "    ^^^^\n"
+            "hint: `stat` is not a keyword; did you mean `state`?"
+        ),
+    ),
+    (
+        "misspelt_clause_keyword",
+        TOY + "constraint c: a <= 1\ncertify d:\n    ovr x in [-1, 1]\n    ensure c\n",
+        SpecSyntaxError,
+        5,
+        5,
+        (
+            "bad.sarp:5:5: error: unexpected name `ovr`; expected `around` or `over`\n"
+            "        ovr x in [-1, 1]\n"
+            "        ^^^\n"
+            "hint: `ovr` is not a keyword; did you mean `over`?"
+        ),
+    ),
+    (
+        "misspelt_option_keyword",
+        TOY + "constraint c: a <= 1 weigth 2\n",
+        SpecSyntaxError,
+        3,
+        22,
+        (
+            "bad.sarp:3:22: error: unexpected name `weigth`; expected a comparison (`<`, `<=`, `>`, `>=`, `==`), a line break, a unit such as `m/s` or `kPa`, the end of the file, `*`, `+`, `-`, `/`, `and`, `margin`, `tolerance` or `weight`\n"
+            "    constraint c: a <= 1 weigth 2\n"
+            "                         ^^^^^^\n"
+            "hint: `weigth` is not a keyword; did you mean `weight`?"
+        ),
+    ),
+    (
+        "statement_without_keyword",
+        TOY + "a_max: a <= 1\n",
+        SpecSyntaxError,
+        3,
+        1,
+        (
+            "bad.sarp:3:1: error: unexpected name `a_max`; expected a line break, the end of the file, `action`, `certify`, `const`, `constraint`, `feature`, `monitor`, `predictor`, `repair`, `signal`, `state` or ...\n"
+            "    a_max: a <= 1\n"
+            "    ^^^^^\n"
+            "hint: every statement starts with a keyword, e.g. `constraint NAME: formula` or `signal NAME := ref`"
+        ),
+    ),
+    (
+        "range_below_one",
+        PRO + "constraint p: pressure[0..4] < 50\n",
+        SpecSemanticError,
+        6,
+        24,
+        (
+            "bad.sarp:6:24: error: range 0..4 is out of bounds: axis `sensor` of `pressure` has indices 1..4\n"
+            "    constraint p: pressure[0..4] < 50\n"
+            "                           ^^^^\n"
+            "hint: indices are 1-based and ranges inclusive; write e.g. `pressure[1..4]`"
+        ),
+    ),
+    (
+        "number_too_large",
+        TOY + "constraint a_max: a <= 1e16\n",
+        SpecSemanticError,
+        3,
+        24,
+        (
+            "bad.sarp:3:24: error: number 1e+16 is absurdly large (limit 1e+15)\n"
+            "    constraint a_max: a <= 1e16\n"
+            "                           ^^^^\n"
+            "hint: numbers are at most 1e15 in magnitude; check for a typo in the digits or the exponent"
+        ),
+    ),
+    (
+        "many_digit_number",
+        TOY + "constraint a_max: a <= " + "9" * 38 + "\n",
+        SpecSemanticError,
+        3,
+        24,
+        (
+            "bad.sarp:3:24: error: number 1e+38 is absurdly large (limit 1e+15)\n"
+            "    constraint a_max: a <= 99999999999999999999999999999999999999\n"
+            "                           ^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^\n"
+            "hint: numbers are at most 1e15 in magnitude; check for a typo in the digits or the exponent"
+        ),
+    ),
+    (
+        "axis_too_large",
+        "state x[100000000]\naction a[2]\n",
+        SpecSemanticError,
+        1,
+        9,
+        (
+            "bad.sarp:1:9: error: axis `i` has size 100000000, more than the limit 10000000\n"
+            "    state x[100000000]\n"
+            "            ^^^^^^^^^\n"
+            "hint: declare the size the network has; a tensor has at most 10000000 entries"
+        ),
+    ),
+    (
+        "box_reversed",
+        TOY + "constraint a_max: a <= 1\ncertify box:\n    over x in [1, -1]\n    ensure a_max\n",
+        SpecSemanticError,
+        5,
+        5,
+        (
+            "bad.sarp:5:5: error: empty box [1.0, -1.0]: the lower bound exceeds the upper\n"
+            "        over x in [1, -1]\n"
+            "        ^^^^^^^^^^^^^^^^^\n"
+            "hint: write the lower bound first: `[-1, 1]`"
+        ),
+    ),
+    (
+        "duplicate_constraint",
+        TOY + "constraint c: a <= 1\nconstraint c: a <= 2\n",
+        SpecSemanticError,
+        4,
+        1,
+        (
+            "bad.sarp:4:1: error: constraint `c` is already declared at bad.sarp:3:1\n"
+            "    constraint c: a <= 2\n"
+            "    ^^^^^^^^^^^^^^^^^^^^\n"
+            "hint: names must be unique; give it another name, e.g. `constraint c_2:`"
+        ),
+    ),
+    (
+        "unnamed_constraint_clash",
+        TOY + "constraint c2: a <= 1\nconstraint: a <= 2\n",
+        SpecSemanticError,
+        4,
+        1,
+        (
+            "bad.sarp:4:1: error: constraint `c2` is already declared at bad.sarp:3:1\n"
+            "    constraint: a <= 2\n"
+            "    ^^^^^^^^^^^^^^^^^^\n"
+            "hint: an unnamed constraint is called `c2` after its position; name it, e.g. `constraint c2_2:`"
+        ),
+    ),
+    (
+        "axis_size_zero",
+        "state x[0]\naction a[2]\n",
+        SpecSemanticError,
+        1,
+        9,
+        (
+            "bad.sarp:1:9: error: axis `i` has size 0; sizes must be at least 1\n"
+            "    state x[0]\n"
+            "            ^\n"
+            "hint: declare how many entries the axis has, e.g. `x[4]`"
+        ),
+    ),
+    (
+        "axis_size_negative",
+        "state x[-3]\naction a[2]\n",
+        SpecSyntaxError,
+        1,
+        9,
+        (
+            "bad.sarp:1:9: error: unexpected `-`; expected a name or a number\n"
+            "    state x[-3]\n"
+            "            ^\n"
+            "hint: axis sizes are whole numbers >= 1, e.g. `state x[4]` or `state obs[t=10, ch=8]`"
+        ),
+    ),
+    (
+        "weight_negative",
+        TOY + "constraint c: a <= 1 weight -1\n",
+        SpecSyntaxError,
+        3,
+        29,
+        (
+            "bad.sarp:3:29: error: unexpected `-`; expected a number\n"
+            "    constraint c: a <= 1 weight -1\n"
+            "                                ^\n"
+            "hint: a weight is a number > 0 (default 1), e.g. `weight 2`; to measure a constraint without repairing it, make it a `monitor`"
+        ),
+    ),
+    (
+        "weight_zero",
+        TOY + "constraint c: a <= 1 weight 0\n",
+        SpecSemanticError,
+        3,
+        1,
+        (
+            "bad.sarp:3:1: error: weight must be > 0, got 0.0\n"
+            "    constraint c: a <= 1 weight 0\n"
+            "    ^^^^^^^^^^^^^^^^^^^^^^^^^^^^^\n"
+            "hint: a weight is a number > 0 (default 1), e.g. `weight 2`; to measure a constraint without repairing it, make it a `monitor`"
+        ),
+    ),
+    (
+        "eps_negative",
+        TOY + "constraint c: a <= 1\ncertify loc:\n    around samples eps -0.1\n    ensure c\n",
+        SpecSemanticError,
+        5,
+        24,
+        (
+            "bad.sarp:5:24: error: eps must be >= 0, got -0.1\n"
+            "        around samples eps -0.1\n"
+            "                           ^^^^\n"
+            "hint: eps is the half-width of the box around each sample, e.g. `eps 0.1`"
+        ),
+    ),
+    (
+        "margin_negative",
+        TOY + "constraint c: a < 1 margin -5\n",
+        SpecSyntaxError,
+        3,
+        28,
+        (
+            "bad.sarp:3:28: error: unexpected `-`; expected a number\n"
+            "    constraint c: a < 1 margin -5\n"
+            "                               ^\n"
+            "hint: a margin is a number >= 0 (> 0 for `<` and `>`), e.g. `v < 1 margin 0.1`"
+        ),
+    ),
+    (
+        "repair_option_out_of_range",
+        TOY + "constraint c: a <= 1\nrepair { lr = -3\n  epochs = 20 }\n",
+        SpecSemanticError,
+        4,
+        10,
+        (
+            "bad.sarp:4:10: error: repair option `lr` must be > 0, got -3.0\n"
+            "    repair { lr = -3\n"
+            "             ^^^^^^^\n"
+            "hint: write a value > 0, e.g. `lr = 0.001` (the default)"
+        ),
+    ),
+
 ]
 
 

@@ -30,6 +30,7 @@ MAX_TENSOR_SIZE = 10**7  # entries per declared tensor
 MAX_INSTANCES = 10**6  # scalar constraint instances per spec (sum of K over all constraints)
 MAX_ELEMENTS = 10**7  # gathered entries per constraint (K times reduction sizes)
 MAX_ABS_NUMBER = 1e15  # larger literals are almost surely typos
+_LIMIT_TEXT = f"{MAX_ABS_NUMBER:.0e}".replace("e+", "e")  # 1e15, as the docs write it
 PER_CONSTRAINT_OPTIONS = ("margin", "weight")  # repair options a `repair { }` block may set for one constraint
 DEFAULT_STRICT_MARGIN = 1e-6  # margin of a strict < or > when neither the comparison nor the spec states one
 
@@ -68,6 +69,11 @@ class _Affine:
     @property
     def static(self) -> bool:
         return not any(self.coef.values())
+
+
+def show_number(v: float) -> str:
+    """A number as a spec would write it: ``2`` rather than ``2.0``, else its repr."""
+    return str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else repr(v)
 
 
 def _ispan(e: A.IExpr) -> Span:
@@ -121,18 +127,26 @@ class CheckerBase:
         if not math.isfinite(value):
             raise self.err(f"{what} is not finite", span, hint="numbers must be finite; 1e999 overflows to infinity")
         if abs(value) > MAX_ABS_NUMBER:
-            raise self.err(f"{what} {value!r} is absurdly large (limit {MAX_ABS_NUMBER:g})", span)
+            raise self.err(
+                f"{what} {value!r} is absurdly large (limit {MAX_ABS_NUMBER:g})",
+                span,
+                hint=f"numbers are at most {_LIMIT_TEXT} in magnitude; check for a typo in the digits or the exponent",
+            )
         return value
 
     # -- names
     def declare(self, name: str, sym: _Sym) -> None:
         if name in self.syms:
             prev = self.syms[name]
-            raise self.err(f"`{name}` is already declared (as a {prev.kind} at {prev.span})", sym.span)
+            raise self.err(
+                f"`{name}` is already declared (as a {prev.kind} at {prev.span})",
+                sym.span,
+                hint=f"names are unique across tensors, signals and constants; rename this one, e.g. `{name}_2`",
+            )
         if name in UNITS:
             raise self.err(f"`{name}` is a unit and cannot name a {sym.kind}", sym.span, hint=f"rename it, e.g. `{name}_`")
         if name in KEYWORDS:
-            raise self.err(f"`{name}` is a keyword and cannot name a {sym.kind}", sym.span)
+            raise self.err(f"`{name}` is a keyword and cannot name a {sym.kind}", sym.span, hint=f"rename it, e.g. `{name}_`")
         self.syms[name] = sym
 
     def lookup(self, name: str, span: Span) -> _Sym:

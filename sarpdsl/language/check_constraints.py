@@ -8,7 +8,7 @@ import numpy as np
 
 from sarpdsl.ir.span import Span
 from sarpdsl.language import ast as A
-from sarpdsl.language.check_base import MAX_INSTANCES, _Var
+from sarpdsl.language.check_base import MAX_INSTANCES, _Var, show_number
 from sarpdsl.language.check_exprs import ExprChecker
 from sarpdsl.language.checked import (
     CheckedAtom,
@@ -16,6 +16,7 @@ from sarpdsl.language.checked import (
     CheckedDomain,
 )
 from sarpdsl.language.diagnostics import did_you_mean
+from sarpdsl.language.parser import WEIGHT_HINT
 from sarpdsl.language.units import Unit, show_unit, unit_of
 
 
@@ -26,7 +27,7 @@ class ConstraintChecker(ExprChecker):
         if s.weight is not None:
             weight = self.number(s.weight, s.span, "weight")
             if weight <= 0:
-                raise self.err(f"weight must be > 0, got {weight!r}", s.span)
+                raise self.err(f"weight must be > 0, got {weight!r}", s.span, hint=WEIGHT_HINT)
         atoms: list[CheckedAtom] = []
         self.scope = []
         self.formula(s.formula, atoms)
@@ -43,7 +44,7 @@ class ConstraintChecker(ExprChecker):
     def formula(self, f: A.Formula, out: list[CheckedAtom]) -> None:
         if isinstance(f, A.Forall):
             if any(v.name == f.var for v in self.scope):
-                raise self.err(f"`{f.var}` is already bound by an enclosing forall", f.span)
+                raise self.err(f"`{f.var}` is already bound by an enclosing forall", f.span, hint="choose another variable name")
             if f.var in self.syms:
                 raise self.err(
                     f"forall variable `{f.var}` hides the {self.syms[f.var].kind} `{f.var}`",
@@ -90,7 +91,11 @@ class ConstraintChecker(ExprChecker):
             self.unify_axes(left, right, link_span)
             if op == "==":
                 if c.margin is not None:
-                    raise self.err("`margin` applies to inequalities; `==` takes a `tolerance`", c.margin.span)
+                    raise self.err(
+                        "`margin` applies to inequalities; `==` takes a `tolerance`",
+                        c.margin.span,
+                        hint=f"write `tolerance {self.text(c.margin.span)}`",
+                    )
                 if c.tolerance is None:
                     raise self.err(
                         "`==` needs a tolerance",
@@ -100,11 +105,19 @@ class ConstraintChecker(ExprChecker):
                 tol = self.option_value(c.tolerance, unit, "tolerance")
             else:
                 if c.tolerance is not None and "==" not in c.ops:
-                    raise self.err("`tolerance` applies to `==`; use `margin` for inequalities", c.tolerance.span)
+                    raise self.err(
+                        "`tolerance` applies to `==`; use `margin` for inequalities",
+                        c.tolerance.span,
+                        hint=f"write `margin {self.text(c.tolerance.span)}`",
+                    )
                 if c.margin is not None:
                     margin = self.option_value(c.margin, unit, "margin")
                     if op in ("<", ">") and margin <= 0:
-                        raise self.err(f"a strict `{op}` needs a margin > 0", c.margin.span)
+                        raise self.err(
+                            f"a strict `{op}` needs a margin > 0",
+                            c.margin.span,
+                            hint=f"`{op}` is enforced with a margin: give one > 0, e.g. `margin 0.01`, or write `{op}=`",
+                        )
             k = math.prod(a.size for a in scope) * math.prod(a.size for a in (left.free or right.free))
             self.total_instances += k
             if self.total_instances > MAX_INSTANCES:
@@ -120,9 +133,13 @@ class ConstraintChecker(ExprChecker):
     def option_value(self, n: A.Num, unit: Unit, what: str) -> float:
         v = self.number(n.value, n.span, what)
         if v < 0:
-            raise self.err(f"{what} must be >= 0", n.span)
+            raise self.err(f"{what} must be >= 0", n.span, hint=f"write a number >= 0, e.g. `{what} 0.1`")
         if n.unit is not None and unit_of(n.unit) != unit:
-            raise self.err(f"{what} is in `{n.unit}`, but the comparison is in {show_unit(unit)}", n.span)
+            raise self.err(
+                f"{what} is in `{n.unit}`, but the comparison is in {show_unit(unit)}",
+                n.span,
+                hint="sarp does not convert units; write it in the comparison's unit (or give a bare number)",
+            )
         return v
 
     # -- certification domains
@@ -151,7 +168,7 @@ class ConstraintChecker(ExprChecker):
                         hint=did_you_mean(item, cnames) or "`ensure` lists constraint names or inline formulas",
                     )
                 if item in names:
-                    raise self.err(f"constraint `{item}` is listed twice", sp)
+                    raise self.err(f"constraint `{item}` is listed twice", sp, hint="list it once")
                 names.append(item)
             else:
                 decl = A.ConstraintDecl("constraint", None, item, None, span=sp)
@@ -165,7 +182,11 @@ class ConstraintChecker(ExprChecker):
                 lo = self.number(c.lo, c.span, "lower bound")
                 hi = self.number(c.hi, c.span, "upper bound")
                 if lo > hi:
-                    raise self.err(f"empty box [{lo!r}, {hi!r}]: the lower bound exceeds the upper", c.span)
+                    raise self.err(
+                        f"empty box [{lo!r}, {hi!r}]: the lower bound exceeds the upper",
+                        c.span,
+                        hint=f"write the lower bound first: `[{show_number(hi)}, {show_number(lo)}]`",
+                    )
                 self.domain_unit(c.target, c.unit, c.span)
                 for p in pos.tolist():
                     if p in owner:
@@ -193,7 +214,12 @@ class ConstraintChecker(ExprChecker):
         for eps_item in arounds[0].items:
             v = self.number(eps_item.value, eps_item.span, "eps")
             if v < 0:
-                raise self.err(f"eps must be >= 0, got {v!r}", eps_item.span)
+                target = f"{self.text(eps_item.target.span)} " if eps_item.target is not None else ""
+                raise self.err(
+                    f"eps must be >= 0, got {v!r}",
+                    eps_item.span,
+                    hint=f"eps is the half-width of the box around each sample, e.g. `eps {target}{show_number(-v)}`",
+                )
             if eps_item.target is None:
                 pos = np.arange(ds)
                 if eps_item.unit is not None:
@@ -210,7 +236,9 @@ class ConstraintChecker(ExprChecker):
             for p in pos.tolist():
                 if p in set_by:
                     raise self.err(
-                        f"eps for {self.state_label(p)} is given twice (also on line {set_by[p].span.line})", eps_item.span
+                        f"eps for {self.state_label(p)} is given twice (also on line {set_by[p].span.line})",
+                        eps_item.span,
+                        hint="give each state entry one eps; select disjoint parts of the state",
                     )
                 set_by[p] = eps_item
             eps[pos] = v
@@ -219,7 +247,11 @@ class ConstraintChecker(ExprChecker):
     def state_positions(self, r: A.Ref, what: str) -> np.ndarray:
         sym = self.lookup(r.name, r.span)
         if sym.info is None:
-            raise self.err(f"`{r.name}` is a constant, not part of the state", r.span)
+            raise self.err(
+                f"`{r.name}` is a constant, not part of the state",
+                r.span,
+                hint=f"`{what}` takes signals of the state `{self.layout.state.name}`",
+            )
         if sym.info.role != "state":
             raise self.err(
                 f"`{r.name}` is part of the {sym.info.role}, but certification domains range over the state",

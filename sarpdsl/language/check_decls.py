@@ -15,6 +15,7 @@ from sarpdsl.language.check_base import (
     MAX_TENSOR_SIZE,
     PER_CONSTRAINT_OPTIONS,
     _Sym,
+    show_number,
 )
 from sarpdsl.language.check_exprs import ExprChecker
 from sarpdsl.language.checked import (
@@ -39,16 +40,26 @@ class DeclChecker(ExprChecker):
             bad = next(a for a in s.axes if a.name is None)
             raise self.err("name every axis of a tensor with more than one axis", bad.span, hint="e.g. `obs[t=10, ch=8]`")
         names = [a.name or "i" for a in s.axes]
+        too_big = f"declare the size the network has; a tensor has at most {MAX_TENSOR_SIZE} entries"
         for i, a in enumerate(s.axes):
             if names.index(names[i]) != i:
-                raise self.err(f"axis `{names[i]}` is declared twice", a.span)
+                raise self.err(
+                    f"axis `{names[i]}` is declared twice", a.span, hint="give every axis its own name, e.g. `obs[t=10, ch=8]`"
+                )
             if a.size < 1:
-                raise self.err(f"axis `{names[i]}` has size {a.size}; sizes must be at least 1", a.span)
+                example = f"{a.name}=4" if a.name is not None else f"{s.name}[4]"
+                raise self.err(
+                    f"axis `{names[i]}` has size {a.size}; sizes must be at least 1",
+                    a.span,
+                    hint=f"declare how many entries the axis has, e.g. `{example}`",
+                )
             if a.size > MAX_TENSOR_SIZE:
-                raise self.err(f"axis `{names[i]}` has size {a.size}, more than the limit {MAX_TENSOR_SIZE}", a.span)
+                raise self.err(
+                    f"axis `{names[i]}` has size {a.size}, more than the limit {MAX_TENSOR_SIZE}", a.span, hint=too_big
+                )
         size = math.prod(a.size for a in s.axes)
         if size > MAX_TENSOR_SIZE:
-            raise self.err(f"tensor `{s.name}` has {size} entries, more than the limit {MAX_TENSOR_SIZE}", s.span)
+            raise self.err(f"tensor `{s.name}` has {size} entries, more than the limit {MAX_TENSOR_SIZE}", s.span, hint=too_big)
         decl = TensorDecl(
             role=s.role,
             name=s.name,
@@ -72,14 +83,22 @@ class DeclChecker(ExprChecker):
         src = self.syms.get(s.source.name)
         if src is None or src.info is None:
             if src is not None:
-                raise self.err(f"`{s.source.name}` is a constant; a signal names part of a tensor", s.source.span)
+                raise self.err(
+                    f"`{s.source.name}` is a constant; a signal names part of a tensor",
+                    s.source.span,
+                    hint=f"name a constant with `const`, e.g. `const {s.name} = {s.source.name}`",
+                )
             self.lookup(s.source.name, s.source.span)
         assert src is not None and src.info is not None
         info = src.info
         leaf_index, axes, time_pos = self.select(info, s.source, allow_vars=False)
         unit = info.unit
         if s.unit is not None and unit is not None and s.unit != unit:
-            raise self.err(f"signal `{s.name}` is declared in `{s.unit}`, but `{info.name}` is in `{unit}`", s.span)
+            raise self.err(
+                f"signal `{s.name}` is declared in `{s.unit}`, but `{info.name}` is in `{unit}`",
+                s.span,
+                hint=f"sarp does not convert units; drop the unit (the signal inherits `{unit}`)",
+            )
         if s.unit is not None:
             unit = s.unit
         new_axes = list(axes)
@@ -87,10 +106,16 @@ class DeclChecker(ExprChecker):
             nontime = [i for i in range(len(axes)) if i != time_pos]
             if len(s.head) != len(nontime):
                 shown = ", ".join(str(axes[i]) for i in nontime) or "none"
+                heads = ", ".join(f"{axes[i].name}={axes[i].base}..{axes[i].base + axes[i].size - 1}" for i in nontime)
                 raise self.err(
                     f"signal `{s.name}` names {len(s.head)} axes, but `{self.text(s.source.span)}` has "
                     f"{len(nontime)} non-time axes ({shown})",
                     s.head[0].span,
+                    hint=(
+                        f"give one head entry per non-time axis, e.g. `{s.name}[{heads}]`"
+                        if nontime
+                        else f"`{self.text(s.source.span)}` has no axis to rename; drop the head `[...]`"
+                    ),
                 )
             for h, i in zip(s.head, nontime):
                 lo, hi = self.static_int(h.lo), self.static_int(h.hi)
@@ -106,7 +131,9 @@ class DeclChecker(ExprChecker):
             names = [a.name for a in new_axes]
             for i, a in enumerate(new_axes):
                 if names.index(a.name) != i:
-                    raise self.err(f"signal `{s.name}` has two axes named `{a.name}`", s.span)
+                    raise self.err(
+                        f"signal `{s.name}` has two axes named `{a.name}`", s.span, hint="give each axis its own name in the head"
+                    )
         sig = SignalInfo(
             name=s.name,
             role=info.role,
@@ -126,7 +153,11 @@ class DeclChecker(ExprChecker):
         for r in s.items:
             sym = self.lookup(r.name, r.span)
             if sym.info is None:
-                raise self.err(f"`{r.name}` is a constant, not part of the state or action", r.span)
+                raise self.err(
+                    f"`{r.name}` is a constant, not part of the state or action",
+                    r.span,
+                    hint="list the state, the action or signals of them",
+                )
             if sym.info.role == "feature":
                 raise self.err(
                     f"the predictive model's input cannot contain its own output `{r.name}`",
@@ -140,6 +171,7 @@ class DeclChecker(ExprChecker):
     def repair(self, s: A.RepairBlock) -> RepairOptions:
         """The repair-wide options; per-constraint ones (``margin NAME = v``) are checked later."""
         types = {f.name: f.type for f in fields(RepairOptions)}
+        defaults = {f.name: show_number(f.default) for f in fields(RepairOptions)}  # type: ignore[arg-type]
         values: dict[str, float | int] = {}
         spans: dict[str, Span] = {}
         for o in s.options:
@@ -165,11 +197,17 @@ class DeclChecker(ExprChecker):
                     hint=did_you_mean(o.name, types) or f"options are {', '.join(types)}",
                 )
             if o.name in values:
-                raise self.err(f"repair option `{o.name}` is set twice (first at {spans[o.name]})", o.span)
+                raise self.err(
+                    f"repair option `{o.name}` is set twice (first at {spans[o.name]})", o.span, hint="keep one of them"
+                )
             v = self.number(o.value, o.span, f"`{o.name}`")
             if types[o.name] in (int, "int"):
                 if v != int(v):
-                    raise self.err(f"`{o.name}` must be a whole number, got {v!r}", o.span)
+                    raise self.err(
+                        f"`{o.name}` must be a whole number, got {v!r}",
+                        o.span,
+                        hint=f"write a whole number, e.g. `{o.name} = {defaults[o.name]}` (the default)",
+                    )
                 values[o.name] = int(v)
             else:
                 values[o.name] = float(v)
@@ -190,10 +228,18 @@ class DeclChecker(ExprChecker):
         for k, v in values.items():
             ok, words = rules.get(k, (lambda x: True, ""))
             if not ok(v):
-                raise self.err(f"repair option `{k}` must be {words}, got {v!r}", spans[k])
+                raise self.err(
+                    f"repair option `{k}` must be {words}, got {v!r}",
+                    spans[k],
+                    hint=f"write a value {words}, e.g. `{k} = {defaults[k]}` (the default)",
+                )
         opts = RepairOptions(**values)  # type: ignore[arg-type]
         if opts.mu_max < opts.mu0:
-            raise self.err(f"`mu_max` ({opts.mu_max!r}) is below `mu0` ({opts.mu0!r})", s.span)
+            raise self.err(
+                f"`mu_max` ({opts.mu_max!r}) is below `mu0` ({opts.mu0!r})",
+                s.span,
+                hint="the penalty weight starts at `mu0` and is capped at `mu_max`: raise `mu_max` or lower `mu0`",
+            )
         return opts
 
     def per_constraint_options(
@@ -215,25 +261,40 @@ class DeclChecker(ExprChecker):
                 )
             c = out[by_name[o.target]]
             if c.role == "monitor":
-                raise self.err(f"`{o.target}` is a monitor: repair does not enforce it, so it has no {o.name}", o.span)
+                raise self.err(
+                    f"`{o.target}` is a monitor: repair does not enforce it, so it has no {o.name}",
+                    o.span,
+                    hint=f"drop this option, or declare `{o.target}` with `constraint` to repair it",
+                )
             key = (o.name, o.target)
             if key in seen:
-                raise self.err(f"`{o.name} {o.target}` is set twice (first at {seen[key]})", o.span)
+                raise self.err(f"`{o.name} {o.target}` is set twice (first at {seen[key]})", o.span, hint="keep one of them")
             seen[key] = o.span
             v = self.number(o.value, o.span, f"`{o.name} {o.target}`")
             if o.name == "weight":
                 if o.unit is not None:
-                    raise self.err("a weight takes no unit", o.span)
+                    raise self.err("a weight takes no unit", o.span, hint=f"write a bare number, e.g. `weight {o.target} = 2`")
                 if v <= 0:
-                    raise self.err(f"`weight {o.target}` must be > 0, got {v!r}", o.span)
+                    raise self.err(
+                        f"`weight {o.target}` must be > 0, got {v!r}",
+                        o.span,
+                        hint=f"a weight is a number > 0 (default 1), e.g. `weight {o.target} = 2`; "
+                        "to measure a constraint without repairing it, make it a `monitor`",
+                    )
                 if c.name in self.weighted:
                     raise self.err(
-                        f"the weight of `{o.target}` is set twice (on the constraint at {c.span} and here)", o.span
+                        f"the weight of `{o.target}` is set twice (on the constraint at {c.span} and here)",
+                        o.span,
+                        hint="keep one of them",
                     )
                 out[by_name[o.target]] = replace(c, weight=v)
             else:
                 if v < 0:
-                    raise self.err(f"`margin {o.target}` must be >= 0, got {v!r}", o.span)
+                    raise self.err(
+                        f"`margin {o.target}` must be >= 0, got {v!r}",
+                        o.span,
+                        hint=f"repair aims for residual <= -margin; write a value >= 0, e.g. `margin {o.target} = 0.1`",
+                    )
                 if o.unit is not None:
                     units = {a.unit for a in c.atoms}
                     if units != {unit_of(o.unit)}:

@@ -29,7 +29,9 @@ class ExprChecker(IndexChecker):
             sym = self.lookup(e.name, e.span)
             if sym.kind == "const":
                 if e.selectors or e.time is not None:
-                    raise self.err(f"constant `{e.name}` cannot be indexed", e.span)
+                    raise self.err(
+                        f"constant `{e.name}` cannot be indexed", e.span, hint=f"write `{e.name}` without `[...]` or `@`"
+                    )
                 return Val(None, sym.value, sym.unit, e.span)
             self._tensor_infos()
             assert sym.info is not None

@@ -31,7 +31,11 @@ class IndexChecker(CheckerBase):
                     raise self.err(f"constant `{e.name}` = {sym.value!r} is not a whole number without unit", e.span)
                 return _Affine(int(sym.value))
             if sym is not None:
-                raise self.err(f"`{e.name}` is a {sym.kind}, not an index", e.span)
+                raise self.err(
+                    f"`{e.name}` is a {sym.kind}, not an index",
+                    e.span,
+                    hint="an index is a number, a `forall` variable or a whole-number constant",
+                )
             names = [v.name for v in self.scope] + [n for n, s in self.syms.items() if s.kind == "const"]
             raise self.err(
                 f"unknown index variable `{e.name}`",
@@ -49,7 +53,11 @@ class IndexChecker(CheckerBase):
     def static_int(self, e: A.IExpr) -> int:
         a = self.affine(e)
         if not a.static:
-            raise self.err("this bound cannot depend on a quantified variable", _ispan(e))
+            raise self.err(
+                "this bound cannot depend on a quantified variable",
+                _ispan(e),
+                hint="bounds are numbers or whole-number constants, e.g. `1..29`",
+            )
         if abs(a.offset) > 10**12:
             raise self.err(f"index {a.offset} is absurdly large", _ispan(e))
         return a.offset
@@ -80,6 +88,20 @@ class IndexChecker(CheckerBase):
                 out = out + c * np.arange(v.lo, v.hi + 1, dtype=np.int64).reshape(shape)
         return out
 
+    def _range_hint(self, ref: A.Ref, sel: A.Selector, lo: int, hi: int, base: int, last: int) -> str:
+        """``write e.g. `pressure[1..4]` `` for an out-of-bounds range: clipped to the axis, or the whole axis."""
+        lo2, hi2 = max(lo, base), min(hi, last)
+        if lo2 > hi2:
+            lo2, hi2 = base, last
+        new = f"{sel.axis + '=' if sel.axis else ''}{lo2}..{hi2}"
+        r, s = ref.span, sel.span
+        text = self.text(r)
+        if r.line == r.end_line == s.line == s.end_line and text:
+            a, b = s.column - r.column, s.end_column - r.column + 1
+            new = text[:a] + new + text[b:]
+        why = "indices are 1-based and ranges inclusive" if base == 1 else "ranges are inclusive"
+        return f"{why}; write e.g. `{new}`"
+
     def select(
         self, info: SignalInfo, ref: A.Ref, *, allow_vars: bool, time_shift: int = 0
     ) -> tuple[np.ndarray, tuple[Axis, ...], int | None]:
@@ -99,7 +121,9 @@ class IndexChecker(CheckerBase):
             raise self.err("mix of named and positional indices", ref.span, hint="name every index, e.g. `obs[t=1, ch=2]`")
         if len(positional) > len(nontime):
             if naxes == 0:
-                raise self.err(f"{what} is a scalar and takes no index", positional[0].span)
+                raise self.err(
+                    f"{what} is a scalar and takes no index", positional[0].span, hint=f"write `{info.name}` without `[...]`"
+                )
             raise self.err(
                 f"{what}{shape_txt} has {len(nontime)} non-time axes, but {len(positional)} indices are given",
                 ref.span,
@@ -127,7 +151,11 @@ class IndexChecker(CheckerBase):
                 )
             ti = info.axes.index(info.time_axis)
             if chosen[ti] is not None:
-                raise self.err("the time axis is indexed twice (by name and with `@`)", ref.span)
+                raise self.err(
+                    "the time axis is indexed twice (by name and with `@`)",
+                    ref.span,
+                    hint=f"index it once: `{info.name}[{info.time_axis}=...]` or `{info.name}@...`",
+                )
             chosen[ti] = ref.time
         nv = len(self.scope) if allow_vars else 0
         arrays: list[np.ndarray] = []
@@ -152,7 +180,9 @@ class IndexChecker(CheckerBase):
                         raise self.err(f"empty range {lo}..{hi}", span, hint="ranges are inclusive `lo..hi` with lo <= hi")
                     if lo < base or hi > last:
                         raise self.err(
-                            f"range {lo}..{hi} is out of bounds: axis `{name}` of {what} has indices {base}..{last}", span
+                            f"range {lo}..{hi} is out of bounds: axis `{name}` of {what} has indices {base}..{last}",
+                            span,
+                            hint=self._range_hint(ref, c, lo, hi, base, last),
                         )
                 if shift:
                     lo, hi = lo + shift, hi + shift
@@ -165,7 +195,11 @@ class IndexChecker(CheckerBase):
                 e = c.lo if isinstance(c, A.Selector) else c
                 a = self.affine(e)
                 if not a.static and not allow_vars:
-                    raise self.err("a signal declaration cannot use a quantified variable", _ispan(e))
+                    raise self.err(
+                        "a signal declaration cannot use a quantified variable",
+                        _ispan(e),
+                        hint="select a fixed part here, e.g. `x[1..4]`, and quantify in the constraint",
+                    )
                 a = _Affine(a.offset + shift, a.coef)
                 lo, hi, at_lo, at_hi = self._affine_range(a)
                 if lo < base or hi > last:

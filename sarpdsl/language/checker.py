@@ -95,11 +95,13 @@ class _Checker(DeclChecker, ConstraintChecker):
                 self.signal(s)
             elif isinstance(s, A.PredictorDecl):
                 if predictor is not None:
-                    raise self.err("the predictor input is declared twice", s.span)
+                    raise self.err(
+                        "the predictor input is declared twice", s.span, hint="keep one `predictor input = [...]` line"
+                    )
                 predictor, predictor_span = self.predictor(s), s.span
             elif isinstance(s, A.StrictMarginDecl):
                 if strict_margin is not None:
-                    raise self.err("`strict_margin` is set twice", s.span)
+                    raise self.err("`strict_margin` is set twice", s.span, hint="keep one `strict_margin = ...` line")
                 strict_margin = self.number(s.value, s.span, "strict_margin")
                 if strict_margin <= 0:
                     raise self.err("`strict_margin` must be > 0", s.span, hint="a strict `<` needs a positive margin")
@@ -138,7 +140,11 @@ class _Checker(DeclChecker, ConstraintChecker):
                 count += 1
                 name = s.name or (f"c{count}" if s.kind == "constraint" else f"m{count}")
                 if name in cnames:
-                    raise self.err(f"constraint `{name}` is already declared at {cnames[name]}", s.span)
+                    raise self.err(
+                        f"constraint `{name}` is already declared at {cnames[name]}",
+                        s.span,
+                        hint=_rename_hint(s.kind, name, s.name is None, cnames),
+                    )
                 cnames[name] = s.span
                 if s.weight is not None:
                     self.weighted.add(name)
@@ -149,7 +155,11 @@ class _Checker(DeclChecker, ConstraintChecker):
         for s in pending:
             if isinstance(s, A.CertifyDecl):
                 if s.name in dnames:
-                    raise self.err(f"certify domain `{s.name}` is already declared at {dnames[s.name]}", s.span)
+                    raise self.err(
+                        f"certify domain `{s.name}` is already declared at {dnames[s.name]}",
+                        s.span,
+                        hint=_rename_hint("certify", s.name, False, dnames),
+                    )
                 dnames[s.name] = s.span
                 domains.append(self.domain(s, cnames))
         return CheckedSpec(
@@ -164,6 +174,17 @@ class _Checker(DeclChecker, ConstraintChecker):
             options=options or RepairOptions(),
             strict_margin=self.strict_margin,
         )
+
+
+def _rename_hint(kind: str, name: str, unnamed: bool, taken: dict[str, Span]) -> str:
+    """``give it another name, e.g. `constraint c_2:` `` (a suggestion not taken yet)."""
+    n = 2
+    while f"{name}_{n}" in taken:
+        n += 1
+    new = f"{kind} {name}_{n}:"
+    if unnamed:
+        return f"an unnamed {kind} is called `{name}` after its position; name it, e.g. `{new}`"
+    return f"names must be unique; give it another name, e.g. `{new}`"
 
 
 def check(spec: A.Spec) -> CheckedSpec:

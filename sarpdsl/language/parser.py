@@ -20,9 +20,9 @@ from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput
 from sarpdsl.errors import SpecError, SpecSyntaxError
 from sarpdsl.ir.span import Span
 from sarpdsl.language import ast as A
-from sarpdsl.language.diagnostics import spec_error
+from sarpdsl.language.diagnostics import did_you_mean, source_line, spec_error
 
-__all__ = ["parse", "grammar_path", "grammar_text", "MAX_NESTING", "UNITS", "KEYWORDS"]
+__all__ = ["parse", "grammar_path", "grammar_text", "MAX_NESTING", "UNITS", "KEYWORDS", "WEIGHT_HINT"]
 
 MAX_NESTING = 64  # brackets/parentheses/bars deeper than this are rejected before parsing
 _MAX_NUMBER_CHARS = 100
@@ -33,6 +33,9 @@ KEYWORDS = (
     "monitor", "weight", "forall", "in", "and", "margin", "tolerance", "certify", "over", "around", "samples",
     "eps", "ensure", "repair", "abs", "min", "max", "sum", "delta",
 )  # fmt: skip
+WEIGHT_HINT = (
+    "a weight is a number > 0 (default 1), e.g. `weight 2`; to measure a constraint without repairing it, make it a `monitor`"
+)
 
 
 def grammar_path() -> Path | Any:
@@ -121,7 +124,8 @@ def _describe_token(tok: Token) -> str:
 
 
 # Labelled malformed examples (lark's match_examples): the parser state at the error picks the hint.
-# Each example is tried alone and after another statement, because LALR states include stack depth.
+# Each example is tried alone and after one and two statements, because the parser state that
+# lark compares includes the stack depth (the statement loop's stack settles after two statements).
 _EXAMPLES: dict[str, tuple[str, ...]] = {
     "write `constraint NAME: formula` (the colon is required)": (
         "constraint c v <= 1",
@@ -164,6 +168,18 @@ _EXAMPLES: dict[str, tuple[str, ...]] = {
     ),
     "compare with `==` (and a tolerance), `<=` or `>=`; `=` only assigns": ("constraint c: v = 1",),
     "`and` joins comparisons; put a second constraint on its own line": ("constraint c: v <= 1 and\n",),
+    "every statement starts with a keyword, e.g. `constraint NAME: formula` or `signal NAME := ref`": (
+        "v <= 1",
+        "c: v <= 1",
+    ),
+    "axis sizes are whole numbers >= 1, e.g. `state x[4]` or `state obs[t=10, ch=8]`": (
+        "state y[-3]",
+        "state y[t=-3]",
+        "state y[t=3, ch=-2]",
+    ),
+    WEIGHT_HINT: ("constraint c: v <= 1 weight -1",),
+    "a margin is a number >= 0 (> 0 for `<` and `>`), e.g. `v < 1 margin 0.1`": ("constraint c: v < 1 margin -1",),
+    "a tolerance is a number >= 0, e.g. `v == 1 tolerance 0.01`": ("constraint c: v == 1 tolerance -1",),
     "write eps values as `around samples eps 0.05` or `eps force 2.0, limbs 0.05`": (
         "certify d: around samples 0.1 ensure c",
         "certify d: around samples eps ensure c",
@@ -171,14 +187,68 @@ _EXAMPLES: dict[str, tuple[str, ...]] = {
 }
 
 
+_EXAMPLE_PREFIXES = ("", "state x[2]\n", "state x[2]\naction a[1]\n")
+
+
 def _example_hint(exc: UnexpectedInput, lk: Lark) -> str | None:
     if getattr(exc, "state", None) is None:
         return None
-    examples = [(hint, [p + e for p in ("", "state x[2]\n") for e in exs]) for hint, exs in _EXAMPLES.items()]
+    examples = [(hint, [p + e for p in _EXAMPLE_PREFIXES for e in exs]) for hint, exs in _EXAMPLES.items()]
     try:
         return exc.match_examples(lk.parse, examples, use_accepts=True)
     except Exception:  # a hint is optional; never let its search hide the real error
         return None
+
+
+_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
+def _keyword_hint(source: str, line: int, tok: Token | None, expected: set[str], lk: Lark) -> str | None:
+    """``did you mean `constraint`?`` for a misspelt keyword on the error's line.
+
+    A word that is not a keyword, where the grammar wants keywords but no name, gets the
+    closest keyword accepted there. The contextual lexer splits some typos into a keyword and a
+    name (``constrant`` lexes as ``const`` ``rant``, so the error lands on a later token): if a
+    word of the error's line starts with a keyword, the parse is replayed up to that line to
+    see what was accepted where each such keyword was read; the leftmost near-miss wins. The
+    unexpected token itself is checked last.
+    """
+    if line < 1:
+        return None
+    keywords = {
+        t.name: t.pattern.value
+        for t in lk.terminals
+        if isinstance(t.pattern, lark.lexer.PatternStr) and t.pattern.value.isidentifier()
+    }
+
+    def near(word: str, accepted: set[str]) -> str | None:
+        if word in keywords.values() or "NAME" in accepted:
+            return None
+        hint = did_you_mean(word, [keywords[t] for t in accepted if t in keywords])
+        return f"`{word}` is not a keyword; {hint}" if hint else None
+
+    # Replaying costs a parse: only when a word on the line starts with a keyword it is close to.
+    kw = set(keywords.values())
+    words = _WORD.findall(source_line(source, line) or "")
+    if any(w not in kw and any(w.startswith(k) for k in kw) and did_you_mean(w, kw) for w in words):
+        try:
+            ip = lk.parse_interactive(source)
+            for t in ip.iter_parse():
+                if (t.line or 0) > line:
+                    break
+                pos = t.start_pos
+                if t.line != line or t.type not in keywords or pos is None or (pos > 0 and _WORD.match(source[pos - 1])):
+                    continue
+                m = _WORD.match(source, pos)
+                if m and m.group(0) != str(t):  # a keyword glued to more letters
+                    hint = near(m.group(0), ip.accepts())
+                    if hint:
+                        return hint
+        except Exception:  # a hint is optional; never let its search hide the real error
+            pass
+    if tok is not None and tok.type == "NAME" and tok.line == line:
+        return near(str(tok), expected)
+    return None
 
 
 def _hint_for(tok: Token | None, expected: set[str]) -> str | None:
@@ -230,7 +300,12 @@ def _syntax_error(exc: UnexpectedInput, source: str, path: str, lk: Lark) -> Spe
         message = "syntax error"
         end = col
     span = Span(path, line, col, line, end) if line else None
-    hint = _hint_for(tok, expected) or _char_hint(exc, source) or _example_hint(exc, lk)
+    hint = (
+        _keyword_hint(source, line, tok, expected, lk)
+        or _hint_for(tok, expected)
+        or _char_hint(exc, source)
+        or _example_hint(exc, lk)
+    )
     err = spec_error(SpecSyntaxError, message, span, source, path=path, hint=hint)
     assert isinstance(err, SpecSyntaxError)
     return err
