@@ -261,8 +261,9 @@ def test_recheck_fails_when_an_entry_is_deleted_or_repeated() -> None:
 
 def test_samples_with_the_axes_swapped_are_refused() -> None:
     """(N, 8, 10) has as many entries as obs[t=10, ch=8] needs but another layout: flattening it would certify
-    scrambled states. certify and recheck take (N, 80) or (N, 10, 8) only, and name both shapes."""
-    from sarpdsl.errors import ShapeError
+    scrambled states. certify and recheck take (N, 80) or (N, 10, 8) only, and name both shapes (a DataError, as
+    for any other bad samples)."""
+    from sarpdsl.errors import DataError
     from sarpdsl.language.spec import as_spec
 
     spec = as_spec("state obs[t=10, ch=8]\naction a[1]\nconstraint c: a <= 5.0\n"
@@ -272,8 +273,8 @@ def test_samples_with_the_axes_swapped_are_refused() -> None:
     ok = rng.random((3, 10, 8))
     cert = certify(spec, pol, None, samples=ok, time_budget=2, seed=0)
     assert certify(spec, pol, None, samples=ok.reshape(3, 80), time_budget=2, seed=0).verdict == cert.verdict
-    with pytest.raises(ShapeError, match=r"shape \(3, 8, 10\).*needs \(N, 80\) or \(N, 10, 8\)"):
+    with pytest.raises(DataError, match=r"shape \(3, 8, 10\).*needs \(N, 80\) or \(N, 10, 8\)"):
         certify(spec, pol, None, samples=ok.transpose(0, 2, 1), time_budget=2, seed=0)
-    with pytest.raises(ShapeError, match=r"shape \(3, 8, 10\)"):
+    with pytest.raises(DataError, match=r"shape \(3, 8, 10\)"):
         recheck_certificate(cert, spec, pol, None, samples=ok.transpose(0, 2, 1))
     assert recheck_certificate(cert, spec, pol, None, samples=ok).ok

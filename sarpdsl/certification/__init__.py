@@ -79,7 +79,7 @@ def _select_domains(spec: SpecIR, domains: Sequence[str | CertifyDomain] | None)
 def _check_samples(spec: SpecIR, samples: np.ndarray | None) -> np.ndarray | None:
     if samples is None:
         return None
-    arr = spec.layout.state.flat_rows(np.asarray(samples, dtype=np.float64), "samples")
+    arr = spec.layout.state.flat_rows(np.asarray(samples, dtype=np.float64), "samples", DataError)
     if not np.all(np.isfinite(arr)):
         raise DataError("samples contain NaN or infinite values")
     return arr

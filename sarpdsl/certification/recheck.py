@@ -63,7 +63,7 @@ from sarpdsl.certification.guard_proof import (
     tail_input_magnitude,
 )
 from sarpdsl.certification.milp import count_unstable, milp_max_rows
-from sarpdsl.errors import CertificationError
+from sarpdsl.errors import CertificationError, DataError
 from sarpdsl.ir import CertifyDomain, Constraint, SpecIR
 from sarpdsl.networks.models import model_hash
 from sarpdsl.networks.tracing import as_mlp
@@ -306,7 +306,7 @@ def recheck_certificate(
     problems: list[str] = []
     semantics = cert.dtype
     if samples is not None:  # (N, Ds) or (N, *state sizes), as certify accepts them
-        samples = spec.layout.state.flat_rows(np.asarray(samples, dtype=np.float64), "samples")
+        samples = spec.layout.state.flat_rows(np.asarray(samples, dtype=np.float64), "samples", DataError)
     if semantics not in SEMANTICS:
         raise CertificationError(f"the certificate covers dtype {semantics!r}; recheck knows {', '.join(SEMANTICS)}")
     if hashlib.sha256(spec.source.encode()).hexdigest() != cert.spec.get("sha256"):

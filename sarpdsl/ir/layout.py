@@ -21,7 +21,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from sarpdsl.errors import ShapeError
+from sarpdsl.errors import SarpError, ShapeError
 from sarpdsl.ir.span import Span
 
 __all__ = ["TensorDecl", "SignalInfo", "Layout", "Role"]
@@ -50,16 +50,16 @@ class TensorDecl:
     def shape_str(self) -> str:
         return "[" + ", ".join(f"{a}={n}" for a, n in zip(self.axes, self.sizes)) + "]"
 
-    def flat_rows(self, values: np.ndarray, what: str = "values") -> np.ndarray:
+    def flat_rows(self, values: np.ndarray, what: str = "values", error: type[SarpError] = ShapeError) -> np.ndarray:
         """(N, size) or (N, *sizes) -> (N, size), row-major; any other shape (even one with as many entries,
-        e.g. the axes swapped) raises ShapeError naming both shapes."""
+        e.g. the axes swapped) raises ``error`` naming both shapes."""
         arr = np.asarray(values)
         if arr.ndim == 2 and arr.shape[1] == self.size:
             return arr
         if arr.ndim >= 2 and arr.shape[1:] == self.sizes:
             return arr.reshape(arr.shape[0], self.size)
         forms = f"(N, {self.size})" + (f" or (N, {', '.join(map(str, self.sizes))})" if len(self.sizes) > 1 else "")
-        raise ShapeError(f"{what} have shape {tuple(arr.shape)}, but {self.role} `{self.name}`{self.shape_str()} needs {forms}")
+        raise error(f"{what} have shape {tuple(arr.shape)}, but {self.role} `{self.name}`{self.shape_str()} needs {forms}")
 
 
 @dataclass(frozen=True, eq=False)

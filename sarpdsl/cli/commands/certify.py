@@ -93,7 +93,7 @@ def load_samples(path: str | os.PathLike[str], state: TensorDecl, fits: type[np.
         arr = loaded
     if arr.dtype.kind not in "iuf":
         raise DataError(f"{p}: samples have dtype {arr.dtype}, expected real numbers (integers or floats)")
-    flat = state.flat_rows(arr, f"{p}: samples")
+    flat = state.flat_rows(arr, f"{p}: samples", DataError)
     if flat.shape[0] == 0:
         raise DataError(f"{p}: the samples file holds no states")
     return real_array(flat, f"{p}: samples", fits)
