@@ -223,7 +223,7 @@ def test_demo_bad_input_is_one_line(tmp_path: Path) -> None:
     f.write_text("x")
     proc = subprocess.run([sys.executable, "-m", "sarpdsl", "demo", "navigation", "--quick", "--out", str(f)],
                           cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "not a directory" in proc.stderr
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "expected a directory" in proc.stderr
     proc = subprocess.run([sys.executable, "-m", "sarpdsl", "demo", "prosthesis", "--world-seed", "1"],
                           cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
