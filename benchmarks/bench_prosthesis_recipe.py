@@ -32,7 +32,7 @@ import torch
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis.data import split_tune_heldout, window_walk
 from sarpdsl.casestudies.prosthesis.scoring import constraint_safe, witness_search
-from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_FIRST_SETTINGS, SPEED_WARPS, CaseSettings
+from sarpdsl.casestudies.prosthesis.settings import DEFAULT_SETTINGS, GUARD_LAYER_FIRST_SETTINGS, SPEED_WARPS, CaseSettings
 from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_THIRD_SETTINGS as THIRD
 from sarpdsl.language.spec import load_spec
 from sarpdsl.repairing.guard_layer import action_guard
@@ -81,7 +81,7 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
             with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
             augment_eps_scale=1.5 * base.augment_eps_scale),
     } | _fourth_pass(case) | _fifth_pass(case) | _sixth_pass(case) | _seventh_pass(case) | _eighth_pass(case) \
-        | _ninth_pass(case) | _tenth_pass(case)
+        | _ninth_pass(case) | _tenth_pass(case) | _eleventh_pass(case)
 
 
 def _fourth_pass(case: str) -> dict[str, CaseSettings]:
@@ -250,6 +250,15 @@ def _tenth_pass(case: str) -> dict[str, CaseSettings]:
     return {"r0_sw_p3_m8": dataclasses.replace(sw, fallback=dataclasses.replace(fb, fallback=fb2, switch_ramp=sw.switch_ramp)),
             # the fallback repaired on the speed warps too (the primary has had them since the fifth pass)
             "r0_sw_p3w": dataclasses.replace(sw, fallback=dataclasses.replace(fb, warps=SPEED_WARPS))}
+
+
+def _eleventh_pass(case: str) -> dict[str, CaseSettings]:
+    """Issue 10, eleventh pass: the default switch with a third plan candidate and no extra training, the blend
+    ``guard(a_P + 1.5 (a_F - a_P))`` (one and a half steps from the primary's plan towards the fallback's), played
+    where the predictor says the switch's plan breaks the limit and the blend's meets it (``blend_weight``). A probe
+    on the tuning half (blends 1.25-3 and steps past the fallback away from the original) rescued 4 of seed 0's 6
+    witnessed failures and 0 of seed 1's 6 with this one."""
+    return {"r0_sw_p3_b15": dataclasses.replace(DEFAULT_SETTINGS[case], blend_weight=1.5)}
 
 
 def run_candidate(case: str, policy: torch.nn.Sequential, predictor: torch.nn.Module, seed: int, st: CaseSettings,

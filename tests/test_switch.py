@@ -164,3 +164,36 @@ def test_switch_errors() -> None:
     soft = torch.nn.Sequential(*list(predictor), torch.nn.Sigmoid())
     with pytest.raises(RepairError, match="ReLU-only"):
         predictor_switch(spec, primary, fallback, soft)
+
+
+@pytest.mark.parametrize("weight", [0.0, 1.0, 1.5, 3.0])
+def test_plan_blend_matches_the_reference_and_keeps_the_guards(weight: float) -> None:
+    """plan_blend = guard(a_P + w (a_F - a_P)), step by step in float64; in float32 its plans keep the box and rate
+    guards for any input (w = 3 leaves the box often, so the guard does the work), and a cascade built on it plays
+    the blend only where the inner switch's plan misses the gate and the blend's meets it."""
+    from sarpdsl.certification.switch import plan_blend
+
+    spec, primary, fallback, predictor = _models()
+    bl = plan_blend(spec, primary, fallback, predictor, weight, dtype=torch.float64)
+    s = np.random.default_rng(2).uniform(-2, 2, (4000, 2))
+    with torch.no_grad():
+        x = torch.from_numpy(s)
+        a_p, a_f = primary(x).numpy(), fallback(x).numpy()
+        out = bl(x).numpy()
+    ref = _guard_reference(a_p + weight * (a_f - a_p))
+    assert np.abs(out - ref).max() < 1e-9
+    if weight == 3.0:
+        assert np.mean(np.abs(a_p + weight * (a_f - a_p)) > HI) > 0.2  # the raw blend leaves the box a lot
+    bl32 = plan_blend(spec, primary, fallback, predictor, weight, dtype=torch.float32)
+    big = np.random.default_rng(3).uniform(-1e3, 1e3, (4000, 2)).astype(np.float32)
+    with torch.no_grad():
+        a = bl32(torch.from_numpy(big)).numpy().astype(np.float64)
+    assert action_guard(spec).inside(a, 1e-6).all()
+    sw, _ = predictor_switch(spec, primary, fallback, predictor, ramp=0.05, dtype=torch.float64)
+    cascade, _ = predictor_switch(spec, sw, bl, predictor, ramp=0.05, dtype=torch.float64)
+    g = switch_gate(spec, sw, bl, predictor, s, ramp=0.05)
+    with torch.no_grad():
+        c, a_sw = cascade(x).numpy(), sw(x).numpy()
+    assert np.abs(c[g <= 0] - a_sw[g <= 0]).max() < 1e-9 and np.abs(c[g >= 1] - out[g >= 1]).max(initial=0) < 1e-9
+    with pytest.raises(RepairError, match="finite"):
+        plan_blend(spec, primary, fallback, predictor, float("nan"))

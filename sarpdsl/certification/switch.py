@@ -50,7 +50,7 @@ from sarpdsl.networks.compose import joint_forward
 from sarpdsl.repairing.guard_layer import DEFAULT_GUARD_SLACK, ActionGuard, action_guard, frozen_linear, guard_layers
 from sarpdsl.repairing.penalty import compile_penalty
 
-__all__ = ["predictor_switch", "SwitchInfo", "switch_gate"]
+__all__ = ["predictor_switch", "SwitchInfo", "switch_gate", "plan_blend"]
 
 
 @dataclass(frozen=True)
@@ -250,6 +250,34 @@ def predictor_switch(spec: SpecIR, primary: nn.Module, fallback: nn.Module, pred
     net.eval()
     info = SwitchInfo(tuple(c.name for c in cons), float(gate_margin), float(ramp), guard.names)
     return net, info
+
+
+def plan_blend(spec: SpecIR, primary: nn.Module, fallback: nn.Module, predictor: nn.Module | None, weight: float, *,
+               dtype: torch.dtype = torch.float32, guard_slack: float | None = None) -> nn.Sequential:
+    """``guard(a_P + weight (a_F - a_P))`` as one frozen ``nn.Sequential``: states (N, Ds) -> plans (N, Da).
+
+    ``primary`` / ``fallback``: policies (N, Ds) -> (N, Da) (ReLU ``nn.Sequential`` MLPs); ``predictor``: the
+    spec's predictive model (the compiler checks the layout with it; the blend does not read it); ``weight`` (finite):
+    0 gives the primary's plan, 1 the fallback's, > 1 extrapolates past the fallback, away from the primary
+    (a further step in the direction the fallback's repair moved the plan). ``guard`` is the spec's action guard
+    layer, as at the end of `predictor_switch`, so the blend's plans keep the box and rate constraints for every
+    input. A plan candidate for a cascade: ``predictor_switch(spec, switch, plan_blend(...), predictor)`` plays it
+    where the switch's plan breaks the gating constraints and the blend's meets them.
+    """
+    if not math.isfinite(weight):
+        raise RepairError(f"the blend weight must be finite, got {weight!r}")
+    guard = action_guard(spec, DEFAULT_GUARD_SLACK if guard_slack is None else guard_slack)
+    da = spec.layout.action.size
+    body = _parallel(_branch(spec, primary, predictor, [], "primary"), _branch(spec, fallback, predictor, [], "fallback"))
+    eye = np.eye(da)
+    mix = Layer(np.concatenate([(1.0 - weight) * eye, weight * eye], 1), np.zeros(da),
+                np.full(da, ACT_IDENTITY, dtype=np.int64))
+    first = guard_layers(guard, torch.float64)[0]  # folded into the mix in float64
+    assert isinstance(first, nn.Linear)
+    head = (first.weight.detach().numpy(), first.bias.detach().numpy())
+    net = nn.Sequential(*_relu_modules(fuse_identity([*body, mix]), head, dtype), *guard_layers(guard, dtype)[1:])
+    net.eval()
+    return net
 
 
 @torch.no_grad()

@@ -109,7 +109,7 @@ def run_case(
     ``repair``, ``loop``, ``guard_layer``, ``timing`` (and ``switch``) in the result.
     """
     from sarpdsl.certification.loop import repair_until_certified
-    from sarpdsl.certification.switch import predictor_switch, switch_gate
+    from sarpdsl.certification.switch import plan_blend, predictor_switch, switch_gate
     from sarpdsl.language.spec import load_spec
     from sarpdsl.networks.models import model_hash
     from sarpdsl.repairing.sarp import repair
@@ -228,14 +228,28 @@ def run_case(
             progress=progress, repair_only=True)
         return fb, out
 
+    if st.blend_weight and (st.fallback is None or not (st.blend_weight > 0 and np.isfinite(st.blend_weight))):
+        raise DataError(f"blend_weight must be finite and > 0, with a fallback; got {st.blend_weight!r}")
+
+    def switch_of(pol: nn.Module, fb: nn.Module) -> tuple[nn.Module, Any, tuple[nn.Module, nn.Module] | None]:
+        """The case's policy from a primary and the fallback: their switch, and with ``blend_weight`` the switch
+        of that and their blend (a third plan, played where the predictor says the switch's plan breaks the
+        spec and the blend's meets it). -> (policy, the inner switch's `SwitchInfo`, (inner switch, blend) or None)."""
+        sw_net, info = predictor_switch(spec, pol, fb, predictor, gate_margin=st.switch_margin, ramp=st.switch_ramp)
+        if not st.blend_weight:
+            return sw_net, info, None
+        blend = plan_blend(spec, pol, fb, predictor, st.blend_weight)
+        outer = predictor_switch(spec, sw_net, blend, predictor, gate_margin=st.switch_margin, ramp=st.switch_ramp)[0]
+        return outer, info, (sw_net, blend)
+
     compose: Callable[[nn.Module], nn.Module] | None = None
     if st.fallback is not None and st.switch_loop and not repair_only:
         fallback, fb_out = repair_fallback()  # first: the primary's loop certifies the switch built with it
 
-        def switch_of(pol: nn.Module) -> nn.Module:
+        def compose_switch(pol: nn.Module) -> nn.Module:
             assert fallback is not None
-            return predictor_switch(spec, pol, fallback, predictor, gate_margin=st.switch_margin, ramp=st.switch_ramp)[0]
-        compose = switch_of
+            return switch_of(pol, fallback)[0]
+        compose = compose_switch
 
     loop_cfg = loop_settings(quick)
     sw = Stopwatch()
@@ -249,7 +263,8 @@ def run_case(
             repair_fn=repair_round, feedback=replay_violations if do_replay else None,
             time_budget=float(loop_cfg["time"]), warm_start=True,
             warm_options={"outer_iterations": int(loop_cfg["warm_outer_iterations"])}, compose=compose,
-            compose_key="" if fallback is None else f"switch {st.switch_ramp} {st.switch_margin} {model_hash(fallback)}",
+            compose_key="" if fallback is None else f"switch {st.switch_ramp} {st.switch_margin} {model_hash(fallback)}"
+                        + (f" blend {st.blend_weight}" if st.blend_weight else ""),
             **kwargs)
         res = loop.repair_result
         repaired = res.policy
@@ -294,27 +309,35 @@ def run_case(
     }
     guard_cfg = getattr(res, "config", {}).get("guard_layer")
     primary: nn.Module | None = None
+    blend_parts: tuple[nn.Module, nn.Module] | None = None
     switch_out: dict[str, Any] | None = None
     if st.fallback is not None:
         if fallback is None:
             fallback, fb_out = repair_fallback()
         primary = repaired
         sw = Stopwatch()
-        repaired, sinfo = predictor_switch(spec, primary, fallback, predictor, gate_margin=st.switch_margin,
-                                           ramp=st.switch_ramp)
+        repaired, sinfo, blend_parts = switch_of(primary, fallback)
         timing["switch_build"] = sw.to_json()
 
         def gate(states: np.ndarray) -> np.ndarray:  # (N, Ds) -> the switch's gate (N,), 0: primary, 1: fallback
             assert primary is not None and fallback is not None
             return switch_gate(spec, primary, fallback, predictor, states, gate_margin=st.switch_margin,
                                ramp=st.switch_ramp)
+
+        def blend_gate(states: np.ndarray) -> np.ndarray:  # (N, Ds) -> the outer gate (N,), 0: the switch, 1: the blend
+            assert blend_parts is not None
+            return switch_gate(spec, blend_parts[0], blend_parts[1], predictor, states, gate_margin=st.switch_margin,
+                               ramp=st.switch_ramp)
+        blend_text = (f", else their blend guard(a_P + {st.blend_weight:g} (a_F - a_P)) where the predictor says that "
+                      "one does" if st.blend_weight else "")
         switch_out = sinfo.to_json() | {
             "fallback": fb_out,
+            **({"blend_weight": st.blend_weight} if st.blend_weight else {}),
             "guarantee": f"{', '.join(sinfo.guard)} hold for every input by construction of the switch's final guard "
                          "layer; the switch plays the primary repair's plan where the predictor says it meets "
                          f"{', '.join(sinfo.gate_constraints)}, else the fallback repair's where the predictor says that "
-                         "one does (a narrow ramp mixes the two in between); that the plan meets them is measured and "
-                         "certified, not guaranteed"}
+                         f"one does{blend_text} (narrow ramps mix the plans in between); that the plan meets them is "
+                         "measured and certified, not guaranteed"}
     if repair_only:
         return repaired, {"repair": repair_block, "loop": loop_out, "guard_layer": guard_cfg, "settings": st.to_json(),
                           "feasibility": {"repair_set": feas_repair}, "timing": timing,
@@ -388,6 +411,11 @@ def run_case(
         for name, g in (("train", gate(tr.states)), ("validation", g_va), ("tune", g_va[tune_rows]),
                         ("heldout", g_va[held_rows])):
             result[name]["switch_usage"] = switch_usage(g)
+        if blend_parts is not None:
+            b_va = blend_gate(va.states)
+            for name, g in (("train", blend_gate(tr.states)), ("validation", b_va), ("tune", b_va[tune_rows]),
+                            ("heldout", b_va[held_rows])):
+                result[name]["blend_usage"] = switch_usage(g)
     result["protocol"] = {
         "tune": f"the train split and validation windows in rows 0..{int(va_tune.start.max()) + H + Q - 1} "
                 f"({len(va_tune)} windows): may have been looked at while choosing the recipe"
@@ -420,6 +448,8 @@ def run_case(
         ev_out, _ = split_block(spec, pspec, policy, repaired, predictor, ev, wit_ev, layer_wit.get("eval"))
         if primary is not None and fallback is not None:
             ev_out["switch_usage"] = switch_usage(gate(ev.states))
+            if blend_parts is not None:
+                ev_out["blend_usage"] = switch_usage(blend_gate(ev.states))
         if do_certify:
             ev_out["certification"] = _certify_both(spec, cert_doms, policy, repaired, predictor, ev.states,
                                                     certify_samples, certify_time_budget, seed, progress, f"{case}/eval",

@@ -16,7 +16,8 @@ from sarpdsl.errors import DataError
 __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SETTINGS", "GUARDED_CASE_SETTINGS",
            "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
            "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_THIRD_SETTINGS",
-           "GUARD_LAYER_FOURTH_SETTINGS", "GUARD_LAYER_FIFTH_SETTINGS", "GUARD_LAYER_SIXTH_SETTINGS", "SPEED_WARPS",
+           "GUARD_LAYER_FOURTH_SETTINGS", "GUARD_LAYER_FIFTH_SETTINGS", "GUARD_LAYER_SIXTH_SETTINGS",
+           "GUARD_LAYER_TENTH_SETTINGS", "SPEED_WARPS",
            "GUARD_LAYER_SLACK", "VARIANT_TEXT",
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
@@ -55,7 +56,11 @@ class CaseSettings:
     fallback of its own makes a cascade (the fallback policy is that recipe's switch). ``switch_loop``: the
     fallback is repaired first, and the primary's repair-certify loop certifies and replays the switch
     built from each round's primary (`repair_until_certified(compose=...)`), so the counterexamples of
-    the policy that runs go back into the primary's repair set.
+    the policy that runs go back into the primary's repair set. ``blend_weight`` (w > 0, with a fallback):
+    one more plan candidate without training, the blend ``guard(a_P + w (a_F - a_P))``
+    (`sarpdsl.certification.switch.plan_blend`; w > 1 steps past the fallback's plan, away from the
+    primary's), played where the predictor says the switch's plan breaks the spec and the blend's meets it
+    (the case's policy is then ``predictor_switch(switch, blend)``); 0: none.
     """
 
     repair: dict[str, Any]
@@ -71,6 +76,7 @@ class CaseSettings:
     switch_ramp: float = 0.1
     switch_margin: float = 0.0
     switch_loop: bool = False
+    blend_weight: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         out = {"repair": dict(self.repair), "augment_eps_scale": self.augment_eps_scale, "warps": [list(w) for w in self.warps]}
@@ -89,7 +95,8 @@ class CaseSettings:
         if self.fallback is not None:
             out["fallback"] = self.fallback.to_json()
             out["switch"] = {"ramp": self.switch_ramp, "gate_margin": self.switch_margin,
-                             **({"loop": True} if self.switch_loop else {})}
+                             **({"loop": True} if self.switch_loop else {}),
+                             **({"blend_weight": self.blend_weight} if self.blend_weight else {})}
         return out
 
 
@@ -276,10 +283,21 @@ GUARD_LAYER_SIXTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS
 # limit) reached tune E_witnessed 95.1 / 94.9 against the default's 94.1 / 94.9: a two-seed gain of 0.49 points,
 # under the 0.5 the rule asked for, so seed 2 was not run. Cascades stay available (a fallback recipe may have a
 # fallback of its own). The fallback repaired on the speed warps too (`r0_sw_p3w`): 90.2 / 94.9, rejected.
+# Eleventh pass (the default), chosen on the tuning half only (bench_prosthesis_recipe.py --loop, seeds 0-2, rule
+# written before the first result): the switch gets a third plan without any training, the blend
+# guard(a_P + 1.5 (a_F - a_P)) (`blend_weight`, `switch.plan_blend`), played where the predictor says the switch's
+# plan breaks the limit and the blend's meets it. A probe of seven such candidates on the demo's repairs rescued
+# 4 of seed 0's 6 witnessed tuning failures with this one (0 of seed 1's 6). In the pipeline: tune E_witnessed
+# 98.0 / 95.7 / 93.0 (seeds 0 / 1 / 2) against the default's 94.1 / 94.9 / 93.0 (stored, tenth pass): the gain is
+# seed 0's. Plans inside the guards 100 %; steps above 5 deg in 5.1 / 0.2 / 0.0 % of tuning windows (original
+# 5.6 / 10.9 / 9.0). `GUARD_LAYER_TENTH_SETTINGS` keeps the switch without the blend.
 _FALLBACK_FULL = replace(GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
                          target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
 _SWITCH_FULL = replace(_RANGE0_FULL, fallback=_FALLBACK_FULL, switch_ramp=0.1)
-GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_SIXTH_SETTINGS | {"pressure_full": _SWITCH_FULL}
+GUARD_LAYER_TENTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_SIXTH_SETTINGS | {"pressure_full": _SWITCH_FULL}
+"""The eighth- to tenth-pass recipe (pressure_full: the switch without a blend; bench_demo_tenth_pass.json)."""
+GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_TENTH_SETTINGS | {
+    "pressure_full": replace(_SWITCH_FULL, blend_weight=1.5)}
 VARIANTS = ("guarded", "guarded-single", "guarded-penalty", "paper")
 DEFAULT_VARIANT = "guarded"
 VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {
@@ -287,7 +305,7 @@ VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {
     "guarded-penalty": GUARDED_CASE_SETTINGS, "paper": PAPER_CASE_SETTINGS}
 VARIANT_TEXT = {
     "guarded": "guarded specs + exact guard layer (ankle guards hold by construction, and the action rate in real "
-               "arithmetic); pressure_full is a predictor switch of a 5 deg and an 8 deg repair",
+               "arithmetic); pressure_full is a predictor switch of a 5 deg and an 8 deg repair, and of their blend",
     "guarded-single": "guarded specs + exact guard layer, one repair per case (no predictor switch: pressure_full's plans "
                       "never step above 5 deg)",
     "guarded-penalty": "guarded specs, guards enforced by the repair penalty only (no guard layer)",
