@@ -189,7 +189,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2 = the machine's cores)")
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench_demo"), help="work directory (deleted for cold runs)")
     ap.add_argument("--no-warm", action="store_true", help="skip the warm-cache rerun (of the first seed)")
-    ap.add_argument("--variant", choices=("guarded", "guarded-single", "guarded-penalty", "paper"), default="guarded")
+    ap.add_argument("--variant", choices=("guarded", "guarded-single", "guarded-blend", "guarded-penalty", "paper"),
+                    default="guarded")
     ap.add_argument("--append", action="store_true", help="keep the other seeds' runs already in --json")
     ap.add_argument("--baseline", default=str(ROOT / "benchmarks" / "results" / "bench_demo_before_issue10.json"),
                     help="an earlier bench_demo.json whose certificate box counts are shown next to the new ones")

@@ -20,7 +20,7 @@ import torch
 from sarpdsl.casestudies import prosthesis as P
 from sarpdsl.casestudies.prosthesis.data import warp_walk, window_walk
 from sarpdsl.casestudies.prosthesis.scoring import constraint_safe
-from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_TENTH_SETTINGS
+from sarpdsl.casestudies.prosthesis.settings import GUARD_LAYER_CASE_SETTINGS
 from sarpdsl.language.spec import load_spec
 from sarpdsl.repairing.guard_layer import action_guard
 
@@ -30,7 +30,7 @@ torch.set_num_threads(1)
 def test_cascade_plays_the_second_fallback_only_where_the_first_two_fail() -> None:
     case = "pressure_full"
     policy, predictor, _ = P.train_models("full", 0, quick=True)
-    single = GUARD_LAYER_TENTH_SETTINGS[case]  # the switch without the blend: the cascade alone is under test
+    single = GUARD_LAYER_CASE_SETTINGS[case]
     assert single.fallback is not None
     fb = single.fallback
     fb2 = dataclasses.replace(fb, repair=dict(fb.repair) | {"margins": dict(fb.repair["margins"]) | {"pressure_limit": 20.0}})

@@ -17,7 +17,7 @@ __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SET
            "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
            "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_THIRD_SETTINGS",
            "GUARD_LAYER_FOURTH_SETTINGS", "GUARD_LAYER_FIFTH_SETTINGS", "GUARD_LAYER_SIXTH_SETTINGS",
-           "GUARD_LAYER_TENTH_SETTINGS", "SPEED_WARPS",
+           "GUARD_LAYER_TENTH_SETTINGS", "GUARD_LAYER_BLEND_SETTINGS", "SPEED_WARPS",
            "GUARD_LAYER_SLACK", "VARIANT_TEXT",
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
@@ -283,29 +283,37 @@ GUARD_LAYER_SIXTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS
 # limit) reached tune E_witnessed 95.1 / 94.9 against the default's 94.1 / 94.9: a two-seed gain of 0.49 points,
 # under the 0.5 the rule asked for, so seed 2 was not run. Cascades stay available (a fallback recipe may have a
 # fallback of its own). The fallback repaired on the speed warps too (`r0_sw_p3w`): 90.2 / 94.9, rejected.
-# Eleventh pass (the default), chosen on the tuning half only (bench_prosthesis_recipe.py --loop, seeds 0-2, rule
-# written before the first result): the switch gets a third plan without any training, the blend
+# Eleventh pass: screened on the tuning half (bench_prosthesis_recipe.py --loop, seeds 0-2, rule written before the
+# first result) and NOT adopted, because its cold demo took 827 s (seed 0), against the 600 s the rule (and issue 10)
+# ask for: the cascade holds both repairs twice and the predictor four times, and its validation certificate took
+# 355 s against the switch's 65 s. It is the `guarded-blend` variant. The candidate: the switch gets a third plan
+# without any training, the blend
 # guard(a_P + 1.5 (a_F - a_P)) (`blend_weight`, `switch.plan_blend`), played where the predictor says the switch's
 # plan breaks the limit and the blend's meets it. A probe of seven such candidates on the demo's repairs rescued
 # 4 of seed 0's 6 witnessed tuning failures with this one (0 of seed 1's 6). In the pipeline: tune E_witnessed
 # 98.0 / 95.7 / 93.0 (seeds 0 / 1 / 2) against the default's 94.1 / 94.9 / 93.0 (stored, tenth pass): the gain is
 # seed 0's. Plans inside the guards 100 %; steps above 5 deg in 5.1 / 0.2 / 0.0 % of tuning windows (original
-# 5.6 / 10.9 / 9.0). `GUARD_LAYER_TENTH_SETTINGS` keeps the switch without the blend.
+# 5.6 / 10.9 / 9.0). Held-out (looked at once, in the demo runs that measured the time): docs/prosthesis.md.
 _FALLBACK_FULL = replace(GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
                          target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
 _SWITCH_FULL = replace(_RANGE0_FULL, fallback=_FALLBACK_FULL, switch_ramp=0.1)
 GUARD_LAYER_TENTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_SIXTH_SETTINGS | {"pressure_full": _SWITCH_FULL}
-"""The eighth- to tenth-pass recipe (pressure_full: the switch without a blend; bench_demo_tenth_pass.json)."""
-GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_TENTH_SETTINGS | {
+"""The eighth- to tenth-pass recipe, still the default (pressure_full: the switch without a blend)."""
+GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_TENTH_SETTINGS
+GUARD_LAYER_BLEND_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_TENTH_SETTINGS | {
     "pressure_full": replace(_SWITCH_FULL, blend_weight=1.5)}
-VARIANTS = ("guarded", "guarded-single", "guarded-penalty", "paper")
+"""The `guarded-blend` variant (eleventh pass, not adopted: over the demo's 600 s): pressure_full's switch and blend."""
+VARIANTS = ("guarded", "guarded-single", "guarded-blend", "guarded-penalty", "paper")
 DEFAULT_VARIANT = "guarded"
 VARIANT_SETTINGS: dict[str, dict[str, CaseSettings]] = {
     "guarded": GUARD_LAYER_CASE_SETTINGS, "guarded-single": GUARD_LAYER_SIXTH_SETTINGS,
+    "guarded-blend": GUARD_LAYER_BLEND_SETTINGS,
     "guarded-penalty": GUARDED_CASE_SETTINGS, "paper": PAPER_CASE_SETTINGS}
 VARIANT_TEXT = {
     "guarded": "guarded specs + exact guard layer (ankle guards hold by construction, and the action rate in real "
-               "arithmetic); pressure_full is a predictor switch of a 5 deg and an 8 deg repair, and of their blend",
+               "arithmetic); pressure_full is a predictor switch of a 5 deg and an 8 deg repair",
+    "guarded-blend": "as guarded, and where the predictor says both of pressure_full's repairs break the limit, their "
+                     "blend guard(a_P + 1.5 (a_F - a_P)) if it meets it (about twice the demo's time)",
     "guarded-single": "guarded specs + exact guard layer, one repair per case (no predictor switch: pressure_full's plans "
                       "never step above 5 deg)",
     "guarded-penalty": "guarded specs, guards enforced by the repair penalty only (no guard layer)",
@@ -378,8 +386,8 @@ GUARDED_SPEC_FILES = {
     "pressure_partial": "prosthesis_pressure_partial_guarded.sarp",
     "action_rate": "prosthesis_action_rate.sarp",
 }
-VARIANT_SPEC_FILES = {"guarded": GUARDED_SPEC_FILES, "guarded-single": GUARDED_SPEC_FILES, "guarded-penalty": GUARDED_SPEC_FILES,
-                      "paper": SPEC_FILES}
+VARIANT_SPEC_FILES = {"guarded": GUARDED_SPEC_FILES, "guarded-single": GUARDED_SPEC_FILES, "guarded-blend": GUARDED_SPEC_FILES,
+                      "guarded-penalty": GUARDED_SPEC_FILES, "paper": SPEC_FILES}
 # How many evenly spaced validation (and eval) states get a ± eps certification box, and the
 # certification wall-clock budget per policy and split (full run / --quick).
 CERTIFY_SAMPLES, CERTIFY_TIME = 50, 15.0

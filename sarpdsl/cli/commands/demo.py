@@ -42,13 +42,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--certify-time", type=float, default=None, metavar="SECONDS",
                         help="time budget (s) of the certification splitting phase, per policy and split "
                              "(default 15; 3 with --quick)")
-    parser.add_argument("--variant", choices=("guarded", "guarded-single", "guarded-penalty", "paper"), default="guarded",
+    parser.add_argument("--variant", choices=("guarded", "guarded-single", "guarded-blend", "guarded-penalty", "paper"),
+                        default="guarded",
                         help="guarded (default): the pressure cases repair against specs with ankle guards taken from the "
                              "expert's plans, and every repaired policy ends in the exact guard layer (the ankle guards "
                              "hold by construction, the action rate in real arithmetic); pressure_full's policy is a "
                              "predictor switch "
                              "between a 5 deg and an 8 deg repair; guarded-single: the same with one repair per case "
-                             "(no switch); guarded-penalty: the same specs, guards "
+                             "(no switch); guarded-blend: the switch plus a blend of the two repairs' plans where both break "
+                             "the limit (about twice the time); guarded-penalty: the same specs, guards "
                              "enforced by the repair penalty only; paper: the paper's unguarded specs, for comparison")
     parser.add_argument("--no-loop", action="store_true",
                         help="one repair per case instead of the repair-certify loop (faster; no counterexample feedback)")
