@@ -111,10 +111,10 @@ from torch import nn
 
 from sarpdsl.certification.compiler import ACT_RELU, ACT_SIGMOID, ACT_TANH, POST_NONE, CompiledNet
 from sarpdsl.certification.fperror_interval import (
-    _F32_MAX,
     ACT_ULPS,
     ETA32,
     ETA64,
+    FLOAT32_SAFE_MAX,
     U32,
     U64,
     _act_interval,
@@ -364,7 +364,7 @@ class ErrorModel:
         err_x = _align(parts)
         flat = err_x.bound()
         rows = np.concatenate([_sym_residual_error(c.residual, err_x, flat).reshape(nb, -1) for c in self.constraints], 1)
-        if not all(math.isfinite(v) and v <= _F32_MAX for v in over) or not np.all(np.isfinite(rows)):
+        if not all(math.isfinite(v) and v <= FLOAT32_SAFE_MAX for v in over) or not np.all(np.isfinite(rows)):
             return np.full_like(rows, math.inf)
         return rows
 
@@ -447,10 +447,7 @@ class ErrorModel:
         fuse = 2.0 * out[0]
         if not f32:
             return np.zeros_like(fuse), fuse, np.zeros(nb, dtype=bool)
-        over = ~(peak <= _F32_MAX)  # float32 may overflow (NaN counts as overflow)
-        inf32 = out[1]
-        inf32[over] = math.inf
-        return inf32, fuse, over
+        return out[1], fuse, ~(peak <= FLOAT32_SAFE_MAX)  # float32 may overflow (NaN counts as overflow); see _plain
 
     def inference_error(self, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
         """(B, R) bound on |residual of float32 inference - exact residual| (zeros for float64 semantics)."""

@@ -28,8 +28,7 @@ U64 = 2.0**-53
 ETA32 = 2.0**-125
 ETA64 = 2.0**-1021
 ACT_ULPS = 16  # assumed accuracy of float32 tanh / sigmoid / exp (ulp)
-_F32_MAX = 3.0e38  # below float32's 3.4e38: magnitudes above it may overflow
-FLOAT32_SAFE_MAX = _F32_MAX  # the same bound, for the other engines: a computed float32 value above it may overflow
+FLOAT32_SAFE_MAX = 3.0e38  # below float32's 3.4e38: a computed float32 value above it may overflow
 
 # activation codes of plain-model steps (beyond the compiler's codes)
 _ACT_SOFTMAX2 = 100
@@ -208,9 +207,8 @@ def _run_steps(steps: list[_Step], lo: np.ndarray, hi: np.ndarray, chans: list[_
         else:
             raise CertificationError(f"internal: unknown step code {st.code}")
         if peak is not None:
-            top = np.maximum(np.abs(lo), np.abs(hi))
-            for ch in chans:
-                top = np.maximum(top, np.maximum(np.abs(lo), np.abs(hi)) + ch.err)
+            err = np.max([ch.err for ch in chans], axis=0) if chans else 0.0  # every channel's err is >= 0
+            top = np.maximum(np.abs(lo), np.abs(hi)) + err
             np.maximum(peak, np.where(np.isnan(top), math.inf, top).max(axis=1, initial=0.0), out=peak)
     return lo, hi
 

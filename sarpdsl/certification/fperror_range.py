@@ -35,9 +35,9 @@ import torch
 
 from sarpdsl.certification.compiler import ACT_RELU
 from sarpdsl.certification.fperror_interval import (
-    _F32_MAX,
     ETA32,
     ETA64,
+    FLOAT32_SAFE_MAX,
     U32,
     U64,
     _Affine,
@@ -113,7 +113,7 @@ class ValueBounds:
                 new_hi = np.where(up_pos == 0.0, np.minimum(hi_e + rho, aff.bias), hi_e + rho)
                 new_lo = np.where(lo_neg == 0.0, np.maximum(lo_e - rho, aff.bias), lo_e - rho)
                 lo, hi = new_lo, new_hi
-            if self.float32 and not float(np.maximum(np.abs(lo), np.abs(hi)).max(initial=0.0)) <= _F32_MAX:
+            if self.float32 and not float(np.maximum(np.abs(lo), np.abs(hi)).max(initial=0.0)) <= FLOAT32_SAFE_MAX:
                 return None  # float32 may overflow (0 * inf is no longer 0): no rule
         return lo, hi
 
