@@ -29,7 +29,7 @@ from torch import nn
 from sarpdsl.errors import ModelFormatError, OutputError
 from sarpdsl.files import check_input_file, plain_message
 
-__all__ = ["mlp", "architecture", "forward_override", "type_name", "from_architecture", "save_model", "load_model",
+__all__ = ["mlp", "architecture", "forward_override", "type_name", "LAYER_TYPES", "from_architecture", "save_model", "load_model",
            "model_hash", "atomic_write_bytes", "model_dtype", "CONVERT_HINT"]
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
@@ -86,8 +86,9 @@ def forward_override(module: nn.Module) -> str | None:
     return None
 
 
-_LAYER_TYPES: dict[type[nn.Module], str] = {nn.Linear: "linear", nn.ReLU: "relu", nn.Tanh: "tanh", nn.Sigmoid: "sigmoid",
-                                            nn.Softmax: "softmax"}
+LAYER_TYPES: dict[type[nn.Module], str] = {nn.Linear: "linear", **{cls: name for name, cls in _ACTIVATIONS.items()},
+                                           nn.Softmax: "softmax"}
+"""The layer types a model may hold, exactly (not subclasses), and their `architecture` names."""
 
 
 def type_name(cls: type) -> str:
@@ -108,9 +109,9 @@ def architecture(model: nn.Module) -> list[dict[str, Any]]:
         raise ModelFormatError(f"the model's forward may differ from its layers: {why}; remove it")
     arch: list[dict[str, Any]] = []
     for i, layer in enumerate(model):
-        layer_kind = _LAYER_TYPES.get(type(layer))
+        layer_kind = LAYER_TYPES.get(type(layer))
         if layer_kind is None:
-            base = next((b for b in _LAYER_TYPES if isinstance(layer, b)), None)
+            base = next((b for b in LAYER_TYPES if isinstance(layer, b)), None)
             sub = f" (a subclass of {base.__name__}, whose forward may differ from its weights; use a plain " \
                   f"nn.{base.__name__})" if base is not None else ""
             raise ModelFormatError(f"layer {i}: unsupported layer type {type_name(type(layer))}{sub}")

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sarpdsl.errors import ModelFormatError
-from sarpdsl.networks.models import forward_override, type_name
+from sarpdsl.networks.models import LAYER_TYPES, forward_override, type_name
 
 __all__ = ["as_mlp", "is_plain_mlp", "SUPPORTED_TEXT"]
 
@@ -34,7 +34,6 @@ SUPPORTED_TEXT = (
     "Identity, Flatten, Dropout"
 )
 
-_ACT_MODULES: tuple[type[nn.Module], ...] = (nn.ReLU, nn.Tanh, nn.Sigmoid)
 _NOOP_MODULES: tuple[type[nn.Module], ...] = (nn.Identity, nn.Dropout)
 _ACT_FUNCTIONS: dict[Any, type[nn.Module]] = {
     torch.relu: nn.ReLU,
@@ -165,7 +164,7 @@ def _layer_of(node: Any, modules: dict[str, nn.Module]) -> nn.Module | None:
         mod = modules.get(str(node.target))
         if mod is None or forward_override(mod) is not None:  # a hook: torch would not run what the type says
             return None
-        if type(mod) in (nn.Linear, nn.Softmax, *_ACT_MODULES):  # exact types: a subclass may compute anything
+        if type(mod) in LAYER_TYPES:  # exact types: a subclass may compute anything
             return mod
         if type(mod) in _NOOP_MODULES:
             return _Skip()
