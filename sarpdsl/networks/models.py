@@ -30,7 +30,7 @@ from sarpdsl.errors import ModelFormatError, OutputError
 from sarpdsl.files import check_input_file, plain_message
 
 __all__ = ["mlp", "architecture", "forward_override", "type_name", "LAYER_TYPES", "from_architecture", "save_model", "load_model",
-           "model_hash", "atomic_write_bytes", "model_dtype", "CONVERT_HINT"]
+           "model_hash", "safe_torch_load", "atomic_write_bytes", "model_dtype", "CONVERT_HINT"]
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
@@ -234,14 +234,20 @@ def _what_file(path: Path) -> str:
     return "not a torch archive"
 
 
+def safe_torch_load(path: str | os.PathLike[str]) -> Any:
+    """``torch.load(path, weights_only=True)`` on the CPU: never executes pickled code. torch's warnings (about odd
+    pickle protocols, before it refuses them) are silenced; its errors pass through for the caller to word."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return torch.load(path, map_location="cpu", weights_only=True)
+
+
 def load_model(path: str | os.PathLike[str]) -> nn.Sequential:
     """Load a model saved by `save_model` without executing any pickled code."""
     path = check_input_file(path, "model file", ModelFormatError)
     is_archive = zipfile.is_zipfile(path)  # torch.save writes a zip archive
     try:
-        with warnings.catch_warnings():  # torch warns about odd pickle protocols before refusing them
-            warnings.simplefilter("ignore")
-            payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload = safe_torch_load(path)
     except pickle.UnpicklingError as exc:
         pickled = is_archive or _what_file(path) == _PICKLE_STREAM  # a zip archive or a legacy torch pickle stream
         if pickled and "weights only load failed" in str(exc).lower():  # it needs pickled code to load

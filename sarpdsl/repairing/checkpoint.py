@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 from sarpdsl.errors import RepairError
-from sarpdsl.networks.models import atomic_write_bytes
+from sarpdsl.networks.models import atomic_write_bytes, safe_torch_load
 
 __all__ = ["CHECKPOINT_TAG", "save_checkpoint", "load_checkpoint"]
 
@@ -36,7 +36,6 @@ def load_checkpoint(path: str | os.PathLike[str], what: str = "repair checkpoint
     ``what`` names the kind of checkpoint in errors ("repair checkpoint", "feasibility checkpoint", ...).
     """
     import pickle
-    import warnings
 
     from sarpdsl.files import plain_message
 
@@ -44,9 +43,7 @@ def load_checkpoint(path: str | os.PathLike[str], what: str = "repair checkpoint
     if not path.is_file():
         raise RepairError(f"{path}: no such {what} file")
     try:
-        with warnings.catch_warnings():  # torch warns about odd pickle protocols before refusing them
-            warnings.simplefilter("ignore")
-            body = torch.load(path, map_location="cpu", weights_only=True)
+        body = safe_torch_load(path)
     except pickle.UnpicklingError as exc:
         if "weights only load failed" in str(exc).lower():  # torch's advice to load it unsafely is not passed on
             raise RepairError(f"{path}: not a readable sarpdsl {what}: it holds pickled Python objects; "

@@ -52,13 +52,14 @@ import torch
 from torch import nn
 
 from sarpdsl.errors import RepairError
+from sarpdsl.interrupts import held_interrupts
 from sarpdsl.ir import RepairOptions, SpecIR, TensorDecl
 from sarpdsl.networks.compose import joint_forward
 from sarpdsl.repairing.checkpoint import load_checkpoint, save_checkpoint
 from sarpdsl.repairing.metrics import evaluate, safe_mask
 from sarpdsl.repairing.penalty import CompiledPenalty
 from sarpdsl.repairing.result import RepairResult, _jsonable, _per_constraint_report
-from sarpdsl.repairing.run_state import _config_key, _deferred_sigint, _rng_state
+from sarpdsl.repairing.run_state import _config_key, _rng_state
 
 _CHUNK = 8192
 
@@ -410,7 +411,7 @@ def _run(spec: SpecIR, pen: CompiledPenalty, original: nn.Module, work: nn.Seque
             bar.close()
 
     # A Ctrl-C from here on would lose the finished result: defer it and report interrupted.
-    with _deferred_sigint() as late_sigint:
+    with held_interrupts() as late_sigint:  # Ctrl-C, or a SIGTERM the CLI turns into one
         work.load_state_dict(best_state)
         work.eval()
         for p in work.parameters():

@@ -1,19 +1,17 @@
-"""The identity and state of one repair run: hashes that key its checkpoint, the warm start taken
-from an earlier result, and Ctrl-C (or SIGTERM) held while the best iterate is restored."""
+"""The identity and state of one repair run: hashes that key its checkpoint, and the warm start taken
+from an earlier result."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
 from typing import Any
 
 import torch
 from torch import nn
 
 from sarpdsl.errors import RepairError
-from sarpdsl.interrupts import held_interrupts
 from sarpdsl.networks.models import model_hash
 from sarpdsl.repairing.penalty import CompiledPenalty
 from sarpdsl.repairing.result import _jsonable
@@ -65,11 +63,3 @@ def _config_key(config: Mapping[str, Any], policy: nn.Module, predictor: nn.Modu
     h.update(_hash_tensor(s).encode())
     h.update(_hash_tensor(a_star).encode())
     return h.hexdigest()
-
-
-@contextmanager
-def _deferred_sigint() -> Iterator[list[int]]:
-    """Hold Ctrl-C (and a SIGTERM the CLI turns into one) while the best iterate is restored and scored;
-    yields a list that records them (`sarpdsl.interrupts.held_interrupts`)."""
-    with held_interrupts() as got:
-        yield got
