@@ -407,15 +407,12 @@ def run_case(
         result[name] = split_block(spec, pspec, policy, repaired, predictor, w, _rows(wit_va, rows),
                                     _rows(lw_va, rows))[0]
     if primary is not None and fallback is not None:  # tune and held-out windows are rows of validation's
-        g_va = gate(va.states)
-        for name, g in (("train", gate(tr.states)), ("validation", g_va), ("tune", g_va[tune_rows]),
-                        ("heldout", g_va[held_rows])):
-            result[name]["switch_usage"] = switch_usage(g)
-        if blend_parts is not None:
-            b_va = blend_gate(va.states)
-            for name, g in (("train", blend_gate(tr.states)), ("validation", b_va), ("tune", b_va[tune_rows]),
-                            ("heldout", b_va[held_rows])):
-                result[name]["blend_usage"] = switch_usage(g)
+        gates = [("switch_usage", gate)] + ([("blend_usage", blend_gate)] if blend_parts is not None else [])
+        for key, gate_of in gates:
+            g_va = gate_of(va.states)
+            for name, g in (("train", gate_of(tr.states)), ("validation", g_va), ("tune", g_va[tune_rows]),
+                            ("heldout", g_va[held_rows])):
+                result[name][key] = switch_usage(g)
     result["protocol"] = {
         "tune": f"the train split and validation windows in rows 0..{int(va_tune.start.max()) + H + Q - 1} "
                 f"({len(va_tune)} windows): may have been looked at while choosing the recipe"

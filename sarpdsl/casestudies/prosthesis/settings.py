@@ -17,7 +17,7 @@ __all__ = ["CaseSettings", "DEFAULT_SETTINGS", "PAPER_SETTINGS", "PAPER_CASE_SET
            "VARIANTS", "DEFAULT_VARIANT", "VARIANT_SETTINGS", "QUICK_REPAIR", "CASES", "CASE_OBSERVATION",
            "CASE_TITLES", "GUARD_LAYER_CASE_SETTINGS", "GUARD_LAYER_FIRST_SETTINGS", "GUARD_LAYER_THIRD_SETTINGS",
            "GUARD_LAYER_FOURTH_SETTINGS", "GUARD_LAYER_FIFTH_SETTINGS", "GUARD_LAYER_SIXTH_SETTINGS",
-           "GUARD_LAYER_TENTH_SETTINGS", "GUARD_LAYER_BLEND_SETTINGS", "SPEED_WARPS",
+           "GUARD_LAYER_BLEND_SETTINGS", "SPEED_WARPS",
            "GUARD_LAYER_SLACK", "VARIANT_TEXT",
            "SPEC_FILES", "GUARDED_SPEC_FILES", "VARIANT_SPEC_FILES", "PAPER_E", "CERTIFY_SAMPLES",
            "CERTIFY_TIME", "QUICK_CERTIFY_SAMPLES", "QUICK_CERTIFY_TIME", "GUARD_ANKLE_RANGE", "GUARD_ANKLE_RATE",
@@ -287,20 +287,17 @@ GUARD_LAYER_SIXTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS
 # first result) and NOT adopted, because its cold demo took 827 s (seed 0), against the 600 s the rule (and issue 10)
 # ask for: the cascade holds both repairs twice and the predictor four times, and its validation certificate took
 # 355 s against the switch's 65 s. It is the `guarded-blend` variant. The candidate: the switch gets a third plan
-# without any training, the blend
-# guard(a_P + 1.5 (a_F - a_P)) (`blend_weight`, `switch.plan_blend`), played where the predictor says the switch's
-# plan breaks the limit and the blend's meets it. A probe of seven such candidates on the demo's repairs rescued
-# 4 of seed 0's 6 witnessed tuning failures with this one (0 of seed 1's 6). In the pipeline: tune E_witnessed
-# 98.0 / 95.7 / 93.0 (seeds 0 / 1 / 2) against the default's 94.1 / 94.9 / 93.0 (stored, tenth pass): the gain is
-# seed 0's. Plans inside the guards 100 %; steps above 5 deg in 5.1 / 0.2 / 0.0 % of tuning windows (original
+# without any training, the blend guard(a_P + 1.5 (a_F - a_P)) (`blend_weight`, `switch.plan_blend`), played where
+# the predictor says the switch's plan breaks the limit and the blend's meets it. A probe of seven such candidates
+# on the demo's repairs rescued 4 of seed 0's 6 witnessed tuning failures with this one (0 of seed 1's 6). In the
+# pipeline: tune E_witnessed 98.0 / 95.7 / 93.0 (seeds 0 / 1 / 2) against the default's 94.1 / 94.9 / 93.0
+# (stored, tenth pass): the gain is seed 0's. Plans inside the guards 100 %; steps above 5 deg in 5.1 / 0.2 / 0.0 % of tuning windows (original
 # 5.6 / 10.9 / 9.0). Held-out (looked at once, in the demo runs that measured the time): docs/prosthesis.md.
 _FALLBACK_FULL = replace(GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
                          target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
 _SWITCH_FULL = replace(_RANGE0_FULL, fallback=_FALLBACK_FULL, switch_ramp=0.1)
-GUARD_LAYER_TENTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_SIXTH_SETTINGS | {"pressure_full": _SWITCH_FULL}
-"""The eighth- to tenth-pass recipe, still the default (pressure_full: the switch without a blend)."""
-GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_TENTH_SETTINGS
-GUARD_LAYER_BLEND_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_TENTH_SETTINGS | {
+GUARD_LAYER_CASE_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_SIXTH_SETTINGS | {"pressure_full": _SWITCH_FULL}
+GUARD_LAYER_BLEND_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_CASE_SETTINGS | {
     "pressure_full": replace(_SWITCH_FULL, blend_weight=1.5)}
 """The `guarded-blend` variant (eleventh pass, not adopted: over the demo's 600 s): pressure_full's switch and blend."""
 VARIANTS = ("guarded", "guarded-single", "guarded-blend", "guarded-penalty", "paper")
