@@ -284,15 +284,16 @@ GUARD_LAYER_SIXTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS
 # under the 0.5 the rule asked for, so seed 2 was not run. Cascades stay available (a fallback recipe may have a
 # fallback of its own). The fallback repaired on the speed warps too (`r0_sw_p3w`): 90.2 / 94.9, rejected.
 # Eleventh pass: screened on the tuning half (bench_prosthesis_recipe.py --loop, seeds 0-2, rule written before the
-# first result) and NOT adopted, because its cold demo took 827 s (seed 0), against the 600 s the rule (and issue 10)
-# ask for: the cascade holds both repairs twice and the predictor four times, and its validation certificate took
-# 355 s against the switch's 65 s. It is the `guarded-blend` variant. The candidate: the switch gets a third plan
-# without any training, the blend guard(a_P + 1.5 (a_F - a_P)) (`blend_weight`, `switch.plan_blend`), played where
-# the predictor says the switch's plan breaks the limit and the blend's meets it. A probe of seven such candidates
-# on the demo's repairs rescued 4 of seed 0's 6 witnessed tuning failures with this one (0 of seed 1's 6). In the
-# pipeline: tune E_witnessed 98.0 / 95.7 / 93.0 (seeds 0 / 1 / 2) against the default's 94.1 / 94.9 / 93.0
-# (stored, tenth pass): the gain is seed 0's. Plans inside the guards 100 %; steps above 5 deg in 5.1 / 0.2 / 0.0 % of tuning windows (original
-# 5.6 / 10.9 / 9.0). Held-out (looked at once, in the demo runs that measured the time): docs/prosthesis.md.
+# first result) and NOT adopted, because its cold demo took 827 s (seed 0), against the 600 s the rule (and issue
+# 10) ask for: the cascade holds both repairs twice and the predictor four times, and its validation certificate
+# took 355 s against the switch's 65 s. It is the `guarded-blend` variant. The candidate: the switch gets a third
+# plan without any training, the blend guard(a_P + 1.5 (a_F - a_P)) (`blend_weight`, `switch.plan_blend`), played
+# where the predictor says the switch's plan breaks the limit and the blend's meets it. A probe of seven such
+# candidates on the demo's repairs rescued 4 of seed 0's 6 witnessed tuning failures with this one (0 of seed 1's
+# 6). In the pipeline: tune E_witnessed 98.0 / 95.7 / 93.0 (seeds 0 / 1 / 2) against the default's 94.1 / 94.9 /
+# 93.0 (stored, tenth pass): the gain is seed 0's. Plans inside the guards 100 %; steps above 5 deg in 5.1 / 0.2 /
+# 0.0 % of tuning windows (original 5.6 / 10.9 / 9.0). Held-out (looked at once, in the demo runs that measured the
+# time): docs/prosthesis.md.
 _FALLBACK_FULL = replace(GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
                          target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
 _SWITCH_FULL = replace(_RANGE0_FULL, fallback=_FALLBACK_FULL, switch_ramp=0.1)
