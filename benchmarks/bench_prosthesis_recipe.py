@@ -81,7 +81,7 @@ def _candidates(case: str) -> dict[str, CaseSettings]:
             with_(pre_guard_weight=1.0, rate_excess_weight=1.0, rate_excess_floor=4.5),
             augment_eps_scale=1.5 * base.augment_eps_scale),
     } | _fourth_pass(case) | _fifth_pass(case) | _sixth_pass(case) | _seventh_pass(case) | _eighth_pass(case) \
-        | _ninth_pass(case) | _tenth_pass(case) | _eleventh_pass(case)
+        | _ninth_pass(case) | _tenth_pass(case) | _eleventh_pass(case) | _twelfth_pass(case)
 
 
 def _fourth_pass(case: str) -> dict[str, CaseSettings]:
@@ -259,6 +259,17 @@ def _eleventh_pass(case: str) -> dict[str, CaseSettings]:
     on the tuning half (blends 1.25-3 and steps past the fallback away from the original) rescued 4 of seed 0's 6
     witnessed failures and 0 of seed 1's 6 with this one."""
     return {"r0_sw_p3_b15": dataclasses.replace(DEFAULT_SETTINGS[case], blend_weight=1.5)}
+
+
+def _twelfth_pass(case: str) -> dict[str, CaseSettings]:
+    """Issue 10, twelfth pass: a predictor switch for pressure_partial, whose recipe (``re01``) has had none. The
+    primary is ``re01``; the fallback is ``re01`` with pressure margin 8 and witness targets searched 5 below the limit
+    (``p_sw_m8``: room for the near misses on new windows), or ``re01`` on the speed warps (``p_sw_w``: more gait)."""
+    third = THIRD[case]
+    margins = dict(third.repair["margins"]) | {"pressure_limit": 8.0}
+    m8 = dataclasses.replace(third, repair=dict(third.repair) | {"margins": margins}, target_aims=(("pressure_limit", 5.0),))
+    return {"p_sw_m8": dataclasses.replace(third, fallback=m8, switch_ramp=0.1),
+            "p_sw_w": dataclasses.replace(third, fallback=dataclasses.replace(third, warps=SPEED_WARPS), switch_ramp=0.1)}
 
 
 def run_candidate(case: str, policy: torch.nn.Sequential, predictor: torch.nn.Module, seed: int, st: CaseSettings,

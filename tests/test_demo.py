@@ -276,6 +276,24 @@ def test_rerun_uses_caches_and_reproduces(demo: dict[str, Any], tmp_path: Path) 
         assert first["validation"]["table"] == rep2["cases"]["pressure_partial"]["validation"]["table"]
 
 
+def test_one_process_gives_the_workers_report(demo: dict[str, Any], tmp_path: Path) -> None:
+    """The demo's workers repair pressure_full's fallback beside its primary (a job of its own, whose result the case's
+    worker waits for); one process repairing both in turn gives the same switch and the same scores."""
+    assert "case_pressure_full_fallback" in demo["report"]["timing"]  # the fixture ran the fallback as its own job
+    out = tmp_path / "one"
+    proc = _sarp("demo", "prosthesis", "--quick", "--out", str(out), "--cases", "pressure_full", "--workers", "1",
+                 "--certify-samples", "0")
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["timing"]["workers"] == 1 and "case_pressure_full_fallback" not in rep["timing"]
+    assert (out / "repaired_pressure_full.sarpmodel").read_bytes() == \
+        (demo["out"] / "repaired_pressure_full.sarpmodel").read_bytes()
+    one, two = rep["cases"]["pressure_full"], demo["report"]["cases"]["pressure_full"]
+    for split in ("train", "tune", "heldout"):
+        assert one[split]["table"] == two[split]["table"], split
+    assert one["switch"]["fallback"]["loop"]["final_repair_set"] == two["switch"]["fallback"]["loop"]["final_repair_set"]
+
+
 def test_bad_eval_data_is_a_clear_error(tmp_path: Path) -> None:
     ev = _write_eval(tmp_path / "bad")
     np.save(ev / "force_test.npy", np.zeros((220, 3), dtype=np.float32))

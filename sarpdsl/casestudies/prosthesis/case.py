@@ -5,6 +5,8 @@ around validation (and eval) states and its closed-loop replay."""
 from __future__ import annotations
 
 import hashlib
+import json
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -12,7 +14,7 @@ from typing import Any
 import numpy as np
 from torch import nn
 
-from sarpdsl.casestudies.harness import Stopwatch, certify_summary, subsample
+from sarpdsl.casestudies.harness import Stopwatch, certify_summary, clean_json, subsample
 from sarpdsl.casestudies.harness import progress as _progress
 from sarpdsl.casestudies.prosthesis.data import (
     TUNE_FRAC,
@@ -52,8 +54,9 @@ from sarpdsl.casestudies.prosthesis.settings import (
     spec_path,
 )
 from sarpdsl.errors import DataError
+from sarpdsl.networks.models import atomic_write_bytes, load_model, save_model
 
-__all__ = ["run_case"]
+__all__ = ["run_case", "repair_fallback", "fallback_result_paths"]
 
 
 def _rows(mask: np.ndarray | None, rows: np.ndarray) -> np.ndarray | None:
@@ -84,6 +87,7 @@ def run_case(
     checkpoint: str | Path | None = None,
     progress: bool = False,
     repair_only: bool = False,
+    fallback_elsewhere: bool = False,
 ) -> tuple[nn.Sequential, dict[str, Any], dict[str, Any]]:
     """Repair one case on the train split (inside the repair-certify loop) and score it.
 
@@ -107,6 +111,8 @@ def run_case(
     else the first fallback's, else the second's, each where the predictor says it meets the spec).
     ``repair_only``: return right after the repair (and loop, and the switch with a fallback), with only
     ``repair``, ``loop``, ``guard_layer``, ``timing`` (and ``switch``) in the result.
+    ``fallback_elsewhere`` (with a fallback and a ``checkpoint``): another process runs `repair_fallback` of this
+    case at the same time (the demo's workers); wait for its result instead of repairing the fallback here.
     """
     from sarpdsl.certification.loop import repair_until_certified
     from sarpdsl.certification.switch import plan_blend, predictor_switch, switch_gate
@@ -218,15 +224,10 @@ def run_case(
     fallback: nn.Module | None = None
     fb_out: dict[str, Any] | None = None
 
-    def repair_fallback() -> tuple[nn.Module, dict[str, Any]]:
-        assert st.fallback is not None
-        _progress(f"[{case}] repairing the fallback policy of the predictor switch ...", progress)
-        fb, out, _ = run_case(
-            case, policy, predictor, seed=seed, quick=quick, variant=variant, settings=st.fallback, train_walk=tw,
-            validation_walk=vw, do_certify=False, do_replay=do_replay, do_loop=do_loop, do_feasibility=do_feasibility,
-            checkpoint=None if ckpt is None else ckpt.with_name(f"{ckpt.stem}_fallback{ckpt.suffix}"),
-            progress=progress, repair_only=True)
-        return fb, out
+    def fallback_of_case() -> tuple[nn.Module, dict[str, Any]]:
+        return repair_fallback(case, policy, predictor, settings=st, checkpoint=ckpt, wait=fallback_elsewhere, seed=seed,
+                               quick=quick, variant=variant, train_walk=tw, validation_walk=vw, do_replay=do_replay,
+                               do_loop=do_loop, do_feasibility=do_feasibility, progress=progress)
 
     if st.blend_weight and (st.fallback is None or not (st.blend_weight > 0 and np.isfinite(st.blend_weight))):
         raise DataError(f"blend_weight must be finite and > 0, with a fallback; got {st.blend_weight!r}")
@@ -244,7 +245,7 @@ def run_case(
 
     compose: Callable[[nn.Module], nn.Module] | None = None
     if st.fallback is not None and st.switch_loop and not repair_only:
-        fallback, fb_out = repair_fallback()  # first: the primary's loop certifies the switch built with it
+        fallback, fb_out = fallback_of_case()  # first: the primary's loop certifies the switch built with it
 
         def compose_switch(pol: nn.Module) -> nn.Module:
             assert fallback is not None
@@ -313,7 +314,7 @@ def run_case(
     switch_out: dict[str, Any] | None = None
     if st.fallback is not None:
         if fallback is None:
-            fallback, fb_out = repair_fallback()
+            fallback, fb_out = fallback_of_case()
         primary = repaired
         sw = Stopwatch()
         repaired, sinfo, blend_parts = switch_of(primary, fallback)
@@ -457,6 +458,47 @@ def run_case(
         result["feasibility"] = feas_out
     result["timing"] = timing
     return repaired, result, arrays
+
+
+def fallback_result_paths(checkpoint: str | Path) -> tuple[Path, Path]:
+    """Where `repair_fallback` keeps a case's finished fallback, beside the case's repair ``checkpoint``: the repaired
+    policy (``.sarpmodel``), then its result as JSON, written last, so that the JSON marks both as complete."""
+    ck = Path(checkpoint)
+    stem = f"{ck.stem}_fallback_result"
+    return ck.with_name(f"{stem}.sarpmodel"), ck.with_name(f"{stem}.json")
+
+
+def repair_fallback(case: str, policy: nn.Module, predictor: nn.Module, *, settings: CaseSettings,
+                    checkpoint: str | Path | None = None, wait: bool = False, poll_s: float = 0.5, progress: bool = False,
+                    **case_options: Any) -> tuple[nn.Module, dict[str, Any]]:
+    """The fallback repair of a case whose recipe ``settings`` names a ``fallback``: `run_case` of that recipe, inside its
+    own repair-certify loop, ``repair_only`` -> (fallback policy, its result). ``case_options``: `run_case`'s seed, quick,
+    variant, walks, do_replay / do_loop / do_feasibility.
+
+    The fallback depends only on the models and the recipe, not on the primary's repair, so the demo runs it in a
+    worker of its own. With ``checkpoint`` (the case's repair checkpoint, whose name hashes the recipe and the models)
+    the finished result is kept beside it (`fallback_result_paths`) and reused by a later call, e.g. when an interrupted
+    demo resumes; ``wait``: another process is repairing it: poll every ``poll_s`` seconds until its result is there.
+    """
+    if settings.fallback is None:
+        raise DataError(f"{case}: the recipe names no fallback")
+    paths = None if checkpoint is None else fallback_result_paths(checkpoint)
+    if paths is not None and wait and not paths[1].is_file():
+        _progress(f"[{case}] waiting for the fallback's repair (another worker) ...", progress)
+        while not paths[1].is_file():
+            time.sleep(poll_s)
+    if paths is not None and paths[1].is_file():
+        return load_model(paths[0]), json.loads(paths[1].read_text())
+    _progress(f"[{case}] repairing the fallback policy of the predictor switch ...", progress)
+    ckpt = None if checkpoint is None else Path(checkpoint)
+    fb, out, _ = run_case(case, policy, predictor, settings=settings.fallback, do_certify=False, progress=progress,
+                          checkpoint=None if ckpt is None else ckpt.with_name(f"{ckpt.stem}_fallback{ckpt.suffix}"),
+                          repair_only=True, **case_options)
+    out = clean_json(out)  # as a reader of the kept JSON gets it
+    if paths is not None:
+        save_model(fb, paths[0])
+        atomic_write_bytes(paths[1], json.dumps(out, allow_nan=False).encode())
+    return fb, out
 
 
 def _certify_both(spec: Any, domains: list[Any], original_policy: nn.Module, repaired: nn.Module, predictor: nn.Module,

@@ -18,7 +18,7 @@ from torch import nn
 
 from sarpdsl.casestudies.harness import Stopwatch
 from sarpdsl.casestudies.harness import progress as _progress
-from sarpdsl.casestudies.prosthesis.case import run_case
+from sarpdsl.casestudies.prosthesis.case import repair_fallback, run_case
 from sarpdsl.casestudies.prosthesis.data import (
     CERTIFY_EPS_SCALE,
     CHANNELS,
@@ -91,9 +91,11 @@ def run_demo(
     guards) or ``paper`` (the paper's unguarded specs and recipe). ``loop``: each case runs the
     repair-certify loop (`run_case`); ``feasibility``: witnessed efficacy per case.
     ``workers``: processes that run the cases side by side (default `DEMO_WORKERS`; at most one
-    per case and per CPU core; 1 runs them one after the other in this process). The cases are
-    independent given the trained models, so the report is the same up to float rounding of the
-    torch thread count (each worker gets ``torch.get_num_threads() // workers`` threads).
+    per case and per CPU core; 1 runs them one after the other in this process). A case whose recipe
+    names a fallback has its fallback repaired in a worker of its own (the case's worker waits for it
+    before building the switch). The cases are independent given the trained models, so the report
+    is the same up to float rounding of the torch thread count (each worker gets
+    ``torch.get_num_threads() // workers`` threads).
 
     Writes ``report.json``, ``report.html`` (only once everything is done; both atomic), the
     trained models ``policy_<obs>.sarpmodel`` / ``predictor_<obs>.sarpmodel`` and the repaired
@@ -122,7 +124,8 @@ def run_demo(
     t_cert = certify_time_budget if certify_time_budget is not None else (QUICK_CERTIFY_TIME if quick else CERTIFY_TIME)
     if n_cert < 0 or not (t_cert >= 0 and math.isfinite(t_cert)):
         raise DataError(f"certify samples must be >= 0 and the certify time budget finite and >= 0, got {n_cert}, {t_cert}")
-    n_workers = demo_workers(workers, len(cases))
+    n_fallbacks = sum(VARIANT_SETTINGS[variant][c].fallback is not None for c in cases)
+    n_workers = demo_workers(workers, len(cases) + n_fallbacks)  # a fallback repair can have a worker of its own
     noise = sensor_noise(train_walk)
     eps8 = certify_eps(noise)
     timing: dict[str, Any] = {}
@@ -151,9 +154,17 @@ def run_demo(
             certify_time_budget=t_cert, certify_eps8=eps8, do_certify=n_cert > 0, certify_eval_original=not quick,
             do_loop=loop, do_feasibility=feasibility,
             checkpoint=work / _checkpoint_name(case, variant, seed, quick, policy, predictor), progress=progress)
+        if n_workers > 1 and VARIANT_SETTINGS[variant][case].fallback is not None:
+            # the fallback repair needs nothing from the primary's: a worker of its own, started right after the
+            # case's (whose worker waits for its result before building the switch)
+            jobs[case]["fallback_elsewhere"] = True
+            jobs[case + FALLBACK_JOB] = {k: v for k, v in jobs[case].items() if k not in _NOT_FALLBACK_OPTIONS} | {
+                "fallback_job": True}
     threads = max(1, torch.get_num_threads() // n_workers)
     for case, (repaired, res, arr, case_time) in _run_cases(jobs, n_workers, threads, work, progress):
-        timing[f"case_{case}"] = case_time
+        timing[f"case_{case.replace(':', '_')}"] = case_time
+        if case.endswith(FALLBACK_JOB):  # its result is in the case's own (switch.fallback)
+            continue
         save_model(repaired, out / f"repaired_{case}.sarpmodel")
         results[case] = res
         arrays[case] = arr
@@ -206,22 +217,34 @@ def run_demo(
 
 def demo_workers(workers: int | None, n_cases: int) -> int:
     """How many case worker processes `run_demo` starts: ``workers`` (default `DEMO_WORKERS`),
-    at most ``n_cases`` and the number of CPU cores, at least 1."""
+    at most ``n_cases`` (its jobs: the cases and their fallback repairs) and the number of CPU
+    cores, at least 1."""
     if workers is not None and (not isinstance(workers, int) or workers < 1):
         raise DataError(f"workers must be an integer >= 1, got {workers!r}")
     want = DEMO_WORKERS if workers is None else workers
     return max(1, min(want, n_cases, os.cpu_count() or 1))
 
 
-def _case_job(job: dict[str, Any], threads: int | None = None) -> tuple[nn.Sequential, dict[str, Any], dict[str, Any],
+FALLBACK_JOB = ":fallback"
+"""Suffix of the job name under which a case's fallback repair runs in a worker of its own."""
+_NOT_FALLBACK_OPTIONS = ("eval_walk", "certify_samples", "certify_time_budget", "certify_eps8", "do_certify",
+                         "certify_eval_original", "fallback_elsewhere")
+
+
+def _case_job(job: dict[str, Any], threads: int | None = None) -> tuple[nn.Module, dict[str, Any], dict[str, Any],
                                                                           dict[str, float]]:
-    """`run_case` of one demo case (in a worker process when ``threads`` is given: its torch
-    threads) -> (repaired policy, result, arrays, {wall_s, cpu_s} of the case)."""
+    """`run_case` of one demo case, or (a job named ``<case>:fallback``) `repair_fallback` of it, in a worker process when
+    ``threads`` is given (its torch threads) -> (repaired policy, result, arrays, {wall_s, cpu_s} of the job); a fallback
+    job's result is the fallback's summary, and it has no arrays."""
     if threads is not None:
         torch.set_num_threads(threads)
     job = dict(job)
     case, policy, predictor = job.pop("case"), job.pop("policy"), job.pop("predictor")
     sw = Stopwatch()
+    if job.pop("fallback_job", False):
+        variant = job["variant"]
+        fb, out = repair_fallback(case, policy, predictor, settings=VARIANT_SETTINGS[variant][case], **job)
+        return fb, out, {}, sw.to_json()
     repaired, res, arr = run_case(case, policy, predictor, **job)
     return repaired, res, arr, sw.to_json()
 
@@ -250,7 +273,7 @@ def _run_cases(jobs: dict[str, dict[str, Any]], n_workers: int, threads: int, wo
             yield case, out
         return
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 
     _progress(f"running {len(jobs)} cases in {n_workers} worker processes ({threads} torch thread(s) each)", progress)
     others = set(multiprocessing.active_children())
@@ -268,6 +291,8 @@ def _run_cases(jobs: dict[str, dict[str, Any]], n_workers: int, threads: int, wo
     case = next(iter(jobs))
     try:
         futures = {c: pool.submit(job_fn, job, threads) for c, job in jobs.items()}
+        # the first failure stops the run, whichever job it is (a case's worker may be waiting for another's result)
+        wait(futures.values(), return_when=FIRST_EXCEPTION)
         done = {}
         for case in jobs:
             done[case] = futures[case].result()
