@@ -544,6 +544,20 @@ CASES = [
         ),
     ),
     (
+        "misspelt_forall_read_as_a_name",
+        TOY + "constraint c: frall t in 1..2: a[t] <= 1\n",
+        SpecSyntaxError,
+        3,
+        21,
+        (
+            "bad.sarp:3:21: error: unexpected name `t`; expected a comparison (`<`, `<=`, `>`, `>=`, `==`), `*`, `+`, "
+            "`-`, `/`, `@` or `[`\n"
+            "    constraint c: frall t in 1..2: a[t] <= 1\n"
+            "                        ^\n"
+            "hint: `frall` is not a keyword; did you mean `forall`?"
+        ),
+    ),
+    (
         "keyword_with_extra_letters",
         TOY + "constraints c: a <= 1\n",
         SpecSyntaxError,

@@ -221,21 +221,32 @@ def _keyword_hint(source: str, line: int, tok: Token | None, expected: set[str],
         if isinstance(t.pattern, lark.lexer.PatternStr) and t.pattern.value.isidentifier()
     }
 
-    def near(word: str, accepted: set[str]) -> str | None:
-        if word in keywords.values() or "NAME" in accepted:
+    def near(word: str, accepted: set[str], name_ok: bool = False) -> str | None:
+        if word in keywords.values() or ("NAME" in accepted and not name_ok):
             return None
         hint = did_you_mean(word, [keywords[t] for t in accepted if t in keywords])
         return f"`{word}` is not a keyword; {hint}" if hint else None
 
-    # Replaying costs a parse: only when a word on the line starts with a keyword it is close to.
+    # Replaying costs a parse: only when a word on the line starts with a keyword it is close to, or when
+    # the unexpected name follows a name close to a keyword (`frall t in ...`: a keyword read as a name).
     kw = set(keywords.values())
     words = _WORD.findall(source_line(source, line) or "")
-    if any(w not in kw and any(w.startswith(k) for k in kw) and did_you_mean(w, kw) for w in words):
+    before = None
+    if tok is not None and tok.type == "NAME" and tok.line == line and tok.start_pos is not None:
+        prev = _WORD.findall(source[: tok.start_pos].rsplit("\n", 1)[-1])
+        before = prev[-1] if prev and prev[-1] not in kw and did_you_mean(prev[-1], kw) else None
+    if before is not None or any(w not in kw and any(w.startswith(k) for k in kw) and did_you_mean(w, kw) for w in words):
         try:
             ip = lk.parse_interactive(source)
             for t in ip.iter_parse():
                 if (t.line or 0) > line:
                     break
+                if before is not None and t.type == "NAME" and str(t) == before and t.line == line and \
+                        tok is not None and t.end_pos is not None and tok.start_pos is not None and \
+                        not source[t.end_pos : tok.start_pos].strip():  # the name right before the unexpected one
+                    hint = near(before, ip.accepts(), name_ok=True)
+                    if hint:
+                        return hint
                 pos = t.start_pos
                 if t.line != line or t.type not in keywords or pos is None or (pos > 0 and _WORD.match(source[pos - 1])):
                     continue
