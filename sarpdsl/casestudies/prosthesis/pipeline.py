@@ -275,7 +275,9 @@ def _run_cases(jobs: dict[str, dict[str, Any]], n_workers: int, threads: int, wo
     import multiprocessing
     from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 
-    _progress(f"running {len(jobs)} cases in {n_workers} worker processes ({threads} torch thread(s) each)", progress)
+    n_fb = sum(c.endswith(FALLBACK_JOB) for c in jobs)
+    what = f"{len(jobs) - n_fb} cases" + (f" and {n_fb} fallback repair{'s' if n_fb > 1 else ''}" if n_fb else "")
+    _progress(f"running {what} in {n_workers} worker processes ({threads} torch thread(s) each)", progress)
     others = set(multiprocessing.active_children())
     pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=multiprocessing.get_context("spawn"),
                                initializer=ignore_sigint)

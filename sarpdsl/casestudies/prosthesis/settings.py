@@ -294,6 +294,11 @@ GUARD_LAYER_SIXTH_SETTINGS: dict[str, CaseSettings] = GUARD_LAYER_FIFTH_SETTINGS
 # 93.0 (stored, tenth pass): the gain is seed 0's. Plans inside the guards 100 %; steps above 5 deg in 5.1 / 0.2 /
 # 0.0 % of tuning windows (original 5.6 / 10.9 / 9.0). Held-out (looked at once, in the demo runs that measured the
 # time): docs/prosthesis.md.
+# Twelfth pass: nothing adopted (bench_prosthesis_recipe.py --loop, tuning half, seeds 0-2, rule written first). A
+# predictor switch for pressure_partial, with re01 as the primary and as the fallback either re01 with pressure margin 8
+# and targets 5 below the limit (`p_sw_m8`) or re01 on the speed warps (`p_sw_w`): tune E and E_witnessed identical to
+# re01's on every seed (witnessed windows left unsafe 0 / 3 / 1): wherever the primary's plan breaks the limit, the
+# fallback's does too (seed 1: 10 of 10), so the gate never switched.
 _FALLBACK_FULL = replace(GUARD_LAYER_THIRD_SETTINGS["pressure_full"],
                          target_aims=(("ankle_rate", 3.5), ("pressure_limit", 3.0)))
 _SWITCH_FULL = replace(_RANGE0_FULL, fallback=_FALLBACK_FULL, switch_ramp=0.1)
