@@ -53,7 +53,7 @@ from sarpdsl.casestudies.prosthesis.settings import (
     loop_settings,
     spec_path,
 )
-from sarpdsl.errors import DataError
+from sarpdsl.errors import DataError, SarpError
 from sarpdsl.networks.models import atomic_write_bytes, load_model, save_model
 
 __all__ = ["run_case", "repair_fallback", "fallback_result_paths"]
@@ -460,20 +460,47 @@ def run_case(
     return repaired, result, arrays
 
 
-def fallback_result_paths(checkpoint: str | Path) -> tuple[Path, Path]:
-    """Where `repair_fallback` keeps a case's finished fallback, beside the case's repair ``checkpoint``: the repaired
-    policy (``.sarpmodel``), then its result as JSON, written last, so that the JSON marks both as complete."""
+def fallback_result_paths(checkpoint: str | Path, key: str = "") -> tuple[Path, Path]:
+    """Where `repair_fallback` keeps a case's finished fallback, beside the case's repair ``checkpoint`` (``key``: what
+    else shaped it, see `_fallback_key`): the repaired policy (``.sarpmodel``), then its result as JSON, written last, so
+    that the JSON marks both as complete."""
     ck = Path(checkpoint)
-    stem = f"{ck.stem}_fallback_result"
+    stem = f"{ck.stem}_fallback_result{'_' + key if key else ''}"
     return ck.with_name(f"{stem}.sarpmodel"), ck.with_name(f"{stem}.json")
 
 
-def repair_fallback(case: str, policy: nn.Module, predictor: nn.Module, *, settings: CaseSettings,
-                    checkpoint: str | Path | None = None, wait: bool = False, poll_s: float = 0.5, progress: bool = False,
-                    **case_options: Any) -> tuple[nn.Module, dict[str, Any]]:
+def _fallback_key(options: dict[str, Any]) -> str:
+    """A short hash of the `run_case` options that shape a fallback repair beyond the case's checkpoint name (which
+    hashes the recipe, seed, quick and the models): loop, feasibility, replay, and the walks' data."""
+    h = hashlib.sha256()
+    for name in sorted(options):
+        v = options[name]
+        h.update(name.encode())
+        if isinstance(v, Walk):
+            for arr in (v.ankle, v.limbs, v.forces):
+                h.update(np.ascontiguousarray(arr).tobytes())
+        else:
+            h.update(repr(v).encode())
+    return h.hexdigest()[:10]
+
+
+def _kept_fallback(paths: tuple[Path, Path]) -> tuple[nn.Module, dict[str, Any]] | None:
+    """The fallback kept at ``paths``, or None if there is none or it cannot be read (then it is repaired again)."""
+    if not paths[1].is_file():
+        return None
+    try:
+        return load_model(paths[0]), json.loads(paths[1].read_text())
+    except (SarpError, OSError, ValueError):  # a corrupt or half-deleted result from an earlier run
+        return None
+
+
+def repair_fallback(case: str, policy: nn.Module, predictor: nn.Module, *, settings: CaseSettings, seed: int = 0,
+                    quick: bool = False, variant: str = DEFAULT_VARIANT, train_walk: Walk | None = None,
+                    validation_walk: Walk | None = None, do_replay: bool = True, do_loop: bool = True,
+                    do_feasibility: bool = True, checkpoint: str | Path | None = None, wait: bool = False,
+                    poll_s: float = 0.5, progress: bool = False) -> tuple[nn.Module, dict[str, Any]]:
     """The fallback repair of a case whose recipe ``settings`` names a ``fallback``: `run_case` of that recipe, inside its
-    own repair-certify loop, ``repair_only`` -> (fallback policy, its result). ``case_options``: `run_case`'s seed, quick,
-    variant, walks, do_replay / do_loop / do_feasibility.
+    own repair-certify loop, ``repair_only`` -> (fallback policy, its result). The other options are `run_case`'s.
 
     The fallback depends only on the models and the recipe, not on the primary's repair, so the demo runs it in a
     worker of its own. With ``checkpoint`` (the case's repair checkpoint, whose name hashes the recipe and the models)
@@ -482,13 +509,23 @@ def repair_fallback(case: str, policy: nn.Module, predictor: nn.Module, *, setti
     """
     if settings.fallback is None:
         raise DataError(f"{case}: the recipe names no fallback")
-    paths = None if checkpoint is None else fallback_result_paths(checkpoint)
-    if paths is not None and wait and not paths[1].is_file():
-        _progress(f"[{case}] waiting for the fallback's repair (another worker) ...", progress)
-        while not paths[1].is_file():
-            time.sleep(poll_s)
-    if paths is not None and paths[1].is_file():
-        return load_model(paths[0]), json.loads(paths[1].read_text())
+    case_options: dict[str, Any] = dict(
+        seed=seed, quick=quick, variant=variant,
+        train_walk=train_walk if train_walk is not None else load_walk("train"),
+        validation_walk=validation_walk if validation_walk is not None else load_walk("validation"),
+        do_replay=do_replay, do_loop=do_loop, do_feasibility=do_feasibility)
+    paths = None if checkpoint is None else fallback_result_paths(checkpoint, _fallback_key(case_options))
+    if paths is not None:
+        kept = _kept_fallback(paths)
+        if kept is None and wait:  # the other worker writes it; the demo stops this one if that job fails
+            _progress(f"[{case}] waiting for the fallback's repair (another worker) ...", progress)
+            while (kept := _kept_fallback(paths)) is None:
+                time.sleep(poll_s)
+        if kept is not None:
+            return kept
+        if paths[1].is_file():
+            _progress(f"[{case}] the kept fallback result {paths[1].name} cannot be read: repairing it again", progress)
+            paths[1].unlink(missing_ok=True)  # the completion marker goes first, so nobody reads half of a new result
     _progress(f"[{case}] repairing the fallback policy of the predictor switch ...", progress)
     ckpt = None if checkpoint is None else Path(checkpoint)
     fb, out, _ = run_case(case, policy, predictor, settings=settings.fallback, do_certify=False, progress=progress,

@@ -293,21 +293,21 @@ def _run_cases(jobs: dict[str, dict[str, Any]], n_workers: int, threads: int, wo
     case = next(iter(jobs))
     try:
         futures = {c: pool.submit(job_fn, job, threads) for c, job in jobs.items()}
-        # the first failure stops the run, whichever job it is (a case's worker may be waiting for another's result)
+        # the first failure stops the run, whichever job it is: a case's worker may be waiting for that job's result
         wait(futures.values(), return_when=FIRST_EXCEPTION)
+        failed = [c for c in jobs if futures[c].done() and futures[c].exception() is not None]
         done = {}
-        for case in jobs:
+        for case in failed[:1] + list(jobs):
             done[case] = futures[case].result()
     except KeyboardInterrupt:
         interrupted(case)
         stop_workers()
         raise
     except BaseException:
+        stop_workers()  # the other jobs' work would be thrown away (and one may be waiting for the failed job)
         if terminated():  # a SIGTERM to the whole process group: a worker died of it before ours was raised
             interrupted(case)
-            stop_workers()
             raise Terminated("terminated (SIGTERM)") from None
-        pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown(wait=True)  # reaps the workers: their CPU time counts in the caller's Stopwatch
     yield from done.items()
