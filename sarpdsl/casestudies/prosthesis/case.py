@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from torch import nn
 
-from sarpdsl.casestudies.harness import Stopwatch, certify_summary, clean_json, subsample
+from sarpdsl.casestudies.harness import Stopwatch, cache_key, certify_summary, clean_json, subsample
 from sarpdsl.casestudies.harness import progress as _progress
 from sarpdsl.casestudies.prosthesis.data import (
     TUNE_FRAC,
@@ -470,18 +470,11 @@ def fallback_result_paths(checkpoint: str | Path, key: str = "") -> tuple[Path, 
 
 
 def _fallback_key(options: dict[str, Any]) -> str:
-    """A short hash of the `run_case` options that shape a fallback repair beyond the case's checkpoint name (which
-    hashes the recipe, seed, quick and the models): loop, feasibility, replay, and the walks' data."""
-    h = hashlib.sha256()
-    for name in sorted(options):
-        v = options[name]
-        h.update(name.encode())
-        if isinstance(v, Walk):
-            for arr in (v.ankle, v.limbs, v.forces):
-                h.update(np.ascontiguousarray(arr).tobytes())
-        else:
-            h.update(repr(v).encode())
-    return h.hexdigest()[:10]
+    """`harness.cache_key` of the `run_case` options that shape a fallback repair beyond the case's checkpoint name
+    (which hashes the recipe, seed, quick and the models): loop, feasibility, replay, and the walks' data."""
+    walks = [v for v in options.values() if isinstance(v, Walk)]
+    return cache_key({k: v for k, v in options.items() if not isinstance(v, Walk)},
+                     [arr for w in walks for arr in (w.ankle, w.limbs, w.forces)])
 
 
 def _kept_fallback(paths: tuple[Path, Path]) -> tuple[nn.Module, dict[str, Any]] | None:

@@ -4,6 +4,7 @@ processes side by side, and write the report."""
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import math
 import os
@@ -158,7 +159,7 @@ def run_demo(
             # the fallback repair needs nothing from the primary's: a worker of its own, started right after the
             # case's (whose worker waits for its result before building the switch)
             jobs[case]["fallback_elsewhere"] = True
-            jobs[case + FALLBACK_JOB] = {k: v for k, v in jobs[case].items() if k not in _NOT_FALLBACK_OPTIONS} | {
+            jobs[case + FALLBACK_JOB] = {k: v for k, v in jobs[case].items() if k in _FALLBACK_OPTIONS} | {
                 "fallback_job": True}
     threads = max(1, torch.get_num_threads() // n_workers)
     for case, (repaired, res, arr, case_time) in _run_cases(jobs, n_workers, threads, work, progress):
@@ -227,8 +228,8 @@ def demo_workers(workers: int | None, n_cases: int) -> int:
 
 FALLBACK_JOB = ":fallback"
 """Suffix of the job name under which a case's fallback repair runs in a worker of its own."""
-_NOT_FALLBACK_OPTIONS = ("eval_walk", "certify_samples", "certify_time_budget", "certify_eps8", "do_certify",
-                         "certify_eval_original", "fallback_elsewhere")
+_FALLBACK_OPTIONS = frozenset(inspect.signature(repair_fallback).parameters) - {"wait", "poll_s"}
+"""The case job's options a fallback job passes on: those of `repair_fallback`, which the case's own call passes too."""
 
 
 def _case_job(job: dict[str, Any], threads: int | None = None) -> tuple[nn.Module, dict[str, Any], dict[str, Any],
