@@ -214,6 +214,17 @@ def _relu_modules(layers: list[Layer], head: tuple[np.ndarray, np.ndarray] | Non
     return mods
 
 
+def _ending_in_guard(layers: list[Layer], guard: ActionGuard, dtype: torch.dtype) -> nn.Sequential:
+    """Generalised layers whose last (affine) one gives the plan -> a frozen ``nn.Sequential`` ending in ``guard``'s
+    layer: the guard's first Linear is folded into that last map in float64, the rest appended in ``dtype``."""
+    first = guard_layers(guard, torch.float64)[0]
+    assert isinstance(first, nn.Linear)
+    head = (first.weight.detach().numpy(), first.bias.detach().numpy())
+    net = nn.Sequential(*_relu_modules(layers, head, dtype), *guard_layers(guard, dtype)[1:])
+    net.eval()
+    return net
+
+
 def predictor_switch(spec: SpecIR, primary: nn.Module, fallback: nn.Module, predictor: nn.Module | None, *,
                      gate_margin: float = 0.0, ramp: float = 0.5, dtype: torch.dtype = torch.float32,
                      guard_slack: float | None = None) -> tuple[nn.Sequential, SwitchInfo]:
@@ -242,12 +253,8 @@ def predictor_switch(spec: SpecIR, primary: nn.Module, fallback: nn.Module, pred
     da = spec.layout.action.size
     body = _parallel(_branch(spec, primary, predictor, cons, "primary"),
                      _branch(spec, fallback, predictor, cons, "fallback"))
-    layers = fuse_identity(body + _gate_layers(n_res, da, hi - lo, float(gate_margin), float(ramp)))
-    first = guard_layers(guard, torch.float64)[0]  # folded into the gate's last map in float64
-    assert isinstance(first, nn.Linear)
-    head = (first.weight.detach().numpy(), first.bias.detach().numpy())
-    net = nn.Sequential(*_relu_modules(layers, head, dtype), *guard_layers(guard, dtype)[1:])
-    net.eval()
+    net = _ending_in_guard(fuse_identity(body + _gate_layers(n_res, da, hi - lo, float(gate_margin), float(ramp))),
+                           guard, dtype)
     info = SwitchInfo(tuple(c.name for c in cons), float(gate_margin), float(ramp), guard.names)
     return net, info
 
@@ -272,12 +279,7 @@ def plan_blend(spec: SpecIR, primary: nn.Module, fallback: nn.Module, predictor:
     eye = np.eye(da)
     mix = Layer(np.concatenate([(1.0 - weight) * eye, weight * eye], 1), np.zeros(da),
                 np.full(da, ACT_IDENTITY, dtype=np.int64))
-    first = guard_layers(guard, torch.float64)[0]  # folded into the mix in float64
-    assert isinstance(first, nn.Linear)
-    head = (first.weight.detach().numpy(), first.bias.detach().numpy())
-    net = nn.Sequential(*_relu_modules(fuse_identity([*body, mix]), head, dtype), *guard_layers(guard, dtype)[1:])
-    net.eval()
-    return net
+    return _ending_in_guard(fuse_identity([*body, mix]), guard, dtype)
 
 
 @torch.no_grad()
