@@ -71,11 +71,6 @@ class _Affine:
         return not any(self.coef.values())
 
 
-def show_number(v: float) -> str:
-    """A number as a spec would write it: ``2`` rather than ``2.0``, else its repr."""
-    return str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else repr(v)
-
-
 def _ispan(e: A.IExpr) -> Span:
     return getattr(e, "span", A.NO_SPAN)  # type: ignore[no-any-return]
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from sarpdsl.ir.span import Span
 from sarpdsl.language import ast as A
-from sarpdsl.language.check_base import MAX_INSTANCES, _Var, show_number
+from sarpdsl.language.check_base import MAX_INSTANCES, _Var
 from sarpdsl.language.check_exprs import ExprChecker
 from sarpdsl.language.checked import (
     CheckedAtom,
@@ -17,6 +17,7 @@ from sarpdsl.language.checked import (
 )
 from sarpdsl.language.diagnostics import did_you_mean
 from sarpdsl.language.parser import WEIGHT_HINT
+from sarpdsl.language.printer import fmt_number
 from sarpdsl.language.units import Unit, show_unit, unit_of
 
 
@@ -185,7 +186,7 @@ class ConstraintChecker(ExprChecker):
                     raise self.err(
                         f"empty box [{lo!r}, {hi!r}]: the lower bound exceeds the upper",
                         c.span,
-                        hint=f"write the lower bound first: `[{show_number(hi)}, {show_number(lo)}]`",
+                        hint=f"write the lower bound first: `[{fmt_number(hi)}, {fmt_number(lo)}]`",
                     )
                 self.domain_unit(c.target, c.unit, c.span)
                 for p in pos.tolist():
@@ -218,7 +219,7 @@ class ConstraintChecker(ExprChecker):
                 raise self.err(
                     f"eps must be >= 0, got {v!r}",
                     eps_item.span,
-                    hint=f"eps is the half-width of the box around each sample, e.g. `eps {target}{show_number(-v)}`",
+                    hint=f"eps is the half-width of the box around each sample, e.g. `eps {target}{fmt_number(-v)}`",
                 )
             if eps_item.target is None:
                 pos = np.arange(ds)

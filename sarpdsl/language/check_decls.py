@@ -15,7 +15,6 @@ from sarpdsl.language.check_base import (
     MAX_TENSOR_SIZE,
     PER_CONSTRAINT_OPTIONS,
     _Sym,
-    show_number,
 )
 from sarpdsl.language.check_exprs import ExprChecker
 from sarpdsl.language.checked import (
@@ -23,6 +22,7 @@ from sarpdsl.language.checked import (
     CheckedConstraint,
 )
 from sarpdsl.language.diagnostics import did_you_mean
+from sarpdsl.language.printer import fmt_number
 from sarpdsl.language.units import show_unit, unit_of
 
 
@@ -171,7 +171,7 @@ class DeclChecker(ExprChecker):
     def repair(self, s: A.RepairBlock) -> RepairOptions:
         """The repair-wide options; per-constraint ones (``margin NAME = v``) are checked later."""
         types = {f.name: f.type for f in fields(RepairOptions)}
-        defaults = {f.name: show_number(f.default) for f in fields(RepairOptions)}  # type: ignore[arg-type]
+        defaults = {f.name: fmt_number(f.default) for f in fields(RepairOptions)}  # type: ignore[arg-type]
         values: dict[str, float | int] = {}
         spans: dict[str, Span] = {}
         for o in s.options:
