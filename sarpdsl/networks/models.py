@@ -30,7 +30,7 @@ from sarpdsl.errors import ModelFormatError, OutputError
 from sarpdsl.files import check_input_file, plain_message
 
 __all__ = ["mlp", "architecture", "forward_override", "type_name", "LAYER_TYPES", "from_architecture", "save_model", "load_model",
-           "model_hash", "safe_torch_load", "atomic_write_bytes", "model_dtype", "CONVERT_HINT"]
+           "model_hash", "safe_torch_load", "refused_pickled_code", "atomic_write_bytes", "model_dtype", "CONVERT_HINT"]
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
@@ -234,6 +234,12 @@ def _what_file(path: Path) -> str:
     return "not a torch archive"
 
 
+def refused_pickled_code(exc: BaseException) -> bool:
+    """Whether `safe_torch_load` failed because the file needs pickled Python code to load (torch's
+    "Weights only load failed"), rather than because it is not a readable archive."""
+    return isinstance(exc, pickle.UnpicklingError) and "weights only load failed" in str(exc).lower()
+
+
 def safe_torch_load(path: str | os.PathLike[str]) -> Any:
     """``torch.load(path, weights_only=True)`` on the CPU: never executes pickled code. torch's warnings (about odd
     pickle protocols, before it refuses them) are silenced; its errors pass through for the caller to word."""
@@ -250,7 +256,7 @@ def load_model(path: str | os.PathLike[str]) -> nn.Sequential:
         payload = safe_torch_load(path)
     except pickle.UnpicklingError as exc:
         pickled = is_archive or _what_file(path) == _PICKLE_STREAM  # a zip archive or a legacy torch pickle stream
-        if pickled and "weights only load failed" in str(exc).lower():  # it needs pickled code to load
+        if pickled and refused_pickled_code(exc):
             raise ModelFormatError(
                 f"{path}: holds pickled Python objects (a whole module saved with torch.save(module, path)?); "
                 f"refusing to execute pickled code; {CONVERT_HINT}"

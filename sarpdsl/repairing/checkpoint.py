@@ -15,7 +15,8 @@ from typing import Any
 import torch
 
 from sarpdsl.errors import RepairError
-from sarpdsl.networks.models import atomic_write_bytes, safe_torch_load
+from sarpdsl.files import plain_message
+from sarpdsl.networks.models import atomic_write_bytes, refused_pickled_code, safe_torch_load
 
 __all__ = ["CHECKPOINT_TAG", "save_checkpoint", "load_checkpoint"]
 
@@ -35,21 +36,15 @@ def load_checkpoint(path: str | os.PathLike[str], what: str = "repair checkpoint
 
     ``what`` names the kind of checkpoint in errors ("repair checkpoint", "feasibility checkpoint", ...).
     """
-    import pickle
-
-    from sarpdsl.files import plain_message
-
     path = Path(path)
     if not path.is_file():
         raise RepairError(f"{path}: no such {what} file")
     try:
         body = safe_torch_load(path)
-    except pickle.UnpicklingError as exc:
-        if "weights only load failed" in str(exc).lower():  # torch's advice to load it unsafely is not passed on
+    except Exception as exc:  # UnpicklingError, RuntimeError, EOFError, ...
+        if refused_pickled_code(exc):  # torch's advice to load it unsafely is not passed on
             raise RepairError(f"{path}: not a readable sarpdsl {what}: it holds pickled Python objects; "
                               "refusing to execute pickled code") from None
-        raise RepairError(f"{path}: not a readable sarpdsl {what}: {plain_message(exc)}") from None
-    except Exception as exc:  # RuntimeError, EOFError, ...
         raise RepairError(f"{path}: not a readable sarpdsl {what}: {plain_message(exc)}") from None
     if not isinstance(body, dict) or body.get("format") != CHECKPOINT_TAG:
         raise RepairError(f"{path}: not a sarpdsl {what} (missing format tag {CHECKPOINT_TAG!r})")
