@@ -148,9 +148,8 @@ def run(args: argparse.Namespace) -> int:
     data = load_data(args.data)
     data["states"] = checked_states(args.data, data, policy)
     held_out = load_data(args.eval_data) if args.eval_data else None
-    if held_out is not None:
-        held_out["states"] = checked_states(args.eval_data, held_out, policy)
     if held_out is not None:  # fail before the repair, not after it
+        held_out["states"] = checked_states(args.eval_data, held_out, policy)
         from sarpdsl.repairing.metrics import as_tensor
         spec.layout.check_batch(f"{args.eval_data}: states", as_tensor("evaluation states", held_out["states"]),
                                 spec.layout.state)
