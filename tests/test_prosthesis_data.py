@@ -351,3 +351,17 @@ def test_pressure_full_default_layer_is_smooth_by_construction() -> None:
     assert float(torch.diff(out, dim=1).abs().max()) <= 5.0 and float(out.min()) >= -20.0 and float(out.max()) <= 70.0
     assert float(torch.diff(out, dim=1).abs().max()) > 4.9  # the input is wild: the rate clip is active
     assert [float(v.max()) for v in g.spec_bounds[1:2]] == [70.0]
+
+
+def test_the_demo_cli_offers_every_variant() -> None:
+    """`sarp demo --variant` keeps its own list (the CLI parses arguments without importing the case study): the same
+    variants as the settings, in the same order."""
+    import argparse
+
+    from sarpdsl.casestudies.prosthesis.settings import VARIANTS
+    from sarpdsl.cli.commands import demo
+
+    p = argparse.ArgumentParser()
+    demo.add_arguments(p)
+    (action,) = [a for a in p._actions if "--variant" in a.option_strings]
+    assert tuple(action.choices or ()) == VARIANTS
